@@ -1,0 +1,74 @@
+"""Benchmarks behind ``usvs bench``: figures and ratios to targets, never pass/fail unit tests."""
+from __future__ import annotations
+
+import resource
+import time
+
+import numba
+import numpy as np
+
+__all__ = ["bench_render", "RENDER_TARGET_FPS"]
+
+RENDER_TARGET_FPS = 200.0
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        pages = int(fh.read().split()[1])
+    return pages * resource.getpagesize() / 2**20
+
+
+def speckle_snr(envelope: np.ndarray, truth, exclude_px: int = 25) -> float:
+    """Mean / std of the envelope over the upper two thirds of the image, away from reflectors."""
+    h, w = envelope.shape
+    mask = np.zeros((h, w), bool)
+    mask[h // 20: 2 * h // 3, w // 20: w - w // 20] = True
+    for t in truth:
+        if np.isfinite(t.x_px) and np.isfinite(t.y_px):
+            r, c = int(round(t.y_px)), int(round(t.x_px))
+            mask[max(r - exclude_px, 0): r + exclude_px, max(c - exclude_px, 0): c + exclude_px] = False
+    vals = envelope[mask].astype(np.float64)
+    return float(vals.mean() / vals.std())
+
+
+def bench_render(scene: str = "strings", frames: int = 200, progress: bool = True) -> dict:
+    """Time the renderer on ``scene`` with a tissue speckle background (single process)."""
+    from tqdm import tqdm
+
+    from render import Renderer, load_scenario
+
+    sc = load_scenario(scene, medium="tissue")
+    t_init = time.perf_counter()
+    renderer = Renderer(sc.probe, sc.scene)
+    init_s = time.perf_counter() - t_init
+    for i in range(3):
+        renderer.render(sc.motion.pose(i), i)
+    rss0 = _rss_mb()
+    times = np.empty(frames)
+    n_path = max(sc.motion.n_frames_hint(), 1)
+    for i in tqdm(range(frames), desc="bench render", unit="frame", disable=not progress, leave=False):
+        pose = sc.motion.pose(i % n_path)
+        t0 = time.perf_counter()
+        renderer.render(pose, i)
+        times[i] = time.perf_counter() - t0
+    rss1 = _rss_mb()
+    frame = renderer.render(sc.motion.pose(0), 0, with_envelope=True)
+    med = float(np.median(times))
+    return {
+        "bench": "render",
+        "scene": sc.name,
+        "medium": sc.scene.medium.name,
+        "image_size": [sc.probe.width_px, sc.probe.height_px],
+        "frames": int(frames),
+        "threads": int(numba.get_num_threads()),
+        "fps": 1.0 / med,
+        "ms_per_frame": 1e3 * med,
+        "ms_per_frame_p95": 1e3 * float(np.percentile(times, 95)),
+        "target_fps": RENDER_TARGET_FPS,
+        "ratio_to_target": (1.0 / med) / RENDER_TARGET_FPS,
+        "speckle_snr": speckle_snr(frame.envelope, frame.truth),
+        "init_seconds": init_s,
+        "memory_growth_mb": rss1 - rss0,
+        "beam_grid": list(renderer.grid_shape),
+        "scatterer_cell_m": renderer.cell_m,
+    }

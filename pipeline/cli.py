@@ -1,0 +1,214 @@
+"""The ``usvs`` command line.
+
+Every command prints a short human summary (or, with ``--json``, exactly one JSON object on
+stdout), shows a progress bar on stderr for long runs, and turns bad input into one line
+``usvs: error: ...`` with exit status 2, keeping whatever was already written.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", disable=not enabled, file=sys.stderr, leave=False)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _add_scene_options(p: argparse.ArgumentParser, default_scene: str = "strings"):
+    p.add_argument("--scene", default=default_scene, metavar="NAME|PATH",
+                   help=f"built-in scenario (strings, instrument) or a scenario TOML file (default: {default_scene})")
+    p.add_argument("--medium", choices=("water", "tissue"), default=None,
+                   help="override the scenario's medium: water tank (nearly anechoic) or tissue speckle")
+    p.add_argument("--geometry", choices=("linear", "convex"), default=None,
+                   help="override the probe geometry: linear array or convex (sector) array with scan conversion")
+    p.add_argument("--motion", choices=("static", "path", "periodic"), default=None,
+                   help="override the probe motion: static pose, the scenario's scripted path, or periodic "
+                        "beating-heart-like motion")
+    p.add_argument("--seed", type=int, default=None, help="seed of the scatterer field and noise (default: scenario's)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="usvs",
+        description="usvs: visual servoing on 2-D ultrasound images. Render speckle B-mode sequences with "
+                    "ground truth, record runs to Rerun, benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="main job on built-in defaults: render the string phantom along its probe "
+                                    "path and write a Rerun recording",
+                       description="Run the main job on built-in defaults and write a Rerun recording "
+                                   "(open it with `rerun FILE`).")
+    p.add_argument("--rrd", default="usvs-demo.rrd", help="recording to write (default: usvs-demo.rrd)")
+    p.add_argument("--frames", type=_positive_int, default=61, help="number of frames (default: 61)")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p = sub.add_parser("render", help="render a B-mode sequence to PNG frames plus ground truth",
+                       description="Render a sequence of B-mode frames. Writes DIR/frame_NNNNNN.png and "
+                                   "DIR/sequence.jsonl (render parameters, then one line per frame with the "
+                                   "probe pose and the true sub-pixel crossings).")
+    _add_scene_options(p)
+    p.add_argument("--frames", type=_positive_int, default=None,
+                   help="number of frames (default: the scenario motion's natural length)")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p = sub.add_parser("scenes", help="list the built-in scenarios",
+                       description="List the built-in scenario files shipped with usvs.")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("bench", help="benchmarks that print figures and ratios to their targets",
+                       description="Benchmarks. Each prints a summary, or one JSON object with --json.")
+    bsub = p.add_subparsers(dest="bench", metavar="BENCH")
+    b = bsub.add_parser("render", help="renderer speed, speckle statistics and memory",
+                        description="Render the default 720x576 string scene with a tissue speckle background "
+                                    "and report frames per second (median over frames, single process), "
+                                    "ms per frame, speckle SNR, and memory growth. Target: 200 frames/s.")
+    b.add_argument("--frames", type=_positive_int, default=200, help="timed frames (default: 200)")
+    b.add_argument("--scene", default="strings", metavar="NAME|PATH", help="scenario (default: strings)")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return parser
+
+
+def _render_sequence(args, out_dir, rrd, n_frames, progress_desc):
+    from render import Renderer, load_scenario
+
+    from .recording import Recorder
+    from .sequence import SequenceWriter
+
+    sc = load_scenario(args.scene, medium=getattr(args, "medium", None), seed=getattr(args, "seed", None),
+                       motion=getattr(args, "motion", None), geometry=getattr(args, "geometry", None))
+    renderer = Renderer(sc.probe, sc.scene)
+    n = n_frames or sc.motion.n_frames_hint()
+    params = renderer.parameters() | {"scenario": sc.name, "scenario_file": sc.source, "motion": sc.motion.kind,
+                                      "frame_rate_hz": sc.motion.frame_rate_hz, "frames": n}
+    writer = SequenceWriter(out_dir, params) if out_dir is not None else None
+    recorder = Recorder(rrd) if rrd is not None else None
+    if recorder:
+        recorder.log_scene(sc.probe, sc.scene)
+    visible = {r.name: 0 for r in sc.scene.reflectors}
+    t0 = time.perf_counter()
+    done = 0
+    try:
+        with _progress(n, progress_desc, not args.no_progress) as bar:
+            for i in range(n):
+                frame = renderer.render(sc.motion.pose(i), i)
+                if writer:
+                    writer.add(frame)
+                if recorder:
+                    recorder.log_frame(frame, sc.probe)
+                for t in frame.truth:
+                    visible[t.name] += bool(t.visible)
+                done += 1
+                bar.update(1)
+    finally:
+        if writer:
+            writer.close()
+        if recorder:
+            recorder.close()
+    elapsed = time.perf_counter() - t0
+    return {"scenario": sc.name, "scene": sc.scene.kind, "medium": sc.scene.medium.name,
+            "geometry": sc.probe.geometry, "motion": sc.motion.kind, "frames": done,
+            "image_size": [sc.probe.width_px, sc.probe.height_px], "seconds": round(elapsed, 3),
+            "frames_per_second": round(done / elapsed, 2) if elapsed > 0 else None,
+            "visible_frames": visible, "out": str(out_dir) if out_dir else None,
+            "rrd": str(rrd) if rrd else None}
+
+
+def _cmd_render(args) -> int:
+    res = _render_sequence(args, Path(args.out), args.rrd, args.frames, "render")
+    if args.json:
+        print(json.dumps(res))
+    else:
+        vis = ", ".join(f"{k} visible in {v}" for k, v in res["visible_frames"].items())
+        print(f"rendered {res['frames']} frames of '{res['scenario']}' ({res['medium']}, {res['geometry']}, "
+              f"{res['motion']}) at {res['frames_per_second']} frames/s into {res['out']}/ ({vis})"
+              + (f"; recording {res['rrd']}" if res["rrd"] else ""))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    args.scene, args.medium, args.seed, args.motion, args.geometry = "strings", None, None, "path", None
+    res = _render_sequence(args, None, Path(args.rrd), args.frames, "demo")
+    res["what"] = "rendered the string phantom along the scripted probe path (servo loops: see issues 4-5)"
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"demo: {res['frames']} frames of the string phantom at {res['frames_per_second']} frames/s; "
+              f"recording written to {res['rrd']} (open it with: rerun {res['rrd']})")
+    return 0
+
+
+def _cmd_scenes(args) -> int:
+    from render import builtin_scenarios
+    from render.presets import SCENE_DIR
+
+    names = builtin_scenarios()
+    if args.json:
+        print(json.dumps({"scenarios": names, "folder": str(SCENE_DIR)}))
+    else:
+        for n in names:
+            first = (SCENE_DIR / f"{n}.toml").read_text().splitlines()[0].lstrip("# ")
+            print(f"{n:12s} {first}")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    if args.bench != "render":
+        build_parser().parse_args(["bench", "--help"])
+        return 2
+    from .bench import bench_render
+
+    res = bench_render(args.scene, args.frames, progress=not args.no_progress)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print(f"render bench ({res['image_size'][0]}x{res['image_size'][1]}, {res['scene']}, "
+              f"{res['threads']} threads): {res['fps']:.1f} frames/s median "
+              f"({res['ms_per_frame']:.2f} ms/frame, p95 {res['ms_per_frame_p95']:.2f} ms), "
+              f"target {res['target_fps']} -> ratio {res['ratio_to_target']:.2f}; speckle SNR "
+              f"{res['speckle_snr']:.3f} (Rayleigh 1.913); memory growth {res['memory_growth_mb']:.1f} MB "
+              f"over {res['frames']} frames")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    handler = {"render": _cmd_render, "demo": _cmd_demo, "scenes": _cmd_scenes, "bench": _cmd_bench}[args.command]
+    try:
+        return handler(args)
+    except (ValueError, OSError) as exc:
+        print(f"usvs: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("usvs: interrupted; everything written so far is kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,21 @@
+"""usvs.render: the world.  Geometry of phantoms, instruments and probe, and B-mode image formation.
+
+It knows nothing of tracking or control; every frame comes with its ground truth.
+"""
+from .geometry import (Crossing, Line, intersect_line_plane, metric_from_pixel, pixel_from_metric,
+                       pose_from_rxyz_deg, rotation_from_rxyz_deg, rotation_from_zxy_deg,
+                       rxyz_deg_from_rotation)
+from .probe import Probe
+from .scene import (Instrument, Medium, PlaneReflector, Reflector, Region, Scene, instrument_scene,
+                    string_phantom, tissue, water)
+from .bmode import Frame, Renderer, TruthPoint
+from .motion import Motion
+from .presets import Scenario, builtin_scenarios, load_scenario
+
+__all__ = [
+    "Crossing", "Line", "intersect_line_plane", "metric_from_pixel", "pixel_from_metric",
+    "pose_from_rxyz_deg", "rotation_from_rxyz_deg", "rxyz_deg_from_rotation", "Probe", "Instrument",
+    "Medium", "PlaneReflector", "Reflector", "Region", "Scene", "instrument_scene", "string_phantom",
+    "tissue", "water", "Frame", "Renderer", "TruthPoint", "Motion", "Scenario", "builtin_scenarios",
+    "load_scenario", "rotation_from_zxy_deg",
+]

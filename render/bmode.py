@@ -1,0 +1,495 @@
+"""B-mode image formation: world-fixed speckle + reflectors -> PSF -> TGC -> envelope -> log -> scan conversion.
+
+One frame (``Renderer.render``):
+1. every scatterer of the elevation slab and every reflector sample is splatted, with its elevation
+   weight and carrier phase, onto the *beam grid* (rows: range, columns: beam lines), sampled at
+   the PSF's Nyquist rate, not at the output pixel size;
+2. the in-plane PSF is applied by separable Gaussian filtering (OpenCV) to the complex (IQ) echo;
+3. the IQ is resampled to the output pixels (scan conversion for a convex probe, ``cv2.remap``),
+   attenuation, electronic noise and time-gain compensation are applied per row;
+4. envelope detection ``|IQ|``, log compression over ``dynamic_range_db``, 8-bit output.
+The ground truth (true sub-pixel crossing of every line with the plane, Krupa & Chaumette 2006
+eqs. 1-4 and 6) comes with every frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numba as nb
+import numpy as np
+import pinocchio as pin
+
+from .geometry import intersect_line_plane, pixel_from_metric
+from .probe import FWHM_PER_SIGMA, Probe
+from .scene import Reflector, Scene
+from .imaging import add_point_echoes, compose_bmode, normalise_speckle
+from .speckle import gaussian_table, splat_scatterers, strip_columns
+
+__all__ = ["Renderer", "Frame", "TruthPoint"]
+
+_DB_PER_NEPER = 20.0 / np.log(10.0)
+_NOISE_BANK_FACTOR = 2
+
+
+@dataclass(frozen=True)
+class TruthPoint:
+    """Ground truth of one line/plane crossing in one frame.
+
+    ``x_px, y_px``: sub-pixel image position (column, row); ``x_m, y_m``: probe-frame position (m);
+    ``visible``: the crossing exists and lies inside the field of view; ``reason``: why not.
+    """
+
+    name: str
+    kind: str
+    x_px: float
+    y_px: float
+    x_m: float
+    y_m: float
+    visible: bool
+    reason: str | None
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in ("name", "kind", "visible", "reason")}
+        for k in ("x_px", "y_px", "x_m", "y_m"):
+            v = getattr(self, k)
+            d[k] = None if not np.isfinite(v) else float(v)
+        return d
+
+
+@dataclass
+class Frame:
+    """A rendered frame: 8-bit B-mode ``image`` (rows, cols), ground ``truth``, probe pose ``wMs``."""
+
+    index: int
+    image: np.ndarray
+    truth: list[TruthPoint]
+    wMs: pin.SE3
+    envelope: np.ndarray | None = None  # linear envelope after TGC (float32), when requested
+
+
+def _gaussian_kernel(sigma_samples: float) -> np.ndarray:
+    half = max(1, int(np.ceil(3.0 * sigma_samples)))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    return np.exp(-0.5 * (x / sigma_samples) ** 2).astype(np.float32)
+
+
+class Renderer:
+    """Speckle-based B-mode renderer of a :class:`~render.scene.Scene` seen by a :class:`~render.probe.Probe`.
+
+    ``n_threads``: threads of the scatterer kernel (default: numba's thread count).
+    The same ``(wMs, frame_index)`` always gives the same frame; ``frame_index`` only seeds the
+    electronic noise, so that noise changes from frame to frame while the speckle does not.
+    """
+
+    def __init__(self, probe: Probe, scene: Scene, n_threads: int | None = None):
+        self.probe = probe
+        self.scene = scene
+        self.n_threads = int(n_threads or nb.get_num_threads())
+        medium = scene.medium
+        self.two_k = 4.0 * np.pi / probe.wavelength_m
+        self.sigma_ax = probe.axial_fwhm_m / FWHM_PER_SIGMA
+        self.sigma_el = probe.sigma_elevation_m
+        self.half_thickness = 2.5 * self.sigma_el
+        g = probe.grid_step_sigma
+        x0, x1, y0, y1 = probe.extent_m
+        if probe.geometry == "linear":
+            sig_lat = probe.lateral_fwhm_m / FWHM_PER_SIGMA
+            step = np.array([g * sig_lat, g * self.sigma_ax])
+            lo = np.array([x0 - 3 * sig_lat, y0 - 3 * self.sigma_ax])
+            hi = np.array([x1 + 3 * sig_lat, y1 + 3 * self.sigma_ax])
+            self.sigma_grid = np.array([sig_lat, self.sigma_ax])
+        else:
+            sig_th = probe.angular_fwhm_rad / FWHM_PER_SIGMA
+            half = np.deg2rad(probe.sector_deg) / 2.0
+            corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
+            r_max = np.max(np.hypot(corners[:, 0], corners[:, 1] - probe.apex_y_m))
+            step = np.array([g * sig_th, g * self.sigma_ax])
+            lo = np.array([-half - 3 * sig_th, probe.convex_radius_m - 3 * self.sigma_ax])
+            hi = np.array([half + 3 * sig_th, r_max + 3 * self.sigma_ax])
+            self.sigma_grid = np.array([sig_th, self.sigma_ax])
+        self.grid_step = step
+        self.grid_origin = lo
+        self.grid_shape = (int(np.ceil((hi[1] - lo[1]) / step[1])) + 2, int(np.ceil((hi[0] - lo[0]) / step[0])) + 2)
+        # Gaussian kernels, narrowed by the variance step^2/6 that bilinear splatting adds and the
+        # ~step^2/6 that bilinear resampling to the output pixels adds.
+        sig_k = np.sqrt(np.maximum(self.sigma_grid**2 - step**2 / 3.0, (0.3 * step) ** 2)) / step
+        self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
+        self.kernel_lat = _gaussian_kernel(sig_k[0])
+        self.kernel_ax = _gaussian_kernel(sig_k[1])
+        # Scatterer density: `scatterers_per_cell` per resolution cell (FWHM box).
+        res_cell = probe.axial_fwhm_m * probe.lateral_fwhm_m * probe.elevation_fwhm_m
+        self.cell_m = float((res_cell / medium.scatterers_per_cell) ** (1.0 / 3.0))
+        self.amp_table = gaussian_table(medium.seed)
+        ph = np.arange(4096) * (2.0 * np.pi / 4096)
+        self.phase_table = np.stack([np.cos(ph), np.sin(ph)], axis=1)
+        self.regions = np.array(
+            [list(r.center_m) + list(r.semi_axes_m) + [10 ** (r.level_db / 20.0), 0.0] for r in medium.regions],
+            dtype=np.float64,
+        ).reshape(-1, 8)
+        rows, cols = self.grid_shape
+        n_strips = 2 * self.n_threads
+        self._strip_rows = np.linspace(0, rows - 1, n_strips + 1).round().astype(np.int64)
+        self._overflow_iq = np.zeros((n_strips, cols, 2), np.float32)
+        self._overflow_en = np.zeros((n_strips, cols), np.float32)
+        self._grid_iq = np.zeros((rows, cols, 2), np.float32)
+        self._grid_en = np.zeros((rows, cols), np.float32)
+        self._filt_iq = np.zeros_like(self._grid_iq)
+        self._filt_en = np.zeros_like(self._grid_en)
+        h, w = probe.height_px, probe.width_px
+        self._out_iq = np.zeros((h, w, 2), np.float32)
+        self._refl = np.zeros((h, w), np.float32)
+        self._speckle_gain = np.ones((h, w), np.float32)
+        self._shadow = np.ones((h, w), np.float32)  # speckle gain x acoustic shadows of this frame
+        self._build_output_maps()
+        self._build_row_gains()
+        self._noise_bank = None
+        self.energy_mean = 1.0
+        self.tissue_rms = 1.0
+        self.tissue_rms = self._calibrate_tissue_rms()
+        self._build_noise_bank()
+
+    # --- set-up ---------------------------------------------------------------------------------
+    def _build_output_maps(self):
+        p = self.probe
+        sx, sy = p.pixel_size_m
+        cx, cy = p.center_px
+        xs = (np.arange(p.width_px) - cx) * sx
+        ys = (np.arange(p.height_px) - cy) * sy
+        X, Y = np.meshgrid(xs, ys)
+        if p.geometry == "linear":
+            U, V = X, Y
+        else:
+            dy = Y - p.apex_y_m
+            U, V = np.arctan2(X, dy), np.hypot(X, dy)
+        self.map_u = ((U - self.grid_origin[0]) / self.grid_step[0]).astype(np.float32)
+        self.map_v = ((V - self.grid_origin[1]) / self.grid_step[1]).astype(np.float32)
+        self._remap_fixed = cv2.convertMaps(self.map_u, self.map_v, cv2.CV_16SC2)
+        self.fov_mask = p.in_field_of_view(X, Y)
+        self.range_m = (Y - p.apex_y_m) if p.geometry == "linear" else np.hypot(X, Y - p.apex_y_m)
+
+    def _build_row_gains(self):
+        """Per-pixel two-way attenuation of echoes and the TGC gain (linear amplitude factors)."""
+        p = self.probe
+        f_mhz = p.center_frequency_hz / 1e6
+        depth_cm = np.maximum(self.range_m - (p.convex_radius_m if p.geometry == "convex" else 0.0), 0.0) * 100.0
+        att_db = 2.0 * self.scene.medium.attenuation_db_cm_mhz * f_mhz * depth_cm
+        tgc_db = 2.0 * p.tgc_db_cm_mhz * f_mhz * depth_cm
+        self.echo_gain = (10 ** ((tgc_db - att_db) / 20.0)).astype(np.float32)
+        self.noise_gain = (10 ** (tgc_db / 20.0)).astype(np.float32)
+
+    def _calibrate_tissue_rms(self) -> float:
+        """RMS of the unit-level, unattenuated tissue speckle IQ, measured on reference slabs.
+
+        Sets ``energy_mean`` first: the mean local scatterer energy, used to normalise the speckle.
+        """
+        saved_regions = self.regions
+        self.regions = np.zeros((0, 8))
+        poses = [pin.SE3(pin.exp3(np.array([a, 0.7 * a, 0.2 - a])), np.array([0.37 * a, -0.21 * a, 0.05 * a]))
+                 for a in (0.3, 1.1, 2.0, 2.7)]
+        rows, cols = self.grid_shape
+        inner = (slice(rows // 8, rows - rows // 8), slice(cols // 8, cols - cols // 8))
+        energy, rho = [], []
+        for pose in poses:
+            self._speckle(pose, normalise=False)
+            energy.append(np.mean(self._filt_en[inner]))
+        self.energy_mean = float(np.mean(energy))
+        for pose in poses:
+            self._speckle(pose)
+            z = self._filt_iq[inner][..., 0] + 1j * self._filt_iq[inner][..., 1]
+            p0 = np.mean(np.abs(z) ** 2)
+            rho.append([np.real(np.mean(z[:, 1:] * np.conj(z[:, :-1]))) / p0,
+                        np.real(np.mean(z[1:, :] * np.conj(z[:-1, :]))) / p0])
+        self._set_interpolation_gain(np.mean(rho, axis=0))
+        power = []
+        for pose in poses:
+            self._speckle(pose)
+            g2 = self._speckle_gain**2
+            power.append(np.mean(((self._out_iq[..., 0] ** 2 + self._out_iq[..., 1] ** 2) * g2)[self.fov_mask]))
+        self.regions = saved_regions
+        return float(np.sqrt(np.mean(power)))
+
+    def _set_interpolation_gain(self, rho_uv):
+        """Per-pixel gain undoing the variance dip of bilinear resampling between beam-grid samples.
+
+        A pixel at fractional offsets (d_u, d_v) from the grid mixes correlated samples (lag-1
+        correlations ``rho_uv``); its variance is ``prod_i (1-d_i)^2 + d_i^2 + 2 d_i (1-d_i) rho_i``.
+        """
+        du = self.map_u - np.floor(self.map_u)
+        dv = self.map_v - np.floor(self.map_v)
+        var = 1.0
+        for d, r in ((du, rho_uv[0]), (dv, rho_uv[1])):
+            var = var * ((1 - d) ** 2 + d**2 + 2 * d * (1 - d) * r)
+        self._speckle_gain = (1.0 / np.sqrt(var)).astype(np.float32)
+        self._shadow = self._speckle_gain.copy()
+
+    def _build_noise_bank(self):
+        p = self.probe
+        rng = np.random.default_rng([self.scene.medium.seed, 0xA015E])
+        rms = self.tissue_rms * 10 ** (p.noise_db / 20.0)
+        shape = (p.height_px * _NOISE_BANK_FACTOR, p.width_px * _NOISE_BANK_FACTOR, 2)
+        self._noise_bank = (rng.standard_normal(shape) * (rms / np.sqrt(2.0))).astype(np.float32)
+
+    # --- per frame --------------------------------------------------------------------------------
+    def _strip_boxes(self) -> np.ndarray:
+        """Probe-frame boxes (S, 3, 2) bounding each strip of beam-grid rows and the slab."""
+        p = self.probe
+        T = self.half_thickness
+        cols = self.grid_shape[1]
+        u0, v0 = self.grid_origin
+        du, dv = self.grid_step
+        boxes = []
+        for r0, r1 in zip(self._strip_rows[:-1], self._strip_rows[1:]):
+            # rows r0..r1-1 own the scatterers with r0 <= v / dv < r1; u / du in [0, cols - 1)
+            v_lo, v_hi = v0 + r0 * dv, v0 + r1 * dv
+            u_lo, u_hi = u0, u0 + (cols - 1) * du
+            if p.geometry == "linear":
+                boxes.append([[u_lo, u_hi], [v_lo, v_hi], [-T, T]])
+            else:
+                th = min(max(abs(u_lo), abs(u_hi)), np.pi / 2)
+                boxes.append([[-v_hi * np.sin(th), v_hi * np.sin(th)],
+                              [p.apex_y_m + max(v_lo, 0.0) * np.cos(th), p.apex_y_m + v_hi], [-T, T]])
+        return np.array(boxes, dtype=np.float64)
+
+    def _speckle(self, wMs: pin.SE3, normalise: bool = True):
+        """Tissue speckle of the slab at pose ``wMs``, resampled to output pixels in ``_out_iq``.
+
+        With ``normalise=False`` the raw filtered echo and its local energy (``_filt_en``, beam
+        grid) are left for calibration."""
+        sMw = wMs.inverse()
+        R = np.ascontiguousarray(sMw.rotation)
+        t = np.ascontiguousarray(sMw.translation)
+        k, a, b, a_lo, b_lo, k_lo, k_hi = strip_columns(R, t, self.cell_m, self._strip_boxes())
+        splat_scatterers(
+            self._grid_iq, self._grid_en, self._overflow_iq, self._overflow_en, self._strip_rows, R, t,
+            self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
+            1.0 / (2.0 * self.sigma_el**2), 0 if self.probe.geometry == "linear" else 1,
+            self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
+            self.amp_table, self.phase_table, k, a, b, a_lo, b_lo, k_lo, k_hi, self.regions,
+        )
+        cv2.sepFilter2D(self._grid_iq, cv2.CV_32F, self.kernel_lat, self.kernel_ax, dst=self._filt_iq,
+                        borderType=cv2.BORDER_CONSTANT)
+        cv2.sepFilter2D(self._grid_en, cv2.CV_32F, self.kernel_lat**2, self.kernel_ax**2, dst=self._filt_en,
+                        borderType=cv2.BORDER_CONSTANT)
+        if normalise:
+            normalise_speckle(self._filt_iq, self._filt_en, self.energy_mean)
+        m1, m2 = self._remap_fixed
+        cv2.remap(self._filt_iq, m1, m2, cv2.INTER_LINEAR, dst=self._out_iq, borderMode=cv2.BORDER_CONSTANT)
+
+    def render(self, wMs: pin.SE3, frame_index: int = 0, with_envelope: bool = False) -> Frame:
+        """Render the B-mode frame seen by the probe at pose ``wMs`` (probe frame F_s to world F_0)."""
+        sMw = wMs.inverse()
+        R = np.ascontiguousarray(sMw.rotation)
+        t = np.ascontiguousarray(sMw.translation)
+        medium = self.scene.medium
+        p = self.probe
+        if medium.background_db is not None:
+            self._speckle(wMs)
+            level = 10 ** (medium.background_db / 20.0)
+        else:
+            level = 0.0
+        truth = self.ground_truth(wMs)
+        touched = self._apply_shadows(truth)
+        self._add_reflectors(R, t)
+        img = np.empty((p.height_px, p.width_px), np.uint8)
+        env = np.empty((p.height_px, p.width_px), np.float32) if with_envelope else np.empty((1, 1), np.float32)
+        ref = self.tissue_rms * 10 ** ((20.0 - p.gain_db) / 20.0)
+        scale = 255.0 / p.dynamic_range_db * _DB_PER_NEPER
+        compose_bmode(self._out_iq, level, self._shadow, self._refl,
+                      self.echo_gain, self._noise(frame_index), self.noise_gain, self.fov_mask,
+                      scale, 255.0 - scale * np.log(ref), img, env, with_envelope)
+        for window in touched:
+            self._shadow[window] = self._speckle_gain[window]
+        return Frame(int(frame_index), img, truth, wMs.copy(), env if with_envelope else None)
+
+    def _noise(self, frame_index: int) -> np.ndarray:
+        p = self.probe
+        rng = np.random.default_rng([self.scene.medium.seed, 0x401CE, int(frame_index)])
+        r0 = int(rng.integers(0, self._noise_bank.shape[0] - p.height_px + 1))
+        c0 = int(rng.integers(0, self._noise_bank.shape[1] - p.width_px + 1))
+        return self._noise_bank[r0:r0 + p.height_px, c0:c0 + p.width_px]
+
+    # --- reflectors -----------------------------------------------------------------------------
+    def _grid_coords(self, xs, ys):
+        if self.probe.geometry == "linear":
+            u, v = xs, ys
+        else:
+            dy = ys - self.probe.apex_y_m
+            u, v = np.arctan2(xs, dy), np.hypot(xs, dy)
+        return (u - self.grid_origin[0]) / self.grid_step[0], (v - self.grid_origin[1]) / self.grid_step[1]
+
+    def _beam_direction(self, xs, ys):
+        if self.probe.geometry == "linear":
+            return np.zeros_like(xs), np.ones_like(ys)
+        dy = ys - self.probe.apex_y_m
+        r = np.maximum(np.hypot(xs, dy), 1e-9)
+        return xs / r, dy / r
+
+    def _line_samples(self, refl: Reflector, R, t):
+        """Points of a line inside the slab: probe-frame (n, 3) points, parameter step (m), ^su."""
+        ln = refl.line
+        m = R @ ln.point + t
+        u = R @ ln.direction
+        T = self.half_thickness
+        s_lo, s_hi = -np.inf, np.inf
+        if abs(u[2]) > 1e-12:
+            s1, s2 = (-T - m[2]) / u[2], (T - m[2]) / u[2]
+            s_lo, s_hi = min(s1, s2), max(s1, s2)
+        elif abs(m[2]) > T:
+            return None
+        # clip to the image area plus a margin (a line lying in the slab is seen where it lies)
+        x0, x1, y0, y1 = self.probe.extent_m
+        for axis, (lo, hi) in ((0, (x0 - 0.005, x1 + 0.005)), (1, (y0 - 0.005, y1 + 0.005))):
+            if abs(u[axis]) > 1e-12:
+                a1, a2 = (lo - m[axis]) / u[axis], (hi - m[axis]) / u[axis]
+                s_lo, s_hi = max(s_lo, min(a1, a2)), min(s_hi, max(a1, a2))
+            elif not lo <= m[axis] <= hi:
+                return None
+        if ln.length_m is not None:
+            s_lo, s_hi = max(s_lo, 0.0), min(s_hi, ln.length_m)
+        if not s_hi > s_lo:
+            return None
+        step = 0.3 * min(self.sigma_ax, self.probe.lateral_fwhm_m / FWHM_PER_SIGMA, self.sigma_el)
+        n = int(min(max(np.ceil((s_hi - s_lo) / step), 1), 20000))
+        s = s_lo + (np.arange(n) + 0.5) * (s_hi - s_lo) / n
+        return m[None, :] + s[:, None] * u[None, :], (s_hi - s_lo) / n, u
+
+    def _reflector_points(self, R, t):
+        """All reflector echo points of the frame: probe-frame x, y (m) and real amplitudes."""
+        level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)
+        xs, ys, amps = [], [], []
+        for refl in self.scene.reflectors:
+            got = self._line_samples(refl, R, t)
+            if got is None:
+                continue
+            pts, ds, u = got
+            bx, by = self._beam_direction(pts[:, 0], pts[:, 1])
+            # a thin cylinder echoes back the part of the beam normal to its axis: sin(angle to beam)
+            directivity = np.sqrt(np.maximum(1.0 - (u[0] * bx + u[1] * by) ** 2, 0.0))
+            amp = level * 10 ** (refl.echo_db / 20.0) * ds * np.exp(-pts[:, 2] ** 2 / (2 * self.sigma_el**2))
+            amp = amp * directivity
+            xs.append(pts[:, 0]), ys.append(pts[:, 1]), amps.append(amp)
+            if refl.metal:
+                # reverberation inside the metal: a comet tail of echoes along the beam, below it
+                for j in range(1, refl.reverb_count + 1):
+                    d = j * refl.reverb_spacing_m
+                    xs.append(pts[:, 0] + d * bx), ys.append(pts[:, 1] + d * by)
+                    amps.append(amp * 10 ** (-refl.reverb_decay_db * j / 20.0))
+        for plane in self.scene.planes:
+            got = self._plane_samples(plane, R, t)
+            if got is not None:
+                xs.append(got[0]), ys.append(got[1]), amps.append(got[2])
+        if not xs:
+            return None
+        return np.concatenate(xs), np.concatenate(ys), np.concatenate(amps)
+
+    def _add_reflectors(self, R, t):
+        got = self._reflector_points(R, t)
+        if got is None:
+            return
+        x, y, amp = got
+        p = self.probe
+        px = pixel_from_metric(np.stack([x, y], axis=1), p.center_px, p.pixel_size_m)
+        pu, pv = self._grid_coords(x, y)
+        lat_m = p.lateral_fwhm_m if p.geometry == "linear" else p.angular_fwhm_rad * (p.depth_m + p.convex_radius_m)
+        half = np.array([3.2 * lat_m / FWHM_PER_SIGMA / p.pixel_size_m[0],
+                         3.2 * self.sigma_ax / p.pixel_size_m[1]]) + 1.0
+        inv = self.grid_step / self.sigma_grid
+        add_point_echoes(self._refl, self.map_u, self.map_v, px[:, 0].copy(), px[:, 1].copy(), pu, pv,
+                         amp.astype(np.float64), inv[0], inv[1], half)
+
+    def _plane_samples(self, plane, R, t):
+        """A flat interface: its cuts at several elevations z_j, weighted by the beam profile."""
+        n = R @ np.asarray(plane.normal, dtype=np.float64)
+        n /= np.linalg.norm(n)
+        d = float(n @ (R @ np.asarray(plane.point_m, dtype=np.float64) + t))
+        inplane = np.hypot(n[0], n[1])
+        if inplane < 1e-6:
+            return None
+        x0, x1, y0, y1 = self.probe.extent_m
+        zs = np.linspace(-self.half_thickness, self.half_thickness, 13)
+        dz = zs[1] - zs[0]
+        direction = np.array([-n[1], n[0]]) / inplane
+        step = 0.4 * self.sigma_ax
+        half_len = np.hypot(x1 - x0, y1 - y0)
+        s = np.arange(-half_len, half_len, step)
+        level = self.tissue_rms * 10 ** (plane.echo_db / 20.0) / (np.sqrt(2 * np.pi) * self.sigma_el)
+        out_x, out_y, out_a = [], [], []
+        for z in zs:
+            foot = n[:2] * (d - n[2] * z) / inplane**2
+            pts = foot[None, :] + s[:, None] * direction[None, :]
+            keep = (pts[:, 0] > x0 - 0.005) & (pts[:, 0] < x1 + 0.005) & (pts[:, 1] > y0 - 0.005) & (pts[:, 1] < y1 + 0.005)
+            if not keep.any():
+                continue
+            pts = pts[keep]
+            bx, by = self._beam_direction(pts[:, 0], pts[:, 1])
+            specular = np.abs(n[0] * bx + n[1] * by) ** 4  # a smooth floor echoes where it faces the beam
+            out_x.append(pts[:, 0]), out_y.append(pts[:, 1])
+            out_a.append(level * specular * np.exp(-z * z / (2 * self.sigma_el**2)) * dz * step / self.sigma_ax / 2.5)
+        if not out_x:
+            return None
+        return np.concatenate(out_x), np.concatenate(out_y), np.concatenate(out_a)
+
+    def _apply_shadows(self, truth: list[TruthPoint]) -> list:
+        """Acoustic shadow below each visible metal crossing: the tissue echoes behind it are
+        attenuated by ``shadow_db``.  Writes ``_shadow``; returns the windows to reset."""
+        p = self.probe
+        sx, sy = p.pixel_size_m
+        touched = []
+        for refl, tp in zip(self.scene.reflectors, truth):
+            if not (refl.metal and tp.visible):
+                continue
+            half_w = 0.5 * refl.diameter_m + 0.5 * p.lateral_fwhm_m
+            c_lo = max(int(np.floor(tp.x_px - 3 * half_w / sx)), 0)
+            c_hi = min(int(np.ceil(tp.x_px + 3 * half_w / sx)) + 1, p.width_px)
+            r_lo = max(int(np.ceil(tp.y_px + (refl.diameter_m + p.axial_fwhm_m) / sy)), 0)
+            if c_lo >= c_hi or r_lo >= p.height_px:
+                continue
+            cols = (np.arange(c_lo, c_hi) - tp.x_px) * sx
+            depth = 10 ** (refl.shadow_db / 20.0)
+            profile = 1.0 - (1.0 - depth) * np.exp(-0.5 * (cols / max(half_w, 1e-6)) ** 4)
+            window = (slice(r_lo, None), slice(c_lo, c_hi))
+            self._shadow[window] *= profile[None, :].astype(np.float32)
+            touched.append(window)
+        return touched
+
+    # --- ground truth ---------------------------------------------------------------------------
+    def ground_truth(self, wMs: pin.SE3) -> list[TruthPoint]:
+        """True crossing of every reflector line with the image plane (Krupa & Chaumette 2006, eqs. 1-4, 6)."""
+        p = self.probe
+        out = []
+        for refl in self.scene.reflectors:
+            cr = intersect_line_plane(refl.line, wMs)
+            if not np.all(np.isfinite(cr.p_s)):
+                out.append(TruthPoint(refl.name, refl.kind, np.nan, np.nan, np.nan, np.nan, False, "parallel to the image plane"))
+                continue
+            px = pixel_from_metric(cr.p_s[:2], p.center_px, p.pixel_size_m)
+            if not cr.valid:
+                reason = "segment does not reach the image plane"
+            elif not bool(p.in_field_of_view(cr.p_s[0], cr.p_s[1])):
+                reason = "outside the field of view"
+            else:
+                reason = None
+            out.append(TruthPoint(refl.name, refl.kind, float(px[0]), float(px[1]), float(cr.p_s[0]),
+                                  float(cr.p_s[1]), reason is None, reason))
+        return out
+
+    def parameters(self) -> dict:
+        """Everything needed to reproduce a frame, as plain JSON-able values."""
+        return {
+            "probe": self.probe.to_dict(),
+            "resolution": self.probe.resolution_summary(),
+            "scene": self.scene.kind,
+            "medium": {"name": self.scene.medium.name, "background_db": self.scene.medium.background_db,
+                       "attenuation_db_cm_mhz": self.scene.medium.attenuation_db_cm_mhz,
+                       "scatterers_per_cell": self.scene.medium.scatterers_per_cell,
+                       "seed": self.scene.medium.seed,
+                       "regions": [r.__dict__ for r in self.scene.medium.regions]},
+            "reflectors": [{"name": r.name, "kind": r.kind, "point_m": r.line.point.tolist(),
+                            "direction": r.line.direction.tolist(), "length_m": r.line.length_m,
+                            "echo_db": r.echo_db, "diameter_m": r.diameter_m, "metal": r.metal}
+                           for r in self.scene.reflectors],
+            "planes": [p.__dict__ for p in self.scene.planes],
+            "beam_grid": {"shape": list(self.grid_shape), "step": self.grid_step.tolist(),
+                          "cell_m": self.cell_m, "half_thickness_m": self.half_thickness},
+        }

@@ -1,0 +1,140 @@
+"""Rigid-body geometry of the probe, its image plane and straight lines (SE3 through pinocchio).
+
+Frames and names (Krupa & Chaumette 2006, section 2.1):
+- ``F_0`` world / robot base frame, ``F_s`` probe (image) frame whose x-y plane is the US plane
+  ``P_pi`` and whose origin is the image centre pixel (x_c, y_c), ``F_n`` the robot end-effector.
+- A pose ``wMs`` (pinocchio ``SE3``) maps probe coordinates to world: ``p_0 = wMs * p_s``.
+- Image coordinates: ``x = (x_p - x_c) S_x``, ``y = (y_p - y_c) S_y`` (eq. 6), x_p the column and
+  y_p the row in pixels, x lateral and y depth in metres.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+__all__ = [
+    "Line",
+    "Crossing",
+    "rotation_from_rxyz_deg",
+    "rxyz_deg_from_rotation",
+    "rotation_from_zxy_deg",
+    "pose_from_rxyz_deg",
+    "intersect_line_plane",
+    "metric_from_pixel",
+    "pixel_from_metric",
+    "check_vector",
+]
+
+#: |u_z| below this (line direction in the probe frame) counts as parallel to the plane.
+PARALLEL_TOL = 1e-9
+
+
+def check_vector(value, size: int, name: str) -> np.ndarray:
+    """Return ``value`` as a finite float64 vector of ``size`` entries, or raise a one-line ValueError."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.shape != (size,):
+        raise ValueError(f"{name}: expected {size} numbers, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains NaN or infinity: {arr.tolist()}")
+    return arr
+
+
+def rotation_from_rxyz_deg(angles_deg) -> np.ndarray:
+    """Rotation ``Rx(a) Ry(b) Rz(c)`` from ViSP's Rxyz angles (a, b, c) in degrees.
+
+    This is the "pitch-roll-yaw (alpha, beta, gamma)" convention of Krupa & Chaumette 2006, section 4.
+    """
+    a, b, c = np.deg2rad(check_vector(angles_deg, 3, "rxyz angles (deg)"))
+    return pin.exp3(np.array([a, 0.0, 0.0])) @ pin.exp3(np.array([0.0, b, 0.0])) @ pin.exp3(
+        np.array([0.0, 0.0, c])
+    )
+
+
+def rotation_from_zxy_deg(angles_deg) -> np.ndarray:
+    """Rotation ``Rz(theta) Rx(alpha) Ry(beta)`` from ZXY Euler angles (theta, alpha, beta) in degrees.
+
+    The parameterisation of the instrument orientation F_P -> F_I in Vitrani et al. 2007, section II.
+    """
+    t, a, b = np.deg2rad(check_vector(angles_deg, 3, "zxy angles (deg)"))
+    return pin.exp3(np.array([0.0, 0.0, t])) @ pin.exp3(np.array([a, 0.0, 0.0])) @ pin.exp3(np.array([0.0, b, 0.0]))
+
+
+def rxyz_deg_from_rotation(rot: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`rotation_from_rxyz_deg` (angles in degrees, b in [-90, 90])."""
+    r = np.asarray(rot, dtype=np.float64)
+    b = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
+    a = np.arctan2(-r[1, 2], r[2, 2])
+    c = np.arctan2(-r[0, 1], r[0, 0])
+    return np.rad2deg([a, b, c])
+
+
+def pose_from_rxyz_deg(translation_m, angles_deg) -> pin.SE3:
+    """``SE3`` from a translation (m) and Rxyz angles (deg)."""
+    return pin.SE3(rotation_from_rxyz_deg(angles_deg), check_vector(translation_m, 3, "translation (m)"))
+
+
+@dataclass(frozen=True)
+class Line:
+    """A straight line ``D`` through ``point`` (``^0M``, m) with unit direction ``direction`` (``^0u``), world frame.
+
+    ``name`` identifies it in ground truth; ``length_m`` bounds it to the segment
+    ``[point, point + length_m * direction]`` (instrument jaws); ``None`` means infinite (strings).
+    """
+
+    point: np.ndarray
+    direction: np.ndarray
+    name: str = "line"
+    length_m: float | None = None
+
+    def __post_init__(self):
+        p = check_vector(self.point, 3, f"line '{self.name}' point")
+        u = check_vector(self.direction, 3, f"line '{self.name}' direction")
+        n = np.linalg.norm(u)
+        if n < 1e-12:
+            raise ValueError(f"line '{self.name}' direction: zero vector")
+        object.__setattr__(self, "point", p)
+        object.__setattr__(self, "direction", u / n)
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """Where a line meets the image plane: probe-frame point (m), line parameter l (m), ``^su``."""
+
+    p_s: np.ndarray  # (3,) point in F_s, z = 0 up to rounding
+    l_m: float  # distance from ^0M along ^0u (eq. 1 and 4)
+    u_s: np.ndarray  # (3,) line direction in F_s
+    valid: bool  # False when the line is parallel to the plane (u_z = 0) or off its segment
+
+
+def intersect_line_plane(line: Line, wMs: pin.SE3) -> Crossing:
+    """Intersection ``P`` of ``line`` with the image plane of a probe at pose ``wMs``.
+
+    Krupa & Chaumette 2006, eqs. (1)-(4): ``^sP = ^st_0 + ^sR_0 (^0M + l ^0u)`` with
+    ``l = -u_z^T (^st_0 + ^sR_0 ^0M) / (u_z^T ^sR_0 ^0u)``.  A line parallel to the plane
+    (|u_z| < PARALLEL_TOL) or a segment that does not reach the plane gives ``valid=False`` and NaNs.
+    """
+    sMw = wMs.inverse()
+    m_s = sMw.rotation @ line.point + sMw.translation
+    u_s = sMw.rotation @ line.direction
+    if abs(u_s[2]) < PARALLEL_TOL:
+        nan = np.full(3, np.nan)
+        return Crossing(nan, float("nan"), u_s, False)
+    l = -m_s[2] / u_s[2]
+    p_s = m_s + l * u_s
+    p_s[2] = 0.0
+    valid = line.length_m is None or (0.0 <= l <= line.length_m)
+    return Crossing(p_s, float(l), u_s, bool(valid))
+
+
+def metric_from_pixel(xy_px, center_px, pixel_size_m) -> np.ndarray:
+    """Eq. (6): ``(x, y) = ((x_p - x_c) S_x, (y_p - y_c) S_y)`` in metres; accepts (..., 2) arrays."""
+    xy = np.asarray(xy_px, dtype=np.float64)
+    return (xy - np.asarray(center_px, dtype=np.float64)) * np.asarray(pixel_size_m, dtype=np.float64)
+
+
+def pixel_from_metric(xy_m, center_px, pixel_size_m) -> np.ndarray:
+    """Inverse of eq. (6): pixel (column, row) from probe-plane (x, y) in metres; (..., 2) arrays."""
+    xy = np.asarray(xy_m, dtype=np.float64)
+    return xy / np.asarray(pixel_size_m, dtype=np.float64) + np.asarray(center_px, dtype=np.float64)

@@ -1,0 +1,95 @@
+"""Probe motions for rendered sequences: static, a scripted path of poses, periodic (beating heart).
+
+A motion maps a frame index to the probe pose ``wMs`` (probe frame F_s -> world F_0).  Path
+interpolation is geodesic on SE3 (``pin.log6`` / ``pin.exp6``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from .geometry import check_vector, pose_from_rxyz_deg
+
+__all__ = ["Motion", "MOTION_KINDS"]
+
+MOTION_KINDS = ("static", "path", "periodic")
+
+
+@dataclass(frozen=True)
+class Motion:
+    """How the probe moves over a sequence.
+
+    - ``static``: always ``start``.
+    - ``path``: through ``waypoints`` (poses in F_0, the first is ``start``), ``frames_per_segment``
+      frames per leg, then held at the last waypoint.
+    - ``periodic``: ``start`` displaced in its own frame by ``cardiac_amplitude_m * sin(2 pi f_c t)
+      + respiration_amplitude_m * sin(2 pi f_r t)`` and rotated by ``cardiac_rotation_deg *
+      sin(2 pi f_c t)`` (rotation vector, deg), t = frame / frame_rate_hz.
+    """
+
+    kind: str
+    start: pin.SE3
+    frame_rate_hz: float = 20.0
+    waypoints: tuple[pin.SE3, ...] = ()
+    frames_per_segment: int = 30
+    cardiac_hz: float = 1.2
+    cardiac_amplitude_m: tuple[float, float, float] = (0.002, 0.003, 0.001)
+    cardiac_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    respiration_hz: float = 0.25
+    respiration_amplitude_m: tuple[float, float, float] = (0.0, 0.004, 0.0)
+
+    def __post_init__(self):
+        if self.kind not in MOTION_KINDS:
+            raise ValueError(f"motion.kind: must be one of {', '.join(MOTION_KINDS)}, got {self.kind!r}")
+        if not self.frame_rate_hz > 0:
+            raise ValueError(f"motion.frame_rate_hz: must be > 0, got {self.frame_rate_hz}")
+        if self.kind == "path" and len(self.waypoints) < 1:
+            raise ValueError("motion.waypoints: a path needs at least one waypoint after the start pose")
+        if int(self.frames_per_segment) < 1:
+            raise ValueError(f"motion.frames_per_segment: must be >= 1, got {self.frames_per_segment}")
+        for name in ("cardiac_amplitude_m", "cardiac_rotation_deg", "respiration_amplitude_m"):
+            object.__setattr__(self, name, tuple(check_vector(getattr(self, name), 3, f"motion.{name}")))
+
+    def pose(self, frame_index: int) -> pin.SE3:
+        """Probe pose ``wMs`` at ``frame_index`` (0-based)."""
+        k = int(frame_index)
+        if self.kind == "static":
+            return self.start.copy()
+        if self.kind == "path":
+            poses = (self.start,) + tuple(self.waypoints)
+            seg, rem = divmod(k, int(self.frames_per_segment))
+            if seg >= len(poses) - 1:
+                return poses[-1].copy()
+            a, b = poses[seg], poses[seg + 1]
+            s = rem / float(self.frames_per_segment)
+            return a * pin.exp6(s * pin.log6(a.inverse() * b))
+        t = k / self.frame_rate_hz
+        wc, wr = 2 * np.pi * self.cardiac_hz * t, 2 * np.pi * self.respiration_hz * t
+        shift = np.asarray(self.cardiac_amplitude_m) * np.sin(wc) + np.asarray(self.respiration_amplitude_m) * np.sin(wr)
+        rot = pin.exp3(np.deg2rad(np.asarray(self.cardiac_rotation_deg)) * np.sin(wc))
+        return self.start * pin.SE3(rot, shift)
+
+    def n_frames_hint(self) -> int:
+        """A natural sequence length: the whole path, or two cardiac cycles, or 1 frame."""
+        if self.kind == "path":
+            return len(self.waypoints) * int(self.frames_per_segment) + 1
+        if self.kind == "periodic":
+            return int(np.ceil(2.0 * self.frame_rate_hz / self.cardiac_hz))
+        return 1
+
+    @staticmethod
+    def from_config(cfg: dict, start: pin.SE3, where: str = "motion") -> "Motion":
+        """Build from a TOML table; waypoints are ``{translation_m = [...], rxyz_deg = [...]}``."""
+        cfg = dict(cfg)
+        kind = cfg.pop("kind", "static")
+        wps = tuple(
+            pose_from_rxyz_deg(w.get("translation_m", start.translation), w.get("rxyz_deg", [0, 0, 0]))
+            for w in cfg.pop("waypoints", [])
+        )
+        allowed = {f for f in Motion.__dataclass_fields__} - {"kind", "start", "waypoints"}
+        unknown = sorted(set(cfg) - allowed)
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
+        return Motion(kind, start, waypoints=wps, **cfg)

@@ -1,0 +1,136 @@
+"""Scenarios as data: TOML files giving the probe, the scene, the start pose and the motion.
+
+Built-in scenarios live in ``render/scenes/*.toml`` (``strings``, ``instrument``); any other path
+to a TOML file of the same form works.  A malformed file raises ``ValueError`` with one line
+naming the file and the field.
+"""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import pinocchio as pin
+
+from .geometry import Line, pose_from_rxyz_deg, rotation_from_zxy_deg
+from .motion import Motion
+from .probe import Probe
+from .scene import Instrument, Medium, Region, Scene, instrument_scene, string_phantom
+
+__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "SCENE_DIR"]
+
+SCENE_DIR = Path(__file__).parent / "scenes"
+_SCANNER_FOR_MEDIUM = {"water": dict(tgc_db_cm_mhz=0.0, noise_db=-35.0),
+                       "tissue": dict(tgc_db_cm_mhz=0.5, noise_db=-90.0)}
+_MEDIA = {"water": dict(background_db=-50.0, attenuation_db_cm_mhz=0.0022),
+          "tissue": dict(background_db=0.0, attenuation_db_cm_mhz=0.5)}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A ready-to-render set-up: probe, scene, probe start pose ``wMs`` and motion."""
+
+    name: str
+    probe: Probe
+    scene: Scene
+    start: pin.SE3
+    motion: Motion
+    source: str
+
+
+def builtin_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
+
+
+def _resolve(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise ValueError(f"scenario file {p}: not found")
+        return p
+    cand = SCENE_DIR / f"{name_or_path}.toml"
+    if not cand.is_file():
+        raise ValueError(f"scenario {name_or_path!r}: not a file and not one of {', '.join(builtin_scenarios())}")
+    return cand
+
+
+def _take(table: dict, allowed: set[str], where: str) -> dict:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
+    return dict(table)
+
+
+def load_scenario(name_or_path: str, medium: str | None = None, seed: int | None = None,
+                  motion: str | None = None, geometry: str | None = None) -> Scenario:
+    """Load a built-in scenario by name or a TOML file; optional overrides of medium, seed, motion kind
+    and probe geometry (``linear`` / ``convex``)."""
+    path = _resolve(name_or_path)
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"scenario file {path}: cannot read ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"scenario file {path}: not valid TOML ({exc})") from None
+    try:
+        return _build(cfg, path, medium, seed, motion, geometry)
+    except ValueError as exc:
+        raise ValueError(f"scenario file {path}: {exc}") from None
+    except TypeError as exc:  # wrong value type deep in a constructor
+        raise ValueError(f"scenario file {path}: bad value ({exc})") from None
+
+
+def _build(cfg, path, medium_override, seed, motion_kind, geometry) -> Scenario:
+    _take(cfg, {"probe", "medium", "strings", "instrument", "pose", "motion"}, "top level")
+    probe_cfg = _take(cfg.get("probe", {}), {f.name for f in fields(Probe)}, "probe")
+    if geometry is not None:
+        probe_cfg["geometry"] = geometry
+    if medium_override is not None:  # the operator's settings follow the medium
+        probe_cfg.update(_SCANNER_FOR_MEDIUM[medium_override] if medium_override in _SCANNER_FOR_MEDIUM else {})
+    for key in ("pixel_size_m", "center_px"):
+        if key in probe_cfg:
+            probe_cfg[key] = tuple(probe_cfg[key])
+    probe = Probe(**probe_cfg)
+
+    med_cfg = _take(cfg.get("medium", {}), {"kind", "regions", "seed", "scatterers_per_cell",
+                                             "background_db", "attenuation_db_cm_mhz"}, "medium")
+    kind = medium_override or med_cfg.get("kind", "tissue")
+    if kind not in _MEDIA:
+        raise ValueError(f"medium.kind: must be water or tissue, got {kind!r}")
+    regions = tuple(Region(**_take(r, {"name", "center_m", "semi_axes_m", "level_db"}, f"medium.regions[{i}]"))
+                    for i, r in enumerate(med_cfg.get("regions", [])))
+    base = dict(_MEDIA[kind])
+    for key in ("background_db", "attenuation_db_cm_mhz"):
+        if key in med_cfg and medium_override is None:
+            base[key] = med_cfg[key]
+    medium = Medium(kind, regions=regions if kind == "tissue" else (),
+                    scatterers_per_cell=float(med_cfg.get("scatterers_per_cell", 1.0)),
+                    seed=int(seed if seed is not None else med_cfg.get("seed", 0)), **base)
+
+    if "strings" in cfg and "instrument" in cfg:
+        raise ValueError("give either [strings] or [instrument], not both")
+    if "strings" in cfg:
+        s = _take(cfg["strings"], {"diameter_m", "echo_db", "tank_floor_z_m", "lines"}, "strings")
+        lines = []
+        for i, ln in enumerate(s.get("lines", [])):
+            ln = _take(ln, {"name", "point_m", "direction"}, f"strings.lines[{i}]")
+            lines.append(Line(ln.get("point_m", (0.0, 0.0, 0.0)), ln.get("direction", (0.0, 0.0, 1.0)),
+                              ln.get("name", f"string{i + 1}")))
+        scene = string_phantom(lines or None, medium, s.get("diameter_m", 3e-4), s.get("echo_db", 30.0),
+                               s.get("tank_floor_z_m") if kind == "water" else None)
+    elif "instrument" in cfg:
+        i = _take(cfg["instrument"], {"trocar_m", "euler_zxy_deg", "depth_m", "half_opening_deg", "jaw_length_m",
+                                      "jaw_diameter_m", "shaft_diameter_m", "echo_db"}, "instrument")
+        wRi = rotation_from_zxy_deg(i.pop("euler_zxy_deg", (0.0, 180.0, 0.0)))
+        inst = Instrument(tuple(i.pop("trocar_m", (0.0, -0.02, 0.05))), wRi, **i)
+        scene = instrument_scene(inst, medium)
+    else:
+        raise ValueError("needs a [strings] or an [instrument] table")
+
+    pose_cfg = _take(cfg.get("pose", {}), {"translation_m", "rxyz_deg"}, "pose")
+    start = pose_from_rxyz_deg(pose_cfg.get("translation_m", (0.0, 0.0, 0.0)), pose_cfg.get("rxyz_deg", (0.0, 0.0, 0.0)))
+    mot_cfg = dict(cfg.get("motion", {"kind": "static"}))
+    if motion_kind is not None:
+        mot_cfg["kind"] = motion_kind
+    motion = Motion.from_config(mot_cfg, start)
+    return Scenario(path.stem, probe, scene, start, motion, str(path))

@@ -1,0 +1,109 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.cli import build_parser, main
+from pipeline.sequence import iter_sequence_frames, read_sequence_header
+
+
+def test_help_for_every_command(capsys):
+    parser = build_parser()
+    for argv in (["--help"], ["demo", "--help"], ["render", "--help"], ["scenes", "--help"], ["bench", "--help"],
+                 ["bench", "render", "--help"]):
+        with pytest.raises(SystemExit) as exc:
+            parser.parse_args(argv)
+        assert exc.value.code == 0
+        out = capsys.readouterr().out
+        assert "usage: usvs" in out
+
+
+def test_render_writes_frames_truth_and_recording(tmp_path, capsys):
+    out = tmp_path / "seq"
+    rrd = tmp_path / "run.rrd"
+    code = main(["render", "--scene", "strings", "--frames", "4", "--out", str(out), "--rrd", str(rrd),
+                 "--json", "--no-progress"])
+    assert code == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["frames"] == 4 and res["scene"] == "strings"
+    header = read_sequence_header(out)
+    assert header["parameters"]["probe"]["width_px"] == 720
+    frames = list(iter_sequence_frames(out))
+    assert [f["index"] for f in frames] == [0, 1, 2, 3]
+    img = cv2.imread(str(out / frames[0]["file"]), cv2.IMREAD_GRAYSCALE)
+    assert img.shape == (576, 720)
+    t = frames[0]["truth"][0]
+    assert t["visible"] and abs(t["x_px"] - 613.2) < 0.5 and abs(t["y_px"] - 175.2) < 0.5
+    # the recording holds every frame, the truth points and the probe poses
+    from rerun.chunk import RrdReader
+
+    summary = str(RrdReader(str(rrd)).store().summary())
+    rows = {line.split()[0]: line for line in summary.splitlines() if line.startswith("/")}
+    for entity in ("/image/bmode", "/image/truth", "/world/probe"):
+        assert "rows=4" in rows[entity], rows.get(entity)
+    assert "EncodedImage:blob" in rows["/image/bmode"]
+
+
+def test_render_sequence_feeds_back_through_the_reader(tmp_path):
+    out = tmp_path / "inst"
+    assert main(["render", "--scene", "instrument", "--motion", "periodic", "--frames", "3", "--out", str(out),
+                 "--no-progress"]) == 0
+    recs = list(iter_sequence_frames(out))
+    poses = [np.array(r["pose_wMs"]) for r in recs]
+    assert not np.allclose(poses[0], poses[2])  # the heart moves
+    assert {t["name"] for t in recs[0]["truth"]} == {"jaw1", "jaw2", "shaft"}
+
+
+def test_bad_scenario_file_gives_one_line_error(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[probe]\nwidth_pix = 3\n[strings]\n")
+    assert main(["render", "--scene", str(bad), "--frames", "1", "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "bad.toml" in err and "width_pix" in err
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[probe\n")
+    assert main(["render", "--scene", str(broken), "--frames", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+    assert main(["render", "--scene", "nosuchscene", "--frames", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "nosuchscene" in capsys.readouterr().err
+
+
+def test_bad_value_in_scenario_names_the_field(tmp_path, capsys):
+    bad = tmp_path / "neg.toml"
+    bad.write_text("[probe]\ncenter_frequency_hz = -3\n[strings]\n")
+    assert main(["render", "--scene", str(bad), "--frames", "1", "--out", str(tmp_path / "o")]) == 2
+    assert "probe.center_frequency_hz" in capsys.readouterr().err
+
+
+def test_user_scenario_with_three_strings(tmp_path, capsys):
+    src = Path(__file__).resolve().parents[1] / "render" / "scenes" / "strings.toml"
+    text = src.read_text() + '\n[[strings.lines]]\nname = "string3"\npoint_m = [0.0, 0.0, 0.0]\ndirection = [0.0, 0.7071, 0.7071]\n'
+    user = tmp_path / "three.toml"
+    user.write_text(text)
+    out = tmp_path / "o"
+    assert main(["render", "--scene", str(user), "--frames", "1", "--out", str(out), "--no-progress"]) == 0
+    names = [t["name"] for t in next(iter_sequence_frames(out))["truth"]]
+    assert names == ["string1", "string2", "string3"]
+
+
+def test_demo_and_bench_json(tmp_path, capsys):
+    rrd = tmp_path / "demo.rrd"
+    assert main(["demo", "--frames", "3", "--rrd", str(rrd), "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["frames"] == 3 and rrd.exists()
+    assert main(["bench", "render", "--frames", "5", "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("fps", "ms_per_frame", "speckle_snr", "image_size", "ratio_to_target", "memory_growth_mb"):
+        assert key in res
+    assert res["image_size"] == [720, 576] and res["fps"] > 0
+    assert abs(res["speckle_snr"] - 1.913) < 0.1
+
+
+def test_console_script_runs():
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "scenes", "--json"], capture_output=True, text=True)
+    assert r.returncode == 0
+    assert set(json.loads(r.stdout)["scenarios"]) >= {"strings", "instrument"}

@@ -1,0 +1,221 @@
+import numpy as np
+import pinocchio as pin
+import pytest
+from scipy import stats
+
+from render import Line, Medium, Probe, Renderer, Scene, load_scenario, string_phantom, water
+
+from conftest import autocov_fwhm
+
+
+def _corr(a, b):
+    a = a.astype(np.float64).ravel() - a.mean()
+    b = b.astype(np.float64).ravel() - b.mean()
+    return float(a @ b / np.sqrt((a @ a) * (b @ b)))
+
+
+def test_same_pose_same_frame(tissue_renderer, paper_pose):
+    a = tissue_renderer.render(paper_pose, 4, with_envelope=True)
+    b = tissue_renderer.render(paper_pose, 4, with_envelope=True)
+    assert np.array_equal(a.image, b.image)
+    assert np.array_equal(a.envelope, b.envelope)
+
+
+def test_speckle_is_fully_developed_rayleigh(tissue_renderer):
+    # envelope before log compression, homogeneous region: mean/std = 1.91 +- 0.05, KS <= 0.05
+    for k in range(3):
+        pose = pin.SE3(pin.exp3(np.array([0.4 * k, 1.0, -0.3])), np.array([0.05 * k, 0.01, -0.02]))
+        env = tissue_renderer.render(pose, 0, with_envelope=True).envelope[40:-40, 40:-40].ravel().astype(np.float64)
+        snr = env.mean() / env.std()
+        assert abs(snr - 1.913) <= 0.05, snr
+        sigma = np.sqrt(np.mean(env**2) / 2.0)
+        ks = stats.kstest(env, "rayleigh", args=(0.0, sigma)).statistic
+        assert ks <= 0.05, ks
+
+
+@pytest.mark.parametrize("pixel_m", [0.1e-3, 0.25e-3])
+def test_speckle_stays_fully_developed_at_other_pixel_sizes(pixel_m):
+    probe = Probe(width_px=400, height_px=400, pixel_size_m=(pixel_m, pixel_m), noise_db=-300, tgc_db_cm_mhz=0)
+    r = Renderer(probe, Scene("tissue", Medium("tissue", 0.0, 0.0, (), 1.0, 5)))
+    env = r.render(pin.SE3(pin.exp3(np.array([0.2, 0.3, 0.1])), np.zeros(3)), 0, with_envelope=True).envelope
+    env = env[20:-20, 20:-20].ravel().astype(np.float64)
+    assert abs(env.mean() / env.std() - 1.913) <= 0.05
+
+
+def test_speckle_grain_follows_psf():
+    # pixels finer than the PSF: intensity autocovariance FWHM = configured FWHM within 20 %
+    px = 0.1e-3
+    probe = Probe(width_px=512, height_px=512, pixel_size_m=(px, px), noise_db=-300, tgc_db_cm_mhz=0)
+    r = Renderer(probe, Scene("tissue", Medium("tissue", 0.0, 0.0, (), 1.0, 3)))
+    ax, lat = [], []
+    for k in range(3):
+        pose = pin.SE3(pin.exp3(np.array([0.3 * k, 0.5, 0.1])), np.array([0.01 * k, 0.02, 0.03]))
+        inten = r.render(pose, 0, with_envelope=True).envelope.astype(np.float64) ** 2
+        ax.append(autocov_fwhm(inten, 0) * px)
+        lat.append(autocov_fwhm(inten, 1) * px)
+    assert np.mean(ax) == pytest.approx(probe.axial_fwhm_m, rel=0.2)
+    assert np.mean(lat) == pytest.approx(probe.lateral_fwhm_m, rel=0.2)
+
+
+@pytest.mark.parametrize("axis,k", [(0, 7), (1, 5)])
+def test_in_plane_shift_moves_speckle_with_the_tissue(tissue_renderer, axis, k):
+    p = tissue_renderer.probe
+    pose = pin.SE3(pin.exp3(np.array([0.3, -0.2, 0.9])), np.array([0.01, 0.02, 0.0]))
+    step = np.zeros(3)
+    step[axis] = k * p.pixel_size_m[axis]
+    moved = pose * pin.SE3(np.eye(3), step)  # probe moved by +k px in its own frame
+    a = tissue_renderer.render(pose, 0).image.astype(np.float64)
+    b = tissue_renderer.render(moved, 0).image.astype(np.float64)
+    # the tissue appears shifted by -k px in the moved image
+    if axis == 0:
+        c = _corr(a[50:-50, 50 + k:-50], b[50:-50, 50:-50 - k])
+    else:
+        c = _corr(a[50 + k:-50, 50:-50], b[50:-50 - k, 50:-50])
+    assert c >= 0.9, c
+
+
+def test_out_of_plane_motion_decorrelates_over_the_beam_width(tissue_renderer):
+    p = tissue_renderer.probe
+    pose = pin.SE3(pin.exp3(np.array([0.3, -0.2, 0.9])), np.array([0.01, 0.02, 0.0]))
+    a = tissue_renderer.render(pose, 0, with_envelope=True).envelope
+
+    def corr_at(dz):
+        b = tissue_renderer.render(pose * pin.SE3(np.eye(3), np.array([0, 0, dz])), 0, with_envelope=True).envelope
+        return _corr(a[20:-20, 20:-20], b[20:-20, 20:-20])
+
+    fwhm = p.elevation_fwhm_m
+    assert corr_at(fwhm) < 0.3
+    # ... and gradually, over the beam width, not at once
+    assert corr_at(0.2 * fwhm) > 0.6
+    assert corr_at(0.2 * fwhm) > corr_at(0.5 * fwhm) > corr_at(fwhm)
+
+
+def _blob_stats(image, x, y, half=40, thresh=0.5):
+    r0, c0 = int(round(y)) - half, int(round(x)) - half
+    patch = image[max(r0, 0): r0 + 2 * half, max(c0, 0): c0 + 2 * half].astype(np.float64)
+    m = patch > thresh * patch.max()
+    rr, cc = np.nonzero(m)
+    w = patch[m]
+    cy, cx = (rr * w).sum() / w.sum() + max(r0, 0), (cc * w).sum() / w.sum() + max(c0, 0)
+    cov = np.cov(np.stack([cc, rr]), aweights=w)
+    return cx, cy, cov
+
+
+def test_strings_in_water_are_bright_blobs_at_the_true_crossing():
+    sc = load_scenario("strings")
+    r = Renderer(sc.probe, sc.scene)
+    f = r.render(sc.start, 0, with_envelope=True)
+    assert [t.visible for t in f.truth] == [True, True]
+    floor = np.median(f.image)
+    assert floor < 60  # the tank is nearly anechoic
+    per_db = 255.0 / sc.probe.dynamic_range_db
+    for t in f.truth:
+        cx, cy, _ = _blob_stats(f.envelope, t.x_px, t.y_px)
+        assert abs(cx - t.x_px) < 1.5 and abs(cy - t.y_px) < 2.5, (t.name, cx, cy, t.x_px, t.y_px)
+        r_, c_ = int(round(t.y_px)), int(round(t.x_px))
+        assert f.image[r_ - 1: r_ + 2, c_ - 1: c_ + 2].max() > floor + 20 * per_db  # >= 20 dB above the floor
+
+
+def test_oblique_string_echo_is_stretched_by_beam_thickness_times_tan_tilt():
+    probe = Probe(width_px=400, height_px=400, pixel_size_m=(1e-4, 1e-4), noise_db=-200, tgc_db_cm_mhz=0)
+    lengths = {}
+    for tilt_deg in (0.0, 30.0):
+        t = np.deg2rad(tilt_deg)
+        line = Line([0, 0, 0], [np.sin(t), 0, np.cos(t)], "s")  # tilted towards the lateral axis
+        scene = string_phantom([line], medium=Medium("water", None, 0.0), tank_floor_z_m=None)
+        f = Renderer(probe, scene).render(pin.SE3.Identity(), 0, with_envelope=True)
+        _, _, cov = _blob_stats(f.envelope, 200, 200, half=80, thresh=0.5)
+        lengths[tilt_deg] = np.sqrt(cov[0, 0]) * 1e-4  # lateral spread, m (std over the half-max blob)
+    # half-max extent along the projection ~ elevation FWHM * tan(tilt); a uniform segment of length
+    # L has std L / sqrt(12); the PSF adds its own lateral spread in quadrature
+    expected = probe.elevation_fwhm_m * np.tan(np.deg2rad(30.0)) / np.sqrt(12.0)
+    stretch = np.sqrt(max(lengths[30.0] ** 2 - lengths[0.0] ** 2, 0.0))
+    assert stretch == pytest.approx(expected, rel=0.35), (stretch, expected)
+
+
+def test_parallel_line_and_outside_crossing_are_reported_not_visible():
+    lines = [Line([0, 0, 0.0], [1, 0, 0], "in_plane"), Line([1.0, 0, 0], [0, 0, 1], "far_away")]
+    scene = string_phantom(lines, medium=water(), tank_floor_z_m=None)
+    f = Renderer(Probe(width_px=200, height_px=160), scene).render(pin.SE3.Identity(), 0)
+    by = {t.name: t for t in f.truth}
+    assert not by["in_plane"].visible and "parallel" in by["in_plane"].reason
+    assert not by["far_away"].visible and "field of view" in by["far_away"].reason
+    assert np.isfinite(f.image).all()
+
+
+def test_convex_probe_scan_converts_to_a_sector():
+    sc = load_scenario("strings", geometry="convex", medium="tissue")
+    r = Renderer(sc.probe, sc.scene)
+    f = r.render(sc.start, 0)
+    assert f.image[0, 0] == 0 and f.image[0, -1] == 0  # outside the sector
+    assert f.image[sc.probe.height_px - 20, sc.probe.width_px // 2] > 0
+    assert not f.truth[0].visible and f.truth[0].reason == "outside the field of view"
+    assert r.fov_mask.mean() < 0.9
+
+
+def test_instrument_jaws_reverberate_and_shadow():
+    sc = load_scenario("instrument")
+    r = Renderer(sc.probe, sc.scene)
+    f = r.render(sc.start, 0)
+    jaws = [t for t in f.truth if t.kind == "jaw"]
+    assert all(t.visible for t in jaws)
+    img = f.image.astype(np.float64)
+    for t in jaws:
+        c, row = int(round(t.x_px)), int(round(t.y_px))
+        assert img[row - 1: row + 2, c - 1: c + 2].max() > 220
+        tail = img[row + 5: row + 15, c - 1: c + 2].mean()  # comet tail right below the jaw
+        above = img[row - 30: row - 10, c - 1: c + 2].mean()
+        assert tail > above + 40
+    # shadow: deep below each jaw, darker than tissue beside them at the same depth
+    deep = slice(sc.probe.height_px - 60, sc.probe.height_px - 10)
+    for t in jaws:
+        c = int(round(t.x_px))
+        assert img[deep, c - 1: c + 2].mean() < img[deep, c + 60: c + 100].mean() - 20
+
+
+def test_tissue_scene_has_dark_blood_pool():
+    sc = load_scenario("instrument")
+    f = Renderer(sc.probe, sc.scene).render(sc.start, 0)
+    img = f.image.astype(np.float64)
+    assert img[300:340, 250:330].mean() < img[30:70, 250:330].mean() - 40  # pool vs heart wall
+
+
+def test_noise_changes_with_frame_index_speckle_does_not():
+    sc = load_scenario("strings")  # water: the noise floor is what is seen
+    r = Renderer(sc.probe, sc.scene)
+    a, b = r.render(sc.start, 0), r.render(sc.start, 1)
+    assert not np.array_equal(a.image, b.image)
+    t = a.truth[0]
+    rr, cc = int(round(t.y_px)), int(round(t.x_px))
+    assert abs(int(a.image[rr, cc]) - int(b.image[rr, cc])) <= 2
+
+
+def test_rendering_runs_in_constant_memory(tissue_renderer):
+    import tracemalloc
+
+    pose = pin.SE3(pin.exp3(np.array([0.3, -0.2, 0.9])), np.array([0.01, 0.02, 0.0]))
+    for i in range(3):
+        tissue_renderer.render(pose, i)
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    for i in range(30):
+        tissue_renderer.render(pose, i)
+    grown = tracemalloc.get_traced_memory()[0] - base
+    tracemalloc.stop()
+    assert grown < 2e6, grown  # bytes: nothing accumulates per frame
+
+
+def test_probe_parameters_are_checked():
+    with pytest.raises(ValueError, match="probe.geometry"):
+        Probe(geometry="phased")
+    with pytest.raises(ValueError, match="probe.center_frequency_hz"):
+        Probe(center_frequency_hz=-1)
+    with pytest.raises(ValueError, match="probe.pixel_size_m"):
+        Probe(pixel_size_m=(0.0, 1e-4))
+
+
+def test_probe_resolution_formulas():
+    p = Probe(center_frequency_hz=5e6, fractional_bandwidth=0.6, f_number=2.0)
+    assert p.wavelength_m == pytest.approx(1540 / 5e6)
+    assert p.axial_fwhm_m == pytest.approx(1540 * 4 * np.log(2) / np.pi / (2 * 3e6))
+    assert p.lateral_fwhm_m == pytest.approx(2 * 1540 / 5e6)
