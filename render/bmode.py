@@ -23,7 +23,7 @@ import pinocchio as pin
 from .geometry import intersect_line_plane, pixel_from_metric
 from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
-from .imaging import add_point_echoes, compose_bmode, normalise_speckle
+from .imaging import add_point_echoes, form_image, log_table
 from .speckle import gaussian_table, splat_scatterers, strip_columns
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
@@ -90,7 +90,10 @@ class Renderer:
         self.two_k = 4.0 * np.pi / probe.wavelength_m
         self.sigma_ax = probe.axial_fwhm_m / FWHM_PER_SIGMA
         self.sigma_el = probe.sigma_elevation_m
-        self.half_thickness = 2.5 * self.sigma_el
+        # speckle slab |z_s| < 2 sigma_el: beyond it lies 0.5 % of the elevation energy (1 - erf 2);
+        # reflectors are followed further, to 3 sigma_el, as they fade out of the slab.
+        self.half_thickness = 2.0 * self.sigma_el
+        self.reflector_half_thickness = 3.0 * self.sigma_el
         g = probe.grid_step_sigma
         x0, x1, y0, y1 = probe.extent_m
         if probe.geometry == "linear":
@@ -137,8 +140,10 @@ class Renderer:
         self._filt_iq = np.zeros_like(self._grid_iq)
         self._filt_en = np.zeros_like(self._grid_en)
         h, w = probe.height_px, probe.width_px
-        self._out_iq = np.zeros((h, w, 2), np.float32)
+        self._zero_noise = np.zeros((h, w, 2), np.float32)
+        self._unit_gain = np.ones((h, w), np.float32)
         self._refl = np.zeros((h, w), np.float32)
+        self._e2 = np.zeros((h, w), np.float32)
         self._speckle_gain = np.ones((h, w), np.float32)
         self._shadow = np.ones((h, w), np.float32)  # speckle gain x acoustic shadows of this frame
         self._build_output_maps()
@@ -146,8 +151,12 @@ class Renderer:
         self._noise_bank = None
         self.energy_mean = 1.0
         self.tissue_rms = 1.0
+        self._log_table = np.zeros(1 << 16, np.uint8)  # replaced once tissue_rms is known
         self.tissue_rms = self._calibrate_tissue_rms()
         self._build_noise_bank()
+        ref = self.tissue_rms * 10 ** ((20.0 - probe.gain_db) / 20.0)
+        scale = 255.0 / probe.dynamic_range_db * _DB_PER_NEPER
+        self._log_table = log_table(scale, 255.0 - scale * np.log(ref))
 
     # --- set-up ---------------------------------------------------------------------------------
     def _build_output_maps(self):
@@ -164,7 +173,6 @@ class Renderer:
             U, V = np.arctan2(X, dy), np.hypot(X, dy)
         self.map_u = ((U - self.grid_origin[0]) / self.grid_step[0]).astype(np.float32)
         self.map_v = ((V - self.grid_origin[1]) / self.grid_step[1]).astype(np.float32)
-        self._remap_fixed = cv2.convertMaps(self.map_u, self.map_v, cv2.CV_16SC2)
         self.fov_mask = p.in_field_of_view(X, Y)
         self.range_m = (Y - p.apex_y_m) if p.geometry == "linear" else np.hypot(X, Y - p.apex_y_m)
 
@@ -191,12 +199,13 @@ class Renderer:
         inner = (slice(rows // 8, rows - rows // 8), slice(cols // 8, cols - cols // 8))
         energy, rho = [], []
         for pose in poses:
-            self._speckle(pose, normalise=False)
+            self._speckle(pose)
             energy.append(np.mean(self._filt_en[inner]))
         self.energy_mean = float(np.mean(energy))
         for pose in poses:
             self._speckle(pose)
-            z = self._filt_iq[inner][..., 0] + 1j * self._filt_iq[inner][..., 1]
+            g = np.sqrt(self.energy_mean / np.maximum(self._filt_en[inner], 1e-3 * self.energy_mean))
+            z = (self._filt_iq[inner][..., 0] + 1j * self._filt_iq[inner][..., 1]) * g
             p0 = np.mean(np.abs(z) ** 2)
             rho.append([np.real(np.mean(z[:, 1:] * np.conj(z[:, :-1]))) / p0,
                         np.real(np.mean(z[1:, :] * np.conj(z[:-1, :]))) / p0])
@@ -204,8 +213,8 @@ class Renderer:
         power = []
         for pose in poses:
             self._speckle(pose)
-            g2 = self._speckle_gain**2
-            power.append(np.mean(((self._out_iq[..., 0] ** 2 + self._out_iq[..., 1] ** 2) * g2)[self.fov_mask]))
+            self._form(1.0, 0, calibrating=True)
+            power.append(np.mean(self._e2[self.fov_mask]))
         self.regions = saved_regions
         return float(np.sqrt(np.mean(power)))
 
@@ -251,11 +260,9 @@ class Renderer:
                               [p.apex_y_m + max(v_lo, 0.0) * np.cos(th), p.apex_y_m + v_hi], [-T, T]])
         return np.array(boxes, dtype=np.float64)
 
-    def _speckle(self, wMs: pin.SE3, normalise: bool = True):
-        """Tissue speckle of the slab at pose ``wMs``, resampled to output pixels in ``_out_iq``.
-
-        With ``normalise=False`` the raw filtered echo and its local energy (``_filt_en``, beam
-        grid) are left for calibration."""
+    def _speckle(self, wMs: pin.SE3):
+        """Tissue speckle of the slab at pose ``wMs``: PSF-filtered echo ``_filt_iq`` and local energy
+        ``_filt_en`` on the beam grid (normalised and resampled to pixels by ``form_image``)."""
         sMw = wMs.inverse()
         R = np.ascontiguousarray(sMw.rotation)
         t = np.ascontiguousarray(sMw.translation)
@@ -271,10 +278,19 @@ class Renderer:
                         borderType=cv2.BORDER_CONSTANT)
         cv2.sepFilter2D(self._grid_en, cv2.CV_32F, self.kernel_lat**2, self.kernel_ax**2, dst=self._filt_en,
                         borderType=cv2.BORDER_CONSTANT)
-        if normalise:
-            normalise_speckle(self._filt_iq, self._filt_en, self.energy_mean)
-        m1, m2 = self._remap_fixed
-        cv2.remap(self._filt_iq, m1, m2, cv2.INTER_LINEAR, dst=self._out_iq, borderMode=cv2.BORDER_CONSTANT)
+
+    def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False) -> np.ndarray:
+        """Run :func:`form_image` on the current beam grid; returns the 8-bit frame (fills ``_e2``).
+
+        ``calibrating``: no noise, unit echo gain (the bare, unattenuated speckle)."""
+        p = self.probe
+        img = np.empty((p.height_px, p.width_px), np.uint8)
+        nz = self._zero_noise if calibrating else self._noise(frame_index)
+        gain = self._unit_gain if calibrating else self.echo_gain
+        form_image(self._filt_iq, self._filt_en, self.energy_mean, self.map_u, self.map_v, speckle_level,
+                   self._shadow, self._refl, gain, nz, self.noise_gain, self.fov_mask,
+                   self._log_table, self._e2, self._e2.view(np.uint32), img)
+        return img
 
     def render(self, wMs: pin.SE3, frame_index: int = 0, with_envelope: bool = False) -> Frame:
         """Render the B-mode frame seen by the probe at pose ``wMs`` (probe frame F_s to world F_0)."""
@@ -282,7 +298,6 @@ class Renderer:
         R = np.ascontiguousarray(sMw.rotation)
         t = np.ascontiguousarray(sMw.translation)
         medium = self.scene.medium
-        p = self.probe
         if medium.background_db is not None:
             self._speckle(wMs)
             level = 10 ** (medium.background_db / 20.0)
@@ -291,16 +306,14 @@ class Renderer:
         truth = self.ground_truth(wMs)
         touched = self._apply_shadows(truth)
         self._add_reflectors(R, t)
-        img = np.empty((p.height_px, p.width_px), np.uint8)
-        env = np.empty((p.height_px, p.width_px), np.float32) if with_envelope else np.empty((1, 1), np.float32)
-        ref = self.tissue_rms * 10 ** ((20.0 - p.gain_db) / 20.0)
-        scale = 255.0 / p.dynamic_range_db * _DB_PER_NEPER
-        compose_bmode(self._out_iq, level, self._shadow, self._refl,
-                      self.echo_gain, self._noise(frame_index), self.noise_gain, self.fov_mask,
-                      scale, 255.0 - scale * np.log(ref), img, env, with_envelope)
+        img = self._form(level, frame_index)
         for window in touched:
             self._shadow[window] = self._speckle_gain[window]
-        return Frame(int(frame_index), img, truth, wMs.copy(), env if with_envelope else None)
+        env = None
+        if with_envelope:
+            env = np.sqrt(self._e2)
+            env[~self.fov_mask] = 0.0
+        return Frame(int(frame_index), img, truth, wMs.copy(), env)
 
     def _noise(self, frame_index: int) -> np.ndarray:
         p = self.probe
@@ -330,7 +343,7 @@ class Renderer:
         ln = refl.line
         m = R @ ln.point + t
         u = R @ ln.direction
-        T = self.half_thickness
+        T = self.reflector_half_thickness
         s_lo, s_hi = -np.inf, np.inf
         if abs(u[2]) > 1e-12:
             s1, s2 = (-T - m[2]) / u[2], (T - m[2]) / u[2]
@@ -407,7 +420,7 @@ class Renderer:
         if inplane < 1e-6:
             return None
         x0, x1, y0, y1 = self.probe.extent_m
-        zs = np.linspace(-self.half_thickness, self.half_thickness, 13)
+        zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, 19)
         dz = zs[1] - zs[0]
         direction = np.array([-n[1], n[0]]) / inplane
         step = 0.4 * self.sigma_ax

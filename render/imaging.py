@@ -5,7 +5,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["add_point_echoes", "compose_bmode", "normalise_speckle"]
+__all__ = ["add_point_echoes", "form_image", "log_table"]
 
 
 @nb.njit(cache=True)
@@ -34,57 +34,65 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half
     return iq
 
 
-@nb.njit(parallel=True, fastmath=True, cache=True)
-def compose_bmode(iq, speckle_level, shadow, refl, echo_gain, noise, noise_gain,
-                  fov, scale, offset, out_img, out_env, want_env):
-    """Final pass over the output pixels (all arrays (H, W[, 2]) float32 unless noted).
+def log_table(scale: float, offset: float) -> np.ndarray:
+    """8-bit log compression as a table over the top 16 bits of a float32 intensity ``e2``.
 
-    ``speckle = iq * speckle_level * shadow`` (``iq`` normalised by :func:`normalise_speckle`);
-    ``echo = (speckle + refl) * echo_gain +
-    noise * noise_gain``; ``env = |echo|``; ``img = clip(scale ln(env) + offset, 0, 255)`` (uint8,
-    0 outside ``fov``).  ``refl`` is reset to 0 as it is read, ready for the next frame.
+    ``gray = clip(scale/2 ln(e2) + offset, 0, 255)``; 7 mantissa bits leave a relative step of
+    2^-7 in e2, i.e. 0.034 dB: far below one gray level for any dynamic range over 9 dB.
     """
-    h = iq.shape[0]
-    w = iq.shape[1]
-    for r in nb.prange(h):
-        for c in range(w):
+    bits = (np.arange(1 << 16, dtype=np.uint32) << 16) | np.uint32(0x8000)  # bucket centres
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        e2 = bits.view(np.float32).astype(np.float64)
+        g = 0.5 * scale * np.log(np.where(np.isfinite(e2) & (e2 > 0), e2, 1e-45)) + offset
+    return np.clip(np.round(g), 0, 255).astype(np.uint8)
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def form_image(grid_iq, grid_en, energy_mean, map_u, map_v, speckle_level, shadow, refl, echo_gain,
+               noise, noise_gain, fov, table, out_e2, out_bits, out_img):
+    """Everything from the filtered beam grid to the 8-bit frame, one pass over the output pixels.
+
+    Per pixel (r, c) at beam-grid coordinates ``(map_u, map_v)[r, c]``:
+    1. the four neighbouring grid samples of the PSF-filtered speckle ``grid_iq`` are normalised by
+       ``sqrt(energy_mean / grid_en)``: conditional on the scatterer positions the echo is circular
+       Gaussian with variance ``grid_en`` (the w^2-weighted scatterer count seen through |PSF|^2),
+       so this leaves fully developed (Rayleigh) speckle of constant variance whatever the
+       scatterer density, with the grain and the world-fixed pattern unchanged;
+    2. bilinear interpolation, times ``speckle_level * shadow`` (interpolation gain and acoustic
+       shadows), plus the reflector echoes ``refl`` (reset to 0 as read);
+    3. ``echo * echo_gain + noise * noise_gain`` (attenuation, TGC, electronic noise);
+    4. ``out_e2 = |echo|^2`` and ``out_img = table[bits(out_e2) >> 16]`` (log compression, see
+       :func:`log_table`; ``out_bits`` is the uint32 view of ``out_e2``), 0 outside ``fov``.
+    """
+    n_rows = grid_iq.shape[0]
+    n_cols = grid_iq.shape[1]
+    floor = 1e-3 * energy_mean
+    for r in nb.prange(out_img.shape[0]):
+        for c in range(out_img.shape[1]):
             rf = refl[r, c]
             refl[r, c] = 0.0
-            if not fov[r, c]:
-                out_img[r, c] = 0
-                if want_env:
-                    out_env[r, c] = 0.0
-                continue
-            g = speckle_level * shadow[r, c]
+            u = map_u[r, c]
+            v = map_v[r, c]
+            sre = 0.0
+            sim = 0.0
+            c0 = int(np.floor(u))
+            r0 = int(np.floor(v))
+            if c0 >= 0 and r0 >= 0 and c0 < n_cols - 1 and r0 < n_rows - 1:
+                du = u - c0
+                dv = v - r0
+                for k in range(4):
+                    rr = r0 + (k >> 1)
+                    cc = c0 + (k & 1)
+                    wgt = (du if (k & 1) else 1.0 - du) * (dv if (k >> 1) else 1.0 - dv)
+                    g = wgt * np.sqrt(energy_mean / max(grid_en[rr, cc], floor))
+                    sre += g * grid_iq[rr, cc, 0]
+                    sim += g * grid_iq[rr, cc, 1]
+            gs = speckle_level * shadow[r, c]
             eg = echo_gain[r, c]
             ng = noise_gain[r, c]
-            re = (iq[r, c, 0] * g + rf) * eg + noise[r, c, 0] * ng
-            im = iq[r, c, 1] * g * eg + noise[r, c, 1] * ng
-            e2 = re * re + im * im
-            if want_env:
-                out_env[r, c] = np.sqrt(e2)
-            v = 0.5 * scale * np.log(max(e2, 1e-37)) + offset
-            if v < 0.0:
-                v = 0.0
-            elif v > 255.0:
-                v = 255.0
-            out_img[r, c] = np.uint8(v + 0.5)
+            re = (sre * gs + rf) * eg + noise[r, c, 0] * ng
+            im = sim * gs * eg + noise[r, c, 1] * ng
+            out_e2[r, c] = re * re + im * im
+        for c in range(out_img.shape[1]):
+            out_img[r, c] = table[out_bits[r, c] >> 16] if fov[r, c] else 0
     return out_img
-
-
-@nb.njit(parallel=True, fastmath=True, cache=True)
-def normalise_speckle(iq, energy, energy_mean):
-    """``iq *= sqrt(energy_mean / energy)`` in place (beam grid, (rows, cols, 2) and (rows, cols)).
-
-    Conditional on the scatterer positions the filtered echo is circular Gaussian with variance
-    ``energy`` (the w^2-weighted local scatterer count seen through |PSF|^2); dividing by its square
-    root leaves circular Gaussian speckle of constant variance: fully developed (Rayleigh) speckle
-    whatever the scatterer density, while the grain and the world-fixed pattern are unchanged.
-    """
-    floor = 1e-3 * energy_mean
-    for r in nb.prange(iq.shape[0]):
-        for c in range(iq.shape[1]):
-            g = np.sqrt(energy_mean / max(energy[r, c], floor))
-            iq[r, c, 0] *= g
-            iq[r, c, 1] *= g
-    return iq

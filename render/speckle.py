@@ -54,51 +54,64 @@ def strip_columns(rot, trans, cell_m, boxes):
     Returns ``k, a, b, a_lo (S,), b_lo (S,), k_lo (S, NA, NB), k_hi (S, NA, NB)``; unused
     entries have ``k_hi < k_lo``.
     """
-    rot = np.asarray(rot, dtype=np.float64)
-    trans = np.asarray(trans, dtype=np.float64)
-    c = float(cell_m)
+    rot = np.ascontiguousarray(rot, dtype=np.float64)
+    trans = np.ascontiguousarray(trans, dtype=np.float64)
+    boxes = np.ascontiguousarray(boxes, dtype=np.float64)
     k = int(np.argmax(np.abs(rot[2])))
     a, b = [i for i in range(3) if i != k]
-    per_strip = []
-    for box in boxes:
-        corners_s = np.array([[x, y, z] for x in box[0] for y in box[1] for z in box[2]])
+    c = float(cell_m)
+    signs = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
+    lo = np.empty((len(boxes), 3), np.int64)
+    hi = np.empty((len(boxes), 3), np.int64)
+    for i, box in enumerate(boxes):
+        corners_s = np.where(signs == 0, box[:, 0], box[:, 1])
         corners_w = (corners_s - trans) @ rot
-        lo = np.floor(corners_w.min(0) / c).astype(np.int64)
-        hi = np.floor(corners_w.max(0) / c).astype(np.int64)
-        A0 = np.arange(lo[a], hi[a] + 1)[:, None] * c
-        B0 = np.arange(lo[b], hi[b] + 1)[None, :] * c
-        klo = np.full((A0.shape[0], B0.shape[1]), float(lo[k]))
-        khi = np.full_like(klo, float(hi[k]) + 1.0)
-        empty = np.zeros(klo.shape, dtype=bool)
-        for row in range(3):  # constraint box[row][0] <= rot[row] . p + trans[row] <= box[row][1]
-            n = rot[row]
-            sa0, sa1 = n[a] * A0, n[a] * (A0 + c)
-            sb0, sb1 = n[b] * B0, n[b] * (B0 + c)
-            smin = np.minimum(sa0, sa1) + np.minimum(sb0, sb1) + trans[row]
-            smax = np.maximum(sa0, sa1) + np.maximum(sb0, sb1) + trans[row]
-            blo, bhi = box[row]
-            if abs(n[k]) < 1e-9:
-                empty |= (smax < blo) | (smin > bhi)
-                continue
-            e1 = (blo - smax) / n[k]
-            e2 = (bhi - smin) / n[k]
-            klo = np.maximum(klo, np.minimum(e1, e2) / c)
-            khi = np.minimum(khi, np.maximum(e1, e2) / c)
-        k0 = np.floor(klo).astype(np.int64)
-        k1 = np.floor(khi).astype(np.int64)
-        k1[empty] = k0[empty] - 1
-        per_strip.append((int(lo[a]), int(lo[b]), k0, k1))
-    na = max(s[2].shape[0] for s in per_strip)
-    nbb = max(s[2].shape[1] for s in per_strip)
-    n_s = len(per_strip)
-    k_lo = np.zeros((n_s, na, nbb), np.int64)
-    k_hi = np.full((n_s, na, nbb), -1, np.int64)
-    for i, (_, _, k0, k1) in enumerate(per_strip):
-        k_lo[i, : k0.shape[0], : k0.shape[1]] = k0
-        k_hi[i, : k1.shape[0], : k1.shape[1]] = k1
-    a_lo = np.array([s[0] for s in per_strip], np.int64)
-    b_lo = np.array([s[1] for s in per_strip], np.int64)
-    return k, a, b, a_lo, b_lo, k_lo, k_hi
+        lo[i] = np.floor(corners_w.min(0) / c)
+        hi[i] = np.floor(corners_w.max(0) / c)
+    na = int((hi[:, a] - lo[:, a]).max()) + 1
+    nbb = int((hi[:, b] - lo[:, b]).max()) + 1
+    k_lo = np.zeros((len(boxes), na, nbb), np.int64)
+    k_hi = np.full((len(boxes), na, nbb), -1, np.int64)
+    _column_ranges(rot, trans, c, boxes, k, a, b, lo, hi, k_lo, k_hi)
+    return k, a, b, lo[:, a].copy(), lo[:, b].copy(), k_lo, k_hi
+
+
+@nb.njit(cache=True)
+def _column_ranges(rot, trans, c, boxes, k, a, b, lo, hi, k_lo, k_hi):
+    for s in range(boxes.shape[0]):
+        for ia in range(hi[s, a] - lo[s, a] + 1):
+            xa0 = (lo[s, a] + ia) * c
+            for ib in range(hi[s, b] - lo[s, b] + 1):
+                xb0 = (lo[s, b] + ib) * c
+                klo = float(lo[s, k])
+                khi = float(hi[s, k]) + 1.0
+                empty = False
+                for row in range(3):  # box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]
+                    na_ = rot[row, a]
+                    nb_ = rot[row, b]
+                    nk = rot[row, k]
+                    sa0 = na_ * xa0
+                    sa1 = na_ * (xa0 + c)
+                    sb0 = nb_ * xb0
+                    sb1 = nb_ * (xb0 + c)
+                    smin = min(sa0, sa1) + min(sb0, sb1) + trans[row]
+                    smax = max(sa0, sa1) + max(sb0, sb1) + trans[row]
+                    blo = boxes[s, row, 0]
+                    bhi = boxes[s, row, 1]
+                    if abs(nk) < 1e-9:
+                        if smax < blo or smin > bhi:
+                            empty = True
+                        continue
+                    e1 = (blo - smax) / nk
+                    e2 = (bhi - smin) / nk
+                    klo = max(klo, min(e1, e2) / c)
+                    khi = min(khi, max(e1, e2) / c)
+                k0 = np.int64(np.floor(klo))
+                k1 = np.int64(np.floor(khi))
+                if empty:
+                    k1 = k0 - 1
+                k_lo[s, ia, ib] = k0
+                k_hi[s, ia, ib] = k1
 
 
 @nb.njit(parallel=True, fastmath=True, error_model="numpy", cache=True)

@@ -41,11 +41,11 @@ def test_render_writes_frames_truth_and_recording(tmp_path, capsys):
     # the recording holds every frame, the truth points and the probe poses
     from rerun.chunk import RrdReader
 
-    summary = str(RrdReader(str(rrd)).store().summary())
-    rows = {line.split()[0]: line for line in summary.splitlines() if line.startswith("/")}
-    for entity in ("/image/bmode", "/image/truth", "/world/probe"):
-        assert "rows=4" in rows[entity], rows.get(entity)
-    assert "EncodedImage:blob" in rows["/image/bmode"]
+    rows = {}
+    for chunk in RrdReader(str(rrd)).store().stream().to_chunks():
+        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    for entity in ("/image/bmode", "/image/truth", "/world/probe", "/plots/truth/string1/x_px"):
+        assert rows.get(entity) == 4, (entity, rows.get(entity))
 
 
 def test_render_sequence_feeds_back_through_the_reader(tmp_path):
