@@ -381,12 +381,16 @@ class Renderer:
             directivity = np.sqrt(np.maximum(1.0 - (u[0] * bx + u[1] * by) ** 2, 0.0))
             amp = level * 10 ** (refl.echo_db / 20.0) * ds * np.exp(-pts[:, 2] ** 2 / (2 * self.sigma_el**2))
             amp = amp * directivity
-            xs.append(pts[:, 0]), ys.append(pts[:, 1]), amps.append(amp)
+            # the echo comes from the proximal surface of the cylinder, half a diameter up the beam
+            # (ground truth stays the crossing of its axis)
+            x0 = pts[:, 0] - 0.5 * refl.diameter_m * bx
+            y0 = pts[:, 1] - 0.5 * refl.diameter_m * by
+            xs.append(x0), ys.append(y0), amps.append(amp)
             if refl.metal:
                 # reverberation inside the metal: a comet tail of echoes along the beam, below it
                 for j in range(1, refl.reverb_count + 1):
                     d = j * refl.reverb_spacing_m
-                    xs.append(pts[:, 0] + d * bx), ys.append(pts[:, 1] + d * by)
+                    xs.append(x0 + d * bx), ys.append(y0 + d * by)
                     amps.append(amp * 10 ** (-refl.reverb_decay_db * j / 20.0))
         for plane in self.scene.planes:
             got = self._plane_samples(plane, R, t)

@@ -219,3 +219,28 @@ def test_probe_resolution_formulas():
     assert p.wavelength_m == pytest.approx(1540 / 5e6)
     assert p.axial_fwhm_m == pytest.approx(1540 * 4 * np.log(2) / np.pi / (2 * 3e6))
     assert p.lateral_fwhm_m == pytest.approx(2 * 1540 / 5e6)
+
+
+def test_tank_floor_echo_where_the_plane_cuts_it():
+    # probe looking straight down (depth +y_s along world -z) at a floor 0.06 m below its centre
+    probe = Probe(width_px=200, height_px=300, pixel_size_m=(5e-4, 5e-4), noise_db=-35, tgc_db_cm_mhz=0)
+    scene = string_phantom([], medium=water(), tank_floor_z_m=-0.06)
+    wMs = pin.SE3(np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]), np.zeros(3))  # y_s -> -z_0
+    f = Renderer(probe, scene).render(wMs, 0)
+    row = 150 + 0.06 / 5e-4  # image centre row + depth of the floor
+    profile = f.image[:, 50:150].mean(axis=1)
+    assert abs(int(np.argmax(profile)) - row) <= 2
+    assert profile.max() > np.median(profile) + 100
+
+
+def test_echo_comes_from_the_proximal_surface_of_a_thick_string():
+    probe = Probe(width_px=200, height_px=200, pixel_size_m=(5e-5, 5e-5), noise_db=-200, tgc_db_cm_mhz=0,
+                  center_frequency_hz=7.5e6)
+    rows = {}
+    for d in (1e-4, 2e-3):
+        scene = string_phantom([Line([0, 0, 0], [0, 0, 1], "s")], medium=Medium("water", None, 0.0),
+                               diameter_m=d, tank_floor_z_m=None)
+        f = Renderer(probe, scene).render(pin.SE3.Identity(), 0, with_envelope=True)
+        rows[d] = np.argmax(f.envelope[:, 100])
+    # the 2 mm string's echo is ~ (2 - 0.1) / 2 mm = 19 px higher (towards the probe)
+    assert rows[1e-4] - rows[2e-3] == pytest.approx(0.95e-3 / 5e-5, abs=1.5)
