@@ -23,8 +23,9 @@ import pinocchio as pin
 from .geometry import intersect_line_plane, pixel_from_metric
 from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
-from .imaging import add_point_echoes, form_image, log_table
-from .speckle import gaussian_table, splat_scatterers, strip_columns
+from .imaging import (add_point_echoes, compose_intensity, log_compress, log_table, normalise_speckle,
+                      resample_bilinear)
+from .speckle import splat_scatterers, strip_columns
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
@@ -120,12 +121,11 @@ class Renderer:
         self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
         self.kernel_lat = _gaussian_kernel(sig_k[0])
         self.kernel_ax = _gaussian_kernel(sig_k[1])
+        self._kernels_lat = (self.kernel_lat, self.kernel_lat, self.kernel_lat**2)
+        self._kernels_ax = (self.kernel_ax, self.kernel_ax, self.kernel_ax**2)
         # Scatterer density: `scatterers_per_cell` per resolution cell (FWHM box).
         res_cell = probe.axial_fwhm_m * probe.lateral_fwhm_m * probe.elevation_fwhm_m
         self.cell_m = float((res_cell / medium.scatterers_per_cell) ** (1.0 / 3.0))
-        self.amp_table = gaussian_table(medium.seed)
-        ph = np.arange(4096) * (2.0 * np.pi / 4096)
-        self.phase_table = np.stack([np.cos(ph), np.sin(ph)], axis=1)
         self.regions = np.array(
             [list(r.center_m) + list(r.semi_axes_m) + [10 ** (r.level_db / 20.0), 0.0] for r in medium.regions],
             dtype=np.float64,
@@ -133,14 +133,13 @@ class Renderer:
         rows, cols = self.grid_shape
         n_strips = 2 * self.n_threads
         self._strip_rows = np.linspace(0, rows - 1, n_strips + 1).round().astype(np.int64)
-        self._overflow_iq = np.zeros((n_strips, cols, 2), np.float32)
-        self._overflow_en = np.zeros((n_strips, cols), np.float32)
-        self._grid_iq = np.zeros((rows, cols, 2), np.float32)
-        self._grid_en = np.zeros((rows, cols), np.float32)
-        self._filt_iq = np.zeros_like(self._grid_iq)
-        self._filt_en = np.zeros_like(self._grid_en)
+        # beam grid: splatted (g_*) and PSF-filtered (f_*) echo, real / imaginary / energy planes
+        self._g = [np.zeros((rows, cols), np.float32) for _ in range(3)]
+        self._f = [np.zeros((rows, cols), np.float32) for _ in range(3)]
+        self._overflow = [np.zeros((n_strips, cols), np.float32) for _ in range(3)]
         h, w = probe.height_px, probe.width_px
-        self._zero_noise = np.zeros((h, w, 2), np.float32)
+        self._out = [np.zeros((h, w), np.float32) for _ in range(2)]  # speckle resampled to pixels
+        self._zero_noise = [np.zeros((h, w), np.float32) for _ in range(2)]
         self._unit_gain = np.ones((h, w), np.float32)
         self._refl = np.zeros((h, w), np.float32)
         self._e2 = np.zeros((h, w), np.float32)
@@ -173,7 +172,13 @@ class Renderer:
             U, V = np.arctan2(X, dy), np.hypot(X, dy)
         self.map_u = ((U - self.grid_origin[0]) / self.grid_step[0]).astype(np.float32)
         self.map_v = ((V - self.grid_origin[1]) / self.grid_step[1]).astype(np.float32)
+        rows, cols = self.grid_shape
+        self._col0 = np.clip(np.floor(self.map_u), 0, cols - 2).astype(np.int32)
+        self._row0 = np.clip(np.floor(self.map_v), 0, rows - 2).astype(np.int32)
+        self._frac_col = np.clip(self.map_u - self._col0, 0.0, 1.0).astype(np.float32)
+        self._frac_row = np.clip(self.map_v - self._row0, 0.0, 1.0).astype(np.float32)
         self.fov_mask = p.in_field_of_view(X, Y)
+        self._fov_u8 = self.fov_mask.astype(np.uint8)
         self.range_m = (Y - p.apex_y_m) if p.geometry == "linear" else np.hypot(X, Y - p.apex_y_m)
 
     def _build_row_gains(self):
@@ -199,13 +204,12 @@ class Renderer:
         inner = (slice(rows // 8, rows - rows // 8), slice(cols // 8, cols - cols // 8))
         energy, rho = [], []
         for pose in poses:
-            self._speckle(pose)
-            energy.append(np.mean(self._filt_en[inner]))
+            self._speckle(pose, normalise=False)
+            energy.append(np.mean(self._f[2][inner]))
         self.energy_mean = float(np.mean(energy))
         for pose in poses:
             self._speckle(pose)
-            g = np.sqrt(self.energy_mean / np.maximum(self._filt_en[inner], 1e-3 * self.energy_mean))
-            z = (self._filt_iq[inner][..., 0] + 1j * self._filt_iq[inner][..., 1]) * g
+            z = self._f[0][inner] + 1j * self._f[1][inner]
             p0 = np.mean(np.abs(z) ** 2)
             rho.append([np.real(np.mean(z[:, 1:] * np.conj(z[:, :-1]))) / p0,
                         np.real(np.mean(z[1:, :] * np.conj(z[:-1, :]))) / p0])
@@ -224,8 +228,7 @@ class Renderer:
         A pixel at fractional offsets (d_u, d_v) from the grid mixes correlated samples (lag-1
         correlations ``rho_uv``); its variance is ``prod_i (1-d_i)^2 + d_i^2 + 2 d_i (1-d_i) rho_i``.
         """
-        du = self.map_u - np.floor(self.map_u)
-        dv = self.map_v - np.floor(self.map_v)
+        du, dv = self._frac_col, self._frac_row
         var = 1.0
         for d, r in ((du, rho_uv[0]), (dv, rho_uv[1])):
             var = var * ((1 - d) ** 2 + d**2 + 2 * d * (1 - d) * r)
@@ -236,7 +239,7 @@ class Renderer:
         p = self.probe
         rng = np.random.default_rng([self.scene.medium.seed, 0xA015E])
         rms = self.tissue_rms * 10 ** (p.noise_db / 20.0)
-        shape = (p.height_px * _NOISE_BANK_FACTOR, p.width_px * _NOISE_BANK_FACTOR, 2)
+        shape = (2, p.height_px * _NOISE_BANK_FACTOR, p.width_px * _NOISE_BANK_FACTOR)
         self._noise_bank = (rng.standard_normal(shape) * (rms / np.sqrt(2.0))).astype(np.float32)
 
     # --- per frame --------------------------------------------------------------------------------
@@ -260,37 +263,40 @@ class Renderer:
                               [p.apex_y_m + max(v_lo, 0.0) * np.cos(th), p.apex_y_m + v_hi], [-T, T]])
         return np.array(boxes, dtype=np.float64)
 
-    def _speckle(self, wMs: pin.SE3):
-        """Tissue speckle of the slab at pose ``wMs``: PSF-filtered echo ``_filt_iq`` and local energy
-        ``_filt_en`` on the beam grid (normalised and resampled to pixels by ``form_image``)."""
+    def _speckle(self, wMs: pin.SE3, normalise: bool = True):
+        """Tissue speckle of the slab at pose ``wMs``, resampled to the output pixels in ``_out``.
+
+        Beam grid: splat (``_g``), PSF filtering (``_f``: echo with the kernel, energy with the
+        kernel squared), normalisation (skipped when calibrating the energy), resampling."""
         sMw = wMs.inverse()
         R = np.ascontiguousarray(sMw.rotation)
         t = np.ascontiguousarray(sMw.translation)
-        k, a, b, a_lo, b_lo, k_lo, k_hi = strip_columns(R, t, self.cell_m, self._strip_boxes())
+        k, _, _, a_lo, b_lo, k_lo, k_hi = strip_columns(R, t, self.cell_m, self._strip_boxes())
         splat_scatterers(
-            self._grid_iq, self._grid_en, self._overflow_iq, self._overflow_en, self._strip_rows, R, t,
+            *self._g, *self._overflow, self._strip_rows, R, t,
             self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
             1.0 / (2.0 * self.sigma_el**2), 0 if self.probe.geometry == "linear" else 1,
             self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
-            self.amp_table, self.phase_table, k, a, b, a_lo, b_lo, k_lo, k_hi, self.regions,
+            k, a_lo, b_lo, k_lo, k_hi, self.regions,
         )
-        cv2.sepFilter2D(self._grid_iq, cv2.CV_32F, self.kernel_lat, self.kernel_ax, dst=self._filt_iq,
-                        borderType=cv2.BORDER_CONSTANT)
-        cv2.sepFilter2D(self._grid_en, cv2.CV_32F, self.kernel_lat**2, self.kernel_ax**2, dst=self._filt_en,
-                        borderType=cv2.BORDER_CONSTANT)
+        for src, dst, kl, ka in zip(self._g, self._f, self._kernels_lat, self._kernels_ax):
+            cv2.sepFilter2D(src, cv2.CV_32F, kl, ka, dst=dst, borderType=cv2.BORDER_CONSTANT)
+        if normalise:
+            normalise_speckle(self._f[0], self._f[1], self._f[2], self.energy_mean)
+        resample_bilinear(self._f[0], self._f[1], self._row0, self._col0, self._frac_col, self._frac_row,
+                          *self._out)
 
     def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False) -> np.ndarray:
-        """Run :func:`form_image` on the current beam grid; returns the 8-bit frame (fills ``_e2``).
-
-        ``calibrating``: no noise, unit echo gain (the bare, unattenuated speckle)."""
-        p = self.probe
-        img = np.empty((p.height_px, p.width_px), np.uint8)
+        """Gains, noise, reflectors and log compression of the current speckle; returns the 8-bit
+        frame and leaves the intensity in ``_e2``.  ``calibrating``: no noise, unit echo gain."""
         nz = self._zero_noise if calibrating else self._noise(frame_index)
         gain = self._unit_gain if calibrating else self.echo_gain
-        form_image(self._filt_iq, self._filt_en, self.energy_mean, self.map_u, self.map_v, speckle_level,
-                   self._shadow, self._refl, gain, nz, self.noise_gain, self.fov_mask,
-                   self._log_table, self._e2, self._e2.view(np.uint32), img)
-        return img
+        if speckle_level != 1.0:
+            self._shadow *= np.float32(speckle_level)
+        compose_intensity(self._out[0], self._out[1], self._shadow, self._refl, gain, nz[0], nz[1],
+                          self.noise_gain, self._e2)
+        img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
+        return log_compress(self._e2.view(np.uint32), self._log_table, self._fov_u8, img)
 
     def render(self, wMs: pin.SE3, frame_index: int = 0, with_envelope: bool = False) -> Frame:
         """Render the B-mode frame seen by the probe at pose ``wMs`` (probe frame F_s to world F_0)."""
@@ -307,8 +313,11 @@ class Renderer:
         touched = self._apply_shadows(truth)
         self._add_reflectors(R, t)
         img = self._form(level, frame_index)
-        for window in touched:
-            self._shadow[window] = self._speckle_gain[window]
+        if level != 1.0:
+            np.copyto(self._shadow, self._speckle_gain)
+        else:
+            for window in touched:
+                self._shadow[window] = self._speckle_gain[window]
         env = None
         if with_envelope:
             env = np.sqrt(self._e2)
@@ -318,9 +327,9 @@ class Renderer:
     def _noise(self, frame_index: int) -> np.ndarray:
         p = self.probe
         rng = np.random.default_rng([self.scene.medium.seed, 0x401CE, int(frame_index)])
-        r0 = int(rng.integers(0, self._noise_bank.shape[0] - p.height_px + 1))
-        c0 = int(rng.integers(0, self._noise_bank.shape[1] - p.width_px + 1))
-        return self._noise_bank[r0:r0 + p.height_px, c0:c0 + p.width_px]
+        r0 = int(rng.integers(0, self._noise_bank.shape[1] - p.height_px + 1))
+        c0 = int(rng.integers(0, self._noise_bank.shape[2] - p.width_px + 1))
+        return [self._noise_bank[k, r0:r0 + p.height_px, c0:c0 + p.width_px] for k in range(2)]
 
     # --- reflectors -----------------------------------------------------------------------------
     def _grid_coords(self, xs, ys):

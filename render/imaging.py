@@ -5,7 +5,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["add_point_echoes", "form_image", "log_table"]
+__all__ = ["add_point_echoes", "compose_intensity", "log_compress", "log_table", "normalise_speckle",
+           "resample_bilinear"]
 
 
 @nb.njit(cache=True)
@@ -48,51 +49,73 @@ def log_table(scale: float, offset: float) -> np.ndarray:
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def form_image(grid_iq, grid_en, energy_mean, map_u, map_v, speckle_level, shadow, refl, echo_gain,
-               noise, noise_gain, fov, table, out_e2, out_bits, out_img):
-    """Everything from the filtered beam grid to the 8-bit frame, one pass over the output pixels.
+def normalise_speckle(re, im, energy, energy_mean):
+    """``re, im *= sqrt(energy_mean / energy)`` in place (beam grid, float32 (rows, cols) each).
 
-    Per pixel (r, c) at beam-grid coordinates ``(map_u, map_v)[r, c]``:
-    1. the four neighbouring grid samples of the PSF-filtered speckle ``grid_iq`` are normalised by
-       ``sqrt(energy_mean / grid_en)``: conditional on the scatterer positions the echo is circular
-       Gaussian with variance ``grid_en`` (the w^2-weighted scatterer count seen through |PSF|^2),
-       so this leaves fully developed (Rayleigh) speckle of constant variance whatever the
-       scatterer density, with the grain and the world-fixed pattern unchanged;
-    2. bilinear interpolation, times ``speckle_level * shadow`` (interpolation gain and acoustic
-       shadows), plus the reflector echoes ``refl`` (reset to 0 as read);
-    3. ``echo * echo_gain + noise * noise_gain`` (attenuation, TGC, electronic noise);
-    4. ``out_e2 = |echo|^2`` and ``out_img = table[bits(out_e2) >> 16]`` (log compression, see
-       :func:`log_table`; ``out_bits`` is the uint32 view of ``out_e2``), 0 outside ``fov``.
+    Conditional on the scatterer positions the PSF-filtered echo is circular Gaussian with variance
+    ``energy`` (the w^2-weighted scatterer count seen through |PSF|^2); dividing by its square root
+    leaves circular Gaussian speckle of constant variance: fully developed (Rayleigh) speckle
+    whatever the scatterer density, with the grain and the world-fixed pattern unchanged.
     """
-    n_rows = grid_iq.shape[0]
-    n_cols = grid_iq.shape[1]
-    floor = 1e-3 * energy_mean
-    for r in nb.prange(out_img.shape[0]):
-        for c in range(out_img.shape[1]):
-            rf = refl[r, c]
-            refl[r, c] = 0.0
-            u = map_u[r, c]
-            v = map_v[r, c]
-            sre = 0.0
-            sim = 0.0
-            c0 = int(np.floor(u))
-            r0 = int(np.floor(v))
-            if c0 >= 0 and r0 >= 0 and c0 < n_cols - 1 and r0 < n_rows - 1:
-                du = u - c0
-                dv = v - r0
-                for k in range(4):
-                    rr = r0 + (k >> 1)
-                    cc = c0 + (k & 1)
-                    wgt = (du if (k & 1) else 1.0 - du) * (dv if (k >> 1) else 1.0 - dv)
-                    g = wgt * np.sqrt(energy_mean / max(grid_en[rr, cc], floor))
-                    sre += g * grid_iq[rr, cc, 0]
-                    sim += g * grid_iq[rr, cc, 1]
-            gs = speckle_level * shadow[r, c]
+    sm = np.float32(np.sqrt(energy_mean))
+    floor = np.float32(1e-3 * energy_mean)
+    for r in nb.prange(re.shape[0]):
+        for c in range(re.shape[1]):
+            g = sm / np.sqrt(max(energy[r, c], floor))
+            re[r, c] *= g
+            im[r, c] *= g
+    return re
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def compose_intensity(re, im, speckle_gain, refl, echo_gain, noise_re, noise_im, noise_gain, out_e2):
+    """Echo intensity per output pixel (float32 (H, W) arrays).
+
+    ``echo = (speckle * speckle_gain + refl) * echo_gain + noise * noise_gain`` with the speckle
+    ``re + j im`` (normalised, resampled), ``speckle_gain`` = medium level x interpolation gain x
+    acoustic shadows, ``refl`` the reflector echoes (reset to 0 as read), ``echo_gain``
+    attenuation and TGC, ``noise_gain`` TGC on the electronic noise; ``out_e2 = |echo|^2``.
+    """
+    for r in nb.prange(re.shape[0]):
+        for c in range(re.shape[1]):
             eg = echo_gain[r, c]
             ng = noise_gain[r, c]
-            re = (sre * gs + rf) * eg + noise[r, c, 0] * ng
-            im = sim * gs * eg + noise[r, c, 1] * ng
-            out_e2[r, c] = re * re + im * im
-        for c in range(out_img.shape[1]):
-            out_img[r, c] = table[out_bits[r, c] >> 16] if fov[r, c] else 0
+            g = speckle_gain[r, c] * eg
+            x = re[r, c] * g + refl[r, c] * eg + noise_re[r, c] * ng
+            y = im[r, c] * g + noise_im[r, c] * ng
+            refl[r, c] = 0.0
+            out_e2[r, c] = x * x + y * y
+    return out_e2
+
+
+@nb.njit(parallel=True, cache=True)
+def log_compress(e2_bits, table, fov, out_img):
+    """8-bit log compression: ``out_img = table[e2_bits >> 16]`` (uint32 view of the float32
+    intensity, see :func:`log_table`), 0 outside ``fov``."""
+    for r in nb.prange(e2_bits.shape[0]):
+        for c in range(e2_bits.shape[1]):
+            out_img[r, c] = table[e2_bits[r, c] >> 16] * fov[r, c]
     return out_img
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def resample_bilinear(src_a, src_b, row0, col0, frac_col, frac_row, out_a, out_b):
+    """Bilinear resampling of two beam-grid planes to the output pixels (scan conversion).
+
+    Output pixel (r, c) reads grid samples ``row0[r, c] + {0, 1}``, ``col0[r, c] + {0, 1}`` with
+    fractional offsets ``frac_row``, ``frac_col`` (precomputed from the pixel -> grid map; indices
+    already clipped inside the grid).
+    """
+    for r in nb.prange(out_a.shape[0]):
+        for c in range(out_a.shape[1]):
+            i = row0[r, c]
+            j = col0[r, c]
+            a = frac_col[r, c]
+            b = frac_row[r, c]
+            w00 = (1 - a) * (1 - b)
+            w01 = a * (1 - b)
+            w10 = (1 - a) * b
+            w11 = a * b
+            out_a[r, c] = w00 * src_a[i, j] + w01 * src_a[i, j + 1] + w10 * src_a[i + 1, j] + w11 * src_a[i + 1, j + 1]
+            out_b[r, c] = w00 * src_b[i, j] + w01 * src_b[i, j + 1] + w10 * src_b[i + 1, j] + w11 * src_b[i + 1, j + 1]
+    return out_a

@@ -19,9 +19,8 @@ from __future__ import annotations
 import numpy as np
 import numba as nb
 
-__all__ = ["splat_scatterers", "strip_columns", "gaussian_table", "AMPLITUDE_TABLE_SIZE"]
+__all__ = ["splat_scatterers", "strip_columns"]
 
-AMPLITUDE_TABLE_SIZE = 1 << 14
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -30,12 +29,6 @@ _K2 = np.uint64(0xC2B2AE3D27D4EB4F)
 _K3 = np.uint64(0x165667B19E3779F9)
 _MASK16 = np.uint64(0xFFFF)
 _INV16 = 1.0 / 65536.0
-
-
-def gaussian_table(seed: int) -> np.ndarray:
-    """Table of ``AMPLITUDE_TABLE_SIZE`` unit-variance circular complex Gaussian amplitudes, shape (N, 2)."""
-    rng = np.random.default_rng([int(seed), 0x5EC1E])
-    return (rng.standard_normal((AMPLITUDE_TABLE_SIZE, 2)) * np.sqrt(0.5)).astype(np.float64)
 
 
 @nb.njit(inline="always")
@@ -114,145 +107,229 @@ def _column_ranges(rot, trans, c, boxes, k, a, b, lo, hi, k_lo, k_hi):
                 k_hi[s, ia, ib] = k1
 
 
-@nb.njit(parallel=True, fastmath=True, error_model="numpy", cache=True)
-def splat_scatterers(iq, energy, overflow_iq, overflow_en, strip_rows, rot, trans, cell_m, seed,
+_K4 = np.uint64(0xD6E8FEB86659FD93)
+_MASK8 = np.uint64(0xFF)
+_BATCH = 2048
+#: Irwin-Hall(4) of bytes: sum of 4 bytes has mean 510 and std sqrt(4 (256^2 - 1) / 12) = 147.8;
+#: scaled so that each of re, im has variance 1/2 (unit complex variance)
+_IH_SCALE = 1.0 / (147.80167 * np.sqrt(2.0))
+
+
+@nb.njit(fastmath=True, cache=True)
+def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
+              grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, tmp, fc, fr, re, im, w2):
+    """Scatterers of ``n`` cells (``cells[:, :n]`` = x, y, z indices): beam-grid coordinates,
+    complex echo ``w a exp(-2j k r)`` and energy ``w^2`` (0 outside the slab).
+
+    Written as branch-free passes so that they vectorise: ``exp`` and ``sincos`` are short
+    polynomials (relative error < 1e-5 on the ranges used), the amplitude a sum of hashed bytes.
+    ``tmp`` (7, batch) float64 scratch: world position, probe-frame x, y, real amplitude.
+    """
+    T2 = half_thickness_m * half_thickness_m
+    for i in range(n):  # 1. position, elevation weight, amplitude
+        cx = cells[0, i]
+        cy = cells[1, i]
+        cz = cells[2, i]
+        h = _mix(np.uint64(cx) * _K1 ^ np.uint64(cy) * _K2 ^ np.uint64(cz) * _K3 ^ seed)
+        g = _mix(h ^ _K4)
+        px = (cx + np.float64(h & _MASK16) * _INV16) * cell_m
+        py = (cy + np.float64((h >> np.uint64(16)) & _MASK16) * _INV16) * cell_m
+        pz = (cz + np.float64((h >> np.uint64(32)) & _MASK16) * _INV16) * cell_m
+        zs = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz + trans[2]
+        # elevation weight exp(-z^2 / 2 sigma^2) = (exp(-q))^4, q <= T^2 / (8 sigma^2) = 0.5 at T = 2 sigma
+        q = zs * zs * inv_two_sigma_el2 * 0.25
+        e = 1.0 - q * (1.0 - q * (0.5 - q * (1.0 / 6.0 - q * (1.0 / 24.0 - q * (1.0 / 120.0)))))
+        e = e * e
+        w = e * e if zs * zs <= T2 else 0.0
+        ga = (np.float64(g & _MASK8) + np.float64((g >> np.uint64(8)) & _MASK8)
+              + np.float64((g >> np.uint64(16)) & _MASK8) + np.float64((g >> np.uint64(24)) & _MASK8)
+              - 510.0) * _IH_SCALE
+        gb = (np.float64((g >> np.uint64(32)) & _MASK8) + np.float64((g >> np.uint64(40)) & _MASK8)
+              + np.float64((g >> np.uint64(48)) & _MASK8) + np.float64((g >> np.uint64(56)) & _MASK8)
+              - 510.0) * _IH_SCALE
+        tmp[0, i] = px
+        tmp[1, i] = py
+        tmp[2, i] = pz
+        tmp[3, i] = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz + trans[0]
+        tmp[4, i] = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz + trans[1]
+        tmp[5, i] = w * ga
+        tmp[6, i] = w * gb
+        w2[i] = w * w
+    for r in range(region_params.shape[0]):  # 2. echogenicity of ellipsoid regions
+        cxr, cyr, czr = region_params[r, 0], region_params[r, 1], region_params[r, 2]
+        ix, iy, iz = 1.0 / region_params[r, 3], 1.0 / region_params[r, 4], 1.0 / region_params[r, 5]
+        level = region_params[r, 6]
+        for i in range(n):
+            dx = (tmp[0, i] - cxr) * ix
+            dy = (tmp[1, i] - cyr) * iy
+            dz = (tmp[2, i] - czr) * iz
+            inside = dx * dx + dy * dy + dz * dz <= 1.0
+            tmp[5, i] = tmp[5, i] * level if inside else tmp[5, i]
+            tmp[6, i] = tmp[6, i] * level if inside else tmp[6, i]
+    if grid_kind == 1:  # 3a. sector grid: beam angle and range (tmp[3], tmp[4] become u, r)
+        for i in range(n):
+            dy = tmp[4, i] - apex_y_m
+            xs = tmp[3, i]
+            tmp[3, i] = np.arctan2(xs, dy)
+            tmp[4, i] = np.sqrt(xs * xs + dy * dy) + apex_y_m
+    for i in range(n):  # 3. grid coordinates and carrier phase -2 k r, in turns reduced to [-1/4, 1/4]
+        gu = tmp[3, i]
+        gv = tmp[4, i]
+        t = (gv - apex_y_m) * turns_per_m
+        t = t - np.floor(t + 0.5)
+        at = abs(t)
+        flip = at > 0.25
+        tt = (0.5 - at if t > 0.0 else at - 0.5) if flip else t
+        x = 6.283185307179586 * tt
+        x2 = x * x
+        sn = x * (1.0 - x2 * (1.0 / 6.0 - x2 * (1.0 / 120.0 - x2 * (1.0 / 5040.0 - x2 * (1.0 / 362880.0)))))
+        cs = 1.0 - x2 * (0.5 - x2 * (1.0 / 24.0 - x2 * (1.0 / 720.0 - x2 * (1.0 / 40320.0 - x2 * (1.0 / 3628800.0)))))
+        cs = -cs if flip else cs
+        a = tmp[5, i]
+        b = tmp[6, i]
+        fc[i] = (gu - grid_origin[0]) * grid_inv_step[0]
+        fr[i] = (gv - (grid_origin[1] + apex_y_m if grid_kind == 1 else grid_origin[1])) * grid_inv_step[1]
+        re[i] = a * cs + b * sn
+        im[i] = b * cs - a * sn
+
+
+@nb.njit(fastmath=True, cache=True)
+def _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im, energy, ov_re, ov_im,
+             ov_en, s):
+    """Bilinear splat of generated scatterers onto the rows ``r_begin .. r_end - 1`` this strip owns."""
+    xu_f = 1.0 - cross_uv[0]
+    xv_f = 1.0 - cross_uv[1]
+    for i in range(n):
+        e2 = w2[i]
+        f_c = fc[i]
+        f_r = fr[i]
+        if e2 == 0.0 or f_c < 0.0 or f_c >= n_cols - 1 or f_r < r_begin or f_r >= r_end:
+            continue
+        c0 = int(f_c)
+        r0 = int(f_r)
+        dc = f_c - c0
+        dr = f_r - r0
+        bu0 = 1.0 - dc
+        bv0 = 1.0 - dr
+        xu = dc * bu0 * xu_f
+        xv = dr * bv0 * xv_f
+        eu0 = e2 * (bu0 - xu)
+        eu1 = e2 * (dc - xu)
+        ev0 = bv0 - xv
+        ev1 = dr - xv
+        a = re[i]
+        b = im[i]
+        g_re[r0, c0] += a * bu0 * bv0
+        g_im[r0, c0] += b * bu0 * bv0
+        g_re[r0, c0 + 1] += a * dc * bv0
+        g_im[r0, c0 + 1] += b * dc * bv0
+        energy[r0, c0] += eu0 * ev0
+        energy[r0, c0 + 1] += eu1 * ev0
+        if r0 + 1 < r_end:
+            g_re[r0 + 1, c0] += a * bu0 * dr
+            g_im[r0 + 1, c0] += b * bu0 * dr
+            g_re[r0 + 1, c0 + 1] += a * dc * dr
+            g_im[r0 + 1, c0 + 1] += b * dc * dr
+            energy[r0 + 1, c0] += eu0 * ev1
+            energy[r0 + 1, c0 + 1] += eu1 * ev1
+        else:
+            ov_re[s, c0] += a * bu0 * dr
+            ov_im[s, c0] += b * bu0 * dr
+            ov_re[s, c0 + 1] += a * dc * dr
+            ov_im[s, c0 + 1] += b * dc * dr
+            ov_en[s, c0] += eu0 * ev1
+            ov_en[s, c0 + 1] += eu1 * ev1
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, trans, cell_m, seed,
                      half_thickness_m, inv_two_sigma_el2, grid_kind, grid_origin, grid_inv_step,
-                     apex_y_m, two_k, cross_uv, amp_table, phase_table, axis_k, axis_a, axis_b,
-                     a_lo, b_lo, k_lo, k_hi, region_params):
+                     apex_y_m, two_k, cross_uv, axis_k, a_lo, b_lo, k_lo, k_hi, region_params):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
-    Grid: ``iq`` (rows, cols, 2) and ``energy`` (rows, cols) float32, rows = range samples.  Each
-    scatterer adds ``w a exp(-2j k r)`` to ``iq`` (w: elevation weight, a: complex Gaussian
-    amplitude, r: range) with bilinear weights b, and ``w^2`` to ``energy`` with the weights
-    ``b - d (1 - d) (1 - C)`` per axis (d: fractional offset, ``C = cross_uv``): filtered by
-    |kernel|^2, ``energy`` is then the conditional variance of the filtered echo, because for a
-    Gaussian kernel ``k(m) k(m-1) = C k(m - 1/2)^2`` and the bilinear cross term
-    ``2 d (1-d) k0 k1`` splits evenly onto the two corners.  The speckle normalisation needs it.
+    Grid: ``g_re, g_im, energy`` float32 (rows, cols), rows = range samples.  Each scatterer adds
+    ``w a exp(-2j k r)`` to ``g_re + j g_im`` (w: elevation weight, a: complex amplitude, r: range)
+    with bilinear weights b, and ``w^2`` to ``energy`` with the weights ``b - d (1 - d) (1 - C)``
+    per axis (d: fractional offset, ``C = cross_uv``): filtered by |kernel|^2, ``energy`` is then
+    the conditional variance of the filtered echo, because for a Gaussian kernel
+    ``k(m) k(m-1) = C k(m - 1/2)^2`` and the bilinear cross term ``2 d (1-d) k0 k1`` splits evenly
+    onto the two corners.  The speckle normalisation needs it.
 
     Strip ``s`` owns rows ``strip_rows[s] .. strip_rows[s+1]-1`` and is filled by one thread from
-    its own cells (``k_lo[s], k_hi[s]``, see :func:`strip_columns`); a splat onto the first row of
-    the next strip goes to ``overflow_*[s]`` and is added after the parallel loop, so the result
-    does not depend on thread scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid_kind``
-    0 linear (u = x, v = y), 1 sector (u = beam angle about (0, apex_y_m), v = range).
+    its own cells (``k_lo[s], k_hi[s]``, see :func:`strip_columns`), in batches: a vectorised
+    generation pass, then the scattered writes; a splat onto the first row of the next strip goes
+    to ``ov_*[s]`` and is added after the parallel loop, so the result does not depend on thread
+    scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid_kind`` 0 linear
+    (u = x, v = y), 1 sector (u = beam angle about (0, apex_y_m), v = range).
     ``region_params``: (n, 8) ellipsoids in F_0: centre (3), semi-axes (3), amplitude factor, 0.
     """
-    n_cols = iq.shape[1]
+    n_rows = g_re.shape[0]
+    n_cols = g_re.shape[1]
     n_strips = strip_rows.shape[0] - 1
-    n_reg = region_params.shape[0]
-    amp_mask = np.uint64(amp_table.shape[0] - 1)
-    phase_mask = np.int64(phase_table.shape[0] - 1)
-    phase_scale = phase_table.shape[0] / (2.0 * np.pi)
+    turns_per_m = two_k / (2.0 * np.pi)
+    useed = np.uint64(seed)
     for s in nb.prange(n_strips):
         r_begin = strip_rows[s]
         r_end = strip_rows[s + 1]
         for r in range(r_begin, r_end):
             for c in range(n_cols):
-                iq[r, c, 0] = 0.0
-                iq[r, c, 1] = 0.0
+                g_re[r, c] = 0.0
+                g_im[r, c] = 0.0
                 energy[r, c] = 0.0
         for c in range(n_cols):
-            overflow_iq[s, c, 0] = 0.0
-            overflow_iq[s, c, 1] = 0.0
-            overflow_en[s, c] = 0.0
+            ov_re[s, c] = 0.0
+            ov_im[s, c] = 0.0
+            ov_en[s, c] = 0.0
+        cells = np.empty((3, _BATCH), np.int64)
+        tmp = np.empty((7, _BATCH), np.float64)
+        fc = np.empty(_BATCH, np.float32)
+        fr = np.empty(_BATCH, np.float32)
+        re = np.empty(_BATCH, np.float32)
+        im = np.empty(_BATCH, np.float32)
+        w2 = np.empty(_BATCH, np.float32)
+        n = 0
         for ia in range(k_lo.shape[1]):
+            ca = ia + a_lo[s]
             for ib in range(k_lo.shape[2]):
-                k0 = k_lo[s, ia, ib]
-                k1 = k_hi[s, ia, ib]
-                ca = ia + a_lo[s]
                 cb = ib + b_lo[s]
-                for ck in range(k0, k1 + 1):
+                for ck in range(k_lo[s, ia, ib], k_hi[s, ia, ib] + 1):
                     if axis_k == 0:
-                        cx, cy, cz = ck, ca, cb
+                        cells[0, n] = ck
+                        cells[1, n] = ca
+                        cells[2, n] = cb
                     elif axis_k == 1:
-                        cx, cy, cz = ca, ck, cb
+                        cells[0, n] = ca
+                        cells[1, n] = ck
+                        cells[2, n] = cb
                     else:
-                        cx, cy, cz = ca, cb, ck
-                    h = _mix(np.uint64(cx) * _K1 ^ np.uint64(cy) * _K2 ^ np.uint64(cz) * _K3
-                             ^ np.uint64(seed))
-                    px = (cx + (h & _MASK16) * _INV16) * cell_m
-                    py = (cy + ((h >> np.uint64(16)) & _MASK16) * _INV16) * cell_m
-                    pz = (cz + ((h >> np.uint64(32)) & _MASK16) * _INV16) * cell_m
-                    zs = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz + trans[2]
-                    if zs > half_thickness_m or zs < -half_thickness_m:
-                        continue
-                    xs = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz + trans[0]
-                    ys = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz + trans[1]
-                    if grid_kind == 0:
-                        gu = xs
-                        gv = ys
-                        rng_m = ys - apex_y_m
-                    else:
-                        dy = ys - apex_y_m
-                        rng_m = np.sqrt(xs * xs + dy * dy)
-                        gu = np.arctan2(xs, dy)
-                        gv = rng_m
-                    fc = (gu - grid_origin[0]) * grid_inv_step[0]
-                    fr = (gv - grid_origin[1]) * grid_inv_step[1]
-                    if fc < 0.0 or fc >= n_cols - 1 or fr < r_begin or fr >= r_end:
-                        continue
-                    amp = 1.0
-                    for r in range(n_reg):
-                        dx = (px - region_params[r, 0]) / region_params[r, 3]
-                        dyy = (py - region_params[r, 1]) / region_params[r, 4]
-                        dz = (pz - region_params[r, 2]) / region_params[r, 5]
-                        if dx * dx + dyy * dyy + dz * dz <= 1.0:
-                            amp = region_params[r, 6]
-                    w = np.exp(-zs * zs * inv_two_sigma_el2)
-                    ip = np.int64(two_k * rng_m * phase_scale) & phase_mask
-                    cph = phase_table[ip, 0]
-                    sph = phase_table[ip, 1]
-                    ai = np.int64((h >> np.uint64(48)) & amp_mask)
-                    are = amp_table[ai, 0]
-                    aim = amp_table[ai, 1]
-                    wa = w * amp
-                    re = wa * (are * cph + aim * sph)
-                    im = wa * (aim * cph - are * sph)
-                    w2 = w * w
-                    c0 = int(fc)
-                    r0 = int(fr)
-                    dc = fc - c0
-                    dr = fr - r0
-                    bu0 = 1.0 - dc
-                    bv0 = 1.0 - dr
-                    xu = dc * bu0 * (1.0 - cross_uv[0])
-                    xv = dr * bv0 * (1.0 - cross_uv[1])
-                    eu0 = w2 * (bu0 - xu)
-                    eu1 = w2 * (dc - xu)
-                    ev0 = bv0 - xv
-                    ev1 = dr - xv
-                    iq[r0, c0, 0] += re * bu0 * bv0
-                    iq[r0, c0, 1] += im * bu0 * bv0
-                    iq[r0, c0 + 1, 0] += re * dc * bv0
-                    iq[r0, c0 + 1, 1] += im * dc * bv0
-                    energy[r0, c0] += eu0 * ev0
-                    energy[r0, c0 + 1] += eu1 * ev0
-                    if r0 + 1 < r_end:
-                        iq[r0 + 1, c0, 0] += re * bu0 * dr
-                        iq[r0 + 1, c0, 1] += im * bu0 * dr
-                        iq[r0 + 1, c0 + 1, 0] += re * dc * dr
-                        iq[r0 + 1, c0 + 1, 1] += im * dc * dr
-                        energy[r0 + 1, c0] += eu0 * ev1
-                        energy[r0 + 1, c0 + 1] += eu1 * ev1
-                    else:
-                        overflow_iq[s, c0, 0] += re * bu0 * dr
-                        overflow_iq[s, c0, 1] += im * bu0 * dr
-                        overflow_iq[s, c0 + 1, 0] += re * dc * dr
-                        overflow_iq[s, c0 + 1, 1] += im * dc * dr
-                        overflow_en[s, c0] += eu0 * ev1
-                        overflow_en[s, c0 + 1] += eu1 * ev1
-    n_rows = iq.shape[0]
+                        cells[0, n] = ca
+                        cells[1, n] = cb
+                        cells[2, n] = ck
+                    n += 1
+                    if n == _BATCH:
+                        _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2,
+                                  grid_kind, grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
+                                  tmp, fc, fr, re, im, w2)
+                        _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im, energy,
+                                 ov_re, ov_im, ov_en, s)
+                        n = 0
+        if n > 0:
+            _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
+                      grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, tmp, fc, fr, re, im, w2)
+            _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im, energy,
+                     ov_re, ov_im, ov_en, s)
     for s in range(n_strips):
         r = strip_rows[s + 1]
         if r >= n_rows:
             continue
         if s == n_strips - 1:  # the last grid row is owned by no strip: it holds only overflow
             for c in range(n_cols):
-                iq[r, c, 0] = overflow_iq[s, c, 0]
-                iq[r, c, 1] = overflow_iq[s, c, 1]
-                energy[r, c] = overflow_en[s, c]
+                g_re[r, c] = ov_re[s, c]
+                g_im[r, c] = ov_im[s, c]
+                energy[r, c] = ov_en[s, c]
         else:
             for c in range(n_cols):
-                iq[r, c, 0] += overflow_iq[s, c, 0]
-                iq[r, c, 1] += overflow_iq[s, c, 1]
-                energy[r, c] += overflow_en[s, c]
-    return iq
+                g_re[r, c] += ov_re[s, c]
+                g_im[r, c] += ov_im[s, c]
+                energy[r, c] += ov_en[s, c]
+    return g_re
