@@ -25,7 +25,7 @@ from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
 from .imaging import (add_point_echoes, compose_intensity, log_compress, log_table, normalise_speckle,
                       resample_bilinear)
-from .speckle import splat_scatterers, strip_columns
+from .speckle import slab_cells, splat_scatterers
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
@@ -271,13 +271,14 @@ class Renderer:
         sMw = wMs.inverse()
         R = np.ascontiguousarray(sMw.rotation)
         t = np.ascontiguousarray(sMw.translation)
-        k, _, _, a_lo, b_lo, k_lo, k_hi = strip_columns(R, t, self.cell_m, self._strip_boxes())
+        boxes = self._strip_boxes()
+        axes, lo, hi = slab_cells(R, t, self.cell_m, boxes)
         splat_scatterers(
             *self._g, *self._overflow, self._strip_rows, R, t,
             self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
             1.0 / (2.0 * self.sigma_el**2), 0 if self.probe.geometry == "linear" else 1,
             self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
-            k, a_lo, b_lo, k_lo, k_hi, self.regions,
+            boxes, axes, lo, hi, self.regions,
         )
         for src, dst, kl, ka in zip(self._g, self._f, self._kernels_lat, self._kernels_ax):
             cv2.sepFilter2D(src, cv2.CV_32F, kl, ka, dst=dst, borderType=cv2.BORDER_CONSTANT)

@@ -47,7 +47,7 @@ class Probe:
     dynamic_range_db: float = 60.0
     gain_db: float = 0.0  # tissue speckle mean maps to (1 - 20/DR) of full scale at 0 dB
     noise_db: float = -90.0  # electronic noise rms relative to the unattenuated tissue speckle rms, before TGC
-    grid_step_sigma: float = 1.0  # beam-grid sample step in units of the PSF sigma (<= 1.2)
+    grid_step_sigma: float = 1.2  # beam-grid sample step in units of the PSF sigma (<= 1.2)
 
     def __post_init__(self):
         if self.geometry not in ("linear", "convex"):

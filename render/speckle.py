@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import numba as nb
 
-__all__ = ["splat_scatterers", "strip_columns"]
+__all__ = ["splat_scatterers", "slab_cells"]
 
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -38,73 +38,67 @@ def _mix(h):
     return h ^ (h >> np.uint64(31))
 
 
-def strip_columns(rot, trans, cell_m, boxes):
-    """Cells of the world lattice that can hold a scatterer inside each probe-frame box.
+def slab_cells(rot, trans, cell_m, boxes):
+    """Lattice bounds of the cells that can hold a scatterer inside each probe-frame box.
 
     ``boxes``: (S, 3, 2) probe-frame bounds [[x0, x1], [y0, y1], [z0, z1]] (m), one per strip.
-    Cells are enumerated as columns along the world axis ``k`` most normal to the image plane; for
-    each column (a, b) the range of k is clipped by the three linear constraints of the box.
-    Returns ``k, a, b, a_lo (S,), b_lo (S,), k_lo (S, NA, NB), k_hi (S, NA, NB)``; unused
-    entries have ``k_hi < k_lo``.
+    Cells are enumerated as columns along the world axis ``axes[0]`` most normal to the image plane
+    (then ``axes[1]``, ``axes[2]``); returns ``axes (3,)``, ``lo, hi (S, 3)``: per strip, the
+    integer cell bounds along the world axes.  :func:`_column_range` clips each column.
     """
     rot = np.ascontiguousarray(rot, dtype=np.float64)
     trans = np.ascontiguousarray(trans, dtype=np.float64)
     boxes = np.ascontiguousarray(boxes, dtype=np.float64)
     k = int(np.argmax(np.abs(rot[2])))
-    a, b = [i for i in range(3) if i != k]
-    c = float(cell_m)
+    axes = np.array([k] + [i for i in range(3) if i != k], np.int64)
     signs = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
     lo = np.empty((len(boxes), 3), np.int64)
     hi = np.empty((len(boxes), 3), np.int64)
     for i, box in enumerate(boxes):
-        corners_s = np.where(signs == 0, box[:, 0], box[:, 1])
-        corners_w = (corners_s - trans) @ rot
-        lo[i] = np.floor(corners_w.min(0) / c)
-        hi[i] = np.floor(corners_w.max(0) / c)
-    na = int((hi[:, a] - lo[:, a]).max()) + 1
-    nbb = int((hi[:, b] - lo[:, b]).max()) + 1
-    k_lo = np.zeros((len(boxes), na, nbb), np.int64)
-    k_hi = np.full((len(boxes), na, nbb), -1, np.int64)
-    _column_ranges(rot, trans, c, boxes, k, a, b, lo, hi, k_lo, k_hi)
-    return k, a, b, lo[:, a].copy(), lo[:, b].copy(), k_lo, k_hi
+        corners_w = (np.where(signs == 0, box[:, 0], box[:, 1]) - trans) @ rot
+        lo[i] = np.floor(corners_w.min(0) / cell_m)
+        hi[i] = np.floor(corners_w.max(0) / cell_m)
+    return axes, lo, hi
 
 
-@nb.njit(cache=True)
-def _column_ranges(rot, trans, c, boxes, k, a, b, lo, hi, k_lo, k_hi):
-    for s in range(boxes.shape[0]):
-        for ia in range(hi[s, a] - lo[s, a] + 1):
-            xa0 = (lo[s, a] + ia) * c
-            for ib in range(hi[s, b] - lo[s, b] + 1):
-                xb0 = (lo[s, b] + ib) * c
-                klo = float(lo[s, k])
-                khi = float(hi[s, k]) + 1.0
-                empty = False
-                for row in range(3):  # box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]
-                    na_ = rot[row, a]
-                    nb_ = rot[row, b]
-                    nk = rot[row, k]
-                    sa0 = na_ * xa0
-                    sa1 = na_ * (xa0 + c)
-                    sb0 = nb_ * xb0
-                    sb1 = nb_ * (xb0 + c)
-                    smin = min(sa0, sa1) + min(sb0, sb1) + trans[row]
-                    smax = max(sa0, sa1) + max(sb0, sb1) + trans[row]
-                    blo = boxes[s, row, 0]
-                    bhi = boxes[s, row, 1]
-                    if abs(nk) < 1e-9:
-                        if smax < blo or smin > bhi:
-                            empty = True
-                        continue
-                    e1 = (blo - smax) / nk
-                    e2 = (bhi - smin) / nk
-                    klo = max(klo, min(e1, e2) / c)
-                    khi = min(khi, max(e1, e2) / c)
-                k0 = np.int64(np.floor(klo))
-                k1 = np.int64(np.floor(khi))
-                if empty:
-                    k1 = k0 - 1
-                k_lo[s, ia, ib] = k0
-                k_hi[s, ia, ib] = k1
+@nb.njit(inline="always")
+def _column_range(rot, trans, c, box, axes, lo_k, hi_k, ca, cb):
+    """First and last cell index along ``axes[0]`` of column (ca, cb) that can meet ``box``:
+    the three constraints ``box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]`` are linear in
+    the position along the column."""
+    k = axes[0]
+    a = axes[1]
+    b = axes[2]
+    xa0 = ca * c
+    xb0 = cb * c
+    klo = float(lo_k)
+    khi = float(hi_k) + 1.0
+    empty = False
+    for row in range(3):
+        na_ = rot[row, a]
+        nb_ = rot[row, b]
+        nk = rot[row, k]
+        sa0 = na_ * xa0
+        sa1 = na_ * (xa0 + c)
+        sb0 = nb_ * xb0
+        sb1 = nb_ * (xb0 + c)
+        smin = min(sa0, sa1) + min(sb0, sb1) + trans[row]
+        smax = max(sa0, sa1) + max(sb0, sb1) + trans[row]
+        blo = box[row, 0]
+        bhi = box[row, 1]
+        if abs(nk) < 1e-9:
+            if smax < blo or smin > bhi:
+                empty = True
+            continue
+        e1 = (blo - smax) / nk
+        e2 = (bhi - smin) / nk
+        klo = max(klo, min(e1, e2) / c)
+        khi = min(khi, max(e1, e2) / c)
+    k0 = np.int64(np.floor(klo))
+    k1 = np.int64(np.floor(khi))
+    if empty:
+        k1 = k0 - 1
+    return k0, k1
 
 
 _K4 = np.uint64(0xD6E8FEB86659FD93)
@@ -244,7 +238,7 @@ def _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, trans, cell_m, seed,
                      half_thickness_m, inv_two_sigma_el2, grid_kind, grid_origin, grid_inv_step,
-                     apex_y_m, two_k, cross_uv, axis_k, a_lo, b_lo, k_lo, k_hi, region_params):
+                     apex_y_m, two_k, cross_uv, boxes, axes, lo, hi, region_params):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
     Grid: ``g_re, g_im, energy`` float32 (rows, cols), rows = range samples.  Each scatterer adds
@@ -256,7 +250,7 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
     onto the two corners.  The speckle normalisation needs it.
 
     Strip ``s`` owns rows ``strip_rows[s] .. strip_rows[s+1]-1`` and is filled by one thread from
-    its own cells (``k_lo[s], k_hi[s]``, see :func:`strip_columns`), in batches: a vectorised
+    its own cells (box ``boxes[s]``, lattice bounds ``lo[s], hi[s]``, see :func:`slab_cells`), in batches: a vectorised
     generation pass, then the scattered writes; a splat onto the first row of the next strip goes
     to ``ov_*[s]`` and is added after the parallel loop, so the result does not depend on thread
     scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid_kind`` 0 linear
@@ -288,23 +282,16 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
         im = np.empty(_BATCH, np.float32)
         w2 = np.empty(_BATCH, np.float32)
         n = 0
-        for ia in range(k_lo.shape[1]):
-            ca = ia + a_lo[s]
-            for ib in range(k_lo.shape[2]):
-                cb = ib + b_lo[s]
-                for ck in range(k_lo[s, ia, ib], k_hi[s, ia, ib] + 1):
-                    if axis_k == 0:
-                        cells[0, n] = ck
-                        cells[1, n] = ca
-                        cells[2, n] = cb
-                    elif axis_k == 1:
-                        cells[0, n] = ca
-                        cells[1, n] = ck
-                        cells[2, n] = cb
-                    else:
-                        cells[0, n] = ca
-                        cells[1, n] = cb
-                        cells[2, n] = ck
+        ka = axes[0]
+        aa = axes[1]
+        ab = axes[2]
+        for ca in range(lo[s, aa], hi[s, aa] + 1):
+            for cb in range(lo[s, ab], hi[s, ab] + 1):
+                k0, k1 = _column_range(rot, trans, cell_m, boxes[s], axes, lo[s, ka], hi[s, ka], ca, cb)
+                for ck in range(k0, k1 + 1):
+                    cells[ka, n] = ck
+                    cells[aa, n] = ca
+                    cells[ab, n] = cb
                     n += 1
                     if n == _BATCH:
                         _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2,
