@@ -115,74 +115,102 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
     """Scatterers of ``n`` cells (``cells[:, :n]`` = x, y, z indices): beam-grid coordinates,
     complex echo ``w a exp(-2j k r)`` and energy ``w^2`` (0 outside the slab).
 
-    Written as branch-free passes so that they vectorise: ``exp`` and ``sincos`` are short
+    Written as branch-free float32 passes so that they vectorise: ``exp`` and ``sincos`` are short
     polynomials (relative error < 1e-5 on the ranges used), the amplitude a sum of hashed bytes.
-    ``tmp`` (7, batch) float64 scratch: world position, probe-frame x, y, real amplitude.
+    Positions are taken relative to the first cell of the batch (float32 keeps < 0.1 um there).
+    ``tmp`` (7, batch) float32 scratch: position, probe-frame x and y, real amplitude.
     """
-    T2 = half_thickness_m * half_thickness_m
+    f32 = np.float32
+    # batch origin: world position o of cell cells[:, 0]; p_s = rot (o + d) + trans
+    ox = cells[0, 0] * cell_m
+    oy = cells[1, 0] * cell_m
+    oz = cells[2, 0] * cell_m
+    r00, r01, r02 = f32(rot[0, 0]), f32(rot[0, 1]), f32(rot[0, 2])
+    r10, r11, r12 = f32(rot[1, 0]), f32(rot[1, 1]), f32(rot[1, 2])
+    r20, r21, r22 = f32(rot[2, 0]), f32(rot[2, 1]), f32(rot[2, 2])
+    t0 = f32(rot[0, 0] * ox + rot[0, 1] * oy + rot[0, 2] * oz + trans[0])
+    t1 = f32(rot[1, 0] * ox + rot[1, 1] * oy + rot[1, 2] * oz + trans[1])
+    t2 = f32(rot[2, 0] * ox + rot[2, 1] * oy + rot[2, 2] * oz + trans[2])
+    c0x, c0y, c0z = cells[0, 0], cells[1, 0], cells[2, 0]
+    c = f32(cell_m)
+    inv16 = f32(_INV16)
+    T2 = f32(half_thickness_m * half_thickness_m)
+    q_scale = f32(inv_two_sigma_el2 * 0.25)
+    ih = f32(_IH_SCALE)
+    one = f32(1.0)
+    zero = f32(0.0)
     for i in range(n):  # 1. position, elevation weight, amplitude
         cx = cells[0, i]
         cy = cells[1, i]
         cz = cells[2, i]
         h = _mix(np.uint64(cx) * _K1 ^ np.uint64(cy) * _K2 ^ np.uint64(cz) * _K3 ^ seed)
         g = _mix(h ^ _K4)
-        px = (cx + np.float64(h & _MASK16) * _INV16) * cell_m
-        py = (cy + np.float64((h >> np.uint64(16)) & _MASK16) * _INV16) * cell_m
-        pz = (cz + np.float64((h >> np.uint64(32)) & _MASK16) * _INV16) * cell_m
-        zs = rot[2, 0] * px + rot[2, 1] * py + rot[2, 2] * pz + trans[2]
+        dx = (f32(cx - c0x) + f32(h & _MASK16) * inv16) * c
+        dy = (f32(cy - c0y) + f32((h >> np.uint64(16)) & _MASK16) * inv16) * c
+        dz = (f32(cz - c0z) + f32((h >> np.uint64(32)) & _MASK16) * inv16) * c
+        zs = r20 * dx + r21 * dy + r22 * dz + t2
         # elevation weight exp(-z^2 / 2 sigma^2) = (exp(-q))^4, q <= T^2 / (8 sigma^2) = 0.5 at T = 2 sigma
-        q = zs * zs * inv_two_sigma_el2 * 0.25
-        e = 1.0 - q * (1.0 - q * (0.5 - q * (1.0 / 6.0 - q * (1.0 / 24.0 - q * (1.0 / 120.0)))))
+        q = zs * zs * q_scale
+        e = one - q * (one - q * (f32(0.5) - q * (f32(1.0 / 6.0) - q * (f32(1.0 / 24.0) - q * f32(1.0 / 120.0)))))
         e = e * e
-        w = e * e if zs * zs <= T2 else 0.0
-        ga = (np.float64(g & _MASK8) + np.float64((g >> np.uint64(8)) & _MASK8)
-              + np.float64((g >> np.uint64(16)) & _MASK8) + np.float64((g >> np.uint64(24)) & _MASK8)
-              - 510.0) * _IH_SCALE
-        gb = (np.float64((g >> np.uint64(32)) & _MASK8) + np.float64((g >> np.uint64(40)) & _MASK8)
-              + np.float64((g >> np.uint64(48)) & _MASK8) + np.float64((g >> np.uint64(56)) & _MASK8)
-              - 510.0) * _IH_SCALE
-        tmp[0, i] = px
-        tmp[1, i] = py
-        tmp[2, i] = pz
-        tmp[3, i] = rot[0, 0] * px + rot[0, 1] * py + rot[0, 2] * pz + trans[0]
-        tmp[4, i] = rot[1, 0] * px + rot[1, 1] * py + rot[1, 2] * pz + trans[1]
+        w = e * e if zs * zs <= T2 else zero
+        ga = (f32(g & _MASK8) + f32((g >> np.uint64(8)) & _MASK8) + f32((g >> np.uint64(16)) & _MASK8)
+              + f32((g >> np.uint64(24)) & _MASK8) - f32(510.0)) * ih
+        gb = (f32((g >> np.uint64(32)) & _MASK8) + f32((g >> np.uint64(40)) & _MASK8)
+              + f32((g >> np.uint64(48)) & _MASK8) + f32((g >> np.uint64(56)) & _MASK8) - f32(510.0)) * ih
+        tmp[0, i] = dx
+        tmp[1, i] = dy
+        tmp[2, i] = dz
+        tmp[3, i] = r00 * dx + r01 * dy + r02 * dz + t0
+        tmp[4, i] = r10 * dx + r11 * dy + r12 * dz + t1
         tmp[5, i] = w * ga
         tmp[6, i] = w * gb
         w2[i] = w * w
     for r in range(region_params.shape[0]):  # 2. echogenicity of ellipsoid regions
-        cxr, cyr, czr = region_params[r, 0], region_params[r, 1], region_params[r, 2]
-        ix, iy, iz = 1.0 / region_params[r, 3], 1.0 / region_params[r, 4], 1.0 / region_params[r, 5]
-        level = region_params[r, 6]
+        cxr = f32(region_params[r, 0] - ox)
+        cyr = f32(region_params[r, 1] - oy)
+        czr = f32(region_params[r, 2] - oz)
+        ix, iy, iz = f32(1.0 / region_params[r, 3]), f32(1.0 / region_params[r, 4]), f32(1.0 / region_params[r, 5])
+        level = f32(region_params[r, 6])
         for i in range(n):
-            dx = (tmp[0, i] - cxr) * ix
-            dy = (tmp[1, i] - cyr) * iy
-            dz = (tmp[2, i] - czr) * iz
-            inside = dx * dx + dy * dy + dz * dz <= 1.0
+            ex = (tmp[0, i] - cxr) * ix
+            ey = (tmp[1, i] - cyr) * iy
+            ez = (tmp[2, i] - czr) * iz
+            inside = ex * ex + ey * ey + ez * ez <= one
             tmp[5, i] = tmp[5, i] * level if inside else tmp[5, i]
             tmp[6, i] = tmp[6, i] * level if inside else tmp[6, i]
-    if grid_kind == 1:  # 3a. sector grid: beam angle and range (tmp[3], tmp[4] become u, r)
+    apex = f32(apex_y_m)
+    if grid_kind == 1:  # 3a. sector grid: beam angle and range from the apex (tmp[3], tmp[4] := u, v)
         for i in range(n):
-            dy = tmp[4, i] - apex_y_m
+            ddy = tmp[4, i] - apex
             xs = tmp[3, i]
-            tmp[3, i] = np.arctan2(xs, dy)
-            tmp[4, i] = np.sqrt(xs * xs + dy * dy) + apex_y_m
+            tmp[3, i] = np.arctan2(xs, ddy)
+            tmp[4, i] = np.sqrt(xs * xs + ddy * ddy) + apex
+    u0 = f32(grid_origin[0])
+    v0 = f32(grid_origin[1] + apex_y_m if grid_kind == 1 else grid_origin[1])
+    iu = f32(grid_inv_step[0])
+    iv = f32(grid_inv_step[1])
+    tpm = f32(turns_per_m)
+    two_pi = f32(2.0 * np.pi)
+    half = f32(0.5)
+    quarter = f32(0.25)
     for i in range(n):  # 3. grid coordinates and carrier phase -2 k r, in turns reduced to [-1/4, 1/4]
         gu = tmp[3, i]
         gv = tmp[4, i]
-        t = (gv - apex_y_m) * turns_per_m
-        t = t - np.floor(t + 0.5)
+        t = (gv - apex) * tpm
+        t = t - np.floor(t + half)
         at = abs(t)
-        flip = at > 0.25
-        tt = (0.5 - at if t > 0.0 else at - 0.5) if flip else t
-        x = 6.283185307179586 * tt
+        flip = at > quarter
+        tt = (half - at if t > zero else at - half) if flip else t
+        x = two_pi * tt
         x2 = x * x
-        sn = x * (1.0 - x2 * (1.0 / 6.0 - x2 * (1.0 / 120.0 - x2 * (1.0 / 5040.0 - x2 * (1.0 / 362880.0)))))
-        cs = 1.0 - x2 * (0.5 - x2 * (1.0 / 24.0 - x2 * (1.0 / 720.0 - x2 * (1.0 / 40320.0 - x2 * (1.0 / 3628800.0)))))
+        sn = x * (one - x2 * (f32(1.0 / 6.0) - x2 * (f32(1.0 / 120.0) - x2 * (f32(1.0 / 5040.0) - x2 * f32(1.0 / 362880.0)))))
+        cs = one - x2 * (half - x2 * (f32(1.0 / 24.0) - x2 * (f32(1.0 / 720.0) - x2 * (f32(1.0 / 40320.0) - x2 * f32(1.0 / 3628800.0)))))
         cs = -cs if flip else cs
         a = tmp[5, i]
         b = tmp[6, i]
-        fc[i] = (gu - grid_origin[0]) * grid_inv_step[0]
-        fr[i] = (gv - (grid_origin[1] + apex_y_m if grid_kind == 1 else grid_origin[1])) * grid_inv_step[1]
+        fc[i] = (gu - u0) * iu
+        fr[i] = (gv - v0) * iv
         re[i] = a * cs + b * sn
         im[i] = b * cs - a * sn
 
@@ -275,7 +303,7 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
             ov_im[s, c] = 0.0
             ov_en[s, c] = 0.0
         cells = np.empty((3, _BATCH), np.int64)
-        tmp = np.empty((7, _BATCH), np.float64)
+        tmp = np.empty((7, _BATCH), np.float32)
         fc = np.empty(_BATCH, np.float32)
         fr = np.empty(_BATCH, np.float32)
         re = np.empty(_BATCH, np.float32)
