@@ -38,7 +38,9 @@ class TruthPoint:
     """Ground truth of one line/plane crossing in one frame.
 
     ``x_px, y_px``: sub-pixel image position (column, row); ``x_m, y_m``: probe-frame position (m);
-    ``visible``: the crossing exists and lies inside the field of view; ``reason``: why not.
+    ``visible``: the crossing exists and lies inside the field of view; ``reason``: why not;
+    ``echo_x_px, echo_y_px``: centre of the echo (the proximal surface of a reflector thicker than
+    a wavelength lies half a diameter up the beam from its axis).
     """
 
     name: str
@@ -49,10 +51,12 @@ class TruthPoint:
     y_m: float
     visible: bool
     reason: str | None
+    echo_x_px: float = float("nan")  # where the echo is centred: the proximal surface of a thick
+    echo_y_px: float = float("nan")  # reflector, else the crossing itself
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in ("name", "kind", "visible", "reason")}
-        for k in ("x_px", "y_px", "x_m", "y_m"):
+        for k in ("x_px", "y_px", "x_m", "y_m", "echo_x_px", "echo_y_px"):
             v = getattr(self, k)
             d[k] = None if not np.isfinite(v) else float(v)
         return d
@@ -391,10 +395,11 @@ class Renderer:
             directivity = np.sqrt(np.maximum(1.0 - (u[0] * bx + u[1] * by) ** 2, 0.0))
             amp = level * 10 ** (refl.echo_db / 20.0) * ds * np.exp(-pts[:, 2] ** 2 / (2 * self.sigma_el**2))
             amp = amp * directivity
-            # the echo comes from the proximal surface of the cylinder, half a diameter up the beam
-            # (ground truth stays the crossing of its axis)
-            x0 = pts[:, 0] - 0.5 * refl.diameter_m * bx
-            y0 = pts[:, 1] - 0.5 * refl.diameter_m * by
+            # a cylinder thicker than a wavelength echoes from its proximal surface, half a diameter
+            # up the beam (ground truth: the crossing of its axis, and the echo position)
+            off = self._echo_offset_m(refl)
+            x0 = pts[:, 0] - off * bx
+            y0 = pts[:, 1] - off * by
             xs.append(x0), ys.append(y0), amps.append(amp)
             if refl.metal:
                 # reverberation inside the metal: a comet tail of echoes along the beam, below it
@@ -409,6 +414,10 @@ class Renderer:
         if not xs:
             return None
         return np.concatenate(xs), np.concatenate(ys), np.concatenate(amps)
+
+    def _echo_offset_m(self, refl: Reflector) -> float:
+        """Distance up the beam from a reflector's axis to where its echo is centred (m)."""
+        return 0.5 * refl.diameter_m if refl.diameter_m > self.probe.wavelength_m else 0.0
 
     def _add_reflectors(self, R, t):
         got = self._reflector_points(R, t)
@@ -497,8 +506,11 @@ class Renderer:
                 reason = "outside the field of view"
             else:
                 reason = None
+            bx, by = self._beam_direction(np.array([cr.p_s[0]]), np.array([cr.p_s[1]]))
+            off = self._echo_offset_m(refl)
+            echo = pixel_from_metric([cr.p_s[0] - off * bx[0], cr.p_s[1] - off * by[0]], p.center_px, p.pixel_size_m)
             out.append(TruthPoint(refl.name, refl.kind, float(px[0]), float(px[1]), float(cr.p_s[0]),
-                                  float(cr.p_s[1]), reason is None, reason))
+                                  float(cr.p_s[1]), reason is None, reason, float(echo[0]), float(echo[1])))
         return out
 
     def parameters(self) -> dict:

@@ -180,14 +180,15 @@ def test_tissue_scene_has_dark_blood_pool():
     assert img[300:340, 250:330].mean() < img[30:70, 250:330].mean() - 40  # pool vs heart wall
 
 
-def test_noise_changes_with_frame_index_speckle_does_not():
+def test_noise_changes_with_frame_index_echoes_do_not():
     sc = load_scenario("strings")  # water: the noise floor is what is seen
     r = Renderer(sc.probe, sc.scene)
-    a, b = r.render(sc.start, 0), r.render(sc.start, 1)
+    a, b = r.render(sc.start, 0, with_envelope=True), r.render(sc.start, 1, with_envelope=True)
     assert not np.array_equal(a.image, b.image)
-    t = a.truth[0]
-    rr, cc = int(round(t.y_px)), int(round(t.x_px))
-    assert abs(int(a.image[rr, cc]) - int(b.image[rr, cc])) <= 2
+    for t in a.truth:  # string echoes >= 20 dB above the noise: they change by less than 10 %
+        rr, cc = int(round(t.echo_y_px)), int(round(t.echo_x_px))
+        ea, eb = a.envelope[rr, cc], b.envelope[rr, cc]
+        assert abs(ea - eb) < 0.1 * ea
 
 
 def test_rendering_runs_in_constant_memory(tissue_renderer):
