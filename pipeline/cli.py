@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 __all__ = ["main", "build_parser"]
 
 
@@ -70,6 +72,31 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of frames (default: the scenario motion's natural length)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p = sub.add_parser("track", help="track bright blobs through an image sequence (CSV, optional Rerun)",
+                       description="Detect and track a known number of bright points (string crossings, jaw "
+                                   "echoes) through an image sequence: a folder of PNG/JPEG/TIFF frames (natural "
+                                   "sort), a multi-page TIFF, a video (mp4/avi/mov/mkv), a DICOM cine loop, or a "
+                                   "folder written by `usvs render` (then the truth is in the CSV and the summary "
+                                   "scores the tracker). Rows are written as frames are processed.")
+    p.add_argument("input", metavar="INPUT", help="folder, TIFF, video or DICOM file")
+    p.add_argument("--out", required=True, metavar="CSV", help="tracks CSV to write (one row per frame and point)")
+    p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    p.add_argument("--points", type=_positive_int, default=2, help="number of points to track (default: 2)")
+    p.add_argument("--pixel-size", type=float, nargs="+", default=None, metavar="MM",
+                   help="pixel size in mm (one value, or x and y), adds x_mm, y_mm columns; default: from the "
+                        "input when it has one (usvs sequence, DICOM ultrasound region)")
+    p.add_argument("--seed", action="append", default=None, metavar="X,Y",
+                   help="initial position of a point in pixels (column,row); give it once per point, in "
+                        "identity order (default: automatic initialisation, points numbered by column)")
+    p.add_argument("--on-error", choices=("stop", "skip"), default="stop",
+                   help="an unreadable or mismatched frame stops the run (default) or becomes rows with state "
+                        "'missing'")
+    p.add_argument("--no-kalman", action="store_true", help="report the raw associated detections (no smoothing)")
+    p.add_argument("--grain", type=float, nargs=2, default=None, metavar=("SX", "SY"),
+                   help="speckle grain sigma in pixels (default: estimated from the first frame)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -160,6 +187,68 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _parse_seeds(seeds, n_points):
+    if not seeds:
+        return None
+    pts = []
+    for s in seeds:
+        try:
+            x, y = (float(v) for v in s.split(","))
+        except ValueError:
+            raise ValueError(f"--seed {s!r}: expected X,Y in pixels, e.g. --seed 612.5,175") from None
+        pts.append((x, y))
+    if len(pts) != n_points:
+        raise ValueError(f"--seed: got {len(pts)} seeds for --points {n_points}; give one per point")
+    return pts
+
+
+def _cmd_track(args) -> int:
+    from .detect import DetectorConfig
+    from .recording import Recorder
+    from .sources import open_source
+    from .track import Tracker, TrackerConfig
+    from .tracking import TrackWriter, run_tracking
+
+    src = open_source(args.input)
+    pixel = src.pixel_size_mm
+    if args.pixel_size:
+        if len(args.pixel_size) > 2 or any(not v > 0 for v in args.pixel_size):
+            raise ValueError(f"--pixel-size: one or two positive numbers (mm), got {args.pixel_size}")
+        pixel = (args.pixel_size[0], args.pixel_size[-1])
+    tracker = Tracker(TrackerConfig(n_points=args.points, kalman=not args.no_kalman),
+                      seeds=_parse_seeds(args.seed, args.points))
+    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None)
+    writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence")
+    recorder = Recorder(args.rrd) if args.rrd else None
+    try:
+        with _progress(src.count or 0, "track", not args.no_progress) as bar:
+            res = run_tracking(src, tracker, detector, writer, args.on_error, recorder, bar)
+    finally:
+        writer.close()
+        if recorder:
+            recorder.close()
+    errs = np.array(res.errors_px)
+    out = {"input": str(args.input), "kind": src.kind, "frames": res.frames, "missing_frames": res.missing,
+           "points": args.points, "states": {f"p{k}": v for k, v in sorted(res.states.items())},
+           "fps": round(res.frames / res.track_seconds, 1) if res.track_seconds > 0 else None,
+           "out": str(args.out), "rrd": args.rrd, "skipped": res.errors[:20]}
+    if src.kind == "usvs-sequence":
+        out |= {"rmse_px": float(np.sqrt(np.mean(errs**2))) if errs.size else None,
+                "p95_px": float(np.percentile(errs, 95)) if errs.size else None,
+                "scored_estimates": int(errs.size), "id_switches": res.id_switches}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        conf = ", ".join(f"p{k}: {v.get('confirmed', 0)}/{res.frames} confirmed" for k, v in sorted(res.states.items()))
+        line = f"tracked {res.frames} frames ({src.kind}) at {out['fps']} frames/s: {conf}; rows in {args.out}"
+        if res.missing:
+            line += f"; {res.missing} frames skipped (first: {res.errors[0]})"
+        if out.get("rmse_px") is not None:
+            line += f"; vs truth: RMSE {out['rmse_px']:.3f} px, p95 {out['p95_px']:.3f} px, {res.id_switches} identity switches"
+        print(line)
+    return 0
+
+
 def _cmd_scenes(args) -> int:
     from render import builtin_scenarios
     from render.presets import SCENE_DIR
@@ -199,7 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    handler = {"render": _cmd_render, "demo": _cmd_demo, "scenes": _cmd_scenes, "bench": _cmd_bench}[args.command]
+    handler = {"render": _cmd_render, "demo": _cmd_demo, "track": _cmd_track, "scenes": _cmd_scenes,
+               "bench": _cmd_bench}[args.command]
     try:
         return handler(args)
     except (ValueError, OSError) as exc:

@@ -50,14 +50,17 @@ class Recorder:
         outline = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]])
         self.rec.log("world/probe/plane", rr.LineStrips3D([outline], colors=[(200, 200, 200)]), static=True)
 
+    def _log_image(self, index: int, image: np.ndarray):
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+        if not ok:
+            raise ValueError(f"frame {index}: JPEG encoding failed")
+        self.rec.log("image/bmode", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+
     def log_frame(self, frame, probe):
         """One rendered frame: pose, B-mode image, true crossings (2-D and 3-D), their coordinates."""
         self.rec.set_time("frame", sequence=int(frame.index))
         self.rec.log("world/probe", rr.Transform3D(translation=frame.wMs.translation, mat3x3=frame.wMs.rotation))
-        ok, buf = cv2.imencode(".jpg", frame.image, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        if not ok:
-            raise ValueError(f"frame {frame.index}: JPEG encoding failed")
-        self.rec.log("image/bmode", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+        self._log_image(frame.index, frame.image)
         vis = [t for t in frame.truth if t.visible]
         self.rec.log("image/truth", rr.Points2D([[t.x_px, t.y_px] for t in vis], radii=3.0,
                                                 labels=[t.name for t in vis],
@@ -69,6 +72,34 @@ class Recorder:
             if t.visible:
                 self.rec.log(f"plots/truth/{t.name}/x_px", rr.Scalars(t.x_px))
                 self.rec.log(f"plots/truth/{t.name}/y_px", rr.Scalars(t.y_px))
+
+    def log_tracking(self, index: int, image: np.ndarray, estimates, truth_xy=None):
+        """One tracked frame: image, tracked points (label: point and state) with 3-sigma boxes of
+        their covariance, raw detections, the truth when known, and per-point series."""
+        self.rec.set_time("frame", sequence=int(index))
+        self._log_image(index, image)
+        good = [e for e in estimates if np.isfinite(e.x) and np.isfinite(e.y)]
+        if good:
+            self.rec.log("image/tracks", rr.Points2D([[e.x, e.y] for e in good], radii=2.5,
+                                                     labels=[f"p{e.point} {e.state}" for e in good],
+                                                     colors=[_COLORS[e.point % 4] for e in good]))
+            self.rec.log("image/tracks/uncertainty", rr.Ellipses2D(
+                centers=[[e.x, e.y] for e in good],
+                half_sizes=[[3 * np.sqrt(max(e.cov[0, 0], 0)), 3 * np.sqrt(max(e.cov[1, 1], 0))] for e in good],
+                colors=[_COLORS[e.point % 4] for e in good]))
+        else:
+            self.rec.log("image/tracks", rr.Clear(recursive=True))
+        dets = [e.det for e in estimates if e.det is not None]
+        self.rec.log("image/detections", rr.Points2D([[d.x, d.y] for d in dets], radii=1.0, colors=[(255, 255, 255)])
+                     if dets else rr.Clear(recursive=False))
+        if truth_xy:
+            vis = [(x, y) for x, y, v in truth_xy if v]
+            self.rec.log("image/truth", rr.Points2D(vis, radii=4.0, colors=[(255, 255, 0)]) if vis else rr.Clear(recursive=False))
+        for e in good:
+            self.rec.log(f"plots/track/p{e.point}/x_px", rr.Scalars(e.x))
+            self.rec.log(f"plots/track/p{e.point}/y_px", rr.Scalars(e.y))
+        for e in estimates:
+            self.rec.log(f"plots/track/p{e.point}/state", rr.TextLog(e.state))
 
     def close(self):
         self.rec.flush()

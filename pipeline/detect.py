@@ -1,0 +1,194 @@
+"""Bright-blob detection in B-mode frames (OpenCV), with sub-pixel refinement.
+
+Pixel coordinates: ``x`` column, ``y`` row, pixel centres at integers (as the renderer's truth).
+
+1. Pre-filter: Gaussian blur matched to the speckle grain (estimated from the image's own
+   autocorrelation unless given), which is the matched filter for a PSF-sized echo in speckle.
+2. Candidates: local maxima of the filtered image whose contrast to the local background (median
+   over ``background_px``) exceeds ``min_sigma`` robust standard deviations of the filtered
+   speckle and ``min_contrast_db``.
+3. Refinement: weighted centroid of the linearised amplitude ``10^(gray DR / (255 * 20))`` minus
+   the local background, over the pixels within ``region_db`` of the peak that are connected to it.
+   A blob that extends along the beam further than an echo (a reverberation comet tail below a
+   metal jaw) is cut to its first (proximal) echo.  The centroid's covariance is the weighted
+   second moment divided by the effective number of pixels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["Detection", "DetectorConfig", "detect_blobs", "estimate_grain_px"]
+
+_LOG_NARROWING = 0.8
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Detector parameters (pixels and dB; ``dynamic_range_db`` is the scanner's log compression)."""
+
+    grain_px: tuple[float, float] | None = None  # speckle grain sigma (x, y); None = estimate
+    background_px: int = 41
+    min_sigma: float = 4.0
+    min_contrast_db: float = 6.0
+    region_db: float = 6.0
+    window_px: int = 12
+    min_distance_px: float = 3.0
+    max_candidates: int = 12
+    dynamic_range_db: float = 60.0
+
+    def __post_init__(self):
+        if self.background_px < 5 or self.background_px % 2 == 0:
+            raise ValueError(f"detector background_px: must be odd and >= 5, got {self.background_px}")
+        for name in ("min_sigma", "region_db", "dynamic_range_db", "min_distance_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"detector {name}: must be > 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A detected blob: sub-pixel centre (px), centroid covariance (px^2), contrast (dB), size."""
+
+    x: float
+    y: float
+    cov: np.ndarray  # (2, 2) [[var_x, cov_xy], [cov_xy, var_y]]
+    contrast_db: float
+    area_px: int
+    saturated: bool
+
+
+def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
+    """Speckle grain sigma (x, y) in pixels from the image's autocorrelation.
+
+    The image is high-passed (minus its 31 px box mean: organs, pools and shadows do not count)
+    and clipped at 2.5 robust standard deviations (nor do bright echoes); only pixels whose local
+    mean is mid-gray (speckle neither black nor saturated) enter, through a masked
+    autocovariance.  The half-width at half maximum along each axis is divided by 1.1774 (a
+    Gaussian's HWHM / sigma) and by 0.8, because log compression narrows the autocovariance of
+    fully developed speckle by about 20 % (measured on rendered speckle); clipped to [0.5, 6] px.
+    """
+    img = np.asarray(image, dtype=np.float32)
+    local = cv2.boxFilter(img, -1, (31, 31), borderType=cv2.BORDER_REFLECT)
+    hp = img - local
+    mask = ((local > 40) & (local < 215)).astype(np.float32)
+    if mask.sum() < 2000:
+        mask[:] = 1.0
+    spread = max(1.4826 * float(np.median(np.abs(hp[mask > 0]))), 1e-3)
+    hp = np.clip(hp, -2.5 * spread, 2.5 * spread) * mask
+    hp -= mask * (hp.sum() / mask.sum())
+    out = []
+    for axis in (1, 0):
+        n = hp.shape[axis]
+        f = np.fft.rfft(hp, n=2 * n, axis=axis)
+        fm = np.fft.rfft(mask, n=2 * n, axis=axis)
+        num = np.fft.irfft(np.abs(f) ** 2, axis=axis).sum(axis=1 - axis)[:30]
+        den = np.fft.irfft(np.abs(fm) ** 2, axis=axis).sum(axis=1 - axis)[:30]
+        ac = num / np.maximum(den, 1.0)
+        if not ac[0] > 0:
+            out.append(1.0)
+            continue
+        ac = ac / ac[0]
+        below = np.nonzero(ac < 0.5)[0]
+        if below.size == 0:
+            out.append(6.0)
+            continue
+        k = int(below[0])
+        hwhm = k - 1 + (ac[k - 1] - 0.5) / max(ac[k - 1] - ac[k], 1e-9)
+        out.append(float(np.clip(hwhm / 1.1774 / _LOG_NARROWING, 0.5, 6.0)))
+    return out[0], out[1]
+
+
+def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
+                 grain_px: tuple[float, float] | None = None) -> list[Detection]:
+    """Detect bright blobs in an 8-bit B-mode ``image`` (rows, cols); strongest first."""
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise ValueError(f"detect_blobs: expected a 2-D grayscale image, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        raise ValueError(f"detect_blobs: expected 8-bit pixels, got {img.dtype}")
+    gx, gy = grain_px or config.grain_px or estimate_grain_px(img)
+    f = img.astype(np.float32)
+    s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, 0.5), sigmaY=max(gy, 0.5), borderType=cv2.BORDER_REFLECT)
+    # robust background: local median (blobs, pools and shadows do not inflate it) and one robust
+    # spread of the filtered speckle around it (1.4826 MAD over the frame)
+    mu = cv2.medianBlur(np.clip(s + 0.5, 0, 255).astype(np.uint8), config.background_px).astype(np.float32)
+    dev = s - mu
+    sd = max(1.4826 * float(np.median(np.abs(dev[::2, ::2]))), 1.0)
+    per_db = 255.0 / config.dynamic_range_db
+    strong = (dev > config.min_sigma * sd) & (dev > config.min_contrast_db * per_db)
+    if not strong.any():
+        return []
+    r = max(1, int(round(config.min_distance_px)))
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    peaks = (s >= cv2.dilate(s, kernel)) & strong
+    ys, xs = np.nonzero(peaks)
+    score = dev[ys, xs]
+    order = np.argsort(-score)
+    out: list[Detection] = []
+    for i in order:
+        det = _refine(f, s, mu, int(xs[i]), int(ys[i]), config, gy)
+        if det is None:
+            continue
+        if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
+            continue  # two maxima of the same blob
+        out.append(det)
+        if len(out) >= config.max_candidates:
+            break
+    return out
+
+
+def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain_y: float) -> Detection | None:
+    h, w = f.shape
+    win = cfg.window_px
+    x0, x1 = max(xc - win, 0), min(xc + win + 1, w)
+    y0, y1 = max(yc - win, 0), min(yc + win + 1, h)
+    patch = s[y0:y1, x0:x1]
+    peak = float(s[yc, xc])
+    mask = (patch >= peak - cfg.region_db * 255.0 / cfg.dynamic_range_db).astype(np.uint8)
+    n, labels = cv2.connectedComponents(mask, connectivity=8)
+    lab = labels[yc - y0, xc - x0]
+    if lab == 0:
+        return None
+    region = labels == lab
+    # proximal echo: a blob longer along the beam than an echo, brightest in its top third and
+    # at least 3 dB dimmer in its bottom third (a comet tail of decaying echoes below a metal jaw)
+    # is cut to its first echo; a smooth streak (an oblique string) is kept whole
+    rows = np.nonzero(region.any(axis=1))[0]
+    if rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5):
+        raw_patch = f[y0:y1, x0:x1]
+        prof = np.array([raw_patch[rr][region[rr]].max() for rr in range(rows[0], rows[-1] + 1)])
+        third = max(len(prof) // 3, 1)
+        decays = prof[:third].mean() - prof[-third:].mean() >= 3.0 * 255.0 / cfg.dynamic_range_db
+        if int(np.argmax(prof)) < third and decays:
+            # first local maximum of the raw axial profile from the top, then its half-maximum width
+            step = 3.0 * 255.0 / cfg.dynamic_range_db
+            best = 0
+            for i in range(1, len(prof)):
+                if prof[i] > prof[best]:
+                    best = i
+                elif prof[i] < prof[best] - step:
+                    break
+            first = int(rows[0]) + best
+            half = max(1.1774 * grain_y, 1.0)
+            keep = np.zeros_like(region)
+            keep[max(int(np.floor(first - half)), 0): int(np.ceil(first + half)) + 1] = True
+            region &= keep
+    per_neper = cfg.dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
+    raw = f[y0:y1, x0:x1]
+    bg = np.exp(mu[yc, xc] * per_neper)
+    wgt = np.where(region, np.maximum(np.exp(raw * per_neper) - bg, 0.0), 0.0)
+    tot = wgt.sum()
+    if not tot > 0:
+        return None
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    mx = float((wgt * xx).sum() / tot)
+    my = float((wgt * yy).sum() / tot)
+    n_eff = tot**2 / max(float((wgt**2).sum()), 1e-30)
+    dx, dy = xx - mx, yy - my
+    cov = np.array([[(wgt * dx * dx).sum(), (wgt * dx * dy).sum()],
+                    [(wgt * dx * dy).sum(), (wgt * dy * dy).sum()]]) / tot / n_eff
+    cov += np.eye(2) * (1.0 / 12.0) / n_eff  # pixel quantisation
+    contrast_db = (peak - float(mu[yc, xc])) * cfg.dynamic_range_db / 255.0
+    return Detection(mx, my, cov, contrast_db, int(region.sum()), bool(raw[region].max() >= 254.5))

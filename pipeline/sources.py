@@ -1,0 +1,190 @@
+"""Frame sources for ``usvs track``: image folders, multi-page TIFF, video, DICOM cine, usvs sequences.
+
+Every source yields :class:`SourceFrame` items in order.  A frame that cannot be used carries an
+``error`` (one sentence naming the file or frame and the reason) instead of an image, so that the
+caller decides between stopping and skipping; nothing before it is lost.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from .sequence import SEQUENCE_FILE, iter_sequence_frames, read_sequence_header
+
+__all__ = ["SourceFrame", "open_source", "IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS"]
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".wmv")
+
+
+@dataclass
+class SourceFrame:
+    index: int
+    name: str
+    image: np.ndarray | None  # 8-bit grayscale (rows, cols)
+    error: str | None = None
+    truth: list | None = None  # ground truth records when the source is a usvs sequence
+
+
+@dataclass
+class Source:
+    """An opened input: its kind, frame iterator, optional frame count and pixel size (mm)."""
+
+    kind: str
+    frames: Iterator[SourceFrame]
+    count: int | None
+    pixel_size_mm: tuple[float, float] | None = None
+    header: dict | None = None
+
+
+def _natural_key(path: Path):
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", path.name)]
+
+
+def _to_gray8(img: np.ndarray, where: str) -> np.ndarray:
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2:
+        raise ValueError(f"{where}: not a 2-D image (shape {img.shape})")
+    if img.dtype != np.uint8:
+        raise ValueError(f"{where}: {img.dtype} pixels; usvs tracks 8-bit B-mode frames")
+    return img
+
+
+def _checked(frames: Iterator[SourceFrame]) -> Iterator[SourceFrame]:
+    """All frames must share the first good frame's size."""
+    shape = None
+    for fr in frames:
+        if fr.image is not None:
+            if shape is None:
+                shape = fr.image.shape
+            elif fr.image.shape != shape:
+                fr = SourceFrame(fr.index, fr.name, None,
+                                 f"frame {fr.index} ({fr.name}): size {fr.image.shape[1]}x{fr.image.shape[0]}, "
+                                 f"the sequence is {shape[1]}x{shape[0]}", fr.truth)
+        yield fr
+
+
+def _folder_frames(files: list[Path], truth: list | None = None) -> Iterator[SourceFrame]:
+    for i, path in enumerate(files):
+        where = f"frame {i} ({path.name})"
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        t = truth[i] if truth is not None else None
+        if img is None:
+            yield SourceFrame(i, path.name, None, f"{where}: unreadable or not an image", t)
+            continue
+        try:
+            yield SourceFrame(i, path.name, _to_gray8(img, where), None, t)
+        except ValueError as exc:
+            yield SourceFrame(i, path.name, None, str(exc), t)
+
+
+def _sequence(folder: Path) -> Source:
+    header = read_sequence_header(folder)
+    recs = list(iter_sequence_frames(folder))
+    files = [folder / r["file"] for r in recs]
+    truth = [r["truth"] for r in recs]
+    sx, sy = header["parameters"]["probe"]["pixel_size_m"]
+    return Source("usvs-sequence", _checked(_folder_frames(files, truth)), len(files), (sx * 1e3, sy * 1e3), header)
+
+
+def _multipage_tiff(path: Path) -> Source:
+    ok, pages = cv2.imreadmulti(str(path), flags=cv2.IMREAD_UNCHANGED)
+    if not ok or not pages:
+        raise ValueError(f"{path}: unreadable TIFF")
+
+    def gen():
+        for i, img in enumerate(pages):
+            try:
+                yield SourceFrame(i, f"{path.name}[{i}]", _to_gray8(img, f"frame {i} of {path.name}"))
+            except ValueError as exc:
+                yield SourceFrame(i, f"{path.name}[{i}]", None, str(exc))
+
+    return Source("tiff", _checked(gen()), len(pages))
+
+
+def _video(path: Path) -> Source:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"{path}: cannot open as a video")
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+
+    def gen():
+        i = 0
+        try:
+            while True:
+                ok, img = cap.read()
+                if not ok:
+                    break
+                yield SourceFrame(i, f"{path.name}#{i}", _to_gray8(img, f"frame {i} of {path.name}"))
+                i += 1
+        finally:
+            cap.release()
+
+    return Source("video", _checked(gen()), count)
+
+
+def _dicom(path: Path) -> Source:
+    try:
+        import pydicom
+    except ImportError:
+        raise ValueError(f"{path}: reading DICOM needs pydicom: pip install 'usvs[dicom]'") from None
+    try:
+        ds = pydicom.dcmread(str(path))
+        arr = ds.pixel_array
+    except Exception as exc:  # pydicom raises many types for corrupt files
+        raise ValueError(f"{path}: not a readable DICOM image ({exc})") from None
+    spacing = None
+    regions = getattr(ds, "SequenceOfUltrasoundRegions", None)
+    if regions:
+        reg = regions[0]
+        dx, dy = getattr(reg, "PhysicalDeltaX", None), getattr(reg, "PhysicalDeltaY", None)
+        if dx and dy:  # centimetres per pixel in the ultrasound region calibration
+            spacing = (abs(float(dx)) * 10.0, abs(float(dy)) * 10.0)
+    rgb = int(getattr(ds, "SamplesPerPixel", 1)) == 3
+    if arr.ndim == 2 or (arr.ndim == 3 and rgb):
+        frames = arr[None]  # one frame
+    else:
+        frames = arr  # a cine loop: (frames, rows, cols[, 3])
+
+    def gen():
+        for i, img in enumerate(frames):
+            img = np.asarray(img)
+            if img.dtype != np.uint8:
+                img = cv2.normalize(img.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+            if img.ndim == 3:
+                img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+            yield SourceFrame(i, f"{path.name}[{i}]", img)
+
+    return Source("dicom", _checked(gen()), len(frames), spacing)
+
+
+def open_source(path: str | Path) -> Source:
+    """Open ``path`` as a frame source; raises ValueError with one line if it cannot be used."""
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"input {p}: no such file or folder")
+    if p.is_dir():
+        if (p / SEQUENCE_FILE).is_file():
+            return _sequence(p)
+        files = sorted((f for f in p.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_EXTENSIONS), key=_natural_key)
+        if not files:
+            raise ValueError(f"input folder {p}: no PNG, JPEG, TIFF or BMP frames in it")
+        return Source("folder", _checked(_folder_frames(files)), len(files))
+    suffix = p.suffix.lower()
+    if suffix in (".tif", ".tiff"):
+        return _multipage_tiff(p)
+    if suffix in VIDEO_EXTENSIONS:
+        return _video(p)
+    with open(p, "rb") as fh:
+        head = fh.read(132)
+    if suffix == ".dcm" or head[128:132] == b"DICM":
+        return _dicom(p)
+    if suffix in IMAGE_EXTENSIONS:
+        return Source("image", _checked(_folder_frames([p])), 1)
+    raise ValueError(f"input {p}: not a folder of frames, a TIFF, a video (mp4/avi/mov/mkv) or a DICOM file")

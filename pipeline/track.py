@@ -1,0 +1,231 @@
+"""Tracking a known number of points with one constant-velocity Kalman filter each (filterpy).
+
+State per point ``[x, y, vx, vy]`` (px, px/frame); measurement ``[x, y]`` with the detection's
+centroid covariance as ``R``.  Association: Mahalanobis distance of each detection to each
+track's prediction, gated at the chi-square quantile ``gate_chi2`` (2 dof), solved as an
+assignment problem (``scipy.optimize.linear_sum_assignment``).
+
+Track state, per point and frame (explicit, never guessed):
+- ``tentative``: seen fewer than ``confirm_hits`` times in a row since it started;
+- ``confirmed``: updated by a measurement this frame;
+- ``coasting``: no measurement this frame, prediction only (covariance grows);
+- ``merged``: the two points' gates share one blob and nothing else: neither is updated (the
+  midpoint is never reported as both points), both coast until they separate;
+- ``lost``: coasting for more than ``max_coast`` frames; re-acquired by a detection within
+  ``reacquire_px`` of the last estimate that no other track claims;
+- ``missing``: no usable frame (set by the caller for unreadable frames).
+
+Identities: seeded tracks keep the seed order; automatic initialisation numbers the points by
+their column (x) in the first frame where ``n_points`` detections are found.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.optimize import linear_sum_assignment
+
+from .detect import Detection
+
+__all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES"]
+
+STATES = ("tentative", "confirmed", "coasting", "merged", "lost", "missing")
+_BIG = 1e12
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    n_points: int = 2
+    kalman: bool = True  # False: report the associated raw detections (no smoothing)
+    accel_std_px: float = 1.0  # process noise: white acceleration, px / frame^2 (heart motion ~1)
+    gate_chi2: float = 13.8  # 99.9 % quantile of chi-square with 2 dof
+    confirm_hits: int = 3
+    max_coast: int = 15
+    reacquire_px: float = 25.0
+    init_search_px: float = 20.0  # seeded tracks: a seed is taken by a detection this close
+    min_r_px2: float = 0.0025  # floor of the measurement variance (0.05 px)^2
+    init_speed_px: float = 5.0  # prior std of the speed of a new track, px / frame
+
+    def __post_init__(self):
+        if int(self.n_points) < 1:
+            raise ValueError(f"tracker n_points: must be >= 1, got {self.n_points}")
+        if not self.gate_chi2 > 0:
+            raise ValueError(f"tracker gate_chi2: must be > 0, got {self.gate_chi2}")
+
+
+@dataclass(frozen=True)
+class PointEstimate:
+    """One point in one frame: estimate (px), its covariance (px^2), state, raw detection."""
+
+    point: int
+    state: str
+    x: float
+    y: float
+    cov: np.ndarray  # (2, 2)
+    det: Detection | None
+
+
+def _new_filter(x: float, y: float, r: np.ndarray, q: float, p_vel: float) -> KalmanFilter:
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.F = np.array([[1.0, 0, 1, 0], [0, 1, 0, 1], [0, 0, 1, 0], [0, 0, 0, 1]])
+    kf.H = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0]])
+    # white acceleration: per axis [[1/4, 1/2], [1/2, 1]] q^2 (dt = 1 frame)
+    g = np.array([[0.25, 0.5], [0.5, 1.0]]) * q * q
+    kf.Q = np.zeros((4, 4))
+    for ax in (0, 1):
+        idx = [ax, ax + 2]
+        kf.Q[np.ix_(idx, idx)] = g
+    kf.x = np.array([x, y, 0.0, 0.0])
+    kf.P = np.diag([r[0, 0], r[1, 1], p_vel, p_vel])
+    kf.R = r
+    return kf
+
+
+class _Track:
+    def __init__(self, point: int, kf: KalmanFilter, confirmed: bool):
+        self.point = point
+        self.kf = kf
+        self.hits = 1
+        self.misses = 0
+        self.confirmed = confirmed
+        self.lost = False
+        self.last_det: Detection | None = None
+        self.raw_xy = kf.x[:2].copy()
+
+
+class Tracker:
+    """Track ``config.n_points`` points through a sequence of detection lists.
+
+    ``seeds``: optional (n_points, 2) initial positions (px, column/row), e.g. clicked or given on
+    the command line; without them the tracker initialises itself on the first frame where it
+    finds ``n_points`` detections.
+    """
+
+    def __init__(self, config: TrackerConfig = TrackerConfig(), seeds=None):
+        self.cfg = config
+        self.tracks: list[_Track] = []
+        self._seeds = None
+        if seeds is not None:
+            s = np.asarray(seeds, dtype=np.float64).reshape(-1, 2)
+            if s.shape[0] != config.n_points or not np.all(np.isfinite(s)):
+                raise ValueError(f"tracker seeds: need {config.n_points} finite (x, y) pairs, got {s.tolist()}")
+            self._seeds = s
+
+    # --- helpers ------------------------------------------------------------------------------
+    def _r(self, det: Detection) -> np.ndarray:
+        r = np.array(det.cov, dtype=np.float64)
+        r[0, 0] = max(r[0, 0], self.cfg.min_r_px2)
+        r[1, 1] = max(r[1, 1], self.cfg.min_r_px2)
+        return r
+
+    def _initialise(self, dets: list[Detection]) -> bool:
+        n = self.cfg.n_points
+        if self._seeds is not None:
+            taken, picks = set(), []
+            for sx, sy in self._seeds:
+                best, best_d = None, self.cfg.init_search_px**2
+                for j, d in enumerate(dets):
+                    dd = (d.x - sx) ** 2 + (d.y - sy) ** 2
+                    if j not in taken and dd <= best_d:
+                        best, best_d = j, dd
+                if best is None:
+                    return False  # wait until every seed has a blob near it
+                taken.add(best)
+                picks.append(dets[best])
+        else:
+            if len(dets) < n:
+                return False
+            picks = sorted(dets[:n], key=lambda d: (d.x, d.y))  # strongest n, numbered by column
+        q = self.cfg.accel_std_px
+        self.tracks = []
+        for i, d in enumerate(picks):
+            t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=False)
+            t.last_det = d
+            t.raw_xy = np.array([d.x, d.y])
+            self.tracks.append(t)
+        return True
+
+    # --- per frame ------------------------------------------------------------------------------
+    def update(self, dets: list[Detection]) -> list[PointEstimate]:
+        """Advance one frame with this frame's detections; returns one estimate per point."""
+        cfg = self.cfg
+        if not self.tracks:
+            if not self._initialise(dets):
+                return [PointEstimate(i, "tentative", np.nan, np.nan, np.full((2, 2), np.nan), None)
+                        for i in range(cfg.n_points)]
+            return [self._estimate(t, "tentative", t.last_det) for t in self.tracks]
+        for t in self.tracks:
+            t.kf.predict()
+        n_t, n_d = len(self.tracks), len(dets)
+        cost = np.full((n_t, n_d), _BIG)
+        in_gate = np.zeros((n_t, n_d), bool)
+        for i, t in enumerate(self.tracks):
+            hx = t.kf.x[:2]
+            p = t.kf.P[:2, :2]
+            for j, d in enumerate(dets):
+                nu = np.array([d.x, d.y]) - hx
+                if t.lost:
+                    ok = nu @ nu <= cfg.reacquire_px**2
+                    c = float(nu @ nu)
+                else:
+                    s = p + self._r(d)
+                    c = float(nu @ np.linalg.solve(s, nu))
+                    ok = c <= cfg.gate_chi2
+                if ok:
+                    cost[i, j] = c
+                    in_gate[i, j] = True
+        assigned = {}
+        if n_d:
+            rows, cols = linear_sum_assignment(cost)
+            for i, j in zip(rows, cols):
+                if cost[i, j] < _BIG:
+                    assigned[i] = j
+        # merged blobs: a track whose gate holds only a detection taken by another track, which in
+        # turn sees nothing else either: the two points share one blob; update neither
+        merged = set()
+        for i in range(n_t):
+            if i in assigned or self.tracks[i].lost:
+                continue
+            gate = np.nonzero(in_gate[i])[0]
+            for k, j in assigned.items():
+                if len(gate) and set(gate) <= {j} and set(np.nonzero(in_gate[k])[0]) <= {j}:
+                    merged.update((i, k))
+        out = []
+        for i, t in enumerate(self.tracks):
+            if i in merged:
+                t.misses += 1
+                t.hits = 0
+                out.append(self._estimate(t, "merged", None))
+                continue
+            if i in assigned:
+                d = dets[assigned[i]]
+                t.kf.update(np.array([d.x, d.y]), R=self._r(d))
+                if t.lost:  # re-acquired: restart the velocity
+                    t.kf.x[2:] = 0.0
+                    t.kf.P[2:, 2:] = np.eye(2) * cfg.init_speed_px**2
+                t.lost = False
+                t.misses = 0
+                t.hits += 1
+                t.last_det = d
+                t.raw_xy = np.array([d.x, d.y])
+                if t.hits >= cfg.confirm_hits:
+                    t.confirmed = True
+                out.append(self._estimate(t, "confirmed" if t.confirmed else "tentative", d))
+            else:
+                t.misses += 1
+                t.hits = 0
+                if t.misses > cfg.max_coast:
+                    t.lost = True
+                    t.kf.x[2:] = 0.0  # hold the last estimate rather than drifting away
+                out.append(self._estimate(t, "lost" if t.lost else "coasting", None))
+        return out
+
+    def _estimate(self, t: _Track, state: str, det: Detection | None) -> PointEstimate:
+        if self.cfg.kalman:
+            x, y = float(t.kf.x[0]), float(t.kf.x[1])
+            cov = t.kf.P[:2, :2].copy()
+        else:
+            x, y = (float(t.raw_xy[0]), float(t.raw_xy[1]))
+            cov = self._r(det) if det is not None else t.kf.P[:2, :2].copy()
+        return PointEstimate(t.point, state, x, y, cov, det)

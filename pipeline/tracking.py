@@ -1,0 +1,162 @@
+"""``usvs track``: frames -> blob detection -> Kalman tracking -> CSV rows (+ Rerun), frame by frame.
+
+The CSV has one row per frame and point, written and flushed as each frame is processed:
+``frame, point, state, x_px, y_px, var_x_px2, var_y_px2, cov_xy_px2, det_x_px, det_y_px,
+det_contrast_db`` (+ ``x_mm, y_mm`` when the pixel size is known; + ``true_x_px, true_y_px`` when
+the input is a usvs sequence with ground truth).  Unusable frames are rows with state ``missing``
+(``--on-error skip``) or stop the run with one line naming the frame (``--on-error stop``).
+"""
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .detect import DetectorConfig, detect_blobs, estimate_grain_px
+from .sources import Source
+from .track import PointEstimate, Tracker
+
+__all__ = ["TrackWriter", "TrackRunResult", "run_tracking", "CSV_COLUMNS"]
+
+CSV_COLUMNS = ["frame", "point", "state", "x_px", "y_px", "var_x_px2", "var_y_px2", "cov_xy_px2",
+               "det_x_px", "det_y_px", "det_contrast_db"]
+
+
+def _fmt(v) -> str:
+    return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4f}"
+
+
+class TrackWriter:
+    """CSV of tracked points, one row per frame and point, flushed per frame."""
+
+    def __init__(self, path: str | Path, pixel_size_mm=None, with_truth: bool = False):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._fh = open(self.path, "w", newline="", encoding="utf-8")
+        except OSError as exc:
+            raise ValueError(f"output {self.path}: cannot write ({exc.strerror})") from None
+        self.pixel_size_mm = pixel_size_mm
+        self.with_truth = with_truth
+        cols = list(CSV_COLUMNS)
+        if pixel_size_mm is not None:
+            cols += ["x_mm", "y_mm"]
+        if with_truth:
+            cols += ["true_x_px", "true_y_px", "true_visible"]
+        self._w = csv.writer(self._fh)
+        self._w.writerow(cols)
+
+    def write(self, frame: int, estimates: list[PointEstimate], truth_xy=None):
+        for e in estimates:
+            d = e.det
+            row = [frame, e.point, e.state, _fmt(e.x), _fmt(e.y), _fmt(float(e.cov[0, 0])), _fmt(float(e.cov[1, 1])),
+                   _fmt(float(e.cov[0, 1])), _fmt(d.x if d else None), _fmt(d.y if d else None),
+                   _fmt(d.contrast_db if d else None)]
+            if self.pixel_size_mm is not None:
+                row += [_fmt(e.x * self.pixel_size_mm[0]), _fmt(e.y * self.pixel_size_mm[1])]
+            if self.with_truth:
+                t = truth_xy[e.point] if truth_xy is not None and e.point < len(truth_xy) else None
+                row += [_fmt(t[0]) if t else "", _fmt(t[1]) if t else "", int(bool(t and t[2]))]
+            self._w.writerow(row)
+        self._fh.flush()
+
+    def close(self):
+        if not self._fh.closed:
+            self._fh.close()
+
+
+@dataclass
+class TrackRunResult:
+    frames: int = 0
+    missing: int = 0
+    states: dict = field(default_factory=dict)  # point -> {state: count}
+    errors: list = field(default_factory=list)
+    seconds: float = 0.0
+    track_seconds: float = 0.0
+    errors_px: list = field(default_factory=list)  # tracked - true distance where both exist
+    id_switches: int = 0
+
+
+def _truth_points(truth, n_points):
+    """(x, y, visible) per truth entry (echo centre), ordered as given; None without truth."""
+    if truth is None:
+        return None
+    out = []
+    for t in truth[:n_points]:
+        x = t.get("echo_x_px", t.get("x_px"))
+        y = t.get("echo_y_px", t.get("y_px"))
+        out.append((x if x is not None else float("nan"), y if y is not None else float("nan"), bool(t.get("visible"))))
+    return out
+
+
+def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, writer: TrackWriter,
+                 on_error: str = "stop", recorder=None, progress=None) -> TrackRunResult:
+    """Process every frame of ``source``; returns counts, and accuracy when ground truth exists."""
+    res = TrackRunResult()
+    grain = detector.grain_px
+    matched = None  # truth index of each point, fixed at its first confident match
+    t0 = time.perf_counter()
+    n = tracker.cfg.n_points
+    for fr in source.frames:
+        truth_xy = _truth_points(fr.truth, n) if fr.truth is not None else None
+        if fr.image is None:
+            if on_error == "stop":
+                raise ValueError(fr.error)
+            res.errors.append(fr.error)
+            res.missing += 1
+            est = [PointEstimate(i, "missing", float("nan"), float("nan"), np.full((2, 2), np.nan), None) for i in range(n)]
+        else:
+            t1 = time.perf_counter()
+            if grain is None:
+                grain = estimate_grain_px(fr.image)
+            dets = detect_blobs(fr.image, detector, grain)
+            est = tracker.update(dets)
+            res.track_seconds += time.perf_counter() - t1
+        if truth_xy is not None:
+            matched = _score(est, truth_xy, matched, res)
+            if matched is not None:  # truth in the points' identity order
+                truth_xy = [truth_xy[matched[i]] for i in range(len(est))]
+        writer.write(fr.index, est, truth_xy)
+        if recorder is not None and fr.image is not None:
+            recorder.log_tracking(fr.index, fr.image, est, truth_xy)
+        for e in est:
+            res.states.setdefault(e.point, {}).setdefault(e.state, 0)
+            res.states[e.point][e.state] += 1
+        res.frames += 1
+        if progress is not None:
+            progress.update(1)
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _score(est, truth_xy, matched, res):
+    """Distance of each confirmed point to the truth it belongs to; an identity switch is a point
+    nearer to another truth point than to its own by more than 3 px."""
+    tr = np.array([[x, y] for x, y, v in truth_xy], dtype=np.float64)
+    vis = np.array([v for _, _, v in truth_xy])
+    if matched is None:
+        conf = [e for e in est if e.state in ("confirmed", "tentative") and np.isfinite(e.x)]
+        if len(conf) == len(est) and vis[: len(est)].all() and len(tr) >= len(est):
+            d = np.array([[np.hypot(e.x - t[0], e.y - t[1]) for t in tr] for e in est])
+            from scipy.optimize import linear_sum_assignment
+
+            r, c = linear_sum_assignment(d)
+            matched = dict(zip(r.tolist(), c.tolist()))
+        else:
+            return None
+    for e in est:
+        j = matched.get(e.point)
+        if j is None or not vis[j] or e.state not in ("confirmed", "coasting") or not np.isfinite(e.x):
+            continue
+        dists = np.hypot(tr[:, 0] - e.x, tr[:, 1] - e.y)
+        own = dists[j]
+        others = [dists[k] for k in range(len(tr)) if k != j and vis[k]]
+        if others and min(others) + 3.0 < own:
+            res.id_switches += 1
+        if e.state == "confirmed":
+            res.errors_px.append(float(own))
+    return matched

@@ -1,0 +1,183 @@
+import csv
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.detect import Detection, DetectorConfig, detect_blobs, estimate_grain_px
+from pipeline.track import Tracker, TrackerConfig
+from render import Renderer, load_scenario
+
+
+def _gaussian_blob_image(centres, sigma=(1.5, 1.0), shape=(200, 240), seed=0, level=200, bg=40):
+    rng = np.random.default_rng(seed)
+    img = rng.normal(bg, 6, shape)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    for cx, cy in centres:
+        img = np.maximum(img, bg + (level - bg) * np.exp(-0.5 * (((xx - cx) / sigma[0]) ** 2 + ((yy - cy) / sigma[1]) ** 2)))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _det(x, y, var=0.01):
+    return Detection(x, y, np.eye(2) * var, 20.0, 10, False)
+
+
+def test_subpixel_centres_of_synthetic_blobs():
+    rng = np.random.default_rng(3)
+    errs = []
+    for k in range(20):
+        c = [(60 + rng.uniform(0, 1), 80 + rng.uniform(0, 1)), (170 + rng.uniform(0, 1), 120 + rng.uniform(0, 1))]
+        dets = detect_blobs(_gaussian_blob_image(c, seed=k), DetectorConfig(), (1.0, 1.0))
+        assert len(dets) >= 2
+        for cx, cy in c:
+            d = min(dets, key=lambda d: (d.x - cx) ** 2 + (d.y - cy) ** 2)
+            errs.append(np.hypot(d.x - cx, d.y - cy))
+    assert np.sqrt(np.mean(np.square(errs))) < 0.15
+
+
+def test_detector_rejects_bad_input():
+    with pytest.raises(ValueError, match="2-D grayscale"):
+        detect_blobs(np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(ValueError, match="8-bit"):
+        detect_blobs(np.zeros((10, 10), np.uint16))
+    assert detect_blobs(np.full((64, 64), 30, np.uint8)) == []
+
+
+@pytest.mark.parametrize("pixel_m", [0.1e-3, 0.15e-3])
+def test_grain_estimate_follows_the_psf(pixel_m):
+    from render import Medium, Probe, Scene, pose_from_rxyz_deg
+
+    probe = Probe(width_px=512, height_px=512, pixel_size_m=(pixel_m, pixel_m), noise_db=-300, tgc_db_cm_mhz=0)
+    r = Renderer(probe, Scene("tissue", Medium("tissue", 0.0, 0.0, (), 1.0, 3)))
+    gx, gy = estimate_grain_px(r.render(pose_from_rxyz_deg([0.01, 0.02, 0.03], [10, 20, 30]), 0).image)
+    assert gx == pytest.approx(probe.lateral_fwhm_m / 2.3548 / pixel_m, rel=0.25)
+    assert gy == pytest.approx(probe.axial_fwhm_m / 2.3548 / pixel_m, rel=0.25)
+
+
+def test_kalman_has_no_lag_on_constant_velocity():
+    tr = Tracker(TrackerConfig(n_points=1))
+    rng = np.random.default_rng(0)
+    lags = []
+    for k in range(80):
+        x, y = 100 + 1.7 * k, 50 + 0.8 * k
+        est = tr.update([_det(x + rng.normal(0, 0.1), y + rng.normal(0, 0.1))])[0]
+        if k > 30:
+            lags.append(((x - est.x) / 1.7))  # along-track lag in frames
+    assert est.state == "confirmed"
+    assert abs(np.mean(lags)) < 0.1
+
+
+def test_tracker_states_coast_lose_and_reacquire():
+    tr = Tracker(TrackerConfig(n_points=1, max_coast=3))
+    for k in range(5):
+        assert tr.update([_det(50.0 + k, 60.0)])[0].state == ("confirmed" if k >= 2 else "tentative")
+    covs = []
+    states = []
+    for k in range(5):
+        e = tr.update([])[0]
+        states.append(e.state)
+        covs.append(e.cov[0, 0])
+    assert states == ["coasting", "coasting", "coasting", "lost", "lost"]
+    assert covs[0] < covs[1] < covs[2]  # prediction only: covariance grows
+    e = tr.update([_det(57.0, 60.5)])[0]
+    assert e.state in ("tentative", "confirmed") and abs(e.x - 57.0) < 1.0
+
+
+def test_identities_survive_a_crossing_and_merge_is_reported():
+    tr = Tracker(TrackerConfig(n_points=2), seeds=[(20.0, 50.0), (80.0, 50.0)])
+    states = []
+    for k in range(61):
+        a, b = 20.0 + k, 80.0 - k  # they meet at k = 30
+        dets = [_det(a, 50.0), _det(b, 50.0)] if abs(a - b) > 3.0 else [_det(0.5 * (a + b), 50.0)]
+        est = tr.update(dets)
+        states.append((est[0].state, est[1].state))
+        if abs(a - b) > 3.0 and k > 3:
+            assert abs(est[0].x - a) < 1.0 and abs(est[1].x - b) < 1.0, (k, est[0].x, est[1].x)
+    assert ("merged", "merged") in states
+    assert abs(est[0].x - 80.0) < 1.0 and abs(est[1].x - 20.0) < 1.0  # point 0 crossed to the right
+
+
+def test_seeds_are_checked():
+    with pytest.raises(ValueError, match="seeds"):
+        Tracker(TrackerConfig(n_points=2), seeds=[(1.0, 2.0)])
+
+
+def _rows(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_track_rendered_strings_end_to_end(tmp_path, capsys):
+    seq = tmp_path / "seq"
+    assert main(["render", "--frames", "40", "--out", str(seq), "--no-progress"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "t.csv"
+    assert main(["track", str(seq), "--out", str(out), "--rrd", str(tmp_path / "t.rrd"), "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["id_switches"] == 0
+    assert res["rmse_px"] < 0.35
+    rows = _rows(out)
+    assert len(rows) == 80 and rows[0].keys() >= {"frame", "point", "x_px", "y_px", "var_x_px2", "state", "det_x_px"}
+    assert sum(r["state"] == "confirmed" for r in rows) >= 70
+
+
+def test_track_folder_with_a_corrupt_frame(tmp_path, capsys):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(6):
+        img = _gaussian_blob_image([(60 + k, 80), (170 - k, 120)], seed=k)
+        cv2.imwrite(str(folder / f"img{k + 1}.png"), img)  # natural sort: img1 ... img6 (not img10 first)
+    (folder / "img3.png").write_bytes(b"not a png")
+    out = tmp_path / "t.csv"
+    code = main(["track", str(folder), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "img3.png" in err and err.count("\n") == 0
+    assert {r["frame"] for r in _rows(out)} == {"0", "1"}  # frames before the failure are kept
+    assert main(["track", str(folder), "--out", str(out), "--on-error", "skip", "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["missing_frames"] == 1
+    rows = _rows(out)
+    assert [r["state"] for r in rows if r["frame"] == "2"] == ["missing", "missing"]
+    assert len(rows) == 12
+
+
+def test_track_rejects_mismatched_frame_size_and_bad_inputs(tmp_path, capsys):
+    folder = tmp_path / "f"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), _gaussian_blob_image([(60, 80), (170, 120)]))
+    cv2.imwrite(str(folder / "b.png"), np.zeros((50, 50), np.uint8))
+    assert main(["track", str(folder), "--out", str(tmp_path / "x.csv"), "--no-progress"]) == 2
+    assert "b.png" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["track", str(empty), "--out", str(tmp_path / "x.csv")]) == 2
+    assert "no PNG" in capsys.readouterr().err
+    assert main(["track", str(tmp_path / "nope"), "--out", str(tmp_path / "x.csv")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    txt = tmp_path / "notes.txt"
+    txt.write_text("hello")
+    assert main(["track", str(txt), "--out", str(tmp_path / "x.csv")]) == 2
+    assert "not a folder of frames" in capsys.readouterr().err
+    assert main(["track", str(folder), "--out", str(tmp_path / "x.csv"), "--seed", "1,2"]) == 2
+    assert "one per point" in capsys.readouterr().err
+
+
+def test_track_multipage_tiff_and_video(tmp_path, capsys):
+    frames = [_gaussian_blob_image([(60 + k, 80), (170 - k, 120)], seed=k) for k in range(8)]
+    tif = tmp_path / "cine.tif"
+    assert cv2.imwritemulti(str(tif), frames)
+    assert main(["track", str(tif), "--out", str(tmp_path / "a.csv"), "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["kind"] == "tiff" and res["frames"] == 8
+    rows = _rows(tmp_path / "a.csv")
+    last = [r for r in rows if r["frame"] == "7"]
+    assert abs(float(last[0]["x_px"]) - 67) < 1.0 and abs(float(last[1]["x_px"]) - 163) < 1.0
+    vid = tmp_path / "cine.avi"
+    w = cv2.VideoWriter(str(vid), cv2.VideoWriter_fourcc(*"MJPG"), 10, (240, 200), False)
+    for f in frames:
+        w.write(f)
+    w.release()
+    assert main(["track", str(vid), "--out", str(tmp_path / "b.csv"), "--json", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["frames"] == 8
