@@ -160,11 +160,12 @@ def test_instrument_jaws_reverberate_and_shadow():
     jaws = [t for t in f.truth if t.kind == "jaw"]
     assert all(t.visible for t in jaws)
     img = f.image.astype(np.float64)
+    per_db = 255.0 / sc.probe.dynamic_range_db
     for t in jaws:
-        c, row = int(round(t.x_px)), int(round(t.y_px))
-        assert img[row - 1: row + 2, c - 1: c + 2].max() > 220
+        c, row = int(round(t.echo_x_px)), int(round(t.echo_y_px))
+        above = img[row - 30: row - 10, c - 1: c + 2].mean()  # heart wall above the jaw
+        assert img[row - 1: row + 2, c - 1: c + 2].max() > above + 20 * per_db  # >= 20 dB echo
         tail = img[row + 5: row + 15, c - 1: c + 2].mean()  # comet tail right below the jaw
-        above = img[row - 30: row - 10, c - 1: c + 2].mean()
         assert tail > above + 40
     # shadow: deep below each jaw, darker than tissue beside them at the same depth
     deep = slice(sc.probe.height_px - 60, sc.probe.height_px - 10)

@@ -8,7 +8,7 @@ import pytest
 from pipeline.cli import main
 from pipeline.detect import Detection, DetectorConfig, detect_blobs, estimate_grain_px
 from pipeline.track import Tracker, TrackerConfig
-from render import Renderer, load_scenario
+from render import Renderer
 
 
 def _gaussian_blob_image(centres, sigma=(1.5, 1.0), shape=(200, 240), seed=0, level=200, bg=40):
