@@ -101,19 +101,47 @@ def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
 
 
 def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
-                 grain_px: tuple[float, float] | None = None) -> list[Detection]:
-    """Detect bright blobs in an 8-bit B-mode ``image`` (rows, cols); strongest first."""
+                 grain_px: tuple[float, float] | None = None, regions=None) -> list[Detection]:
+    """Detect bright blobs in an 8-bit B-mode ``image`` (rows, cols); strongest first.
+
+    ``regions``: optional list of search windows ``(x0, y0, x1, y1)`` (px, inclusive-exclusive);
+    each is processed with a margin for the background statistics and only blobs centred inside
+    it are kept (the tracker's gates once its points are confirmed).
+    """
     img = np.asarray(image)
     if img.ndim != 2:
         raise ValueError(f"detect_blobs: expected a 2-D grayscale image, got shape {img.shape}")
     if img.dtype != np.uint8:
         raise ValueError(f"detect_blobs: expected 8-bit pixels, got {img.dtype}")
-    gx, gy = grain_px or config.grain_px or estimate_grain_px(img)
+    grain = grain_px or config.grain_px or estimate_grain_px(img)
+    if regions is None:
+        return _detect(img, config, grain)
+    h, w = img.shape
+    margin = config.background_px // 2 + config.window_px + 2
+    out: list[Detection] = []
+    for x0, y0, x1, y1 in regions:
+        x0, y0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
+        x1, y1 = min(int(np.ceil(x1)), w), min(int(np.ceil(y1)), h)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        cx0, cy0 = max(x0 - margin, 0), max(y0 - margin, 0)
+        crop = img[cy0: min(y1 + margin, h), cx0: min(x1 + margin, w)]
+        for d in _detect(crop, config, grain):
+            x, y = d.x + cx0, d.y + cy0
+            if x0 <= x < x1 and y0 <= y < y1 and not any((x - o.x) ** 2 + (y - o.y) ** 2 < config.min_distance_px**2 for o in out):
+                out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated))
+    out.sort(key=lambda d: -d.contrast_db)
+    return out
+
+
+def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float]) -> list[Detection]:
+    gx, gy = grain
     f = img.astype(np.float32)
     s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, 0.5), sigmaY=max(gy, 0.5), borderType=cv2.BORDER_REFLECT)
     # robust background: local median (blobs, pools and shadows do not inflate it) and one robust
     # spread of the filtered speckle around it (1.4826 MAD over the frame)
-    mu = cv2.medianBlur(np.clip(s + 0.5, 0, 255).astype(np.uint8), config.background_px).astype(np.float32)
+    ksize = min(config.background_px, (min(img.shape) - 1) | 1)
+    mu = cv2.medianBlur(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3)).astype(np.float32)
     dev = s - mu
     sd = max(1.4826 * float(np.median(np.abs(dev[::2, ::2]))), 1.0)
     per_db = 255.0 / config.dynamic_range_db

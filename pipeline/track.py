@@ -147,6 +147,20 @@ class Tracker:
         return True
 
     # --- per frame ------------------------------------------------------------------------------
+    def search_regions(self, min_half_px: float = 16.0, max_half_px: float = 64.0):
+        """Windows ``(x0, y0, x1, y1)`` around each point's next predicted position, 4 sigma of the
+        predicted covariance wide (clamped), once every point is confirmed or coasting; ``None``
+        (search the whole frame) while any point is tentative, merged or lost."""
+        if not self.tracks or any(not t.confirmed or t.lost for t in self.tracks):
+            return None
+        out = []
+        for t in self.tracks:
+            x = t.kf.F @ t.kf.x
+            p = t.kf.F @ t.kf.P @ t.kf.F.T + t.kf.Q
+            half = np.clip(4.0 * np.sqrt(np.maximum(np.diag(p)[:2], 0.0)) + 4.0, min_half_px, max_half_px)
+            out.append((x[0] - half[0], x[1] - half[1], x[0] + half[0] + 1, x[1] + half[1] + 1))
+        return out
+
     def update(self, dets: list[Detection]) -> list[PointEstimate]:
         """Advance one frame with this frame's detections; returns one estimate per point."""
         cfg = self.cfg

@@ -113,7 +113,7 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             t1 = time.perf_counter()
             if grain is None:
                 grain = estimate_grain_px(fr.image)
-            dets = detect_blobs(fr.image, detector, grain)
+            dets = detect_blobs(fr.image, detector, grain, tracker.search_regions())
             est = tracker.update(dets)
             res.track_seconds += time.perf_counter() - t1
         if truth_xy is not None:
