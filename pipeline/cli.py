@@ -115,6 +115,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--scene", default="strings", metavar="NAME|PATH", help="scenario (default: strings)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    b = bsub.add_parser("track", help="tracker accuracy over a matrix of rendered conditions, with baselines",
+                        description="Render seeded sequences with ground truth over a matrix of conditions "
+                                    "(contrast 5/10/20 dB over the speckle mean, separation down to merging, "
+                                    "static/slow/ramp/heartbeat motion, speckle decorrelation, reverberation, "
+                                    "dropout frames) and score the usvs tracker with and without Kalman smoothing "
+                                    "and a cv2.SimpleBlobDetector baseline on the same frames.")
+    b.add_argument("--frames", type=_positive_int, default=120, help="frames per condition (default: 120)")
+    b.add_argument("--conditions", nargs="+", default=None, metavar="NAME",
+                   help="run only these conditions (default: all)")
+    b.add_argument("--report", default=None, metavar="DIR",
+                   help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+    b.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
 
@@ -264,6 +277,19 @@ def _cmd_scenes(args) -> int:
 
 
 def _cmd_bench(args) -> int:
+    if args.bench == "track":
+        from .bench_track import bench_track, table
+
+        res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress)
+        if args.json:
+            print(json.dumps(res))
+        else:
+            print(table(res))
+            print(f"default condition: RMSE {res['rmse_px']:.3f} px (target 0.3), p95 {res['p95_px']:.3f} px "
+                  f"(0.7), detection rate {res['detection_rate']:.3f} (0.995), identity switches over the matrix "
+                  f"{res['id_switches']} (0), {res['fps']:.0f} frames/s (500); SimpleBlobDetector RMSE "
+                  f"{res['baseline_rmse_px']:.3f} px (ratio {res['baseline_rmse_px'] / res['rmse_px']:.2f}, target 2)")
+        return 0
     if args.bench != "render":
         build_parser().parse_args(["bench", "--help"])
         return 2

@@ -6,7 +6,7 @@ Pixel coordinates: ``x`` column, ``y`` row, pixel centres at integers (as the re
    autocorrelation unless given), which is the matched filter for a PSF-sized echo in speckle.
 2. Candidates: local maxima of the filtered image whose contrast to the local background (median
    over ``background_px``) exceeds ``min_sigma`` robust standard deviations of the filtered
-   speckle and ``min_contrast_db``.
+   speckle and ``min_contrast_db`` (lower thresholds inside the tracker's search windows).
 3. Refinement: weighted centroid of the linearised amplitude ``10^(gray DR / (255 * 20))`` minus
    the local background, over the pixels within ``region_db`` of the peak that are connected to it.
    A blob that extends along the beam further than an echo (a reverberation comet tail below a
@@ -31,8 +31,11 @@ class DetectorConfig:
 
     grain_px: tuple[float, float] | None = None  # speckle grain sigma (x, y); None = estimate
     background_px: int = 41
-    min_sigma: float = 4.0
+    min_sigma: float = 3.0  # whole-frame search
     min_contrast_db: float = 6.0
+    gate_min_sigma: float = 1.5  # inside the tracker's search windows, where the gate rules out clutter
+    gate_min_contrast_db: float = 3.0
+    max_per_gate: int = 4  # strongest candidates refined per search window
     region_db: float = 6.0
     window_px: int = 12
     min_distance_px: float = 3.0
@@ -57,6 +60,7 @@ class Detection:
     contrast_db: float
     area_px: int
     saturated: bool
+    strong: bool = True  # passes the whole-frame thresholds (else found only inside a search window)
 
 
 def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
@@ -115,7 +119,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         raise ValueError(f"detect_blobs: expected 8-bit pixels, got {img.dtype}")
     grain = grain_px or config.grain_px or estimate_grain_px(img)
     if regions is None:
-        return _detect(img, config, grain)
+        return _detect(img, config, grain, config.min_sigma, config.min_contrast_db, config.max_candidates)
     h, w = img.shape
     margin = config.background_px // 2 + config.window_px + 2
     out: list[Detection] = []
@@ -126,15 +130,17 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
             continue
         cx0, cy0 = max(x0 - margin, 0), max(y0 - margin, 0)
         crop = img[cy0: min(y1 + margin, h), cx0: min(x1 + margin, w)]
-        for d in _detect(crop, config, grain):
+        for d in _detect(crop, config, grain, config.gate_min_sigma, config.gate_min_contrast_db, config.max_per_gate):
             x, y = d.x + cx0, d.y + cy0
             if x0 <= x < x1 and y0 <= y < y1 and not any((x - o.x) ** 2 + (y - o.y) ** 2 < config.min_distance_px**2 for o in out):
-                out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated))
+                strong = d.contrast_db >= config.min_contrast_db and d.strong
+                out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated, strong))
     out.sort(key=lambda d: -d.contrast_db)
     return out
 
 
-def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float]) -> list[Detection]:
+def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float], min_sigma: float,
+            min_contrast_db: float, max_candidates: int) -> list[Detection]:
     gx, gy = grain
     f = img.astype(np.float32)
     s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, 0.5), sigmaY=max(gy, 0.5), borderType=cv2.BORDER_REFLECT)
@@ -145,7 +151,7 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float])
     dev = s - mu
     sd = max(1.4826 * float(np.median(np.abs(dev[::2, ::2]))), 1.0)
     per_db = 255.0 / config.dynamic_range_db
-    strong = (dev > config.min_sigma * sd) & (dev > config.min_contrast_db * per_db)
+    strong = (dev > min_sigma * sd) & (dev > min_contrast_db * per_db)
     if not strong.any():
         return []
     r = max(1, int(round(config.min_distance_px)))
@@ -153,28 +159,55 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float])
     peaks = (s >= cv2.dilate(s, kernel)) & strong
     ys, xs = np.nonzero(peaks)
     score = dev[ys, xs]
-    order = np.argsort(-score)
+    order = np.argsort(-score)[: 2 * max_candidates]
+    ys, xs = ys[order], xs[order]
+    dip = 1.0 * per_db  # two maxima are two blobs when the filtered image dips >= 1 dB between them
     out: list[Detection] = []
-    for i in order:
-        det = _refine(f, s, mu, int(xs[i]), int(ys[i]), config, gy)
+    for i in range(len(xs)):
+        rivals = [(int(xs[j]), int(ys[j])) for j in range(len(xs)) if j != i
+                  and abs(int(xs[j]) - int(xs[i])) <= 2 * config.window_px and abs(int(ys[j]) - int(ys[i])) <= 2 * config.window_px
+                  and _dips(s, int(xs[i]), int(ys[i]), int(xs[j]), int(ys[j]), dip)]
+        det = _refine(f, s, mu, int(xs[i]), int(ys[i]), config, (gx, gy), rivals,
+                      bool(dev[ys[i], xs[i]] > config.min_sigma * sd))
         if det is None:
             continue
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
         out.append(det)
-        if len(out) >= config.max_candidates:
+        if len(out) >= max_candidates:
             break
     return out
 
 
-def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain_y: float) -> Detection | None:
+def _dips(s, x0, y0, x1, y1, dip) -> bool:
+    """True when the filtered image falls by at least ``dip`` below the lower of two maxima
+    somewhere on the segment between them (they are two blobs, not one)."""
+    n = max(abs(x1 - x0), abs(y1 - y0))
+    if n < 2:
+        return False
+    t = np.linspace(0.0, 1.0, n + 1)
+    vals = s[np.round(y0 + t * (y1 - y0)).astype(int), np.round(x0 + t * (x1 - x0)).astype(int)]
+    return bool(vals.min() < min(vals[0], vals[-1]) - dip)
+
+
+def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True) -> Detection | None:
+    """Weighted centroid of the blob at the maximum (xc, yc); pixels nearer (in grain units) to a
+    rival maximum, separated from this one by a dip, belong to the rival's blob."""
+    grain_y = grain[1]
     h, w = f.shape
     win = cfg.window_px
     x0, x1 = max(xc - win, 0), min(xc + win + 1, w)
     y0, y1 = max(yc - win, 0), min(yc + win + 1, h)
     patch = s[y0:y1, x0:x1]
     peak = float(s[yc, xc])
-    mask = (patch >= peak - cfg.region_db * 255.0 / cfg.dynamic_range_db).astype(np.uint8)
+    mask = patch >= peak - cfg.region_db * 255.0 / cfg.dynamic_range_db
+    if rivals:
+        yy_, xx_ = np.mgrid[y0:y1, x0:x1]
+        gx_, gy_ = max(grain[0], 0.5), max(grain[1], 0.5)
+        own = ((xx_ - xc) / gx_) ** 2 + ((yy_ - yc) / gy_) ** 2
+        for rx, ry in rivals:
+            mask &= own <= ((xx_ - rx) / gx_) ** 2 + ((yy_ - ry) / gy_) ** 2
+    mask = mask.astype(np.uint8)
     n, labels = cv2.connectedComponents(mask, connectivity=8)
     lab = labels[yc - y0, xc - x0]
     if lab == 0:
@@ -219,4 +252,4 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain_y: float) -> Detection 
                     [(wgt * dx * dy).sum(), (wgt * dy * dy).sum()]]) / tot / n_eff
     cov += np.eye(2) * (1.0 / 12.0) / n_eff  # pixel quantisation
     contrast_db = (peak - float(mu[yc, xc])) * cfg.dynamic_range_db / 255.0
-    return Detection(mx, my, cov, contrast_db, int(region.sum()), bool(raw[region].max() >= 254.5))
+    return Detection(mx, my, cov, contrast_db, int(region.sum()), bool(raw[region].max() >= 254.5), strong)

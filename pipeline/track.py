@@ -1,16 +1,19 @@
 """Tracking a known number of points with one constant-velocity Kalman filter each (filterpy).
 
 State per point ``[x, y, vx, vy]`` (px, px/frame); measurement ``[x, y]`` with the detection's
-centroid covariance as ``R``.  Association: Mahalanobis distance of each detection to each
-track's prediction, gated at the chi-square quantile ``gate_chi2`` (2 dof), solved as an
-assignment problem (``scipy.optimize.linear_sum_assignment``).
+centroid covariance as ``R``.  Association: each detection is gated by its Mahalanobis distance
+to each track's prediction (chi-square quantile ``gate_chi2``, 2 dof); the gated pairs are
+assigned at least total negative log-likelihood ``d^2 + ln det S`` (a wide, coasting gate does
+not steal a sharp track's blob) with ``scipy.optimize.linear_sum_assignment``.
 
 Track state, per point and frame (explicit, never guessed):
-- ``tentative``: seen fewer than ``confirm_hits`` times in a row since it started;
+- ``tentative``: seen fewer than ``confirm_hits`` times in a row since it started (a seeded
+  point is confirmed by its first detection);
 - ``confirmed``: updated by a measurement this frame;
 - ``coasting``: no measurement this frame, prediction only (covariance grows);
-- ``merged``: the two points' gates share one blob and nothing else: neither is updated (the
-  midpoint is never reported as both points), both coast until they separate;
+- ``merged``: two points share one blob: neither is updated by it (the midpoint is never
+  reported as both points); the pair keeps its relative motion from before the merge while the
+  blob moves its midpoint, until the blobs separate;
 - ``lost``: coasting for more than ``max_coast`` frames; re-acquired by a detection within
   ``reacquire_px`` of the last estimate that no other track claims;
 - ``missing``: no usable frame (set by the caller for unreadable frames).
@@ -43,9 +46,10 @@ class TrackerConfig:
     confirm_hits: int = 3
     max_coast: int = 15
     reacquire_px: float = 25.0
-    init_search_px: float = 20.0  # seeded tracks: a seed is taken by a detection this close
+    init_search_px: float = 6.0  # seeded tracks: a seed is taken by a detection this close
     min_r_px2: float = 0.0025  # floor of the measurement variance (0.05 px)^2
     init_speed_px: float = 5.0  # prior std of the speed of a new track, px / frame
+    merge_px: float = 5.0  # two points predicted closer than this share one blob unless two are seen
 
     def __post_init__(self):
         if int(self.n_points) < 1:
@@ -139,8 +143,9 @@ class Tracker:
             picks = sorted(dets[:n], key=lambda d: (d.x, d.y))  # strongest n, numbered by column
         q = self.cfg.accel_std_px
         self.tracks = []
+        seeded = self._seeds is not None  # a seed vouches for the identity: confirmed at once
         for i, d in enumerate(picks):
-            t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=False)
+            t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=seeded)
             t.last_det = d
             t.raw_xy = np.array([d.x, d.y])
             self.tracks.append(t)
@@ -149,9 +154,15 @@ class Tracker:
     # --- per frame ------------------------------------------------------------------------------
     def search_regions(self, min_half_px: float = 16.0, max_half_px: float = 64.0):
         """Windows ``(x0, y0, x1, y1)`` around each point's next predicted position, 4 sigma of the
-        predicted covariance wide (clamped), once every point is confirmed or coasting; ``None``
-        (search the whole frame) while any point is tentative, merged or lost."""
-        if not self.tracks or any(not t.confirmed or t.lost for t in self.tracks):
+        predicted covariance wide (clamped), once every point is confirmed or coasting, or around
+        the seeds before the first frame; ``None`` (search the whole frame) while any point is
+        tentative or lost."""
+        if not self.tracks:
+            if self._seeds is None:
+                return None
+            r = self.cfg.init_search_px
+            return [(x - r, y - r, x + r + 1, y + r + 1) for x, y in self._seeds]
+        if any(not t.confirmed or t.lost for t in self.tracks):
             return None
         out = []
         for t in self.tracks:
@@ -168,24 +179,28 @@ class Tracker:
             if not self._initialise(dets):
                 return [PointEstimate(i, "tentative", np.nan, np.nan, np.full((2, 2), np.nan), None)
                         for i in range(cfg.n_points)]
-            return [self._estimate(t, "tentative", t.last_det) for t in self.tracks]
+            return [self._estimate(t, "confirmed" if t.confirmed else "tentative", t.last_det) for t in self.tracks]
         for t in self.tracks:
             t.kf.predict()
         n_t, n_d = len(self.tracks), len(dets)
-        cost = np.full((n_t, n_d), _BIG)
+        cost = np.full((n_t, n_d), _BIG)  # assignment cost; gated pairs stay _BIG
         in_gate = np.zeros((n_t, n_d), bool)
         for i, t in enumerate(self.tracks):
             hx = t.kf.x[:2]
             p = t.kf.P[:2, :2]
             for j, d in enumerate(dets):
+                if t.misses > 0 and not d.strong:
+                    continue  # a coasting or lost point re-acquires only on a clear blob
                 nu = np.array([d.x, d.y]) - hx
                 if t.lost:
                     ok = nu @ nu <= cfg.reacquire_px**2
                     c = float(nu @ nu)
                 else:
                     s = p + self._r(d)
-                    c = float(nu @ np.linalg.solve(s, nu))
-                    ok = c <= cfg.gate_chi2
+                    m2 = float(nu @ np.linalg.solve(s, nu))
+                    ok = m2 <= cfg.gate_chi2
+                    c = m2 + float(np.log(np.linalg.det(s)))  # negative log-likelihood: a wide gate
+                    # (a coasting track) does not steal a detection from a sharp one
                 if ok:
                     cost[i, j] = c
                     in_gate[i, j] = True
@@ -195,9 +210,21 @@ class Tracker:
             for i, j in zip(rows, cols):
                 if cost[i, j] < _BIG:
                     assigned[i] = j
-        # merged blobs: a track whose gate holds only a detection taken by another track, which in
-        # turn sees nothing else either: the two points share one blob; update neither
+        # merged blobs: two points predicted closer than a blob (``merge_px``) with a single
+        # detection between them, or a point whose gate holds only a detection taken by another
+        # point that sees nothing else either: update neither (never report the midpoint as both)
         merged = set()
+        for i in range(n_t):
+            for k in range(i + 1, n_t):
+                ti, tk = self.tracks[i], self.tracks[k]
+                if ti.lost or tk.lost:
+                    continue
+                sep = np.hypot(*(ti.kf.x[:2] - tk.kf.x[:2]))
+                if sep < cfg.merge_px:
+                    mid = 0.5 * (ti.kf.x[:2] + tk.kf.x[:2])
+                    near = [j for j, d in enumerate(dets) if np.hypot(d.x - mid[0], d.y - mid[1]) < sep / 2 + cfg.merge_px]
+                    if len(near) <= 1:
+                        merged.update((i, k))
         for i in range(n_t):
             if i in assigned or self.tracks[i].lost:
                 continue
@@ -205,10 +232,19 @@ class Tracker:
             for k, j in assigned.items():
                 if len(gate) and set(gate) <= {j} and set(np.nonzero(in_gate[k])[0]) <= {j}:
                     merged.update((i, k))
+        # a merged pair keeps its relative motion from before the merge; the one blob it makes
+        # moves the pair's midpoint (so both come out of a crossing on their own side)
+        blobs = [j for j in range(n_d) if any(in_gate[i, j] for i in merged)]
+        if merged and len(blobs) == 1:
+            d = dets[blobs[0]]
+            mid = np.mean([self.tracks[i].kf.x[:2] for i in merged], axis=0)
+            shift = np.array([d.x, d.y]) - mid
+            for i in merged:
+                self.tracks[i].kf.x[:2] += shift
         out = []
         for i, t in enumerate(self.tracks):
             if i in merged:
-                t.misses += 1
+                t.misses = min(t.misses + 1, cfg.max_coast)  # a merged point is not lost: it is seen
                 t.hits = 0
                 out.append(self._estimate(t, "merged", None))
                 continue

@@ -134,8 +134,8 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
 
 
 def _score(est, truth_xy, matched, res):
-    """Distance of each confirmed point to the truth it belongs to; an identity switch is a point
-    nearer to another truth point than to its own by more than 3 px."""
+    """Distance of each confirmed point to the truth it belongs to; an identity switch is the event
+    of a point coming 3 px nearer to another truth point than to its own (or going back)."""
     tr = np.array([[x, y] for x, y, v in truth_xy], dtype=np.float64)
     vis = np.array([v for _, _, v in truth_xy])
     if matched is None:
@@ -148,15 +148,22 @@ def _score(est, truth_xy, matched, res):
             matched = dict(zip(r.tolist(), c.tolist()))
         else:
             return None
+    owner = res.__dict__.setdefault("_owner", {})
     for e in est:
         j = matched.get(e.point)
         if j is None or not vis[j] or e.state not in ("confirmed", "coasting") or not np.isfinite(e.x):
             continue
         dists = np.hypot(tr[:, 0] - e.x, tr[:, 1] - e.y)
         own = dists[j]
-        others = [dists[k] for k in range(len(tr)) if k != j and vis[k]]
-        if others and min(others) + 3.0 < own:
+        now = j
+        others = [k for k in range(len(tr)) if k != j and vis[k]]
+        if others:
+            k = min(others, key=lambda k: dists[k])
+            if dists[k] + 3.0 < own:
+                now = k
+        if now != owner.get(e.point, j):  # an identity switch is an event, not every frame after it
             res.id_switches += 1
+        owner[e.point] = now
         if e.state == "confirmed":
             res.errors_px.append(float(own))
     return matched

@@ -1,0 +1,349 @@
+"""``usvs bench track``: tracker accuracy over a matrix of rendered conditions, with baselines.
+
+Every condition is a seeded sequence rendered with ground truth (720 x 576, 5 MHz cardiac probe,
+0.15 mm pixels, tissue speckle); all trackers run on the same frames:
+- ``usvs``: blob detection + Kalman tracking (the project's tracker),
+- ``usvs-raw``: the same detections and association, no Kalman smoothing,
+- ``simpleblob``: ``cv2.SimpleBlobDetector`` (bright blobs) with nearest-neighbour association.
+Scores are against the echo centre of each truth point (see ``render.bmode.TruthPoint``).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pinocchio as pin
+
+from render import Line, Probe, Renderer, Scene, tissue
+from render.scene import Reflector
+
+from .detect import DetectorConfig, detect_blobs, estimate_grain_px
+from .track import Tracker, TrackerConfig
+
+__all__ = ["Condition", "CONDITIONS", "bench_track", "MATCH_PX"]
+
+MATCH_PX = 3.0  # a reported point within this distance of its truth is a hit
+_SPECKLE_MEAN_OVER_RMS_DB = 20 * np.log10(np.sqrt(np.pi) / 2)  # Rayleigh mean / rms = 0.886
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One cell of the matrix: blob contrast over the speckle mean (dB), separation of the two
+    crossings (px), motion, out-of-plane decorrelation amplitude (mm), metal (comet tails and
+    shadows), dropout frames (every ``dropout_every`` frames, ``dropout_len`` blank frames)."""
+
+    name: str
+    contrast_db: float = 20.0
+    separation_px: float = 40.0
+    motion: str = "slow"  # static | slow | ramp | periodic | crossing
+    decorrelation_mm: float = 0.0
+    metal: bool = False
+    dropout_every: int = 0
+    dropout_len: int = 3
+
+
+CONDITIONS = (
+    Condition("default"),
+    Condition("contrast-10dB", contrast_db=10.0),
+    Condition("contrast-5dB", contrast_db=5.0),
+    Condition("static", motion="static"),
+    Condition("ramp", motion="ramp"),
+    Condition("heartbeat", motion="periodic"),
+    Condition("decorrelation", motion="slow", decorrelation_mm=1.5),
+    Condition("separation-8px", separation_px=8.0),
+    Condition("crossing", motion="crossing"),
+    Condition("reverberation", metal=True),
+    Condition("dropout", dropout_every=25),
+)
+
+_PROBE = Probe(width_px=720, height_px=576, pixel_size_m=(1.5e-4, 1.5e-4), center_frequency_hz=5e6,
+               fractional_bandwidth=0.6, f_number=2.0, elevation_fwhm_m=2.5e-3, tgc_db_cm_mhz=0.5,
+               noise_db=-90.0, gain_db=-8.0)
+
+
+def _scene(cond: Condition) -> Scene:
+    sx = _PROBE.pixel_size_m[0]
+    half = 0.5 * cond.separation_px * sx
+    if cond.motion == "crossing":  # lines leaning opposite ways: their crossings meet as the probe moves in z
+        dirs = ([0.25, 0.0, 1.0], [-0.25, 0.0, 1.0])
+        pts = ([-0.003, 0.0, 0.0], [0.003, 0.0, 0.0])
+    else:
+        dirs = ([0.05, 0.1, 1.0], [-0.05, 0.1, 1.0])
+        pts = ([-half, 0.0, 0.0], [half, 0.0, 0.0])
+    echo = cond.contrast_db - _SPECKLE_MEAN_OVER_RMS_DB
+    refl = tuple(Reflector(Line(p, d, f"p{i}"), "jaw" if cond.metal else "string", echo,
+                           1e-3 if cond.metal else 2e-4, metal=cond.metal)
+                 for i, (p, d) in enumerate(zip(pts, dirs)))
+    return Scene("bench", tissue(seed=11), refl)
+
+
+def _pose(cond: Condition, k: int) -> pin.SE3:
+    """Probe pose (image centre at the world origin, plane z = 0) at frame k."""
+    t = np.zeros(3)
+    sx = _PROBE.pixel_size_m[0]
+    if cond.motion == "slow":
+        t[:2] = 0.3 * sx * k * np.array([1.0, 0.5])  # 0.34 px / frame
+    elif cond.motion == "ramp":
+        t[:2] = 2.0 * sx * k * np.array([1.0, 0.5])  # 2.2 px / frame
+    elif cond.motion == "periodic":  # cardiac 1.2 Hz + respiration 0.25 Hz at 25 frames/s, in plane
+        w, r = 2 * np.pi * 1.2 * k / 25.0, 2 * np.pi * 0.25 * k / 25.0
+        t[:2] = [0.0015 * np.sin(w), 0.002 * np.sin(w) + 0.003 * np.sin(r)]
+    elif cond.motion == "crossing":
+        t[2] = -0.018 + 0.036 * k / 119.0  # crossings at x = +-3 mm -+ 0.25 z: they meet at z = 0
+    if cond.decorrelation_mm:
+        t[2] += 1e-3 * cond.decorrelation_mm * np.sin(2 * np.pi * k / 30.0)
+    return pin.SE3(np.eye(3), -t)  # the scene moves by +t in the image
+
+
+@dataclass
+class _Score:
+    errors: list = field(default_factory=list)
+    dxy: list = field(default_factory=list)
+    hits: int = 0
+    gt: int = 0
+    fp: int = 0
+    id_switches: int = 0
+    losses: int = 0
+    reacquire: list = field(default_factory=list)
+    latency: list = field(default_factory=list)
+    series: list = field(default_factory=list)  # (frame, point, error) for the plots
+    tracks: list = field(default_factory=list)  # (frame, point, x, y)
+
+
+class _SimpleBlob:
+    """``cv2.SimpleBlobDetector`` + nearest-neighbour association to the previous positions."""
+
+    def __init__(self, n_points: int, seeds):
+        p = cv2.SimpleBlobDetector_Params()
+        p.filterByColor, p.blobColor = True, 255
+        p.filterByArea, p.minArea, p.maxArea = True, 3, 400
+        p.filterByCircularity = p.filterByConvexity = p.filterByInertia = False
+        p.minThreshold, p.maxThreshold, p.thresholdStep = 120, 255, 10
+        self.det = cv2.SimpleBlobDetector_create(p)
+        self.pos = np.array(seeds, dtype=np.float64)
+
+    def update(self, image):
+        kps = self.det.detect(image)
+        pts = np.array([k.pt for k in kps]) if kps else np.zeros((0, 2))
+        out = []
+        used = set()
+        for i, (x, y) in enumerate(self.pos):
+            if len(pts):
+                d = np.hypot(pts[:, 0] - x, pts[:, 1] - y)
+                for j in used:
+                    d[j] = np.inf
+                j = int(np.argmin(d))
+                if d[j] < 15.0:
+                    used.add(j)
+                    self.pos[i] = pts[j]
+                    out.append(("confirmed", pts[j][0], pts[j][1]))
+                    continue
+            out.append(("coasting", x, y))
+        return out
+
+
+def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
+    key = (cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing")
+    if key not in renderer_cache:
+        renderer_cache[key] = Renderer(_PROBE, _scene(cond))
+    renderer = renderer_cache[key]
+    scores = {name: _Score() for name in ("usvs", "usvs-raw", "simpleblob")}
+    first = renderer.render(_pose(cond, 0), 0)
+    seeds = [(t.echo_x_px, t.echo_y_px) for t in first.truth]
+    trackers = {"usvs": Tracker(TrackerConfig(2, kalman=True), seeds),
+                "usvs-raw": Tracker(TrackerConfig(2, kalman=False), seeds),
+                "simpleblob": _SimpleBlob(2, seeds)}
+    grain = estimate_grain_px(first.image)
+    det_cfg = DetectorConfig()
+    lost_since = {name: {} for name in trackers}
+    prev_state = {name: {} for name in trackers}
+    owner = {name: {} for name in trackers}
+    for k in range(frames):
+        frame = first if k == 0 else renderer.render(_pose(cond, k), k)
+        image = frame.image
+        dropped = cond.dropout_every and k > 0 and k % cond.dropout_every < cond.dropout_len
+        if dropped:  # probe contact lost: a blank (shadowed) frame
+            image = (image // 8).astype(np.uint8)
+        truth = [(t.echo_x_px, t.echo_y_px, t.visible and not dropped) for t in frame.truth]
+        for name, tr in trackers.items():
+            t0 = time.perf_counter()
+            if name == "simpleblob":
+                est = tr.update(image)
+            else:
+                dets = detect_blobs(image, det_cfg, grain, tr.search_regions())
+                est = [(e.state, e.x, e.y) for e in tr.update(dets)]
+            sc = scores[name]
+            sc.latency.append(time.perf_counter() - t0)
+            _score_frame(sc, k, est, truth, lost_since[name], prev_state[name], owner[name])
+    return {name: _summary(sc) | {"_score": sc} for name, sc in scores.items()}
+
+
+def _score_frame(sc: _Score, k, est, truth, lost_since, prev_state, owner):
+    """Hits, misses, false positives; an identity switch is the event of a point taking another
+    truth point's place (nearest to it, 3 px nearer than to its own) or giving it back."""
+    tr = np.array([[x, y] for x, y, _ in truth])
+    vis = [v for _, _, v in truth]
+    for i, (state, x, y) in enumerate(est):
+        if state == "lost" and prev_state.get(i) != "lost":
+            sc.losses += 1
+            lost_since[i] = k
+        if state == "confirmed" and i in lost_since:
+            sc.reacquire.append(k - lost_since.pop(i))
+        prev_state[i] = state
+        reported = state == "confirmed" and np.isfinite(x)
+        if reported:
+            sc.tracks.append((k, i, x, y))
+        if not vis[i]:
+            if reported:
+                sc.fp += 1
+            continue
+        sc.gt += 1
+        if not reported:
+            continue
+        d = np.hypot(tr[:, 0] - x, tr[:, 1] - y)
+        others = [j for j in range(len(tr)) if j != i and vis[j]]
+        now = i
+        if others:
+            j = min(others, key=lambda j: d[j])
+            if d[j] + MATCH_PX < d[i]:
+                now = j
+        if now != owner.get(i, i):
+            sc.id_switches += 1
+        owner[i] = now
+        if d[i] <= MATCH_PX:
+            sc.hits += 1
+            sc.errors.append(float(d[i]))
+            sc.dxy.append((x - tr[i, 0], y - tr[i, 1]))
+            sc.series.append((k, i, float(d[i])))
+        else:
+            sc.fp += 1
+
+
+def _summary(sc: _Score) -> dict:
+    e = np.array(sc.errors) if sc.errors else np.array([np.nan])
+    dxy = np.array(sc.dxy) if sc.dxy else np.full((1, 2), np.nan)
+    px_mm = _PROBE.pixel_size_m[0] * 1e3
+    misses = sc.gt - sc.hits
+    lat = np.array(sc.latency)
+    return {
+        "rmse_px": float(np.sqrt(np.nanmean(e**2))), "mean_px": float(np.nanmean(e)),
+        "median_px": float(np.nanmedian(e)), "p95_px": float(np.nanpercentile(e, 95)), "max_px": float(np.nanmax(e)),
+        "rmse_mm": float(np.sqrt(np.nanmean(e**2)) * px_mm), "p95_mm": float(np.nanpercentile(e, 95) * px_mm),
+        "bias_x_px": float(np.nanmean(dxy[:, 0])), "bias_y_px": float(np.nanmean(dxy[:, 1])),
+        "detection_rate": sc.hits / sc.gt if sc.gt else float("nan"), "false_positives": sc.fp,
+        "id_switches": sc.id_switches, "track_losses": sc.losses,
+        "reacquire_frames": float(np.mean(sc.reacquire)) if sc.reacquire else None,
+        "mota": 1.0 - (misses + sc.fp + sc.id_switches) / sc.gt if sc.gt else float("nan"),
+        "motp_px": float(np.nanmean(e)),
+        "latency_ms_median": float(np.median(lat) * 1e3), "latency_ms_p99": float(np.percentile(lat, 99) * 1e3),
+        "fps": float(1.0 / np.mean(lat)),
+    }
+
+
+def bench_track(frames: int = 120, conditions=None, report: str | Path | None = None, progress: bool = True) -> dict:
+    """Run the matrix; returns the JSON-able result (and writes ``report`` when given)."""
+    from tqdm import tqdm
+
+    conds = [c for c in CONDITIONS if conditions is None or c.name in conditions]
+    unknown = set(conditions or ()) - {c.name for c in CONDITIONS}
+    if unknown:
+        raise ValueError(f"bench track: unknown condition(s) {', '.join(sorted(unknown))}; "
+                         f"known: {', '.join(c.name for c in CONDITIONS)}")
+    cache: dict = {}
+    rows = []
+    raw = {}
+    for cond in tqdm(conds, desc="bench track", unit="condition", disable=not progress, leave=False):
+        res = _run_condition(cond, frames, cache)
+        raw[cond.name] = res
+        for name, r in res.items():
+            rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
+    by = {(r["condition"], r["tracker"]): r for r in rows}
+    default = "default" if ("default", "usvs") in by else conds[0].name
+    ours = by[(default, "usvs")]
+    out = {
+        "bench": "track", "frames_per_condition": frames, "image_size": [_PROBE.width_px, _PROBE.height_px],
+        "rmse_px": ours["rmse_px"], "p95_px": ours["p95_px"], "detection_rate": ours["detection_rate"],
+        "id_switches": int(sum(r["id_switches"] for r in rows if r["tracker"] == "usvs")),
+        "fps": ours["fps"], "baseline_rmse_px": by[(default, "simpleblob")]["rmse_px"],
+        "raw_rmse_px": by[(default, "usvs-raw")]["rmse_px"],
+        "targets": {"rmse_px": 0.3, "p95_px": 0.7, "detection_rate": 0.995, "id_switches": 0, "fps": 500,
+                    "baseline_ratio": 2.0},
+        "conditions": rows,
+    }
+    if report is not None:
+        _write_report(Path(report), out, raw, cache)
+    return out
+
+
+def table(result: dict) -> str:
+    """The result as one Markdown table."""
+    cols = ["condition", "tracker", "rmse_px", "p95_px", "max_px", "bias_x_px", "bias_y_px", "detection_rate",
+            "false_positives", "id_switches", "track_losses", "mota", "motp_px", "latency_ms_median", "fps"]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in result["conditions"]:
+        cells = []
+        for c in cols:
+            v = r[c]
+            cells.append(f"{v:.3f}" if isinstance(v, float) else str(v))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise ValueError("bench track --report needs matplotlib: pip install 'usvs[bench]'") from None
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "track_bench.md").write_text(table(out) + "\n")
+    (folder / "track_bench.json").write_text(json.dumps(out, indent=1))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for cname, res in raw.items():
+        e = np.sort(res["usvs"]["_score"].errors)
+        if e.size:
+            ax.plot(e, np.arange(1, e.size + 1) / e.size, label=cname)
+    ax.set_xlabel("error (px)")
+    ax.set_ylabel("fraction of tracked points")
+    ax.set_title("usvs tracker: error CDF per condition")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(folder / "error_cdf.png", dpi=110)
+    plt.close(fig)
+    cname = "heartbeat" if "heartbeat" in raw else next(iter(raw))
+    cond = next(c for c in CONDITIONS if c.name == cname)
+    key = (cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing")
+    frame = cache[key].render(_pose(cond, 0), 0)
+    fig, ax = plt.subplots(figsize=(8, 6.4))
+    ax.imshow(frame.image, cmap="gray")
+    for name, color in (("usvs", "tab:orange"), ("simpleblob", "tab:blue")):
+        tr = np.array(raw[cname][name]["_score"].tracks)
+        for i in (0, 1):
+            if tr.size:
+                sel = tr[tr[:, 1] == i]
+                ax.plot(sel[:, 2], sel[:, 3], ".", ms=1.5, color=color, label=f"{name} p{i}")
+    ax.set_title(f"tracked trajectories, condition '{cname}' (first frame behind)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(folder / "trajectories.png", dpi=110)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for name in ("usvs", "usvs-raw", "simpleblob"):
+        s = np.array(raw["default" if "default" in raw else cname][name]["_score"].series)
+        if s.size:
+            ax.plot(s[:, 0], s[:, 2], ".", ms=2, label=name)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("error (px)")
+    ax.set_title("error over time, default condition")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(folder / "error_over_time.png", dpi=110)
+    plt.close(fig)
