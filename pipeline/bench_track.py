@@ -112,6 +112,7 @@ class _Score:
     latency: list = field(default_factory=list)
     series: list = field(default_factory=list)  # (frame, point, error) for the plots
     tracks: list = field(default_factory=list)  # (frame, point, x, y)
+    truths: list = field(default_factory=list)  # (frame, point, x, y) of visible truth
 
 
 class _SimpleBlob:
@@ -187,6 +188,9 @@ def _score_frame(sc: _Score, k, est, truth, lost_since, prev_state, owner):
     truth point's place (nearest to it, 3 px nearer than to its own) or giving it back."""
     tr = np.array([[x, y] for x, y, _ in truth])
     vis = [v for _, _, v in truth]
+    for i, (tx, ty, v) in enumerate(truth):
+        if v:
+            sc.truths.append((k, i, tx, ty))
     for i, (state, x, y) in enumerate(est):
         if state == "lost" and prev_state.get(i) != "lost":
             sc.losses += 1
@@ -323,13 +327,21 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
     frame = cache[key].render(_pose(cond, 0), 0)
     fig, ax = plt.subplots(figsize=(8, 6.4))
     ax.imshow(frame.image, cmap="gray")
+    truths = np.array(raw[cname]["usvs"]["_score"].truths)
+    for i in (0, 1):
+        sel = truths[truths[:, 1] == i] if truths.size else truths
+        if sel.size:
+            ax.plot(sel[:, 2], sel[:, 3], "-", lw=1.0, color="yellow", label="truth" if i == 0 else None)
     for name, color in (("usvs", "tab:orange"), ("simpleblob", "tab:blue")):
         tr = np.array(raw[cname][name]["_score"].tracks)
         for i in (0, 1):
             if tr.size:
                 sel = tr[tr[:, 1] == i]
-                ax.plot(sel[:, 2], sel[:, 3], ".", ms=1.5, color=color, label=f"{name} p{i}")
-    ax.set_title(f"tracked trajectories, condition '{cname}' (first frame behind)")
+                ax.plot(sel[:, 2], sel[:, 3], ".", ms=2, color=color, label=f"{name} p{i}")
+    if truths.size:
+        ax.set_xlim(truths[:, 2].min() - 40, truths[:, 2].max() + 40)
+        ax.set_ylim(truths[:, 3].max() + 40, truths[:, 3].min() - 40)
+    ax.set_title(f"true and tracked trajectories, condition '{cname}' (first frame behind)")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(folder / "trajectories.png", dpi=110)

@@ -130,7 +130,9 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
             continue
         cx0, cy0 = max(x0 - margin, 0), max(y0 - margin, 0)
         crop = img[cy0: min(y1 + margin, h), cx0: min(x1 + margin, w)]
-        for d in _detect(crop, config, grain, config.gate_min_sigma, config.gate_min_contrast_db, config.max_per_gate):
+        inner = (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0)
+        for d in _detect(crop, config, grain, config.gate_min_sigma, config.gate_min_contrast_db, config.max_per_gate,
+                         inner):
             x, y = d.x + cx0, d.y + cy0
             if x0 <= x < x1 and y0 <= y < y1 and not any((x - o.x) ** 2 + (y - o.y) ** 2 < config.min_distance_px**2 for o in out):
                 strong = d.contrast_db >= config.min_contrast_db and d.strong
@@ -140,7 +142,8 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
 
 
 def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float], min_sigma: float,
-            min_contrast_db: float, max_candidates: int) -> list[Detection]:
+            min_contrast_db: float, max_candidates: int, inner=None) -> list[Detection]:
+    """Candidates of ``img`` (maxima inside ``inner`` = (x0, y0, x1, y1) only, when given)."""
     gx, gy = grain
     f = img.astype(np.float32)
     s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, 0.5), sigmaY=max(gy, 0.5), borderType=cv2.BORDER_REFLECT)
@@ -157,6 +160,10 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     r = max(1, int(round(config.min_distance_px)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     peaks = (s >= cv2.dilate(s, kernel)) & strong
+    if inner is not None:
+        keep = np.zeros_like(peaks)
+        keep[inner[1]: inner[3], inner[0]: inner[2]] = True
+        peaks &= keep
     ys, xs = np.nonzero(peaks)
     score = dev[ys, xs]
     order = np.argsort(-score)[: 2 * max_candidates]

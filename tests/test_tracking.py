@@ -181,3 +181,20 @@ def test_track_multipage_tiff_and_video(tmp_path, capsys):
     w.release()
     assert main(["track", str(vid), "--out", str(tmp_path / "b.csv"), "--json", "--no-progress"]) == 0
     assert json.loads(capsys.readouterr().out)["frames"] == 8
+
+
+def test_bench_track_report_and_json(tmp_path, capsys):
+    report = tmp_path / "rep"
+    assert main(["bench", "track", "--frames", "12", "--conditions", "default", "separation-8px", "--report",
+                 str(report), "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("rmse_px", "p95_px", "detection_rate", "id_switches", "fps", "baseline_rmse_px", "conditions"):
+        assert key in res
+    names = {(r["condition"], r["tracker"]) for r in res["conditions"]}
+    assert names == {(c, t) for c in ("default", "separation-8px") for t in ("usvs", "usvs-raw", "simpleblob")}
+    assert res["rmse_px"] < 0.5 and res["detection_rate"] > 0.9
+    assert res["baseline_rmse_px"] > 2 * res["rmse_px"]
+    for name in ("track_bench.md", "track_bench.json", "error_cdf.png", "trajectories.png", "error_over_time.png"):
+        assert (report / name).stat().st_size > 0
+    assert main(["bench", "track", "--conditions", "nosuch", "--frames", "2"]) == 2
+    assert "unknown condition" in capsys.readouterr().err
