@@ -1,5 +1,12 @@
-"""usvs.control: the brain.  Features, interaction matrices, control laws, estimators, robot layer.
+"""usvs.control: the brain.  Features, interaction matrices, control laws, estimators.
 
-Pure functions over numpy arrays; it never imports ``render`` or ``pipeline``.  The probe-guidance
-(Krupa & Chaumette 2006) and instrument-guidance (Vitrani et al. 2007) controllers land here.
+Pure functions and small classes over numpy arrays (rigid-body algebra through pinocchio); it never
+imports ``render`` or ``pipeline``.
 """
+from .estimation import LineRLS
+from .features import metric_from_pixel, pixel_from_metric, point_interaction, stacked_interaction
+from .law import LawResult, pinv_rank, redundancy_law, theta_u
+from .screw import ee_screw_from_probe_screw
+
+__all__ = ["LineRLS", "metric_from_pixel", "pixel_from_metric", "point_interaction", "stacked_interaction",
+           "LawResult", "pinv_rank", "redundancy_law", "theta_u", "ee_screw_from_probe_screw"]

@@ -1,0 +1,50 @@
+"""On-line estimation of a line's direction by recursive least squares (Krupa & Chaumette 2006,
+eqs. 25-33).
+
+In a frame ``F_f`` fixed to the scene (the probe frame frozen at the start, ``F_f = F_s(t=0)``)
+the line is ``x = a z + c``, ``y = b z + d`` (eq. 25); each measured point ``^fP = (x, y, z)`` gives
+``Y = (x, y) = Phi^T theta`` with ``Phi^T = [[z, 0, 1, 0], [0, z, 0, 1]]`` (eqs. 26-27).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["LineRLS"]
+
+
+class LineRLS:
+    """Recursive least squares of ``theta = (a, b, c, d)`` (eqs. 30-31), ``F_0 = f0 I``."""
+
+    def __init__(self, theta0=(1.0, 1.0, 1.0, 1.0), f0: float = 1e8):
+        self.theta = np.asarray(theta0, dtype=np.float64).copy()
+        if self.theta.shape != (4,) or not np.all(np.isfinite(self.theta)):
+            raise ValueError(f"LineRLS theta0: expected 4 finite numbers, got {theta0}")
+        if not f0 > 0:
+            raise ValueError(f"LineRLS f0: must be > 0, got {f0}")
+        self.F = np.eye(4) * float(f0)
+        self.n = 0
+
+    def update(self, p_f) -> np.ndarray:
+        """Add a point ``^fP`` (3, m) of the line; returns the new ``theta``.
+
+        ``theta_k = theta_{k-1} + F_k Phi (Y - Phi^T theta_{k-1})`` with
+        ``F_k^-1 = F_{k-1}^-1 + Phi Phi^T`` (eqs. 30-31), written with the matrix inversion lemma.
+        """
+        x, y, z = (float(c) for c in p_f)
+        if not np.isfinite([x, y, z]).all():
+            raise ValueError(f"LineRLS.update: non-finite point {p_f}")
+        phi = np.array([[z, 0.0], [0.0, z], [1.0, 0.0], [0.0, 1.0]])  # Phi (4 x 2)
+        Y = np.array([x, y])
+        S = np.eye(2) + phi.T @ self.F @ phi
+        K = self.F @ phi @ np.linalg.inv(S)
+        self.F = self.F - K @ phi.T @ self.F
+        self.F = 0.5 * (self.F + self.F.T)
+        # F_k Phi (Y - Phi^T theta) with F_k = F_{k-1} - K Phi^T F_{k-1}  equals  K (Y - Phi^T theta)
+        self.theta = self.theta + K @ (Y - phi.T @ self.theta)
+        self.n += 1
+        return self.theta
+
+    def direction_f(self) -> np.ndarray:
+        """``^fu = (a, b, 1) / |(a, b, 1)|`` (eq. 32)."""
+        u = np.array([self.theta[0], self.theta[1], 1.0])
+        return u / np.linalg.norm(u)

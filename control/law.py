@@ -1,0 +1,68 @@
+"""Redundancy-formalism control law of Krupa & Chaumette 2006 (eqs. 19-24).
+
+``v = -lambda (L^+ e_1 + (I - L^+ L) g)`` (eqs. 19-20 with ``dg/dt = 0``), ``L`` the estimated
+interaction matrix, ``e_1 = s - s*`` (eq. 18), ``g = (0, 0, 0, theta u)`` the gradient of the
+secondary cost ``h = |theta u|^2 / 2`` (eqs. 23-24).  Sign: the law reduces ``theta u`` when it is
+the rotation vector of ``^{s*}R_s = ^0R_{s*}^T ^0R_s`` (desired to current); with the paper's
+``^sR_{s*}`` as printed in eq. (22) the secondary task would push the probe away from the desired
+orientation (checked numerically in the tests).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+__all__ = ["LawResult", "redundancy_law", "theta_u", "pinv_rank"]
+
+
+def theta_u(rot: np.ndarray) -> np.ndarray:
+    """Rotation vector ``theta u`` of a rotation matrix (eq. 22), via pinocchio's log3."""
+    r = np.asarray(rot, dtype=np.float64)
+    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        raise ValueError("theta_u: expected a finite 3x3 rotation matrix")
+    return pin.log3(r)
+
+
+def pinv_rank(mat: np.ndarray, rank: int | None = None, rcond: float = 1e-9) -> tuple[np.ndarray, int]:
+    """Moore-Penrose pseudo-inverse keeping at most ``rank`` singular values (all above
+    ``rcond * s_max`` when None); returns (pinv, rank used)."""
+    u, s, vt = np.linalg.svd(mat, full_matrices=False)
+    keep = s > rcond * (s[0] if s.size else 0.0)
+    if rank is not None:
+        keep &= np.arange(s.size) < rank
+    inv_s = np.where(keep, 1.0 / np.where(keep, s, 1.0), 0.0)
+    return (vt.T * inv_s) @ u.T, int(keep.sum())
+
+
+@dataclass(frozen=True)
+class LawResult:
+    """One control step: screw ``v`` (6, probe frame), error ``e1``, ``L``, ``L^+``, the rank used,
+    the projector ``I - L^+ L``, and whether the secondary task was active."""
+
+    v: np.ndarray
+    e1: np.ndarray
+    L: np.ndarray
+    L_pinv: np.ndarray
+    rank: int
+    projector: np.ndarray
+    secondary: bool
+
+
+def redundancy_law(L: np.ndarray, e1: np.ndarray, gain: float, theta_u_err: np.ndarray | None = None,
+                   rank: int | None = None) -> LawResult:
+    """Eq. (20): ``v = -gain (L^+ e1 + (I - L^+ L) g)``, ``g = (0, theta_u_err)`` or 0 when None."""
+    L = np.asarray(L, dtype=np.float64)
+    e1 = np.asarray(e1, dtype=np.float64)
+    if L.ndim != 2 or L.shape[1] != 6 or e1.shape != (L.shape[0],):
+        raise ValueError(f"redundancy_law: L must be (m, 6) and e1 (m,), got {L.shape} and {e1.shape}")
+    if not (np.all(np.isfinite(L)) and np.all(np.isfinite(e1))):
+        raise ValueError("redundancy_law: non-finite interaction matrix or error")
+    L_pinv, r = pinv_rank(L, rank)
+    proj = np.eye(6) - L_pinv @ L
+    g = np.zeros(6)
+    if theta_u_err is not None:
+        g[3:] = theta_u_err
+    v = -gain * (L_pinv @ e1 + proj @ g)
+    return LawResult(v, e1, L, L_pinv, r, proj, theta_u_err is not None)
