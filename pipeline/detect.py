@@ -160,6 +160,9 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     r = max(1, int(round(config.min_distance_px)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     peaks = (s >= cv2.dilate(s, kernel)) & strong
+    ays, axs = np.nonzero(peaks)  # the strongest maxima anywhere: the rivals of a candidate's blob
+    top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]
+    ays, axs = ays[top], axs[top]
     if inner is not None:
         keep = np.zeros_like(peaks)
         keep[inner[1]: inner[3], inner[0]: inner[2]] = True
@@ -169,11 +172,12 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     order = np.argsort(-score)[: 2 * max_candidates]
     ys, xs = ys[order], xs[order]
     dip = 1.0 * per_db  # two maxima are two blobs when the filtered image dips >= 1 dB between them
+    reach = 2 * config.window_px
     out: list[Detection] = []
     for i in range(len(xs)):
-        rivals = [(int(xs[j]), int(ys[j])) for j in range(len(xs)) if j != i
-                  and abs(int(xs[j]) - int(xs[i])) <= 2 * config.window_px and abs(int(ys[j]) - int(ys[i])) <= 2 * config.window_px
-                  and _dips(s, int(xs[i]), int(ys[i]), int(xs[j]), int(ys[j]), dip)]
+        xi, yi = int(xs[i]), int(ys[i])
+        near = (np.abs(axs - xi) <= reach) & (np.abs(ays - yi) <= reach) & ((axs != xi) | (ays != yi))
+        rivals = [(int(x), int(y)) for x, y in zip(axs[near], ays[near]) if _dips(s, xi, yi, int(x), int(y), dip)]
         det = _refine(f, s, mu, int(xs[i]), int(ys[i]), config, (gx, gy), rivals,
                       bool(dev[ys[i], xs[i]] > config.min_sigma * sd))
         if det is None:
@@ -192,8 +196,8 @@ def _dips(s, x0, y0, x1, y1, dip) -> bool:
     n = max(abs(x1 - x0), abs(y1 - y0))
     if n < 2:
         return False
-    t = np.linspace(0.0, 1.0, n + 1)
-    vals = s[np.round(y0 + t * (y1 - y0)).astype(int), np.round(x0 + t * (x1 - x0)).astype(int)]
+    k = np.arange(n + 1)
+    vals = s[(y0 + (k * (y1 - y0) + n // 2) // n), (x0 + (k * (x1 - x0) + n // 2) // n)]
     return bool(vals.min() < min(vals[0], vals[-1]) - dip)
 
 

@@ -45,11 +45,14 @@ class TrackerConfig:
     gate_chi2: float = 13.8  # 99.9 % quantile of chi-square with 2 dof
     confirm_hits: int = 3
     max_coast: int = 15
-    reacquire_px: float = 25.0
+    reacquire_px: float = 60.0
+    contrast_drop_db: float = 10.0  # a point ignores blobs this much fainter than its own
     init_search_px: float = 6.0  # seeded tracks: a seed is taken by a detection this close
     min_r_px2: float = 0.0025  # floor of the measurement variance (0.05 px)^2
     init_speed_px: float = 5.0  # prior std of the speed of a new track, px / frame
     merge_px: float = 5.0  # two points predicted closer than this share one blob unless two are seen
+    motion_noise: float = 0.5  # relative error of a commanded image motion (update(motion_px=...))
+    motion_noise_px: float = 0.5
 
     def __post_init__(self):
         if int(self.n_points) < 1:
@@ -96,6 +99,7 @@ class _Track:
         self.lost = False
         self.last_det: Detection | None = None
         self.raw_xy = kf.x[:2].copy()
+        self.contrast_db: float | None = None  # running mean of the matched blobs' contrast
 
 
 class Tracker:
@@ -148,6 +152,7 @@ class Tracker:
             t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=seeded)
             t.last_det = d
             t.raw_xy = np.array([d.x, d.y])
+            t.contrast_db = d.contrast_db
             self.tracks.append(t)
         return True
 
@@ -172,16 +177,46 @@ class Tracker:
             out.append((x[0] - half[0], x[1] - half[1], x[0] + half[0] + 1, x[1] + half[1] + 1))
         return out
 
-    def update(self, dets: list[Detection]) -> list[PointEstimate]:
-        """Advance one frame with this frame's detections; returns one estimate per point."""
+    def update(self, dets: list[Detection], motion_px=None, predicted_px=None,
+               predicted_sigma_px: float = 2.0) -> list[PointEstimate]:
+        """Advance one frame with this frame's detections; returns one estimate per point.
+
+        ``motion_px``: optional (n_points, 2) image displacement expected since the last frame
+        (a servo loop's commanded motion, ``L v dt``): it replaces the constant-velocity
+        prediction (control input of the Kalman filter), with a prediction noise of
+        ``motion_noise * |motion| + motion_noise_px`` per axis.
+        ``predicted_px``: optional (n_points, 2) positions predicted by a model of the scene (a
+        servo loop's estimated lines): where finite, they replace the prediction, with standard
+        deviation ``predicted_sigma_px`` (identities through merges follow the model).
+        """
         cfg = self.cfg
         if not self.tracks:
             if not self._initialise(dets):
                 return [PointEstimate(i, "tentative", np.nan, np.nan, np.full((2, 2), np.nan), None)
                         for i in range(cfg.n_points)]
             return [self._estimate(t, "confirmed" if t.confirmed else "tentative", t.last_det) for t in self.tracks]
-        for t in self.tracks:
-            t.kf.predict()
+        if motion_px is not None:
+            motion = np.asarray(motion_px, dtype=np.float64).reshape(len(self.tracks), 2)
+            for t, m in zip(self.tracks, motion):
+                m = np.where(np.isfinite(m), m, 0.0)
+                t.kf.x[2:] = 0.0  # the commanded motion, not a velocity, moves the point
+                t.kf.P[2:, :] = 0.0
+                t.kf.P[:, 2:] = 0.0
+                t.kf.P[2:, 2:] = np.eye(2) * 1e-6
+                t.kf.predict()
+                t.kf.x[:2] += m
+                sig = cfg.motion_noise * float(np.hypot(*m)) + cfg.motion_noise_px
+                t.kf.P[:2, :2] += np.eye(2) * sig * sig
+        else:
+            for t in self.tracks:
+                t.kf.predict()
+        if predicted_px is not None:
+            pred = np.asarray(predicted_px, dtype=np.float64).reshape(len(self.tracks), 2)
+            for t, q in zip(self.tracks, pred):
+                if np.all(np.isfinite(q)):
+                    t.kf.x[:2] = q
+                    t.kf.x[2:] = 0.0
+                    t.kf.P = np.diag([predicted_sigma_px**2, predicted_sigma_px**2, 1e-6, 1e-6])
         n_t, n_d = len(self.tracks), len(dets)
         cost = np.full((n_t, n_d), _BIG)  # assignment cost; gated pairs stay _BIG
         in_gate = np.zeros((n_t, n_d), bool)
@@ -191,6 +226,8 @@ class Tracker:
             for j, d in enumerate(dets):
                 if t.misses > 0 and not d.strong:
                     continue  # a coasting or lost point re-acquires only on a clear blob
+                if t.contrast_db is not None and d.contrast_db < t.contrast_db - cfg.contrast_drop_db:
+                    continue  # appearance gate: much fainter than this point's blob
                 nu = np.array([d.x, d.y]) - hx
                 if t.lost:
                     ok = nu @ nu <= cfg.reacquire_px**2
@@ -210,8 +247,8 @@ class Tracker:
             for i, j in zip(rows, cols):
                 if cost[i, j] < _BIG:
                     assigned[i] = j
-        # merged blobs: two points predicted closer than a blob (``merge_px``) with a single
-        # detection between them, or a point whose gate holds only a detection taken by another
+        # merged blobs: two points predicted closer than a blob (``merge_px``), or a point whose
+        # gate holds only a detection taken by another
         # point that sees nothing else either: update neither (never report the midpoint as both)
         merged = set()
         for i in range(n_t):
@@ -219,12 +256,8 @@ class Tracker:
                 ti, tk = self.tracks[i], self.tracks[k]
                 if ti.lost or tk.lost:
                     continue
-                sep = np.hypot(*(ti.kf.x[:2] - tk.kf.x[:2]))
-                if sep < cfg.merge_px:
-                    mid = 0.5 * (ti.kf.x[:2] + tk.kf.x[:2])
-                    near = [j for j, d in enumerate(dets) if np.hypot(d.x - mid[0], d.y - mid[1]) < sep / 2 + cfg.merge_px]
-                    if len(near) <= 1:
-                        merged.update((i, k))
+                if np.hypot(*(ti.kf.x[:2] - tk.kf.x[:2])) < cfg.merge_px:
+                    merged.update((i, k))  # closer than a blob: they cannot be told apart
         for i in range(n_t):
             if i in assigned or self.tracks[i].lost:
                 continue
@@ -235,8 +268,8 @@ class Tracker:
         # a merged pair keeps its relative motion from before the merge; the one blob it makes
         # moves the pair's midpoint (so both come out of a crossing on their own side)
         blobs = [j for j in range(n_d) if any(in_gate[i, j] for i in merged)]
-        if merged and len(blobs) == 1:
-            d = dets[blobs[0]]
+        if merged and blobs:
+            d = max((dets[j] for j in blobs), key=lambda d: d.contrast_db)
             mid = np.mean([self.tracks[i].kf.x[:2] for i in merged], axis=0)
             shift = np.array([d.x, d.y]) - mid
             for i in merged:
@@ -259,6 +292,7 @@ class Tracker:
                 t.hits += 1
                 t.last_det = d
                 t.raw_xy = np.array([d.x, d.y])
+                t.contrast_db = d.contrast_db if t.contrast_db is None else 0.8 * t.contrast_db + 0.2 * d.contrast_db
                 if t.hits >= cfg.confirm_hits:
                     t.confirmed = True
                 out.append(self._estimate(t, "confirmed" if t.confirmed else "tentative", d))

@@ -435,7 +435,8 @@ class Renderer:
                          amp.astype(np.float64), inv[0], inv[1], half)
 
     def _plane_samples(self, plane, R, t):
-        """A flat interface: its cuts at several elevations z_j, weighted by the beam profile."""
+        """A flat interface: its cuts at several elevations z_j, weighted by the beam profile, each
+        sampled along its in-plane line inside the image area only (lateral PSF steps)."""
         n = R @ np.asarray(plane.normal, dtype=np.float64)
         n /= np.linalg.norm(n)
         d = float(n @ (R @ np.asarray(plane.point_m, dtype=np.float64) + t))
@@ -443,21 +444,26 @@ class Renderer:
         if inplane < 1e-6:
             return None
         x0, x1, y0, y1 = self.probe.extent_m
-        zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, 19)
+        margin = 0.005
+        zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, 9)
         dz = zs[1] - zs[0]
         direction = np.array([-n[1], n[0]]) / inplane
-        step = 0.4 * self.sigma_ax
-        half_len = np.hypot(x1 - x0, y1 - y0)
-        s = np.arange(-half_len, half_len, step)
+        step = 0.4 * min(self.sigma_grid[0] if self.probe.geometry == "linear" else self.sigma_ax * 4, 1e-3)
         level = self.tissue_rms * 10 ** (plane.echo_db / 20.0) / (np.sqrt(2 * np.pi) * self.sigma_el)
         out_x, out_y, out_a = [], [], []
         for z in zs:
             foot = n[:2] * (d - n[2] * z) / inplane**2
-            pts = foot[None, :] + s[:, None] * direction[None, :]
-            keep = (pts[:, 0] > x0 - 0.005) & (pts[:, 0] < x1 + 0.005) & (pts[:, 1] > y0 - 0.005) & (pts[:, 1] < y1 + 0.005)
-            if not keep.any():
+            s_lo, s_hi = -np.inf, np.inf  # clip foot + s direction to the image rectangle
+            for axis, (lo, hi) in ((0, (x0 - margin, x1 + margin)), (1, (y0 - margin, y1 + margin))):
+                if abs(direction[axis]) > 1e-12:
+                    a1, a2 = (lo - foot[axis]) / direction[axis], (hi - foot[axis]) / direction[axis]
+                    s_lo, s_hi = max(s_lo, min(a1, a2)), min(s_hi, max(a1, a2))
+                elif not lo <= foot[axis] <= hi:
+                    s_lo, s_hi = 1.0, 0.0
+            if not s_hi > s_lo:
                 continue
-            pts = pts[keep]
+            s = np.arange(s_lo, s_hi, step)
+            pts = foot[None, :] + s[:, None] * direction[None, :]
             bx, by = self._beam_direction(pts[:, 0], pts[:, 1])
             specular = np.abs(n[0] * bx + n[1] * by) ** 4  # a smooth floor echoes where it faces the beam
             out_x.append(pts[:, 0]), out_y.append(pts[:, 1])

@@ -22,7 +22,7 @@ __all__ = ["Scenario", "load_scenario", "builtin_scenarios", "SCENE_DIR"]
 SCENE_DIR = Path(__file__).parent / "scenes"
 _SCANNER_FOR_MEDIUM = {"water": dict(tgc_db_cm_mhz=0.0, noise_db=-15.0, gain_db=-20.0),
                        "tissue": dict(tgc_db_cm_mhz=0.5, noise_db=-90.0, gain_db=0.0)}
-_MEDIA = {"water": dict(background_db=-50.0, attenuation_db_cm_mhz=0.0022),
+_MEDIA = {"water": dict(background_db=None, attenuation_db_cm_mhz=0.0022),
           "tissue": dict(background_db=0.0, attenuation_db_cm_mhz=0.5)}
 
 

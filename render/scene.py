@@ -48,8 +48,9 @@ class Medium:
 
 
 def water(seed: int = 0) -> Medium:
-    """A degassed water tank: nearly anechoic (faint particles at -50 dB), negligible attenuation."""
-    return Medium("water", background_db=-50.0, attenuation_db_cm_mhz=0.0022, seed=seed)
+    """A degassed water tank: anechoic (what is seen is the noise floor and the tank's echoes),
+    negligible attenuation."""
+    return Medium("water", background_db=None, attenuation_db_cm_mhz=0.0022, seed=seed)
 
 
 def tissue(seed: int = 0, regions: tuple[Region, ...] = ()) -> Medium:

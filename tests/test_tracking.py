@@ -93,7 +93,9 @@ def test_identities_survive_a_crossing_and_merge_is_reported():
         dets = [_det(a, 50.0), _det(b, 50.0)] if abs(a - b) > 3.0 else [_det(0.5 * (a + b), 50.0)]
         est = tr.update(dets)
         states.append((est[0].state, est[1].state))
-        if abs(a - b) > 3.0 and k > 3:
+        if est[0].state == "merged":
+            assert abs(a - b) < TrackerConfig().merge_px + 2.0  # only when they cannot be told apart
+        elif k > 3:
             assert abs(est[0].x - a) < 1.0 and abs(est[1].x - b) < 1.0, (k, est[0].x, est[1].x)
     assert ("merged", "merged") in states
     assert abs(est[0].x - 80.0) < 1.0 and abs(est[1].x - 20.0) < 1.0  # point 0 crossed to the right

@@ -1,0 +1,348 @@
+"""Probe guidance by visual servoing (Krupa & Chaumette 2006): render -> track -> control -> robot.
+
+One iteration, top to bottom in :meth:`ProbeServo.step`:
+1. the true probe pose ``^0T_s = ^0T_n ^nT_s`` (true calibration) gives the frame: the exact
+   crossings (``ideal`` features) or a rendered B-mode frame tracked by the blob tracker
+   (``images``), in pixels; the tracker's prediction is the image motion the last command should
+   cause, then, once the line estimates have settled, each estimated line's crossing with the
+   estimated image plane (identities then follow the geometry through merges);
+2. pixels -> metres with the *assumed* pixel size (eq. 6); the estimated probe pose
+   ``^0T_n ^nT_s`` (assumed calibration) places the points in ``F_f = F_s(t=0)`` for the RLS
+   estimate of each line direction (eqs. 25-33), expressed back in ``F_s`` (eq. 33);
+3. ``L_s`` from the measured points and estimated directions (eq. 17), rank 3 once the points
+   join; the redundancy law with the theta-u secondary task once the visual error is below
+   ``secondary_below_px`` (eqs. 19-24);
+4. the probe screw -> end-effector screw with the assumed ``^nT_s`` (eq. 21); the end-effector
+   moves by integrating it over SE3 for one period (``pin.exp6``), as in the paper's simulator.
+If the tracker loses a point, the commanded screw is zero and the reason is recorded.
+"""
+from __future__ import annotations
+
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from control import (LineRLS, ee_screw_from_probe_screw, metric_from_pixel, pixel_from_metric,
+                     redundancy_law, stacked_interaction, theta_u)
+from render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
+
+from .detect import DetectorConfig, detect_blobs, estimate_grain_px
+from .track import Tracker, TrackerConfig
+
+__all__ = ["ProbeServoScenario", "load_probe_scenario", "ProbeServo", "SCENARIO_DIR", "run_probe_servo"]
+
+SCENARIO_DIR = Path(__file__).parent / "scenarios"
+#: the estimated lines predict the tracked points once each has been fed this many points
+MODEL_AFTER = 10
+
+
+def _take(table: dict, allowed: set, where: str) -> dict:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
+    return table
+
+
+def _pose(t, rxyz, where) -> pin.SE3:
+    try:
+        return pose_from_rxyz_deg(t, rxyz)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+
+
+@dataclass(frozen=True)
+class ProbeServoScenario:
+    name: str
+    render: str
+    start: pin.SE3  # true ^0T_s at k = 0
+    nMs_true: pin.SE3
+    nMs_assumed: pin.SE3
+    pixel_true_m: tuple[float, float]
+    pixel_assumed_m: tuple[float, float]
+    target_px: np.ndarray  # (n, 2)
+    gain: float
+    period_s: float
+    steps: int
+    secondary_below_px: float
+    join_below_px: float
+    references: tuple  # ((from_step, rotation), ...)
+    theta0: tuple
+    f0: float
+    soft_start_steps: int = 0  # images: the gain ramps up linearly over these first steps
+
+    def reference(self, k: int) -> np.ndarray:
+        rot = self.references[0][1]
+        for start, r in self.references:
+            if k >= start:
+                rot = r
+        return rot
+
+
+def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
+    """A probe-servo scenario: built-in name (``paper-1``, ``paper-2``) or a TOML file."""
+    p = Path(name_or_path)
+    if not (p.suffix == ".toml" or p.exists()):
+        p = SCENARIO_DIR / f"{name_or_path}.toml"
+        if not p.is_file():
+            known = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml")))
+            raise ValueError(f"servo scenario {name_or_path!r}: not a file and not one of {known}")
+    try:
+        cfg = tomllib.loads(p.read_text())
+    except OSError as exc:
+        raise ValueError(f"servo scenario {p}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"servo scenario {p}: not valid TOML ({exc})") from None
+    try:
+        return _build(cfg, p)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(f"servo scenario {p}: {exc}") from None
+
+
+def _build(cfg: dict, path: Path) -> ProbeServoScenario:
+    _take(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator"}, "top level")
+    start = _take(cfg.get("start", {}), {"translation_m", "rxyz_deg"}, "start")
+    cal = {}
+    for key in ("true_calibration", "assumed_calibration"):
+        c = _take(cfg.get(key, {}), {"nts_m", "nRs_rxyz_deg", "pixel_size_m"}, key)
+        sx, sy = (float(v) for v in c.get("pixel_size_m", (0.0005, 0.0005)))
+        if not (sx > 0 and sy > 0):
+            raise ValueError(f"{key}.pixel_size_m: must be positive, got {[sx, sy]}")
+        cal[key] = (_pose(c.get("nts_m", (0.05, 0, 0)), c.get("nRs_rxyz_deg", (0, 0, 0)), key), (sx, sy))
+    task = _take(cfg.get("task", {}), {"target_px", "gain", "period_s", "steps", "secondary_below_px",
+                                       "join_below_px", "references", "soft_start_steps"}, "task")
+    target = np.asarray(task.get("target_px", [[360.0, 288.0], [360.0, 288.0]]), dtype=np.float64)
+    if target.ndim != 2 or target.shape[1] != 2 or not np.all(np.isfinite(target)):
+        raise ValueError(f"task.target_px: expected a list of [x, y] pixel pairs, got {task.get('target_px')}")
+    refs = []
+    for i, r in enumerate(task.get("references", [{"from_step": 0, "rxyz_deg": start.get("rxyz_deg", (0, 0, 0))}])):
+        _take(r, {"from_step", "rxyz_deg"}, f"task.references[{i}]")
+        refs.append((int(r.get("from_step", 0)), rotation_from_rxyz_deg(r["rxyz_deg"])))
+    refs.sort(key=lambda x: x[0])
+    est = _take(cfg.get("estimator", {}), {"theta0", "f0"}, "estimator")
+    gain, period, steps = float(task.get("gain", 0.8)), float(task.get("period_s", 0.04)), int(task.get("steps", 800))
+    for name, v in (("task.gain", gain), ("task.period_s", period), ("task.steps", steps)):
+        if not v > 0:
+            raise ValueError(f"{name}: must be > 0, got {v}")
+    return ProbeServoScenario(
+        path.stem, str(cfg.get("render", "strings")),
+        _pose(start.get("translation_m", (0, 0, 0)), start.get("rxyz_deg", (0, 0, 0)), "start"),
+        cal["true_calibration"][0], cal["assumed_calibration"][0], cal["true_calibration"][1],
+        cal["assumed_calibration"][1], target, gain, period, steps, float(task.get("secondary_below_px", 5.0)),
+        float(task.get("join_below_px", 5.0)), tuple(refs), tuple(est.get("theta0", (1.0, 1.0, 1.0, 1.0))),
+        float(est.get("f0", 1e8)), int(task.get("soft_start_steps", 0)))
+
+
+@dataclass
+class StepRecord:
+    k: int
+    s_px: np.ndarray  # (n, 2) measured
+    true_px: np.ndarray  # (n, 2) truth (echo centres)
+    error_px: float  # norm of s - s* (px)
+    theta_u_deg: float  # orientation error as the controller sees it (estimated pose), deg
+    theta_u_true_deg: float  # true orientation error (differs by the calibration error), deg
+    v: np.ndarray  # probe screw (6)
+    u0_hat: np.ndarray  # (n, 3) estimated world directions
+    u_s_hat: np.ndarray  # (n, 3) estimated probe-frame directions
+    rank: int
+    secondary: bool
+    states: list
+    stopped: str | None
+    frame: object = None  # the rendered Frame (images mode)
+    wMs: pin.SE3 | None = None
+
+
+class ProbeServo:
+    """The closed loop of one scenario; ``features`` is ``ideal`` or ``images``."""
+
+    def __init__(self, sc: ProbeServoScenario, features: str = "images"):
+        if features not in ("ideal", "images"):
+            raise ValueError(f"--features: must be ideal or images, got {features!r}")
+        self.sc = sc
+        self.features = features
+        rs = load_scenario(sc.render)
+        if tuple(rs.probe.pixel_size_m) != tuple(sc.pixel_true_m):
+            import dataclasses
+
+            rs = dataclasses.replace(rs, probe=dataclasses.replace(rs.probe, pixel_size_m=tuple(sc.pixel_true_m)))
+        self.probe = rs.probe
+        self.scene = rs.scene
+        self.lines = [r.line for r in rs.scene.reflectors]
+        n = len(self.lines)
+        if sc.target_px.shape[0] != n:
+            raise ValueError(f"task.target_px: {sc.target_px.shape[0]} targets for {n} lines of '{sc.render}'")
+        self.renderer = Renderer(self.probe, self.scene) if features == "images" else None
+        self.wMn = sc.start * sc.nMs_true.inverse()  # the robot's (exactly measured) end-effector pose
+        self.wMf = self.wMn * sc.nMs_assumed  # F_f = F_s(t=0), as the controller knows it
+        self.rls = [LineRLS(sc.theta0, sc.f0) for _ in self.lines]
+        self.tracker = None
+        self.grain = None
+        self._expected_motion_px = None  # image motion the last command should cause (tracker input)
+        self.k = 0
+
+    def _truth_px(self, wMs: pin.SE3) -> np.ndarray:
+        out = []
+        for ln in self.lines:
+            cr = intersect_line_plane(ln, wMs)
+            out.append(pixel_from_metric(cr.p_s[:2], self.probe.center_px, self.probe.pixel_size_m)
+                       if cr.valid else (np.nan, np.nan))
+        return np.array(out, dtype=np.float64)
+
+    def _measure(self, wMs: pin.SE3):
+        """Feature positions (px), truth (px), track states, frame, reason to stop (or None)."""
+        truth = self._truth_px(wMs)
+        if self.features == "ideal":
+            vis = self.probe.in_field_of_view(*metric_from_pixel(truth, self.probe.center_px, self.probe.pixel_size_m).T)
+            bad = [i for i, ok in enumerate(np.atleast_1d(vis)) if not ok or not np.all(np.isfinite(truth[i]))]
+            reason = f"line {bad[0] + 1} does not cross the image" if bad else None
+            return truth, truth, ["ideal"] * len(truth), None, reason
+        frame = self.renderer.render(wMs, self.k)
+        truth = np.array([[t.echo_x_px, t.echo_y_px] for t in frame.truth])
+        if self.tracker is None:  # seeded from the first frame (the user's click on each crossing)
+            self.tracker = Tracker(TrackerConfig(len(self.lines)), seeds=truth)
+            self.grain = estimate_grain_px(frame.image)
+        predicted = self._model_prediction_px(self.wMn * self.sc.nMs_assumed)
+        dets = detect_blobs(frame.image, DetectorConfig(), self.grain, self.tracker.search_regions())
+        est = self.tracker.update(dets, self._expected_motion_px, predicted)
+        s = np.array([[e.x, e.y] for e in est])
+        states = [e.state for e in est]
+        usable = {"confirmed", "merged"}
+        reason = None
+        if any(st not in usable for st in states):
+            i = next(i for i, st in enumerate(states) if st not in usable)
+            reason = f"point {i + 1} is {states[i]}: tracking lost, holding still"
+        return s, truth, states, frame, reason
+
+    def _model_prediction_px(self, wMs_hat: pin.SE3):
+        """Where each estimated line (RLS, once fed ``MODEL_AFTER`` points) cuts the estimated image
+        plane, in pixels with the assumed pixel size; NaN where unknown."""
+        out = np.full((len(self.lines), 2), np.nan)
+        sMf = wMs_hat.inverse() * self.wMf
+        for i, rls in enumerate(self.rls):
+            if rls.n < MODEL_AFTER:
+                continue
+            a, b, c, d = rls.theta
+            m = sMf.act(np.array([c, d, 0.0]))
+            u = sMf.rotation @ np.array([a, b, 1.0])
+            if abs(u[2]) < 1e-6 * np.linalg.norm(u):
+                continue
+            p = m - m[2] / u[2] * u
+            out[i] = pixel_from_metric(p[:2], self.probe.center_px, self.sc.pixel_assumed_m)
+        return out
+
+    def step(self) -> StepRecord:
+        sc, k = self.sc, self.k
+        wMs = self.wMn * sc.nMs_true  # 1. the world
+        s_px, true_px, states, frame, stopped = self._measure(wMs)
+        wMs_hat = self.wMn * sc.nMs_assumed  # 2. what the controller believes
+        center = self.probe.center_px
+        n = len(self.lines)
+        u_s_hat = np.zeros((n, 3))
+        u0_hat = np.zeros((n, 3))
+        err_px = s_px - sc.target_px
+        v = np.zeros(6)
+        rank, secondary = 0, False
+        if stopped is None:
+            p_m = metric_from_pixel(s_px, center, sc.pixel_assumed_m)
+            fMs = self.wMf.inverse() * wMs_hat
+            for i in range(n):
+                if states[i] != "merged" or self.features == "ideal":
+                    self.rls[i].update(fMs.act(np.array([p_m[i, 0], p_m[i, 1], 0.0])))
+                u_f = self.rls[i].direction_f()
+                u0_hat[i] = self.wMf.rotation @ u_f
+                u_s_hat[i] = wMs_hat.rotation.T @ u0_hat[i]  # eq. (33)
+            e1 = (p_m - metric_from_pixel(sc.target_px, center, sc.pixel_assumed_m)).ravel()
+            joined = n == 2 and np.linalg.norm(s_px[0] - s_px[1]) < sc.join_below_px
+            secondary = np.linalg.norm(err_px) < sc.secondary_below_px
+            tu = theta_u(sc.reference(k).T @ wMs_hat.rotation) if secondary else None
+            try:
+                L = stacked_interaction(p_m, u_s_hat)
+            except ValueError as exc:
+                stopped = f"estimated line direction unusable ({exc}): holding still"
+            else:
+                gain = sc.gain
+                if self.features == "images" and sc.soft_start_steps > 0:
+                    # soft start: the line directions (RLS) settle before the image moves fast
+                    gain *= min(1.0, (k + 1) / sc.soft_start_steps)
+                res = redundancy_law(L, e1, gain, tu, rank=3 if joined else None)
+                v, rank = res.v, res.rank
+                # image motion this command should cause by the next frame: L v dt (eq. 14), in px
+                self._expected_motion_px = (L @ v).reshape(n, 2) * sc.period_s / np.asarray(sc.pixel_assumed_m)
+        if stopped is not None:
+            self._expected_motion_px = np.zeros((n, 2))
+        v_n = ee_screw_from_probe_screw(v, sc.nMs_assumed)  # 4. the robot moves
+        self.wMn = self.wMn * pin.exp6(pin.Motion(v_n * sc.period_s))
+        self.k += 1
+        tu_seen = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs_hat.rotation)))
+        tu_true = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs.rotation)))
+        return StepRecord(k, s_px, true_px, float(np.linalg.norm(err_px)), float(tu_seen), float(tu_true), v, u0_hat,
+                          u_s_hat, rank, bool(secondary), states, stopped, frame, wMs)
+
+
+@dataclass
+class ServoResult:
+    records: list = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int | None = None, recorder=None,
+                    progress=None, keep_frames: bool = False) -> tuple[dict, list]:
+    """Run the loop; returns (summary dict, step records)."""
+    loop = ProbeServo(sc, features)
+    n_steps = int(steps or sc.steps)
+    recs = []
+    busy = 0.0
+    for _ in range(n_steps):
+        t0 = time.perf_counter()
+        rec = loop.step()
+        busy += time.perf_counter() - t0
+        if recorder is not None:
+            recorder.log_servo_step(rec, sc, loop)
+        if not keep_frames:
+            rec.frame = None
+        recs.append(rec)
+        if progress is not None:
+            progress.update(1)
+    return _summary(recs, loop, busy), recs
+
+
+def _summary(recs, loop: ProbeServo, busy: float) -> dict:
+    sc = loop.sc
+    last = recs[-1]
+    final_px = float(np.max(np.abs(last.s_px - sc.target_px))) if np.all(np.isfinite(last.s_px)) else float("inf")
+    to5 = next((r.k for r in recs if r.error_px < 5.0), None)
+    u_true = np.array([ln.direction for ln in loop.lines])
+
+    def dir_err(k):
+        if k >= len(recs) or not np.any(recs[k].u0_hat):
+            return None
+        return [float(np.degrees(np.arccos(np.clip(abs(a @ b), -1.0, 1.0)))) for a, b in zip(recs[k].u0_hat, u_true)]
+
+    lost = sum(1 for r in recs if any(st not in ("confirmed", "merged", "ideal") for st in r.states))
+    # identity switches: a measured point nearer another point's truth than its own (events)
+    switches, owner = 0, {}
+    for r in recs:
+        for i in range(len(r.s_px)):
+            if r.states[i] == "merged" or not np.all(np.isfinite(r.s_px[i])) or not np.all(np.isfinite(r.true_px)):
+                continue  # merged points share one blob: no identity to switch
+            if len(r.true_px) > 1 and min(np.hypot(*(r.true_px[a] - r.true_px[b]))
+                                          for a in range(len(r.true_px)) for b in range(a)) < 6.0:
+                continue  # the true points are within two blob radii: identities are not defined
+            d = np.hypot(*(r.true_px - r.s_px[i]).T)
+            now = int(np.argmin(d)) if d.min() + 3.0 < d[i] else i
+            if now != owner.get(i, i):
+                switches += 1
+            owner[i] = now
+    stops = [r.stopped for r in recs if r.stopped]
+    return {
+        "scenario": sc.name, "features": loop.features, "steps": len(recs),
+        "converged": bool(final_px <= 1.5 and last.theta_u_deg <= 0.5 and not last.stopped),
+        "final_error_px": final_px, "iterations_to_5px": to5, "theta_u_final_deg": last.theta_u_deg,
+        "theta_u_true_final_deg": last.theta_u_true_deg,
+        "line_direction_error_deg": {"after_2": dir_err(1), "after_10": dir_err(9)},
+        "loop_hz": len(recs) / busy if busy > 0 else None, "lost_frames": lost, "id_switches": switches,
+        "stopped_reason": stops[-1] if stops else None, "stopped_steps": len(stops),
+    }
