@@ -54,12 +54,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("demo", help="main job on built-in defaults: render the string phantom along its probe "
-                                    "path and write a Rerun recording",
-                       description="Run the main job on built-in defaults and write a Rerun recording "
-                                   "(open it with `rerun FILE`).")
+    p = sub.add_parser("demo", help="main job on built-in defaults: the closed probe-guidance loop (paper-1 on "
+                                    "rendered and tracked images), written to a Rerun recording",
+                       description="Run the main job on built-in defaults: Krupa & Chaumette's probe guidance "
+                                   "(scenario paper-1), each iteration rendering the B-mode frame, tracking the two "
+                                   "string crossings and servoing on them; writes a Rerun recording (open it with "
+                                   "`rerun FILE`).")
     p.add_argument("--rrd", default="usvs-demo.rrd", help="recording to write (default: usvs-demo.rrd)")
-    p.add_argument("--frames", type=_positive_int, default=61, help="number of frames (default: 61)")
+    p.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's, 800)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -74,6 +76,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    p = sub.add_parser("servo", help="closed visual-servoing loops", description="Closed visual-servoing loops.")
+    ssub = p.add_subparsers(dest="servo", metavar="LOOP")
+    q = ssub.add_parser("probe", help="probe guidance on a crossed-string phantom (Krupa & Chaumette 2006)",
+                        description="A 6-DOF robot moves the probe so that the two string crossings reach their "
+                                    "image targets while a theta-u secondary task orients the probe (redundancy "
+                                    "formalism), the line directions estimated on line by recursive least squares.")
+    q.add_argument("--scenario", default="paper-1", metavar="paper-1|paper-2|PATH",
+                   help="servo scenario (default: paper-1; paper-2 has the spatial parameters ~10 %% off)")
+    q.add_argument("--features", choices=("ideal", "images"), default="images",
+                   help="exact geometric crossings (the paper's simulation) or rendered B-mode frames tracked "
+                        "by the blob tracker (default)")
+    q.add_argument("--robot", choices=("none", "ur5"), default="none",
+                   help="none: integrate the end-effector screw over SE3 (the paper's simulator); ur5: not yet")
+    q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
+    q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run")
+    q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
+    q.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    q.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
     p = sub.add_parser("track", help="track bright blobs through an image sequence (CSV, optional Rerun)",
                        description="Detect and track a known number of bright points (string crossings, jaw "
@@ -188,15 +209,65 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _run_servo_probe(scenario, features, steps, rrd, plots, progress):
+    from .recording import Recorder
+    from .servo_plots import write_probe_plots
+    from .servo_probe import load_probe_scenario, run_probe_servo
+
+    sc = load_probe_scenario(scenario)
+    # a servo recording keeps every iteration's tracks and series, every 2nd frame image (JPEG 70)
+    recorder = Recorder(rrd, jpeg_quality=70, image_every=2) if rrd else None
+    if recorder:
+        from render import load_scenario
+
+        rs = load_scenario(sc.render)
+        recorder.log_scene(rs.probe, rs.scene)
+    try:
+        with _progress(int(steps or sc.steps), f"servo {sc.name}", progress) as bar:
+            summary, recs = run_probe_servo(sc, features, steps, recorder, bar)
+    finally:
+        if recorder:
+            recorder.close()
+    if plots:
+        from render import load_scenario
+
+        summary["plots"] = [str(p) for p in write_probe_plots(plots, recs, sc, [r.line for r in load_scenario(sc.render).scene.reflectors])]
+    summary["rrd"] = str(rrd) if rrd else None
+    return summary
+
+
+def _servo_line(res) -> str:
+    d = res["line_direction_error_deg"]
+    line = (f"{res['scenario']} ({res['features']}): {'converged' if res['converged'] else 'NOT converged'} after "
+            f"{res['steps']} iterations, final error {res['final_error_px']:.3f} px (5 px at iteration "
+            f"{res['iterations_to_5px']}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
+            f"{', '.join(f'{v:.2f}' for v in d['after_10'] or [])} deg after 10 iterations, {res['loop_hz']:.0f} "
+            f"iterations/s, {res['lost_frames']} lost frames, {res['id_switches']} identity switches")
+    if res.get("stopped_reason"):
+        line += f"; held still {res['stopped_steps']} times (last: {res['stopped_reason']})"
+    if res.get("rrd"):
+        line += f"; recording {res['rrd']}"
+    return line
+
+
+def _cmd_servo(args) -> int:
+    if args.servo != "probe":
+        build_parser().parse_args(["servo", "--help"])
+        return 2
+    if args.robot == "ur5":
+        raise ValueError("--robot ur5: the UR5 robot layer is not built yet (it lands with the instrument loop); "
+                         "use --robot none")
+    res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress)
+    print(json.dumps(res) if args.json else _servo_line(res))
+    return 0
+
+
 def _cmd_demo(args) -> int:
-    args.scene, args.medium, args.seed, args.motion, args.geometry = "strings", None, None, "path", None
-    res = _render_sequence(args, None, Path(args.rrd), args.frames, "demo")
-    res["what"] = "rendered the string phantom along the scripted probe path (servo loops: see issues 4-5)"
+    res = _run_servo_probe("paper-1", "images", args.steps, args.rrd, None, not args.no_progress)
     if args.json:
         print(json.dumps(res))
     else:
-        print(f"demo: {res['frames']} frames of the string phantom at {res['frames_per_second']} frames/s; "
-              f"recording written to {res['rrd']} (open it with: rerun {res['rrd']})")
+        print("demo: " + _servo_line(res) + f" (open it with: rerun {res['rrd']})")
     return 0
 
 
@@ -314,8 +385,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    handler = {"render": _cmd_render, "demo": _cmd_demo, "track": _cmd_track, "scenes": _cmd_scenes,
-               "bench": _cmd_bench}[args.command]
+    handler = {"render": _cmd_render, "demo": _cmd_demo, "servo": _cmd_servo, "track": _cmd_track,
+               "scenes": _cmd_scenes, "bench": _cmd_bench}[args.command]
     try:
         return handler(args)
     except (ValueError, OSError) as exc:

@@ -17,11 +17,27 @@ __all__ = ["Recorder"]
 _COLORS = [(255, 80, 80), (80, 160, 255), (80, 220, 120), (250, 200, 60)]
 
 
+def default_blueprint():
+    """The layout a user sees on opening a usvs recording: the B-mode image with its overlays, the
+    3-D scene, and the time series."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin="image", name="B-mode"),
+            rrb.Vertical(rrb.Spatial3DView(origin="world", name="scene (F_0)"),
+                         rrb.TimeSeriesView(origin="plots", name="series")),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
 class Recorder:
     """Write a ``.rrd`` file.  ``deterministic=True`` drops wall-clock time (for tests)."""
 
     def __init__(self, path: str | Path, application_id: str = "usvs", deterministic: bool = False,
-                 jpeg_quality: int = 90):
+                 jpeg_quality: int = 90, blueprint=None, image_every: int = 1):
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -30,8 +46,9 @@ class Recorder:
         self.rec = rr.RecordingStream(application_id, recording_id="usvs-run" if deterministic else None)
         if deterministic:
             self.rec.set_log_time_enabled(False)
-        self.rec.save(str(self.path))
+        self.rec.save(str(self.path), default_blueprint=blueprint if blueprint is not None else default_blueprint())
         self.jpeg_quality = int(jpeg_quality)
+        self.image_every = max(int(image_every), 1)  # servo runs: log every n-th frame image
 
     def log_scene(self, probe, scene):
         """Static 3-D context: the reflector lines (clipped to +-0.3 m) and the image-plane outline."""
@@ -100,6 +117,33 @@ class Recorder:
             self.rec.log(f"plots/track/p{e.point}/y_px", rr.Scalars(e.y))
         for e in estimates:
             self.rec.log(f"plots/track/p{e.point}/state", rr.TextLog(e.state))
+
+    def log_servo_step(self, rec, sc, loop):
+        """One probe-servo iteration: image with tracks, target and truth; probe pose; series of
+        the feature errors, theta u, the velocity screw and the estimated line directions."""
+        self.rec.set_time("iteration", sequence=int(rec.k))
+        self.rec.set_time("time", duration=float(rec.k * sc.period_s))
+        self.rec.log("world/probe", rr.Transform3D(translation=rec.wMs.translation, mat3x3=rec.wMs.rotation))
+        if rec.frame is not None and rec.k % self.image_every == 0:
+            self._log_image(rec.k, rec.frame.image)
+        good = [i for i in range(len(rec.s_px)) if np.all(np.isfinite(rec.s_px[i]))]
+        if good:
+            self.rec.log("image/tracks", rr.Points2D([rec.s_px[i] for i in good], radii=3.0,
+                                                     labels=[f"P{i + 1} {rec.states[i]}" for i in good],
+                                                     colors=[_COLORS[i % 4] for i in good]))
+        self.rec.log("image/target", rr.Points2D(sc.target_px, radii=5.0, colors=[(60, 255, 60)]))
+        for i in good:
+            self.rec.log(f"plots/features/P{i + 1}/x_px", rr.Scalars(float(rec.s_px[i, 0])))
+            self.rec.log(f"plots/features/P{i + 1}/y_px", rr.Scalars(float(rec.s_px[i, 1])))
+        self.rec.log("plots/error_px", rr.Scalars(rec.error_px))
+        self.rec.log("plots/theta_u_deg", rr.Scalars(rec.theta_u_deg))
+        for name, val in zip(("vx", "vy", "vz", "wx", "wy", "wz"), rec.v):
+            self.rec.log(f"plots/screw/{name}", rr.Scalars(float(val)))
+        for i, u in enumerate(rec.u0_hat):
+            for ax, val in zip("xyz", u):
+                self.rec.log(f"plots/u0_hat/line{i + 1}/{ax}", rr.Scalars(float(val)))
+        if rec.stopped:
+            self.rec.log("log", rr.TextLog(rec.stopped, level="WARN"))
 
     def close(self):
         self.rec.flush()

@@ -14,7 +14,8 @@ from pipeline.sequence import iter_sequence_frames, read_sequence_header
 def test_help_for_every_command(capsys):
     parser = build_parser()
     for argv in (["--help"], ["demo", "--help"], ["render", "--help"], ["scenes", "--help"], ["bench", "--help"],
-                 ["bench", "render", "--help"]):
+                 ["bench", "render", "--help"], ["bench", "track", "--help"], ["track", "--help"], ["servo", "--help"],
+                 ["servo", "probe", "--help"]):
         with pytest.raises(SystemExit) as exc:
             parser.parse_args(argv)
         assert exc.value.code == 0
@@ -92,9 +93,9 @@ def test_user_scenario_with_three_strings(tmp_path, capsys):
 
 def test_demo_and_bench_json(tmp_path, capsys):
     rrd = tmp_path / "demo.rrd"
-    assert main(["demo", "--frames", "3", "--rrd", str(rrd), "--json", "--no-progress"]) == 0
+    assert main(["demo", "--steps", "5", "--rrd", str(rrd), "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["frames"] == 3 and rrd.exists()
+    assert res["steps"] == 5 and res["features"] == "images" and rrd.exists()
     assert main(["bench", "render", "--frames", "5", "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
     for key in ("fps", "ms_per_frame", "speckle_snr", "image_size", "ratio_to_target", "memory_growth_mb"):

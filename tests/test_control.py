@@ -125,3 +125,14 @@ def test_screw_transform_is_the_rigid_velocity_relation():
     wMs_a = wMn * pin.exp6(pin.Motion(v_n * dt)) * nMs
     wMs_b = wMn * nMs * pin.exp6(pin.Motion(v_s * dt))
     np.testing.assert_allclose(wMs_a.homogeneous, wMs_b.homogeneous, atol=1e-10)
+
+
+def test_control_never_imports_render_or_pipeline():
+    import ast
+    from pathlib import Path
+
+    for path in (Path(__file__).resolve().parents[1] / "control").glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not any(n.split(".")[0] in ("render", "pipeline") for n in names), (path.name, names)

@@ -1,0 +1,68 @@
+"""The probe-guidance loop (Krupa & Chaumette 2006, section 4) end to end."""
+import numpy as np
+import pytest
+
+
+def test_paper1_ideal_reproduces_section4():
+    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+
+    res, recs = run_probe_servo(load_probe_scenario("paper-1"), "ideal")
+    assert res["converged"] and res["final_error_px"] <= 0.5
+    assert res["theta_u_final_deg"] <= 0.1
+    assert max(res["line_direction_error_deg"]["after_2"]) <= 1.0  # "after two iterations"
+    # exponential convergence: the error shrinks by about exp(-lambda dt) per iteration once the
+    # line directions are known (between iterations 20 and 100, before the secondary task)
+    e20, e100 = recs[20].error_px, recs[100].error_px
+    assert e100 / e20 == pytest.approx(np.exp(-0.8 * 0.04 * 80), rel=0.35)
+    # the theta-u task waits for the visual task (5 px), then decreases without disturbing it
+    k5 = res["iterations_to_5px"]
+    assert recs[k5 - 5].theta_u_deg > 40 and recs[399].theta_u_deg < 0.5
+    assert max(r.error_px for r in recs[k5 + 20:400]) < 5.0
+
+
+def test_paper2_ideal_converges_with_directions_off():
+    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+
+    res, _ = run_probe_servo(load_probe_scenario("paper-2"), "ideal")
+    assert res["converged"] and res["final_error_px"] <= 1.0
+    assert max(res["line_direction_error_deg"]["after_10"]) > 1.0  # "not exactly the same as the real one"
+    assert res["theta_u_true_final_deg"] > 5.0  # the true orientation differs by the calibration error
+
+
+@pytest.mark.parametrize("scenario", ["paper-1", "paper-2"])
+def test_closed_loop_on_rendered_and_tracked_images(scenario, tmp_path):
+    from pipeline.cli import main
+    import json
+    import contextlib
+    import io
+
+    rrd = tmp_path / "run.rrd"
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["servo", "probe", "--scenario", scenario, "--rrd", str(rrd), "--json", "--no-progress"]) == 0
+    res = json.loads(buf.getvalue())
+    assert res["converged"] and res["final_error_px"] <= 1.5
+    assert res["id_switches"] == 0 and res["lost_frames"] == 0
+    from rerun.chunk import RrdReader
+
+    rows = {}
+    for chunk in RrdReader(str(rrd)).store().stream().to_chunks():
+        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    assert rows["/world/probe"] == 800 and rows["/image/tracks"] == 800 and rows["/image/bmode"] == 400
+
+
+def test_servo_scenario_errors_name_the_field(tmp_path):
+    from pipeline.servo_probe import load_probe_scenario
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('render = "strings"\n[task]\ngain = -1\n')
+    with pytest.raises(ValueError, match="task.gain"):
+        load_probe_scenario(str(bad))
+    bad.write_text('[task]\ntarget_px = [[1, 2, 3]]\n')
+    with pytest.raises(ValueError, match="task.target_px"):
+        load_probe_scenario(str(bad))
+    bad.write_text('[tsk]\n')
+    with pytest.raises(ValueError, match="unknown field"):
+        load_probe_scenario(str(bad))
+    with pytest.raises(ValueError, match="not a file"):
+        load_probe_scenario("paper-9")
