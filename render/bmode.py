@@ -432,7 +432,7 @@ class Renderer:
                          3.2 * self.sigma_ax / p.pixel_size_m[1]]) + 1.0
         inv = self.grid_step / self.sigma_grid
         add_point_echoes(self._refl, self.map_u, self.map_v, px[:, 0].copy(), px[:, 1].copy(), pu, pv,
-                         amp.astype(np.float64), inv[0], inv[1], half)
+                         amp.astype(np.float64), inv[0], inv[1], half, p.geometry == "linear")
 
     def _plane_samples(self, plane, R, t):
         """A flat interface: its cuts at several elevations z_j, weighted by the beam profile, each
@@ -445,10 +445,11 @@ class Renderer:
             return None
         x0, x1, y0, y1 = self.probe.extent_m
         margin = 0.005
-        zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, 9)
+        zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, 7)
         dz = zs[1] - zs[0]
         direction = np.array([-n[1], n[0]]) / inplane
-        step = 0.4 * min(self.sigma_grid[0] if self.probe.geometry == "linear" else self.sigma_ax * 4, 1e-3)
+        lateral = self.sigma_grid[0] if self.probe.geometry == "linear" else self.sigma_ax * 4
+        step = 0.8 * min(lateral, 2e-3)  # a continuous line: a step under the lateral PSF sigma suffices
         level = self.tissue_rms * 10 ** (plane.echo_db / 20.0) / (np.sqrt(2 * np.pi) * self.sigma_el)
         out_x, out_y, out_a = [], [], []
         for z in zs:

@@ -10,28 +10,46 @@ __all__ = ["add_point_echoes", "compose_intensity", "log_compress", "log_table",
 
 
 @nb.njit(cache=True)
-def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half_win_px):
-    """Add point echoes, imaged through the Gaussian PSF, to the output IQ image ``iq`` (H, W, 2).
+def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half_win_px, separable):
+    """Add point echoes, imaged through the Gaussian PSF, to the real echo image ``iq`` (H, W).
 
-    Here ``iq`` is a real (H, W) image of echo amplitude.  ``px, py``: pixel position of each point; ``pu, pv``: its beam-grid coordinates; ``amp``: real
+    ``px, py``: pixel position of each point; ``pu, pv``: its beam-grid coordinates; ``amp``: real
     amplitude; ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_su, inv_sv``:
     1 / PSF sigma in beam-grid samples; ``half_win_px``: (2,) half window in pixels (cols, rows).
+    ``separable``: the maps are separable (linear array: u depends on the column only, v on the
+    row only), so the PSF factors into one row and one column of exponentials per point.
     """
     h = iq.shape[0]
     w = iq.shape[1]
+    fu = np.empty(w)
+    fv = np.empty(h)
     for i in range(px.shape[0]):
         c0 = max(int(px[i] - half_win_px[0]), 0)
         c1 = min(int(px[i] + half_win_px[0]) + 1, w)
         r0 = max(int(py[i] - half_win_px[1]), 0)
         r1 = min(int(py[i] + half_win_px[1]) + 1, h)
+        if c0 >= c1 or r0 >= r1:
+            continue
         a = amp[i]
-        for r in range(r0, r1):
+        if separable:
             for c in range(c0, c1):
-                du = (map_u[r, c] - pu[i]) * inv_su
-                dv = (map_v[r, c] - pv[i]) * inv_sv
-                q = du * du + dv * dv
-                if q < 18.0:
-                    iq[r, c] += a * np.exp(-0.5 * q)
+                du = (map_u[r0, c] - pu[i]) * inv_su
+                fu[c] = np.exp(-0.5 * du * du)
+            for r in range(r0, r1):
+                dv = (map_v[r, c0] - pv[i]) * inv_sv
+                fv[r] = a * np.exp(-0.5 * dv * dv)
+            for r in range(r0, r1):
+                g = fv[r]
+                for c in range(c0, c1):
+                    iq[r, c] += g * fu[c]
+        else:
+            for r in range(r0, r1):
+                for c in range(c0, c1):
+                    du = (map_u[r, c] - pu[i]) * inv_su
+                    dv = (map_v[r, c] - pv[i]) * inv_sv
+                    q = du * du + dv * dv
+                    if q < 18.0:
+                        iq[r, c] += a * np.exp(-0.5 * q)
     return iq
 
 
