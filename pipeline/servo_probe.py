@@ -14,7 +14,8 @@ One iteration, top to bottom in :meth:`ProbeServo.step`:
    ``secondary_below_px`` (eqs. 19-24);
 4. the probe screw -> end-effector screw with the assumed ``^nT_s`` (eq. 21); the end-effector
    moves by integrating it over SE3 for one period (``pin.exp6``), as in the paper's simulator.
-If the tracker loses a point, the commanded screw is zero and the reason is recorded.
+If the tracker loses a point (lost, or coasting more than ``COAST_FRAMES`` frames), the commanded
+screw is zero and the reason is recorded; ``lost_frames`` counts those frames.
 """
 from __future__ import annotations
 
@@ -38,6 +39,8 @@ __all__ = ["ProbeServoScenario", "load_probe_scenario", "ProbeServo", "SCENARIO_
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 #: the estimated lines predict the tracked points once each has been fed this many points
 MODEL_AFTER = 10
+#: consecutive frames a point may coast (prediction only) before the loop holds still
+COAST_FRAMES = 3
 
 
 def _take(table: dict, allowed: set, where: str) -> dict:
@@ -181,6 +184,7 @@ class ProbeServo:
         self.tracker = None
         self.grain = None
         self._expected_motion_px = None  # image motion the last command should cause (tracker input)
+        self._coasting = [0] * len(self.lines)
         self.k = 0
 
     def _truth_px(self, wMs: pin.SE3) -> np.ndarray:
@@ -209,11 +213,15 @@ class ProbeServo:
         est = self.tracker.update(dets, self._expected_motion_px, predicted)
         s = np.array([[e.x, e.y] for e in est])
         states = [e.state for e in est]
-        usable = {"confirmed", "merged"}
+        for i, st in enumerate(states):
+            self._coasting[i] = self._coasting[i] + 1 if st == "coasting" else 0
         reason = None
-        if any(st not in usable for st in states):
-            i = next(i for i, st in enumerate(states) if st not in usable)
-            reason = f"point {i + 1} is {states[i]}: tracking lost, holding still"
+        for i, st in enumerate(states):
+            if st in ("confirmed", "merged") or (st == "coasting" and self._coasting[i] <= COAST_FRAMES):
+                continue  # a few frames without a measurement run on the (model) prediction
+            reason = f"point {i + 1} is {st}" + (f" for {self._coasting[i]} frames" if st == "coasting" else "") + \
+                ": tracking lost, holding still"
+            break
         return s, truth, states, frame, reason
 
     def _model_prediction_px(self, wMs_hat: pin.SE3):
@@ -321,7 +329,7 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
             return None
         return [float(np.degrees(np.arccos(np.clip(abs(a @ b), -1.0, 1.0)))) for a, b in zip(recs[k].u0_hat, u_true)]
 
-    lost = sum(1 for r in recs if any(st not in ("confirmed", "merged", "ideal") for st in r.states))
+    lost = sum(1 for r in recs if r.stopped)
     # identity switches: a measured point nearer another point's truth than its own (events)
     switches, owner = 0, {}
     for r in recs:
