@@ -89,7 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exact geometric crossings (the paper's simulation) or rendered B-mode frames tracked "
                         "by the blob tracker (default)")
     q.add_argument("--robot", choices=("none", "ur5"), default="none",
-                   help="none: integrate the end-effector screw over SE3 (the paper's simulator); ur5: not yet")
+                   help="none: integrate the end-effector screw over SE3 (the paper's simulator); ur5: drive a UR5 "
+                        "arm in joint velocity (damped least squares, joint limits; base placement from the scenario)")
     q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
@@ -209,7 +210,7 @@ def _cmd_render(args) -> int:
     return 0
 
 
-def _run_servo_probe(scenario, features, steps, rrd, plots, progress):
+def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="none"):
     from .recording import Recorder
     from .servo_plots import write_probe_plots
     from .servo_probe import load_probe_scenario, run_probe_servo
@@ -224,7 +225,7 @@ def _run_servo_probe(scenario, features, steps, rrd, plots, progress):
         recorder.log_scene(rs.probe, rs.scene)
     try:
         with _progress(int(steps or sc.steps), f"servo {sc.name}", progress) as bar:
-            summary, recs = run_probe_servo(sc, features, steps, recorder, bar)
+            summary, recs = run_probe_servo(sc, features, steps, recorder, bar, robot=robot)
     finally:
         if recorder:
             recorder.close()
@@ -254,10 +255,8 @@ def _cmd_servo(args) -> int:
     if args.servo != "probe":
         build_parser().parse_args(["servo", "--help"])
         return 2
-    if args.robot == "ur5":
-        raise ValueError("--robot ur5: the UR5 robot layer is not built yet (it lands with the instrument loop); "
-                         "use --robot none")
-    res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress)
+    res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
+                           args.robot)
     print(json.dumps(res) if args.json else _servo_line(res))
     return 0
 

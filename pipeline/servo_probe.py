@@ -13,7 +13,8 @@ One iteration, top to bottom in :meth:`ProbeServo.step`:
    join; the redundancy law with the theta-u secondary task once the visual error is below
    ``secondary_below_px`` (eqs. 19-24);
 4. the probe screw -> end-effector screw with the assumed ``^nT_s`` (eq. 21); the end-effector
-   moves by integrating it over SE3 for one period (``pin.exp6``), as in the paper's simulator.
+   moves by integrating it over SE3 for one period (``pin.exp6``), as in the paper's simulator, or,
+   with a robot, through the UR5's joint velocities (damped least squares, limits; ``control.robot``).
 If the tracker loses a point (lost, or coasting more than ``COAST_FRAMES`` frames), the commanded
 screw is zero and the reason is recorded; ``lost_frames`` counts those frames.
 """
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from control import (LineRLS, ee_screw_from_probe_screw, metric_from_pixel, pixel_from_metric,
+from control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, pixel_from_metric,
                      redundancy_law, stacked_interaction, theta_u)
 from render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
 
@@ -76,6 +77,8 @@ class ProbeServoScenario:
     theta0: tuple
     f0: float
     soft_start_steps: int = 0  # images: the gain ramps up linearly over these first steps
+    robot_base: pin.SE3 = pin.SE3(np.eye(3), np.array([-0.45, -0.1, -0.1]))  # UR5 base in F_0
+    robot_q0: tuple = (0.0, -1.2, 1.5, -1.9, -1.57, 0.0)  # IK initial guess (rad)
 
     def reference(self, k: int) -> np.ndarray:
         rot = self.references[0][1]
@@ -106,7 +109,8 @@ def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
 
 
 def _build(cfg: dict, path: Path) -> ProbeServoScenario:
-    _take(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator"}, "top level")
+    _take(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator", "robot"}, "top level")
+    rob = _take(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
     start = _take(cfg.get("start", {}), {"translation_m", "rxyz_deg"}, "start")
     cal = {}
     for key in ("true_calibration", "assumed_calibration"):
@@ -136,7 +140,9 @@ def _build(cfg: dict, path: Path) -> ProbeServoScenario:
         cal["true_calibration"][0], cal["assumed_calibration"][0], cal["true_calibration"][1],
         cal["assumed_calibration"][1], target, gain, period, steps, float(task.get("secondary_below_px", 5.0)),
         float(task.get("join_below_px", 5.0)), tuple(refs), tuple(est.get("theta0", (1.0, 1.0, 1.0, 1.0))),
-        float(est.get("f0", 1e8)), int(task.get("soft_start_steps", 0)))
+        float(est.get("f0", 1e8)), int(task.get("soft_start_steps", 0)),
+        _pose(rob.get("base_m", (-0.45, -0.1, -0.1)), rob.get("base_rxyz_deg", (0, 0, 0)), "robot"),
+        tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.2, 1.5, -1.9, -1.57, 0.0))))
 
 
 @dataclass
@@ -161,9 +167,11 @@ class StepRecord:
 class ProbeServo:
     """The closed loop of one scenario; ``features`` is ``ideal`` or ``images``."""
 
-    def __init__(self, sc: ProbeServoScenario, features: str = "images"):
+    def __init__(self, sc: ProbeServoScenario, features: str = "images", robot: str = "none"):
         if features not in ("ideal", "images"):
             raise ValueError(f"--features: must be ideal or images, got {features!r}")
+        if robot not in ("none", "ur5"):
+            raise ValueError(f"--robot: must be none or ur5, got {robot!r}")
         self.sc = sc
         self.features = features
         rs = load_scenario(sc.render)
@@ -179,6 +187,11 @@ class ProbeServo:
             raise ValueError(f"task.target_px: {sc.target_px.shape[0]} targets for {n} lines of '{sc.render}'")
         self.renderer = Renderer(self.probe, self.scene) if features == "images" else None
         self.wMn = sc.start * sc.nMs_true.inverse()  # the robot's (exactly measured) end-effector pose
+        self.robot = None
+        if robot == "ur5":  # the end-effector screw goes through the arm: joint velocities, limits
+            self.robot = Robot(wMb=sc.robot_base)
+            self.robot.q = self.robot.inverse_kinematics(self.wMn, np.array(sc.robot_q0))
+            self.wMn = self.robot.placement()
         self.wMf = self.wMn * sc.nMs_assumed  # F_f = F_s(t=0), as the controller knows it
         self.rls = [LineRLS(sc.theta0, sc.f0) for _ in self.lines]
         self.tracker = None
@@ -282,7 +295,13 @@ class ProbeServo:
         if stopped is not None:
             self._expected_motion_px = np.zeros((n, 2))
         v_n = ee_screw_from_probe_screw(v, sc.nMs_assumed)  # 4. the robot moves
-        self.wMn = self.wMn * pin.exp6(pin.Motion(v_n * sc.period_s))
+        if self.robot is None:
+            self.wMn = self.wMn * pin.exp6(pin.Motion(v_n * sc.period_s))
+        else:
+            rs = self.robot.step(v_n, sc.period_s)
+            if rs.stopped and stopped is None:
+                stopped = f"robot: {rs.stopped}; holding still"
+            self.wMn = self.robot.placement()
         self.k += 1
         tu_seen = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs_hat.rotation)))
         tu_true = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs.rotation)))
@@ -297,9 +316,9 @@ class ServoResult:
 
 
 def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int | None = None, recorder=None,
-                    progress=None, keep_frames: bool = False) -> tuple[dict, list]:
+                    progress=None, keep_frames: bool = False, robot: str = "none") -> tuple[dict, list]:
     """Run the loop; returns (summary dict, step records)."""
-    loop = ProbeServo(sc, features)
+    loop = ProbeServo(sc, features, robot)
     n_steps = int(steps or sc.steps)
     recs = []
     busy = 0.0
@@ -346,7 +365,7 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
             owner[i] = now
     stops = [r.stopped for r in recs if r.stopped]
     return {
-        "scenario": sc.name, "features": loop.features, "steps": len(recs),
+        "scenario": sc.name, "features": loop.features, "robot": "ur5" if loop.robot else "none", "steps": len(recs),
         "converged": bool(final_px <= 1.5 and last.theta_u_deg <= 0.5 and not last.stopped),
         "final_error_px": final_px, "iterations_to_5px": to5, "theta_u_final_deg": last.theta_u_deg,
         "theta_u_true_final_deg": last.theta_u_true_deg,

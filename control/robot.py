@@ -1,0 +1,116 @@
+"""The robot layer: a UR5 arm (pinocchio model from the ``example-robot-data`` wheel).
+
+Frames: ``F_0`` world, ``F_b`` robot base (``wMb``), ``F_n`` end-effector = URDF frame ``tool0``.
+Twists are ``[v; w]`` (pinocchio order), expressed in ``F_n`` (``LOCAL``).  Joint velocities come
+from the end-effector twist by damped least squares, with a damping that grows near singularities
+(Nakamura & Hanafusa / Chiaverini); joint velocity limits are met by scaling the whole step, and a
+step that would cross a joint position limit or come too close to a singularity is refused: the
+arm holds still and the reason is returned.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+__all__ = ["ur5_urdf_path", "Robot", "RobotStep"]
+
+_URDF = "cmeel.prefix/share/example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
+
+
+def ur5_urdf_path() -> Path:
+    """Where the ``example-robot-data`` wheel put the UR5 URDF (ValueError if it is not installed)."""
+    for base in sys.path:
+        p = Path(base) / _URDF
+        if p.is_file():
+            return p
+    raise ValueError("UR5 model not found: pip install example-robot-data (it ships the URDF)")
+
+
+@dataclass(frozen=True)
+class RobotStep:
+    """One control period: joint velocities (rad/s), the twist they achieve (F_n), why not (or None)."""
+
+    dq: np.ndarray
+    twist: np.ndarray
+    stopped: str | None
+    sigma_min: float
+
+
+class Robot:
+    """A serial arm driven in end-effector velocity.  ``wMb``: base pose in ``F_0``."""
+
+    def __init__(self, urdf: str | Path | None = None, ee_frame: str = "tool0", wMb: pin.SE3 | None = None,
+                 damping: float = 0.05, sigma_warn: float = 0.08, sigma_stop: float = 0.01,
+                 limit_margin_rad: float = 0.02):
+        path = Path(urdf) if urdf is not None else ur5_urdf_path()
+        self.model = pin.buildModelFromUrdf(str(path))
+        self.data = self.model.createData()
+        fid = self.model.getFrameId(ee_frame)
+        if fid >= self.model.nframes:
+            raise ValueError(f"robot {path.name}: no frame named {ee_frame!r}")
+        self.ee = fid
+        self.wMb = pin.SE3.Identity() if wMb is None else wMb
+        self.damping, self.sigma_warn, self.sigma_stop = damping, sigma_warn, sigma_stop
+        self.margin = limit_margin_rad
+        self.q = pin.neutral(self.model)
+
+    # --- kinematics -----------------------------------------------------------------------------
+    def placement(self, q: np.ndarray | None = None) -> pin.SE3:
+        """``^0T_n`` at ``q`` (default: the current configuration)."""
+        q = self.q if q is None else q
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.wMb * self.data.oMf[self.ee].copy()
+
+    def jacobian(self, q: np.ndarray | None = None) -> np.ndarray:
+        """6 x nv Jacobian of the end-effector twist in ``F_n`` (``LOCAL``), rows ``[v; w]``."""
+        q = self.q if q is None else q
+        return pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL)
+
+    def inverse_kinematics(self, wMn: pin.SE3, q0: np.ndarray | None = None, iters: int = 500,
+                           tol: float = 1e-9) -> np.ndarray:
+        """A configuration placing the end-effector at ``wMn`` (closed-loop IK, damped least squares);
+        ValueError when the pose is out of reach within the joint limits."""
+        q = pin.neutral(self.model) if q0 is None else np.array(q0, dtype=np.float64)
+        for _ in range(iters):
+            err = pin.log6(self.placement(q).inverse() * wMn).vector
+            if err @ err < tol:
+                if np.any(q < self.model.lowerPositionLimit) or np.any(q > self.model.upperPositionLimit):
+                    break
+                return q
+            J = self.jacobian(q)
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), err)
+            q = pin.integrate(self.model, q, dq)
+        raise ValueError(f"unreachable pose for the robot: translation {np.round(wMn.translation, 4).tolist()} m "
+                         f"(residual {np.linalg.norm(pin.log6(self.placement(q).inverse() * wMn).vector):.2e})")
+
+    # --- velocity control -----------------------------------------------------------------------
+    def step(self, twist_n: np.ndarray, dt: float) -> RobotStep:
+        """Move for ``dt`` s toward the end-effector twist ``twist_n`` (6, ``F_n``); updates ``q``."""
+        v = np.asarray(twist_n, dtype=np.float64)
+        if v.shape != (6,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"robot step: expected a finite 6-vector twist, got {twist_n}")
+        J = self.jacobian()
+        s = np.linalg.svd(J, compute_uv=False)
+        smin = float(s[-1])
+        zero = np.zeros(self.model.nv)
+        if smin < self.sigma_stop:
+            return RobotStep(zero, np.zeros(6), f"near a singularity (smallest singular value {smin:.4f})", smin)
+        lam2 = 0.0 if smin >= self.sigma_warn else self.damping**2 * (1.0 - (smin / self.sigma_warn) ** 2)
+        dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), v)
+        ratio = np.max(np.abs(dq) / self.model.velocityLimit)
+        if ratio > 1.0:  # keep the direction, meet every joint's velocity limit
+            dq = dq / ratio
+        q_next = pin.integrate(self.model, self.q, dq * dt)
+        lo = self.model.lowerPositionLimit + self.margin
+        hi = self.model.upperPositionLimit - self.margin
+        bad = np.nonzero((q_next < lo) | (q_next > hi))[0]
+        if bad.size:
+            j = int(bad[0])
+            name = self.model.names[j + 1]
+            return RobotStep(zero, np.zeros(6), f"joint {name} at its position limit ({self.q[j]:.3f} rad)", smin)
+        self.q = q_next
+        return RobotStep(dq, J @ dq, None, smin)
