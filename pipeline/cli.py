@@ -122,6 +122,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
+    p = sub.add_parser("view", help="open a Rerun recording (native viewer, web viewer, or a headless screenshot)",
+                       description="Open a usvs recording in the Rerun viewer bundled with rerun-sdk. Without "
+                                   "options: the native viewer (needs a display). --web serves the web viewer on "
+                                   "127.0.0.1. --screenshot renders the recording headless to a PNG (needs a "
+                                   "Vulkan driver; Debian's mesa-vulkan-drivers gives a software one).")
+    p.add_argument("recording", metavar="RUN.rrd", help="recording to open")
+    p.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1 instead")
+    p.add_argument("--screenshot", default=None, metavar="OUT.png", help="render headless to this PNG and exit")
+    p.add_argument("--window-size", default="1600x1000", metavar="WxH", help="screenshot size (default: 1600x1000)")
+
     p = sub.add_parser("scenes", help="list the built-in scenarios",
                        description="List the built-in scenario files shipped with usvs.")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -332,6 +342,47 @@ def _cmd_track(args) -> int:
     return 0
 
 
+def _rerun_exe() -> str:
+    import shutil
+
+    exe = Path(sys.executable).parent / "rerun"
+    if exe.is_file():
+        return str(exe)
+    found = shutil.which("rerun")
+    if not found:
+        raise ValueError("the rerun viewer executable was not found (it comes with rerun-sdk)")
+    return found
+
+
+def _cmd_view(args) -> int:
+    import os
+    import subprocess
+
+    rrd = Path(args.recording)
+    if not rrd.is_file():
+        raise ValueError(f"recording {rrd}: no such file")
+    exe = _rerun_exe()
+    if args.screenshot:
+        out = Path(args.screenshot)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.exists():
+            out.unlink()
+        r = subprocess.run([exe, "--headless", "--screenshot-to", str(out), "--window-size", args.window_size,
+                            str(rrd)], capture_output=True, text=True, timeout=300)
+        if r.returncode != 0 or not out.is_file():
+            tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["no output"]
+            raise ValueError(f"headless screenshot failed (a Vulkan driver is needed, e.g. Debian's "
+                             f"mesa-vulkan-drivers): {tail[0][:200]}")
+        print(f"screenshot of {rrd} written to {out}")
+        return 0
+    if args.web:
+        print(f"serving the web viewer for {rrd} on 127.0.0.1 (Ctrl-C to stop)", file=sys.stderr)
+        return subprocess.call([exe, "--web-viewer", "--bind", "127.0.0.1", str(rrd)])
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ValueError("no display for the native viewer: use --web (browser) or --screenshot OUT.png")
+    return subprocess.call([exe, str(rrd)])
+
+
 def _cmd_scenes(args) -> int:
     from render import builtin_scenarios
     from render.presets import SCENE_DIR
@@ -385,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     handler = {"render": _cmd_render, "demo": _cmd_demo, "servo": _cmd_servo, "track": _cmd_track,
-               "scenes": _cmd_scenes, "bench": _cmd_bench}[args.command]
+               "view": _cmd_view, "scenes": _cmd_scenes, "bench": _cmd_bench}[args.command]
     try:
         return handler(args)
     except (ValueError, OSError) as exc:

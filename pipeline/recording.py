@@ -25,8 +25,18 @@ def default_blueprint():
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial2DView(origin="image", name="B-mode"),
-            rrb.Vertical(rrb.Spatial3DView(origin="world", name="scene (F_0)"),
-                         rrb.TimeSeriesView(origin="plots", name="series")),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="scene (F_0)"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="plots/features", name="features (px)"),
+                    rrb.TimeSeriesView(origin="plots/errors", name="errors (px, deg)"),
+                    rrb.TimeSeriesView(origin="plots/screw", name="screw (m/s, rad/s)"),
+                    rrb.TimeSeriesView(origin="plots/u0_hat", name="estimated ^0u"),
+                    rrb.TimeSeriesView(origin="plots/truth", name="truth (px)"),
+                    rrb.TimeSeriesView(origin="plots/track", name="tracks (px)"),
+                ),
+                row_shares=[1, 1],
+            ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
@@ -135,8 +145,8 @@ class Recorder:
         for i in good:
             self.rec.log(f"plots/features/P{i + 1}/x_px", rr.Scalars(float(rec.s_px[i, 0])))
             self.rec.log(f"plots/features/P{i + 1}/y_px", rr.Scalars(float(rec.s_px[i, 1])))
-        self.rec.log("plots/error_px", rr.Scalars(rec.error_px))
-        self.rec.log("plots/theta_u_deg", rr.Scalars(rec.theta_u_deg))
+        self.rec.log("plots/errors/feature_error_px", rr.Scalars(rec.error_px))
+        self.rec.log("plots/errors/theta_u_deg", rr.Scalars(rec.theta_u_deg))
         for name, val in zip(("vx", "vy", "vz", "wx", "wy", "wz"), rec.v):
             self.rec.log(f"plots/screw/{name}", rr.Scalars(float(val)))
         for i, u in enumerate(rec.u0_hat):
