@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "arm in joint velocity (damped least squares, joint limits; base placement from the scenario)")
     q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run")
+    q.add_argument("--spawn", action="store_true", help="also stream the run live to a newly spawned Rerun viewer")
+    q.add_argument("--connect", default=None, metavar="URL",
+                   help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     q.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     q.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -220,14 +223,15 @@ def _cmd_render(args) -> int:
     return 0
 
 
-def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="none"):
+def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="none", spawn=False, connect=None):
     from .recording import Recorder
     from .servo_plots import write_probe_plots
     from .servo_probe import load_probe_scenario, run_probe_servo
 
     sc = load_probe_scenario(scenario)
     # a servo recording keeps every iteration's tracks and series, every 2nd frame image (JPEG 70)
-    recorder = Recorder(rrd, jpeg_quality=70, image_every=2) if rrd else None
+    recorder = (Recorder(rrd, jpeg_quality=70, image_every=2, spawn=spawn, connect=connect)
+                if (rrd or spawn or connect) else None)
     if recorder:
         from render import load_scenario
 
@@ -266,7 +270,7 @@ def _cmd_servo(args) -> int:
         build_parser().parse_args(["servo", "--help"])
         return 2
     res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
-                           args.robot)
+                           args.robot, args.spawn, args.connect)
     print(json.dumps(res) if args.json else _servo_line(res))
     return 0
 

@@ -46,17 +46,32 @@ def default_blueprint():
 class Recorder:
     """Write a ``.rrd`` file.  ``deterministic=True`` drops wall-clock time (for tests)."""
 
-    def __init__(self, path: str | Path, application_id: str = "usvs", deterministic: bool = False,
-                 jpeg_quality: int = 90, blueprint=None, image_every: int = 1):
-        self.path = Path(path)
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ValueError(f"recording {self.path}: cannot create its folder ({exc.strerror})") from None
+    def __init__(self, path: str | Path | None, application_id: str = "usvs", deterministic: bool = False,
+                 jpeg_quality: int = 90, blueprint=None, image_every: int = 1, spawn: bool = False,
+                 connect: str | None = None):
+        """Write ``path`` (an .rrd file) and/or stream live: ``spawn`` a viewer, or ``connect`` to one
+        (its gRPC url, e.g. ``rerun+http://127.0.0.1:9876/proxy``)."""
+        self.path = Path(path) if path is not None else None
+        bp = blueprint if blueprint is not None else default_blueprint()
         self.rec = rr.RecordingStream(application_id, recording_id="usvs-run" if deterministic else None)
         if deterministic:
             self.rec.set_log_time_enabled(False)
-        self.rec.save(str(self.path), default_blueprint=blueprint if blueprint is not None else default_blueprint())
+        sinks = []
+        if self.path is not None:
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"recording {self.path}: cannot create its folder ({exc.strerror})") from None
+            sinks.append(rr.FileSink(str(self.path)))
+        if spawn:
+            self.rec.spawn(connect=False, default_blueprint=bp)
+            connect = connect or "rerun+http://127.0.0.1:9876/proxy"
+        if connect:
+            sinks.append(rr.GrpcSink(connect))
+        if not sinks:
+            raise ValueError("recorder: give a file, --spawn or --connect")
+        self.rec.set_sinks(*sinks)
+        self.rec.send_blueprint(bp)
         self.jpeg_quality = int(jpeg_quality)
         self.image_every = max(int(image_every), 1)  # servo runs: log every n-th frame image
 
@@ -128,6 +143,18 @@ class Recorder:
         for e in estimates:
             self.rec.log(f"plots/track/p{e.point}/state", rr.TextLog(e.state))
 
+    def _log_plane_texture(self, image: np.ndarray, probe):
+        """The frame drawn on the image plane in 3-D (``world/probe/plane/image``, probe frame),
+        a quarter-resolution texture on a quad."""
+        x0, x1, y0, y1 = probe.extent_m
+        small = cv2.resize(image, (image.shape[1] // 4, image.shape[0] // 4), interpolation=cv2.INTER_AREA)
+        rgb = np.repeat(small[..., None], 3, axis=2)
+        self.rec.log("world/probe/plane/image", rr.Mesh3D(
+            vertex_positions=[[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]],
+            triangle_indices=[[0, 1, 2], [0, 2, 3]],
+            vertex_texcoords=[[0, 0], [1, 0], [1, 1], [0, 1]],
+            albedo_texture=rgb))
+
     def log_servo_step(self, rec, sc, loop):
         """One probe-servo iteration: image with tracks, target and truth; probe pose; series of
         the feature errors, theta u, the velocity screw and the estimated line directions."""
@@ -136,6 +163,8 @@ class Recorder:
         self.rec.log("world/probe", rr.Transform3D(translation=rec.wMs.translation, mat3x3=rec.wMs.rotation))
         if rec.frame is not None and rec.k % self.image_every == 0:
             self._log_image(rec.k, rec.frame.image)
+        if rec.frame is not None and rec.k % (10 * self.image_every) == 0:
+            self._log_plane_texture(rec.frame.image, loop.probe)
         good = [i for i in range(len(rec.s_px)) if np.all(np.isfinite(rec.s_px[i]))]
         if good:
             self.rec.log("image/tracks", rr.Points2D([rec.s_px[i] for i in good], radii=3.0,
