@@ -200,3 +200,51 @@ def test_bench_track_report_and_json(tmp_path, capsys):
         assert (report / name).stat().st_size > 0
     assert main(["bench", "track", "--conditions", "nosuch", "--frames", "2"]) == 2
     assert "unknown condition" in capsys.readouterr().err
+
+
+def _write_us_dicom(path, frames, delta_cm=(0.015, 0.015)):
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.3.1"  # US multi-frame image storage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = meta.MediaStorageSOPClassUID
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.Modality = "US"
+    arr = np.stack(frames).astype(np.uint8)
+    ds.NumberOfFrames = arr.shape[0]
+    ds.Rows, ds.Columns = arr.shape[1:]
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated = ds.BitsStored = 8
+    ds.HighBit = 7
+    ds.PixelRepresentation = 0
+    region = Dataset()
+    region.PhysicalDeltaX, region.PhysicalDeltaY = delta_cm
+    region.PhysicalUnitsXDirection = region.PhysicalUnitsYDirection = 3  # cm
+    ds.SequenceOfUltrasoundRegions = [region]
+    ds.PixelData = arr.tobytes()
+    ds.save_as(str(path), enforce_file_format=True)
+
+
+def test_track_dicom_cine_with_region_calibration(tmp_path, capsys):
+    frames = [_gaussian_blob_image([(60 + k, 80), (170 - k, 120)], seed=k) for k in range(6)]
+    dcm = tmp_path / "cine.dcm"
+    _write_us_dicom(dcm, frames)
+    out = tmp_path / "d.csv"
+    assert main(["track", str(dcm), "--out", str(out), "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["kind"] == "dicom" and res["frames"] == 6
+    rows = _rows(out)
+    last = [r for r in rows if r["frame"] == "5"]
+    assert abs(float(last[0]["x_px"]) - 65) < 1.0
+    # pixel spacing from the ultrasound region calibration: 0.015 cm = 0.15 mm per pixel
+    assert float(last[0]["x_mm"]) == pytest.approx(float(last[0]["x_px"]) * 0.15, abs=1e-4)  # CSV: 4 decimals
+    bad = tmp_path / "broken.dcm"
+    bad.write_bytes(b"\0" * 128 + b"DICM" + b"garbage")
+    assert main(["track", str(bad), "--out", str(out)]) == 2
+    assert "not a readable DICOM" in capsys.readouterr().err
