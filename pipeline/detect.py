@@ -35,7 +35,8 @@ class DetectorConfig:
     min_contrast_db: float = 6.0
     gate_min_sigma: float = 1.5  # inside the tracker's search windows, where the gate rules out clutter
     gate_min_contrast_db: float = 3.0
-    max_per_gate: int = 4  # strongest candidates refined per search window
+    max_per_gate: int = 2  # strongest candidates refined per search window
+    gate_background_px: int = 25  # background median window inside search windows
     region_db: float = 6.0
     window_px: int = 12
     min_distance_px: float = 3.0
@@ -121,7 +122,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
     if regions is None:
         return _detect(img, config, grain, config.min_sigma, config.min_contrast_db, config.max_candidates)
     h, w = img.shape
-    margin = config.background_px // 2 + config.window_px + 2
+    margin = config.gate_background_px // 2 + config.window_px + 2
     out: list[Detection] = []
     for x0, y0, x1, y1 in regions:
         x0, y0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
@@ -132,7 +133,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         crop = img[cy0: min(y1 + margin, h), cx0: min(x1 + margin, w)]
         inner = (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0)
         for d in _detect(crop, config, grain, config.gate_min_sigma, config.gate_min_contrast_db, config.max_per_gate,
-                         inner):
+                         inner, config.gate_background_px):
             x, y = d.x + cx0, d.y + cy0
             if x0 <= x < x1 and y0 <= y < y1 and not any((x - o.x) ** 2 + (y - o.y) ** 2 < config.min_distance_px**2 for o in out):
                 strong = d.contrast_db >= config.min_contrast_db and d.strong
@@ -142,14 +143,14 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
 
 
 def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float], min_sigma: float,
-            min_contrast_db: float, max_candidates: int, inner=None) -> list[Detection]:
+            min_contrast_db: float, max_candidates: int, inner=None, background_px=None) -> list[Detection]:
     """Candidates of ``img`` (maxima inside ``inner`` = (x0, y0, x1, y1) only, when given)."""
     gx, gy = grain
     f = img.astype(np.float32)
     s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, 0.5), sigmaY=max(gy, 0.5), borderType=cv2.BORDER_REFLECT)
     # robust background: local median (blobs, pools and shadows do not inflate it) and one robust
     # spread of the filtered speckle around it (1.4826 MAD over the frame)
-    ksize = min(config.background_px, (min(img.shape) - 1) | 1)
+    ksize = min(background_px or config.background_px, (min(img.shape) - 1) | 1)
     mu = cv2.medianBlur(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3)).astype(np.float32)
     dev = s - mu
     sd = max(1.4826 * float(np.median(np.abs(dev[::2, ::2]))), 1.0)
@@ -212,12 +213,13 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True
     patch = s[y0:y1, x0:x1]
     peak = float(s[yc, xc])
     mask = patch >= peak - cfg.region_db * 255.0 / cfg.dynamic_range_db
+    xx1 = np.arange(x0, x1, dtype=np.float64)[None, :]
+    yy1 = np.arange(y0, y1, dtype=np.float64)[:, None]
     if rivals:
-        yy_, xx_ = np.mgrid[y0:y1, x0:x1]
         gx_, gy_ = max(grain[0], 0.5), max(grain[1], 0.5)
-        own = ((xx_ - xc) / gx_) ** 2 + ((yy_ - yc) / gy_) ** 2
+        own = ((xx1 - xc) / gx_) ** 2 + ((yy1 - yc) / gy_) ** 2
         for rx, ry in rivals:
-            mask &= own <= ((xx_ - rx) / gx_) ** 2 + ((yy_ - ry) / gy_) ** 2
+            mask &= own <= ((xx1 - rx) / gx_) ** 2 + ((yy1 - ry) / gy_) ** 2
     mask = mask.astype(np.uint8)
     n, labels = cv2.connectedComponents(mask, connectivity=8)
     lab = labels[yc - y0, xc - x0]
@@ -254,11 +256,10 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True
     tot = wgt.sum()
     if not tot > 0:
         return None
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    mx = float((wgt * xx).sum() / tot)
-    my = float((wgt * yy).sum() / tot)
+    mx = float((wgt * xx1).sum() / tot)
+    my = float((wgt * yy1).sum() / tot)
     n_eff = tot**2 / max(float((wgt**2).sum()), 1e-30)
-    dx, dy = xx - mx, yy - my
+    dx, dy = xx1 - mx, yy1 - my
     cov = np.array([[(wgt * dx * dx).sum(), (wgt * dx * dy).sum()],
                     [(wgt * dx * dy).sum(), (wgt * dy * dy).sum()]]) / tot / n_eff
     cov += np.eye(2) * (1.0 / 12.0) / n_eff  # pixel quantisation
