@@ -33,6 +33,12 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _add_output_options(p: argparse.ArgumentParser, progress: bool = True):
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
+    if progress:
+        p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
 def _add_scene_options(p: argparse.ArgumentParser, default_scene: str = "strings"):
     p.add_argument("--scene", default=default_scene, metavar="NAME|PATH",
                    help=f"built-in scenario (strings, instrument) or a scenario TOML file (default: {default_scene})")
@@ -62,8 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "`rerun FILE`).")
     p.add_argument("--rrd", default="usvs-demo.rrd", help="recording to write (default: usvs-demo.rrd)")
     p.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's, 800)")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_output_options(p)
 
     p = sub.add_parser("render", help="render a B-mode sequence to PNG frames plus ground truth",
                        description="Render a sequence of B-mode frames. Writes DIR/frame_NNNNNN.png and "
@@ -74,8 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of frames (default: the scenario motion's natural length)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_output_options(p)
 
     p = sub.add_parser("servo", help="closed visual-servoing loops", description="Closed visual-servoing loops.")
     ssub = p.add_subparsers(dest="servo", metavar="LOOP")
@@ -97,8 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--connect", default=None, metavar="URL",
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
-    q.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
-    q.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_output_options(q)
 
     p = sub.add_parser("track", help="track bright blobs through an image sequence (CSV, optional Rerun)",
                        description="Detect and track a known number of bright points (string crossings, jaw "
@@ -122,8 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-kalman", action="store_true", help="report the raw associated detections (no smoothing)")
     p.add_argument("--grain", type=float, nargs=2, default=None, metavar=("SX", "SY"),
                    help="speckle grain sigma in pixels (default: estimated from the first frame)")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_output_options(p)
 
     p = sub.add_parser("view", help="open a Rerun recording (native viewer, web viewer, or a headless screenshot)",
                        description="Open a usvs recording in the Rerun viewer bundled with rerun-sdk. Without "
@@ -137,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("scenes", help="list the built-in scenarios",
                        description="List the built-in scenario files shipped with usvs.")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_output_options(p, progress=False)
 
     p = sub.add_parser("bench", help="benchmarks that print figures and ratios to their targets",
                        description="Benchmarks. Each prints a summary, or one JSON object with --json.")
@@ -148,8 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "ms per frame, speckle SNR, and memory growth. Target: 200 frames/s.")
     b.add_argument("--frames", type=_positive_int, default=200, help="timed frames (default: 200)")
     b.add_argument("--scene", default="strings", metavar="NAME|PATH", help="scenario (default: strings)")
-    b.add_argument("--json", action="store_true", help="print one JSON object")
-    b.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_output_options(b)
     b = bsub.add_parser("track", help="tracker accuracy over a matrix of rendered conditions, with baselines",
                         description="Render seeded sequences with ground truth over a matrix of conditions "
                                     "(contrast 5/10/20 dB over the speckle mean, separation down to merging, "
@@ -161,8 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run only these conditions (default: all)")
     b.add_argument("--report", default=None, metavar="DIR",
                    help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
-    b.add_argument("--json", action="store_true", help="print one JSON object")
-    b.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_output_options(b)
     return parser
 
 
