@@ -79,6 +79,7 @@ class TrackRunResult:
     track_seconds: float = 0.0
     errors_px: list = field(default_factory=list)  # tracked - true distance where both exist
     id_switches: int = 0
+    owner: dict = field(default_factory=dict)  # point -> truth index it was last nearest to
 
 
 def _truth_points(truth, n_points):
@@ -148,7 +149,7 @@ def _score(est, truth_xy, matched, res):
             matched = dict(zip(r.tolist(), c.tolist()))
         else:
             return None
-    owner = res.__dict__.setdefault("_owner", {})
+    owner = res.owner
     for e in est:
         j = matched.get(e.point)
         if j is None or not vis[j] or e.state not in ("confirmed", "coasting") or not np.isfinite(e.x):
