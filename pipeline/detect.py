@@ -161,6 +161,12 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     r = max(1, int(round(config.min_distance_px)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     peaks = (s >= cv2.dilate(s, kernel)) & strong
+    # outside a sector scan (a solid black region, not the scattered zeros of a noise floor) there
+    # are no background statistics: maxima whose background window reaches into it are dropped
+    outside = cv2.erode((img == 0).astype(np.uint8), np.ones((7, 7), np.uint8))
+    if outside.any():
+        frac = cv2.boxFilter(outside.astype(np.float32), -1, (ksize, ksize), borderType=cv2.BORDER_REFLECT)
+        peaks &= frac < 0.05
     ays, axs = np.nonzero(peaks)  # the strongest maxima anywhere: the rivals of a candidate's blob
     top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]
     ays, axs = ays[top], axs[top]

@@ -248,3 +248,15 @@ def test_track_dicom_cine_with_region_calibration(tmp_path, capsys):
     bad.write_bytes(b"\0" * 128 + b"DICM" + b"garbage")
     assert main(["track", str(bad), "--out", str(out)]) == 2
     assert "not a readable DICOM" in capsys.readouterr().err
+
+
+def test_sector_border_is_not_a_blob():
+    # a convex scan: tissue-like noise inside a sector, black outside; no blob anywhere
+    rng = np.random.default_rng(2)
+    img = np.clip(rng.normal(120, 25, (300, 400)), 1, 255).astype(np.uint8)
+    yy, xx = np.mgrid[:300, :400]
+    inside = (np.abs(np.arctan2(xx - 200, yy + 40)) < 0.6) & (np.hypot(xx - 200, yy + 40) < 330)
+    img[~inside] = 0
+    dets = detect_blobs(img, DetectorConfig(), (1.0, 1.0))
+    edge = cv2.dilate((~inside).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    assert not any(edge[int(round(d.y)), int(round(d.x))] for d in dets)
