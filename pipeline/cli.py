@@ -358,6 +358,18 @@ def _rerun_exe() -> str:
     return found
 
 
+def image_panel_shows_content(png: Path) -> bool:
+    """True when the left image panel of a screenshot of the default layout is not blank."""
+    import cv2
+
+    img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        return False
+    h, w = img.shape
+    panel = img[int(0.1 * h): int(0.75 * h), int(0.02 * w): int(0.5 * w)]
+    return float(panel.std()) >= 10.0
+
+
 def _cmd_view(args) -> int:
     import os
     import subprocess
@@ -369,14 +381,21 @@ def _cmd_view(args) -> int:
     if args.screenshot:
         out = Path(args.screenshot)
         out.parent.mkdir(parents=True, exist_ok=True)
-        if out.exists():
-            out.unlink()
-        r = subprocess.run([exe, "--headless", "--screenshot-to", str(out), "--window-size", args.window_size,
-                            str(rrd)], capture_output=True, text=True, timeout=300)
-        if r.returncode != 0 or not out.is_file():
-            tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["no output"]
-            raise ValueError(f"headless screenshot failed (a Vulkan driver is needed, e.g. Debian's "
-                             f"mesa-vulkan-drivers): {tail[0][:200]}")
+        # the headless viewer sometimes captures before the recording has loaded: try again until
+        # the image panel (the left part of the default layout) shows something
+        for attempt in range(6):
+            if out.exists():
+                out.unlink()
+            r = subprocess.run([exe, "--headless", "--screenshot-to", str(out), "--window-size", args.window_size,
+                                str(rrd)], capture_output=True, text=True, timeout=300)
+            if r.returncode != 0 or not out.is_file():
+                tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["no output"]
+                raise ValueError(f"headless screenshot failed (a Vulkan driver is needed, e.g. Debian's "
+                                 f"mesa-vulkan-drivers): {tail[0][:200]}")
+            if image_panel_shows_content(out):
+                break
+        else:
+            print(f"usvs: warning: the image panel of {out} still looks empty after 6 tries", file=sys.stderr)
         print(f"screenshot of {rrd} written to {out}")
         return 0
     if args.web:

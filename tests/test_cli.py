@@ -108,3 +108,19 @@ def test_console_script_runs():
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "scenes", "--json"], capture_output=True, text=True)
     assert r.returncode == 0
     assert set(json.loads(r.stdout)["scenarios"]) >= {"strings", "instrument"}
+
+
+def test_view_screenshot_shows_the_run(tmp_path, capsys):
+    # what a user sees on opening a recording: the layout is there and the image panel is not blank
+    from pipeline.cli import image_panel_shows_content
+
+    rrd = tmp_path / "run.rrd"
+    assert main(["servo", "probe", "--steps", "30", "--rrd", str(rrd), "--no-progress"]) == 0
+    capsys.readouterr()
+    shot = tmp_path / "shot.png"
+    assert main(["view", str(rrd), "--screenshot", str(shot), "--window-size", "1280x800"]) == 0
+    assert "written" in capsys.readouterr().out
+    assert image_panel_shows_content(shot)
+    blank = tmp_path / "blank.png"
+    cv2.imwrite(str(blank), np.full((800, 1280), 12, np.uint8))
+    assert not image_panel_shows_content(blank)
