@@ -1,5 +1,4 @@
 """Long runs (``pytest -m slow``): not part of the default suite."""
-import numpy as np
 import pytest
 
 from pipeline.bench import _rss_mb
