@@ -15,6 +15,8 @@ import rerun as rr
 __all__ = ["Recorder"]
 
 _COLORS = [(255, 80, 80), (80, 160, 255), (80, 220, 120), (250, 200, 60)]
+#: track states as numbers for the time series: 0 confirmed, 1 merged, 2 coasting, 3 tentative, 4 lost
+_STATE_CODES = {"confirmed": 0, "merged": 1, "coasting": 2, "tentative": 3, "lost": 4, "ideal": 0}
 
 
 def default_blueprint():
@@ -32,6 +34,7 @@ def default_blueprint():
                     rrb.TimeSeriesView(origin="plots/errors", name="errors (px, deg)"),
                     rrb.TimeSeriesView(origin="plots/screw", name="screw (m/s, rad/s)"),
                     rrb.TimeSeriesView(origin="plots/u0_hat", name="estimated ^0u"),
+                    rrb.TimeSeriesView(origin="plots/track_state", name="track states"),
                     rrb.TimeSeriesView(origin="plots/truth", name="truth (px)"),
                     rrb.TimeSeriesView(origin="plots/track", name="tracks (px)"),
                 ),
@@ -171,6 +174,12 @@ class Recorder:
                                                      labels=[f"P{i + 1} {rec.states[i]}" for i in good],
                                                      colors=[_COLORS[i % 4] for i in good]))
         self.rec.log("image/target", rr.Points2D(sc.target_px, radii=5.0, colors=[(60, 255, 60)]))
+        self.rec.log("image/detections", rr.Points2D(rec.detections, radii=1.5, colors=[(255, 255, 255)])
+                     if rec.detections else rr.Clear(recursive=False))
+        for i, st in enumerate(rec.states):
+            self.rec.log(f"plots/track_state/P{i + 1}", rr.Scalars(float(_STATE_CODES.get(st, -1))))
+        if rec.joints_w is not None:
+            self.rec.log("world/robot", rr.LineStrips3D([rec.joints_w], colors=[(230, 160, 60)], radii=0.01))
         for i in good:
             self.rec.log(f"plots/features/P{i + 1}/x_px", rr.Scalars(float(rec.s_px[i, 0])))
             self.rec.log(f"plots/features/P{i + 1}/y_px", rr.Scalars(float(rec.s_px[i, 1])))

@@ -77,6 +77,8 @@ class ProbeServoScenario:
     theta0: tuple
     f0: float
     soft_start_steps: int = 0  # images: the gain ramps up linearly over these first steps
+    feature_noise_px: float = 0.0  # ideal features: Gaussian measurement noise (std, px), seeded
+    noise_seed: int = 0
     robot_base: pin.SE3 = pin.SE3(np.eye(3), np.array([-0.45, -0.1, -0.1]))  # UR5 base in F_0
     robot_q0: tuple = (0.0, -1.2, 1.5, -1.9, -1.57, 0.0)  # IK initial guess (rad)
 
@@ -120,7 +122,8 @@ def _build(cfg: dict, path: Path) -> ProbeServoScenario:
             raise ValueError(f"{key}.pixel_size_m: must be positive, got {[sx, sy]}")
         cal[key] = (_pose(c.get("nts_m", (0.05, 0, 0)), c.get("nRs_rxyz_deg", (0, 0, 0)), key), (sx, sy))
     task = _take(cfg.get("task", {}), {"target_px", "gain", "period_s", "steps", "secondary_below_px",
-                                       "join_below_px", "references", "soft_start_steps"}, "task")
+                                       "join_below_px", "references", "soft_start_steps", "feature_noise_px",
+                                       "noise_seed"}, "task")
     target = np.asarray(task.get("target_px", [[360.0, 288.0], [360.0, 288.0]]), dtype=np.float64)
     if target.ndim != 2 or target.shape[1] != 2 or not np.all(np.isfinite(target)):
         raise ValueError(f"task.target_px: expected a list of [x, y] pixel pairs, got {task.get('target_px')}")
@@ -140,7 +143,8 @@ def _build(cfg: dict, path: Path) -> ProbeServoScenario:
         cal["true_calibration"][0], cal["assumed_calibration"][0], cal["true_calibration"][1],
         cal["assumed_calibration"][1], target, gain, period, steps, float(task.get("secondary_below_px", 5.0)),
         float(task.get("join_below_px", 5.0)), tuple(refs), tuple(est.get("theta0", (1.0, 1.0, 1.0, 1.0))),
-        float(est.get("f0", 1e8)), int(task.get("soft_start_steps", 0)),
+        float(est.get("f0", 1e8)), int(task.get("soft_start_steps", 0)), float(task.get("feature_noise_px", 0.0)),
+        int(task.get("noise_seed", 0)),
         _pose(rob.get("base_m", (-0.45, -0.1, -0.1)), rob.get("base_rxyz_deg", (0, 0, 0)), "robot"),
         tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.2, 1.5, -1.9, -1.57, 0.0))))
 
@@ -162,6 +166,8 @@ class StepRecord:
     stopped: str | None
     frame: object = None  # the rendered Frame (images mode)
     wMs: pin.SE3 | None = None
+    detections: list = field(default_factory=list)  # raw detections of the frame (px)
+    joints_w: np.ndarray | None = None  # robot joint origins in F_0 (robot runs), (nj + 1, 3)
 
 
 class ProbeServo:
@@ -198,6 +204,8 @@ class ProbeServo:
         self.grain = None
         self._expected_motion_px = None  # image motion the last command should cause (tracker input)
         self._coasting = [0] * len(self.lines)
+        self._detections = []
+        self._rng = np.random.default_rng(sc.noise_seed)
         self.k = 0
 
     def _truth_px(self, wMs: pin.SE3) -> np.ndarray:
@@ -212,10 +220,14 @@ class ProbeServo:
         """Feature positions (px), truth (px), track states, frame, reason to stop (or None)."""
         truth = self._truth_px(wMs)
         if self.features == "ideal":
+            if self.sc.feature_noise_px > 0:
+                truth_seen = truth + self._rng.normal(0.0, self.sc.feature_noise_px, truth.shape)
+            else:
+                truth_seen = truth
             vis = self.probe.in_field_of_view(*metric_from_pixel(truth, self.probe.center_px, self.probe.pixel_size_m).T)
             bad = [i for i, ok in enumerate(np.atleast_1d(vis)) if not ok or not np.all(np.isfinite(truth[i]))]
             reason = f"line {bad[0] + 1} does not cross the image" if bad else None
-            return truth, truth, ["ideal"] * len(truth), None, reason
+            return truth_seen, truth, ["ideal"] * len(truth), None, reason
         frame = self.renderer.render(wMs, self.k)
         truth = np.array([[t.echo_x_px, t.echo_y_px] for t in frame.truth])
         if self.tracker is None:  # seeded from the first frame (the user's click on each crossing)
@@ -223,6 +235,7 @@ class ProbeServo:
             self.grain = estimate_grain_px(frame.image)
         predicted = self._model_prediction_px(self.wMn * self.sc.nMs_assumed)
         dets = detect_blobs(frame.image, DetectorConfig(), self.grain, self.tracker.search_regions())
+        self._detections = [(d.x, d.y) for d in dets]
         est = self.tracker.update(dets, self._expected_motion_px, predicted)
         s = np.array([[e.x, e.y] for e in est])
         states = [e.state for e in est]
@@ -305,8 +318,12 @@ class ProbeServo:
         self.k += 1
         tu_seen = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs_hat.rotation)))
         tu_true = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs.rotation)))
+        joints = None
+        if self.robot is not None:
+            joints = np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
+                               for j in range(self.robot.model.njoints)] + [self.wMn.translation])
         return StepRecord(k, s_px, true_px, float(np.linalg.norm(err_px)), float(tu_seen), float(tu_true), v, u0_hat,
-                          u_s_hat, rank, bool(secondary), states, stopped, frame, wMs)
+                          u_s_hat, rank, bool(secondary), states, stopped, frame, wMs, list(self._detections), joints)
 
 
 @dataclass

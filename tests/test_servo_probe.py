@@ -49,6 +49,8 @@ def test_closed_loop_on_rendered_and_tracked_images(scenario, tmp_path):
     for chunk in RrdReader(str(rrd)).store().stream().to_chunks():
         rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
     assert rows["/world/probe"] == 800 and rows["/image/tracks"] == 800 and rows["/image/bmode"] == 400
+    assert rows["/image/detections"] == 800 and rows["/plots/track_state/P1"] == 800
+    assert rows["/world/probe/plane/image"] == 40  # the frame on the image plane, every 20th iteration
 
 
 def test_servo_scenario_errors_name_the_field(tmp_path):
@@ -66,3 +68,32 @@ def test_servo_scenario_errors_name_the_field(tmp_path):
         load_probe_scenario(str(bad))
     with pytest.raises(ValueError, match="not a file"):
         load_probe_scenario("paper-9")
+
+
+def test_robot_is_drawn_in_the_recording(tmp_path):
+    from rerun.chunk import RrdReader
+
+    from pipeline.cli import main
+
+    rrd = tmp_path / "ur5.rrd"
+    assert main(["servo", "probe", "--robot", "ur5", "--features", "ideal", "--steps", "20", "--rrd", str(rrd),
+                 "--no-progress"]) == 0
+    rows = {}
+    for chunk in RrdReader(str(rrd)).store().stream().to_chunks():
+        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    assert rows["/world/robot"] == 20
+
+
+def test_user_scenario_with_feature_noise(tmp_path):
+    from pipeline.servo_probe import SCENARIO_DIR, load_probe_scenario, run_probe_servo
+
+    text = (SCENARIO_DIR / "paper-1.toml").read_text().replace(
+        "soft_start_steps = 25", "soft_start_steps = 25\nfeature_noise_px = 0.3\nnoise_seed = 4")
+    user = tmp_path / "noisy.toml"
+    user.write_text(text)
+    sc = load_probe_scenario(str(user))
+    assert sc.feature_noise_px == 0.3
+    res, recs = run_probe_servo(sc, "ideal")
+    assert res["final_error_px"] < 2.0 and res["theta_u_final_deg"] < 1.0  # still converges, to the noise level
+    clean, _ = run_probe_servo(load_probe_scenario("paper-1"), "ideal")
+    assert res["final_error_px"] > clean["final_error_px"]  # and the noise is really there
