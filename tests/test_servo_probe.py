@@ -87,8 +87,9 @@ def test_robot_is_drawn_in_the_recording(tmp_path):
 def test_user_scenario_with_feature_noise(tmp_path):
     from pipeline.servo_probe import SCENARIO_DIR, load_probe_scenario, run_probe_servo
 
-    text = (SCENARIO_DIR / "paper-1.toml").read_text().replace(
-        "soft_start_steps = 25", "soft_start_steps = 25\nfeature_noise_px = 0.3\nnoise_seed = 4")
+    text = (SCENARIO_DIR / "paper-1.toml").read_text()
+    assert "feature_noise_px = 0.0" in text and "noise_seed = 0" in text
+    text = text.replace("feature_noise_px = 0.0", "feature_noise_px = 0.3").replace("noise_seed = 0", "noise_seed = 4")
     user = tmp_path / "noisy.toml"
     user.write_text(text)
     sc = load_probe_scenario(str(user))
