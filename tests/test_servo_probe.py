@@ -98,3 +98,20 @@ def test_user_scenario_with_feature_noise(tmp_path):
     assert res["final_error_px"] < 2.0 and res["theta_u_final_deg"] < 1.0  # still converges, to the noise level
     clean, _ = run_probe_servo(load_probe_scenario("paper-1"), "ideal")
     assert res["final_error_px"] > clean["final_error_px"]  # and the noise is really there
+
+
+def test_plots_write_the_papers_figures(tmp_path, capsys):
+    import cv2
+
+    from pipeline.cli import main
+
+    assert main(["servo", "probe", "--features", "ideal", "--steps", "120", "--plots", str(tmp_path), "--json",
+                 "--no-progress"]) == 0
+    import json
+
+    res = json.loads(capsys.readouterr().out)
+    names = sorted(p.rsplit("/", 1)[-1] for p in res["plots"])
+    assert names == ["coordinates_theta_u.png", "line_directions.png", "trajectories.png"]
+    for n in names:
+        img = cv2.imread(str(tmp_path / n))
+        assert img is not None and img.shape[0] > 300 and img.std() > 5  # a figure, not a blank page
