@@ -1,13 +1,17 @@
-"""B-mode image formation: world-fixed speckle + reflectors -> PSF -> TGC -> envelope -> log -> scan conversion.
+"""B-mode image formation: world-fixed speckle + reflectors -> PSF -> gains -> envelope -> log -> scan conversion.
 
 One frame (``Renderer.render``):
-1. every scatterer of the elevation slab and every reflector sample is splatted, with its elevation
-   weight and carrier phase, onto the *beam grid* (rows: range, columns: beam lines), sampled at
-   the PSF's Nyquist rate, not at the output pixel size;
-2. the in-plane PSF is applied by separable Gaussian filtering (OpenCV) to the complex (IQ) echo;
-3. the IQ is resampled to the output pixels (scan conversion for a convex probe, ``cv2.remap``),
-   attenuation, electronic noise and time-gain compensation are applied per row;
-4. envelope detection ``|IQ|``, log compression over ``dynamic_range_db``, 8-bit output.
+1. every scatterer of the elevation slab is splatted, with its elevation weight and carrier phase,
+   onto the *beam grid* (rows: range, columns: beam lines) sampled at the PSF's Nyquist rate, not
+   at the output pixel size (``render.speckle``);
+2. the in-plane PSF is applied by separable Gaussian filtering (OpenCV) to the complex echo, the
+   local scatterer energy with the squared kernel, and the speckle is normalised by it (fully
+   developed at any scatterer density);
+3. the echo is resampled to the output pixels (bilinear; scan conversion for a convex probe);
+   strings, jaws and the tank floor are added there through the same Gaussian PSF, evaluated at
+   each pixel (``render.imaging.add_point_echoes``), with comet tails and acoustic shadows;
+4. attenuation, electronic noise and time-gain compensation per pixel, envelope ``|echo|``, log
+   compression over ``dynamic_range_db`` by table, 8-bit output.
 The ground truth (true sub-pixel crossing of every line with the plane, Krupa & Chaumette 2006
 eqs. 1-4 and 6) comes with every frame.
 """
@@ -296,9 +300,7 @@ class Renderer:
         frame and leaves the intensity in ``_e2``.  ``calibrating``: no noise, unit echo gain."""
         nz = self._zero_noise if calibrating else self._noise(frame_index)
         gain = self._unit_gain if calibrating else self.echo_gain
-        if speckle_level != 1.0:
-            self._shadow *= np.float32(speckle_level)
-        compose_intensity(self._out[0], self._out[1], self._shadow, self._refl, gain, nz[0], nz[1],
+        compose_intensity(self._out[0], self._out[1], speckle_level, self._shadow, self._refl, gain, nz[0], nz[1],
                           self.noise_gain, self._e2)
         img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
         return log_compress(self._e2.view(np.uint32), self._log_table, self._fov_u8, img)
@@ -318,11 +320,8 @@ class Renderer:
         touched = self._apply_shadows(truth)
         self._add_reflectors(R, t)
         img = self._form(level, frame_index)
-        if level != 1.0:
-            np.copyto(self._shadow, self._speckle_gain)
-        else:
-            for window in touched:
-                self._shadow[window] = self._speckle_gain[window]
+        for window in touched:
+            self._shadow[window] = self._speckle_gain[window]
         env = None
         if with_envelope:
             env = np.sqrt(self._e2)

@@ -86,19 +86,19 @@ def normalise_speckle(re, im, energy, energy_mean):
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def compose_intensity(re, im, speckle_gain, refl, echo_gain, noise_re, noise_im, noise_gain, out_e2):
+def compose_intensity(re, im, level, speckle_gain, refl, echo_gain, noise_re, noise_im, noise_gain, out_e2):
     """Echo intensity per output pixel (float32 (H, W) arrays).
 
-    ``echo = (speckle * speckle_gain + refl) * echo_gain + noise * noise_gain`` with the speckle
-    ``re + j im`` (normalised, resampled), ``speckle_gain`` = medium level x interpolation gain x
-    acoustic shadows, ``refl`` the reflector echoes (reset to 0 as read), ``echo_gain``
+    ``echo = (speckle * level * speckle_gain + refl) * echo_gain + noise * noise_gain`` with the
+    speckle ``re + j im`` (normalised, resampled), ``level`` the medium's scatterer level (linear),
+    ``speckle_gain`` = interpolation gain x acoustic shadows, ``refl`` the reflector echoes (reset to 0 as read), ``echo_gain``
     attenuation and TGC, ``noise_gain`` TGC on the electronic noise; ``out_e2 = |echo|^2``.
     """
     for r in nb.prange(re.shape[0]):
         for c in range(re.shape[1]):
             eg = echo_gain[r, c]
             ng = noise_gain[r, c]
-            g = speckle_gain[r, c] * eg
+            g = level * speckle_gain[r, c] * eg
             x = re[r, c] * g + refl[r, c] * eg + noise_re[r, c] * ng
             y = im[r, c] * g + noise_im[r, c] * ng
             refl[r, c] = 0.0
