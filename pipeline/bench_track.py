@@ -147,8 +147,13 @@ class _SimpleBlob:
         return out
 
 
+def _renderer_key(cond: Condition) -> tuple:
+    """Conditions with the same scene share one renderer."""
+    return cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing"
+
+
 def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
-    key = (cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing")
+    key = _renderer_key(cond)
     if key not in renderer_cache:
         renderer_cache[key] = Renderer(_PROBE, _scene(cond))
     renderer = renderer_cache[key]
@@ -313,18 +318,11 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
         e = np.sort(res["usvs"]["_score"].errors)
         if e.size:
             ax.plot(e, np.arange(1, e.size + 1) / e.size, label=cname)
-    ax.set_xlabel("error (px)")
-    ax.set_ylabel("fraction of tracked points")
-    ax.set_title("usvs tracker: error CDF per condition")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(folder / "error_cdf.png", dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, folder / "error_cdf.png", "usvs tracker: error CDF per condition", "error (px)",
+            "fraction of tracked points")
     cname = "heartbeat" if "heartbeat" in raw else next(iter(raw))
     cond = next(c for c in CONDITIONS if c.name == cname)
-    key = (cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing")
-    frame = cache[key].render(_pose(cond, 0), 0)
+    frame = cache[_renderer_key(cond)].render(_pose(cond, 0), 0)
     fig, ax = plt.subplots(figsize=(8, 6.4))
     ax.imshow(frame.image, cmap="gray")
     truths = np.array(raw[cname]["usvs"]["_score"].truths)
@@ -341,21 +339,27 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
     if truths.size:
         ax.set_xlim(truths[:, 2].min() - 40, truths[:, 2].max() + 40)
         ax.set_ylim(truths[:, 3].max() + 40, truths[:, 3].min() - 40)
-    ax.set_title(f"true and tracked trajectories, condition '{cname}' (first frame behind)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(folder / "trajectories.png", dpi=110)
-    plt.close(fig)
+    _finish(plt, fig, ax, folder / "trajectories.png",
+            f"true and tracked trajectories, condition '{cname}' (first frame behind)", grid=False)
     fig, ax = plt.subplots(figsize=(8, 3.5))
     for name in ("usvs", "usvs-raw", "simpleblob"):
         s = np.array(raw["default" if "default" in raw else cname][name]["_score"].series)
         if s.size:
             ax.plot(s[:, 0], s[:, 2], ".", ms=2, label=name)
-    ax.set_xlabel("frame")
-    ax.set_ylabel("error (px)")
-    ax.set_title("error over time, default condition")
+    _finish(plt, fig, ax, folder / "error_over_time.png", "error over time, default condition", "frame", "error (px)")
+
+
+def _finish(plt, fig, ax, path: Path, title: str, xlabel: str | None = None, ylabel: str | None = None,
+            grid: bool = True):
+    """Title, axis labels, legend (and grid) of a one-axes figure, written as PNG."""
+    ax.set_title(title)
+    if xlabel:
+        ax.set_xlabel(xlabel)
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    if grid:
+        ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(folder / "error_over_time.png", dpi=110)
+    fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -31,6 +31,7 @@ import pinocchio as pin
 from control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, pixel_from_metric,
                      redundancy_law, stacked_interaction, theta_u)
 from render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
+from render.presets import take_fields
 
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
 from .track import Tracker, TrackerConfig
@@ -42,13 +43,6 @@ SCENARIO_DIR = Path(__file__).parent / "scenarios"
 MODEL_AFTER = 10
 #: consecutive frames a point may coast (prediction only) before the loop holds still
 COAST_FRAMES = 3
-
-
-def _take(table: dict, allowed: set, where: str) -> dict:
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
-    return table
 
 
 def _pose(t, rxyz, where) -> pin.SE3:
@@ -111,17 +105,17 @@ def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
 
 
 def _build(cfg: dict, path: Path) -> ProbeServoScenario:
-    _take(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator", "robot"}, "top level")
-    rob = _take(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
-    start = _take(cfg.get("start", {}), {"translation_m", "rxyz_deg"}, "start")
+    take_fields(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator", "robot"}, "top level")
+    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
+    start = take_fields(cfg.get("start", {}), {"translation_m", "rxyz_deg"}, "start")
     cal = {}
     for key in ("true_calibration", "assumed_calibration"):
-        c = _take(cfg.get(key, {}), {"nts_m", "nRs_rxyz_deg", "pixel_size_m"}, key)
+        c = take_fields(cfg.get(key, {}), {"nts_m", "nRs_rxyz_deg", "pixel_size_m"}, key)
         sx, sy = (float(v) for v in c.get("pixel_size_m", (0.0005, 0.0005)))
         if not (sx > 0 and sy > 0):
             raise ValueError(f"{key}.pixel_size_m: must be positive, got {[sx, sy]}")
         cal[key] = (_pose(c.get("nts_m", (0.05, 0, 0)), c.get("nRs_rxyz_deg", (0, 0, 0)), key), (sx, sy))
-    task = _take(cfg.get("task", {}), {"target_px", "gain", "period_s", "steps", "secondary_below_px",
+    task = take_fields(cfg.get("task", {}), {"target_px", "gain", "period_s", "steps", "secondary_below_px",
                                        "join_below_px", "references", "soft_start_steps", "feature_noise_px",
                                        "noise_seed"}, "task")
     target = np.asarray(task.get("target_px", [[360.0, 288.0], [360.0, 288.0]]), dtype=np.float64)
@@ -129,10 +123,10 @@ def _build(cfg: dict, path: Path) -> ProbeServoScenario:
         raise ValueError(f"task.target_px: expected a list of [x, y] pixel pairs, got {task.get('target_px')}")
     refs = []
     for i, r in enumerate(task.get("references", [{"from_step": 0, "rxyz_deg": start.get("rxyz_deg", (0, 0, 0))}])):
-        _take(r, {"from_step", "rxyz_deg"}, f"task.references[{i}]")
+        take_fields(r, {"from_step", "rxyz_deg"}, f"task.references[{i}]")
         refs.append((int(r.get("from_step", 0)), rotation_from_rxyz_deg(r["rxyz_deg"])))
     refs.sort(key=lambda x: x[0])
-    est = _take(cfg.get("estimator", {}), {"theta0", "f0"}, "estimator")
+    est = take_fields(cfg.get("estimator", {}), {"theta0", "f0"}, "estimator")
     gain, period, steps = float(task.get("gain", 0.8)), float(task.get("period_s", 0.04)), int(task.get("steps", 800))
     for name, v in (("task.gain", gain), ("task.period_s", period), ("task.steps", steps)):
         if not v > 0:

@@ -206,17 +206,19 @@ class Renderer:
         """
         saved_regions = self.regions
         self.regions = np.zeros((0, 8))
-        poses = [pin.SE3(pin.exp3(np.array([a, 0.7 * a, 0.2 - a])), np.array([0.37 * a, -0.21 * a, 0.05 * a]))
-                 for a in (0.3, 1.1, 2.0, 2.7)]
+        poses = []
+        for a in (0.3, 1.1, 2.0, 2.7):
+            sMw = pin.SE3(pin.exp3(np.array([a, 0.7 * a, 0.2 - a])), np.array([0.37 * a, -0.21 * a, 0.05 * a])).inverse()
+            poses.append((np.ascontiguousarray(sMw.rotation), np.ascontiguousarray(sMw.translation)))
         rows, cols = self.grid_shape
         inner = (slice(rows // 8, rows - rows // 8), slice(cols // 8, cols - cols // 8))
         energy, rho = [], []
         for pose in poses:
-            self._speckle(pose, normalise=False)
+            self._speckle(*pose, normalise=False)
             energy.append(np.mean(self._f[2][inner]))
         self.energy_mean = float(np.mean(energy))
         for pose in poses:
-            self._speckle(pose)
+            self._speckle(*pose)
             z = self._f[0][inner] + 1j * self._f[1][inner]
             p0 = np.mean(np.abs(z) ** 2)
             rho.append([np.real(np.mean(z[:, 1:] * np.conj(z[:, :-1]))) / p0,
@@ -224,7 +226,7 @@ class Renderer:
         self._set_interpolation_gain(np.mean(rho, axis=0))
         power = []
         for pose in poses:
-            self._speckle(pose)
+            self._speckle(*pose)
             self._form(1.0, 0, calibrating=True)
             power.append(np.mean(self._e2[self.fov_mask]))
         self.regions = saved_regions
@@ -271,14 +273,12 @@ class Renderer:
                               [p.apex_y_m + max(v_lo, 0.0) * np.cos(th), p.apex_y_m + v_hi], [-T, T]])
         return np.array(boxes, dtype=np.float64)
 
-    def _speckle(self, wMs: pin.SE3, normalise: bool = True):
-        """Tissue speckle of the slab at pose ``wMs``, resampled to the output pixels in ``_out``.
+    def _speckle(self, R: np.ndarray, t: np.ndarray, normalise: bool = True):
+        """Tissue speckle of the slab seen from ``p_s = R p_0 + t`` (``^sR_0``, ``^st_0``, contiguous),
+        resampled to the output pixels in ``_out``.
 
         Beam grid: splat (``_g``), PSF filtering (``_f``: echo with the kernel, energy with the
         kernel squared), normalisation (skipped when calibrating the energy), resampling."""
-        sMw = wMs.inverse()
-        R = np.ascontiguousarray(sMw.rotation)
-        t = np.ascontiguousarray(sMw.translation)
         boxes = self._strip_boxes()
         axes, lo, hi = slab_cells(R, t, self.cell_m, boxes)
         splat_scatterers(
@@ -312,7 +312,7 @@ class Renderer:
         t = np.ascontiguousarray(sMw.translation)
         medium = self.scene.medium
         if medium.background_db is not None:
-            self._speckle(wMs)
+            self._speckle(R, t)
             level = 10 ** (medium.background_db / 20.0)
         else:
             level = 0.0

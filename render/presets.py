@@ -17,7 +17,7 @@ from .motion import Motion
 from .probe import Probe
 from .scene import Instrument, Medium, Region, Scene, instrument_scene, string_phantom
 
-__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "SCENE_DIR"]
+__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "take_fields", "SCENE_DIR"]
 
 SCENE_DIR = Path(__file__).parent / "scenes"
 _SCANNER_FOR_MEDIUM = {"water": dict(tgc_db_cm_mhz=0.0, noise_db=-15.0, gain_db=-20.0),
@@ -54,7 +54,8 @@ def _resolve(name_or_path: str) -> Path:
     return cand
 
 
-def _take(table: dict, allowed: set[str], where: str) -> dict:
+def take_fields(table: dict, allowed: set[str], where: str) -> dict:
+    """``table`` if all its keys are in ``allowed``, else ValueError naming ``where`` and the keys."""
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
@@ -81,8 +82,8 @@ def load_scenario(name_or_path: str, medium: str | None = None, seed: int | None
 
 
 def _build(cfg, path, medium_override, seed, motion_kind, geometry) -> Scenario:
-    _take(cfg, {"probe", "medium", "strings", "instrument", "pose", "motion"}, "top level")
-    probe_cfg = _take(cfg.get("probe", {}), {f.name for f in fields(Probe)}, "probe")
+    take_fields(cfg, {"probe", "medium", "strings", "instrument", "pose", "motion"}, "top level")
+    probe_cfg = take_fields(cfg.get("probe", {}), {f.name for f in fields(Probe)}, "probe")
     if geometry is not None:
         probe_cfg["geometry"] = geometry
     if medium_override is not None:  # the operator's settings follow the medium
@@ -92,12 +93,12 @@ def _build(cfg, path, medium_override, seed, motion_kind, geometry) -> Scenario:
             probe_cfg[key] = tuple(probe_cfg[key])
     probe = Probe(**probe_cfg)
 
-    med_cfg = _take(cfg.get("medium", {}), {"kind", "regions", "seed", "scatterers_per_cell",
+    med_cfg = take_fields(cfg.get("medium", {}), {"kind", "regions", "seed", "scatterers_per_cell",
                                              "background_db", "attenuation_db_cm_mhz"}, "medium")
     kind = medium_override or med_cfg.get("kind", "tissue")
     if kind not in _MEDIA:
         raise ValueError(f"medium.kind: must be water or tissue, got {kind!r}")
-    regions = tuple(Region(**_take(r, {"name", "center_m", "semi_axes_m", "level_db"}, f"medium.regions[{i}]"))
+    regions = tuple(Region(**take_fields(r, {"name", "center_m", "semi_axes_m", "level_db"}, f"medium.regions[{i}]"))
                     for i, r in enumerate(med_cfg.get("regions", [])))
     base = dict(_MEDIA[kind])
     for key in ("background_db", "attenuation_db_cm_mhz"):
@@ -110,16 +111,16 @@ def _build(cfg, path, medium_override, seed, motion_kind, geometry) -> Scenario:
     if "strings" in cfg and "instrument" in cfg:
         raise ValueError("give either [strings] or [instrument], not both")
     if "strings" in cfg:
-        s = _take(cfg["strings"], {"diameter_m", "echo_db", "tank_floor_z_m", "lines"}, "strings")
+        s = take_fields(cfg["strings"], {"diameter_m", "echo_db", "tank_floor_z_m", "lines"}, "strings")
         lines = []
         for i, ln in enumerate(s.get("lines", [])):
-            ln = _take(ln, {"name", "point_m", "direction"}, f"strings.lines[{i}]")
+            ln = take_fields(ln, {"name", "point_m", "direction"}, f"strings.lines[{i}]")
             lines.append(Line(ln.get("point_m", (0.0, 0.0, 0.0)), ln.get("direction", (0.0, 0.0, 1.0)),
                               ln.get("name", f"string{i + 1}")))
         scene = string_phantom(lines or None, medium, s.get("diameter_m", 3e-4), s.get("echo_db", 30.0),
                                s.get("tank_floor_z_m") if kind == "water" else None)
     elif "instrument" in cfg:
-        i = _take(cfg["instrument"], {"trocar_m", "euler_zxy_deg", "depth_m", "half_opening_deg", "jaw_length_m",
+        i = take_fields(cfg["instrument"], {"trocar_m", "euler_zxy_deg", "depth_m", "half_opening_deg", "jaw_length_m",
                                       "jaw_diameter_m", "shaft_diameter_m", "echo_db"}, "instrument")
         wRi = rotation_from_zxy_deg(i.pop("euler_zxy_deg", (0.0, 180.0, 0.0)))
         inst = Instrument(tuple(i.pop("trocar_m", (0.0, -0.02, 0.05))), wRi, **i)
@@ -127,7 +128,7 @@ def _build(cfg, path, medium_override, seed, motion_kind, geometry) -> Scenario:
     else:
         raise ValueError("needs a [strings] or an [instrument] table")
 
-    pose_cfg = _take(cfg.get("pose", {}), {"translation_m", "rxyz_deg"}, "pose")
+    pose_cfg = take_fields(cfg.get("pose", {}), {"translation_m", "rxyz_deg"}, "pose")
     start = pose_from_rxyz_deg(pose_cfg.get("translation_m", (0.0, 0.0, 0.0)), pose_cfg.get("rxyz_deg", (0.0, 0.0, 0.0)))
     mot_cfg = dict(cfg.get("motion", {"kind": "static"}))
     if motion_kind is not None:
