@@ -103,6 +103,33 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     _add_output_options(q)
 
+    p = sub.add_parser("calibrate", help="spatial calibration of the probe: the servo task at many orientations, "
+                                         "then the off-line solve of ^nT_s and the pixel size",
+                       description="Automatic spatial calibration (Krupa & Chaumette 2006, section 1): the probe "
+                                   "guidance loop brings the string crossing to a plan of image targets at a plan of "
+                                   "probe orientations, records the end-effector pose and the tracked crossing at "
+                                   "each, then solves ^0T_n ^nT_s [S_x(x-x_c), S_y(y-y_c), 0, 1] = ^0P* by robust "
+                                   "nonlinear least squares. Reports the estimate, its uncertainties, the residuals "
+                                   "and, against the simulator's truth, the errors.")
+    p.add_argument("--scenario", default="paper-2", metavar="paper-1|paper-2|PATH",
+                   help="probe-servo scenario: true and assumed calibration, start pose (default: paper-2, "
+                        "assumed parameters ~10 %% off)")
+    p.add_argument("--poses", type=_positive_int, default=12, help="plan entries (orientations and targets; default 12)")
+    p.add_argument("--features", choices=("ideal", "images"), default="images",
+                   help="rendered and tracked B-mode frames (default) or exact crossings")
+    p.add_argument("--noise", type=float, default=None, metavar="PX",
+                   help="--features ideal: Gaussian noise on the crossings, px (default: the scenario's)")
+    p.add_argument("--pose-noise", default="0,0", metavar="MM,DEG",
+                   help="Gaussian noise on each recorded end-effector pose: translation mm, rotation deg (default 0,0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the plan, scatterers and noise (default 0)")
+    p.add_argument("--trials", type=_positive_int, default=1,
+                   help="Monte-Carlo: this many runs over seeds seed, seed+1, ...; reports mean and 95th percentile")
+    p.add_argument("--max-steps", type=_positive_int, default=600, help="iterations allowed per plan entry (default 600)")
+    p.add_argument("--out", default=None, metavar="FILE", help="write the result as JSON (default: calib.json; "
+                                                             "with --trials, the statistics)")
+    p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
+    _add_output_options(p)
+
     p = sub.add_parser("track", help="track bright blobs through an image sequence (CSV, optional Rerun)",
                        description="Detect and track a known number of bright points (string crossings, jaw "
                                    "echoes) through an image sequence: a folder of PNG/JPEG/TIFF frames (natural "
@@ -254,7 +281,8 @@ def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="non
 def _servo_line(res) -> str:
     d = res["line_direction_error_deg"]
     line = (f"{res['scenario']} ({res['features']}): {'converged' if res['converged'] else 'NOT converged'} after "
-            f"{res['steps']} iterations, final error {res['final_error_px']:.3f} px (5 px at iteration "
+            f"{res['steps']} iterations, final error {res['final_error_px']:.3f} px (true crossings: "
+            f"{res['final_true_error_px']:.3f} px; 5 px at iteration "
             f"{res['iterations_to_5px']}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
             f"{', '.join(f'{v:.2f}' for v in d['after_10'] or [])} deg after 10 iterations, {res['loop_hz']:.0f} "
             f"iterations/s, {res['lost_frames']} lost frames, {res['id_switches']} identity switches")
@@ -272,6 +300,75 @@ def _cmd_servo(args) -> int:
     res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
                            args.robot, args.spawn, args.connect)
     print(json.dumps(res) if args.json else _servo_line(res))
+    return 0
+
+
+def _parse_pose_noise(text: str) -> tuple[float, float]:
+    try:
+        mm, deg = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--pose-noise: expected MM,DEG (two numbers), got {text!r}") from None
+    if mm < 0 or deg < 0 or not np.isfinite(mm + deg):
+        raise ValueError(f"--pose-noise: must be finite and >= 0, got {text!r}")
+    return mm, deg
+
+
+def _cmd_calibrate(args) -> int:
+    import dataclasses
+
+    from .calibrate import run_calibration, run_trials
+    from .servo_probe import load_probe_scenario
+
+    sc = load_probe_scenario(args.scenario)
+    if args.noise is not None:
+        if not (args.noise >= 0 and np.isfinite(args.noise)):
+            raise ValueError(f"--noise: must be finite and >= 0, got {args.noise}")
+        sc = dataclasses.replace(sc, feature_noise_px=float(args.noise))
+    kw = {"n_poses": args.poses, "features": args.features, "pose_noise": _parse_pose_noise(args.pose_noise),
+          "max_steps": args.max_steps}
+    out_path = Path(args.out or "calib.json")
+    if args.trials > 1:
+        with _progress(args.trials, "calibration trials", not args.no_progress) as bar:
+            bar.unit = "trial"
+            res = run_trials(sc, args.trials, args.seed, bar, **kw)
+    else:
+        recorder = None
+        if args.rrd:
+            from render import load_scenario
+
+            from .recording import Recorder
+
+            recorder = Recorder(args.rrd, jpeg_quality=70, image_every=4)
+            rs = load_scenario(sc.render)
+            recorder.log_scene(rs.probe, rs.scene)
+        try:
+            with _progress(args.poses, f"calibration {sc.name}", not args.no_progress) as bar:
+                bar.unit = "pose"
+                res = run_calibration(sc, seed=args.seed, progress=bar, recorder=recorder, **kw)
+        finally:
+            if recorder:
+                recorder.close()
+        res["rrd"] = args.rrd
+    out_path.write_text(json.dumps(res, indent=1))
+    res["out"] = str(out_path)
+    if args.json:
+        print(json.dumps(res))
+    elif args.trials > 1:
+        st = res["stats"]
+        print(f"calibration {res['scenario']}, {res['trials']} trials: " + ", ".join(
+            f"{k} mean {v['mean']:.3g} / p95 {v['p95']:.3g}" for k, v in st.items()) + f"; written to {out_path}")
+    elif "error" in res:
+        print(f"calibration {res['scenario']}: FAILED: {res['error']} ({res['poses_failed']} entries did not "
+              f"converge: {[f['reason'] for f in res['failed']]}); written to {out_path}")
+    else:
+        warn = " (POOR PLAN: ill-conditioned)" if res["plan_poor"] else ""
+        print(f"calibration {res['scenario']} ({res['features']}): {res['poses_used']} poses used, "
+              f"{res['poses_failed']} failed; condition number {res['condition_number']:.1f}{warn}; "
+              f"rms residual {res['rms_residual_mm']:.3f} mm; errors: translation {res['translation_error_mm']:.3f} mm, "
+              f"rotation {res['rotation_error_deg']:.3f} deg, scale {res['scale_error_pct']:.3f} %, reconstruction "
+              f"{res['reconstruction_error_mm']:.3f} mm (assumed parameters: {res['reconstruction_error_assumed_mm']:.2f} "
+              f"mm, {res['reconstruction_improvement']:.0f}x better); tracked crossings up to "
+              f"{res['tracked_vs_true_px_max']:.2f} px from the true ones; written to {out_path}")
     return 0
 
 
@@ -459,6 +556,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     handler = {"render": _cmd_render, "demo": _cmd_demo, "servo": _cmd_servo, "track": _cmd_track,
+               "calibrate": _cmd_calibrate,
                "view": _cmd_view, "scenes": _cmd_scenes, "bench": _cmd_bench}[args.command]
     try:
         return handler(args)

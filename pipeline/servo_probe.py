@@ -351,6 +351,9 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
     sc = loop.sc
     last = recs[-1]
     final_px = float(np.max(np.abs(last.s_px - sc.target_px))) if np.all(np.isfinite(last.s_px)) else float("inf")
+    # the simulator knows where the crossings really are: a loop that reaches its target on
+    # tracked points that are not the crossings has not converged
+    final_true_px = float(np.max(np.abs(last.true_px - sc.target_px))) if np.all(np.isfinite(last.true_px)) else float("inf")
     to5 = next((r.k for r in recs if r.error_px < 5.0), None)
     u_true = np.array([ln.direction for ln in loop.lines])
 
@@ -377,8 +380,8 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
     stops = [r.stopped for r in recs if r.stopped]
     return {
         "scenario": sc.name, "features": loop.features, "robot": "ur5" if loop.robot else "none", "steps": len(recs),
-        "converged": bool(final_px <= 1.5 and last.theta_u_deg <= 0.5 and not last.stopped),
-        "final_error_px": final_px, "iterations_to_5px": to5, "theta_u_final_deg": last.theta_u_deg,
+        "converged": bool(final_px <= 1.5 and final_true_px <= 1.5 and last.theta_u_deg <= 0.5 and not last.stopped),
+        "final_error_px": final_px, "final_true_error_px": final_true_px, "iterations_to_5px": to5, "theta_u_final_deg": last.theta_u_deg,
         "theta_u_true_final_deg": last.theta_u_true_deg,
         "line_direction_error_deg": {"after_2": dir_err(1), "after_10": dir_err(9)},
         "loop_hz": len(recs) / busy if busy > 0 else None, "lost_frames": lost, "id_switches": switches,

@@ -1,0 +1,122 @@
+"""Spatial calibration: the off-line solve on exactly known poses, plan conditioning, and the
+servo-driven calibration end to end (ideal features)."""
+import json
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from control.calibration import image_point_in_world, plan_conditioning, solve_calibration
+from pipeline.calibrate import make_plan, run_calibration
+from pipeline.cli import main
+from pipeline.servo_probe import load_probe_scenario
+
+CENTER = (360.0, 288.0)
+NMS_TRUE = pin.SE3(pin.exp3(np.array([0.02, -0.03, 0.05])), np.array([0.05, 0.003, -0.002]))
+S_TRUE = (0.0005, 0.00052)
+P_TRUE = np.array([0.01, -0.02, 0.003])
+
+
+def _synthetic_plan(n=12, seed=0, spread_px=150.0, rot_std=0.5):
+    rng = np.random.default_rng(seed)
+    poses, pxs = [], []
+    for _ in range(n):
+        R = pin.exp3(rng.normal(0, rot_std, 3))
+        p = np.array(CENTER) + rng.uniform(-spread_px, spread_px, 2)
+        ps = np.array([S_TRUE[0] * (p[0] - CENTER[0]), S_TRUE[1] * (p[1] - CENTER[1]), 0.0])
+        wMs = pin.SE3(R, P_TRUE - R @ ps)  # the plane through P* with P* at pixel p
+        poses.append(wMs * NMS_TRUE.inverse())
+        pxs.append(p)
+    return poses, np.array(pxs)
+
+
+def _assumed():
+    return pin.SE3(pin.exp3(np.radians([5.0, 5.0, 5.0])) @ NMS_TRUE.rotation, NMS_TRUE.translation + [-0.005, -0.005, 0.005]), (0.00045, 0.00047)
+
+
+def test_solve_recovers_exact_parameters():
+    poses, pxs = _synthetic_plan()
+    nMs0, s0 = _assumed()
+    sol = solve_calibration(poses, pxs, CENTER, nMs0, s0)
+    assert np.max(np.abs(sol.nMs.translation - NMS_TRUE.translation)) < 1e-9  # m (1e-6 mm)
+    assert np.linalg.norm(pin.log3(sol.nMs.rotation.T @ NMS_TRUE.rotation)) < 1e-6
+    assert np.max(np.abs(np.array(sol.pixel_size_m) / S_TRUE - 1)) < 1e-6
+    assert np.max(np.abs(sol.P - P_TRUE)) < 1e-9
+    assert sol.rms_residual_m < 1e-9
+    assert sol.condition_number < 100 and not sol.unobservable
+    # the model itself: every recorded pixel maps back onto P*
+    for w, p in zip(poses, pxs):
+        assert np.allclose(image_point_in_world(w, NMS_TRUE, S_TRUE, p, CENTER)[0], P_TRUE, atol=1e-12)
+
+
+def test_solve_with_noise_reports_consistent_uncertainty():
+    poses, pxs = _synthetic_plan(n=30, seed=3)
+    rng = np.random.default_rng(1)
+    nMs0, s0 = _assumed()
+    sol = solve_calibration(poses, pxs + rng.normal(0, 0.3, pxs.shape), CENTER, nMs0, s0)
+    err_t = np.abs(sol.nMs.translation - NMS_TRUE.translation)
+    assert np.all(err_t < 4 * sol.sigma_translation_m + 1e-6)
+    assert 0.02e-3 < sol.rms_residual_m < 0.5e-3
+
+
+def test_degenerate_plans_are_reported():
+    poses, pxs = _synthetic_plan()
+    at_center = plan_conditioning(poses, np.tile(CENTER, (len(poses), 1)), CENTER, NMS_TRUE, S_TRUE)
+    assert at_center["poor"] and at_center["condition_number"] == float("inf")
+    assert {"S_x", "S_y"} <= set(at_center["unobservable"])
+    poses_small, pxs_small = _synthetic_plan(rot_std=0.002)  # ~0.1 deg of rotation: translation ill-posed
+    small = plan_conditioning(poses_small, pxs_small, CENTER, NMS_TRUE, S_TRUE)
+    assert small["poor"] and small["condition_number"] > 1e3
+    good = plan_conditioning(poses, pxs, CENTER, NMS_TRUE, S_TRUE)
+    assert not good["poor"] and good["condition_number"] < 100
+
+
+def test_bad_input_is_named():
+    poses, pxs = _synthetic_plan()
+    nMs0, s0 = _assumed()
+    pxs[3, 1] = np.nan
+    with pytest.raises(ValueError, match="pose 3"):
+        solve_calibration(poses, pxs, CENTER, nMs0, s0)
+    with pytest.raises(ValueError, match="at least 4 poses"):
+        solve_calibration(poses[:3], pxs[:3], CENTER, nMs0, s0)
+
+
+def test_plan_keeps_strings_steep_and_spreads_targets():
+    plan = make_plan(12, [np.array([1.0, 0, 0]), np.array([0, 1.0, 0])], (720, 576), CENTER, seed=2)
+    assert len(plan) == 12 and np.allclose(plan[0].target_px, CENTER)
+    for e in plan:
+        assert abs(e.rotation[:, 2] @ [1, 0, 0]) >= 0.45 and abs(e.rotation[:, 2] @ [0, 1, 0]) >= 0.45
+    t = np.array([e.target_px for e in plan])
+    assert np.ptp(t[:, 0]) > 50 and np.ptp(t[:, 1]) > 40
+
+
+def test_servo_calibration_ideal_beats_the_assumed_parameters():
+    sc = load_probe_scenario("paper-2")
+    out = run_calibration(sc, n_poses=8, features="ideal", seed=0)
+    assert out["poses_used"] == 8 and out["poses_failed"] == 0
+    assert out["translation_error_mm"] < 0.5 and out["rotation_error_deg"] < 0.5 and out["scale_error_pct"] < 0.5
+    assert out["reconstruction_improvement"] > 5
+    assert out["condition_number"] < 1e3
+
+
+def test_cli_calibrate_json(tmp_path, capsys):
+    out = tmp_path / "calib.json"
+    assert main(["calibrate", "--features", "ideal", "--poses", "5", "--json", "--no-progress", "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("translation_error_mm", "rotation_error_deg", "scale_error_pct", "reconstruction_error_mm",
+                "rms_residual_mm", "condition_number", "poses_used", "poses_failed"):
+        assert key in res
+    assert np.array(res["nTs"]).shape == (4, 4)
+    assert json.loads(out.read_text())["poses_used"] == res["poses_used"]
+    assert main(["calibrate", "--pose-noise", "x", "--no-progress", "--out", str(out)]) == 2
+    assert "--pose-noise" in capsys.readouterr().err
+
+
+def test_cli_calibrate_monte_carlo(tmp_path, capsys):
+    out = tmp_path / "mc.json"
+    assert main(["calibrate", "--features", "ideal", "--poses", "5", "--trials", "2", "--json", "--no-progress",
+                 "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["trials"] == 2 and len(res["runs"]) == 2 and res["runs"][0]["seed"] != res["runs"][1]["seed"]
+    st = res["stats"]["translation_error_mm"]
+    assert st["mean"] <= st["p95"] <= st["max"]
