@@ -2,17 +2,24 @@
 many orientations and image targets, then the off-line solve (``control.calibration``).
 
 1. A plan: orientations ``^0R_s*(k)`` (the theta-u secondary task's references, eqs. 22-24) and
-   image targets ``s*(k)`` (both string crossings on one pixel, i.e. the image plane through the
-   crossing ``^0P*``), spread over the image so that ``S_x, S_y`` are observable, and rotated enough
-   that the translation is; every orientation keeps both strings crossing the plane steeply
-   (``|u_z| >= min_uz``), so that their echoes stay compact (an oblique string smears along the image,
-   eq. 1-4 integrated over the elevation beam).  Its conditioning is reported before anything runs.
-2. For each entry, the loop of ``pipeline.servo_probe`` runs (starting where the last entry ended)
-   until the crossing sits on the target (``converge_px``, ``converge_deg`` held for ``settle_steps``),
-   then records ``^0T_n`` and the tracked crossing averaged over ``still_frames`` frames; an entry
-   that does not converge within ``max_steps`` is skipped and reported.
-3. The solve, the errors against the simulator's truth, and the reconstruction error of held-out
-   image points (a grid over the image at every recorded pose) with the estimated versus the
+   image targets ``s*(k)`` of the crossing ``^0P*``, spread over the image so that ``S_x, S_y`` are
+   observable and rotated enough that the translation is; every orientation keeps both strings
+   crossing the plane steeply (``|u_z| >= min_uz``).  Its conditioning is reported before anything
+   runs (``plan_condition_number``).
+2. For each entry, the loop of ``pipeline.servo_probe`` (from where the last entry ended) brings
+   the probe to the entry's orientation with its plane a few mm along its normal from ``^0P*``:
+   the targets are the two crossings' pixels there, ``s* + offset u_xy / u_z / S`` from the
+   estimated lines, so the two echoes stay apart and are tracked as two blobs.
+3. A sweep along the normal through the crossing measures where the plane contains ``^0P*``:
+   each crossing's pixel is exactly linear in the sweep offset (eqs. 1-4 under a pure flange
+   translation), the two fitted lines meet at that offset, and the pose ``^0T_n`` there and the
+   meeting pixel are recorded.  Only frames where the two echoes are tracked apart count: two
+   echoes fused into one blob say nothing about their separation, and a join held by the servo
+   on such a blob can sit millimetres off the crossing (what a wrong assumed calibration makes the
+   line model predict).  Entries that do not converge, or whose lines do not meet, are skipped
+   and reported.
+4. The solve, the errors against the simulator's truth, and the reconstruction error of held-out
+   image points (a 5 x 5 grid over the image at every recorded pose) with the estimated versus the
    assumed parameters.
 """
 from __future__ import annotations
@@ -23,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from control import theta_u
+from control import pixel_from_metric
+from render import intersect_line_plane
 from control.calibration import image_point_in_world, plan_conditioning, solve_calibration
 
 from .servo_probe import ProbeServo, ProbeServoScenario
@@ -77,6 +85,17 @@ def make_plan(n_poses: int, line_dirs, image_size_px, center_px, seed: int = 0, 
     return out
 
 
+def _crossing(lines) -> np.ndarray:
+    """The point nearest to all lines (their common point for a crossed-string phantom), F_0."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for ln in lines:
+        u = ln.direction / np.linalg.norm(ln.direction)
+        P = np.eye(3) - np.outer(u, u)
+        A += P
+        b += P @ ln.point
+    return np.linalg.solve(A, b)
+
+
 def _reconstruction_error_mm(poses, nMs_a, s_a, nMs_b, s_b, image_size_px, center_px) -> dict:
     w, h = image_size_px
     gx, gy = np.meshgrid(np.linspace(0.1 * w, 0.9 * w, 5), np.linspace(0.1 * h, 0.9 * h, 5))
@@ -100,9 +119,92 @@ def calibration_errors(sol, sc: ProbeServoScenario, poses, image_size_px, center
             "reconstruction_improvement": ass["mean"] / max(est["mean"], 1e-12)}
 
 
+def crossing_rates_px(loop: ProbeServo, rotation: np.ndarray) -> np.ndarray | None:
+    """How fast each string crossing moves in the image (n, 2) px per metre when the probe, with
+    orientation ``rotation`` (``^0R_s``, as the controller knows it), translates along its normal:
+    ``u_xy / u_z / S`` for each line's estimated direction ``u`` in that frame (eqs. 1-4, 33; the
+    line's point at elevation z images z u_xy / u_z away).  None before the lines are estimated or
+    for a line nearly parallel to the plane."""
+    if any(r.n < 3 for r in loop.rls):
+        return None
+    out = []
+    for r in loop.rls:
+        u = rotation.T @ (loop.wMf.rotation @ r.direction_f())
+        if abs(u[2]) < 0.1:
+            return None
+        out.append(u[:2] / u[2] / np.asarray(loop.sc.pixel_assumed_m))
+    return np.array(out)
+
+
+def apart_targets(loop: ProbeServo, rotation: np.ndarray, target_px, offset_m: float) -> np.ndarray | None:
+    """Image targets (n, 2) px of the string crossings when the probe has orientation ``rotation``
+    and its plane is ``offset_m`` along its normal from the crossing ``^0P*`` seen at ``target_px``:
+    ``s_i* = s* + offset * rate_i`` (:func:`crossing_rates_px`)."""
+    rates = crossing_rates_px(loop, rotation)
+    return None if rates is None else np.asarray(target_px) + offset_m * rates
+
+
+def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px: float = 10.0):
+    """Measure where the image plane passes through the string crossing by a sweep of the probe
+    along its normal (as the controller knows it) by ``travel_m`` in ``frames`` frames, from a plane
+    offset where the two crossings are seen apart, through the crossing, to where they are apart
+    again on the other side.  The robot's displacement is a pure flange
+    translation along a fixed direction, so each crossing's pixel is exactly linear in the sweep
+    offset (a straight line cut by a translated plane, eqs. 1-4): the two fitted lines meet at
+    the offset where the plane contains the crossing.  Only frames where both points are tracked
+    apart (``confirmed``, >= ``min_sep_px``) enter, so a merged blob is never taken for the
+    crossing.  Returns (pose ^0T_n at the meeting offset, its pixel, diagnostics, the last step's
+    record) or (None, None, diagnostics with the reason, the last record)."""
+    sc = loop.sc
+    d_n = sc.nMs_assumed.rotation[:, 2]  # the plane normal in F_n, as the controller knows it
+    wMn0 = loop.wMn.copy()
+    schedule = [travel_m / frames] * frames
+    rows = []
+    for dv in schedule:
+        lam = float((wMn0.inverse() * loop.wMn).translation @ d_n)
+        v = np.zeros(6)
+        v[2] = dv / sc.period_s  # probe-frame z velocity: this frame's step of the sweep
+        rec = loop.step(commanded=v)
+        if recorder is not None:
+            recorder.log_servo_step(rec, sc, loop)
+        if rec.stopped:
+            return None, None, {"reason": f"sweep: {rec.stopped}"}, rec
+        if all(st in ("confirmed", "ideal") for st in rec.states) and np.hypot(*(rec.s_px[0] - rec.s_px[1])) >= min_sep_px:
+            rows.append((lam, rec.s_px.copy()))
+    lams = np.array([r[0] for r in rows])
+    if len(rows) < 8:
+        return None, None, {"reason": f"sweep: only {len(rows)} frames with both crossings apart"}, rec
+    A = np.column_stack([np.ones_like(lams), lams])
+    best = None
+    for swap_far in (False, True):  # identities through the join: the assignment the lines agree with
+        p = np.array([r[1] for r in rows])
+        far = (lams - lams[0]) / (lams[-1] - lams[0]) > 0.5  # the side of the sweep's end
+        if swap_far:
+            p[far] = p[far][:, ::-1]
+        coef = [np.linalg.lstsq(A, p[:, i, :], rcond=None)[0] for i in range(2)]  # rows (a, b), cols (x, y)
+        res = np.concatenate([p[:, i, :] - A @ coef[i] for i in range(2)])
+        rms = float(np.sqrt(np.mean(res**2)))
+        if best is None or rms < best[0]:
+            best = (rms, coef)
+    rms, (c1, c2) = best
+    da, db = c1[0] - c2[0], c1[1] - c2[1]
+    lam_star = float(-(da @ db) / (db @ db))
+    p1, p2 = c1[0] + lam_star * c1[1], c2[0] + lam_star * c2[1]
+    miss = float(np.hypot(*(p1 - p2)))
+    diag = {"sweep_travel_mm": travel_m * 1e3, "sweep_frames_used": len(rows), "sweep_fit_rms_px": rms,
+            "lines_miss_px": miss, "plane_offset_mm": lam_star * 1e3}
+    if not (lams.min() < lam_star < lams.max()):
+        return None, None, dict(diag, reason="sweep: the crossing is outside the swept range"), rec
+    if rms > 1.0 or miss > 1.0:
+        return None, None, dict(diag, reason=f"sweep: the crossings' lines do not meet (rms {rms:.2f} px, "
+                                             f"miss {miss:.2f} px)"), rec
+    return wMn0 * pin.SE3(np.eye(3), lam_star * d_n), 0.5 * (p1 + p2), diag, rec
+
+
 def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "images", seed: int = 0,
                     pose_noise=(0.0, 0.0), max_steps: int = 600, settle_steps: int = 5, still_frames: int = 5,
-                    converge_px: float = 0.5, converge_deg: float = 0.3, progress=None, recorder=None) -> dict:
+                    converge_px: float = 1.0, converge_deg: float = 0.3, sweep_sep_px: float = 60.0, progress=None,
+                    recorder=None) -> dict:
     """The whole calibration on one scenario; returns a JSON-ready dict (see the module docstring).
 
     ``recorder``: a ``pipeline.recording.Recorder`` that gets every iteration (as the servo's).
@@ -111,7 +213,7 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
     plus the scenario's ``feature_noise_px``).
     """
     rng = np.random.default_rng(seed)
-    loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed), features)
+    loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed), features, merge_model=False)
     probe = loop.probe
     size, center = (probe.width_px, probe.height_px), probe.center_px
     plan = make_plan(n_poses, [ln.direction for ln in loop.lines], size, center, seed)
@@ -124,11 +226,28 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
         plan_poses.append(wMs * sc.nMs_assumed.inverse())
     cond_plan = plan_conditioning(plan_poses, [e.target_px for e in plan], center, sc.nMs_assumed, sc.pixel_assumed_m)
     poses, pixels, failed, entries = [], [], [], []
+    rec = None
     for k, entry in enumerate(plan):
-        loop.sc = dataclasses.replace(sc, target_px=np.tile(entry.target_px, (len(loop.lines), 1)),
-                                      references=((0, entry.rotation),), soft_start_steps=0 if k else sc.soft_start_steps)
-        settled, steps, reason = 0, 0, None
+        # 1. the probe to the entry's orientation with its plane `offset` from the crossing (the two
+        #    crossings apart around the target: tracked as two blobs, never through a merge)
+        settled, steps, reason, tu_hist = 0, 0, None, []
+        targets = np.tile(entry.target_px, (len(loop.lines), 1))
+        offset = None
         while steps < max_steps:
+            if steps % 10 == 0:
+                if offset is None and all(r.n >= 10 for r in loop.rls):
+                    rates = crossing_rates_px(loop, entry.rotation)
+                    if rates is not None:
+                        r = rates[0] - rates[1]  # px of separation per m of offset
+                        offset = float(np.clip(0.5 * sweep_sep_px / max(np.hypot(*r), 1e-9), 0.5e-3, 6e-3))
+                        d_now = rec.s_px[0] - rec.s_px[1] if rec is not None else None
+                        if d_now is not None and np.all(np.isfinite(d_now)) and r @ d_now < 0:
+                            offset = -offset  # the side the crossings are on now: they never cross on the way
+                if offset is not None:
+                    t = apart_targets(loop, entry.rotation, entry.target_px, offset)
+                    targets = t if t is not None else targets
+                loop.sc = dataclasses.replace(sc, target_px=targets, references=((0, entry.rotation),),
+                                              soft_start_steps=0 if k else sc.soft_start_steps)
             rec = loop.step()
             steps += 1
             if recorder is not None:
@@ -136,7 +255,12 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
             if rec.stopped:
                 reason = rec.stopped
             err = float(np.max(np.abs(rec.s_px - loop.sc.target_px))) if np.all(np.isfinite(rec.s_px)) else np.inf
-            settled = settled + 1 if (err <= converge_px and rec.theta_u_deg <= converge_deg and not rec.stopped) else 0
+            tu_hist.append(rec.theta_u_deg)
+            # theta-u goes to 0 when the estimated lines are exact; otherwise it stalls where the
+            # primary task allows: settled when it no longer moves
+            still = len(tu_hist) > 10 and abs(tu_hist[-1] - tu_hist[-11]) < 0.1
+            ok = offset is not None and err <= converge_px and (rec.theta_u_deg <= converge_deg or still)
+            settled = settled + 1 if ok and not rec.stopped else 0
             if settled >= settle_steps:
                 break
         if settled < settle_steps:
@@ -145,22 +269,38 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
             if progress is not None:
                 progress.update(1)
             continue
-        seen, wMn = [], None
-        for _ in range(still_frames):
-            wMn = loop.wMn.copy()
-            rec = loop.step()
-            if recorder is not None:
-                recorder.log_servo_step(rec, loop.sc, loop)
-            seen.append(rec.s_px.mean(axis=0))
-        px = np.mean(seen, axis=0)
-        true_px = rec.true_px.mean(axis=0)
+        # 2. the sweep through the crossing measures the pose and pixel where the plane contains it
+        # where the crossings would meet, from their separation now and the estimated lines: the
+        # sweep goes 2.4x as far (the estimated rate can be off by the calibration error)
+        e_now = crossing_rates_px(loop, (loop.wMn * sc.nMs_assumed).rotation)
+        if e_now is None:
+            failed.append({"entry": k, "steps": steps, "reason": "a line is nearly parallel to the image plane"})
+            entries.append({"entry": k, "converged": False, "steps": steps})
+            if progress is not None:
+                progress.update(1)
+            continue
+        d_now, rate = rec.s_px[0] - rec.s_px[1], e_now[0] - e_now[1]  # px, px per m along the normal
+        lam_est = -float(d_now @ rate) / float(rate @ rate)
+        travel = 2.4 * lam_est
+        wMn, px, diag, rec = _sweep(loop, recorder, travel, max(40, int(abs(travel) / 0.15e-3)))
+        diag["theta_u_deg"] = float(tu_hist[-1])
+        if wMn is None:
+            failed.append({"entry": k, "steps": steps, "reason": diag["reason"]})
+            entries.append({"entry": k, "converged": False, "steps": steps, **diag})
+            if progress is not None:
+                progress.update(1)
+            continue
+        wMs_true = wMn * sc.nMs_true
+        cr = [intersect_line_plane(ln, wMs_true) for ln in loop.lines]  # truth at the measured pose
+        true_px = np.mean([pixel_from_metric(c.p_s[:2], center, probe.pixel_size_m) for c in cr], axis=0)
         if pose_noise[0] > 0 or pose_noise[1] > 0:
             wMn = wMn * pin.SE3(pin.exp3(np.radians(rng.normal(0, pose_noise[1], 3))), rng.normal(0, pose_noise[0] * 1e-3, 3))
         poses.append(wMn)
         pixels.append(px)
         entries.append({"entry": k, "converged": True, "steps": steps, "pixel": px.tolist(),
                         "true_pixel": true_px.tolist(), "target_px": entry.target_px.tolist(),
-                        "theta_u_true_deg": float(np.degrees(np.linalg.norm(theta_u(entry.rotation.T @ rec.wMs.rotation))))})
+                        "plane_to_crossing_mm": float(abs(wMs_true.inverse().act(_crossing(loop.lines))[2]) * 1e3),
+                        **diag})
         if progress is not None:
             progress.update(1)
     out = {"scenario": sc.name, "features": features, "seed": seed, "poses_planned": len(plan),

@@ -367,7 +367,7 @@ def _cmd_calibrate(args) -> int:
               f"rms residual {res['rms_residual_mm']:.3f} mm; errors: translation {res['translation_error_mm']:.3f} mm, "
               f"rotation {res['rotation_error_deg']:.3f} deg, scale {res['scale_error_pct']:.3f} %, reconstruction "
               f"{res['reconstruction_error_mm']:.3f} mm (assumed parameters: {res['reconstruction_error_assumed_mm']:.2f} "
-              f"mm, {res['reconstruction_improvement']:.0f}x better); tracked crossings up to "
+              f"mm, {res['reconstruction_improvement']:.3g}x better); tracked crossings up to "
               f"{res['tracked_vs_true_px_max']:.2f} px from the true ones; written to {out_path}")
     return 0
 

@@ -5,7 +5,9 @@ One iteration, top to bottom in :meth:`ProbeServo.step`:
    crossings (``ideal`` features) or a rendered B-mode frame tracked by the blob tracker
    (``images``), in pixels; the tracker's prediction is the image motion the last command should
    cause, then, once the line estimates have settled, each estimated line's crossing with the
-   estimated image plane (identities then follow the geometry through merges);
+   estimated image plane (identities then follow the geometry through merges; with a wrong
+   assumed calibration that model is wrong too, and the merged pair can settle away from the true
+   crossings: ``final_true_error_px`` in the summary says so);
 2. pixels -> metres with the *assumed* pixel size (eq. 6); the estimated probe pose
    ``^0T_n ^nT_s`` (assumed calibration) places the points in ``F_f = F_s(t=0)`` for the RLS
    estimate of each line direction (eqs. 25-33), expressed back in ``F_s`` (eq. 33);
@@ -167,7 +169,12 @@ class StepRecord:
 class ProbeServo:
     """The closed loop of one scenario; ``features`` is ``ideal`` or ``images``."""
 
-    def __init__(self, sc: ProbeServoScenario, features: str = "images", robot: str = "none"):
+    def __init__(self, sc: ProbeServoScenario, features: str = "images", robot: str = "none",
+                 merge_model: bool = True):
+        """``merge_model``: the tracker's prediction comes from the estimated lines' crossings once
+        they are estimated (identities through a held join); off, from the commanded image motion
+        only (a scripted motion that passes through the join and out, as the calibration's sweep:
+        a model from a wrong calibration would pull the points off their blobs)."""
         if features not in ("ideal", "images"):
             raise ValueError(f"--features: must be ideal or images, got {features!r}")
         if robot not in ("none", "ur5"):
@@ -201,6 +208,7 @@ class ProbeServo:
         self._detections = []
         self._rng = np.random.default_rng(sc.noise_seed)
         self.k = 0
+        self.merge_model = merge_model
 
     def _truth_px(self, wMs: pin.SE3) -> np.ndarray:
         out = []
@@ -227,7 +235,7 @@ class ProbeServo:
         if self.tracker is None:  # seeded from the first frame (the user's click on each crossing)
             self.tracker = Tracker(TrackerConfig(len(self.lines)), seeds=truth)
             self.grain = estimate_grain_px(frame.image)
-        predicted = self._model_prediction_px(self.wMn * self.sc.nMs_assumed)
+        predicted = self._model_prediction_px(self.wMn * self.sc.nMs_assumed) if self.merge_model else None
         dets = detect_blobs(frame.image, DetectorConfig(), self.grain, self.tracker.search_regions())
         self._detections = [(d.x, d.y) for d in dets]
         est = self.tracker.update(dets, self._expected_motion_px, predicted)
@@ -261,10 +269,15 @@ class ProbeServo:
             out[i] = pixel_from_metric(p[:2], self.probe.center_px, self.sc.pixel_assumed_m)
         return out
 
-    def step(self) -> StepRecord:
+    def step(self, commanded: np.ndarray | None = None) -> StepRecord:
+        """One iteration.  ``commanded``: a probe screw ``[v; w]`` (6, m/s and rad/s, in ``F_s`` as
+        the controller knows it) applied instead of the control law (a scripted motion, such as
+        the calibration's sweep); the frame is measured and the lines estimated as usual."""
         sc, k = self.sc, self.k
         wMs = self.wMn * sc.nMs_true  # 1. the world
         s_px, true_px, states, frame, stopped = self._measure(wMs)
+        if commanded is not None and all(np.all(np.isfinite(p)) for p in s_px):
+            stopped = None  # a scripted motion does not depend on the features: it goes on (states tell)
         wMs_hat = self.wMn * sc.nMs_assumed  # 2. what the controller believes
         center = self.probe.center_px
         n = len(self.lines)
@@ -277,7 +290,7 @@ class ProbeServo:
             p_m = metric_from_pixel(s_px, center, sc.pixel_assumed_m)
             fMs = self.wMf.inverse() * wMs_hat
             for i in range(n):
-                if states[i] != "merged" or self.features == "ideal":
+                if states[i] in ("confirmed", "ideal"):  # measured points only: no prediction, no shared blob
                     self.rls[i].update(fMs.act(np.array([p_m[i, 0], p_m[i, 1], 0.0])))
                 u_f = self.rls[i].direction_f()
                 u0_hat[i] = self.wMf.rotation @ u_f
@@ -295,8 +308,11 @@ class ProbeServo:
                 if self.features == "images" and sc.soft_start_steps > 0:
                     # soft start: the line directions (RLS) settle before the image moves fast
                     gain *= min(1.0, (k + 1) / sc.soft_start_steps)
-                res = redundancy_law(L, e1, gain, tu, rank=3 if joined else None)
-                v, rank = res.v, res.rank
+                if commanded is None:
+                    res = redundancy_law(L, e1, gain, tu, rank=3 if joined else None)
+                    v, rank = res.v, res.rank
+                else:
+                    v = np.asarray(commanded, dtype=np.float64).reshape(6)
                 # image motion this command should cause by the next frame: L v dt (eq. 14), in px
                 self._expected_motion_px = (L @ v).reshape(n, 2) * sc.period_s / np.asarray(sc.pixel_assumed_m)
         if stopped is not None:

@@ -268,6 +268,8 @@ class Tracker:
         # a merged pair keeps its relative motion from before the merge; the one blob it makes
         # moves the pair's midpoint (so both come out of a crossing on their own side)
         blobs = [j for j in range(n_d) if any(in_gate[i, j] for i in merged)]
+        if merged and not blobs:
+            merged = set()  # no blob where the pair is: both coast (never a merge on a prediction alone)
         if merged and blobs:
             d = max((dets[j] for j in blobs), key=lambda d: d.contrast_db)
             mid = np.mean([self.tracks[i].kf.x[:2] for i in merged], axis=0)

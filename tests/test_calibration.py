@@ -90,13 +90,26 @@ def test_plan_keeps_strings_steep_and_spreads_targets():
     assert np.ptp(t[:, 0]) > 50 and np.ptp(t[:, 1]) > 40
 
 
-def test_servo_calibration_ideal_beats_the_assumed_parameters():
+def test_servo_calibration_ideal_recovers_the_truth():
     sc = load_probe_scenario("paper-2")
     out = run_calibration(sc, n_poses=8, features="ideal", seed=0)
     assert out["poses_used"] == 8 and out["poses_failed"] == 0
-    assert out["translation_error_mm"] < 0.5 and out["rotation_error_deg"] < 0.5 and out["scale_error_pct"] < 0.5
-    assert out["reconstruction_improvement"] > 5
-    assert out["condition_number"] < 1e3
+    # exact crossings and exact robot poses: the sweep finds the crossing exactly, so does the solve
+    assert out["translation_error_mm"] < 1e-6 and out["rotation_error_deg"] < 1e-6 and out["scale_error_pct"] < 1e-6
+    assert out["tracked_vs_true_px_max"] < 1e-6
+    assert out["condition_number"] < 1e3 and not out["plan_poor"]
+
+
+def test_servo_calibration_on_rendered_and_tracked_images():
+    """The issue's acceptance: from the paper-2 assumed parameters (~10 % off), images rendered and
+    tracked in the loop: <= 0.5 mm, 0.5 deg, 0.5 %, reconstruction >= 5x better than assumed."""
+    sc = load_probe_scenario("paper-2")
+    out = run_calibration(sc, n_poses=6, features="images", seed=0)
+    assert out["poses_used"] == 6 and out["poses_failed"] == 0
+    assert out["translation_error_mm"] <= 0.5 and out["rotation_error_deg"] <= 0.5 and out["scale_error_pct"] <= 0.5
+    assert out["reconstruction_improvement"] >= 5
+    assert out["tracked_vs_true_px_max"] < 0.5  # every measured crossing is the real one
+    assert all(e["plane_to_crossing_mm"] < 0.1 for e in out["entries"])
 
 
 def test_cli_calibrate_json(tmp_path, capsys):
