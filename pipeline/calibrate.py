@@ -32,7 +32,7 @@ import pinocchio as pin
 
 from control import pixel_from_metric
 from render import intersect_line_plane
-from control.calibration import image_point_in_world, plan_conditioning, solve_calibration
+from control.calibration import POOR_CONDITION, image_point_in_world, plan_conditioning, solve_calibration
 
 from .servo_probe import ProbeServo, ProbeServoScenario
 
@@ -57,9 +57,9 @@ def _base_rotation(line_dirs) -> np.ndarray:
 
 
 def make_plan(n_poses: int, line_dirs, image_size_px, center_px, seed: int = 0, tilt_deg: float = 20.0,
-              spin_deg: float = 30.0, spread: float = 0.3, min_uz: float = 0.45) -> list[PlanEntry]:
+              spread: float = 0.3, min_uz: float = 0.45) -> list[PlanEntry]:
     """``n_poses`` plan entries: orientations tilted up to ``tilt_deg`` about the image axes and
-    spun up to ``spin_deg`` about the normal from a base orientation, keeping ``|u_z| >= min_uz``
+    spun up to 1.5 ``tilt_deg`` about the normal from a base orientation, keeping ``|u_z| >= min_uz``
     for every line; targets uniform over the central ``spread`` fraction of the image, the first
     at the centre."""
     if n_poses < 4:
@@ -76,7 +76,7 @@ def make_plan(n_poses: int, line_dirs, image_size_px, center_px, seed: int = 0, 
         if not out:
             R, t = base, np.asarray(center_px, dtype=np.float64)
         else:
-            a = np.radians(np.r_[rng.uniform(-tilt_deg, tilt_deg, 2), rng.uniform(-spin_deg, spin_deg)])
+            a = np.radians(np.r_[rng.uniform(-tilt_deg, tilt_deg, 2), rng.uniform(-1.5 * tilt_deg, 1.5 * tilt_deg)])
             R = base @ pin.exp3(a)
             t = np.asarray(center_px) + rng.uniform(-0.5, 0.5, 2) * spread * np.array([w, h])
         uz = [abs(R[:, 2] @ (d / np.linalg.norm(d))) for d in line_dirs]
@@ -202,12 +202,14 @@ def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px:
 
 
 def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "images", seed: int = 0,
-                    pose_noise=(0.0, 0.0), max_steps: int = 600, settle_steps: int = 5, still_frames: int = 5,
-                    converge_px: float = 1.0, converge_deg: float = 0.3, sweep_sep_px: float = 60.0, progress=None,
-                    recorder=None) -> dict:
+                    pose_noise=(0.0, 0.0), max_steps: int = 600, settle_steps: int = 5, converge_px: float = 1.0,
+                    converge_deg: float = 0.3, sweep_sep_px: float = 60.0, tilt_deg: float = 20.0,
+                    spread: float = 0.3, progress=None, recorder=None, warn=None) -> dict:
     """The whole calibration on one scenario; returns a JSON-ready dict (see the module docstring).
 
-    ``recorder``: a ``pipeline.recording.Recorder`` that gets every iteration (as the servo's).
+    ``recorder``: a ``pipeline.recording.Recorder`` that gets every iteration (as the servo's);
+    ``warn``: called with a one-line message when the plan is poorly conditioned.  ``tilt_deg``,
+    ``spread``: the plan's rotation range and target spread (:func:`make_plan`).
     ``pose_noise``: (mm, deg) Gaussian noise on each recorded ``^0T_n`` (the robot's or tracker's
     pose error).  ``features``: ``images`` (rendered and tracked) or ``ideal`` (exact crossings,
     plus the scenario's ``feature_noise_px``).
@@ -216,7 +218,7 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
     loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed), features, merge_model=False)
     probe = loop.probe
     size, center = (probe.width_px, probe.height_px), probe.center_px
-    plan = make_plan(n_poses, [ln.direction for ln in loop.lines], size, center, seed)
+    plan = make_plan(n_poses, [ln.direction for ln in loop.lines], size, center, seed, tilt_deg=tilt_deg, spread=spread)
     # the plan's conditioning at the assumed parameters, the crossing at its targets
     plan_poses = []
     for e in plan:
@@ -225,6 +227,10 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
         wMs = pin.SE3(e.rotation, -e.rotation @ ps)  # the crossing at the world origin, for the planning only
         plan_poses.append(wMs * sc.nMs_assumed.inverse())
     cond_plan = plan_conditioning(plan_poses, [e.target_px for e in plan], center, sc.nMs_assumed, sc.pixel_assumed_m)
+    if cond_plan["poor"] and warn is not None:
+        dead = f"; unobservable: {', '.join(cond_plan['unobservable'])}" if cond_plan["unobservable"] else ""
+        warn(f"poor calibration plan: condition number {cond_plan['condition_number']:.3g} "
+             f"(> {POOR_CONDITION:.0f}){dead}; spread the targets (--spread) or rotate more (--tilt-deg)")
     poses, pixels, failed, entries = [], [], [], []
     rec = None
     for k, entry in enumerate(plan):

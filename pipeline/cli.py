@@ -125,6 +125,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=_positive_int, default=1,
                    help="Monte-Carlo: this many runs over seeds seed, seed+1, ...; reports mean and 95th percentile")
     p.add_argument("--max-steps", type=_positive_int, default=600, help="iterations allowed per plan entry (default 600)")
+    p.add_argument("--tilt-deg", type=float, default=20.0,
+                   help="plan: orientations tilted up to this about the image axes (and spun 1.5x about the normal)")
+    p.add_argument("--spread", type=float, default=0.3,
+                   help="plan: targets spread over this fraction of the image (0: all at the centre, which leaves "
+                        "S_x, S_y unobservable; default 0.3)")
     p.add_argument("--out", default=None, metavar="FILE", help="write the result as JSON (default: calib.json; "
                                                              "with --trials, the statistics)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
@@ -324,8 +329,11 @@ def _cmd_calibrate(args) -> int:
         if not (args.noise >= 0 and np.isfinite(args.noise)):
             raise ValueError(f"--noise: must be finite and >= 0, got {args.noise}")
         sc = dataclasses.replace(sc, feature_noise_px=float(args.noise))
+    if not (0 <= args.spread <= 0.9 and 0 <= args.tilt_deg <= 60):
+        raise ValueError(f"--spread must be in [0, 0.9] and --tilt-deg in [0, 60], got {args.spread}, {args.tilt_deg}")
     kw = {"n_poses": args.poses, "features": args.features, "pose_noise": _parse_pose_noise(args.pose_noise),
-          "max_steps": args.max_steps}
+          "max_steps": args.max_steps, "tilt_deg": args.tilt_deg, "spread": args.spread,
+          "warn": lambda msg: print(f"usvs: warning: {msg}", file=sys.stderr)}
     out_path = Path(args.out or "calib.json")
     if args.trials > 1:
         with _progress(args.trials, "calibration trials", not args.no_progress) as bar:

@@ -133,3 +133,19 @@ def test_cli_calibrate_monte_carlo(tmp_path, capsys):
     assert res["trials"] == 2 and len(res["runs"]) == 2 and res["runs"][0]["seed"] != res["runs"][1]["seed"]
     st = res["stats"]["translation_error_mm"]
     assert st["mean"] <= st["p95"] <= st["max"]
+
+
+def test_cli_calibrate_warns_on_a_poor_plan_and_records(tmp_path, capsys):
+    rrd = tmp_path / "cal.rrd"
+    assert main(["calibrate", "--features", "ideal", "--poses", "4", "--spread", "0", "--no-progress", "--json",
+                 "--out", str(tmp_path / "c.json"), "--rrd", str(rrd)]) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert res["plan_poor"] and {"S_x", "S_y"} <= set(res["plan_unobservable"])
+    assert "usvs: warning: poor calibration plan" in cap.err
+    from rerun.chunk import RrdReader
+
+    rows = {}
+    for chunk in RrdReader(str(rrd)).store().stream().to_chunks():
+        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    assert rows.get("/world/probe", 0) > 100  # every iteration of the servo and the sweeps
