@@ -47,6 +47,7 @@ class Robot:
                  damping: float = 0.05, sigma_warn: float = 0.08, sigma_stop: float = 0.01,
                  limit_margin_rad: float = 0.02):
         path = Path(urdf) if urdf is not None else ur5_urdf_path()
+        self.urdf_path = path
         self.model = pin.buildModelFromUrdf(str(path))
         self.data = self.model.createData()
         fid = self.model.getFrameId(ee_frame)

@@ -103,6 +103,43 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     _add_output_options(q)
 
+    q = ssub.add_parser("instrument", help="instrument guidance through a trocar (Vitrani et al. 2007) with a UR5",
+                        description="A UR5 moves a two-jaw instrument through a trocar so that the two jaw/plane "
+                                    "crossings reach their image target: features s1 or s2, the simplified "
+                                    "Jacobians J_i(pi,0) (eqs. 7-9), gain adaptation on delta (eqs. 12-16), the "
+                                    "6-DOF mapping through the trocar (eqs. 17-18) with or without the fulcrum "
+                                    "correction (eqs. 19-21).")
+    q.add_argument("--scenario", default="rotate180", metavar="NAME|PATH",
+                   help="rotate180, large-displacement, fulcrum, or a scenario TOML file (default: rotate180)")
+    q.add_argument("--features", choices=("s1", "s2"), default=None, help="feature set (default: the scenario's)")
+    q.add_argument("--gain-adaptation", choices=("on", "off"), default=None,
+                   help="gain adaptation on delta, eqs. 12-16 (default: the scenario's)")
+    q.add_argument("--fulcrum", choices=("closed", "open"), default=None,
+                   help="fulcrum correction u_T = lambda eps_T (closed, eq. 19) or u_T = 0 (open)")
+    q.add_argument("--source", choices=("ideal",), default="ideal",
+                   help="ideal: the exact jaw/plane crossings (rendered and tracked images: not available yet)")
+    q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
+    q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
+    q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
+    _add_output_options(q)
+
+    p = sub.add_parser("analyse", help="analyses of the control laws",
+                       description="Analyses of the control laws over configuration grids.")
+    asub = p.add_subparsers(dest="analysis", metavar="WHAT")
+    q = asub.add_parser("p1", help="property P1 of Vitrani et al.: where A = J_s J_s_hat^-1 is regular with "
+                                   "positive eigenvalues",
+                        description="Property P1 (Vitrani et al. 2007, section III-B and appendix): det A != 0 and "
+                                    "all eigenvalues of A = J_s (R_i J_i(pi,0))^-1 positive, A computed with the "
+                                    "exact image Jacobian, over a grid of (alpha, beta), depths and image "
+                                    "orientations, for s1 and s2.")
+    q.add_argument("--alpha-deg", default="100:260:5", metavar="LO:HI:STEP", help="alpha grid (default 100:260:5)")
+    q.add_argument("--beta-deg", default="-60:60:5", metavar="LO:HI:STEP", help="beta grid (default -60:60:5)")
+    q.add_argument("--depth-mm", default="20,30,40", help="depths d (default 20,30,40)")
+    q.add_argument("--trocar-height-mm", type=float, default=40.0, help="T above the image plane (default 40)")
+    q.add_argument("--phi-deg", type=float, default=15.0, help="jaw half opening (default 15)")
+    q.add_argument("--plot", default=None, metavar="PNG", help="write the (alpha, beta) map of P1 as PNG")
+    _add_output_options(q, progress=False)
+
     p = sub.add_parser("calibrate", help="spatial calibration of the probe: the servo task at many orientations, "
                                          "then the off-line solve of ^nT_s and the pixel size",
                        description="Automatic spatial calibration (Krupa & Chaumette 2006, section 1): the probe "
@@ -299,12 +336,92 @@ def _servo_line(res) -> str:
 
 
 def _cmd_servo(args) -> int:
+    if args.servo == "instrument":
+        return _cmd_servo_instrument(args)
     if args.servo != "probe":
         build_parser().parse_args(["servo", "--help"])
         return 2
     res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
                            args.robot, args.spawn, args.connect)
     print(json.dumps(res) if args.json else _servo_line(res))
+    return 0
+
+
+def _cmd_servo_instrument(args) -> int:
+    from .servo_instrument import load_instrument_scenario, run_instrument_servo
+    from .servo_plots import write_instrument_plots
+
+    sc = load_instrument_scenario(args.scenario)
+    ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
+    recorder = None
+    if args.rrd:
+        from control import Robot
+
+        from .recording import Recorder, instrument_blueprint
+
+        recorder = Recorder(args.rrd, blueprint=instrument_blueprint())
+        recorder.log_instrument_scene(sc, Robot(wMb=sc.robot_base))
+    try:
+        with _progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress) as bar:
+            bar.unit = "it"
+            res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps, recorder, bar)
+    finally:
+        if recorder:
+            recorder.close()
+    if args.plots:
+        res["plots"] = [str(p) for p in write_instrument_plots(args.plots, recs, res)]
+    res["rrd"] = args.rrd
+    if args.json:
+        print(json.dumps(res))
+    else:
+        fe = res["final_error"]
+        line = (f"{res['scenario']} ({res['features']}, gain adaptation {'on' if res['gain_adaptation'] else 'off'}, "
+                f"fulcrum {res['fulcrum']}): {'converged' if res['converged'] else 'NOT converged'} after "
+                f"{res['steps']} iterations, final error {fe['mm']:.4f} mm / {fe['rad']:.5f} rad, delta "
+                f"{res['delta_start_mm']:.2f} mm at start, {res['min_delta_mm']:.2f} mm at least"
+                f"{' (the blobs merged)' if res['points_merged'] else ''}, fulcrum error at most "
+                f"{res['fulcrum_error_max_mm']:.4f} mm, {res['loop_hz']:.0f} iterations/s")
+        if res["stopped_reason"]:
+            line += f"; held still: {res['stopped_reason']}"
+        if args.rrd:
+            line += f"; recording {args.rrd}"
+        print(line)
+    return 0
+
+
+def _grid(text: str, name: str) -> np.ndarray:
+    try:
+        if ":" in text:
+            lo, hi, step = (float(v) for v in text.split(":"))
+            if not step > 0 or hi < lo:
+                raise ValueError
+            return np.arange(lo, hi + 0.5 * step, step)
+        return np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ValueError(f"{name}: expected LO:HI:STEP or a comma list of numbers, got {text!r}") from None
+
+
+def _cmd_analyse(args) -> int:
+    if args.analysis != "p1":
+        build_parser().parse_args(["analyse", "--help"])
+        return 2
+    from control.instrument import p1_grid
+
+    res = p1_grid(_grid(args.alpha_deg, "--alpha-deg"), _grid(args.beta_deg, "--beta-deg"),
+                  _grid(args.depth_mm, "--depth-mm") * 1e-3, args.trocar_height_mm * 1e-3, np.radians(args.phi_deg))
+    if args.plot:
+        from .servo_plots import write_p1_map
+
+        res["plot"] = str(write_p1_map(args.plot, res))
+    if args.json:
+        print(json.dumps(res))
+    else:
+        for fs in ("s1", "s2"):
+            r = res[fs]
+            print(f"P1 with {fs}: holds at {r['holds']} of {r['configurations']} configurations where both jaws cross "
+                  f"the plane ({r['not_imaged']} more do not image both); fails at {len(r['fails'])}"
+                  + (f", e.g. alpha, beta = {r['fails'][0][:2]} deg" if r["fails"] else "")
+                  + f"; eigenvalues real at {r['real']}")
     return 0
 
 
@@ -564,7 +681,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     handler = {"render": _cmd_render, "demo": _cmd_demo, "servo": _cmd_servo, "track": _cmd_track,
-               "calibrate": _cmd_calibrate,
+               "calibrate": _cmd_calibrate, "analyse": _cmd_analyse,
                "view": _cmd_view, "scenes": _cmd_scenes, "bench": _cmd_bench}[args.command]
     try:
         return handler(args)

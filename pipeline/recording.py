@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import rerun as rr
 
-__all__ = ["Recorder"]
+__all__ = ["Recorder", "default_blueprint", "instrument_blueprint"]
 
 _COLORS = [(255, 80, 80), (80, 160, 255), (80, 220, 120), (250, 200, 60)]
 #: track states as numbers for the time series: 0 confirmed, 1 merged, 2 coasting, 3 tentative, 4 lost
@@ -41,6 +41,31 @@ def default_blueprint():
                 row_shares=[1, 1],
             ),
             column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def instrument_blueprint():
+    """The layout of an instrument-servo recording: the image plane (mm), the 3-D scene with the
+    UR5, and the time series."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin="image", name="image plane (mm, F_P)"),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="scene (F_0)"),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="plots/errors", name="errors (mm, rad)"),
+                    rrb.TimeSeriesView(origin="plots/features", name="features (mm, rad)"),
+                    rrb.TimeSeriesView(origin="plots/delta_mm", name="delta (mm)"),
+                    rrb.TimeSeriesView(origin="plots/fulcrum_error_mm", name="fulcrum error (mm)"),
+                    rrb.TimeSeriesView(origin="plots/screw", name="command u"),
+                    rrb.TimeSeriesView(origin="plots/rho", name="rho"),
+                ),
+            ),
+            column_shares=[1, 1],
         ),
         collapse_panels=True,
     )
@@ -190,6 +215,80 @@ class Recorder:
         for i, u in enumerate(rec.u0_hat):
             for ax, val in zip("xyz", u):
                 self.rec.log(f"plots/u0_hat/line{i + 1}/{ax}", rr.Scalars(float(val)))
+        if rec.stopped:
+            self.rec.log("log", rr.TextLog(rec.stopped, level="WARN"))
+
+    def log_robot_model(self, robot, entity: str = "world/robot"):
+        """The robot drawn from its URDF (meshes embedded; ``package://`` paths resolved in the
+        ``example-robot-data`` share folder), placed at its base ``wMb``; joints follow through
+        :meth:`log_robot_joints`."""
+        import os
+
+        from rerun.urdf import UrdfTree
+
+        path = robot.urdf_path
+        share = Path(path).parents[4]  # .../share: package://example-robot-data/... lives here
+        os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(p for p in (str(share), os.environ.get("ROS_PACKAGE_PATH")) if p)
+        self.rec.log(entity, rr.Transform3D(translation=robot.wMb.translation, mat3x3=robot.wMb.rotation), static=True)
+        self.rec.log_file_from_path(path, entity_path_prefix=entity, static=True)
+        self._urdf_tree = UrdfTree.from_file_path(path)
+        self._urdf_entity = entity
+
+    def log_robot_joints(self, q):
+        """The robot's joint angles (rad, pinocchio order = the URDF's revolute joints in order)."""
+        joints = [j for j in self._urdf_tree.joints() if j.joint_type in ("revolute", "continuous")]
+        for j, v in zip(joints, q):
+            self.rec.log(f"{self._urdf_entity}/transforms", j.compute_transform(float(v), clamp=False))
+
+    def log_instrument_scene(self, sc, robot, probe_extent_m=None):
+        """Static 3-D context of an instrument run: the trocar point, the probe frame and image plane
+        (``probe_extent_m``: x0, x1, y0, y1 in F_P), the UR5 from its URDF."""
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.rec.log("world/trocar", rr.Points3D([sc.wMp.act(sc.trocar_p)], radii=0.003, colors=[(250, 200, 60)],
+                                                 labels=["T"]), static=True)
+        self.rec.log("world/probe", rr.Transform3D(translation=sc.wMp.translation, mat3x3=sc.wMp.rotation), static=True)
+        x0, x1, y0, y1 = probe_extent_m or (-0.05, 0.05, -0.05, 0.05)
+        outline = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]])
+        self.rec.log("world/probe/plane", rr.LineStrips3D([outline], colors=[(200, 200, 200)]), static=True)
+        self.log_robot_model(robot)
+
+    def log_instrument_step(self, rec, loop):
+        """One instrument-servo iteration: the crossings and target in the image plane (mm), the
+        instrument (shaft from the flange, jaws), the robot joints, series of the features, errors,
+        delta, rho, the command and the fulcrum error."""
+        sc = loop.sc
+        self.rec.set_time("iteration", sequence=int(rec.k))
+        self.rec.set_time("time", duration=float(rec.k * sc.period_s))
+        if rec.M is not None:
+            self.rec.log("image/crossings", rr.Points2D(rec.M[:, :2] * 1e3, radii=0.4, labels=["M1", "M2"],
+                                                       colors=_COLORS[:2]))
+        tgt = sc.target(rec.k)["s1"]
+        self.rec.log("image/target", rr.Points2D([[tgt[0] * 1e3, tgt[2] * 1e3], [tgt[1] * 1e3, tgt[3] * 1e3]], radii=0.6,
+                                                 colors=[(60, 255, 60)], labels=["M1*", "M2*"]))
+        wMi = rec.wMi
+        apex = wMi.translation
+        k = wMi.rotation[:, 2]
+        shaft = [apex - sc.tool_length_m * k, apex]
+        s, c = np.sin(sc.phi), np.cos(sc.phi)
+        jaws = [[apex, apex + 0.02 * (wMi.rotation @ [-s, 0, c])], [apex, apex + 0.02 * (wMi.rotation @ [s, 0, c])]]
+        self.rec.log("world/instrument", rr.LineStrips3D([shaft] + jaws, colors=[(180, 180, 180), _COLORS[0], _COLORS[1]],
+                                                         radii=[0.0025, 0.0008, 0.0008]))
+        if rec.M is not None:
+            self.rec.log("world/crossings", rr.Points3D([sc.wMp.act(m) for m in rec.M], radii=0.0015, colors=_COLORS[:2]))
+        self.log_robot_joints(loop.robot.q)
+        names = ("x_M1", "x_M2", "y_M1", "y_M2") if sc.features == "s1" else ("x_Mbar", "delta", "y_Mbar", "theta")
+        for i, n in enumerate(names):
+            scale = 1.0 if n == "theta" else 1e3
+            if np.isfinite(rec.s[i]):
+                self.rec.log(f"plots/features/{n}", rr.Scalars(float(rec.s[i] * scale)))
+            if np.isfinite(rec.error[i]):
+                self.rec.log(f"plots/errors/{n}", rr.Scalars(float(rec.error[i] * scale)))
+        if np.isfinite(rec.delta):
+            self.rec.log("plots/delta_mm", rr.Scalars(float(rec.delta * 1e3)))
+        self.rec.log("plots/rho", rr.Scalars(float(rec.rho)))
+        self.rec.log("plots/fulcrum_error_mm", rr.Scalars(float(rec.fulcrum_error_m * 1e3)))
+        for n, v in zip(("w_y", "d_dot", "w_x", "w_z"), rec.u):
+            self.rec.log(f"plots/screw/{n}", rr.Scalars(float(v)))
         if rec.stopped:
             self.rec.log("log", rr.TextLog(rec.stopped, level="WARN"))
 

@@ -1,23 +1,103 @@
-"""The paper's figures for a probe-servo run (Krupa & Chaumette 2006, Figs. 3-8), as PNG."""
+"""The papers' figures as PNG: a probe-servo run (Krupa & Chaumette 2006, Figs. 3-8), an
+instrument-servo run (Vitrani et al. 2007, Figs. 4, 5, 7) and the P1 map."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_probe_plots"]
+__all__ = ["write_probe_plots", "write_instrument_plots", "write_p1_map"]
 
 
-def write_probe_plots(folder: str | Path, records, sc, lines) -> list[Path]:
-    """Figs 3/6 (image coordinates and theta u over iterations), 4/7 (image trajectories of P1,
-    P2), 5/8 (estimated ^su and ^0u over iterations)."""
+def _pyplot():
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ValueError("--plots needs matplotlib: pip install 'usvs[bench]'") from None
+        raise ValueError("plots need matplotlib: pip install 'usvs[bench]'") from None
+    return plt
+
+
+def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
+    """Image trajectories of M1, M2 with the targets (Figs. 4, 5 style), the feature errors and
+    delta over time, and the fulcrum error over time (Fig. 7 style)."""
+    plt = _pyplot()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    name = f"{summary['scenario']}_{summary['features']}"
+    M = np.array([r.M[:, :2] * 1e3 if r.M is not None else np.full((2, 2), np.nan) for r in records])
+    tgt = np.array([[[r.s_d[0], r.s_d[2]], [r.s_d[1], r.s_d[3]]] if summary["features"] == "s1" else
+                    [[np.nan, np.nan], [np.nan, np.nan]] for r in records]) * 1e3
+    t = np.array([r.k for r in records])
+    out = []
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for i, c in enumerate(("tab:red", "tab:blue")):
+        ax.plot(M[:, i, 0], M[:, i, 1], color=c, label=f"M{i + 1}")
+        ax.plot(M[0, i, 0], M[0, i, 1], "o", color=c)
+        ax.plot(M[-1, i, 0], M[-1, i, 1], "x", color=c, ms=10)
+    if np.all(np.isfinite(tgt[-1])):
+        ax.plot(tgt[-1, :, 0], tgt[-1, :, 1], "g+", ms=14, label="targets")
+    ax.set_xlabel("x (mm, F_P)")
+    ax.set_ylabel("y (mm, F_P)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title(f"{summary['scenario']} with {summary['features']}: image trajectories (o start, x end)")
+    fig.tight_layout()
+    out.append(folder / f"{name}_trajectories.png")
+    fig.savefig(out[-1], dpi=110)
+    plt.close(fig)
+    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    err = np.array([r.error for r in records])
+    labels = ("x_M1", "x_M2", "y_M1", "y_M2") if summary["features"] == "s1" else ("x_Mbar", "delta", "y_Mbar", "theta (rad)")
+    for i, lab in enumerate(labels):
+        a1.plot(t, err[:, i] * (1.0 if "rad" in lab else 1e3), label=lab)
+    a1.set_ylabel("error s - s* (mm, rad)")
+    a1.legend(fontsize=8, ncol=4)
+    a1.grid(alpha=0.3)
+    a2.plot(t, [r.delta * 1e3 for r in records])
+    a2.set_ylabel("delta (mm)")
+    a2.grid(alpha=0.3)
+    a3.plot(t, [r.fulcrum_error_m * 1e3 for r in records])
+    a3.axhline(0.25, color="gray", ls="--", lw=0.8)
+    a3.set_ylabel("fulcrum error (mm)")
+    a3.set_xlabel("iteration")
+    a3.grid(alpha=0.3)
+    fig.suptitle(f"{summary['scenario']} ({summary['features']}, gain adaptation "
+                 f"{'on' if summary['gain_adaptation'] else 'off'}, fulcrum {summary['fulcrum']})")
+    fig.tight_layout()
+    out.append(folder / f"{name}_errors.png")
+    fig.savefig(out[-1], dpi=110)
+    plt.close(fig)
+    return out
+
+
+def write_p1_map(path: str | Path, res) -> Path:
+    """The (alpha, beta) maps of the fraction of configurations where P1 holds, s1 and s2."""
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, fs in zip(axes, ("s1", "s2")):
+        m = np.array([[np.nan if v is None else v for v in row] for row in res[fs]["map"]], dtype=np.float64)
+        a, b = res["alpha_deg"], res["beta_deg"]
+        im = ax.imshow(m.T, origin="lower", aspect="auto", vmin=0, vmax=1, cmap="RdYlGn",
+                       extent=[a[0], a[-1], b[0], b[-1]])
+        ax.set_xlabel("alpha (deg)")
+        ax.set_ylabel("beta (deg)")
+        ax.set_title(f"P1 with {fs}: {res[fs]['holds']}/{res[fs]['configurations']} hold (white: jaws not imaged)")
+    fig.colorbar(im, ax=axes, label="fraction of (d, theta) where P1 holds")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_probe_plots(folder: str | Path, records, sc, lines) -> list[Path]:
+    """Figs 3/6 (image coordinates and theta u over iterations), 4/7 (image trajectories of P1,
+    P2), 5/8 (estimated ^su and ^0u over iterations)."""
+    plt = _pyplot()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     k = np.array([r.k for r in records])

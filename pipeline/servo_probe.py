@@ -23,7 +23,6 @@ screw is zero and the reason is recorded; ``lost_frames`` counts those frames.
 from __future__ import annotations
 
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz
 from render.presets import take_fields
 
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
+from .scenarios import load_scenario_file
 from .track import Tracker, TrackerConfig
 
 __all__ = ["ProbeServoScenario", "load_probe_scenario", "ProbeServo", "SCENARIO_DIR", "run_probe_servo"]
@@ -88,22 +88,7 @@ class ProbeServoScenario:
 
 def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
     """A probe-servo scenario: built-in name (``paper-1``, ``paper-2``) or a TOML file."""
-    p = Path(name_or_path)
-    if not (p.suffix == ".toml" or p.exists()):
-        p = SCENARIO_DIR / f"{name_or_path}.toml"
-        if not p.is_file():
-            known = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.toml")))
-            raise ValueError(f"servo scenario {name_or_path!r}: not a file and not one of {known}")
-    try:
-        cfg = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ValueError(f"servo scenario {p}: cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"servo scenario {p}: not valid TOML ({exc})") from None
-    try:
-        return _build(cfg, p)
-    except (ValueError, TypeError, KeyError) as exc:
-        raise ValueError(f"servo scenario {p}: {exc}") from None
+    return load_scenario_file(name_or_path, SCENARIO_DIR, "servo scenario", _build)
 
 
 def _build(cfg: dict, path: Path) -> ProbeServoScenario:

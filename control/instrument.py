@@ -1,0 +1,278 @@
+"""A two-jaw instrument through a trocar seen by a 2-D probe (Vitrani, Mitterhofer, Morel & Bonnet 2007).
+
+Frames (section II-A): ``F_P`` probe, ``k_P`` normal to the image plane ``z = 0``; ``F_I`` instrument,
+origin the jaws' apex ``I``, ``k_I`` along the shaft towards the tip; ``^P R_I`` by ZXY Euler angles
+``(theta, alpha, beta)``.  The trocar (fulcrum) point ``T`` is fixed in ``F_P``; ``d_TI = d k_I``; jaw
+``i`` leaves ``I`` along ``^I t_i = [(-1)^i sin phi, 0, cos phi]`` (eq. 1) and crosses the plane at
+``M_i = I + l_i t_i``.  Lengths in m, angles in rad.
+
+Command (eq. 5): ``u = [w_y, d_dot, w_x, w_z]``, ``w = ^I Omega_{I/P}`` the instrument's angular
+velocity in ``F_I`` (it pivots about ``T``) and ``d_dot`` its insertion speed along ``k_I``.
+Features (eq. 2): ``s1 = [x_M1, x_M2, y_M1, y_M2]``, ``s2 = [x_Mbar, delta, y_Mbar, theta_img]``
+(``theta_img`` the angle from ``i_P`` to ``M1 M2``).
+
+Image Jacobians (eqs. 4, 6): :func:`jacobian` gives the exact ``J_si`` of the geometric model in
+vector form: a point ``X`` of the instrument moves at ``V(X) = Omega x (X - T) + d_dot k_I``; the
+crossing slides along its jaw so that it stays in the plane, ``M_i_dot = V(M_i) - V_z(M_i) t_i / t_iz``;
+``delta_dot = i_M . (M2_dot - M1_dot)``, ``theta_dot = j_M . (M2_dot - M1_dot) / delta``.  It is
+checked against central finite differences of the model (tests), and ``J_i = R_i(theta)^T J_si``
+is block triangular as the paper states.  The printed appendix scalar forms agree with it at
+``(alpha, beta) = (pi, 0)`` (eqs. 7, 8, reproduced exactly by :func:`jacobian_simplified`) but not
+elsewhere: with this frame convention (the one eqs. 7-8 need) ``J_Mix`` needs ``-D`` for ``D``,
+``J_Miy`` needs ``-cos alpha``, and several ``J_2`` entries differ (``usvs analyse p1`` reports P1
+with the exact Jacobian).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+__all__ = ["rotation_zxy", "zxy_angles", "InstrumentPose", "crossings", "features", "jacobian",
+           "jacobian_simplified", "rotation_R", "control_law", "p1_property", "gain_adaptation",
+           "fulcrum_error", "trocar_twist", "p1_grid", "FEATURE_SETS"]
+
+FEATURE_SETS = ("s1", "s2")
+
+
+def rotation_zxy(theta: float, alpha: float, beta: float) -> np.ndarray:
+    """``^P R_I = Rz(theta) Rx(alpha) Ry(beta)`` (rad)."""
+    return pin.rpy.rpyToMatrix(0.0, 0.0, theta) @ pin.rpy.rpyToMatrix(alpha, 0.0, 0.0) @ pin.rpy.rpyToMatrix(0.0, beta, 0.0)
+
+
+def zxy_angles(R: np.ndarray) -> tuple[float, float, float]:
+    """``(theta, alpha, beta)`` with ``R = Rz(theta) Rx(alpha) Ry(beta)``, on the branch
+    ``alpha`` in [pi/2, 3 pi/2] (cos alpha <= 0: the instrument pointing through the plane from the
+    ``+k_P`` side, the paper's configurations around ``alpha = pi``).  Row 3 of R is
+    ``[-cos a sin b, sin a, cos a cos b]``, column 2 is ``Rz(theta) [0, cos a, sin a]``."""
+    alpha = float(np.pi - np.arcsin(np.clip(R[2, 1], -1.0, 1.0)))
+    ca = np.cos(alpha)
+    if abs(ca) < 1e-9:  # gimbal lock: theta and beta mix; put it all in theta
+        return float(np.arctan2(R[1, 0], R[0, 0])), alpha, 0.0
+    sg = np.sign(ca)
+    beta = float(np.arctan2(-R[2, 0] * sg, R[2, 2] * sg))
+    theta = float(np.arctan2(-R[0, 1] * sg, R[1, 1] * sg))
+    return theta, alpha, beta
+
+
+@dataclass(frozen=True)
+class InstrumentPose:
+    """The instrument in the probe frame: trocar ``T`` (3, m), ``R`` = ``^P R_I``, depth ``d`` (m),
+    half opening ``phi`` (rad)."""
+
+    T: np.ndarray
+    R: np.ndarray
+    d: float
+    phi: float
+
+    @property
+    def apex(self) -> np.ndarray:
+        return np.asarray(self.T, dtype=np.float64) + self.d * self.R[:, 2]
+
+    def jaw_directions(self) -> np.ndarray:
+        """(2, 3) jaw directions in ``F_P``."""
+        s, c = np.sin(self.phi), np.cos(self.phi)
+        return np.array([self.R @ [-s, 0.0, c], self.R @ [s, 0.0, c]])
+
+    def moved(self, u, dt: float) -> "InstrumentPose":
+        """The pose after applying command ``u`` (eq. 5) for ``dt`` s: rotation about ``T`` by
+        ``exp(w dt)`` in ``F_I``, insertion by ``d_dot dt``."""
+        wy, dd, wx, wz = (float(v) for v in u)
+        return InstrumentPose(self.T, self.R @ pin.exp3(np.array([wx, wy, wz]) * dt), self.d + dd * dt, self.phi)
+
+
+def crossings(pose: InstrumentPose) -> tuple[np.ndarray, np.ndarray]:
+    """``M_i`` (2, 3) in ``F_P`` and ``l_i`` (2,) (m).  ValueError when a jaw is parallel to the
+    image plane or crosses it behind the apex (``l_i <= 0``)."""
+    I = pose.apex
+    t = pose.jaw_directions()
+    out, ls = [], []
+    for i in range(2):
+        if abs(t[i, 2]) < 1e-9:
+            raise ValueError(f"instrument jaw {i + 1} is parallel to the image plane (t_z = {t[i, 2]:.2e})")
+        li = -I[2] / t[i, 2]
+        if not li > 0:
+            raise ValueError(f"instrument jaw {i + 1} crosses the image plane behind its apex (l = {li * 1e3:.2f} mm)")
+        out.append(I + li * t[i])
+        ls.append(li)
+    return np.array(out), np.array(ls)
+
+
+def features(M: np.ndarray, feature_set: str) -> np.ndarray:
+    """``s1`` or ``s2`` (eq. 2) from the crossings ``M`` (2, >=2) in ``F_P`` (m, rad)."""
+    M = np.asarray(M, dtype=np.float64)
+    if feature_set == "s1":
+        return np.array([M[0, 0], M[1, 0], M[0, 1], M[1, 1]])
+    if feature_set == "s2":
+        v = M[1, :2] - M[0, :2]
+        m = 0.5 * (M[0, :2] + M[1, :2])
+        return np.array([m[0], float(np.hypot(*v)), m[1], float(np.arctan2(v[1], v[0]))])
+    raise ValueError(f"feature set: must be s1 or s2, got {feature_set!r}")
+
+
+def feature_error(s: np.ndarray, s_d: np.ndarray, feature_set: str) -> np.ndarray:
+    """``s - s_d`` with the angle of ``s2`` wrapped to (-pi, pi]."""
+    e = np.asarray(s, dtype=np.float64) - np.asarray(s_d, dtype=np.float64)
+    if feature_set == "s2":
+        e[3] = (e[3] + np.pi) % (2 * np.pi) - np.pi
+    return e
+
+
+def _crossing_velocities(pose: InstrumentPose) -> np.ndarray:
+    """(4 commands, 2 points, 2) in-plane velocity of each crossing per unit of each command."""
+    M, _ = crossings(pose)
+    t = pose.jaw_directions()
+    T = np.asarray(pose.T, dtype=np.float64)
+    out = np.zeros((4, 2, 2))
+    axes = {0: ("w", 1), 2: ("w", 0), 3: ("w", 2), 1: ("d", None)}
+    for k, (kind, ax) in axes.items():
+        for i in range(2):
+            if kind == "w":
+                V = np.cross(pose.R[:, ax], M[i] - T)  # unit rotation about R e_ax through T
+            else:
+                V = pose.R[:, 2].copy()
+            out[k, i] = V[:2] - V[2] * t[i, :2] / t[i, 2]
+    return out
+
+
+def jacobian(pose: InstrumentPose, feature_set: str) -> np.ndarray:
+    """Exact image Jacobian ``J_si`` (4 x 4, eq. 4) of ``s1`` or ``s2`` w.r.t. ``u`` at ``pose``."""
+    dv = _crossing_velocities(pose)  # (k, i, xy)
+    if feature_set == "s1":
+        return np.array([dv[:, 0, 0], dv[:, 1, 0], dv[:, 0, 1], dv[:, 1, 1]])
+    if feature_set != "s2":
+        raise ValueError(f"feature set: must be s1 or s2, got {feature_set!r}")
+    M, _ = crossings(pose)
+    v = M[1, :2] - M[0, :2]
+    delta = float(np.hypot(*v))
+    if delta < 1e-12:
+        raise ValueError("instrument: the two crossings coincide (delta = 0): s2 is not defined")
+    i_m = v / delta
+    j_m = np.array([-i_m[1], i_m[0]])
+    mid = 0.5 * (dv[:, 0, :] + dv[:, 1, :])
+    rel = dv[:, 1, :] - dv[:, 0, :]
+    return np.array([mid[:, 0], rel @ i_m, mid[:, 1], rel @ j_m / delta])
+
+
+def rotation_R(feature_set: str, theta: float) -> np.ndarray:
+    """``R_1(theta)`` or ``R_2(theta)`` of the appendix: ``J_si = R_i J_i``."""
+    c, s = np.cos(theta), np.sin(theta)
+    if feature_set == "s1":
+        return np.array([[c, 0, -s, 0], [0, c, 0, -s], [s, 0, c, 0], [0, s, 0, c]])
+    if feature_set == "s2":
+        return np.array([[c, 0, -s, 0], [0, 1, 0, 0], [s, 0, c, 0], [0, 0, 0, 1]])
+    raise ValueError(f"feature set: must be s1 or s2, got {feature_set!r}")
+
+
+def jacobian_simplified(feature_set: str, delta: float, d: float, phi: float) -> np.ndarray:
+    """``J_1(pi, 0)`` (eq. 7) or ``J_2(pi, 0)`` (eq. 8): only ``phi``, the image distance ``delta``
+    and the depth ``d`` (m), with ``l = delta / (2 sin phi)``."""
+    c, s = np.cos(phi), np.sin(phi)
+    l = delta / (2.0 * s)
+    if feature_set == "s1":
+        return np.array([[(l + d * c) / c, s / c, 0, 0], [(l + d * c) / c, -s / c, 0, 0],
+                         [0, 0, l * c + d, l * s], [0, 0, l * c + d, -l * s]])
+    if feature_set == "s2":
+        return np.diag([(l + d * c) / c, -2.0 * np.tan(phi), d + l * c, -1.0])
+    raise ValueError(f"feature set: must be s1 or s2, got {feature_set!r}")
+
+
+def _theta_img(M) -> float:
+    v = np.asarray(M)[1, :2] - np.asarray(M)[0, :2]
+    return float(np.arctan2(v[1], v[0]))
+
+
+def control_law(feature_set: str, error: np.ndarray, theta_img: float, delta: float, d: float, phi: float,
+                gain: float) -> np.ndarray:
+    """Eq. (9): ``u = -lambda J_i(pi,0)^-1 R_i(theta)^T (s - s_d)``.  ValueError when the simplified
+    Jacobian is singular (``delta = 0``: the two blobs are one)."""
+    J = jacobian_simplified(feature_set, delta, d, phi)
+    if abs(np.linalg.det(J)) < 1e-18:
+        raise ValueError(f"simplified Jacobian singular (delta = {delta * 1e3:.3f} mm)")
+    return -gain * np.linalg.solve(J, rotation_R(feature_set, theta_img).T @ np.asarray(error, dtype=np.float64))
+
+
+def p1_property(pose: InstrumentPose, feature_set: str) -> dict:
+    """Property P1 at ``pose``: ``A = J_si J_si_hat^-1`` with the controller's estimate
+    ``R_i J_i(pi,0)`` (measured delta, known d and phi): det A and its eigenvalues."""
+    M, _ = crossings(pose)
+    delta = float(np.hypot(*(M[1, :2] - M[0, :2])))
+    J = jacobian(pose, feature_set)
+    J_hat = rotation_R(feature_set, _theta_img(M)) @ jacobian_simplified(feature_set, delta, pose.d, pose.phi)
+    A = J @ np.linalg.inv(J_hat)
+    ev = np.linalg.eigvals(A)
+    det = float(np.linalg.det(A))
+    # P1 (local stability of eq. 11): det A != 0 and every eigenvalue with a positive real part;
+    # ``real`` tells whether they are also real, as the paper's proof (trace/det of 2x2 blocks) has them
+    return {"det": det, "eigenvalues": ev, "holds": bool(abs(det) > 1e-9 and np.all(ev.real > 0)),
+            "real": bool(np.all(np.abs(ev.imag) <= 1e-9 * np.maximum(np.abs(ev.real), 1.0)))}
+
+
+def gain_adaptation(u: np.ndarray, eps_delta: float, delta: float, phi: float, gain: float, eps0: float,
+                    eps_max: float) -> tuple[np.ndarray, float]:
+    """Eqs. (13)-(16): blend ``u`` (eq. 9) with ``u' = [0, -lambda J_2,22^-1 eps_delta, 0, 0]``
+    (``J_2,22 = -2 tan phi``, eq. 8) by ``rho`` (1 below ``eps0``, 0 above ``eps_max``, linear
+    between); returns (u, rho).  Bounds in m."""
+    if not 0 < eps0 < eps_max:
+        raise ValueError(f"gain adaptation: need 0 < eps0 < eps_delta_max, got {eps0}, {eps_max}")
+    a = abs(eps_delta)
+    rho = 1.0 if a < eps0 else (0.0 if a > eps_max else (eps_max - a) / (eps_max - eps0))
+    u_prime = np.array([0.0, -gain * eps_delta / (-2.0 * np.tan(phi)), 0.0, 0.0])
+    return rho * np.asarray(u, dtype=np.float64) + (1.0 - rho) * u_prime, rho
+
+
+def fulcrum_error(T: np.ndarray, apex: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``eps_T`` (Fig. 7a): the vector from the shaft axis (through the apex along ``R e_z``) to
+    ``T``, perpendicular to the shaft, in ``F_I`` (x, y components, m)."""
+    k = R[:, 2]
+    w = np.asarray(T, dtype=np.float64) - np.asarray(apex, dtype=np.float64)
+    perp = w - (w @ k) * k
+    return (R.T @ perp)[:2]
+
+
+def trocar_twist(u: np.ndarray, u_T: np.ndarray) -> pin.Motion:
+    """Eqs. (17)-(18): the instrument twist at the trocar point ``T``, in ``F_I`` axes:
+    angular ``[w_x, w_y, w_z]``, linear ``[v_x, v_y, d_dot]`` (``u_T = [v_x, v_y]``).  The
+    end-effector twist is its transform by the rigid displacement (``pin.SE3.act``)."""
+    wy, dd, wx, wz = (float(v) for v in u)
+    vx, vy = (float(v) for v in u_T)
+    return pin.Motion(np.array([vx, vy, dd]), np.array([wx, wy, wz]))
+
+
+def p1_grid(alphas_deg, betas_deg, depths_m, trocar_height_m: float, phi: float,
+            thetas=(0.0, 1.0)) -> dict:
+    """P1 over a grid (instrument through ``T = (0, 0, trocar_height_m)``): for s1 and s2, how many
+    configurations image both jaws, where P1 holds, fails (alpha, beta deg, d mm), and where the
+    eigenvalues are real; the (alpha, beta) map of the fraction of depths/orientations that hold."""
+    T = np.array([0.0, 0.0, float(trocar_height_m)])
+    out = {"alpha_deg": [float(a) for a in alphas_deg], "beta_deg": [float(b) for b in betas_deg],
+           "depth_mm": [float(d * 1e3) for d in depths_m], "trocar_height_mm": float(trocar_height_m * 1e3),
+           "phi_deg": float(np.degrees(phi))}
+    for fs in FEATURE_SETS:
+        holds = real = total = missing = 0
+        fails = []
+        frac = np.full((len(alphas_deg), len(betas_deg)), np.nan)
+        for ia, a in enumerate(alphas_deg):
+            for ib, b in enumerate(betas_deg):
+                ok_here, n_here = 0, 0
+                for d in depths_m:
+                    for th in thetas:
+                        pose = InstrumentPose(T, rotation_zxy(th, np.radians(a), np.radians(b)), float(d), phi)
+                        try:
+                            r = p1_property(pose, fs)
+                        except (ValueError, np.linalg.LinAlgError):
+                            missing += 1
+                            continue
+                        total += 1
+                        n_here += 1
+                        holds += r["holds"]
+                        ok_here += r["holds"]
+                        real += r["real"]
+                        if not r["holds"]:
+                            fails.append([float(a), float(b), float(d * 1e3)])
+                if n_here:
+                    frac[ia, ib] = ok_here / n_here
+        out[fs] = {"configurations": total, "holds": holds, "real": real, "not_imaged": missing, "fails": fails,
+                   "map": [[None if not np.isfinite(v) else float(v) for v in row] for row in frac]}
+    return out

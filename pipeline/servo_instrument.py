@@ -1,0 +1,290 @@
+"""Instrument guidance through a trocar (Vitrani et al. 2007): features -> control -> UR5 -> instrument.
+
+One iteration (:meth:`InstrumentServo.step`):
+1. the world: the robot's flange pose ``^0T_n`` (forward kinematics) and the instrument mounted on
+   it (``^nT_I``: apex ``I`` at ``tool_length_m`` along the flange's z axis, ``F_I`` axes = flange
+   axes) give the instrument in the probe frame; the two jaw/plane crossings ``M_i`` (exact:
+   ``--source ideal``) give ``s1`` or ``s2`` (eq. 2);
+2. ``u = -lambda J_i(pi,0)^-1 R_i(theta)^T (s - s_d)`` (eq. 9) from the measured ``delta`` and the
+   depth ``d`` the robot model and the recorded trocar give; with gain adaptation, ``u`` is blended
+   with the ``delta``-only command (eqs. 13-16);
+3. the fulcrum correction ``u_T = lambda_T eps_T`` (eq. 19, closed loop) or ``0`` (open loop);
+4. the instrument twist at ``T`` (eqs. 17-18) is moved to the flange (``pin.SE3.act``) and the UR5
+   follows it by damped least squares and integration of its joint positions (Fig. 6); joint
+   limits and singularities stop it with a reason (``control.robot``).
+The loop holds still, saying why, when the two blobs merge (``delta`` below ``merge_below_mm``), a
+jaw leaves the plane, or the robot stops.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from control import Robot
+from control.instrument import (InstrumentPose, control_law, crossings, feature_error, features, fulcrum_error,
+                                gain_adaptation, rotation_zxy, trocar_twist)
+from render import pose_from_rxyz_deg
+from render.presets import take_fields
+
+from .scenarios import load_scenario_file
+
+__all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "run_instrument_servo",
+           "INSTRUMENT_SCENARIO_DIR"]
+
+INSTRUMENT_SCENARIO_DIR = Path(__file__).parent / "scenarios" / "instrument"
+
+
+@dataclass(frozen=True)
+class InstrumentScenario:
+    name: str
+    wMp: pin.SE3  # probe pose in F_0
+    trocar_p: np.ndarray  # T in F_P (m)
+    phi: float  # rad
+    tool_length_m: float
+    start_zxy: tuple  # rad
+    start_depth_m: float
+    targets: tuple  # ((from_step, s_d dict of feature sets -> 4-vector), ...)
+    features: str
+    gain: float
+    period_s: float
+    steps: int
+    gain_adaptation: bool
+    eps0_m: float
+    eps_max_m: float
+    fulcrum: str  # closed | open
+    fulcrum_gain: float
+    merge_below_m: float
+    converge_m: float
+    converge_rad: float
+    robot_base: pin.SE3
+    robot_q0: tuple
+
+    alternate_every_steps: int = 0  # > 0: the targets take turns, each this many steps (back and forth)
+
+    def target(self, k: int) -> dict:
+        if self.alternate_every_steps > 0:
+            return self.targets[(k // self.alternate_every_steps) % len(self.targets)][1]
+        cur = self.targets[0][1]
+        for start, t in self.targets:
+            if k >= start:
+                cur = t
+        return cur
+
+
+def _angles(v, where) -> tuple:
+    a = np.radians(np.asarray(v, dtype=np.float64))
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{where}: expected three finite angles (deg), got {v}")
+    return tuple(a)
+
+
+def load_instrument_scenario(name_or_path: str) -> InstrumentScenario:
+    """An instrument-servo scenario: built-in name (``rotate180``, ``large-displacement``,
+    ``fulcrum``) or a TOML file."""
+    return load_scenario_file(name_or_path, INSTRUMENT_SCENARIO_DIR, "instrument scenario", _build)
+
+
+def _targets_from(cfg_targets, start_pose: InstrumentPose, phi) -> tuple:
+    """Each target: ``from_step`` and one of: ``rotate180 = true`` (the start image rotated by 180
+    deg about (Mbar, k_P): M1 and M2 swap); ``image_shift_mm = [dx, dy]`` and/or
+    ``image_rotation_deg`` (the start image moved and turned about Mbar, delta kept: a clicked
+    target); an instrument configuration ``zxy_deg``, ``depth_m`` whose image is the target.  As s1
+    and s2 (m, rad)."""
+    M0, _ = crossings(start_pose)
+    out = []
+    for i, t in enumerate(cfg_targets):
+        take_fields(t, {"from_step", "rotate180", "zxy_deg", "depth_m", "image_shift_mm", "image_rotation_deg"},
+                    f"targets[{i}]")
+        if t.get("rotate180"):
+            M = M0[::-1]
+        elif "image_shift_mm" in t or "image_rotation_deg" in t:
+            shift = np.asarray(t.get("image_shift_mm", (0.0, 0.0)), dtype=np.float64) * 1e-3
+            a = np.radians(float(t.get("image_rotation_deg", 0.0)))
+            mid = 0.5 * (M0[0, :2] + M0[1, :2]) + shift
+            rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+            half = rot @ (0.5 * (M0[1, :2] - M0[0, :2]))
+            M = np.array([[*(mid - half), 0.0], [*(mid + half), 0.0]])
+        else:
+            pose = InstrumentPose(start_pose.T, rotation_zxy(*_angles(t["zxy_deg"], f"targets[{i}].zxy_deg")),
+                                  float(t.get("depth_m", start_pose.d)), phi)
+            M, _ = crossings(pose)
+        out.append((int(t.get("from_step", 0)), {fs: features(M, fs) for fs in ("s1", "s2")}))
+    if not out:
+        raise ValueError("targets: at least one target is needed")
+    return tuple(sorted(out, key=lambda x: x[0]))
+
+
+def _build(cfg: dict, path: Path) -> InstrumentScenario:
+    take_fields(cfg, {"render", "probe", "instrument", "start", "targets", "task", "robot"}, "top level")
+    pr = take_fields(cfg.get("probe", {}), {"translation_m", "rxyz_deg"}, "probe")
+    ins = take_fields(cfg.get("instrument", {}), {"trocar_m", "half_opening_deg", "tool_length_m"}, "instrument")
+    st = take_fields(cfg.get("start", {}), {"zxy_deg", "depth_m"}, "start")
+    task = take_fields(cfg.get("task", {}), {"features", "gain", "period_s", "steps", "gain_adaptation", "eps0_mm",
+                                             "eps_delta_max_mm", "fulcrum", "fulcrum_gain", "merge_below_mm",
+                                             "converge_mm", "converge_rad", "alternate_every_steps"}, "task")
+    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
+    phi = np.radians(float(ins.get("half_opening_deg", 15.0)))
+    trocar = np.asarray(ins.get("trocar_m", (0.0, 0.0, 0.04)), dtype=np.float64)
+    start_zxy = _angles(st.get("zxy_deg", (0.0, 180.0, 0.0)), "start.zxy_deg")
+    depth = float(st.get("depth_m", 0.03))
+    start_pose = InstrumentPose(trocar, rotation_zxy(*start_zxy), depth, phi)
+    crossings(start_pose)  # the start must image both jaws
+    fs = str(task.get("features", "s2"))
+    if fs not in ("s1", "s2"):
+        raise ValueError(f"task.features: must be s1 or s2, got {fs!r}")
+    fulcrum = str(task.get("fulcrum", "closed"))
+    if fulcrum not in ("closed", "open"):
+        raise ValueError(f"task.fulcrum: must be closed or open, got {fulcrum!r}")
+    vals = {k: float(task.get(k, dflt)) for k, dflt in (("gain", 1.0), ("period_s", 0.01), ("eps0_mm", 0.5),
+                                                          ("eps_delta_max_mm", 1.5), ("fulcrum_gain", 1.0),
+                                                          ("merge_below_mm", 1.0), ("converge_mm", 0.05),
+                                                          ("converge_rad", 0.005))}
+    for k, v in vals.items():
+        if not v > 0:
+            raise ValueError(f"task.{k}: must be > 0, got {v}")
+    steps = int(task.get("steps", 1000))
+    if steps < 1:
+        raise ValueError(f"task.steps: must be >= 1, got {steps}")
+    return InstrumentScenario(
+        path.stem, pose_from_rxyz_deg(pr.get("translation_m", (0.45, 0.0, 0.1)), pr.get("rxyz_deg", (0, 0, 0))),
+        trocar, phi, float(ins.get("tool_length_m", 0.2)), start_zxy, depth,
+        _targets_from(cfg.get("targets", []), start_pose, phi), fs, vals["gain"], vals["period_s"], steps,
+        bool(task.get("gain_adaptation", True)), vals["eps0_mm"] * 1e-3, vals["eps_delta_max_mm"] * 1e-3, fulcrum,
+        vals["fulcrum_gain"], vals["merge_below_mm"] * 1e-3, vals["converge_mm"] * 1e-3, vals["converge_rad"],
+        pose_from_rxyz_deg(rob.get("base_m", (0.0, 0.0, 0.0)), rob.get("base_rxyz_deg", (0, 0, 0))),
+        tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.57, 1.57, -1.57, -1.57, 0.0))),
+        int(task.get("alternate_every_steps", 0)))
+
+
+@dataclass
+class InstrumentStep:
+    k: int
+    s: np.ndarray  # features (m, rad)
+    s_d: np.ndarray
+    error: np.ndarray  # s - s_d
+    M: np.ndarray | None  # (2, 3) crossings in F_P
+    delta: float
+    u: np.ndarray  # (4,)
+    u_T: np.ndarray  # (2,)
+    rho: float
+    fulcrum_error_m: float
+    stopped: str | None
+    wMi: pin.SE3
+    joints_w: np.ndarray | None = None
+
+
+class InstrumentServo:
+    """The closed loop of one instrument scenario."""
+
+    def __init__(self, sc: InstrumentScenario, features_set: str | None = None, gain_adaptation: bool | None = None,
+                 fulcrum: str | None = None, source: str = "ideal"):
+        if source != "ideal":
+            raise ValueError(f"--source {source}: only ideal is available for the instrument loop so far")
+        self.sc = replace(sc, **{k: v for k, v in (("features", features_set), ("gain_adaptation", gain_adaptation),
+                                                    ("fulcrum", fulcrum)) if v is not None})
+        if self.sc.features not in ("s1", "s2"):
+            raise ValueError(f"--features: must be s1 or s2, got {self.sc.features!r}")
+        if self.sc.fulcrum not in ("closed", "open"):
+            raise ValueError(f"--fulcrum: must be closed or open, got {self.sc.fulcrum!r}")
+        self.nMi = pin.SE3(np.eye(3), np.array([0.0, 0.0, sc.tool_length_m]))
+        self.T_w = sc.wMp.act(sc.trocar_p)  # the trocar, recorded at insertion (F_0)
+        start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
+        wMi0 = sc.wMp * pin.SE3(start.R, start.apex)
+        self.robot = Robot(wMb=sc.robot_base)
+        self.robot.q = self.robot.inverse_kinematics(wMi0 * self.nMi.inverse(), np.array(sc.robot_q0))
+        self.k = 0
+        self.held = None  # a latched stop: the loop holds still from then on
+
+    def instrument_pose(self) -> tuple[pin.SE3, InstrumentPose]:
+        """The instrument in F_0 and in the probe frame (its shaft point nearest T as 'T')."""
+        wMi = self.robot.placement() * self.nMi
+        pMi = self.sc.wMp.inverse() * wMi
+        R, apex = pMi.rotation, pMi.translation
+        k = R[:, 2]
+        d = float((apex - self.sc.trocar_p) @ k)
+        return wMi, InstrumentPose(apex - d * k, R, d, self.sc.phi)
+
+    def step(self) -> InstrumentStep:
+        sc, k = self.sc, self.k
+        wMi, pose = self.instrument_pose()
+        s_d = sc.target(k)[sc.features]
+        eps_T = fulcrum_error(sc.trocar_p, pose.apex, pose.R)
+        u, u_T, rho = np.zeros(4), np.zeros(2), 1.0
+        stopped, M, delta = self.held, None, float("nan")
+        s = np.full(4, np.nan)
+        try:
+            M, _ = crossings(pose)
+        except ValueError as exc:
+            stopped = stopped or f"{exc}: holding still"
+        if M is not None:
+            s = features(M, sc.features)
+            delta = float(np.hypot(*(M[1, :2] - M[0, :2])))
+            if delta < sc.merge_below_m and stopped is None:
+                stopped = (f"the two blobs merged (delta {delta * 1e3:.2f} mm < {sc.merge_below_m * 1e3:.2f} mm): "
+                           "only one point is measured, holding still")
+        err = feature_error(s, s_d, sc.features) if M is not None else np.full(4, np.nan)
+        if stopped is None:
+            theta_img = float(np.arctan2(*(M[1, :2] - M[0, :2])[::-1]))
+            u = control_law(sc.features, err, theta_img, delta, pose.d, sc.phi, sc.gain)
+            if sc.gain_adaptation and sc.features == "s2":
+                u, rho = gain_adaptation(u, err[1], delta, sc.phi, sc.gain, sc.eps0_m, sc.eps_max_m)
+            if sc.fulcrum == "closed":
+                u_T = sc.fulcrum_gain * eps_T
+            # the twist at T (F_I axes) -> the flange
+            wMt = pin.SE3(wMi.rotation, self.T_w)
+            twist_n = (self.robot.placement().inverse() * wMt).act(trocar_twist(u, u_T)).vector
+            rs = self.robot.step(twist_n, sc.period_s)
+            if rs.stopped:
+                stopped = f"robot: {rs.stopped}; holding still"
+        if stopped is not None:
+            self.held = stopped
+            u, u_T = np.zeros(4), np.zeros(2)
+        self.k += 1
+        joints = np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
+                           for j in range(self.robot.model.njoints)] + [self.robot.placement().translation])
+        return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi, joints)
+
+
+def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
+                         source: str = "ideal", steps: int | None = None, recorder=None, progress=None):
+    """Run the loop; returns (summary dict, step records)."""
+    loop = InstrumentServo(sc, features_set, gain_adaptation, fulcrum, source)
+    recs, busy = [], 0.0
+    for _ in range(int(steps or sc.steps)):
+        t0 = time.perf_counter()
+        rec = loop.step()
+        busy += time.perf_counter() - t0
+        if recorder is not None:
+            recorder.log_instrument_step(rec, loop)
+        recs.append(rec)
+        if progress is not None:
+            progress.update(1)
+    return _summary(recs, loop, busy, source), recs
+
+
+def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
+    sc = loop.sc
+    last = recs[-1]
+    ang = 3 if sc.features == "s2" else None
+    e = last.error
+    lin = np.array([v for i, v in enumerate(e) if i != ang])
+    final_mm = float(np.linalg.norm(lin) * 1e3) if np.all(np.isfinite(lin)) else float("inf")
+    final_rad = float(abs(e[ang])) if ang is not None and np.isfinite(e[ang]) else 0.0
+    deltas = [r.delta for r in recs if np.isfinite(r.delta)]
+    stops = [r.stopped for r in recs if r.stopped]
+    return {
+        "scenario": sc.name, "features": sc.features, "source": source, "gain_adaptation": sc.gain_adaptation,
+        "fulcrum": sc.fulcrum, "steps": len(recs),
+        "converged": bool(last.stopped is None and final_mm <= sc.converge_m * 1e3 and final_rad <= sc.converge_rad),
+        "final_error": {"mm": final_mm, "rad": final_rad},
+        "min_delta_mm": float(min(deltas) * 1e3) if deltas else None,
+        "delta_start_mm": float(deltas[0] * 1e3) if deltas else None,
+        "points_merged": bool(deltas and min(deltas) < sc.merge_below_m),
+        "fulcrum_error_max_mm": float(max(r.fulcrum_error_m for r in recs) * 1e3),
+        "loop_hz": len(recs) / busy if busy > 0 else None, "lost_frames": 0, "id_switches": 0,
+        "stopped_reason": stops[0] if stops else None, "stopped_steps": len(stops),
+    }

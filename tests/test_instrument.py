@@ -1,0 +1,185 @@
+"""The instrument through a trocar (Vitrani et al. 2007): model, Jacobians, P1, control law, and the
+paper's scenarios reproduced in closed loop with the UR5 (ideal features)."""
+import json
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from control.instrument import (FEATURE_SETS, InstrumentPose, control_law, crossings, feature_error, features,
+                                fulcrum_error, gain_adaptation, jacobian, jacobian_simplified, p1_grid, p1_property,
+                                rotation_R, rotation_zxy, trocar_twist, zxy_angles)
+from pipeline.cli import main
+from pipeline.servo_instrument import load_instrument_scenario, run_instrument_servo
+
+T = np.array([0.0, 0.0, 0.04])
+PHI = np.radians(15.0)
+
+
+def _fd(pose, fs, h=1e-6):
+    J = np.zeros((4, 4))
+    for k in range(4):
+        e = np.zeros(4)
+        e[k] = 1.0
+        a = features(crossings(pose.moved(e, h))[0], fs)
+        b = features(crossings(pose.moved(-e, h))[0], fs)
+        J[:, k] = feature_error(a, b, fs) / (2 * h)
+    return J
+
+
+def _random_poses(n=150, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        R = rotation_zxy(rng.uniform(-np.pi, np.pi), np.radians(rng.uniform(110, 250)), np.radians(rng.uniform(-40, 40)))
+        pose = InstrumentPose(T, R, rng.uniform(0.02, 0.035), PHI)
+        try:
+            M, _ = crossings(pose)
+        except ValueError:
+            continue
+        if np.hypot(*(M[1, :2] - M[0, :2])) > 1e-3:
+            out.append(pose)
+    return out
+
+
+@pytest.mark.parametrize("fs", FEATURE_SETS)
+def test_image_jacobian_matches_finite_differences(fs):
+    worst = 0.0
+    for pose in _random_poses():
+        Ja, Jn = jacobian(pose, fs), _fd(pose, fs)
+        worst = max(worst, float(np.abs(Ja - Jn).max() / np.abs(Jn).max()))
+        # J_si = R_i(theta) J_i with J_i block triangular (the appendix's structure)
+        theta = features(crossings(pose)[0], "s2")[3]
+        Ji = rotation_R(fs, theta).T @ Ja
+        assert np.abs(Ji[2:, :2]).max() < 1e-9 * np.abs(Ji).max()
+    assert worst < 1e-6
+
+
+@pytest.mark.parametrize("fs", FEATURE_SETS)
+def test_simplified_jacobians_are_exact_at_perpendicular(fs):
+    """Eqs. 7 and 8: at (alpha, beta) = (pi, 0), R_i J_i(pi,0) from phi, delta and d alone is the
+    exact Jacobian, for any theta and depth."""
+    for theta, d in ((0.0, 0.03), (0.7, 0.025), (-2.0, 0.035)):
+        pose = InstrumentPose(T, rotation_zxy(theta, np.pi, 0.0), d, PHI)
+        M, _ = crossings(pose)
+        delta = np.hypot(*(M[1, :2] - M[0, :2]))
+        J_hat = rotation_R(fs, theta) @ jacobian_simplified(fs, delta, d, PHI)
+        assert np.allclose(J_hat, jacobian(pose, fs), atol=1e-12)
+    p = InstrumentPose(T, rotation_zxy(0.0, np.radians(110), np.radians(20)), 0.03, PHI)
+    M, _ = crossings(p)
+    J_hat = rotation_R(fs, features(M, "s2")[3]) @ jacobian_simplified(fs, np.hypot(*(M[1, :2] - M[0, :2])), 0.03, PHI)
+    assert np.abs(J_hat - jacobian(p, fs)).max() > 1e-3  # and only an approximation elsewhere
+
+
+def test_p1_holds_over_the_grid_the_paper_claims():
+    res = p1_grid(np.arange(110, 251, 10), np.arange(-40, 41, 10), [0.02, 0.03, 0.04], 0.04, PHI)
+    for fs in FEATURE_SETS:
+        assert res[fs]["configurations"] > 700
+        assert res[fs]["holds"] == res[fs]["configurations"], res[fs]["fails"][:5]
+    # and the property is a real test: a wrong estimate (the sign of J_2,22 flipped) breaks it
+    pose = _random_poses(1)[0]
+    M, _ = crossings(pose)
+    J = jacobian(pose, "s2")
+    bad = rotation_R("s2", features(M, "s2")[3]) @ jacobian_simplified("s2", np.hypot(*(M[1, :2] - M[0, :2])), pose.d, PHI)
+    bad[:, 1] *= -1
+    assert not np.all(np.linalg.eigvals(J @ np.linalg.inv(bad)).real > 0)
+    assert p1_property(pose, "s2")["holds"]
+
+
+def test_control_law_decreases_the_error_and_refuses_merged_blobs():
+    pose = InstrumentPose(T, rotation_zxy(0.2, np.radians(170), np.radians(5)), 0.03, PHI)
+    target = features(crossings(InstrumentPose(T, rotation_zxy(0.0, np.pi, 0.0), 0.03, PHI))[0], "s2")
+    for _ in range(700):  # 14 time constants of lambda = 2 /s at 10 ms
+        M, _ = crossings(pose)
+        s = features(M, "s2")
+        e = feature_error(s, target, "s2")
+        u = control_law("s2", e, s[3], s[1], pose.d, PHI, 2.0)
+        pose = pose.moved(u, 0.01)
+    assert np.abs(feature_error(features(crossings(pose)[0], "s2"), target, "s2")).max() < 1e-4
+    with pytest.raises(ValueError, match="singular"):
+        control_law("s1", np.ones(4), 0.0, 0.0, 0.03, PHI, 1.0)
+
+
+def test_gain_adaptation_blend():
+    u = np.array([1.0, 2.0, 3.0, 4.0])
+    assert np.allclose(gain_adaptation(u, 0.0002, 5e-3, PHI, 1.0, 5e-4, 1.5e-3)[0], u)  # |eps| < eps0: eq. 9
+    u2, rho = gain_adaptation(u, 0.002, 5e-3, PHI, 1.0, 5e-4, 1.5e-3)  # beyond eps_max: eq. 13 only
+    assert rho == 0.0 and u2[0] == u2[2] == u2[3] == 0.0
+    assert u2[1] * 0.002 / (-2 * np.tan(PHI)) < 0  # d_dot J_22 eps < 0: delta error shrinks (eq. 14)
+    _, rho = gain_adaptation(u, 0.001, 5e-3, PHI, 1.0, 5e-4, 1.5e-3)
+    assert rho == pytest.approx(0.5)
+    with pytest.raises(ValueError):
+        gain_adaptation(u, 0.0, 5e-3, PHI, 1.0, 2e-3, 1e-3)
+
+
+def test_fulcrum_error_and_trocar_twist():
+    R = rotation_zxy(0.3, np.radians(160), np.radians(10))
+    apex = T + 0.03 * R[:, 2] + R @ np.array([0.001, -0.002, 0.0])  # the shaft 2.2 mm off T
+    e = fulcrum_error(T, apex, R)
+    assert np.allclose(e, [-0.001, 0.002])
+    tw = trocar_twist([0.1, 0.2, 0.3, 0.4], [0.5, 0.6])
+    assert np.allclose(tw.angular, [0.3, 0.1, 0.4]) and np.allclose(tw.linear, [0.5, 0.6, 0.2])
+
+
+def test_zxy_angles_round_trip_and_jaw_parallel_is_named():
+    for a in ((0.3, np.radians(110), np.radians(20)), (-2.0, np.radians(200), np.radians(-25))):
+        assert np.allclose(zxy_angles(rotation_zxy(*a)), a)
+    flat = InstrumentPose(T, rotation_zxy(0.0, np.pi / 2, 0.0) @ pin.exp3(np.array([0.0, PHI, 0.0])), 0.03, PHI)
+    with pytest.raises(ValueError, match="parallel to the image plane"):
+        crossings(flat)
+
+
+def test_rotate180_s1_merges_and_stops_s2_turns_about_mbar():
+    sc = load_instrument_scenario("rotate180")
+    s1, _ = run_instrument_servo(sc, "s1")
+    assert s1["points_merged"] and not s1["converged"] and "merged" in s1["stopped_reason"]
+    s2, recs = run_instrument_servo(sc, "s2")
+    assert s2["converged"] and not s2["points_merged"]
+    d = np.array([r.delta for r in recs])
+    mid = np.array([0.5 * (r.M[0, :2] + r.M[1, :2]) for r in recs])
+    assert np.ptp(d) < 1e-5 and np.abs(mid - mid[0]).max() < 1e-5  # delta and Mbar constant (Fig. 4b)
+    M0, M1 = recs[0].M, recs[-1].M
+    assert np.allclose(M0[0, :2], M1[1, :2], atol=1e-6) and np.allclose(M0[1, :2], M1[0, :2], atol=1e-6)
+
+
+def test_large_displacement_needs_gain_adaptation():
+    sc = load_instrument_scenario("large-displacement")
+    off, _ = run_instrument_servo(sc, "s2", False)
+    on, _ = run_instrument_servo(sc, "s2", True)
+    assert off["points_merged"] and off["min_delta_mm"] < 0.02 * off["delta_start_mm"]  # delta collapses (Fig. 5a)
+    assert on["converged"] and not on["points_merged"] and on["min_delta_mm"] > 2.5  # bounded away from 0 (Fig. 5b)
+
+
+def test_fulcrum_open_loop_drifts_closed_loop_holds():
+    sc = load_instrument_scenario("fulcrum")
+    op, r_open = run_instrument_servo(sc, fulcrum="open", steps=3000)
+    cl, _ = run_instrument_servo(sc, fulcrum="closed", steps=3000)
+    fe = np.array([r.fulcrum_error_m for r in r_open])
+    per_cycle = fe[: 3000 // 300 * 300].reshape(-1, 300).max(axis=1)
+    assert np.all(np.diff(per_cycle) > 0) and per_cycle[-1] > 5 * per_cycle[0]  # grows with the cycles (Fig. 7b)
+    assert cl["fulcrum_error_max_mm"] <= 0.25 and cl["fulcrum_error_max_mm"] < 0.1 * op["fulcrum_error_max_mm"]
+
+
+def test_cli_servo_instrument_and_analyse(tmp_path, capsys):
+    rrd = tmp_path / "i.rrd"
+    assert main(["servo", "instrument", "--scenario", "rotate180", "--steps", "120", "--json", "--no-progress",
+                 "--rrd", str(rrd), "--plots", str(tmp_path / "figs")]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("converged", "final_error", "min_delta_mm", "points_merged", "fulcrum_error_max_mm", "loop_hz",
+                "lost_frames", "id_switches", "stopped_reason"):
+        assert key in res
+    assert len(res["plots"]) == 2 and all((tmp_path / "figs" / p.split("/")[-1]).stat().st_size > 10000 for p in res["plots"])
+    from rerun.chunk import RrdReader
+
+    rows = {}
+    for chunk in RrdReader(str(rrd)).store().stream().to_chunks():
+        rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
+    assert rows["/world/instrument"] == 120 and rows["/image/crossings"] == 120
+    assert any(p.startswith("/world/robot/ur5/visual_geometries/") for p in rows)  # the UR5 from its URDF
+    assert rows["/world/robot/transforms"] >= 6 * 120  # its joints, every iteration
+    assert main(["analyse", "p1", "--alpha-deg", "160:200:20", "--beta-deg=-10:10:10", "--json",
+                 "--plot", str(tmp_path / "p1.png")]) == 0
+    p1 = json.loads(capsys.readouterr().out)
+    assert p1["s2"]["holds"] == p1["s2"]["configurations"] > 0 and (tmp_path / "p1.png").stat().st_size > 5000
+    assert main(["servo", "instrument", "--scenario", "nope", "--no-progress"]) == 2
+    assert "not a file and not one of" in capsys.readouterr().err
