@@ -110,14 +110,15 @@ def build_parser() -> argparse.ArgumentParser:
                                     "6-DOF mapping through the trocar (eqs. 17-18) with or without the fulcrum "
                                     "correction (eqs. 19-21).")
     q.add_argument("--scenario", default="rotate180", metavar="NAME|PATH",
-                   help="rotate180, large-displacement, fulcrum, or a scenario TOML file (default: rotate180)")
+                   help="rotate180, large-displacement, fulcrum, heartbeat, or a scenario TOML file (default: rotate180)")
     q.add_argument("--features", choices=("s1", "s2"), default=None, help="feature set (default: the scenario's)")
     q.add_argument("--gain-adaptation", choices=("on", "off"), default=None,
                    help="gain adaptation on delta, eqs. 12-16 (default: the scenario's)")
     q.add_argument("--fulcrum", choices=("closed", "open"), default=None,
                    help="fulcrum correction u_T = lambda eps_T (closed, eq. 19) or u_T = 0 (open)")
-    q.add_argument("--source", choices=("ideal",), default="ideal",
-                   help="ideal: the exact jaw/plane crossings (rendered and tracked images: not available yet)")
+    q.add_argument("--source", choices=("ideal", "images"), default="ideal",
+                   help="ideal: the exact jaw/plane crossings; images: B-mode frames rendered (the scenario's render "
+                        "scene: tissue, blood pool, metal jaws) and the two jaw echoes tracked")
     q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
@@ -359,7 +360,7 @@ def _cmd_servo_instrument(args) -> int:
 
         from .recording import Recorder, instrument_blueprint
 
-        recorder = Recorder(args.rrd, blueprint=instrument_blueprint())
+        recorder = Recorder(args.rrd, blueprint=instrument_blueprint(), jpeg_quality=70, image_every=2)
         recorder.log_instrument_scene(sc, Robot(wMb=sc.robot_base))
     try:
         with _progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress) as bar:

@@ -53,7 +53,7 @@ def instrument_blueprint():
 
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial2DView(origin="image", name="image plane (mm, F_P)"),
+            rrb.Spatial2DView(origin="image", name="image (px on images, mm in F_P on ideal)"),
             rrb.Vertical(
                 rrb.Spatial3DView(origin="world", name="scene (F_0)"),
                 rrb.Tabs(
@@ -246,7 +246,7 @@ class Recorder:
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.rec.log("world/trocar", rr.Points3D([sc.wMp.act(sc.trocar_p)], radii=0.003, colors=[(250, 200, 60)],
                                                  labels=["T"]), static=True)
-        self.rec.log("world/probe", rr.Transform3D(translation=sc.wMp.translation, mat3x3=sc.wMp.rotation), static=True)
+        self.rec.log("world/probe", rr.Transform3D(translation=sc.wMp.translation, mat3x3=sc.wMp.rotation))
         x0, x1, y0, y1 = probe_extent_m or (-0.05, 0.05, -0.05, 0.05)
         outline = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]])
         self.rec.log("world/probe/plane", rr.LineStrips3D([outline], colors=[(200, 200, 200)]), static=True)
@@ -259,12 +259,24 @@ class Recorder:
         sc = loop.sc
         self.rec.set_time("iteration", sequence=int(rec.k))
         self.rec.set_time("time", duration=float(rec.k * sc.period_s))
-        if rec.M is not None:
-            self.rec.log("image/crossings", rr.Points2D(rec.M[:, :2] * 1e3, radii=0.4, labels=["M1", "M2"],
-                                                       colors=_COLORS[:2]))
         tgt = sc.target(rec.k)["s1"]
-        self.rec.log("image/target", rr.Points2D([[tgt[0] * 1e3, tgt[2] * 1e3], [tgt[1] * 1e3, tgt[3] * 1e3]], radii=0.6,
-                                                 colors=[(60, 255, 60)], labels=["M1*", "M2*"]))
+        tgt_m = np.array([[tgt[0], tgt[2]], [tgt[1], tgt[3]]])
+        if rec.frame is not None:  # images: the B-mode frame, tracked and true echoes, target, in px
+            probe = loop.probe
+            if rec.k % self.image_every == 0:
+                self._log_image(rec.k, rec.frame.image)
+            px = tgt_m / np.asarray(probe.pixel_size_m) + np.asarray(probe.center_px)
+            self.rec.log("image/crossings", rr.Points2D(rec.s_px, radii=3.0, colors=_COLORS[:2],
+                                                       labels=[f"M{i + 1} {st}" for i, st in enumerate(rec.states)]))
+            if rec.true_px is not None and np.all(np.isfinite(rec.true_px)):
+                self.rec.log("image/truth", rr.Points2D(rec.true_px, radii=1.5, colors=[(255, 255, 0)]))
+            self.rec.log("image/target", rr.Points2D(px, radii=5.0, colors=[(60, 255, 60)], labels=["M1*", "M2*"]))
+            self.rec.log("world/probe", rr.Transform3D(translation=rec.wMp.translation, mat3x3=rec.wMp.rotation))
+        else:  # ideal: the crossings in the image plane, mm
+            if rec.M is not None:
+                self.rec.log("image/crossings", rr.Points2D(rec.M[:, :2] * 1e3, radii=0.4, labels=["M1", "M2"],
+                                                           colors=_COLORS[:2]))
+            self.rec.log("image/target", rr.Points2D(tgt_m * 1e3, radii=0.6, colors=[(60, 255, 60)], labels=["M1*", "M2*"]))
         wMi = rec.wMi
         apex = wMi.translation
         k = wMi.rotation[:, 2]

@@ -25,12 +25,18 @@ import numpy as np
 import pinocchio as pin
 
 from control import Robot
+from control import metric_from_pixel
 from control.instrument import (InstrumentPose, control_law, crossings, feature_error, features, fulcrum_error,
-                                gain_adaptation, rotation_zxy, trocar_twist)
-from render import pose_from_rxyz_deg
+                                gain_adaptation, jacobian_simplified, rotation_R, rotation_zxy, trocar_twist)
+from render import Renderer, load_scenario, pose_from_rxyz_deg
+from render.motion import Motion
+from render.scene import Instrument, instrument_scene
 from render.presets import take_fields
 
+from .detect import DetectorConfig, detect_blobs, estimate_grain_px
 from .scenarios import load_scenario_file
+from .servo_probe import COAST_FRAMES
+from .track import Tracker, TrackerConfig
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "run_instrument_servo",
            "INSTRUMENT_SCENARIO_DIR"]
@@ -64,6 +70,10 @@ class InstrumentScenario:
     robot_q0: tuple
 
     alternate_every_steps: int = 0  # > 0: the targets take turns, each this many steps (back and forth)
+    target_specs: tuple = ()  # the [[targets]] tables as written (image targets re-anchored on a tracked image)
+    band_steps: int = 0  # the final band of the error is taken over these last steps (0: the last 10 %)
+    render: str = "instrument"  # --source images: the render scenario (probe, medium; its world = F_P at start)
+    motion: dict = field(default_factory=dict)  # the probe's (and trocar's) physiological motion, render.Motion fields
 
     def target(self, k: int) -> dict:
         if self.alternate_every_steps > 0:
@@ -84,17 +94,19 @@ def _angles(v, where) -> tuple:
 
 def load_instrument_scenario(name_or_path: str) -> InstrumentScenario:
     """An instrument-servo scenario: built-in name (``rotate180``, ``large-displacement``,
-    ``fulcrum``) or a TOML file."""
+    ``fulcrum``, ``heartbeat``) or a TOML file."""
     return load_scenario_file(name_or_path, INSTRUMENT_SCENARIO_DIR, "instrument scenario", _build)
 
 
-def _targets_from(cfg_targets, start_pose: InstrumentPose, phi) -> tuple:
+def _targets_from(cfg_targets, start_pose: InstrumentPose, phi, M0=None) -> tuple:
     """Each target: ``from_step`` and one of: ``rotate180 = true`` (the start image rotated by 180
     deg about (Mbar, k_P): M1 and M2 swap); ``image_shift_mm = [dx, dy]`` and/or
     ``image_rotation_deg`` (the start image moved and turned about Mbar, delta kept: a clicked
     target); an instrument configuration ``zxy_deg``, ``depth_m`` whose image is the target.  As s1
-    and s2 (m, rad)."""
-    M0, _ = crossings(start_pose)
+    and s2 (m, rad).  ``M0``: the start image's crossings as measured (a tracked image: the echoes,
+    not the model's crossings), which the image-relative targets refer to."""
+    if M0 is None:
+        M0, _ = crossings(start_pose)
     out = []
     for i, t in enumerate(cfg_targets):
         take_fields(t, {"from_step", "rotate180", "zxy_deg", "depth_m", "image_shift_mm", "image_rotation_deg"},
@@ -119,13 +131,18 @@ def _targets_from(cfg_targets, start_pose: InstrumentPose, phi) -> tuple:
 
 
 def _build(cfg: dict, path: Path) -> InstrumentScenario:
-    take_fields(cfg, {"render", "probe", "instrument", "start", "targets", "task", "robot"}, "top level")
+    take_fields(cfg, {"render", "probe", "instrument", "start", "targets", "task", "robot", "motion"}, "top level")
+    motion = take_fields(cfg.get("motion", {}), {"kind", "cardiac_hz", "cardiac_amplitude_m", "cardiac_rotation_deg",
+                                                 "respiration_hz", "respiration_amplitude_m"}, "motion")
+    if motion.get("kind", "static") not in ("static", "periodic"):
+        raise ValueError(f"motion.kind: must be static or periodic, got {motion.get('kind')!r}")
     pr = take_fields(cfg.get("probe", {}), {"translation_m", "rxyz_deg"}, "probe")
     ins = take_fields(cfg.get("instrument", {}), {"trocar_m", "half_opening_deg", "tool_length_m"}, "instrument")
     st = take_fields(cfg.get("start", {}), {"zxy_deg", "depth_m"}, "start")
     task = take_fields(cfg.get("task", {}), {"features", "gain", "period_s", "steps", "gain_adaptation", "eps0_mm",
                                              "eps_delta_max_mm", "fulcrum", "fulcrum_gain", "merge_below_mm",
-                                             "converge_mm", "converge_rad", "alternate_every_steps"}, "task")
+                                             "converge_mm", "converge_rad", "alternate_every_steps", "band_steps"},
+                     "task")
     rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
     phi = np.radians(float(ins.get("half_opening_deg", 15.0)))
     trocar = np.asarray(ins.get("trocar_m", (0.0, 0.0, 0.04)), dtype=np.float64)
@@ -157,7 +174,9 @@ def _build(cfg: dict, path: Path) -> InstrumentScenario:
         vals["fulcrum_gain"], vals["merge_below_mm"] * 1e-3, vals["converge_mm"] * 1e-3, vals["converge_rad"],
         pose_from_rxyz_deg(rob.get("base_m", (0.0, 0.0, 0.0)), rob.get("base_rxyz_deg", (0, 0, 0))),
         tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.57, 1.57, -1.57, -1.57, 0.0))),
-        int(task.get("alternate_every_steps", 0)))
+        int(task.get("alternate_every_steps", 0)), tuple(dict(t) for t in cfg.get("targets", [])),
+        int(task.get("band_steps", 0)),
+        str(cfg.get("render", "instrument")), dict(motion))
 
 
 @dataclass
@@ -175,6 +194,11 @@ class InstrumentStep:
     stopped: str | None
     wMi: pin.SE3
     joints_w: np.ndarray | None = None
+    wMp: pin.SE3 | None = None  # the probe pose of this frame
+    s_px: np.ndarray | None = None  # (2, 2) tracked jaw echoes (images), px
+    true_px: np.ndarray | None = None  # (2, 2) true jaw echoes, px
+    states: tuple = ()
+    frame: object = None
 
 
 class InstrumentServo:
@@ -182,8 +206,9 @@ class InstrumentServo:
 
     def __init__(self, sc: InstrumentScenario, features_set: str | None = None, gain_adaptation: bool | None = None,
                  fulcrum: str | None = None, source: str = "ideal"):
-        if source != "ideal":
-            raise ValueError(f"--source {source}: only ideal is available for the instrument loop so far")
+        if source not in ("ideal", "images"):
+            raise ValueError(f"--source: must be ideal or images, got {source!r}")
+        self.source = source
         self.sc = replace(sc, **{k: v for k, v in (("features", features_set), ("gain_adaptation", gain_adaptation),
                                                     ("fulcrum", fulcrum)) if v is not None})
         if self.sc.features not in ("s1", "s2"):
@@ -191,18 +216,66 @@ class InstrumentServo:
         if self.sc.fulcrum not in ("closed", "open"):
             raise ValueError(f"--fulcrum: must be closed or open, got {self.sc.fulcrum!r}")
         self.nMi = pin.SE3(np.eye(3), np.array([0.0, 0.0, sc.tool_length_m]))
-        self.T_w = sc.wMp.act(sc.trocar_p)  # the trocar, recorded at insertion (F_0)
         start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
         wMi0 = sc.wMp * pin.SE3(start.R, start.apex)
         self.robot = Robot(wMb=sc.robot_base)
         self.robot.q = self.robot.inverse_kinematics(wMi0 * self.nMi.inverse(), np.array(sc.robot_q0))
         self.k = 0
         self.held = None  # a latched stop: the loop holds still from then on
+        m = dict(sc.motion)
+        self.motion = Motion(m.pop("kind", "static"), sc.wMp, frame_rate_hz=1.0 / sc.period_s, **m)
+        self.coasting = [0, 0]
+        self.expected_px = None
+        self.renderer = self.tracker = None
+        if source == "images":
+            rs = load_scenario(sc.render)
+            self.probe = rs.probe
+            med = rs.scene.medium  # its world is the probe frame at the start: regions into F_0
+            self.medium = replace(med, regions=tuple(replace(r, center_m=tuple(sc.wMp.act(np.asarray(r.center_m))))
+                                                     for r in med.regions))
+            self.instrument_spec = rs.scene.instrument
+            self.renderer = Renderer(self.probe, self._scene(wMi0))
 
-    def instrument_pose(self) -> tuple[pin.SE3, InstrumentPose]:
+    def _scene(self, wMi: pin.SE3):
+        """The render scene with the instrument where the robot holds it (F_0)."""
+        spec = self.instrument_spec
+        k = wMi.rotation[:, 2]
+        d = spec.depth_m
+        ins = Instrument(tuple(wMi.translation - d * k), wMi.rotation, d, np.degrees(self.sc.phi), spec.jaw_length_m,
+                         spec.jaw_diameter_m, spec.shaft_diameter_m, spec.echo_db)
+        return instrument_scene(ins, self.medium)
+
+    def _measure_images(self, wMp: pin.SE3, wMi: pin.SE3):
+        """Render the frame, track the two jaw echoes: crossings (2, 3) in F_P (m), px, truth px,
+        states, frame, a reason to hold still (or None)."""
+        self.renderer.scene = self._scene(wMi)
+        frame = self.renderer.render(wMp, self.k)
+        jaws = [t for t in frame.truth if t.name.startswith("jaw")]
+        truth = np.array([[t.echo_x_px, t.echo_y_px] if t.visible else [np.nan, np.nan] for t in jaws])
+        if self.tracker is None:  # seeded on the first frame: the user's click on each jaw
+            if not np.all(np.isfinite(truth)):
+                return None, None, truth, (), frame, "a jaw is not in the first image: nothing to seed the tracker"
+            self.tracker = Tracker(TrackerConfig(2), seeds=truth)
+            self.grain = estimate_grain_px(frame.image)
+        dets = detect_blobs(frame.image, DetectorConfig(), self.grain, self.tracker.search_regions())
+        est = self.tracker.update(dets, self.expected_px)
+        s_px = np.array([[e.x, e.y] for e in est])
+        states = tuple(e.state for e in est)
+        reason = None
+        for i, st in enumerate(states):
+            self.coasting[i] = self.coasting[i] + 1 if st == "coasting" else 0
+            if st == "merged":
+                reason = "the two blobs merged in the image: only one point is measured, holding still"
+            elif st not in ("confirmed",) and not (st == "coasting" and self.coasting[i] <= COAST_FRAMES):
+                reason = f"jaw {i + 1} is {st}: tracking lost, holding still"
+        xy = metric_from_pixel(s_px, self.probe.center_px, self.probe.pixel_size_m)
+        M = np.column_stack([xy, np.zeros(2)])
+        return M, s_px, truth, states, frame, reason
+
+    def instrument_pose(self, wMp: pin.SE3 | None = None) -> tuple[pin.SE3, InstrumentPose]:
         """The instrument in F_0 and in the probe frame (its shaft point nearest T as 'T')."""
         wMi = self.robot.placement() * self.nMi
-        pMi = self.sc.wMp.inverse() * wMi
+        pMi = (self.sc.wMp if wMp is None else wMp).inverse() * wMi
         R, apex = pMi.rotation, pMi.translation
         k = R[:, 2]
         d = float((apex - self.sc.trocar_p) @ k)
@@ -210,16 +283,27 @@ class InstrumentServo:
 
     def step(self) -> InstrumentStep:
         sc, k = self.sc, self.k
-        wMi, pose = self.instrument_pose()
+        wMp = self.motion.pose(k)  # the probe (and the trocar fixed in its frame) this frame
+        wMi, pose = self.instrument_pose(wMp)
         s_d = sc.target(k)[sc.features]
         eps_T = fulcrum_error(sc.trocar_p, pose.apex, pose.R)
         u, u_T, rho = np.zeros(4), np.zeros(2), 1.0
         stopped, M, delta = self.held, None, float("nan")
         s = np.full(4, np.nan)
-        try:
-            M, _ = crossings(pose)
-        except ValueError as exc:
-            stopped = stopped or f"{exc}: holding still"
+        s_px = truth = frame = None
+        states = ()
+        if self.source == "images":
+            M, s_px, truth, states, frame, why = self._measure_images(wMp, wMi)
+            stopped = stopped or why
+            if k == 0 and M is not None:  # the targets were clicked on this image: anchor them on its echoes
+                start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
+                self.sc = sc = replace(sc, targets=_targets_from(sc.target_specs, start, sc.phi, M0=M))
+                s_d = sc.target(k)[sc.features]
+        else:
+            try:
+                M, _ = crossings(pose)
+            except ValueError as exc:
+                stopped = stopped or f"{exc}: holding still"
         if M is not None:
             s = features(M, sc.features)
             delta = float(np.hypot(*(M[1, :2] - M[0, :2])))
@@ -235,7 +319,7 @@ class InstrumentServo:
             if sc.fulcrum == "closed":
                 u_T = sc.fulcrum_gain * eps_T
             # the twist at T (F_I axes) -> the flange
-            wMt = pin.SE3(wMi.rotation, self.T_w)
+            wMt = pin.SE3(wMi.rotation, wMp.act(sc.trocar_p))
             twist_n = (self.robot.placement().inverse() * wMt).act(trocar_twist(u, u_T)).vector
             rs = self.robot.step(twist_n, sc.period_s)
             if rs.stopped:
@@ -243,10 +327,17 @@ class InstrumentServo:
         if stopped is not None:
             self.held = stopped
             u, u_T = np.zeros(4), np.zeros(2)
+        if self.source == "images":  # the image motion this command should cause: R_1 J_1(pi,0) u dt, px
+            self.expected_px = None
+            if M is not None and stopped is None and delta > 0:
+                th = float(np.arctan2(*(M[1, :2] - M[0, :2])[::-1]))
+                ds = rotation_R("s1", th) @ jacobian_simplified("s1", delta, pose.d, sc.phi) @ u * sc.period_s
+                self.expected_px = np.array([[ds[0], ds[2]], [ds[1], ds[3]]]) / np.asarray(self.probe.pixel_size_m)
         self.k += 1
         joints = np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
                            for j in range(self.robot.model.njoints)] + [self.robot.placement().translation])
-        return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi, joints)
+        return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi, joints,
+                              wMp, s_px, truth, states, frame)
 
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
@@ -266,25 +357,55 @@ def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptat
     return _summary(recs, loop, busy, source), recs
 
 
+def _id_switches(recs) -> int:
+    """Identity switch events: a tracked jaw nearer the other jaw's true echo than its own (by more
+    than 3 px), counted when the owner changes; none while the true echoes are within 6 px."""
+    switches, owner = 0, {0: 0, 1: 1}
+    for r in recs:
+        if r.s_px is None or r.true_px is None or not np.all(np.isfinite(r.true_px)):
+            continue
+        if np.hypot(*(r.true_px[0] - r.true_px[1])) < 6.0:
+            continue
+        for i in range(2):
+            if not np.all(np.isfinite(r.s_px[i])) or (r.states and r.states[i] == "merged"):
+                continue
+            d = np.hypot(*(r.true_px - r.s_px[i]).T)
+            now = int(np.argmin(d)) if d.min() + 3.0 < d[i] else i
+            if now != owner[i]:
+                switches += 1
+            owner[i] = now
+    return switches
+
+
 def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
     sc = loop.sc
-    last = recs[-1]
     ang = 3 if sc.features == "s2" else None
-    e = last.error
-    lin = np.array([v for i, v in enumerate(e) if i != ang])
-    final_mm = float(np.linalg.norm(lin) * 1e3) if np.all(np.isfinite(lin)) else float("inf")
-    final_rad = float(abs(e[ang])) if ang is not None and np.isfinite(e[ang]) else 0.0
+    lin_idx = [i for i in range(4) if i != ang]
+
+    def err_of(r):
+        e = r.error
+        lin = float(np.linalg.norm(e[lin_idx]) * 1e3) if np.all(np.isfinite(e[lin_idx])) else float("inf")
+        rad = float(abs(e[ang])) if ang is not None and np.isfinite(e[ang]) else 0.0
+        return lin, rad
+
+    final_mm, final_rad = err_of(recs[-1])
+    n_band = sc.band_steps if sc.band_steps > 0 else max(len(recs) // 10, 1)
+    tail = [err_of(r) for r in recs[-n_band:]]  # the band it stays in at the end
+    band_mm = float(np.percentile([t[0] for t in tail], 95))
+    band_rad = float(np.percentile([t[1] for t in tail], 95))
     deltas = [r.delta for r in recs if np.isfinite(r.delta)]
     stops = [r.stopped for r in recs if r.stopped]
+    lost = sum(1 for r in recs if r.stopped and ("tracking lost" in r.stopped or "merged in the image" in r.stopped))
     return {
         "scenario": sc.name, "features": sc.features, "source": source, "gain_adaptation": sc.gain_adaptation,
         "fulcrum": sc.fulcrum, "steps": len(recs),
-        "converged": bool(last.stopped is None and final_mm <= sc.converge_m * 1e3 and final_rad <= sc.converge_rad),
+        "converged": bool(recs[-1].stopped is None and band_mm <= sc.converge_m * 1e3 and band_rad <= sc.converge_rad),
         "final_error": {"mm": final_mm, "rad": final_rad},
+        "band": {"mm": band_mm, "rad": band_rad, "over_last_steps": len(tail)},
         "min_delta_mm": float(min(deltas) * 1e3) if deltas else None,
         "delta_start_mm": float(deltas[0] * 1e3) if deltas else None,
-        "points_merged": bool(deltas and min(deltas) < sc.merge_below_m),
+        "points_merged": bool(deltas and min(deltas) < sc.merge_below_m) or any("merged" in s for s in stops),
         "fulcrum_error_max_mm": float(max(r.fulcrum_error_m for r in recs) * 1e3),
-        "loop_hz": len(recs) / busy if busy > 0 else None, "lost_frames": 0, "id_switches": 0,
+        "loop_hz": len(recs) / busy if busy > 0 else None, "lost_frames": lost, "id_switches": _id_switches(recs),
         "stopped_reason": stops[0] if stops else None, "stopped_steps": len(stops),
     }

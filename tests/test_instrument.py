@@ -183,3 +183,19 @@ def test_cli_servo_instrument_and_analyse(tmp_path, capsys):
     assert p1["s2"]["holds"] == p1["s2"]["configurations"] > 0 and (tmp_path / "p1.png").stat().st_size > 5000
     assert main(["servo", "instrument", "--scenario", "nope", "--no-progress"]) == 2
     assert "not a file and not one of" in capsys.readouterr().err
+
+
+def test_heartbeat_on_rendered_and_tracked_images():
+    """The in vivo case simulated: the probe and trocar move with the heart, the jaws are rendered in
+    tissue with a blood pool and tracked; the loop stays in a band around the clicked target, with
+    the same band as on exact crossings (the heart motion, not the imaging, sets it), no identity
+    switch and no lost frame."""
+    sc = load_instrument_scenario("heartbeat")
+    img, recs = run_instrument_servo(sc, source="images", steps=400)
+    ideal, _ = run_instrument_servo(sc, source="ideal", steps=400)
+    assert img["id_switches"] == 0 and img["lost_frames"] == 0 and img["stopped_reason"] is None
+    assert img["converged"] and img["band"]["mm"] <= 2.5
+    assert abs(img["band"]["mm"] - ideal["band"]["mm"]) < 0.5
+    err = np.array([np.hypot(*(r.s_px - r.true_px).T).max() for r in recs])
+    assert np.percentile(err, 95) < 4.0  # tracked echoes follow the true ones (px)
+    assert img["min_delta_mm"] > 4.0
