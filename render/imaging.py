@@ -32,12 +32,26 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half
             continue
         a = amp[i]
         if separable:
+            # the maps are uniform along each axis: the Gaussian samples follow the recurrence
+            # g_{k+1} = g_k a_k, a_{k+1} = a_k q (three exponentials per axis instead of one per sample)
+            du = (map_u[r0, c0] - pu[i]) * inv_su
+            step = (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0
+            g = np.exp(-0.5 * du * du)
+            ak = np.exp(-du * step - 0.5 * step * step)
+            q = np.exp(-step * step)
             for c in range(c0, c1):
-                du = (map_u[r0, c] - pu[i]) * inv_su
-                fu[c] = np.exp(-0.5 * du * du)
+                fu[c] = g
+                g *= ak
+                ak *= q
+            dv = (map_v[r0, c0] - pv[i]) * inv_sv
+            step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
+            g = a * np.exp(-0.5 * dv * dv)
+            ak = np.exp(-dv * step - 0.5 * step * step)
+            q = np.exp(-step * step)
             for r in range(r0, r1):
-                dv = (map_v[r, c0] - pv[i]) * inv_sv
-                fv[r] = a * np.exp(-0.5 * dv * dv)
+                fv[r] = g
+                g *= ak
+                ak *= q
             for r in range(r0, r1):
                 g = fv[r]
                 for c in range(c0, c1):
