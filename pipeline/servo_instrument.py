@@ -199,6 +199,7 @@ class InstrumentStep:
     true_px: np.ndarray | None = None  # (2, 2) true jaw echoes, px
     states: tuple = ()
     frame: object = None
+    target_s1: np.ndarray | None = None  # the target as s1 (the two target points), for plots
 
 
 class InstrumentServo:
@@ -337,7 +338,7 @@ class InstrumentServo:
         joints = np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
                            for j in range(self.robot.model.njoints)] + [self.robot.placement().translation])
         return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi, joints,
-                              wMp, s_px, truth, states, frame)
+                              wMp, s_px, truth, states, frame, sc.target(k)["s1"])
 
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,

@@ -28,8 +28,7 @@ def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
     folder.mkdir(parents=True, exist_ok=True)
     name = f"{summary['scenario']}_{summary['features']}"
     M = np.array([r.M[:, :2] * 1e3 if r.M is not None else np.full((2, 2), np.nan) for r in records])
-    tgt = np.array([[[r.s_d[0], r.s_d[2]], [r.s_d[1], r.s_d[3]]] if summary["features"] == "s1" else
-                    [[np.nan, np.nan], [np.nan, np.nan]] for r in records]) * 1e3
+    tgt = np.array([[[r.target_s1[0], r.target_s1[2]], [r.target_s1[1], r.target_s1[3]]] for r in records]) * 1e3
     t = np.array([r.k for r in records])
     out = []
     fig, ax = plt.subplots(figsize=(6, 6))
@@ -37,8 +36,8 @@ def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
         ax.plot(M[:, i, 0], M[:, i, 1], color=c, label=f"M{i + 1}")
         ax.plot(M[0, i, 0], M[0, i, 1], "o", color=c)
         ax.plot(M[-1, i, 0], M[-1, i, 1], "x", color=c, ms=10)
-    if np.all(np.isfinite(tgt[-1])):
-        ax.plot(tgt[-1, :, 0], tgt[-1, :, 1], "g+", ms=14, label="targets")
+    for j, (x, y) in enumerate(np.unique(np.round(tgt.reshape(-1, 2), 6), axis=0)):
+        ax.plot(x, y, "g+", ms=14, mew=2, label="targets" if j == 0 else None)
     ax.set_xlabel("x (mm, F_P)")
     ax.set_ylabel("y (mm, F_P)")
     ax.set_aspect("equal", adjustable="datalim")
