@@ -238,7 +238,7 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True
     rows = np.nonzero(region.any(axis=1))[0]
     if rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5):
         raw_patch = f[y0:y1, x0:x1]
-        prof = np.array([raw_patch[rr][region[rr]].max() for rr in range(rows[0], rows[-1] + 1)])
+        prof = np.where(region, raw_patch, -np.inf)[rows[0]: rows[-1] + 1].max(axis=1)
         third = max(len(prof) // 3, 1)
         decays = prof[:third].mean() - prof[-third:].mean() >= 3.0 * 255.0 / cfg.dynamic_range_db
         if int(np.argmax(prof)) < third and decays:
