@@ -375,7 +375,10 @@ class Renderer:
             s_lo, s_hi = max(s_lo, 0.0), min(s_hi, ln.length_m)
         if not s_hi > s_lo:
             return None
-        step = 0.3 * min(self.sigma_ax, self.probe.lateral_fwhm_m / FWHM_PER_SIGMA, self.sigma_el)
+        # samples close enough that their images are 0.3 PSF sigma apart in the plane and their
+        # elevations 0.3 beam sigma apart: a line across the plane needs far fewer than one in it
+        sig_ip = min(self.sigma_ax, self.probe.lateral_fwhm_m / FWHM_PER_SIGMA)
+        step = 0.3 * min(sig_ip / max(np.hypot(u[0], u[1]), 1e-9), self.sigma_el / max(abs(u[2]), 1e-9))
         n = int(min(max(np.ceil((s_hi - s_lo) / step), 1), 20000))
         s = s_lo + (np.arange(n) + 0.5) * (s_hi - s_lo) / n
         return m[None, :] + s[:, None] * u[None, :], (s_hi - s_lo) / n, u
