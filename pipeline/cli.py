@@ -233,6 +233,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--report", default=None, metavar="DIR",
                    help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
     _add_output_options(b)
+    b = bsub.add_parser("servo", help="closed-loop rates on rendered and tracked images, against 100 iterations/s",
+                        description="Run the closed loops on rendered and tracked images (the probe on paper-1, "
+                                    "the instrument on heartbeat) and print their rates: the whole loop (rendering "
+                                    "the frame included) and the controller alone (tracking, control, robot: what "
+                                    "runs against a real scanner), with their ratios to 100 iterations/s.")
+    b.add_argument("--steps", type=_positive_int, default=300, help="iterations per loop (default: 300)")
+    _add_output_options(b)
     return parser
 
 
@@ -381,7 +388,12 @@ def _cmd_servo_instrument(args) -> int:
                 f"{res['steps']} iterations, final error {fe['mm']:.4f} mm / {fe['rad']:.5f} rad, delta "
                 f"{res['delta_start_mm']:.2f} mm at start, {res['min_delta_mm']:.2f} mm at least"
                 f"{' (the blobs merged)' if res['points_merged'] else ''}, fulcrum error at most "
-                f"{res['fulcrum_error_max_mm']:.4f} mm, {res['loop_hz']:.0f} iterations/s")
+                f"{res['fulcrum_error_max_mm']:.4f} mm, {res['loop_hz']:.0f} iterations/s"
+                + (f" ({res['controller_hz']:.0f} without rendering)" if res["source"] == "images" else "")
+                + (f", error band {res['band']['mm']:.2f} mm / {res['band']['rad']:.3f} rad over the last "
+                   f"{res['band']['over_last_steps']} iterations" if res["source"] == "images" else "")
+                + (f", {res['lost_frames']} lost frames, {res['id_switches']} identity switches"
+                   if res["source"] == "images" else ""))
         if res["stopped_reason"]:
             line += f"; held still: {res['stopped_reason']}"
         if args.rrd:
@@ -657,6 +669,8 @@ def _cmd_bench(args) -> int:
                   f"{res['id_switches']} (0), {res['fps']:.0f} frames/s (500); SimpleBlobDetector RMSE "
                   f"{res['baseline_rmse_px']:.3f} px (ratio {res['baseline_rmse_px'] / res['rmse_px']:.2f}, target 2)")
         return 0
+    if args.bench == "servo":
+        return _bench_servo(args)
     if args.bench != "render":
         build_parser().parse_args(["bench", "--help"])
         return 2
@@ -672,6 +686,31 @@ def _cmd_bench(args) -> int:
               f"target {res['target_fps']} -> ratio {res['ratio_to_target']:.2f}; speckle SNR "
               f"{res['speckle_snr']:.3f} (Rayleigh 1.913); memory growth {res['memory_growth_mb']:.1f} MB "
               f"over {res['frames']} frames")
+    return 0
+
+
+def _bench_servo(args) -> int:
+    from .servo_instrument import load_instrument_scenario, run_instrument_servo
+    from .servo_probe import load_probe_scenario, run_probe_servo
+
+    target = 100.0
+    with _progress(2 * args.steps, "servo bench", not args.no_progress) as bar:
+        probe, _ = run_probe_servo(load_probe_scenario("paper-1"), "images", args.steps, progress=bar)
+        ins, _ = run_instrument_servo(load_instrument_scenario("heartbeat"), source="images", steps=args.steps,
+                                      progress=bar)
+    res = {"bench": "servo", "steps": args.steps, "target_hz": target,
+           "probe_paper1_loop_hz": probe["loop_hz"], "instrument_heartbeat_loop_hz": ins["loop_hz"],
+           "instrument_heartbeat_controller_hz": ins["controller_hz"],
+           "ratios_to_target": {"probe_loop": probe["loop_hz"] / target, "instrument_loop": ins["loop_hz"] / target,
+                                "instrument_controller": ins["controller_hz"] / target}}
+    if args.json:
+        print(json.dumps(res))
+    else:
+        r = res["ratios_to_target"]
+        print(f"servo bench ({args.steps} iterations each, images rendered and tracked): probe paper-1 "
+              f"{probe['loop_hz']:.0f} it/s (ratio {r['probe_loop']:.2f}); instrument heartbeat {ins['loop_hz']:.0f} "
+              f"it/s (ratio {r['instrument_loop']:.2f}), controller alone {ins['controller_hz']:.0f} it/s (ratio "
+              f"{r['instrument_controller']:.2f}); target {target:.0f} it/s")
     return 0
 
 

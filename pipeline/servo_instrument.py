@@ -226,6 +226,7 @@ class InstrumentServo:
         m = dict(sc.motion)
         self.motion = Motion(m.pop("kind", "static"), sc.wMp, frame_rate_hz=1.0 / sc.period_s, **m)
         self.coasting = [0, 0]
+        self.render_s = 0.0
         self.expected_px = None
         self.renderer = self.tracker = None
         if source == "images":
@@ -249,8 +250,10 @@ class InstrumentServo:
     def _measure_images(self, wMp: pin.SE3, wMi: pin.SE3):
         """Render the frame, track the two jaw echoes: crossings (2, 3) in F_P (m), px, truth px,
         states, frame, a reason to hold still (or None)."""
+        t0 = time.perf_counter()
         self.renderer.scene = self._scene(wMi)
         frame = self.renderer.render(wMp, self.k)
+        self.render_s += time.perf_counter() - t0  # the simulated scanner's time, not the controller's
         jaws = [t for t in frame.truth if t.name.startswith("jaw")]
         truth = np.array([[t.echo_x_px, t.echo_y_px] if t.visible else [np.nan, np.nan] for t in jaws])
         if self.tracker is None:  # seeded on the first frame: the user's click on each jaw
@@ -407,6 +410,9 @@ def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
         "delta_start_mm": float(deltas[0] * 1e3) if deltas else None,
         "points_merged": bool(deltas and min(deltas) < sc.merge_below_m) or any("merged" in s for s in stops),
         "fulcrum_error_max_mm": float(max(r.fulcrum_error_m for r in recs) * 1e3),
-        "loop_hz": len(recs) / busy if busy > 0 else None, "lost_frames": lost, "id_switches": _id_switches(recs),
+        "loop_hz": len(recs) / busy if busy > 0 else None,
+        # without the simulated scanner's rendering: tracking, control and the robot, what a real loop runs
+        "controller_hz": len(recs) / (busy - loop.render_s) if busy - loop.render_s > 0 else None,
+        "lost_frames": lost, "id_switches": _id_switches(recs),
         "stopped_reason": stops[0] if stops else None, "stopped_steps": len(stops),
     }

@@ -199,3 +199,14 @@ def test_heartbeat_on_rendered_and_tracked_images():
     err = np.array([np.hypot(*(r.s_px - r.true_px).T).max() for r in recs])
     assert np.percentile(err, 95) < 4.0  # tracked echoes follow the true ones (px)
     assert img["min_delta_mm"] > 4.0
+
+
+def test_cli_bench_servo_prints_rates_and_ratios(capsys):
+    assert main(["bench", "servo", "--steps", "15", "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["target_hz"] == 100.0
+    for key in ("probe_paper1_loop_hz", "instrument_heartbeat_loop_hz", "instrument_heartbeat_controller_hz"):
+        assert res[key] > 0
+    # the controller alone (no simulated rendering) is faster than the whole loop
+    assert res["instrument_heartbeat_controller_hz"] > res["instrument_heartbeat_loop_hz"]
+    assert res["ratios_to_target"]["instrument_loop"] == pytest.approx(res["instrument_heartbeat_loop_hz"] / 100.0)
