@@ -151,7 +151,7 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     # robust background: local median (blobs, pools and shadows do not inflate it) and one robust
     # spread of the filtered speckle around it (1.4826 MAD over the frame)
     ksize = min(background_px or config.background_px, (min(img.shape) - 1) | 1)
-    mu = cv2.medianBlur(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3)).astype(np.float32)
+    mu = _local_median(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3))
     dev = s - mu
     sd = max(1.4826 * float(np.median(np.abs(dev[::2, ::2]))), 1.0)
     per_db = 255.0 / config.dynamic_range_db
@@ -195,6 +195,18 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
         if len(out) >= max_candidates:
             break
     return out
+
+
+def _local_median(u8: np.ndarray, ksize: int) -> np.ndarray:
+    """Median over a ``ksize`` window (float32).  Wide windows (>= 15 px) are taken on the image
+    decimated by 2 and interpolated back: the background varies over far more than 2 px, and a
+    wide median is the detector's most expensive step (4x less work)."""
+    if ksize < 15 or min(u8.shape) < 2 * ksize:
+        return cv2.medianBlur(u8, ksize).astype(np.float32)
+    small = cv2.medianBlur(np.ascontiguousarray(u8[::2, ::2]), (ksize // 2) | 1)
+    up = cv2.resize(small, (u8.shape[1] + u8.shape[1] % 2, u8.shape[0] + u8.shape[0] % 2),
+                    interpolation=cv2.INTER_LINEAR)
+    return up[: u8.shape[0], : u8.shape[1]].astype(np.float32)
 
 
 def _dips(s, x0, y0, x1, y1, dip) -> bool:
