@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--screenshot", default=None, metavar="OUT.png", help="render headless to this PNG and exit")
     p.add_argument("--window-size", default="1600x1000", metavar="WxH", help="screenshot size (default: 1600x1000)")
 
-    p = sub.add_parser("scenes", help="list the built-in scenarios",
+    p = sub.add_parser("scenes", help="list the built-in scenarios (render scenes, probe and instrument servo tasks)",
                        description="List the built-in scenario files shipped with usvs.")
     _add_output_options(p, progress=False)
 
@@ -642,16 +642,25 @@ def _cmd_view(args) -> int:
 
 
 def _cmd_scenes(args) -> int:
-    from render import builtin_scenarios
     from render.presets import SCENE_DIR
 
-    names = builtin_scenarios()
+    from .servo_instrument import INSTRUMENT_SCENARIO_DIR
+    from .servo_probe import SCENARIO_DIR
+
+    groups = {"render": SCENE_DIR, "servo probe": SCENARIO_DIR, "servo instrument": INSTRUMENT_SCENARIO_DIR}
+    listing = {}
+    for kind, folder in groups.items():
+        listing[kind] = {}
+        for path in sorted(folder.glob("*.toml")):
+            first = path.read_text().splitlines()[0].lstrip("# ")
+            listing[kind][path.stem] = first
     if args.json:
-        print(json.dumps({"scenarios": names, "folder": str(SCENE_DIR)}))
+        print(json.dumps({kind: {"folder": str(groups[kind]), "scenarios": sorted(v)} for kind, v in listing.items()}))
     else:
-        for n in names:
-            first = (SCENE_DIR / f"{n}.toml").read_text().splitlines()[0].lstrip("# ")
-            print(f"{n:12s} {first}")
+        for kind, items in listing.items():
+            print(f"{kind} ({groups[kind]}):")
+            for n, first in items.items():
+                print(f"  {n:20s} {first}")
     return 0
 
 

@@ -15,7 +15,8 @@ def test_help_for_every_command(capsys):
     parser = build_parser()
     for argv in (["--help"], ["demo", "--help"], ["render", "--help"], ["scenes", "--help"], ["bench", "--help"],
                  ["bench", "render", "--help"], ["bench", "track", "--help"], ["track", "--help"], ["servo", "--help"],
-                 ["servo", "probe", "--help"]):
+                 ["servo", "probe", "--help"], ["servo", "instrument", "--help"], ["analyse", "--help"],
+                 ["analyse", "p1", "--help"], ["calibrate", "--help"], ["bench", "servo", "--help"], ["view", "--help"]):
         with pytest.raises(SystemExit) as exc:
             parser.parse_args(argv)
         assert exc.value.code == 0
@@ -107,7 +108,10 @@ def test_demo_and_bench_json(tmp_path, capsys):
 def test_console_script_runs():
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "scenes", "--json"], capture_output=True, text=True)
     assert r.returncode == 0
-    assert set(json.loads(r.stdout)["scenarios"]) >= {"strings", "instrument"}
+    listing = json.loads(r.stdout)
+    assert set(listing["render"]["scenarios"]) >= {"strings", "instrument"}
+    assert set(listing["servo probe"]["scenarios"]) >= {"paper-1", "paper-2"}
+    assert set(listing["servo instrument"]["scenarios"]) >= {"rotate180", "large-displacement", "fulcrum", "heartbeat"}
 
 
 def test_view_screenshot_shows_the_run(tmp_path, capsys):
