@@ -197,6 +197,31 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     return out
 
 
+def _axial_segment(prof: np.ndarray, at: int, step: float) -> tuple[int, int]:
+    """The run ``[lo, hi)`` of an axial profile containing index ``at``, the profile cut at every
+    valley it falls into by ``step`` from a peak and climbs out of by ``step`` (echoes stacked
+    along the beam, each with its tail)."""
+    cuts = []
+    peak = valley = float(prof[0])
+    valley_i = 0
+    for i in range(1, len(prof)):
+        v = float(prof[i])
+        if v < valley:
+            valley, valley_i = v, i
+        if peak - valley >= step and v - valley >= step:  # fell and climbed back: a new echo starts
+            cuts.append(valley_i)
+            peak = valley = v
+            valley_i = i
+        elif v > peak and peak - valley < step:  # no valley of note yet: the peak moves up
+            peak = valley = v
+            valley_i = i
+    bounds = [0] + cuts + [len(prof)]
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        if lo <= at < hi:
+            return lo, hi
+    return 0, len(prof)
+
+
 def _local_median(u8: np.ndarray, ksize: int) -> np.ndarray:
     """Median over a ``ksize`` window (float32).  Wide windows (>= 15 px) are taken on the image
     decimated by 2 and interpolated back: the background varies over far more than 2 px, and a
@@ -251,6 +276,17 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True
     if rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5):
         raw_patch = f[y0:y1, x0:x1]
         prof = np.where(region, raw_patch, -np.inf)[rows[0]: rows[-1] + 1].max(axis=1)
+        # a second echo below a comet tail (another jaw): the axial profile falls by >= 3 dB along the
+        # tail and rises again by >= 3 dB; the blob is cut at that valley and this maximum keeps its part
+        seg_lo, seg_hi = _axial_segment(prof, yc - y0 - rows[0], 3.0 * 255.0 / cfg.dynamic_range_db)
+        if seg_lo > 0 or seg_hi < len(prof):
+            keep = np.zeros_like(region)
+            keep[rows[0] + seg_lo: rows[0] + seg_hi] = True
+            region &= keep
+            rows = np.nonzero(region.any(axis=1))[0]
+            prof = prof[seg_lo:seg_hi]
+    if rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5):
+        raw_patch = f[y0:y1, x0:x1]
         third = max(len(prof) // 3, 1)
         decays = prof[:third].mean() - prof[-third:].mean() >= 3.0 * 255.0 / cfg.dynamic_range_db
         if int(np.argmax(prof)) < third and decays:

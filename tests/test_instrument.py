@@ -210,3 +210,13 @@ def test_cli_bench_servo_prints_rates_and_ratios(capsys):
     # the controller alone (no simulated rendering) is faster than the whole loop
     assert res["instrument_heartbeat_controller_hz"] > res["instrument_heartbeat_loop_hz"]
     assert res["ratios_to_target"]["instrument_loop"] == pytest.approx(res["instrument_heartbeat_loop_hz"] / 100.0)
+
+
+def test_rotate180_s2_on_images_keeps_both_jaws():
+    """On rendered frames the jaws pass one above the other along the beam during the half turn:
+    jaw 2's echo sits under jaw 1's comet tail, and the detector cuts the tail at the valley before
+    jaw 2's echo (it used to take jaw 1's echo for it and lose jaw 2)."""
+    sc = load_instrument_scenario("rotate180")
+    res, recs = run_instrument_servo(sc, "s2", source="images")
+    assert res["lost_frames"] == 0 and res["id_switches"] == 0 and res["converged"]
+    assert res["final_error"]["mm"] < 0.1 and res["final_error"]["rad"] < 0.02
