@@ -1,6 +1,7 @@
 """The robot layer: a UR5 arm (pinocchio model from the ``example-robot-data`` wheel).
 
-Frames: ``F_0`` world, ``F_b`` robot base (``wMb``), ``F_n`` end-effector = URDF frame ``tool0``.
+Frames: ``F_0`` world, ``F_b`` robot base (``wMb``), ``F_n`` end-effector = URDF frame ``tool0``, or
+a tool frame added on it (``tool``: an instrument's tip).
 Twists are ``[v; w]`` (pinocchio order), expressed in ``F_n`` (``LOCAL``).  Joint velocities come
 from the end-effector twist by damped least squares, with a damping that grows near singularities
 (Nakamura & Hanafusa / Chiaverini); joint velocity limits are met by scaling the whole step, and a
@@ -45,7 +46,9 @@ class Robot:
 
     def __init__(self, urdf: str | Path | None = None, ee_frame: str = "tool0", wMb: pin.SE3 | None = None,
                  damping: float = 0.05, sigma_warn: float = 0.08, sigma_stop: float = 0.01,
-                 limit_margin_rad: float = 0.02):
+                 limit_margin_rad: float = 0.02, tool: tuple[str, pin.SE3] | None = None):
+        """``tool``: (name, placement in ``ee_frame``) of a tool frame added to the model on the
+        flange (an instrument's tip): it becomes the controlled frame ``F_n``."""
         path = Path(urdf) if urdf is not None else ur5_urdf_path()
         self.urdf_path = path
         self.model = pin.buildModelFromUrdf(str(path))
@@ -54,6 +57,12 @@ class Robot:
         if fid >= self.model.nframes:
             raise ValueError(f"robot {path.name}: no frame named {ee_frame!r}")
         self.ee = fid
+        if tool is not None:
+            name, fMt = tool
+            parent = self.model.frames[fid]
+            self.ee = self.model.addFrame(pin.Frame(name, parent.parentJoint, fid, parent.placement * fMt,
+                                                    pin.FrameType.OP_FRAME))
+            self.data = self.model.createData()
         self.wMb = pin.SE3.Identity() if wMb is None else wMb
         self.damping, self.sigma_warn, self.sigma_stop = damping, sigma_warn, sigma_stop
         self.margin = limit_margin_rad

@@ -1,16 +1,19 @@
 """Instrument guidance through a trocar (Vitrani et al. 2007): features -> control -> UR5 -> instrument.
 
 One iteration (:meth:`InstrumentServo.step`):
-1. the world: the robot's flange pose ``^0T_n`` (forward kinematics) and the instrument mounted on
-   it (``^nT_I``: apex ``I`` at ``tool_length_m`` along the flange's z axis, ``F_I`` axes = flange
-   axes) give the instrument in the probe frame; the two jaw/plane crossings ``M_i`` (exact:
-   ``--source ideal``) give ``s1`` or ``s2`` (eq. 2);
+1. the world: the instrument frame ``F_I`` of the UR5 (a tool frame added to the model on
+   ``tool0``: the jaws' apex ``I`` at ``tool_length_m`` along the flange's z axis, flange axes) by
+   forward kinematics, in the probe frame (the probe, and the trocar fixed in its frame, may move
+   with a physiological motion); the two jaw/plane crossings ``M_i`` (``ideal``: exact; ``images``:
+   the two jaw echoes tracked in the rendered B-mode frame, the tracker told the image motion the
+   last command should cause, ``R_1 J_1(pi,0) u dt``) give ``s1`` or ``s2`` (eq. 2);
 2. ``u = -lambda J_i(pi,0)^-1 R_i(theta)^T (s - s_d)`` (eq. 9) from the measured ``delta`` and the
    depth ``d`` the robot model and the recorded trocar give; with gain adaptation, ``u`` is blended
    with the ``delta``-only command (eqs. 13-16);
 3. the fulcrum correction ``u_T = lambda_T eps_T`` (eq. 19, closed loop) or ``0`` (open loop);
-4. the instrument twist at ``T`` (eqs. 17-18) is moved to the flange (``pin.SE3.act``) and the UR5
-   follows it by damped least squares and integration of its joint positions (Fig. 6); joint
+4. the instrument twist at ``T`` (eqs. 17-18) is moved to the instrument frame (``pin.SE3.act``) and
+   the UR5 follows it by damped least squares on that frame's Jacobian and integration of its
+   joint positions (Fig. 6); joint
    limits and singularities stop it with a reason (``control.robot``).
 The loop holds still, saying why, when the two blobs merge (``delta`` below ``merge_below_mm``), a
 jaw leaves the plane, or the robot stops.
@@ -216,11 +219,12 @@ class InstrumentServo:
             raise ValueError(f"--features: must be s1 or s2, got {self.sc.features!r}")
         if self.sc.fulcrum not in ("closed", "open"):
             raise ValueError(f"--fulcrum: must be closed or open, got {self.sc.fulcrum!r}")
+        # the instrument: a tool frame on the flange, its apex I tool_length_m along the flange's z axis
         self.nMi = pin.SE3(np.eye(3), np.array([0.0, 0.0, sc.tool_length_m]))
         start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
         wMi0 = sc.wMp * pin.SE3(start.R, start.apex)
-        self.robot = Robot(wMb=sc.robot_base)
-        self.robot.q = self.robot.inverse_kinematics(wMi0 * self.nMi.inverse(), np.array(sc.robot_q0))
+        self.robot = Robot(wMb=sc.robot_base, tool=("instrument", self.nMi))
+        self.robot.q = self.robot.inverse_kinematics(wMi0, np.array(sc.robot_q0))
         self.k = 0
         self.held = None  # a latched stop: the loop holds still from then on
         m = dict(sc.motion)
@@ -278,7 +282,7 @@ class InstrumentServo:
 
     def instrument_pose(self, wMp: pin.SE3 | None = None) -> tuple[pin.SE3, InstrumentPose]:
         """The instrument in F_0 and in the probe frame (its shaft point nearest T as 'T')."""
-        wMi = self.robot.placement() * self.nMi
+        wMi = self.robot.placement()
         pMi = (self.sc.wMp if wMp is None else wMp).inverse() * wMi
         R, apex = pMi.rotation, pMi.translation
         k = R[:, 2]
@@ -322,9 +326,9 @@ class InstrumentServo:
                 u, rho = gain_adaptation(u, err[1], delta, sc.phi, sc.gain, sc.eps0_m, sc.eps_max_m)
             if sc.fulcrum == "closed":
                 u_T = sc.fulcrum_gain * eps_T
-            # the twist at T (F_I axes) -> the flange
+            # the twist at T (F_I axes) -> the instrument frame the robot controls (F_I at the apex)
             wMt = pin.SE3(wMi.rotation, wMp.act(sc.trocar_p))
-            twist_n = (self.robot.placement().inverse() * wMt).act(trocar_twist(u, u_T)).vector
+            twist_n = (wMi.inverse() * wMt).act(trocar_twist(u, u_T)).vector
             rs = self.robot.step(twist_n, sc.period_s)
             if rs.stopped:
                 stopped = f"robot: {rs.stopped}; holding still"
@@ -339,7 +343,7 @@ class InstrumentServo:
                 self.expected_px = np.array([[ds[0], ds[2]], [ds[1], ds[3]]]) / np.asarray(self.probe.pixel_size_m)
         self.k += 1
         joints = np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
-                           for j in range(self.robot.model.njoints)] + [self.robot.placement().translation])
+                           for j in range(self.robot.model.njoints)] + [wMi.translation])
         return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi, joints,
                               wMp, s_px, truth, states, frame, sc.target(k)["s1"])
 
