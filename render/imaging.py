@@ -9,6 +9,19 @@ __all__ = ["add_point_echoes", "compose_intensity", "log_compress", "log_table",
            "resample_bilinear"]
 
 
+@nb.njit(inline="always")
+def _gaussian_run(out, k0, k1, d0, step, scale):
+    """``out[k] = scale exp(-(d0 + (k - k0) step)^2 / 2)`` for k in [k0, k1) by the recurrence
+    g_{k+1} = g_k a_k, a_{k+1} = a_k q (three exponentials instead of one per sample)."""
+    g = scale * np.exp(-0.5 * d0 * d0)
+    ak = np.exp(-d0 * step - 0.5 * step * step)
+    q = np.exp(-step * step)
+    for k in range(k0, k1):
+        out[k] = g
+        g *= ak
+        ak *= q
+
+
 @nb.njit(cache=True)
 def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half_win_px, separable):
     """Add point echoes, imaged through the Gaussian PSF, to the real echo image ``iq`` (H, W).
@@ -32,26 +45,10 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half
             continue
         a = amp[i]
         if separable:
-            # the maps are uniform along each axis: the Gaussian samples follow the recurrence
-            # g_{k+1} = g_k a_k, a_{k+1} = a_k q (three exponentials per axis instead of one per sample)
             du = (map_u[r0, c0] - pu[i]) * inv_su
-            step = (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0
-            g = np.exp(-0.5 * du * du)
-            ak = np.exp(-du * step - 0.5 * step * step)
-            q = np.exp(-step * step)
-            for c in range(c0, c1):
-                fu[c] = g
-                g *= ak
-                ak *= q
+            _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
             dv = (map_v[r0, c0] - pv[i]) * inv_sv
-            step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
-            g = a * np.exp(-0.5 * dv * dv)
-            ak = np.exp(-dv * step - 0.5 * step * step)
-            q = np.exp(-step * step)
-            for r in range(r0, r1):
-                fv[r] = g
-                g *= ak
-                ak *= q
+            _gaussian_run(fv, r0, r1, dv, (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0, a)
             for r in range(r0, r1):
                 g = fv[r]
                 for c in range(c0, c1):
