@@ -240,22 +240,23 @@ class InstrumentServo:
             self.medium = replace(med, regions=tuple(replace(r, center_m=tuple(sc.wMp.act(np.asarray(r.center_m))))
                                                      for r in med.regions))
             self.instrument_spec = rs.scene.instrument
-            self.renderer = Renderer(self.probe, self._scene(wMi0))
+            self.renderer = Renderer(self.probe, self._scene(wMi0, sc.start_depth_m))
 
-    def _scene(self, wMi: pin.SE3):
-        """The render scene with the instrument where the robot holds it (F_0)."""
+    def _scene(self, wMi: pin.SE3, depth_m: float):
+        """The render scene with the instrument where the robot holds it (F_0), its shaft ``depth_m``
+        back from the apex (to the trocar)."""
         spec = self.instrument_spec
         k = wMi.rotation[:, 2]
-        d = spec.depth_m
+        d = max(float(depth_m), 1e-3)
         ins = Instrument(tuple(wMi.translation - d * k), wMi.rotation, d, np.degrees(self.sc.phi), spec.jaw_length_m,
                          spec.jaw_diameter_m, spec.shaft_diameter_m, spec.echo_db)
         return instrument_scene(ins, self.medium)
 
-    def _measure_images(self, wMp: pin.SE3, wMi: pin.SE3):
+    def _measure_images(self, wMp: pin.SE3, wMi: pin.SE3, depth_m: float):
         """Render the frame, track the two jaw echoes: crossings (2, 3) in F_P (m), px, truth px,
         states, frame, a reason to hold still (or None)."""
         t0 = time.perf_counter()
-        self.renderer.scene = self._scene(wMi)
+        self.renderer.scene = self._scene(wMi, depth_m)
         frame = self.renderer.render(wMp, self.k)
         self.render_s += time.perf_counter() - t0  # the simulated scanner's time, not the controller's
         jaws = [t for t in frame.truth if t.name.startswith("jaw")]
@@ -301,7 +302,7 @@ class InstrumentServo:
         s_px = truth = frame = None
         states = ()
         if self.source == "images":
-            M, s_px, truth, states, frame, why = self._measure_images(wMp, wMi)
+            M, s_px, truth, states, frame, why = self._measure_images(wMp, wMi, pose.d)
             stopped = stopped or why
             if k == 0 and M is not None:  # the targets were clicked on this image: anchor them on its echoes
                 start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
