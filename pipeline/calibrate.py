@@ -161,7 +161,8 @@ def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px:
     schedule = [travel_m / frames] * frames
     rows = []
     for dv in schedule:
-        lam = float((wMn0.inverse() * loop.wMn).translation @ d_n)
+        pose_before = loop.wMn.copy()  # the frame of this step is measured at this pose
+        lam = float((wMn0.inverse() * pose_before).translation @ d_n)
         v = np.zeros(6)
         v[2] = dv / sc.period_s  # probe-frame z velocity: this frame's step of the sweep
         rec = loop.step(commanded=v)
@@ -170,7 +171,7 @@ def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px:
         if rec.stopped:
             return None, None, {"reason": f"sweep: {rec.stopped}"}, rec
         if all(st in ("confirmed", "ideal") for st in rec.states) and np.hypot(*(rec.s_px[0] - rec.s_px[1])) >= min_sep_px:
-            rows.append((lam, rec.s_px.copy()))
+            rows.append((lam, rec.s_px.copy(), pose_before))
     lams = np.array([r[0] for r in rows])
     if len(rows) < 8:
         return None, None, {"reason": f"sweep: only {len(rows)} frames with both crossings apart"}, rec
@@ -198,24 +199,34 @@ def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px:
     if rms > 1.0 or miss > 1.0:
         return None, None, dict(diag, reason=f"sweep: the crossings' lines do not meet (rms {rms:.2f} px, "
                                              f"miss {miss:.2f} px)"), rec
-    return wMn0 * pin.SE3(np.eye(3), lam_star * d_n), 0.5 * (p1 + p2), diag, rec
+    # the pose at the meeting offset: the recorded poses interpolated there (a pure translation along
+    # d_n without a robot; with an arm, what its joints achieved)
+    poses = [r[2] for r in rows]
+    j = int(np.searchsorted(lams, lam_star)) if np.all(np.diff(lams) > 0) else int(np.argmin(np.abs(lams - lam_star)))
+    j = min(max(j, 1), len(rows) - 1)
+    a, b = poses[j - 1], poses[j]
+    w = (lam_star - lams[j - 1]) / (lams[j] - lams[j - 1]) if lams[j] != lams[j - 1] else 0.0
+    wMn_star = a * pin.exp6(w * pin.log6(a.inverse() * b))
+    return wMn_star, 0.5 * (p1 + p2), diag, rec
 
 
 def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "images", seed: int = 0,
                     pose_noise=(0.0, 0.0), max_steps: int = 600, settle_steps: int = 5, converge_px: float = 1.0,
                     converge_deg: float = 0.3, sweep_sep_px: float = 60.0, tilt_deg: float = 20.0,
-                    spread: float = 0.3, progress=None, recorder=None, warn=None) -> dict:
+                    spread: float = 0.3, robot: str = "none", progress=None, recorder=None, warn=None) -> dict:
     """The whole calibration on one scenario; returns a JSON-ready dict (see the module docstring).
 
     ``recorder``: a ``pipeline.recording.Recorder`` that gets every iteration (as the servo's);
     ``warn``: called with a one-line message when the plan is poorly conditioned.  ``tilt_deg``,
-    ``spread``: the plan's rotation range and target spread (:func:`make_plan`).
+    ``spread``: the plan's rotation range and target spread (:func:`make_plan`).  ``robot``: ``none``
+    (the end-effector pose integrated exactly, the paper's simulator) or ``ur5`` (the arm driven in
+    joint velocity; ``^0T_n`` read from its forward kinematics).
     ``pose_noise``: (mm, deg) Gaussian noise on each recorded ``^0T_n`` (the robot's or tracker's
     pose error).  ``features``: ``images`` (rendered and tracked) or ``ideal`` (exact crossings,
     plus the scenario's ``feature_noise_px``).
     """
     rng = np.random.default_rng(seed)
-    loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed), features, merge_model=False)
+    loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed), features, robot=robot, merge_model=False)
     probe = loop.probe
     size, center = (probe.width_px, probe.height_px), probe.center_px
     plan = make_plan(n_poses, [ln.direction for ln in loop.lines], size, center, seed, tilt_deg=tilt_deg, spread=spread)

@@ -163,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trials", type=_positive_int, default=1,
                    help="Monte-Carlo: this many runs over seeds seed, seed+1, ...; reports mean and 95th percentile")
     p.add_argument("--max-steps", type=_positive_int, default=600, help="iterations allowed per plan entry (default 600)")
+    p.add_argument("--robot", choices=("none", "ur5"), default="none",
+                   help="none: the end-effector pose integrated exactly (the paper's simulator); ur5: a UR5 arm in "
+                        "joint velocity, ^0T_n from its forward kinematics")
     p.add_argument("--tilt-deg", type=float, default=20.0,
                    help="plan: orientations tilted up to this about the image axes (and spun 1.5x about the normal)")
     p.add_argument("--spread", type=float, default=0.3,
@@ -462,7 +465,7 @@ def _cmd_calibrate(args) -> int:
     if not (0 <= args.spread <= 0.9 and 0 <= args.tilt_deg <= 60):
         raise ValueError(f"--spread must be in [0, 0.9] and --tilt-deg in [0, 60], got {args.spread}, {args.tilt_deg}")
     kw = {"n_poses": args.poses, "features": args.features, "pose_noise": _parse_pose_noise(args.pose_noise),
-          "max_steps": args.max_steps, "tilt_deg": args.tilt_deg, "spread": args.spread,
+          "max_steps": args.max_steps, "tilt_deg": args.tilt_deg, "spread": args.spread, "robot": args.robot,
           "warn": lambda msg: print(f"usvs: warning: {msg}", file=sys.stderr)}
     out_path = Path(args.out or "calib.json")
     if args.trials > 1:

@@ -149,3 +149,11 @@ def test_cli_calibrate_warns_on_a_poor_plan_and_records(tmp_path, capsys):
     for chunk in RrdReader(str(rrd)).store().stream().to_chunks():
         rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
     assert rows.get("/world/probe", 0) > 100  # every iteration of the servo and the sweeps
+
+
+def test_calibration_through_the_ur5():
+    """The plan driven through the arm's joints (damped least squares): ^0T_n read from its forward
+    kinematics at the sweep's meeting offset; exact crossings recover the calibration."""
+    out = run_calibration(load_probe_scenario("paper-2"), n_poses=6, features="ideal", robot="ur5")
+    assert out["poses_used"] == 6
+    assert out["translation_error_mm"] < 1e-3 and out["rotation_error_deg"] < 1e-3 and out["scale_error_pct"] < 1e-3
