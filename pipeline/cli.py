@@ -116,9 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gain adaptation on delta, eqs. 12-16 (default: the scenario's)")
     q.add_argument("--fulcrum", choices=("closed", "open"), default=None,
                    help="fulcrum correction u_T = lambda eps_T (closed, eq. 19) or u_T = 0 (open)")
-    q.add_argument("--source", choices=("ideal", "images"), default="ideal",
+    q.add_argument("--source", choices=("ideal", "images"), default=None,
                    help="ideal: the exact jaw/plane crossings; images: B-mode frames rendered (the scenario's render "
-                        "scene: tissue, blood pool, metal jaws) and the two jaw echoes tracked")
+                        "scene: tissue, blood pool, metal jaws) and the two jaw echoes tracked (default: the "
+                        "scenario's; heartbeat: images)")
     q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
@@ -386,7 +387,8 @@ def _cmd_servo_instrument(args) -> int:
         print(json.dumps(res))
     else:
         fe = res["final_error"]
-        line = (f"{res['scenario']} ({res['features']}, gain adaptation {'on' if res['gain_adaptation'] else 'off'}, "
+        line = (f"{res['scenario']} ({res['features']} on {res['source']} features, gain adaptation "
+                f"{'on' if res['gain_adaptation'] else 'off'}, "
                 f"fulcrum {res['fulcrum']}): {'converged' if res['converged'] else 'NOT converged'} after "
                 f"{res['steps']} iterations, final error {fe['mm']:.4f} mm / {fe['rad']:.5f} rad, delta "
                 f"{res['delta_start_mm']:.2f} mm at start, {res['min_delta_mm']:.2f} mm at least"

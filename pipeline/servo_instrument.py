@@ -76,6 +76,7 @@ class InstrumentScenario:
     target_specs: tuple = ()  # the [[targets]] tables as written (image targets re-anchored on a tracked image)
     band_steps: int = 0  # the final band of the error is taken over these last steps (0: the last 10 %)
     render: str = "instrument"  # --source images: the render scenario (probe, medium; its world = F_P at start)
+    source: str = "ideal"  # the scenario's feature source (--source overrides): ideal or images
     motion: dict = field(default_factory=dict)  # the probe's (and trocar's) physiological motion, render.Motion fields
 
     def target(self, k: int) -> dict:
@@ -144,7 +145,8 @@ def _build(cfg: dict, path: Path) -> InstrumentScenario:
     st = take_fields(cfg.get("start", {}), {"zxy_deg", "depth_m"}, "start")
     task = take_fields(cfg.get("task", {}), {"features", "gain", "period_s", "steps", "gain_adaptation", "eps0_mm",
                                              "eps_delta_max_mm", "fulcrum", "fulcrum_gain", "merge_below_mm",
-                                             "converge_mm", "converge_rad", "alternate_every_steps", "band_steps"},
+                                             "converge_mm", "converge_rad", "alternate_every_steps", "band_steps",
+                                             "source"},
                      "task")
     rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
     phi = np.radians(float(ins.get("half_opening_deg", 15.0)))
@@ -156,6 +158,9 @@ def _build(cfg: dict, path: Path) -> InstrumentScenario:
     fs = str(task.get("features", "s2"))
     if fs not in ("s1", "s2"):
         raise ValueError(f"task.features: must be s1 or s2, got {fs!r}")
+    source = str(task.get("source", "ideal"))
+    if source not in ("ideal", "images"):
+        raise ValueError(f"task.source: must be ideal or images, got {source!r}")
     fulcrum = str(task.get("fulcrum", "closed"))
     if fulcrum not in ("closed", "open"):
         raise ValueError(f"task.fulcrum: must be closed or open, got {fulcrum!r}")
@@ -179,7 +184,7 @@ def _build(cfg: dict, path: Path) -> InstrumentScenario:
         tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.57, 1.57, -1.57, -1.57, 0.0))),
         int(task.get("alternate_every_steps", 0)), tuple(dict(t) for t in cfg.get("targets", [])),
         int(task.get("band_steps", 0)),
-        str(cfg.get("render", "instrument")), dict(motion))
+        str(cfg.get("render", "instrument")), source, dict(motion))
 
 
 @dataclass
@@ -209,7 +214,8 @@ class InstrumentServo:
     """The closed loop of one instrument scenario."""
 
     def __init__(self, sc: InstrumentScenario, features_set: str | None = None, gain_adaptation: bool | None = None,
-                 fulcrum: str | None = None, source: str = "ideal"):
+                 fulcrum: str | None = None, source: str | None = None):
+        source = sc.source if source is None else source
         if source not in ("ideal", "images"):
             raise ValueError(f"--source: must be ideal or images, got {source!r}")
         self.source = source
@@ -350,7 +356,7 @@ class InstrumentServo:
 
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
-                         source: str = "ideal", steps: int | None = None, recorder=None, progress=None):
+                         source: str | None = None, steps: int | None = None, recorder=None, progress=None):
     """Run the loop; returns (summary dict, step records)."""
     loop = InstrumentServo(sc, features_set, gain_adaptation, fulcrum, source)
     recs, busy = [], 0.0
@@ -363,7 +369,7 @@ def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptat
         recs.append(rec)
         if progress is not None:
             progress.update(1)
-    return _summary(recs, loop, busy, source), recs
+    return _summary(recs, loop, busy, loop.source), recs
 
 
 def _id_switches(recs) -> int:
