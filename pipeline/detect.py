@@ -272,10 +272,11 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True
     # proximal echo: a blob longer along the beam than an echo, brightest in its top third and
     # at least 3 dB dimmer in its bottom third (a comet tail of decaying echoes below a metal jaw)
     # is cut to its first echo; a smooth streak (an oblique string) is kept whole
+    raw = f[y0:y1, x0:x1]
     rows = np.nonzero(region.any(axis=1))[0]
-    if rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5):
-        raw_patch = f[y0:y1, x0:x1]
-        prof = np.where(region, raw_patch, -np.inf)[rows[0]: rows[-1] + 1].max(axis=1)
+    long_blob = rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5)
+    if long_blob:
+        prof = np.where(region, raw, -np.inf)[rows[0]: rows[-1] + 1].max(axis=1)  # axial profile
         # a second echo below a comet tail (another jaw): the axial profile falls by >= 3 dB along the
         # tail and rises again by >= 3 dB; the blob is cut at that valley and this maximum keeps its part
         seg_lo, seg_hi = _axial_segment(prof, yc - y0 - rows[0], 3.0 * 255.0 / cfg.dynamic_range_db)
@@ -285,8 +286,8 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True
             region &= keep
             rows = np.nonzero(region.any(axis=1))[0]
             prof = prof[seg_lo:seg_hi]
-    if rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5):
-        raw_patch = f[y0:y1, x0:x1]
+            long_blob = rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5)
+    if long_blob:
         third = max(len(prof) // 3, 1)
         decays = prof[:third].mean() - prof[-third:].mean() >= 3.0 * 255.0 / cfg.dynamic_range_db
         if int(np.argmax(prof)) < third and decays:
@@ -304,7 +305,6 @@ def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True
             keep[max(int(np.floor(first - half)), 0): int(np.ceil(first + half)) + 1] = True
             region &= keep
     per_neper = cfg.dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
-    raw = f[y0:y1, x0:x1]
     bg = np.exp(mu[yc, xc] * per_neper)
     wgt = np.where(region, np.maximum(np.exp(raw * per_neper) - bg, 0.0), 0.0)
     tot = wgt.sum()

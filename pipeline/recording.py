@@ -19,56 +19,41 @@ _COLORS = [(255, 80, 80), (80, 160, 255), (80, 220, 120), (250, 200, 60)]
 _STATE_CODES = {"confirmed": 0, "merged": 1, "coasting": 2, "tentative": 3, "lost": 4, "ideal": 0}
 
 
+def _layout(image_name: str, series, column_shares):
+    """The usvs layout: the image on the left; on the right the 3-D scene over tabs of time series
+    (``series``: (entity origin, tab name) pairs)."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin="image", name=image_name),
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="scene (F_0)"),
+                rrb.Tabs(*(rrb.TimeSeriesView(origin=o, name=n) for o, n in series)),
+                row_shares=[1, 1],
+            ),
+            column_shares=column_shares,
+        ),
+        collapse_panels=True,
+    )
+
+
 def default_blueprint():
     """The layout a user sees on opening a usvs recording: the B-mode image with its overlays, the
     3-D scene, and the time series."""
-    import rerun.blueprint as rrb
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial2DView(origin="image", name="B-mode"),
-            rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="scene (F_0)"),
-                rrb.Tabs(
-                    rrb.TimeSeriesView(origin="plots/features", name="features (px)"),
-                    rrb.TimeSeriesView(origin="plots/errors", name="errors (px, deg)"),
-                    rrb.TimeSeriesView(origin="plots/screw", name="screw (m/s, rad/s)"),
-                    rrb.TimeSeriesView(origin="plots/u0_hat", name="estimated ^0u"),
-                    rrb.TimeSeriesView(origin="plots/track_state", name="track states"),
-                    rrb.TimeSeriesView(origin="plots/truth", name="truth (px)"),
-                    rrb.TimeSeriesView(origin="plots/track", name="tracks (px)"),
-                ),
-                row_shares=[1, 1],
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=True,
-    )
+    return _layout("B-mode", [("plots/features", "features (px)"), ("plots/errors", "errors (px, deg)"),
+                              ("plots/screw", "screw (m/s, rad/s)"), ("plots/u0_hat", "estimated ^0u"),
+                              ("plots/track_state", "track states"), ("plots/truth", "truth (px)"),
+                              ("plots/track", "tracks (px)")], [3, 2])
 
 
 def instrument_blueprint():
-    """The layout of an instrument-servo recording: the image plane (mm), the 3-D scene with the
-    UR5, and the time series."""
-    import rerun.blueprint as rrb
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial2DView(origin="image", name="image (px on images, mm in F_P on ideal)"),
-            rrb.Vertical(
-                rrb.Spatial3DView(origin="world", name="scene (F_0)"),
-                rrb.Tabs(
-                    rrb.TimeSeriesView(origin="plots/errors", name="errors (mm, rad)"),
-                    rrb.TimeSeriesView(origin="plots/features", name="features (mm, rad)"),
-                    rrb.TimeSeriesView(origin="plots/delta_mm", name="delta (mm)"),
-                    rrb.TimeSeriesView(origin="plots/fulcrum_error_mm", name="fulcrum error (mm)"),
-                    rrb.TimeSeriesView(origin="plots/screw", name="command u"),
-                    rrb.TimeSeriesView(origin="plots/rho", name="rho"),
-                ),
-            ),
-            column_shares=[1, 1],
-        ),
-        collapse_panels=True,
-    )
+    """The layout of an instrument-servo recording: the image (px on images, mm in F_P on ideal
+    features), the 3-D scene with the UR5, and the time series."""
+    return _layout("image (px on images, mm in F_P on ideal)",
+                   [("plots/errors", "errors (mm, rad)"), ("plots/features", "features (mm, rad)"),
+                    ("plots/delta_mm", "delta (mm)"), ("plots/fulcrum_error_mm", "fulcrum error (mm)"),
+                    ("plots/screw", "command u"), ("plots/rho", "rho")], [1, 1])
 
 
 class Recorder:

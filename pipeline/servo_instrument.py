@@ -39,7 +39,7 @@ from render.presets import take_fields
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
 from .scenarios import load_scenario_file
 from .servo_probe import COAST_FRAMES
-from .track import Tracker, TrackerConfig
+from .track import Tracker, TrackerConfig, hold_reason
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "run_instrument_servo",
            "INSTRUMENT_SCENARIO_DIR"]
@@ -208,6 +208,7 @@ class InstrumentStep:
     states: tuple = ()
     frame: object = None
     target_s1: np.ndarray | None = None  # the target as s1 (the two target points), for plots
+    lost: bool = False  # this frame's tracked points could not be servoed on (images)
 
 
 class InstrumentServo:
@@ -276,13 +277,7 @@ class InstrumentServo:
         est = self.tracker.update(dets, self.expected_px)
         s_px = np.array([[e.x, e.y] for e in est])
         states = tuple(e.state for e in est)
-        reason = None
-        for i, st in enumerate(states):
-            self.coasting[i] = self.coasting[i] + 1 if st == "coasting" else 0
-            if st == "merged":
-                reason = "the two blobs merged in the image: only one point is measured, holding still"
-            elif st not in ("confirmed",) and not (st == "coasting" and self.coasting[i] <= COAST_FRAMES):
-                reason = f"jaw {i + 1} is {st}: tracking lost, holding still"
+        reason = hold_reason(states, self.coasting, COAST_FRAMES, merged_ok=False, name="jaw")
         xy = metric_from_pixel(s_px, self.probe.center_px, self.probe.pixel_size_m)
         M = np.column_stack([xy, np.zeros(2)])
         return M, s_px, truth, states, frame, reason
@@ -307,8 +302,10 @@ class InstrumentServo:
         s = np.full(4, np.nan)
         s_px = truth = frame = None
         states = ()
+        lost = False
         if self.source == "images":
             M, s_px, truth, states, frame, why = self._measure_images(wMp, wMi, pose.d)
+            lost = why is not None
             stopped = stopped or why
             if k == 0 and M is not None:  # the targets were clicked on this image: anchor them on its echoes
                 start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
@@ -352,7 +349,7 @@ class InstrumentServo:
         joints = np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
                            for j in range(self.robot.model.njoints)] + [wMi.translation])
         return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi, joints,
-                              wMp, s_px, truth, states, frame, sc.target(k)["s1"])
+                              wMp, s_px, truth, states, frame, sc.target(k)["s1"], lost)
 
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
@@ -410,7 +407,7 @@ def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
     band_rad = float(np.percentile([t[1] for t in tail], 95))
     deltas = [r.delta for r in recs if np.isfinite(r.delta)]
     stops = [r.stopped for r in recs if r.stopped]
-    lost = sum(1 for r in recs if r.stopped and ("tracking lost" in r.stopped or "merged in the image" in r.stopped))
+    lost = sum(1 for r in recs if r.lost)
     return {
         "scenario": sc.name, "features": sc.features, "source": source, "gain_adaptation": sc.gain_adaptation,
         "fulcrum": sc.fulcrum, "steps": len(recs),

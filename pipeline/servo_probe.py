@@ -36,7 +36,7 @@ from render.presets import take_fields
 
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
 from .scenarios import load_scenario_file
-from .track import Tracker, TrackerConfig
+from .track import Tracker, TrackerConfig, hold_reason
 
 __all__ = ["ProbeServoScenario", "load_probe_scenario", "ProbeServo", "SCENARIO_DIR", "run_probe_servo"]
 
@@ -226,15 +226,7 @@ class ProbeServo:
         est = self.tracker.update(dets, self._expected_motion_px, predicted)
         s = np.array([[e.x, e.y] for e in est])
         states = [e.state for e in est]
-        for i, st in enumerate(states):
-            self._coasting[i] = self._coasting[i] + 1 if st == "coasting" else 0
-        reason = None
-        for i, st in enumerate(states):
-            if st in ("confirmed", "merged") or (st == "coasting" and self._coasting[i] <= COAST_FRAMES):
-                continue  # a few frames without a measurement run on the (model) prediction
-            reason = f"point {i + 1} is {st}" + (f" for {self._coasting[i]} frames" if st == "coasting" else "") + \
-                ": tracking lost, holding still"
-            break
+        reason = hold_reason(states, self._coasting, COAST_FRAMES, merged_ok=True)
         return s, truth, states, frame, reason
 
     def _model_prediction_px(self, wMs_hat: pin.SE3):
