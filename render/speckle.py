@@ -216,23 +216,33 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
 
 
 @nb.njit(fastmath=True, cache=True)
-def _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im, energy, ov_re, ov_im,
+def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g_re, g_im, energy, ov_re, ov_im,
              ov_en, s):
-    """Bilinear splat of generated scatterers onto the rows ``r_begin .. r_end - 1`` this strip owns."""
-    xu_f = 1.0 - cross_uv[0]
-    xv_f = 1.0 - cross_uv[1]
+    """Bilinear splat of generated scatterers onto the rows ``r_begin .. r_end - 1`` this strip owns.
+
+    ``g_*``: the grid planes flattened (rows * cols), ``ov_*``: the overflow rows flattened
+    (strips * cols).  All arithmetic stays in float32 with flat indices: mixing in float64 or 2-D
+    indexing made this loop 2x slower."""
+    f32 = np.float32
+    one = f32(1.0)
+    xu_f = one - cross_u
+    xv_f = one - cross_v
+    c_max = f32(n_cols - 1)
+    rb = f32(r_begin)
+    rend = f32(r_end)
+    ov0 = s * n_cols
     for i in range(n):
         e2 = w2[i]
         f_c = fc[i]
         f_r = fr[i]
-        if e2 == 0.0 or f_c < 0.0 or f_c >= n_cols - 1 or f_r < r_begin or f_r >= r_end:
+        if e2 == f32(0.0) or f_c < f32(0.0) or f_c >= c_max or f_r < rb or f_r >= rend:
             continue
-        c0 = int(f_c)
-        r0 = int(f_r)
-        dc = f_c - c0
-        dr = f_r - r0
-        bu0 = 1.0 - dc
-        bv0 = 1.0 - dr
+        c0 = np.int32(f_c)
+        r0 = np.int32(f_r)
+        dc = f_c - f32(c0)
+        dr = f_r - f32(r0)
+        bu0 = one - dc
+        bv0 = one - dr
         xu = dc * bu0 * xu_f
         xv = dr * bv0 * xv_f
         eu0 = e2 * (bu0 - xu)
@@ -241,26 +251,35 @@ def _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im
         ev1 = dr - xv
         a = re[i]
         b = im[i]
-        g_re[r0, c0] += a * bu0 * bv0
-        g_im[r0, c0] += b * bu0 * bv0
-        g_re[r0, c0 + 1] += a * dc * bv0
-        g_im[r0, c0 + 1] += b * dc * bv0
-        energy[r0, c0] += eu0 * ev0
-        energy[r0, c0 + 1] += eu1 * ev0
+        k = r0 * n_cols + c0
+        w = bu0 * bv0
+        g_re[k] += a * w
+        g_im[k] += b * w
+        energy[k] += eu0 * ev0
+        w = dc * bv0
+        g_re[k + 1] += a * w
+        g_im[k + 1] += b * w
+        energy[k + 1] += eu1 * ev0
         if r0 + 1 < r_end:
-            g_re[r0 + 1, c0] += a * bu0 * dr
-            g_im[r0 + 1, c0] += b * bu0 * dr
-            g_re[r0 + 1, c0 + 1] += a * dc * dr
-            g_im[r0 + 1, c0 + 1] += b * dc * dr
-            energy[r0 + 1, c0] += eu0 * ev1
-            energy[r0 + 1, c0 + 1] += eu1 * ev1
+            k += n_cols
+            w = bu0 * dr
+            g_re[k] += a * w
+            g_im[k] += b * w
+            energy[k] += eu0 * ev1
+            w = dc * dr
+            g_re[k + 1] += a * w
+            g_im[k + 1] += b * w
+            energy[k + 1] += eu1 * ev1
         else:
-            ov_re[s, c0] += a * bu0 * dr
-            ov_im[s, c0] += b * bu0 * dr
-            ov_re[s, c0 + 1] += a * dc * dr
-            ov_im[s, c0 + 1] += b * dc * dr
-            ov_en[s, c0] += eu0 * ev1
-            ov_en[s, c0 + 1] += eu1 * ev1
+            k = ov0 + c0
+            w = bu0 * dr
+            ov_re[k] += a * w
+            ov_im[k] += b * w
+            ov_en[k] += eu0 * ev1
+            w = dc * dr
+            ov_re[k + 1] += a * w
+            ov_im[k + 1] += b * w
+            ov_en[k + 1] += eu1 * ev1
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
@@ -288,6 +307,14 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
     n_rows = g_re.shape[0]
     n_cols = g_re.shape[1]
     n_strips = strip_rows.shape[0] - 1
+    gf_re = g_re.reshape(-1)
+    gf_im = g_im.reshape(-1)
+    gf_en = energy.reshape(-1)
+    of_re = ov_re.reshape(-1)
+    of_im = ov_im.reshape(-1)
+    of_en = ov_en.reshape(-1)
+    cross_u = np.float32(cross_uv[0])
+    cross_v = np.float32(cross_uv[1])
     turns_per_m = two_k / (2.0 * np.pi)
     useed = np.uint64(seed)
     for s in nb.prange(n_strips):
@@ -325,14 +352,14 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
                         _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2,
                                   grid_kind, grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
                                   tmp, fc, fr, re, im, w2)
-                        _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im, energy,
-                                 ov_re, ov_im, ov_en, s)
+                        _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf_re, gf_im, gf_en,
+                                 of_re, of_im, of_en, s)
                         n = 0
         if n > 0:
             _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
                       grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, tmp, fc, fr, re, im, w2)
-            _scatter(n, fc, fr, re, im, w2, cross_uv, r_begin, r_end, n_cols, g_re, g_im, energy,
-                     ov_re, ov_im, ov_en, s)
+            _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf_re, gf_im, gf_en,
+                     of_re, of_im, of_en, s)
     for s in range(n_strips):
         r = strip_rows[s + 1]
         if r >= n_rows:
