@@ -4,7 +4,7 @@ One frame (``Renderer.render``):
 1. every scatterer of the elevation slab is splatted, with its elevation weight and carrier phase,
    onto the *beam grid* (rows: range, columns: beam lines) sampled at the PSF's Nyquist rate, not
    at the output pixel size (``render.speckle``);
-2. the in-plane PSF is applied by separable Gaussian filtering (OpenCV) to the complex echo, the
+2. the in-plane PSF is applied by separable Gaussian filtering (``psf_filter``) to the complex echo, the
    local scatterer energy with the squared kernel, and the speckle is normalised by it (fully
    developed at any scatterer density);
 3. the echo is resampled to the output pixels (bilinear; scan conversion for a convex probe);
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numba as nb
 import numpy as np
 import pinocchio as pin
@@ -27,14 +26,13 @@ import pinocchio as pin
 from .geometry import intersect_line_plane, pixel_from_metric
 from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
-from .imaging import (add_point_echoes, compose_intensity, log_compress, log_table, normalise_speckle,
-                      resample_bilinear)
+from .imaging import add_point_echoes, form_bmode, form_bmode_linear, log_table, psf_filter
 from .speckle import slab_cells, splat_scatterers
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
 _DB_PER_NEPER = 20.0 / np.log(10.0)
-_NOISE_BANK_FACTOR = 2
+_NOISE_BANK_FACTOR = 4  # the noise bank holds 4 frames' worth of samples per channel
 
 
 @dataclass(frozen=True)
@@ -129,8 +127,6 @@ class Renderer:
         self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
         self.kernel_lat = _gaussian_kernel(sig_k[0])
         self.kernel_ax = _gaussian_kernel(sig_k[1])
-        self._kernels_lat = (self.kernel_lat, self.kernel_lat, self.kernel_lat**2)
-        self._kernels_ax = (self.kernel_ax, self.kernel_ax, self.kernel_ax**2)
         # Scatterer density: `scatterers_per_cell` per resolution cell (FWHM box).
         res_cell = probe.axial_fwhm_m * probe.lateral_fwhm_m * probe.elevation_fwhm_m
         self.cell_m = float((res_cell / medium.scatterers_per_cell) ** (1.0 / 3.0))
@@ -146,15 +142,22 @@ class Renderer:
         self._f = [np.zeros((rows, cols), np.float32) for _ in range(3)]
         self._overflow = [np.zeros((n_strips, cols), np.float32) for _ in range(3)]
         h, w = probe.height_px, probe.width_px
-        self._out = [np.zeros((h, w), np.float32) for _ in range(2)]  # speckle resampled to pixels
         self._zero_noise = [np.zeros((h, w), np.float32) for _ in range(2)]
-        self._unit_gain = np.ones((h, w), np.float32)
         self._refl = np.zeros((h, w), np.float32)
+        self._refl_box = np.zeros(4, np.int64)  # rows r0:r1, cols c0:c1 where _refl may be non-zero
         self._e2 = np.zeros((h, w), np.float32)
         self._speckle_gain = np.ones((h, w), np.float32)
         self._shadow = np.ones((h, w), np.float32)  # speckle gain x acoustic shadows of this frame
         self._build_output_maps()
         self._build_row_gains()
+        if probe.geometry == "linear":  # separable maps and gains: one value per pixel row or column
+            self._form_args = (form_bmode_linear,
+                               (self._row0[:, 0].copy(), self._col0[0].copy(), self._frac_row[:, 0].copy(),
+                                self._frac_col[0].copy()),
+                               (self.echo_gain[:, 0].copy(), self.noise_gain[:, 0].copy()))
+        else:
+            self._form_args = (form_bmode, (self._row0, self._col0, self._frac_row, self._frac_col),
+                               (self.echo_gain, self.noise_gain))
         self._noise_bank = None
         self.energy_mean = 1.0
         self.tissue_rms = 1.0
@@ -249,7 +252,7 @@ class Renderer:
         p = self.probe
         rng = np.random.default_rng([self.scene.medium.seed, 0xA015E])
         rms = self.tissue_rms * 10 ** (p.noise_db / 20.0)
-        shape = (2, p.height_px * _NOISE_BANK_FACTOR, p.width_px * _NOISE_BANK_FACTOR)
+        shape = (2, p.height_px * p.width_px * _NOISE_BANK_FACTOR)
         self._noise_bank = (rng.standard_normal(shape) * (rms / np.sqrt(2.0))).astype(np.float32)
 
     # --- per frame --------------------------------------------------------------------------------
@@ -275,10 +278,10 @@ class Renderer:
 
     def _speckle(self, R: np.ndarray, t: np.ndarray, normalise: bool = True):
         """Tissue speckle of the slab seen from ``p_s = R p_0 + t`` (``^sR_0``, ``^st_0``, contiguous),
-        resampled to the output pixels in ``_out``.
+        on the beam grid in ``_f``.
 
-        Beam grid: splat (``_g``), PSF filtering (``_f``: echo with the kernel, energy with the
-        kernel squared), normalisation (skipped when calibrating the energy), resampling."""
+        Splat (``_g``), PSF filtering (``_f``: echo with the kernel, energy with the kernel
+        squared), normalisation (skipped when calibrating the energy)."""
         boxes = self._strip_boxes()
         axes, lo, hi = slab_cells(R, t, self.cell_m, boxes)
         splat_scatterers(
@@ -288,22 +291,22 @@ class Renderer:
             self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
             boxes, axes, lo, hi, self.regions,
         )
-        for src, dst, kl, ka in zip(self._g, self._f, self._kernels_lat, self._kernels_ax):
-            cv2.sepFilter2D(src, cv2.CV_32F, kl, ka, dst=dst, borderType=cv2.BORDER_CONSTANT)
-        if normalise:
-            normalise_speckle(self._f[0], self._f[1], self._f[2], self.energy_mean)
-        resample_bilinear(self._f[0], self._f[1], self._row0, self._col0, self._frac_col, self._frac_row,
-                          *self._out)
+        psf_filter(*self._g, self.kernel_lat, self.kernel_ax, self.energy_mean, normalise, *self._f)
 
-    def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False) -> np.ndarray:
-        """Gains, noise, reflectors and log compression of the current speckle; returns the 8-bit
-        frame and leaves the intensity in ``_e2``.  ``calibrating``: no noise, unit echo gain."""
+    def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False,
+              keep_intensity: bool = False) -> np.ndarray:
+        """Scan conversion of the speckle in ``_f``, gains, noise, reflectors and log compression;
+        returns the 8-bit frame.  ``keep_intensity``: leave the intensity in ``_e2``.
+        ``calibrating``: no noise, unit echo gain (and the intensity kept)."""
         nz = self._zero_noise if calibrating else self._noise(frame_index)
-        gain = self._unit_gain if calibrating else self.echo_gain
-        compose_intensity(self._out[0], self._out[1], speckle_level, self._shadow, self._refl, gain, nz[0], nz[1],
-                          self.noise_gain, self._e2)
+        kernel, maps, (echo_gain, noise_gain) = self._form_args
+        if calibrating:
+            echo_gain = np.ones_like(echo_gain)
         img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
-        return log_compress(self._e2.view(np.uint32), self._log_table, self._fov_u8, img)
+        kernel(self._f[0], self._f[1], *maps, speckle_level, self._shadow, self._refl, self._refl_box, echo_gain,
+               nz[0], nz[1], noise_gain, self._log_table, self._fov_u8, img, self._e2, keep_intensity or calibrating)
+        self._refl_box[:] = 0
+        return img
 
     def render(self, wMs: pin.SE3, frame_index: int = 0, with_envelope: bool = False) -> Frame:
         """Render the B-mode frame seen by the probe at pose ``wMs`` (probe frame F_s to world F_0)."""
@@ -319,7 +322,7 @@ class Renderer:
         truth = self.ground_truth(wMs)
         touched = self._apply_shadows(truth)
         self._add_reflectors(R, t)
-        img = self._form(level, frame_index)
+        img = self._form(level, frame_index, keep_intensity=with_envelope)
         for window in touched:
             self._shadow[window] = self._speckle_gain[window]
         env = None
@@ -329,11 +332,13 @@ class Renderer:
         return Frame(int(frame_index), img, truth, wMs.copy(), env)
 
     def _noise(self, frame_index: int) -> np.ndarray:
+        """Electronic noise of frame ``frame_index``: (H, W) C-contiguous windows of the flat noise bank
+        at a random offset (contiguous, so that the per-pixel pass vectorises)."""
         p = self.probe
-        rng = np.random.default_rng([self.scene.medium.seed, 0x401CE, int(frame_index)])
-        r0 = int(rng.integers(0, self._noise_bank.shape[1] - p.height_px + 1))
-        c0 = int(rng.integers(0, self._noise_bank.shape[2] - p.width_px + 1))
-        return [self._noise_bank[k, r0:r0 + p.height_px, c0:c0 + p.width_px] for k in range(2)]
+        n = p.height_px * p.width_px
+        off = int(np.random.default_rng([self.scene.medium.seed, 0x401CE, int(frame_index)]).integers(
+            0, self._noise_bank.shape[1] - n + 1))
+        return [self._noise_bank[k, off:off + n].reshape(p.height_px, p.width_px) for k in range(2)]
 
     # --- reflectors -----------------------------------------------------------------------------
     def _grid_coords(self, xs, ys):
@@ -435,6 +440,10 @@ class Renderer:
         inv = self.grid_step / self.sigma_grid
         add_point_echoes(self._refl, self.map_u, self.map_v, px[:, 0].copy(), px[:, 1].copy(), pu, pv,
                          amp.astype(np.float64), inv[0], inv[1], half, p.geometry == "linear")
+        lo = np.floor(px.min(axis=0) - half) - 1
+        hi = np.floor(px.max(axis=0) + half) + 2
+        self._refl_box[:] = [np.clip(lo[1], 0, p.height_px), np.clip(hi[1], 0, p.height_px),
+                             np.clip(lo[0], 0, p.width_px), np.clip(hi[0], 0, p.width_px)]
 
     def _plane_samples(self, plane, R, t):
         """A flat interface: its cuts at several elevations z_j, weighted by the beam profile, each

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["add_point_echoes", "compose_intensity", "log_compress", "log_table", "normalise_speckle",
-           "resample_bilinear"]
+__all__ = ["add_point_echoes", "form_bmode", "form_bmode_linear", "log_table", "psf_filter"]
 
 
 @nb.njit(inline="always")
@@ -77,74 +76,156 @@ def log_table(scale: float, offset: float) -> np.ndarray:
     return np.clip(np.round(g), 0, 255).astype(np.uint8)
 
 
-@nb.njit(parallel=True, fastmath=True, cache=True)
-def normalise_speckle(re, im, energy, energy_mean):
-    """``re, im *= sqrt(energy_mean / energy)`` in place (beam grid, float32 (rows, cols) each).
+@nb.njit(inline="always")
+def _axpy(y, a, x, n):
+    """``y[:n] += a x[:n]`` on 1-D views (written so that it vectorises)."""
+    for c in range(n):
+        y[c] += a * x[c]
 
-    Conditional on the scatterer positions the PSF-filtered echo is circular Gaussian with variance
-    ``energy`` (the w^2-weighted scatterer count seen through |PSF|^2); dividing by its square root
-    leaves circular Gaussian speckle of constant variance: fully developed (Rayleigh) speckle
-    whatever the scatterer density, with the grain and the world-fixed pattern unchanged.
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def psf_filter(g_re, g_im, g_en, k_lat, k_ax, energy_mean, normalise, f_re, f_im, f_en):
+    """In-plane PSF of the splatted beam grid, and the speckle normalisation (float32 (rows, cols)).
+
+    ``f = k_ax (x) k_lat * g`` (separable, zero outside the grid; lateral kernel along the
+    columns, axial along the rows) for the echo ``g_re + j g_im``; the energy ``g_en`` with the
+    squared kernels.  ``normalise``: then ``f_re, f_im *= sqrt(energy_mean / f_en)``: conditional
+    on the scatterer positions the filtered echo is circular Gaussian with variance ``f_en`` (the
+    w^2-weighted scatterer count seen through |PSF|^2); dividing by its square root leaves
+    circular Gaussian speckle of constant variance: fully developed (Rayleigh) speckle whatever
+    the scatterer density, with the grain and the world-fixed pattern unchanged.
     """
+    rows, cols = g_re.shape
+    nl = k_lat.shape[0]
+    na = k_ax.shape[0]
+    hl = nl // 2
+    ha = na // 2
     sm = np.float32(np.sqrt(energy_mean))
     floor = np.float32(1e-3 * energy_mean)
-    for r in nb.prange(re.shape[0]):
-        for c in range(re.shape[1]):
-            g = sm / np.sqrt(max(energy[r, c], floor))
-            re[r, c] *= g
-            im[r, c] *= g
-    return re
+    n_chunks = min(rows, 32)
+    for ch in nb.prange(n_chunks):
+        v_re = np.zeros(cols + 2 * hl, np.float32)  # one row after the axial pass, zero-padded
+        v_im = np.zeros(cols + 2 * hl, np.float32)
+        v_en = np.zeros(cols + 2 * hl, np.float32)
+        vc_re = v_re[hl:hl + cols]
+        vc_im = v_im[hl:hl + cols]
+        vc_en = v_en[hl:hl + cols]
+        for r in range((ch * rows) // n_chunks, ((ch + 1) * rows) // n_chunks):
+            vc_re[:] = 0.0
+            vc_im[:] = 0.0
+            vc_en[:] = 0.0
+            for t in range(na):
+                rr = r + t - ha
+                if 0 <= rr < rows:
+                    _axpy(vc_re, k_ax[t], g_re[rr], cols)
+                    _axpy(vc_im, k_ax[t], g_im[rr], cols)
+                    _axpy(vc_en, k_ax[t] * k_ax[t], g_en[rr], cols)
+            o_re = f_re[r]
+            o_im = f_im[r]
+            o_en = f_en[r]
+            o_re[:] = 0.0
+            o_im[:] = 0.0
+            o_en[:] = 0.0
+            for t in range(nl):
+                _axpy(o_re, k_lat[t], v_re[t:t + cols], cols)
+                _axpy(o_im, k_lat[t], v_im[t:t + cols], cols)
+                _axpy(o_en, k_lat[t] * k_lat[t], v_en[t:t + cols], cols)
+            if normalise:
+                for c in range(cols):
+                    g = sm / np.sqrt(max(o_en[c], floor))
+                    o_re[c] *= g
+                    o_im[c] *= g
+    return f_re
+
+
+@nb.njit(inline="always")
+def _finish_row(r, x, y, e2, table, fov, out_img, out_e2, keep_e2):
+    """Envelope and log compression of one output row: ``e2 = x^2 + y^2``,
+    ``out_img[r] = table[bits(e2) >> 16]`` (see :func:`log_table`), 0 outside ``fov``."""
+    w = x.shape[0]
+    for c in range(w):
+        e2[c] = x[c] * x[c] + y[c] * y[c]
+    if keep_e2:
+        for c in range(w):
+            out_e2[r, c] = e2[c]
+    bits = e2.view(np.uint32)
+    for c in range(w):
+        out_img[r, c] = table[bits[c] >> 16] * fov[r, c]
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def compose_intensity(re, im, level, speckle_gain, refl, echo_gain, noise_re, noise_im, noise_gain, out_e2):
-    """Echo intensity per output pixel (float32 (H, W) arrays).
+def form_bmode(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
+               noise_re, noise_im, noise_gain, table, fov, out_img, out_e2, keep_e2):
+    """Scan conversion, gains, noise, envelope and log compression in one pass over the output pixels.
 
-    ``echo = (speckle * level * speckle_gain + refl) * echo_gain + noise * noise_gain`` with the
-    speckle ``re + j im`` (normalised, resampled), ``level`` the medium's scatterer level (linear),
-    ``speckle_gain`` = interpolation gain x acoustic shadows, ``refl`` the reflector echoes (reset to 0 as read), ``echo_gain``
-    attenuation and TGC, ``noise_gain`` TGC on the electronic noise; ``out_e2 = |echo|^2``.
+    Per output pixel (r, c) (all maps (H, W), C-contiguous): the speckle ``f_re + j f_im`` (beam
+    grid, normalised) is read bilinearly at grid rows ``row0 + {0, 1}``, columns ``col0 + {0, 1}``,
+    fractional offsets ``frac_row, frac_col``;
+    ``echo = (speckle level speckle_gain + refl) echo_gain + noise noise_gain`` with ``level`` the
+    medium's scatterer level (linear), ``speckle_gain`` the interpolation gain x acoustic shadows,
+    ``refl`` the reflector echoes (non-zero only inside ``refl_box`` = (r0, r1, c0, c1), reset to 0
+    as read), ``echo_gain`` attenuation and TGC, ``noise_gain`` TGC on the electronic noise;
+    ``out_img = log(|echo|^2)`` by ``table``, 0 outside ``fov``; ``out_e2 = |echo|^2`` when ``keep_e2``.
+    :func:`form_bmode_linear` is the same for a linear array, whose maps and gains are separable.
     """
-    for r in nb.prange(re.shape[0]):
-        for c in range(re.shape[1]):
-            eg = echo_gain[r, c]
-            ng = noise_gain[r, c]
-            g = level * speckle_gain[r, c] * eg
-            x = re[r, c] * g + refl[r, c] * eg + noise_re[r, c] * ng
-            y = im[r, c] * g + noise_im[r, c] * ng
-            refl[r, c] = 0.0
-            out_e2[r, c] = x * x + y * y
-    return out_e2
-
-
-@nb.njit(parallel=True, cache=True)
-def log_compress(e2_bits, table, fov, out_img):
-    """8-bit log compression: ``out_img = table[e2_bits >> 16]`` (uint32 view of the float32
-    intensity, see :func:`log_table`), 0 outside ``fov``."""
-    for r in nb.prange(e2_bits.shape[0]):
-        for c in range(e2_bits.shape[1]):
-            out_img[r, c] = table[e2_bits[r, c] >> 16] * fov[r, c]
+    h, w = out_img.shape
+    n_chunks = min(h, 32)
+    for ch in nb.prange(n_chunks):
+        x = np.empty(w, np.float32)
+        y = np.empty(w, np.float32)
+        e2 = np.empty(w, np.float32)
+        for r in range((ch * h) // n_chunks, ((ch + 1) * h) // n_chunks):
+            for c in range(w):
+                i = row0[r, c]
+                j = col0[r, c]
+                a = frac_col[r, c]
+                b = frac_row[r, c]
+                sre = (1 - b) * ((1 - a) * f_re[i, j] + a * f_re[i, j + 1]) + b * ((1 - a) * f_re[i + 1, j] + a * f_re[i + 1, j + 1])
+                sim = (1 - b) * ((1 - a) * f_im[i, j] + a * f_im[i, j + 1]) + b * ((1 - a) * f_im[i + 1, j] + a * f_im[i + 1, j + 1])
+                g = level * speckle_gain[r, c] * echo_gain[r, c]
+                ng = noise_gain[r, c]
+                x[c] = sre * g + noise_re[r, c] * ng
+                y[c] = sim * g + noise_im[r, c] * ng
+            if refl_box[0] <= r < refl_box[1]:
+                for c in range(refl_box[2], refl_box[3]):
+                    x[c] += refl[r, c] * echo_gain[r, c]
+                    refl[r, c] = 0.0
+            _finish_row(r, x, y, e2, table, fov, out_img, out_e2, keep_e2)
     return out_img
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def resample_bilinear(src_a, src_b, row0, col0, frac_col, frac_row, out_a, out_b):
-    """Bilinear resampling of two beam-grid planes to the output pixels (scan conversion).
-
-    Output pixel (r, c) reads grid samples ``row0[r, c] + {0, 1}``, ``col0[r, c] + {0, 1}`` with
-    fractional offsets ``frac_row``, ``frac_col`` (precomputed from the pixel -> grid map; indices
-    already clipped inside the grid).
-    """
-    for r in nb.prange(out_a.shape[0]):
-        for c in range(out_a.shape[1]):
-            i = row0[r, c]
-            j = col0[r, c]
-            a = frac_col[r, c]
-            b = frac_row[r, c]
-            w00 = (1 - a) * (1 - b)
-            w01 = a * (1 - b)
-            w10 = (1 - a) * b
-            w11 = a * b
-            out_a[r, c] = w00 * src_a[i, j] + w01 * src_a[i, j + 1] + w10 * src_a[i + 1, j] + w11 * src_a[i + 1, j + 1]
-            out_b[r, c] = w00 * src_b[i, j] + w01 * src_b[i, j + 1] + w10 * src_b[i + 1, j] + w11 * src_b[i + 1, j + 1]
-    return out_a
+def form_bmode_linear(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
+                      noise_re, noise_im, noise_gain, table, fov, out_img, out_e2, keep_e2):
+    """:func:`form_bmode` for a linear array: the grid row and the gains depend on the pixel row
+    only (``row0, frac_row, echo_gain, noise_gain``: (H,)), the grid column on the pixel column
+    only (``col0, frac_col``: (W,)); each output row first interpolates its two grid rows."""
+    h, w = out_img.shape
+    gc = f_re.shape[1]
+    n_chunks = min(h, 32)
+    for ch in nb.prange(n_chunks):
+        x = np.empty(w, np.float32)
+        y = np.empty(w, np.float32)
+        e2 = np.empty(w, np.float32)
+        l_re = np.empty(gc, np.float32)
+        l_im = np.empty(gc, np.float32)
+        for r in range((ch * h) // n_chunks, ((ch + 1) * h) // n_chunks):
+            i = row0[r]
+            b = frac_row[r]
+            eg = echo_gain[r]
+            ng = noise_gain[r]
+            for j in range(gc):
+                l_re[j] = (1 - b) * f_re[i, j] + b * f_re[i + 1, j]
+                l_im[j] = (1 - b) * f_im[i, j] + b * f_im[i + 1, j]
+            for c in range(w):
+                j = col0[c]
+                a = frac_col[c]
+                g = level * speckle_gain[r, c] * eg
+                x[c] = ((1 - a) * l_re[j] + a * l_re[j + 1]) * g + noise_re[r, c] * ng
+                y[c] = ((1 - a) * l_im[j] + a * l_im[j + 1]) * g + noise_im[r, c] * ng
+            if refl_box[0] <= r < refl_box[1]:
+                for c in range(refl_box[2], refl_box[3]):
+                    x[c] += refl[r, c] * eg
+                    refl[r, c] = 0.0
+            _finish_row(r, x, y, e2, table, fov, out_img, out_e2, keep_e2)
+    return out_img
