@@ -293,18 +293,17 @@ class Renderer:
         )
         psf_filter(*self._g, self.kernel_lat, self.kernel_ax, self.energy_mean, normalise, *self._f)
 
-    def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False,
-              keep_intensity: bool = False) -> np.ndarray:
+    def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False) -> np.ndarray:
         """Scan conversion of the speckle in ``_f``, gains, noise, reflectors and log compression;
-        returns the 8-bit frame.  ``keep_intensity``: leave the intensity in ``_e2``.
-        ``calibrating``: no noise, unit echo gain (and the intensity kept)."""
+        returns the 8-bit frame and leaves the intensity in ``_e2``.  ``calibrating``: no noise,
+        unit echo gain."""
         nz = self._zero_noise if calibrating else self._noise(frame_index)
         kernel, maps, (echo_gain, noise_gain) = self._form_args
         if calibrating:
             echo_gain = np.ones_like(echo_gain)
         img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
         kernel(self._f[0], self._f[1], *maps, speckle_level, self._shadow, self._refl, self._refl_box, echo_gain,
-               nz[0], nz[1], noise_gain, self._log_table, self._fov_u8, img, self._e2, keep_intensity or calibrating)
+               nz[0], nz[1], noise_gain, self._log_table, self._fov_u8, img, self._e2)
         self._refl_box[:] = 0
         return img
 
@@ -322,7 +321,7 @@ class Renderer:
         truth = self.ground_truth(wMs)
         touched = self._apply_shadows(truth)
         self._add_reflectors(R, t)
-        img = self._form(level, frame_index, keep_intensity=with_envelope)
+        img = self._form(level, frame_index)
         for window in touched:
             self._shadow[window] = self._speckle_gain[window]
         env = None
@@ -380,10 +379,12 @@ class Renderer:
             s_lo, s_hi = max(s_lo, 0.0), min(s_hi, ln.length_m)
         if not s_hi > s_lo:
             return None
-        # samples close enough that their images are 0.3 PSF sigma apart in the plane and their
-        # elevations 0.3 beam sigma apart: a line across the plane needs far fewer than one in it
+        # samples whose images are <= 0.8 PSF sigma apart in the plane and whose elevations are
+        # <= 0.8 beam sigma apart: a sum of Gaussians spaced by 0.8 sigma is flat to
+        # 2 exp(-2 pi^2 / 0.8^2) ~ 1e-13 (Poisson summation), and a line across the plane needs
+        # far fewer samples than one lying in it
         sig_ip = min(self.sigma_ax, self.probe.lateral_fwhm_m / FWHM_PER_SIGMA)
-        step = 0.3 * min(sig_ip / max(np.hypot(u[0], u[1]), 1e-9), self.sigma_el / max(abs(u[2]), 1e-9))
+        step = 0.8 * min(sig_ip / max(np.hypot(u[0], u[1]), 1e-9), self.sigma_el / max(abs(u[2]), 1e-9))
         n = int(min(max(np.ceil((s_hi - s_lo) / step), 1), 20000))
         s = s_lo + (np.arange(n) + 0.5) * (s_hi - s_lo) / n
         return m[None, :] + s[:, None] * u[None, :], (s_hi - s_lo) / n, u

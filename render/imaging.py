@@ -138,24 +138,9 @@ def psf_filter(g_re, g_im, g_en, k_lat, k_ax, energy_mean, normalise, f_re, f_im
     return f_re
 
 
-@nb.njit(inline="always")
-def _finish_row(r, x, y, e2, table, fov, out_img, out_e2, keep_e2):
-    """Envelope and log compression of one output row: ``e2 = x^2 + y^2``,
-    ``out_img[r] = table[bits(e2) >> 16]`` (see :func:`log_table`), 0 outside ``fov``."""
-    w = x.shape[0]
-    for c in range(w):
-        e2[c] = x[c] * x[c] + y[c] * y[c]
-    if keep_e2:
-        for c in range(w):
-            out_e2[r, c] = e2[c]
-    bits = e2.view(np.uint32)
-    for c in range(w):
-        out_img[r, c] = table[bits[c] >> 16] * fov[r, c]
-
-
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def form_bmode(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
-               noise_re, noise_im, noise_gain, table, fov, out_img, out_e2, keep_e2):
+               noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
     """Scan conversion, gains, noise, envelope and log compression in one pass over the output pixels.
 
     Per output pixel (r, c) (all maps (H, W), C-contiguous): the speckle ``f_re + j f_im`` (beam
@@ -165,67 +150,82 @@ def form_bmode(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, 
     medium's scatterer level (linear), ``speckle_gain`` the interpolation gain x acoustic shadows,
     ``refl`` the reflector echoes (non-zero only inside ``refl_box`` = (r0, r1, c0, c1), reset to 0
     as read), ``echo_gain`` attenuation and TGC, ``noise_gain`` TGC on the electronic noise;
-    ``out_img = log(|echo|^2)`` by ``table``, 0 outside ``fov``; ``out_e2 = |echo|^2`` when ``keep_e2``.
-    :func:`form_bmode_linear` is the same for a linear array, whose maps and gains are separable.
+    ``out_e2 = |echo|^2``, ``out_img = table[bits(out_e2) >> 16]`` (see :func:`log_table`), 0
+    outside ``fov``.  :func:`form_bmode_linear` is the same for a linear array, whose maps and
+    gains are separable.
     """
     h, w = out_img.shape
-    n_chunks = min(h, 32)
-    for ch in nb.prange(n_chunks):
-        x = np.empty(w, np.float32)
-        y = np.empty(w, np.float32)
-        e2 = np.empty(w, np.float32)
-        for r in range((ch * h) // n_chunks, ((ch + 1) * h) // n_chunks):
-            for c in range(w):
-                i = row0[r, c]
-                j = col0[r, c]
-                a = frac_col[r, c]
-                b = frac_row[r, c]
-                sre = (1 - b) * ((1 - a) * f_re[i, j] + a * f_re[i, j + 1]) + b * ((1 - a) * f_re[i + 1, j] + a * f_re[i + 1, j + 1])
-                sim = (1 - b) * ((1 - a) * f_im[i, j] + a * f_im[i, j + 1]) + b * ((1 - a) * f_im[i + 1, j] + a * f_im[i + 1, j + 1])
-                g = level * speckle_gain[r, c] * echo_gain[r, c]
-                ng = noise_gain[r, c]
-                x[c] = sre * g + noise_re[r, c] * ng
-                y[c] = sim * g + noise_im[r, c] * ng
-            if refl_box[0] <= r < refl_box[1]:
-                for c in range(refl_box[2], refl_box[3]):
-                    x[c] += refl[r, c] * echo_gain[r, c]
+    bits = out_e2.view(np.uint32)
+    for r in nb.prange(h):
+        for c in range(w):
+            i = row0[r, c]
+            j = col0[r, c]
+            a = frac_col[r, c]
+            b = frac_row[r, c]
+            sre = (1 - b) * ((1 - a) * f_re[i, j] + a * f_re[i, j + 1]) + b * ((1 - a) * f_re[i + 1, j] + a * f_re[i + 1, j + 1])
+            sim = (1 - b) * ((1 - a) * f_im[i, j] + a * f_im[i, j + 1]) + b * ((1 - a) * f_im[i + 1, j] + a * f_im[i + 1, j + 1])
+            eg = echo_gain[r, c]
+            ng = noise_gain[r, c]
+            g = level * speckle_gain[r, c] * eg
+            x = sre * g + noise_re[r, c] * ng
+            y = sim * g + noise_im[r, c] * ng
+            out_e2[r, c] = x * x + y * y
+        if refl_box[0] <= r < refl_box[1]:  # reflector echoes: add them before the envelope
+            for c in range(refl_box[2], refl_box[3]):
+                if refl[r, c] != 0.0:
+                    i = row0[r, c]
+                    j = col0[r, c]
+                    a = frac_col[r, c]
+                    b = frac_row[r, c]
+                    sre = (1 - b) * ((1 - a) * f_re[i, j] + a * f_re[i, j + 1]) + b * ((1 - a) * f_re[i + 1, j] + a * f_re[i + 1, j + 1])
+                    sim = (1 - b) * ((1 - a) * f_im[i, j] + a * f_im[i, j + 1]) + b * ((1 - a) * f_im[i + 1, j] + a * f_im[i + 1, j + 1])
+                    eg = echo_gain[r, c]
+                    ng = noise_gain[r, c]
+                    g = level * speckle_gain[r, c] * eg
+                    x = sre * g + refl[r, c] * eg + noise_re[r, c] * ng
+                    y = sim * g + noise_im[r, c] * ng
                     refl[r, c] = 0.0
-            _finish_row(r, x, y, e2, table, fov, out_img, out_e2, keep_e2)
+                    out_e2[r, c] = x * x + y * y
+        for c in range(w):
+            out_img[r, c] = table[bits[r, c] >> 16] * fov[r, c]
     return out_img
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def form_bmode_linear(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
-                      noise_re, noise_im, noise_gain, table, fov, out_img, out_e2, keep_e2):
+                      noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
     """:func:`form_bmode` for a linear array: the grid row and the gains depend on the pixel row
     only (``row0, frac_row, echo_gain, noise_gain``: (H,)), the grid column on the pixel column
     only (``col0, frac_col``: (W,)); each output row first interpolates its two grid rows."""
     h, w = out_img.shape
     gc = f_re.shape[1]
-    n_chunks = min(h, 32)
-    for ch in nb.prange(n_chunks):
-        x = np.empty(w, np.float32)
-        y = np.empty(w, np.float32)
-        e2 = np.empty(w, np.float32)
+    bits = out_e2.view(np.uint32)
+    for r in nb.prange(h):
+        i = row0[r]
+        b = frac_row[r]
+        eg = echo_gain[r]
+        ng = noise_gain[r]
         l_re = np.empty(gc, np.float32)
         l_im = np.empty(gc, np.float32)
-        for r in range((ch * h) // n_chunks, ((ch + 1) * h) // n_chunks):
-            i = row0[r]
-            b = frac_row[r]
-            eg = echo_gain[r]
-            ng = noise_gain[r]
-            for j in range(gc):
-                l_re[j] = (1 - b) * f_re[i, j] + b * f_re[i + 1, j]
-                l_im[j] = (1 - b) * f_im[i, j] + b * f_im[i + 1, j]
-            for c in range(w):
+        for j in range(gc):
+            l_re[j] = (1 - b) * f_re[i, j] + b * f_re[i + 1, j]
+            l_im[j] = (1 - b) * f_im[i, j] + b * f_im[i + 1, j]
+        for c in range(w):
+            j = col0[c]
+            a = frac_col[c]
+            g = level * speckle_gain[r, c] * eg
+            x = ((1 - a) * l_re[j] + a * l_re[j + 1]) * g + noise_re[r, c] * ng
+            y = ((1 - a) * l_im[j] + a * l_im[j + 1]) * g + noise_im[r, c] * ng
+            out_e2[r, c] = x * x + y * y
+        if refl_box[0] <= r < refl_box[1]:  # recompute the pixels under reflector echoes with them added
+            for c in range(refl_box[2], refl_box[3]):
                 j = col0[c]
                 a = frac_col[c]
                 g = level * speckle_gain[r, c] * eg
-                x[c] = ((1 - a) * l_re[j] + a * l_re[j + 1]) * g + noise_re[r, c] * ng
-                y[c] = ((1 - a) * l_im[j] + a * l_im[j + 1]) * g + noise_im[r, c] * ng
-            if refl_box[0] <= r < refl_box[1]:
-                for c in range(refl_box[2], refl_box[3]):
-                    x[c] += refl[r, c] * eg
-                    refl[r, c] = 0.0
-            _finish_row(r, x, y, e2, table, fov, out_img, out_e2, keep_e2)
+                x = ((1 - a) * l_re[j] + a * l_re[j + 1]) * g + refl[r, c] * eg + noise_re[r, c] * ng
+                y = ((1 - a) * l_im[j] + a * l_im[j + 1]) * g + noise_im[r, c] * ng
+                refl[r, c] = 0.0
+                out_e2[r, c] = x * x + y * y
+        for c in range(w):
+            out_img[r, c] = table[bits[r, c] >> 16] * fov[r, c]
     return out_img
