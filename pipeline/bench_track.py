@@ -65,7 +65,9 @@ _PROBE = Probe(width_px=720, height_px=576, pixel_size_m=(1.5e-4, 1.5e-4), cente
                noise_db=-90.0, gain_db=-8.0)
 
 
-def _scene(cond: Condition) -> Scene:
+def _scene(cond: Condition, echo_offset_db: float = 0.0) -> Scene:
+    """The condition's two reflectors in tissue; ``echo_offset_db`` corrects their echo level (see
+    :func:`_calibrated_renderer`)."""
     sx = _PROBE.pixel_size_m[0]
     half = 0.5 * cond.separation_px * sx
     if cond.motion == "crossing":  # lines leaning opposite ways: their crossings meet as the probe moves in z
@@ -74,7 +76,7 @@ def _scene(cond: Condition) -> Scene:
     else:
         dirs = ([0.05, 0.1, 1.0], [-0.05, 0.1, 1.0])
         pts = ([-half, 0.0, 0.0], [half, 0.0, 0.0])
-    echo = cond.contrast_db - _SPECKLE_MEAN_OVER_RMS_DB
+    echo = cond.contrast_db - _SPECKLE_MEAN_OVER_RMS_DB + echo_offset_db
     refl = tuple(Reflector(Line(p, d, f"p{i}"), "jaw" if cond.metal else "string", echo,
                            1e-3 if cond.metal else 2e-4, metal=cond.metal)
                  for i, (p, d) in enumerate(zip(pts, dirs)))
@@ -147,6 +149,30 @@ class _SimpleBlob:
         return out
 
 
+def _calibrated_renderer(cond: Condition) -> Renderer:
+    """A renderer whose echoes peak ``cond.contrast_db`` above the speckle mean, as measured.
+
+    The nominal echo level is that of a point on the plane; an oblique string's echo is smeared
+    over the elevation beam and peaks lower (~1.6 dB for these lines).  The echo alone (the scene
+    in water) and the speckle alone (the tissue without reflectors) are rendered at the first
+    pose, and the echo level is corrected by the difference."""
+    import dataclasses
+
+    scene = _scene(cond)
+    pose = _pose(cond, 0)
+    water = Renderer(_PROBE, dataclasses.replace(scene, medium=dataclasses.replace(scene.medium, background_db=None)))
+    echo = water.render(pose, 0, with_envelope=True)
+    tissue_only = Renderer(_PROBE, dataclasses.replace(scene, reflectors=()))
+    speckle = tissue_only.render(pose, 0, with_envelope=True).envelope
+    peaks, means = [], []
+    for t in echo.truth:
+        x, y = int(round(t.echo_x_px)), int(round(t.echo_y_px))
+        peaks.append(float(echo.envelope[max(y - 3, 0): y + 4, max(x - 4, 0): x + 5].max()))
+        means.append(float(speckle[max(y - 40, 0): y + 41].mean()))
+    measured_db = 20 * np.log10(np.mean(peaks) / np.mean(means))
+    return Renderer(_PROBE, _scene(cond, cond.contrast_db - measured_db))
+
+
 def _renderer_key(cond: Condition) -> tuple:
     """Conditions with the same scene share one renderer."""
     return cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing"
@@ -155,7 +181,7 @@ def _renderer_key(cond: Condition) -> tuple:
 def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
     key = _renderer_key(cond)
     if key not in renderer_cache:
-        renderer_cache[key] = Renderer(_PROBE, _scene(cond))
+        renderer_cache[key] = _calibrated_renderer(cond)
     renderer = renderer_cache[key]
     scores = {name: _Score() for name in ("usvs", "usvs-raw", "simpleblob")}
     first = renderer.render(_pose(cond, 0), 0)

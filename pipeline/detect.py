@@ -161,12 +161,20 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     r = max(1, int(round(config.min_distance_px)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     peaks = (s >= cv2.dilate(s, kernel)) & strong
-    # outside a sector scan (a solid black region, not the scattered zeros of a noise floor) there
-    # are no background statistics: maxima whose background window reaches into it are dropped
+    # a solid black region (outside a sector scan, an acoustic shadow in a blood pool; not the
+    # scattered zeros of a noise floor) has no background statistics: a maximum whose background
+    # window reaches into it takes its background from the rest of the window only
     outside = cv2.erode((img == 0).astype(np.uint8), np.ones((7, 7), np.uint8))
     if outside.any():
         frac = cv2.boxFilter(outside.astype(np.float32), -1, (ksize, ksize), borderType=cv2.BORDER_REFLECT)
-        peaks &= frac < 0.05
+        h, w = img.shape
+        half = ksize // 2
+        for y, x in zip(*np.nonzero(peaks & (frac >= 0.05))):
+            win = (slice(max(y - half, 0), min(y + half + 1, h)), slice(max(x - half, 0), min(x + half + 1, w)))
+            inside = s[win][outside[win] == 0]
+            mu[y, x] = float(np.median(inside)) if inside.size else 255.0
+            dev[y, x] = s[y, x] - mu[y, x]
+            peaks[y, x] = bool(dev[y, x] > min_sigma * sd and dev[y, x] > min_contrast_db * per_db)
     ays, axs = np.nonzero(peaks)  # the strongest maxima anywhere: the rivals of a candidate's blob
     top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]
     ays, axs = ays[top], axs[top]
@@ -177,11 +185,23 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     ys, xs = np.nonzero(peaks)
     score = dev[ys, xs]
     order = np.argsort(-score)[: 2 * max_candidates]
+    nearest = -1  # inside a search window, the maximum nearest its centre (the prediction) is
+    if inner is not None and len(xs):  # always a candidate, however many brighter ones surround it
+        cx, cy = 0.5 * (inner[0] + inner[2] - 1), 0.5 * (inner[1] + inner[3] - 1)
+        j = int(np.argmin((xs - cx) ** 2 + (ys - cy) ** 2))
+        hit = np.nonzero(order == j)[0]
+        if hit.size:
+            nearest = int(hit[0])
+        else:
+            order, nearest = np.append(order, j), len(order)
     ys, xs = ys[order], xs[order]
     dip = 1.0 * per_db  # two maxima are two blobs when the filtered image dips >= 1 dB between them
     reach = 2 * config.window_px
     out: list[Detection] = []
+    n_strongest = 0
     for i in range(len(xs)):
+        if n_strongest >= max_candidates and i != nearest:
+            continue
         xi, yi = int(xs[i]), int(ys[i])
         near = (np.abs(axs - xi) <= reach) & (np.abs(ays - yi) <= reach) & ((axs != xi) | (ays != yi))
         rivals = [(int(x), int(y)) for x, y in zip(axs[near], ays[near]) if _dips(s, xi, yi, int(x), int(y), dip)]
@@ -192,8 +212,7 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
         out.append(det)
-        if len(out) >= max_candidates:
-            break
+        n_strongest += i != nearest
     return out
 
 

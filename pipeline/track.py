@@ -10,12 +10,15 @@ Track state, per point and frame (explicit, never guessed):
 - ``tentative``: seen fewer than ``confirm_hits`` times in a row since it started (a seeded
   point is confirmed by its first detection);
 - ``confirmed``: updated by a measurement this frame;
-- ``coasting``: no measurement this frame, prediction only (covariance grows);
+- ``coasting``: no measurement this frame, prediction only (covariance grows); a coasting point
+  takes a blob in its grown gate only where the blob is likelier the point than clutter (the
+  clutter density being the gate's blob count over its area), so it does not jump onto speckle;
 - ``merged``: two points share one blob: neither is updated by it (the midpoint is never
   reported as both points); the pair keeps its relative motion from before the merge while the
-  blob moves its midpoint, until the blobs separate;
-- ``lost``: coasting for more than ``max_coast`` frames; re-acquired by a detection within
-  ``reacquire_px`` of the last estimate that no other track claims;
+  blob moves its midpoint (and, without a caller's motion, bounds both gates), until the blobs
+  separate;
+- ``lost``: coasting for more than ``max_coast`` frames; re-acquired by the one clear detection
+  within ``reacquire_px`` of the last estimate (two or more there: still lost, never a guess);
 - ``missing``: no usable frame (set by the caller for unreadable frames).
 
 Identities: seeded tracks keep the seed order; automatic initialisation numbers the points by
@@ -95,6 +98,7 @@ class _Track:
         self.kf = kf
         self.hits = 1
         self.misses = 0
+        self.unseen = 0  # frames in a row with no blob at all (coasting; a merged point is seen)
         self.confirmed = confirmed
         self.lost = False
         self.last_det: Detection | None = None
@@ -223,6 +227,7 @@ class Tracker:
         for i, t in enumerate(self.tracks):
             hx = t.kf.x[:2]
             p = t.kf.P[:2, :2]
+            m2s = {}
             for j, d in enumerate(dets):
                 if t.misses > 0 and not d.strong:
                     continue  # a coasting or lost point re-acquires only on a clear blob
@@ -238,9 +243,21 @@ class Tracker:
                     ok = m2 <= cfg.gate_chi2
                     c = m2 + float(np.log(np.linalg.det(s)))  # negative log-likelihood: a wide gate
                     # (a coasting track) does not steal a detection from a sharp one
+                    m2s[j] = m2
                 if ok:
                     cost[i, j] = c
                     in_gate[i, j] = True
+            n_gate = int(in_gate[i].sum())
+            if t.lost and n_gate > 1:
+                cost[i], in_gate[i] = _BIG, False  # ambiguous: a lost point re-acquires only a lone blob
+            elif t.unseen > 0 and n_gate:
+                # a coasting point's gate has grown: a blob in it is taken only where it is likelier
+                # the point than clutter, whose density is the gate's blob count over its area
+                # (the gate holds n blobs; N(nu; S) >= n / (pi chi2 sqrt det S) <=> m2 <= 2 ln(chi2 / 2n))
+                limit = 2.0 * np.log(cfg.gate_chi2 / (2.0 * n_gate))
+                for j, m2 in m2s.items():
+                    if in_gate[i, j] and m2 > limit:
+                        cost[i, j], in_gate[i, j] = _BIG, False
         assigned = {}
         if n_d:
             rows, cols = linear_sum_assignment(cost)
@@ -276,10 +293,20 @@ class Tracker:
             shift = np.array([d.x, d.y]) - mid
             for i in merged:
                 self.tracks[i].kf.x[:2] += shift
+            if motion_px is None and predicted_px is None:
+                # constant-velocity mode: nothing else bounds the pair's gates through the merge; the
+                # blob measures the pair's midpoint, so each point is known to the blob's accuracy
+                # plus half a blob (its unseen place inside the merged echo).  A caller's commanded
+                # motion or scene model moves each point on its own instead.
+                r_pair = self._r(d) + np.eye(2) * (0.5 * cfg.merge_px) ** 2
+                for i in merged:
+                    kf = self.tracks[i].kf
+                    kf.update(kf.x[:2].copy(), R=r_pair)
         out = []
         for i, t in enumerate(self.tracks):
             if i in merged:
                 t.misses = min(t.misses + 1, cfg.max_coast)  # a merged point is not lost: it is seen
+                t.unseen = 0
                 t.hits = 0
                 out.append(self._estimate(t, "merged", None))
                 continue
@@ -291,6 +318,7 @@ class Tracker:
                     t.kf.P[2:, 2:] = np.eye(2) * cfg.init_speed_px**2
                 t.lost = False
                 t.misses = 0
+                t.unseen = 0
                 t.hits += 1
                 t.last_det = d
                 t.raw_xy = np.array([d.x, d.y])
@@ -300,6 +328,7 @@ class Tracker:
                 out.append(self._estimate(t, "confirmed" if t.confirmed else "tentative", d))
             else:
                 t.misses += 1
+                t.unseen += 1
                 t.hits = 0
                 if t.misses > cfg.max_coast:
                     t.lost = True

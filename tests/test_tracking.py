@@ -101,6 +101,58 @@ def test_identities_survive_a_crossing_and_merge_is_reported():
     assert abs(est[0].x - 80.0) < 1.0 and abs(est[1].x - 20.0) < 1.0  # point 0 crossed to the right
 
 
+def test_a_long_merge_keeps_the_gates_a_blob_wide_and_ignores_clutter():
+    """Two points merged for many frames (a slow crossing): the blob measures the pair, so the
+    gates do not grow; bright clutter 40 px away is not taken when they separate (it used to be:
+    the gates had grown to 129 px)."""
+    tr = Tracker(TrackerConfig(n_points=2), seeds=[(40.0, 50.0), (60.0, 50.0)])
+    clutter = Detection(100.0, 90.0, np.eye(2) * 0.01, 25.0, 10, False)
+    for k in range(81):
+        a, b = 40.0 + 0.25 * k, 60.0 - 0.25 * k  # they meet at k = 40 and stay within 5 px for ~20 frames
+        dets = [_det(a, 50.0), _det(b, 50.0)] if abs(a - b) > 3.0 else [_det(0.5 * (a + b), 50.0)]
+        est = tr.update(dets + ([clutter] if k > 30 else []))
+        if est[0].state == "merged":
+            assert all(np.sqrt(e.cov[0, 0]) < 4.0 for e in est)  # a blob wide, not growing
+    assert [e.state for e in est] == ["confirmed", "confirmed"]
+    assert abs(est[0].x - 60.0) < 1.0 and abs(est[1].x - 40.0) < 1.0  # crossed, each on its side
+
+
+def test_a_coasting_point_does_not_jump_onto_clutter():
+    """After its blob fades, a point coasts: in a gate crowded with blobs, none far from the
+    prediction is taken (likelier clutter than the point); its own blob, back, is taken."""
+    tr = Tracker(TrackerConfig(n_points=1), seeds=[(100.0, 100.0)])
+    for k in range(6):
+        tr.update([_det(100.0, 100.0)])
+    clutter = [Detection(100.0 + dx, 100.0 + dy, np.eye(2) * 0.01, 20.0, 10, False)
+               for dx, dy in ((9, 7), (-10, 8), (11, -9), (-8, -10))]
+    states = [tr.update(clutter)[0].state for _ in range(4)]
+    assert states == ["coasting"] * 4
+    est = tr.update(clutter + [_det(100.2, 99.9)])[0]
+    assert est.state == "confirmed" and abs(est.x - 100.2) < 0.5
+
+
+def test_a_lost_point_reacquires_only_an_unambiguous_blob():
+    tr = Tracker(TrackerConfig(n_points=1, max_coast=2), seeds=[(100.0, 100.0)])
+    for k in range(4):
+        tr.update([_det(100.0, 100.0)])
+    for k in range(4):
+        assert tr.update([])[0].state in ("coasting", "lost")
+    two = [_det(120.0, 100.0), _det(80.0, 110.0)]
+    assert tr.update(two)[0].state == "lost"  # two blobs within reach: which one is a guess
+    est = tr.update([_det(112.0, 104.0)])[0]
+    assert est.state != "lost" and abs(est.x - 112.0) < 1.0
+
+
+def test_the_blob_nearest_a_prediction_is_a_candidate_among_brighter_ones():
+    # a faint blob at the window's centre, three bright ones around it: the faint one is found too
+    img = _gaussian_blob_image([(120, 100)], level=110, seed=4)
+    bright = _gaussian_blob_image([(104, 88), (136, 112), (104, 114)], level=230, seed=5)
+    img = np.maximum(img, bright)
+    dets = detect_blobs(img, DetectorConfig(max_per_gate=2), (1.0, 1.0), regions=[(96, 80, 145, 121)])
+    assert any(abs(d.x - 120) < 0.5 and abs(d.y - 100) < 0.5 for d in dets)
+    assert sum(d.contrast_db > 15 for d in dets) == 2  # and the two strongest
+
+
 def test_seeds_are_checked():
     with pytest.raises(ValueError, match="seeds"):
         Tracker(TrackerConfig(n_points=2), seeds=[(1.0, 2.0)])
@@ -251,12 +303,20 @@ def test_track_dicom_cine_with_region_calibration(tmp_path, capsys):
 
 
 def test_sector_border_is_not_a_blob():
-    # a convex scan: tissue-like noise inside a sector, black outside; no blob anywhere
+    # a convex scan: tissue-like noise inside a sector, black outside.  Near the border the local
+    # background window is half black: the border must not make the tissue beside it look like
+    # blobs (a naive local median does: 17x the interior density of maxima, up to 30 dB)
     rng = np.random.default_rng(2)
     img = np.clip(rng.normal(120, 25, (300, 400)), 1, 255).astype(np.uint8)
     yy, xx = np.mgrid[:300, :400]
     inside = (np.abs(np.arctan2(xx - 200, yy + 40)) < 0.6) & (np.hypot(xx - 200, yy + 40) < 330)
     img[~inside] = 0
-    dets = detect_blobs(img, DetectorConfig(), (1.0, 1.0))
-    edge = cv2.dilate((~inside).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
-    assert not any(edge[int(round(d.y)), int(round(d.x))] for d in dets)
+    dets = detect_blobs(img, DetectorConfig(max_candidates=200), (1.0, 1.0))
+    edge = cv2.dilate((~inside).astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool) & inside
+    interior = inside & ~edge
+    assert not any(not inside[int(round(d.y)), int(round(d.x))] for d in dets)
+    on_edge = [d for d in dets if edge[int(round(d.y)), int(round(d.x))]]
+    within = [d for d in dets if interior[int(round(d.y)), int(round(d.x))]]
+    assert within  # the noise's own maxima, the reference
+    assert len(on_edge) / edge.sum() <= 3.0 * len(within) / interior.sum()
+    assert max((d.contrast_db for d in on_edge), default=0.0) <= max(d.contrast_db for d in within) + 1.0
