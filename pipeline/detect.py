@@ -20,6 +20,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .refine import refine_blob
+
 __all__ = ["Detection", "DetectorConfig", "detect_blobs", "estimate_grain_px"]
 
 _LOG_NARROWING = 0.8
@@ -151,9 +153,15 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     # robust background: local median (blobs, pools and shadows do not inflate it) and one robust
     # spread of the filtered speckle around it (1.4826 MAD over the frame)
     ksize = min(background_px or config.background_px, (min(img.shape) - 1) | 1)
-    mu = _local_median(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3))
+    # a solid black region (outside a sector scan, an acoustic shadow in a blood pool; not the
+    # scattered zeros of a noise floor) holds no background: it is left out of every window
+    outside = cv2.erode((img == 0).astype(np.uint8), np.ones((7, 7), np.uint8))
+    mu = _local_median(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3), outside if outside.any() else None)
     dev = s - mu
-    sd = max(1.4826 * float(np.median(np.abs(dev[::2, ::2]))), 1.0)
+    spread = np.abs(dev[::2, ::2])
+    if outside.any():
+        spread = spread[outside[::2, ::2] == 0]
+    sd = max(1.4826 * float(np.median(spread)), 1.0) if spread.size else 1.0
     per_db = 255.0 / config.dynamic_range_db
     strong = (dev > min_sigma * sd) & (dev > min_contrast_db * per_db)
     if not strong.any():
@@ -161,20 +169,6 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     r = max(1, int(round(config.min_distance_px)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     peaks = (s >= cv2.dilate(s, kernel)) & strong
-    # a solid black region (outside a sector scan, an acoustic shadow in a blood pool; not the
-    # scattered zeros of a noise floor) has no background statistics: a maximum whose background
-    # window reaches into it takes its background from the rest of the window only
-    outside = cv2.erode((img == 0).astype(np.uint8), np.ones((7, 7), np.uint8))
-    if outside.any():
-        frac = cv2.boxFilter(outside.astype(np.float32), -1, (ksize, ksize), borderType=cv2.BORDER_REFLECT)
-        h, w = img.shape
-        half = ksize // 2
-        for y, x in zip(*np.nonzero(peaks & (frac >= 0.05))):
-            win = (slice(max(y - half, 0), min(y + half + 1, h)), slice(max(x - half, 0), min(x + half + 1, w)))
-            inside = s[win][outside[win] == 0]
-            mu[y, x] = float(np.median(inside)) if inside.size else 255.0
-            dev[y, x] = s[y, x] - mu[y, x]
-            peaks[y, x] = bool(dev[y, x] > min_sigma * sd and dev[y, x] > min_contrast_db * per_db)
     ays, axs = np.nonzero(peaks)  # the strongest maxima anywhere: the rivals of a candidate's blob
     top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]
     ays, axs = ays[top], axs[top]
@@ -204,11 +198,13 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
             continue
         xi, yi = int(xs[i]), int(ys[i])
         near = (np.abs(axs - xi) <= reach) & (np.abs(ays - yi) <= reach) & ((axs != xi) | (ays != yi))
-        rivals = [(int(x), int(y)) for x, y in zip(axs[near], ays[near]) if _dips(s, xi, yi, int(x), int(y), dip)]
-        det = _refine(f, s, mu, int(xs[i]), int(ys[i]), config, (gx, gy), rivals,
-                      bool(dev[ys[i], xs[i]] > config.min_sigma * sd))
-        if det is None:
+        ok, x, y, vxx, vxy, vyy, area, saturated, contrast_db = refine_blob(
+            f, s, mu, xi, yi, axs[near].astype(np.int64), ays[near].astype(np.int64), config.window_px,
+            config.region_db * per_db, float(gx), float(gy), 3.0 * per_db, config.dynamic_range_db, dip)
+        if not ok:
             continue
+        det = Detection(x, y, np.array([[vxx, vxy], [vxy, vyy]]), contrast_db, area, saturated,
+                        bool(dev[yi, xi] > config.min_sigma * sd))
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
         out.append(det)
@@ -216,125 +212,21 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     return out
 
 
-def _axial_segment(prof: np.ndarray, at: int, step: float) -> tuple[int, int]:
-    """The run ``[lo, hi)`` of an axial profile containing index ``at``, the profile cut at every
-    valley it falls into by ``step`` from a peak and climbs out of by ``step`` (echoes stacked
-    along the beam, each with its tail)."""
-    cuts = []
-    peak = valley = float(prof[0])
-    valley_i = 0
-    for i in range(1, len(prof)):
-        v = float(prof[i])
-        if v < valley:
-            valley, valley_i = v, i
-        if peak - valley >= step and v - valley >= step:  # fell and climbed back: a new echo starts
-            cuts.append(valley_i)
-            peak = valley = v
-            valley_i = i
-        elif v > peak and peak - valley < step:  # no valley of note yet: the peak moves up
-            peak = valley = v
-            valley_i = i
-    bounds = [0] + cuts + [len(prof)]
-    for lo, hi in zip(bounds[:-1], bounds[1:]):
-        if lo <= at < hi:
-            return lo, hi
-    return 0, len(prof)
-
-
-def _local_median(u8: np.ndarray, ksize: int) -> np.ndarray:
+def _local_median(u8: np.ndarray, ksize: int, outside: np.ndarray | None = None) -> np.ndarray:
     """Median over a ``ksize`` window (float32).  Wide windows (>= 15 px) are taken on the image
     decimated by 2 and interpolated back: the background varies over far more than 2 px, and a
-    wide median is the detector's most expensive step (4x less work)."""
-    if ksize < 15 or min(u8.shape) < 2 * ksize:
-        return cv2.medianBlur(u8, ksize).astype(np.float32)
-    small = cv2.medianBlur(np.ascontiguousarray(u8[::2, ::2]), (ksize // 2) | 1)
+    wide median is the detector's most expensive step (4x less work).  ``outside`` (non-zero):
+    pixels left out of every window, replaced by a checkerboard of 0 and 255 (as many below as
+    above every other value: the median of the rest is unchanged, to within one pixel's rank)."""
+    decimate = not (ksize < 15 or min(u8.shape) < 2 * ksize)
+    src = np.ascontiguousarray(u8[::2, ::2]) if decimate else u8
+    if outside is not None:
+        mask = outside[::2, ::2] if decimate else outside
+        board = ((np.add.outer(np.arange(src.shape[0]), np.arange(src.shape[1])) % 2) * 255).astype(np.uint8)
+        src = np.where(mask > 0, board, src)
+    if not decimate:
+        return cv2.medianBlur(src, ksize).astype(np.float32)
+    small = cv2.medianBlur(src, (ksize // 2) | 1)
     up = cv2.resize(small, (u8.shape[1] + u8.shape[1] % 2, u8.shape[0] + u8.shape[0] % 2),
                     interpolation=cv2.INTER_LINEAR)
     return up[: u8.shape[0], : u8.shape[1]].astype(np.float32)
-
-
-def _dips(s, x0, y0, x1, y1, dip) -> bool:
-    """True when the filtered image falls by at least ``dip`` below the lower of two maxima
-    somewhere on the segment between them (they are two blobs, not one)."""
-    n = max(abs(x1 - x0), abs(y1 - y0))
-    if n < 2:
-        return False
-    k = np.arange(n + 1)
-    vals = s[(y0 + (k * (y1 - y0) + n // 2) // n), (x0 + (k * (x1 - x0) + n // 2) // n)]
-    return bool(vals.min() < min(vals[0], vals[-1]) - dip)
-
-
-def _refine(f, s, mu, xc, yc, cfg: DetectorConfig, grain, rivals=(), strong=True) -> Detection | None:
-    """Weighted centroid of the blob at the maximum (xc, yc); pixels nearer (in grain units) to a
-    rival maximum, separated from this one by a dip, belong to the rival's blob."""
-    grain_y = grain[1]
-    h, w = f.shape
-    win = cfg.window_px
-    x0, x1 = max(xc - win, 0), min(xc + win + 1, w)
-    y0, y1 = max(yc - win, 0), min(yc + win + 1, h)
-    patch = s[y0:y1, x0:x1]
-    peak = float(s[yc, xc])
-    mask = patch >= peak - cfg.region_db * 255.0 / cfg.dynamic_range_db
-    xx1 = np.arange(x0, x1, dtype=np.float64)[None, :]
-    yy1 = np.arange(y0, y1, dtype=np.float64)[:, None]
-    if rivals:
-        gx_, gy_ = max(grain[0], 0.5), max(grain[1], 0.5)
-        own = ((xx1 - xc) / gx_) ** 2 + ((yy1 - yc) / gy_) ** 2
-        for rx, ry in rivals:
-            mask &= own <= ((xx1 - rx) / gx_) ** 2 + ((yy1 - ry) / gy_) ** 2
-    mask = mask.astype(np.uint8)
-    n, labels = cv2.connectedComponents(mask, connectivity=8)
-    lab = labels[yc - y0, xc - x0]
-    if lab == 0:
-        return None
-    region = labels == lab
-    # proximal echo: a blob longer along the beam than an echo, brightest in its top third and
-    # at least 3 dB dimmer in its bottom third (a comet tail of decaying echoes below a metal jaw)
-    # is cut to its first echo; a smooth streak (an oblique string) is kept whole
-    raw = f[y0:y1, x0:x1]
-    rows = np.nonzero(region.any(axis=1))[0]
-    long_blob = rows.size and rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5)
-    if long_blob:
-        prof = np.where(region, raw, -np.inf)[rows[0]: rows[-1] + 1].max(axis=1)  # axial profile
-        # a second echo below a comet tail (another jaw): the axial profile falls by >= 3 dB along the
-        # tail and rises again by >= 3 dB; the blob is cut at that valley and this maximum keeps its part
-        seg_lo, seg_hi = _axial_segment(prof, yc - y0 - rows[0], 3.0 * 255.0 / cfg.dynamic_range_db)
-        if seg_lo > 0 or seg_hi < len(prof):
-            keep = np.zeros_like(region)
-            keep[rows[0] + seg_lo: rows[0] + seg_hi] = True
-            region &= keep
-            rows = np.nonzero(region.any(axis=1))[0]
-            prof = prof[seg_lo:seg_hi]
-            long_blob = rows[-1] - rows[0] > 6.0 * max(grain_y, 0.5)
-    if long_blob:
-        third = max(len(prof) // 3, 1)
-        decays = prof[:third].mean() - prof[-third:].mean() >= 3.0 * 255.0 / cfg.dynamic_range_db
-        if int(np.argmax(prof)) < third and decays:
-            # first local maximum of the raw axial profile from the top, then its half-maximum width
-            step = 3.0 * 255.0 / cfg.dynamic_range_db
-            best = 0
-            for i in range(1, len(prof)):
-                if prof[i] > prof[best]:
-                    best = i
-                elif prof[i] < prof[best] - step:
-                    break
-            first = int(rows[0]) + best
-            half = max(1.1774 * grain_y, 1.0)
-            keep = np.zeros_like(region)
-            keep[max(int(np.floor(first - half)), 0): int(np.ceil(first + half)) + 1] = True
-            region &= keep
-    per_neper = cfg.dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
-    bg = np.exp(mu[yc, xc] * per_neper)
-    wgt = np.where(region, np.maximum(np.exp(raw * per_neper) - bg, 0.0), 0.0)
-    tot = wgt.sum()
-    if not tot > 0:
-        return None
-    mx = float((wgt * xx1).sum() / tot)
-    my = float((wgt * yy1).sum() / tot)
-    n_eff = tot**2 / max(float((wgt**2).sum()), 1e-30)
-    dx, dy = xx1 - mx, yy1 - my
-    cov = np.array([[(wgt * dx * dx).sum(), (wgt * dx * dy).sum()],
-                    [(wgt * dx * dy).sum(), (wgt * dy * dy).sum()]]) / tot / n_eff
-    cov += np.eye(2) * (1.0 / 12.0) / n_eff  # pixel quantisation
-    contrast_db = (peak - float(mu[yc, xc])) * cfg.dynamic_range_db / 255.0
-    return Detection(mx, my, cov, contrast_db, int(region.sum()), bool(raw[region].max() >= 254.5), strong)

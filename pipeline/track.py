@@ -239,9 +239,11 @@ class Tracker:
                     c = float(nu @ nu)
                 else:
                     s = p + self._r(d)
-                    m2 = float(nu @ np.linalg.solve(s, nu))
+                    det_s = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]  # 2 x 2: closed-form inverse
+                    m2 = float((s[1, 1] * nu[0] ** 2 - (s[0, 1] + s[1, 0]) * nu[0] * nu[1] + s[0, 0] * nu[1] ** 2)
+                               / det_s)
                     ok = m2 <= cfg.gate_chi2
-                    c = m2 + float(np.log(np.linalg.det(s)))  # negative log-likelihood: a wide gate
+                    c = m2 + float(np.log(det_s))  # negative log-likelihood: a wide gate
                     # (a coasting track) does not steal a detection from a sharp one
                     m2s[j] = m2
                 if ok:
