@@ -137,10 +137,10 @@ class Renderer:
         rows, cols = self.grid_shape
         n_strips = 2 * self.n_threads
         self._strip_rows = np.linspace(0, rows - 1, n_strips + 1).round().astype(np.int64)
-        # beam grid: splatted (g_*) and PSF-filtered (f_*) echo, real / imaginary / energy planes
-        self._g = [np.zeros((rows, cols), np.float32) for _ in range(3)]
-        self._f = [np.zeros((rows, cols), np.float32) for _ in range(3)]
-        self._overflow = [np.zeros((n_strips, cols), np.float32) for _ in range(3)]
+        # beam grid: splatted (_g) and PSF-filtered (_f): the complex echo and the scatterer energy
+        self._g = [np.zeros((rows, cols), np.complex64), np.zeros((rows, cols), np.float32)]
+        self._f = [np.zeros((rows, cols), np.complex64), np.zeros((rows, cols), np.float32)]
+        self._overflow = [np.zeros((n_strips, cols), np.complex64), np.zeros((n_strips, cols), np.float32)]
         h, w = probe.height_px, probe.width_px
         self._zero_noise = [np.zeros((h, w), np.float32) for _ in range(2)]
         self._refl = np.zeros((h, w), np.float32)
@@ -218,11 +218,11 @@ class Renderer:
         energy, rho = [], []
         for pose in poses:
             self._speckle(*pose, normalise=False)
-            energy.append(np.mean(self._f[2][inner]))
+            energy.append(np.mean(self._f[1][inner]))
         self.energy_mean = float(np.mean(energy))
         for pose in poses:
             self._speckle(*pose)
-            z = self._f[0][inner] + 1j * self._f[1][inner]
+            z = self._f[0][inner].astype(np.complex128)
             p0 = np.mean(np.abs(z) ** 2)
             rho.append([np.real(np.mean(z[:, 1:] * np.conj(z[:, :-1]))) / p0,
                         np.real(np.mean(z[1:, :] * np.conj(z[:-1, :]))) / p0])
@@ -291,7 +291,8 @@ class Renderer:
             self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
             boxes, axes, lo, hi, self.regions,
         )
-        psf_filter(*self._g, self.kernel_lat, self.kernel_ax, self.energy_mean, normalise, *self._f)
+        psf_filter(self._g[0].view(np.float32), self._g[1], self.kernel_lat, self.kernel_ax, self.energy_mean, normalise,
+                   self._f[0].view(np.float32), self._f[1])
 
     def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False) -> np.ndarray:
         """Scan conversion of the speckle in ``_f``, gains, noise, reflectors and log compression;
@@ -302,7 +303,7 @@ class Renderer:
         if calibrating:
             echo_gain = np.ones_like(echo_gain)
         img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
-        kernel(self._f[0], self._f[1], *maps, speckle_level, self._shadow, self._refl, self._refl_box, echo_gain,
+        kernel(self._f[0].view(np.float32), *maps, speckle_level, self._shadow, self._refl, self._refl_box, echo_gain,
                nz[0], nz[1], noise_gain, self._log_table, self._fov_u8, img, self._e2)
         self._refl_box[:] = 0
         return img

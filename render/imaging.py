@@ -84,18 +84,20 @@ def _axpy(y, a, x, n):
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def psf_filter(g_re, g_im, g_en, k_lat, k_ax, energy_mean, normalise, f_re, f_im, f_en):
-    """In-plane PSF of the splatted beam grid, and the speckle normalisation (float32 (rows, cols)).
+def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
+    """In-plane PSF of the splatted beam grid, and the speckle normalisation.
 
+    ``g_iq, f_iq``: the complex echo as interleaved float32 (rows, 2 cols) (a complex64 grid
+    viewed as float32); ``g_en, f_en``: the energy, float32 (rows, cols).
     ``f = k_ax (x) k_lat * g`` (separable, zero outside the grid; lateral kernel along the
-    columns, axial along the rows) for the echo ``g_re + j g_im``; the energy ``g_en`` with the
-    squared kernels.  ``normalise``: then ``f_re, f_im *= sqrt(energy_mean / f_en)``: conditional
-    on the scatterer positions the filtered echo is circular Gaussian with variance ``f_en`` (the
-    w^2-weighted scatterer count seen through |PSF|^2); dividing by its square root leaves
-    circular Gaussian speckle of constant variance: fully developed (Rayleigh) speckle whatever
-    the scatterer density, with the grain and the world-fixed pattern unchanged.
+    columns, axial along the rows) for the echo; the energy with the squared kernels.
+    ``normalise``: then ``f_iq *= sqrt(energy_mean / f_en)``: conditional on the scatterer
+    positions the filtered echo is circular Gaussian with variance ``f_en`` (the w^2-weighted
+    scatterer count seen through |PSF|^2); dividing by its square root leaves circular Gaussian
+    speckle of constant variance: fully developed (Rayleigh) speckle whatever the scatterer
+    density, with the grain and the world-fixed pattern unchanged.
     """
-    rows, cols = g_re.shape
+    rows, cols = g_en.shape
     nl = k_lat.shape[0]
     na = k_ax.shape[0]
     hl = nl // 2
@@ -104,47 +106,40 @@ def psf_filter(g_re, g_im, g_en, k_lat, k_ax, energy_mean, normalise, f_re, f_im
     floor = np.float32(1e-3 * energy_mean)
     n_chunks = min(rows, 32)
     for ch in nb.prange(n_chunks):
-        v_re = np.zeros(cols + 2 * hl, np.float32)  # one row after the axial pass, zero-padded
-        v_im = np.zeros(cols + 2 * hl, np.float32)
+        v_iq = np.zeros(2 * (cols + 2 * hl), np.float32)  # one row after the axial pass, zero-padded
         v_en = np.zeros(cols + 2 * hl, np.float32)
-        vc_re = v_re[hl:hl + cols]
-        vc_im = v_im[hl:hl + cols]
+        vc_iq = v_iq[2 * hl:2 * (hl + cols)]
         vc_en = v_en[hl:hl + cols]
         for r in range((ch * rows) // n_chunks, ((ch + 1) * rows) // n_chunks):
-            vc_re[:] = 0.0
-            vc_im[:] = 0.0
+            vc_iq[:] = 0.0
             vc_en[:] = 0.0
             for t in range(na):
                 rr = r + t - ha
                 if 0 <= rr < rows:
-                    _axpy(vc_re, k_ax[t], g_re[rr], cols)
-                    _axpy(vc_im, k_ax[t], g_im[rr], cols)
+                    _axpy(vc_iq, k_ax[t], g_iq[rr], 2 * cols)  # the same real kernel on I and Q
                     _axpy(vc_en, k_ax[t] * k_ax[t], g_en[rr], cols)
-            o_re = f_re[r]
-            o_im = f_im[r]
+            o_iq = f_iq[r]
             o_en = f_en[r]
-            o_re[:] = 0.0
-            o_im[:] = 0.0
+            o_iq[:] = 0.0
             o_en[:] = 0.0
             for t in range(nl):
-                _axpy(o_re, k_lat[t], v_re[t:t + cols], cols)
-                _axpy(o_im, k_lat[t], v_im[t:t + cols], cols)
+                _axpy(o_iq, k_lat[t], v_iq[2 * t:2 * (t + cols)], 2 * cols)
                 _axpy(o_en, k_lat[t] * k_lat[t], v_en[t:t + cols], cols)
             if normalise:
                 for c in range(cols):
                     g = sm / np.sqrt(max(o_en[c], floor))
-                    o_re[c] *= g
-                    o_im[c] *= g
-    return f_re
+                    o_iq[2 * c] *= g
+                    o_iq[2 * c + 1] *= g
+    return f_iq
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def form_bmode(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
+def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
                noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
     """Scan conversion, gains, noise, envelope and log compression in one pass over the output pixels.
 
-    Per output pixel (r, c) (all maps (H, W), C-contiguous): the speckle ``f_re + j f_im`` (beam
-    grid, normalised) is read bilinearly at grid rows ``row0 + {0, 1}``, columns ``col0 + {0, 1}``,
+    Per output pixel (r, c) (all maps (H, W), C-contiguous): the speckle ``f_iq`` (beam grid,
+    normalised; interleaved I, Q float32 (rows, 2 cols)) is read bilinearly at grid rows ``row0 + {0, 1}``, columns ``col0 + {0, 1}``,
     fractional offsets ``frac_row, frac_col``;
     ``echo = (speckle level speckle_gain + refl) echo_gain + noise noise_gain`` with ``level`` the
     medium's scatterer level (linear), ``speckle_gain`` the interpolation gain x acoustic shadows,
@@ -162,8 +157,9 @@ def form_bmode(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, 
             j = col0[r, c]
             a = frac_col[r, c]
             b = frac_row[r, c]
-            sre = (1 - b) * ((1 - a) * f_re[i, j] + a * f_re[i, j + 1]) + b * ((1 - a) * f_re[i + 1, j] + a * f_re[i + 1, j + 1])
-            sim = (1 - b) * ((1 - a) * f_im[i, j] + a * f_im[i, j + 1]) + b * ((1 - a) * f_im[i + 1, j] + a * f_im[i + 1, j + 1])
+            q = 2 * j
+            sre = (1 - b) * ((1 - a) * f_iq[i, q] + a * f_iq[i, q + 2]) + b * ((1 - a) * f_iq[i + 1, q] + a * f_iq[i + 1, q + 2])
+            sim = (1 - b) * ((1 - a) * f_iq[i, q + 1] + a * f_iq[i, q + 3]) + b * ((1 - a) * f_iq[i + 1, q + 1] + a * f_iq[i + 1, q + 3])
             eg = echo_gain[r, c]
             ng = noise_gain[r, c]
             g = level * speckle_gain[r, c] * eg
@@ -177,8 +173,9 @@ def form_bmode(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, 
                     j = col0[r, c]
                     a = frac_col[r, c]
                     b = frac_row[r, c]
-                    sre = (1 - b) * ((1 - a) * f_re[i, j] + a * f_re[i, j + 1]) + b * ((1 - a) * f_re[i + 1, j] + a * f_re[i + 1, j + 1])
-                    sim = (1 - b) * ((1 - a) * f_im[i, j] + a * f_im[i, j + 1]) + b * ((1 - a) * f_im[i + 1, j] + a * f_im[i + 1, j + 1])
+                    q = 2 * j
+                    sre = (1 - b) * ((1 - a) * f_iq[i, q] + a * f_iq[i, q + 2]) + b * ((1 - a) * f_iq[i + 1, q] + a * f_iq[i + 1, q + 2])
+                    sim = (1 - b) * ((1 - a) * f_iq[i, q + 1] + a * f_iq[i, q + 3]) + b * ((1 - a) * f_iq[i + 1, q + 1] + a * f_iq[i + 1, q + 3])
                     eg = echo_gain[r, c]
                     ng = noise_gain[r, c]
                     g = level * speckle_gain[r, c] * eg
@@ -192,38 +189,36 @@ def form_bmode(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, 
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def form_bmode_linear(f_re, f_im, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
+def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
                       noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
     """:func:`form_bmode` for a linear array: the grid row and the gains depend on the pixel row
     only (``row0, frac_row, echo_gain, noise_gain``: (H,)), the grid column on the pixel column
     only (``col0, frac_col``: (W,)); each output row first interpolates its two grid rows."""
     h, w = out_img.shape
-    gc = f_re.shape[1]
+    n_iq = f_iq.shape[1]
     bits = out_e2.view(np.uint32)
     for r in nb.prange(h):
         i = row0[r]
         b = frac_row[r]
         eg = echo_gain[r]
         ng = noise_gain[r]
-        l_re = np.empty(gc, np.float32)
-        l_im = np.empty(gc, np.float32)
-        for j in range(gc):
-            l_re[j] = (1 - b) * f_re[i, j] + b * f_re[i + 1, j]
-            l_im[j] = (1 - b) * f_im[i, j] + b * f_im[i + 1, j]
+        l_iq = np.empty(n_iq, np.float32)  # the two grid rows interpolated to this pixel row
+        for q in range(n_iq):
+            l_iq[q] = (1 - b) * f_iq[i, q] + b * f_iq[i + 1, q]
         for c in range(w):
-            j = col0[c]
+            q = 2 * col0[c]
             a = frac_col[c]
             g = level * speckle_gain[r, c] * eg
-            x = ((1 - a) * l_re[j] + a * l_re[j + 1]) * g + noise_re[r, c] * ng
-            y = ((1 - a) * l_im[j] + a * l_im[j + 1]) * g + noise_im[r, c] * ng
+            x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + noise_re[r, c] * ng
+            y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + noise_im[r, c] * ng
             out_e2[r, c] = x * x + y * y
         if refl_box[0] <= r < refl_box[1]:  # recompute the pixels under reflector echoes with them added
             for c in range(refl_box[2], refl_box[3]):
-                j = col0[c]
+                q = 2 * col0[c]
                 a = frac_col[c]
                 g = level * speckle_gain[r, c] * eg
-                x = ((1 - a) * l_re[j] + a * l_re[j + 1]) * g + refl[r, c] * eg + noise_re[r, c] * ng
-                y = ((1 - a) * l_im[j] + a * l_im[j + 1]) * g + noise_im[r, c] * ng
+                x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl[r, c] * eg + noise_re[r, c] * ng
+                y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + noise_im[r, c] * ng
                 refl[r, c] = 0.0
                 out_e2[r, c] = x * x + y * y
         for c in range(w):

@@ -216,13 +216,13 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
 
 
 @nb.njit(fastmath=True, cache=True)
-def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g_re, g_im, energy, ov_re, ov_im,
-             ov_en, s):
+def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g, energy, ov, ov_en, s):
     """Bilinear splat of generated scatterers onto the rows ``r_begin .. r_end - 1`` this strip owns.
 
-    ``g_*``: the grid planes flattened (rows * cols), ``ov_*``: the overflow rows flattened
-    (strips * cols).  All arithmetic stays in float32 with flat indices: mixing in float64 or 2-D
-    indexing made this loop 2x slower."""
+    ``g`` (complex64), ``energy`` (float32): the grid planes flattened (rows * cols); ``ov``,
+    ``ov_en``: the overflow rows flattened (strips * cols).  Float32 arithmetic with flat indices,
+    the echo one complex store per corner: mixing in float64, 2-D indexing or separate real and
+    imaginary planes made this loop 2-3x slower."""
     f32 = np.float32
     one = f32(1.0)
     xu_f = one - cross_u
@@ -249,47 +249,34 @@ def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g_
         eu1 = e2 * (dc - xu)
         ev0 = bv0 - xv
         ev1 = dr - xv
-        a = re[i]
-        b = im[i]
+        z = np.complex64(complex(re[i], im[i]))
         k = r0 * n_cols + c0
-        w = bu0 * bv0
-        g_re[k] += a * w
-        g_im[k] += b * w
+        g[k] += z * (bu0 * bv0)
         energy[k] += eu0 * ev0
-        w = dc * bv0
-        g_re[k + 1] += a * w
-        g_im[k + 1] += b * w
+        g[k + 1] += z * (dc * bv0)
         energy[k + 1] += eu1 * ev0
         if r0 + 1 < r_end:
             k += n_cols
-            w = bu0 * dr
-            g_re[k] += a * w
-            g_im[k] += b * w
+            g[k] += z * (bu0 * dr)
             energy[k] += eu0 * ev1
-            w = dc * dr
-            g_re[k + 1] += a * w
-            g_im[k + 1] += b * w
+            g[k + 1] += z * (dc * dr)
             energy[k + 1] += eu1 * ev1
         else:
             k = ov0 + c0
-            w = bu0 * dr
-            ov_re[k] += a * w
-            ov_im[k] += b * w
+            ov[k] += z * (bu0 * dr)
             ov_en[k] += eu0 * ev1
-            w = dc * dr
-            ov_re[k + 1] += a * w
-            ov_im[k + 1] += b * w
+            ov[k + 1] += z * (dc * dr)
             ov_en[k + 1] += eu1 * ev1
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, trans, cell_m, seed,
+def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
                      half_thickness_m, inv_two_sigma_el2, grid_kind, grid_origin, grid_inv_step,
                      apex_y_m, two_k, cross_uv, boxes, axes, lo, hi, region_params):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
-    Grid: ``g_re, g_im, energy`` float32 (rows, cols), rows = range samples.  Each scatterer adds
-    ``w a exp(-2j k r)`` to ``g_re + j g_im`` (w: elevation weight, a: complex amplitude, r: range)
+    Grid: the echo ``g`` complex64 and ``energy`` float32 (rows, cols), rows = range samples.  Each
+    scatterer adds ``w a exp(-2j k r)`` to ``g`` (w: elevation weight, a: complex amplitude, r: range)
     with bilinear weights b, and ``w^2`` to ``energy`` with the weights ``b - d (1 - d) (1 - C)``
     per axis (d: fractional offset, ``C = cross_uv``): filtered by |kernel|^2, ``energy`` is then
     the conditional variance of the filtered echo, because for a Gaussian kernel
@@ -304,14 +291,12 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
     (u = x, v = y), 1 sector (u = beam angle about (0, apex_y_m), v = range).
     ``region_params``: (n, 8) ellipsoids in F_0: centre (3), semi-axes (3), amplitude factor, 0.
     """
-    n_rows = g_re.shape[0]
-    n_cols = g_re.shape[1]
+    n_rows = g.shape[0]
+    n_cols = g.shape[1]
     n_strips = strip_rows.shape[0] - 1
-    gf_re = g_re.reshape(-1)
-    gf_im = g_im.reshape(-1)
+    gf = g.reshape(-1)
     gf_en = energy.reshape(-1)
-    of_re = ov_re.reshape(-1)
-    of_im = ov_im.reshape(-1)
+    of = ov.reshape(-1)
     of_en = ov_en.reshape(-1)
     cross_u = np.float32(cross_uv[0])
     cross_v = np.float32(cross_uv[1])
@@ -322,12 +307,10 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
         r_end = strip_rows[s + 1]
         for r in range(r_begin, r_end):
             for c in range(n_cols):
-                g_re[r, c] = 0.0
-                g_im[r, c] = 0.0
+                g[r, c] = 0.0
                 energy[r, c] = 0.0
         for c in range(n_cols):
-            ov_re[s, c] = 0.0
-            ov_im[s, c] = 0.0
+            ov[s, c] = 0.0
             ov_en[s, c] = 0.0
         cells = np.empty((3, _BATCH), np.int64)
         tmp = np.empty((7, _BATCH), np.float32)
@@ -352,26 +335,22 @@ def splat_scatterers(g_re, g_im, energy, ov_re, ov_im, ov_en, strip_rows, rot, t
                         _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2,
                                   grid_kind, grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
                                   tmp, fc, fr, re, im, w2)
-                        _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf_re, gf_im, gf_en,
-                                 of_re, of_im, of_en, s)
+                        _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf, gf_en, of, of_en, s)
                         n = 0
         if n > 0:
             _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
                       grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, tmp, fc, fr, re, im, w2)
-            _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf_re, gf_im, gf_en,
-                     of_re, of_im, of_en, s)
+            _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf, gf_en, of, of_en, s)
     for s in range(n_strips):
         r = strip_rows[s + 1]
         if r >= n_rows:
             continue
         if s == n_strips - 1:  # the last grid row is owned by no strip: it holds only overflow
             for c in range(n_cols):
-                g_re[r, c] = ov_re[s, c]
-                g_im[r, c] = ov_im[s, c]
+                g[r, c] = ov[s, c]
                 energy[r, c] = ov_en[s, c]
         else:
             for c in range(n_cols):
-                g_re[r, c] += ov_re[s, c]
-                g_im[r, c] += ov_im[s, c]
+                g[r, c] += ov[s, c]
                 energy[r, c] += ov_en[s, c]
-    return g_re
+    return g
