@@ -125,57 +125,90 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         return _detect(img, config, grain, config.min_sigma, config.min_contrast_db, config.max_candidates)
     h, w = img.shape
     margin = config.gate_background_px // 2 + config.window_px + 2
-    out: list[Detection] = []
+    wins = []  # the windows, clipped to the frame, and their crops with the background margin
     for x0, y0, x1, y1 in regions:
         x0, y0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
         x1, y1 = min(int(np.ceil(x1)), w), min(int(np.ceil(y1)), h)
-        if x1 <= x0 or y1 <= y0:
-            continue
-        cx0, cy0 = max(x0 - margin, 0), max(y0 - margin, 0)
-        crop = img[cy0: min(y1 + margin, h), cx0: min(x1 + margin, w)]
-        inner = (x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0)
-        for d in _detect(crop, config, grain, config.gate_min_sigma, config.gate_min_contrast_db, config.max_per_gate,
-                         inner, config.gate_background_px):
-            x, y = d.x + cx0, d.y + cy0
-            if x0 <= x < x1 and y0 <= y < y1 and not any((x - o.x) ** 2 + (y - o.y) ** 2 < config.min_distance_px**2 for o in out):
-                strong = d.contrast_db >= config.min_contrast_db and d.strong
-                out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated, strong))
+        if x1 > x0 and y1 > y0:
+            wins.append(((x0, y0, x1, y1), (max(x0 - margin, 0), max(y0 - margin, 0), min(x1 + margin, w),
+                                            min(y1 + margin, h))))
+    out: list[Detection] = []
+    for group in _overlapping(wins):  # windows whose crops overlap share one pass over their union
+        cx0, cy0 = min(c[0] for _, c in group), min(c[1] for _, c in group)
+        cx1, cy1 = max(c[2] for _, c in group), max(c[3] for _, c in group)
+        shifted = [tuple((x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0) for x0, y0, x1, y1 in pair) for pair in group]
+        found = _detect(img[cy0:cy1, cx0:cx1], config, grain, config.gate_min_sigma, config.gate_min_contrast_db,
+                        config.max_per_gate, shifted, config.gate_background_px)
+        for ((x0, y0, x1, y1), _), dets in zip(group, found):
+            for d in dets:
+                x, y = d.x + cx0, d.y + cy0
+                if x0 <= x < x1 and y0 <= y < y1 and not any((x - o.x) ** 2 + (y - o.y) ** 2 < config.min_distance_px**2
+                                                             for o in out):
+                    strong = d.contrast_db >= config.min_contrast_db and d.strong
+                    out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated, strong))
     out.sort(key=lambda d: -d.contrast_db)
     return out
 
 
+def _overlapping(wins):
+    """The windows grouped so that crops that overlap (directly or through others) are together."""
+    groups = []
+    for win in wins:
+        joined = [g for g in groups if any(win[1][0] < c[2] and c[0] < win[1][2] and win[1][1] < c[3] and c[1] < win[1][3]
+                                           for _, c in g)]
+        merged = [win] + [x for g in joined for x in g]
+        groups = [g for g in groups if not any(g is j for j in joined)] + [merged]
+    return groups
+
+
 def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float], min_sigma: float,
-            min_contrast_db: float, max_candidates: int, inner=None, background_px=None) -> list[Detection]:
-    """Candidates of ``img`` (maxima inside ``inner`` = (x0, y0, x1, y1) only, when given)."""
+            min_contrast_db: float, max_candidates: int, windows=None, background_px=None):
+    """Candidates of ``img``: a list of detections; with ``windows`` (pairs of a search window and
+    its crop, (x0, y0, x1, y1) each, in ``img``'s pixels) one list per window, of the maxima inside
+    it (``max_candidates`` per window), the speckle spread taken over the window's own crop."""
     gx, gy = grain
     f = img.astype(np.float32)
     s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, 0.5), sigmaY=max(gy, 0.5), borderType=cv2.BORDER_REFLECT)
     # robust background: local median (blobs, pools and shadows do not inflate it) and one robust
-    # spread of the filtered speckle around it (1.4826 MAD over the frame)
+    # spread of the filtered speckle around it (1.4826 MAD over the frame or the crop)
     ksize = min(background_px or config.background_px, (min(img.shape) - 1) | 1)
     # a solid black region (outside a sector scan, an acoustic shadow in a blood pool; not the
     # scattered zeros of a noise floor) holds no background: it is left out of every window
     outside = cv2.erode((img == 0).astype(np.uint8), np.ones((7, 7), np.uint8))
     mu = _local_median(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3), outside if outside.any() else None)
     dev = s - mu
-    spread = np.abs(dev[::2, ::2])
-    if outside.any():
-        spread = spread[outside[::2, ::2] == 0]
-    sd = max(1.4826 * float(np.median(spread)), 1.0) if spread.size else 1.0
-    per_db = 255.0 / config.dynamic_range_db
-    strong = (dev > min_sigma * sd) & (dev > min_contrast_db * per_db)
-    if not strong.any():
-        return []
     r = max(1, int(round(config.min_distance_px)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    peaks = (s >= cv2.dilate(s, kernel)) & strong
-    ays, axs = np.nonzero(peaks)  # the strongest maxima anywhere: the rivals of a candidate's blob
-    top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]
-    ays, axs = ays[top], axs[top]
-    if inner is not None:
-        keep = np.zeros_like(peaks)
-        keep[inner[1]: inner[3], inner[0]: inner[2]] = True
-        peaks &= keep
+    maxima = s >= cv2.dilate(s, kernel)
+    per_db = 255.0 / config.dynamic_range_db
+    h, w = img.shape
+    out = []
+    for inner, crop in windows or [(None, (0, 0, w, h))]:
+        x0, y0, x1, y1 = crop
+        spread = np.abs(dev[y0:y1:2, x0:x1:2])
+        if outside.any():
+            spread = spread[outside[y0:y1:2, x0:x1:2] == 0]
+        sd = max(1.4826 * float(np.median(spread)), 1.0) if spread.size else 1.0
+        peaks = np.zeros_like(maxima)
+        sub = (slice(y0, y1), slice(x0, x1))
+        peaks[sub] = maxima[sub] & (dev[sub] > min_sigma * sd) & (dev[sub] > min_contrast_db * per_db)
+        ays, axs = np.nonzero(peaks)  # the strongest maxima of the crop: the rivals of a candidate's blob
+        top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]
+        ays, axs = ays[top], axs[top]
+        if inner is not None:
+            keep = np.zeros_like(peaks)
+            keep[inner[1]: inner[3], inner[0]: inner[2]] = True
+            peaks &= keep
+        out.append(_refine_candidates(peaks, inner, f, s, mu, dev, sd, axs, ays, config, grain, max_candidates, per_db)
+                   if peaks.any() else [])
+    return out[0] if windows is None else out
+
+
+def _refine_candidates(peaks, inner, f, s, mu, dev, sd, axs, ays, config, grain, max_candidates, per_db):
+    """Refined blobs at the strongest ``max_candidates`` maxima of ``peaks`` (and, inside a
+    search window ``inner``, at the maximum nearest its centre); ``axs, ays``: the strongest
+    maxima of the whole crop, the rivals of a candidate's blob."""
+    gx, gy = grain
     ys, xs = np.nonzero(peaks)
     score = dev[ys, xs]
     order = np.argsort(-score)[: 2 * max_candidates]

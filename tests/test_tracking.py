@@ -153,6 +153,23 @@ def test_the_blob_nearest_a_prediction_is_a_candidate_among_brighter_ones():
     assert sum(d.contrast_db > 15 for d in dets) == 2  # and the two strongest
 
 
+def test_overlapping_search_windows_share_one_pass():
+    from pipeline.detect import _overlapping
+
+    wins = [((10, 10, 20, 20), (0, 0, 40, 40)), ((30, 10, 40, 20), (20, 0, 60, 40)), ((200, 10, 210, 20), (180, 0, 230, 40))]
+    groups = _overlapping(wins)
+    assert sorted(len(g) for g in groups) == [1, 2]
+    # two blobs whose windows' crops overlap: each is found in its own window, as when alone
+    c = [(60.3, 80.6), (92.7, 84.2)]
+    img = _gaussian_blob_image(c, seed=9)
+    both = detect_blobs(img, DetectorConfig(), (1.0, 1.0), regions=[(50, 70, 71, 91), (82, 74, 103, 95)])
+    for (cx, cy), region in zip(c, [(50, 70, 71, 91), (82, 74, 103, 95)]):
+        alone = detect_blobs(img, DetectorConfig(), (1.0, 1.0), regions=[region])
+        d = min(both, key=lambda d: (d.x - cx) ** 2 + (d.y - cy) ** 2)
+        assert np.hypot(d.x - cx, d.y - cy) < 0.15
+        assert min(np.hypot(a.x - d.x, a.y - d.y) for a in alone) < 1e-6
+
+
 def test_seeds_are_checked():
     with pytest.raises(ValueError, match="seeds"):
         Tracker(TrackerConfig(n_points=2), seeds=[(1.0, 2.0)])
