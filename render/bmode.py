@@ -391,9 +391,13 @@ class Renderer:
         return m[None, :] + s[:, None] * u[None, :], (s_hi - s_lo) / n, u
 
     def _reflector_points(self, R, t):
-        """All reflector echo points of the frame: probe-frame x, y (m) and real amplitudes."""
+        """All reflector echo points of the frame: probe-frame x, y (m), real amplitudes, and each
+        point's comet tail down the beam (count, spacing (m), amplitude ratio per echo).  With a
+        linear array the beam runs down the columns and the tails are left to the echo kernel;
+        otherwise they are expanded into points (count 0)."""
         level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)
-        xs, ys, amps = [], [], []
+        xs, ys, amps, tails = [], [], [], []
+        kernel_tails = self.probe.geometry == "linear"
         for refl in self.scene.reflectors:
             got = self._line_samples(refl, R, t)
             if got is None:
@@ -410,19 +414,24 @@ class Renderer:
             x0 = pts[:, 0] - off * bx
             y0 = pts[:, 1] - off * by
             xs.append(x0), ys.append(y0), amps.append(amp)
+            # reverberation inside the metal: a comet tail of echoes along the beam, below it
+            ratio = 10 ** (-refl.reverb_decay_db / 20.0)
+            if refl.metal and kernel_tails:
+                tails.append(np.tile([refl.reverb_count, refl.reverb_spacing_m, ratio], (len(x0), 1)))
+                continue
+            tails.append(np.zeros((len(x0), 3)))
             if refl.metal:
-                # reverberation inside the metal: a comet tail of echoes along the beam, below it
                 for j in range(1, refl.reverb_count + 1):
                     d = j * refl.reverb_spacing_m
-                    xs.append(x0 + d * bx), ys.append(y0 + d * by)
-                    amps.append(amp * 10 ** (-refl.reverb_decay_db * j / 20.0))
+                    xs.append(x0 + d * bx), ys.append(y0 + d * by), amps.append(amp * ratio**j)
+                    tails.append(np.zeros((len(x0), 3)))
         for plane in self.scene.planes:
             got = self._plane_samples(plane, R, t)
             if got is not None:
-                xs.append(got[0]), ys.append(got[1]), amps.append(got[2])
+                xs.append(got[0]), ys.append(got[1]), amps.append(got[2]), tails.append(np.zeros((len(got[0]), 3)))
         if not xs:
             return None
-        return np.concatenate(xs), np.concatenate(ys), np.concatenate(amps)
+        return np.concatenate(xs), np.concatenate(ys), np.concatenate(amps), np.concatenate(tails)
 
     def _echo_offset_m(self, refl: Reflector) -> float:
         """Distance up the beam from a reflector's axis to where its echo is centred (m)."""
@@ -432,18 +441,23 @@ class Renderer:
         got = self._reflector_points(R, t)
         if got is None:
             return
-        x, y, amp = got
+        x, y, amp, tail = got
         p = self.probe
         px = pixel_from_metric(np.stack([x, y], axis=1), p.center_px, p.pixel_size_m)
+        tail_n = tail[:, 0].astype(np.int64)
+        tail_px, tail_v = tail[:, 1] / p.pixel_size_m[1], tail[:, 1] / self.grid_step[1]  # down the rows (linear)
         pu, pv = self._grid_coords(x, y)
         lat_m = p.lateral_fwhm_m if p.geometry == "linear" else p.angular_fwhm_rad * (p.depth_m + p.convex_radius_m)
         half = np.array([3.2 * lat_m / FWHM_PER_SIGMA / p.pixel_size_m[0],
                          3.2 * self.sigma_ax / p.pixel_size_m[1]]) + 1.0
         inv = self.grid_step / self.sigma_grid
         add_point_echoes(self._refl, self.map_u, self.map_v, px[:, 0].copy(), px[:, 1].copy(), pu, pv,
-                         amp.astype(np.float64), inv[0], inv[1], half, p.geometry == "linear")
+                         amp.astype(np.float64), inv[0], inv[1], half, p.geometry == "linear", tail_n, tail_px,
+                         tail_v, tail[:, 2].copy())
+        end = px.copy()
+        end[:, 1] += tail_n * tail_px
         lo = np.floor(px.min(axis=0) - half) - 1
-        hi = np.floor(px.max(axis=0) + half) + 2
+        hi = np.floor(end.max(axis=0) + half) + 2
         self._refl_box[:] = [np.clip(lo[1], 0, p.height_px), np.clip(hi[1], 0, p.height_px),
                              np.clip(lo[0], 0, p.width_px), np.clip(hi[0], 0, p.width_px)]
 

@@ -22,32 +22,50 @@ def _gaussian_run(out, k0, k1, d0, step, scale):
 
 
 @nb.njit(cache=True)
-def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half_win_px, separable):
+def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half_win_px, separable,
+                     tail_n, tail_px, tail_v, tail_ratio):
     """Add point echoes, imaged through the Gaussian PSF, to the real echo image ``iq`` (H, W).
 
     ``px, py``: pixel position of each point; ``pu, pv``: its beam-grid coordinates; ``amp``: real
     amplitude; ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_su, inv_sv``:
     1 / PSF sigma in beam-grid samples; ``half_win_px``: (2,) half window in pixels (cols, rows).
     ``separable``: the maps are separable (linear array: u depends on the column only, v on the
-    row only), so the PSF factors into one row and one column of exponentials per point.
+    row only), so the PSF factors into one row and one column of exponentials per point; each
+    point then also has a comet tail down the beam (the rows) of ``tail_n`` echoes spaced by
+    ``tail_px`` pixels (``tail_v`` grid samples), each ``tail_ratio`` of the one above: one
+    lateral profile for the whole tail.  (Not separable: tails come as points, ``tail_n`` 0.)
     """
     h = iq.shape[0]
     w = iq.shape[1]
     fu = np.empty(w)
     fv = np.empty(h)
+    run = np.empty(h)
     for i in range(px.shape[0]):
+        n_t = tail_n[i] if separable else 0
         c0 = max(int(px[i] - half_win_px[0]), 0)
         c1 = min(int(px[i] + half_win_px[0]) + 1, w)
         r0 = max(int(py[i] - half_win_px[1]), 0)
-        r1 = min(int(py[i] + half_win_px[1]) + 1, h)
+        r1 = min(int(py[i] + n_t * tail_px[i] + half_win_px[1]) + 1, h)
         if c0 >= c1 or r0 >= r1:
             continue
         a = amp[i]
         if separable:
             du = (map_u[r0, c0] - pu[i]) * inv_su
             _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
-            dv = (map_v[r0, c0] - pv[i]) * inv_sv
-            _gaussian_run(fv, r0, r1, dv, (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0, a)
+            dv_step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
+            for r in range(r0, r1):
+                fv[r] = 0.0
+            scale = a
+            for j in range(n_t + 1):  # the echo, then its tail
+                yj = py[i] + j * tail_px[i]
+                rj0 = max(int(yj - half_win_px[1]), r0)
+                rj1 = min(int(yj + half_win_px[1]) + 1, r1)
+                if rj0 < rj1:
+                    dv = (map_v[rj0, c0] - pv[i] - j * tail_v[i]) * inv_sv
+                    _gaussian_run(run, rj0, rj1, dv, dv_step, scale)
+                    for r in range(rj0, rj1):
+                        fv[r] += run[r]
+                scale *= tail_ratio[i]
             for r in range(r0, r1):
                 g = fv[r]
                 for c in range(c0, c1):
