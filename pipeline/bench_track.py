@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -259,6 +260,13 @@ def _score_frame(sc: _Score, k, est, truth, lost_since, prev_state, owner):
 
 
 def _summary(sc: _Score) -> dict:
+    """Scores of one tracker on one condition (NaN where it never hit a truth point)."""
+    with warnings.catch_warnings():  # a tracker that never hit: NaN scores, not numpy's warnings
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _scores(sc)
+
+
+def _scores(sc: _Score) -> dict:
     e = np.array(sc.errors) if sc.errors else np.array([np.nan])
     dxy = np.array(sc.dxy) if sc.dxy else np.full((1, 2), np.nan)
     px_mm = _PROBE.pixel_size_m[0] * 1e3
