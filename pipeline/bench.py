@@ -31,6 +31,22 @@ def speckle_snr(envelope: np.ndarray, truth, exclude_px: int = 25) -> float:
     return float(vals.mean() / vals.std())
 
 
+def speckle_shift_px(renderer, wMs, shift_px=(7.0, 5.0)) -> np.ndarray:
+    """The speckle's measured shift (px, column/row) when the probe moves in its plane by
+    ``shift_px``: sub-pixel phase correlation (scikit-image) of the two frames' envelopes over the
+    image's central half.  World-fixed speckle moves with the tissue: the answer is ``-shift_px``."""
+    import pinocchio as pin
+    from skimage.registration import phase_cross_correlation
+
+    step = np.array([shift_px[0] * renderer.probe.pixel_size_m[0], shift_px[1] * renderer.probe.pixel_size_m[1], 0.0])
+    a = renderer.render(wMs, 0, with_envelope=True).envelope
+    b = renderer.render(wMs * pin.SE3(np.eye(3), step), 0, with_envelope=True).envelope
+    h, w = a.shape
+    win = (slice(h // 4, 3 * h // 4), slice(w // 4, 3 * w // 4))
+    shift, _, _ = phase_cross_correlation(a[win], b[win], upsample_factor=20)  # (rows, cols): b = a moved by -shift
+    return -np.array([shift[1], shift[0]])
+
+
 def bench_render(scene: str = "strings", frames: int = 200, progress: bool = True) -> dict:
     """Time the renderer on ``scene`` with a tissue speckle background (single process)."""
     from tqdm import tqdm
@@ -53,6 +69,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         times[i] = time.perf_counter() - t0
     rss1 = _rss_mb()
     frame = renderer.render(sc.motion.pose(0), 0, with_envelope=True)
+    shift = speckle_shift_px(renderer, sc.motion.pose(0))
     med = float(np.median(times))
     return {
         "bench": "render",
@@ -67,6 +84,9 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         "target_fps": RENDER_TARGET_FPS,
         "ratio_to_target": (1.0 / med) / RENDER_TARGET_FPS,
         "speckle_snr": speckle_snr(frame.envelope, frame.truth),
+        # the speckle under a (7, 5) px in-plane probe motion: it moves with the tissue, by (-7, -5)
+        "speckle_shift_px": shift.tolist(),
+        "speckle_shift_error_px": float(np.hypot(*(shift - np.array([-7.0, -5.0])))),
         "init_seconds": init_s,
         "memory_growth_mb": rss1 - rss0,
         "beam_grid": list(renderer.grid_shape),

@@ -221,7 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = bsub.add_parser("render", help="renderer speed, speckle statistics and memory",
                         description="Render the default 720x576 string scene with a tissue speckle background "
                                     "and report frames per second (median over frames, single process), "
-                                    "ms per frame, speckle SNR, and memory growth. Target: 200 frames/s.")
+                                    "ms per frame, speckle SNR, the speckle's measured shift under a (7, 5) px "
+                                    "in-plane probe motion (phase correlation), and memory growth. "
+                                    "Target: 200 frames/s.")
     b.add_argument("--frames", type=_positive_int, default=200, help="timed frames (default: 200)")
     b.add_argument("--scene", default="strings", metavar="NAME|PATH", help="scenario (default: strings)")
     _add_output_options(b)
@@ -698,8 +700,9 @@ def _cmd_bench(args) -> int:
               f"{res['threads']} threads): {res['fps']:.1f} frames/s median "
               f"({res['ms_per_frame']:.2f} ms/frame, p95 {res['ms_per_frame_p95']:.2f} ms), "
               f"target {res['target_fps']} -> ratio {res['ratio_to_target']:.2f}; speckle SNR "
-              f"{res['speckle_snr']:.3f} (Rayleigh 1.913); memory growth {res['memory_growth_mb']:.1f} MB "
-              f"over {res['frames']} frames")
+              f"{res['speckle_snr']:.3f} (Rayleigh 1.913); speckle shift under a (7, 5) px probe motion "
+              f"({res['speckle_shift_px'][0]:.2f}, {res['speckle_shift_px'][1]:.2f}) px (tissue: (-7, -5)); "
+              f"memory growth {res['memory_growth_mb']:.1f} MB over {res['frames']} frames")
     return 0
 
 

@@ -103,6 +103,7 @@ def test_demo_and_bench_json(tmp_path, capsys):
         assert key in res
     assert res["image_size"] == [720, 576] and res["fps"] > 0
     assert abs(res["speckle_snr"] - 1.913) < 0.1
+    assert res["speckle_shift_error_px"] < 0.2  # the speckle moved with the tissue, measured to sub-pixel
 
 
 def test_console_script_runs():
