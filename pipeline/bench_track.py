@@ -28,6 +28,7 @@ from .track import Tracker, TrackerConfig
 __all__ = ["Condition", "CONDITIONS", "bench_track", "MATCH_PX"]
 
 MATCH_PX = 3.0  # a reported point within this distance of its truth is a hit
+_CHUNK = 30  # frames rendered ahead of the trackers
 _SPECKLE_MEAN_OVER_RMS_DB = 20 * np.log10(np.sqrt(np.pi) / 2)  # Rayleigh mean / rms = 0.886
 
 
@@ -195,23 +196,28 @@ def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
     lost_since = {name: {} for name in trackers}
     prev_state = {name: {} for name in trackers}
     owner = {name: {} for name in trackers}
-    for k in range(frames):
-        frame = first if k == 0 else renderer.render(_pose(cond, k), k)
-        image = frame.image
-        dropped = cond.dropout_every and k > 0 and k % cond.dropout_every < cond.dropout_len
-        if dropped:  # probe contact lost: a blank (shadowed) frame
-            image = (image // 8).astype(np.uint8)
-        truth = [(t.echo_x_px, t.echo_y_px, t.visible and not dropped) for t in frame.truth]
+    # frames are rendered a chunk ahead, then each tracker runs through the chunk on its own: the
+    # latency is the tracker's alone, not that of the renderer or another tracker evicting its caches
+    for k0 in range(0, frames, _CHUNK):
+        chunk = []
+        for k in range(k0, min(k0 + _CHUNK, frames)):
+            frame = first if k == 0 else renderer.render(_pose(cond, k), k)
+            image = frame.image
+            dropped = cond.dropout_every and k > 0 and k % cond.dropout_every < cond.dropout_len
+            if dropped:  # probe contact lost: a blank (shadowed) frame
+                image = (image // 8).astype(np.uint8)
+            chunk.append((k, image, [(t.echo_x_px, t.echo_y_px, t.visible and not dropped) for t in frame.truth]))
         for name, tr in trackers.items():
-            t0 = time.perf_counter()
-            if name == "simpleblob":
-                est = tr.update(image)
-            else:
-                dets = detect_blobs(image, det_cfg, grain, tr.search_regions())
-                est = [(e.state, e.x, e.y) for e in tr.update(dets)]
             sc = scores[name]
-            sc.latency.append(time.perf_counter() - t0)
-            _score_frame(sc, k, est, truth, lost_since[name], prev_state[name], owner[name])
+            for k, image, truth in chunk:
+                t0 = time.perf_counter()
+                if name == "simpleblob":
+                    est = tr.update(image)
+                else:
+                    dets = detect_blobs(image, det_cfg, grain, tr.search_regions())
+                    est = [(e.state, e.x, e.y) for e in tr.update(dets)]
+                sc.latency.append(time.perf_counter() - t0)
+                _score_frame(sc, k, est, truth, lost_since[name], prev_state[name], owner[name])
     return {name: _summary(sc) | {"_score": sc} for name, sc in scores.items()}
 
 
