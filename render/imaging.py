@@ -151,6 +151,22 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
     return f_iq
 
 
+@nb.njit(inline="always")
+def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re, noise_im,
+                noise_gain, refl):
+    """The echo (I, Q) of output pixel (r, c) for :func:`form_bmode`, ``refl`` its reflector echo."""
+    i = row0[r, c]
+    q = 2 * col0[r, c]
+    a = frac_col[r, c]
+    b = frac_row[r, c]
+    sre = (1 - b) * ((1 - a) * f_iq[i, q] + a * f_iq[i, q + 2]) + b * ((1 - a) * f_iq[i + 1, q] + a * f_iq[i + 1, q + 2])
+    sim = (1 - b) * ((1 - a) * f_iq[i, q + 1] + a * f_iq[i, q + 3]) + b * ((1 - a) * f_iq[i + 1, q + 1] + a * f_iq[i + 1, q + 3])
+    eg = echo_gain[r, c]
+    ng = noise_gain[r, c]
+    g = level * speckle_gain[r, c] * eg
+    return sre * g + refl * eg + noise_re[r, c] * ng, sim * g + noise_im[r, c] * ng
+
+
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
                noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
@@ -171,34 +187,14 @@ def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, 
     bits = out_e2.view(np.uint32)
     for r in nb.prange(h):
         for c in range(w):
-            i = row0[r, c]
-            j = col0[r, c]
-            a = frac_col[r, c]
-            b = frac_row[r, c]
-            q = 2 * j
-            sre = (1 - b) * ((1 - a) * f_iq[i, q] + a * f_iq[i, q + 2]) + b * ((1 - a) * f_iq[i + 1, q] + a * f_iq[i + 1, q + 2])
-            sim = (1 - b) * ((1 - a) * f_iq[i, q + 1] + a * f_iq[i, q + 3]) + b * ((1 - a) * f_iq[i + 1, q + 1] + a * f_iq[i + 1, q + 3])
-            eg = echo_gain[r, c]
-            ng = noise_gain[r, c]
-            g = level * speckle_gain[r, c] * eg
-            x = sre * g + noise_re[r, c] * ng
-            y = sim * g + noise_im[r, c] * ng
+            x, y = _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re,
+                               noise_im, noise_gain, 0.0)
             out_e2[r, c] = x * x + y * y
         if refl_box[0] <= r < refl_box[1]:  # reflector echoes: add them before the envelope
             for c in range(refl_box[2], refl_box[3]):
                 if refl[r, c] != 0.0:
-                    i = row0[r, c]
-                    j = col0[r, c]
-                    a = frac_col[r, c]
-                    b = frac_row[r, c]
-                    q = 2 * j
-                    sre = (1 - b) * ((1 - a) * f_iq[i, q] + a * f_iq[i, q + 2]) + b * ((1 - a) * f_iq[i + 1, q] + a * f_iq[i + 1, q + 2])
-                    sim = (1 - b) * ((1 - a) * f_iq[i, q + 1] + a * f_iq[i, q + 3]) + b * ((1 - a) * f_iq[i + 1, q + 1] + a * f_iq[i + 1, q + 3])
-                    eg = echo_gain[r, c]
-                    ng = noise_gain[r, c]
-                    g = level * speckle_gain[r, c] * eg
-                    x = sre * g + refl[r, c] * eg + noise_re[r, c] * ng
-                    y = sim * g + noise_im[r, c] * ng
+                    x, y = _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain,
+                                       noise_re, noise_im, noise_gain, refl[r, c])
                     refl[r, c] = 0.0
                     out_e2[r, c] = x * x + y * y
         for c in range(w):
