@@ -69,7 +69,8 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         times[i] = time.perf_counter() - t0
     rss1 = _rss_mb()
     frame = renderer.render(sc.motion.pose(0), 0, with_envelope=True)
-    shift = speckle_shift_px(renderer, sc.motion.pose(0))
+    probe_move_px = (7.0, 5.0)
+    shift = speckle_shift_px(renderer, sc.motion.pose(0), probe_move_px)
     med = float(np.median(times))
     return {
         "bench": "render",
@@ -84,9 +85,9 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         "target_fps": RENDER_TARGET_FPS,
         "ratio_to_target": (1.0 / med) / RENDER_TARGET_FPS,
         "speckle_snr": speckle_snr(frame.envelope, frame.truth),
-        # the speckle under a (7, 5) px in-plane probe motion: it moves with the tissue, by (-7, -5)
+        # the speckle under an in-plane probe motion: it moves with the tissue, by minus the motion
         "speckle_shift_px": shift.tolist(),
-        "speckle_shift_error_px": float(np.hypot(*(shift - np.array([-7.0, -5.0])))),
+        "speckle_shift_error_px": float(np.hypot(*(shift + np.array(probe_move_px)))),
         "init_seconds": init_s,
         "memory_growth_mb": rss1 - rss0,
         "beam_grid": list(renderer.grid_shape),
