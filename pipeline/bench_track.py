@@ -192,7 +192,7 @@ def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
                 "usvs-raw": Tracker(TrackerConfig(2, kalman=False), seeds),
                 "simpleblob": _SimpleBlob(2, seeds)}
     grain = estimate_grain_px(first.image)
-    det_cfg = DetectorConfig()
+    det_cfg = DetectorConfig(metal_echoes=cond.metal)  # as a user tracking instrument jaws would set it
     lost_since = {name: {} for name in trackers}
     prev_state = {name: {} for name in trackers}
     owner = {name: {} for name in trackers}

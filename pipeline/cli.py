@@ -199,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-kalman", action="store_true", help="report the raw associated detections (no smoothing)")
     p.add_argument("--grain", type=float, nargs=2, default=None, metavar=("SX", "SY"),
                    help="speckle grain sigma in pixels (default: estimated from the first frame)")
+    p.add_argument("--metal", action="store_true",
+                   help="the points are metal echoes (instrument jaws): a reverberation tail's first echo is "
+                        "located by its leading edge, which the tail does not pull down the beam")
     _add_output_options(p)
 
     p = sub.add_parser("view", help="open a Rerun recording (native viewer, web viewer, or a headless screenshot)",
@@ -556,7 +559,7 @@ def _cmd_track(args) -> int:
         pixel = (args.pixel_size[0], args.pixel_size[-1])
     tracker = Tracker(TrackerConfig(n_points=args.points, kalman=not args.no_kalman),
                       seeds=_parse_seeds(args.seed, args.points))
-    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None)
+    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=args.metal)
     writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence")
     recorder = Recorder(args.rrd) if args.rrd else None
     try:

@@ -44,6 +44,8 @@ class DetectorConfig:
     min_distance_px: float = 3.0
     max_candidates: int = 12
     dynamic_range_db: float = 60.0
+    interference_db: float = 6.0  # contrast at which speckle moves a blob's centroid by one grain
+    metal_echoes: bool = False  # the features are metal (jaws): a comet tail's first echo by its leading edge
 
     def __post_init__(self):
         if self.background_px < 5 or self.background_px % 2 == 0:
@@ -233,11 +235,15 @@ def _refine_candidates(peaks, inner, f, s, mu, dev, sd, axs, ays, config, grain,
         near = (np.abs(axs - xi) <= reach) & (np.abs(ays - yi) <= reach) & ((axs != xi) | (ays != yi))
         ok, x, y, vxx, vxy, vyy, area, saturated, contrast_db = refine_blob(
             f, s, mu, xi, yi, axs[near].astype(np.int64), ays[near].astype(np.int64), config.window_px,
-            config.region_db * per_db, float(gx), float(gy), 3.0 * per_db, config.dynamic_range_db, dip)
+            config.region_db * per_db, float(gx), float(gy), 3.0 * per_db, config.dynamic_range_db, dip,
+            config.metal_echoes)
         if not ok:
             continue
-        det = Detection(x, y, np.array([[vxx, vxy], [vxy, vyy]]), contrast_db, area, saturated,
-                        bool(dev[yi, xi] > config.min_sigma * sd))
+        # the speckle under the echo pulls its centroid by about a grain times the speckle-to-echo
+        # ratio: measured on rendered echoes, sigma ~ grain 10^((6 dB - contrast) / 10) per axis
+        k = 10.0 ** ((config.interference_db - contrast_db) / 10.0)
+        det = Detection(x, y, np.array([[vxx + (k * gx) ** 2, vxy], [vxy, vyy + (k * gy) ** 2]]), contrast_db, area,
+                        saturated, bool(dev[yi, xi] > config.min_sigma * sd))
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
         out.append(det)

@@ -14,17 +14,17 @@ __all__ = ["refine_blob"]
 
 
 @nb.njit(cache=True)
-def _dips(s, x0, y0, x1, y1, dip) -> bool:
-    """True when ``s`` falls by at least ``dip`` below the lower of two maxima somewhere on the
-    segment between them (they are two blobs, not one)."""
+def _dip_depth(s, x0, y0, x1, y1) -> float:
+    """How far ``s`` falls below the lower of two maxima on the segment between them (>= 0): by
+    ``dip`` or more, they are two blobs, not one."""
     n = max(abs(x1 - x0), abs(y1 - y0))
     if n < 2:
-        return False
-    lo = min(s[y0, x0], s[y1, x1]) - dip
+        return 0.0
+    top = min(s[y0, x0], s[y1, x1])
+    lo = top
     for k in range(n + 1):
-        if s[y0 + (k * (y1 - y0) + n // 2) // n, x0 + (k * (x1 - x0) + n // 2) // n] < lo:
-            return True
-    return False
+        lo = min(lo, s[y0 + (k * (y1 - y0) + n // 2) // n, x0 + (k * (x1 - x0) + n // 2) // n])
+    return top - lo
 
 
 @nb.njit(cache=True)
@@ -52,16 +52,40 @@ def _axial_segment(prof, at, step):
 
 
 @nb.njit(cache=True)
-def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, step_grey, dynamic_range_db, dip_grey):
+def _tail_edge(f, x, y_first, bg, per_neper, reach):
+    """Row of the leading edge of a comet tail's first echo (at row ``y_first`` of column ``x``),
+    or -1: up the column the linear amplitude over the background ``bg`` falls through half its
+    value at ``y_first``.  The echoes under the first would pull a centroid down the beam; the
+    edge plus one echo half width is the first echo's centre."""
+    half = 0.5 * (np.exp(f[y_first, x] * per_neper) - bg)
+    if not half > 0.0:
+        return -1.0
+    a_hi = 2.0 * half
+    for y in range(y_first - 1, max(y_first - reach, 0) - 1, -1):
+        a = np.exp(f[y, x] * per_neper) - bg
+        if a < half:
+            return y + 1 - (a_hi - half) / max(a_hi - a, 1e-30)
+        a_hi = a
+    return -1.0
+
+
+@nb.njit(cache=True)
+def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, step_grey, dynamic_range_db, dip_grey,
+                metal):
     """Weighted centroid of the blob at the maximum (xc, yc) of ``s``.
 
     Its pixels: within ``region_grey`` of the peak in the window ``xc +- win``, ``yc +- win``,
     8-connected to it; pixels nearer (in grain units ``gx, gy``) to a rival maximum
     (``rivals_x, rivals_y``: the strongest maxima around) that ``s`` separates from this one by a
-    dip of ``dip_grey`` belong to the rival's blob.  A blob longer along the beam than 6 grains is
-    cut at an axial valley of ``step_grey`` below its peak (another echo stacked under it), and a
-    comet tail (brightest in its top third, ``step_grey`` dimmer in its bottom third) is cut to its
-    first echo.  Weights: the linearised amplitude minus the background.
+    dip of ``dip_grey`` (but under ``3 dip_grey`` when the rival is as bright as the blob: see
+    below) belong to the rival's blob.  A blob longer along the beam than 6 grains is cut at an
+    axial valley (another echo stacked under it) of ``step_grey`` below its peak, or deeper on a
+    bright echo (below), and a comet tail (brightest in its top third, ``step_grey`` dimmer in its
+    bottom third) is cut to its first echo.  ``metal``: the features are metal echoes (instrument
+    jaws), whose reverberation pulls a centroid down the beam: a tail (its top third rounded up, by
+    its peak) then has its first echo's row from its leading edge at half maximum plus a half
+    width (see :func:`_tail_edge`), unless it rises too slowly for an echo (a string lying along
+    the beam).  Weights: the linearised amplitude minus the background.
     Returns ``ok, x, y, var_x, cov_xy, var_y, area_px, saturated, contrast_db``.
     """
     h, w = f.shape
@@ -73,11 +97,24 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, 
     rx = np.empty(rivals_x.shape[0], np.int64)
     ry = np.empty(rivals_x.shape[0], np.int64)
     n_riv = 0
+    # a rival behind a shallow dip (under 3 dip) and as bright as this blob's region is another
+    # maximum of the same echo (noise bumps along a long echo, or two echoes touching): its pixels
+    # stay in the blob, whose extent towards it is uncertain: the centroid's covariance grows by
+    # (d^2 / 12) u u^T, d the distance to it along u
+    ambig_xx = ambig_xy = ambig_yy = 0.0
     for k in range(rivals_x.shape[0]):
-        if _dips(s, xc, yc, rivals_x[k], rivals_y[k], dip_grey):
-            rx[n_riv] = rivals_x[k]
-            ry[n_riv] = rivals_y[k]
-            n_riv += 1
+        depth = _dip_depth(s, xc, yc, rivals_x[k], rivals_y[k])
+        if depth < dip_grey:
+            continue
+        if depth < 3.0 * dip_grey and s[rivals_y[k], rivals_x[k]] >= peak - region_grey:
+            ux, uy = float(rivals_x[k] - xc), float(rivals_y[k] - yc)
+            ambig_xx += ux * ux / 12.0
+            ambig_xy += ux * uy / 12.0
+            ambig_yy += uy * uy / 12.0
+            continue
+        rx[n_riv] = rivals_x[k]
+        ry[n_riv] = rivals_y[k]
+        n_riv += 1
     mask = np.zeros((ph, pw), np.bool_)
     for r in range(ph):
         for c in range(pw):
@@ -119,6 +156,11 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, 
                 row_hi = max(row_hi, r)
                 break
     long_len = 6.0 * max(gy, 0.5)
+    hw = max(1.1774 * gy, 1.0)  # an echo's half width at half maximum along the beam (>= 1 px)
+    per_neper = dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
+    grey_per_db = 255.0 / dynamic_range_db
+    edge_y = -1.0  # a comet tail's first echo: its leading edge (row), once found, and its weight
+    edge_w = 0.0
     if row_hi - row_lo > long_len:
         # axial profile: the brightest raw pixel of the region in each row
         n = row_hi - row_lo + 1
@@ -127,7 +169,13 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, 
             for c in range(pw):
                 if region[r, c] and f[y0 + r, x0 + c] > prof[r - row_lo]:
                     prof[r - row_lo] = f[y0 + r, x0 + c]
-        seg_lo, seg_hi = _axial_segment(prof, yc - y0 - row_lo, step_grey)
+        # along a bright echo, a valley deeper than its background (noise, speckle) makes: 5 sigma
+        # of 8.7 eps dB, eps the background's amplitude over the echo's, up to 6 dB (a contrast of
+        # 17 dB); a fainter blob (eps larger) is cut at step_grey again by 12 dB - that: its valleys
+        # are the background's own, and a long faint blob is an echo merged with speckle grains
+        wander = 43.4 * np.exp(-(peak - mu[yc, xc]) * per_neper)
+        valley = max(step_grey, (wander if wander <= 6.0 else 12.0 - wander) * grey_per_db)
+        seg_lo, seg_hi = _axial_segment(prof, yc - y0 - row_lo, valley)
         if seg_lo > 0 or seg_hi < n:  # another echo below (or above): keep this maximum's part
             for r in range(ph):
                 if r < row_lo + seg_lo or r >= row_lo + seg_hi:
@@ -137,22 +185,38 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, 
         n = prof.shape[0]
         if row_hi - row_lo > long_len:
             third = max(n // 3, 1)
-            decays = np.mean(prof[:third]) - np.mean(prof[n - third:]) >= step_grey
-            if np.argmax(prof) < third and decays:  # a comet tail: its first echo, half-maximum wide
-                best = 0
+            n_top = (n + 2) // 3 if metal else third  # metal: the top third rounded up, its peak
+            head = np.max(prof[:n_top]) if metal else np.mean(prof[:third])
+            if np.argmax(prof) < n_top and head - np.mean(prof[n - third:]) >= step_grey:  # a comet tail
+                best = 0  # its first echo
                 for i in range(1, n):
                     if prof[i] > prof[best]:
                         best = i
                     elif prof[i] < prof[best] - step_grey:
                         break
                 first = row_lo + best
-                half = max(1.1774 * gy, 1.0)
-                keep_lo = max(int(np.floor(first - half)), 0)
-                keep_hi = int(np.ceil(first + half)) + 1
-                for r in range(ph):
-                    if r < keep_lo or r >= keep_hi:
-                        region[r, :] = False
-    per_neper = dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
+                cut = not metal
+                if metal:
+                    xb = xc  # the first echo's brightest column
+                    for c in range(pw):
+                        if region[first, c] and f[y0 + first, x0 + c] > f[y0 + first, xb]:
+                            xb = x0 + c
+                    edge = _tail_edge(f, xb, y0 + first, np.exp(mu[yc, xc] * per_neper), per_neper, win)
+                    # an echo rises to its peak within a few half widths (the first of a tail too);
+                    # a string lying along the beam rises as slowly as it falls: no tail, left
+                    # whole.  Measured: tails' first echoes <= 3.5 hw, strings along the beam
+                    # >= 4 hw; in between the two estimates are blended (no jump between frames)
+                    rise = y0 + first - edge
+                    if edge >= 0.0 and rise < 4.0 * hw:
+                        edge_y = edge
+                        edge_w = min((4.0 * hw - rise) / hw, 1.0)
+                        cut = True
+                if cut:  # half-maximum wide around the first echo
+                    keep_lo = max(int(np.floor(first - hw)), 0)
+                    keep_hi = int(np.ceil(first + hw)) + 1
+                    for r in range(ph):
+                        if r < keep_lo or r >= keep_hi:
+                            region[r, :] = False
     bg = np.exp(mu[yc, xc] * per_neper)
     tot = sx = sy = sw2 = 0.0
     area = 0
@@ -172,6 +236,8 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, 
     if not tot > 0:
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, 0.0
     mx, my = sx / tot, sy / tot
+    if edge_y >= 0.0:  # a comet tail's first echo
+        my = edge_w * (edge_y + 1.1774 * max(gy, 0.5)) + (1.0 - edge_w) * my
     cxx = cxy = cyy = 0.0
     for r in range(ph):
         for c in range(pw):
@@ -184,5 +250,5 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, 
     n_eff = tot * tot / max(sw2, 1e-30)
     q = 1.0 / 12.0 / n_eff  # pixel quantisation
     contrast_db = (peak - mu[yc, xc]) * dynamic_range_db / 255.0
-    return (True, mx, my, cxx / tot / n_eff + q, cxy / tot / n_eff, cyy / tot / n_eff + q, area,
-            raw_max >= 254.5, contrast_db)
+    return (True, mx, my, cxx / tot / n_eff + q + ambig_xx, cxy / tot / n_eff + ambig_xy,
+            cyy / tot / n_eff + q + ambig_yy, area, raw_max >= 254.5, contrast_db)

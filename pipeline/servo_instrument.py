@@ -45,6 +45,7 @@ __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", 
            "INSTRUMENT_SCENARIO_DIR"]
 
 INSTRUMENT_SCENARIO_DIR = Path(__file__).parent / "scenarios" / "instrument"
+_DETECTOR = DetectorConfig(metal_echoes=True)  # the features are the metal jaws' echoes
 
 
 @dataclass(frozen=True)
@@ -273,7 +274,7 @@ class InstrumentServo:
                 return None, None, truth, (), frame, "a jaw is not in the first image: nothing to seed the tracker"
             self.tracker = Tracker(TrackerConfig(2), seeds=truth)
             self.grain = estimate_grain_px(frame.image)
-        dets = detect_blobs(frame.image, DetectorConfig(), self.grain, self.tracker.search_regions())
+        dets = detect_blobs(frame.image, _DETECTOR, self.grain, self.tracker.search_regions())
         est = self.tracker.update(dets, self.expected_px)
         s_px = np.array([[e.x, e.y] for e in est])
         states = tuple(e.state for e in est)

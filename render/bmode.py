@@ -143,7 +143,7 @@ class Renderer:
         self._overflow = [np.zeros((n_strips, cols), np.complex64), np.zeros((n_strips, cols), np.float32)]
         h, w = probe.height_px, probe.width_px
         self._zero_noise = [np.zeros((h, w), np.float32) for _ in range(2)]
-        self._refl = np.zeros((h, w), np.float32)
+        self._refl = np.zeros((h, 2 * w), np.float32)  # complex reflector echoes, I and Q interleaved
         self._refl_box = np.zeros(4, np.int64)  # rows r0:r1, cols c0:c1 where _refl may be non-zero
         self._e2 = np.zeros((h, w), np.float32)
         self._speckle_gain = np.ones((h, w), np.float32)
@@ -391,12 +391,18 @@ class Renderer:
         return m[None, :] + s[:, None] * u[None, :], (s_hi - s_lo) / n, u
 
     def _reflector_points(self, R, t):
-        """All reflector echo points of the frame: probe-frame x, y (m), real amplitudes, and each
-        point's comet tail down the beam (count, spacing (m), amplitude ratio per echo).  With a
-        linear array the beam runs down the columns and the tails are left to the echo kernel;
-        otherwise they are expanded into points (count 0)."""
+        """All reflector echo points of the frame: probe-frame x, y (m), real amplitudes, carrier
+        phases (rad), and each point's comet tail down the beam (count, spacing (m), amplitude
+        ratio per echo).  With a linear array the beam runs down the columns and the tails are left
+        to the echo kernel; otherwise they are expanded into points (count 0).
+
+        Phase: each reflector's echo carries the carrier phase ``-2 k r`` of its echo's mean range
+        ``r``, as a scatterer there does (``render.speckle``): a world-fixed echo then keeps its
+        interference with the world-fixed speckle as the probe moves, instead of beating with it
+        every half wavelength of axial motion.  One phase per reflector: its elevation samples
+        are summed as an envelope (the beam's elevation wavefront is not modelled)."""
         level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)
-        xs, ys, amps, tails = [], [], [], []
+        xs, ys, amps, phases, tails = [], [], [], [], []
         kernel_tails = self.probe.geometry == "linear"
         for refl in self.scene.reflectors:
             got = self._line_samples(refl, R, t)
@@ -413,7 +419,8 @@ class Renderer:
             off = self._echo_offset_m(refl)
             x0 = pts[:, 0] - off * bx
             y0 = pts[:, 1] - off * by
-            xs.append(x0), ys.append(y0), amps.append(amp)
+            phase = np.full(len(x0), self._carrier_phase(x0, y0, amp))
+            xs.append(x0), ys.append(y0), amps.append(amp), phases.append(phase)
             # reverberation inside the metal: a comet tail of echoes along the beam, below it
             ratio = 10 ** (-refl.reverb_decay_db / 20.0)
             if refl.metal and kernel_tails:
@@ -424,14 +431,29 @@ class Renderer:
                 for j in range(1, refl.reverb_count + 1):
                     d = j * refl.reverb_spacing_m
                     xs.append(x0 + d * bx), ys.append(y0 + d * by), amps.append(amp * ratio**j)
+                    phases.append(phase - self.two_k * d)
                     tails.append(np.zeros((len(x0), 3)))
         for plane in self.scene.planes:
             got = self._plane_samples(plane, R, t)
             if got is not None:
                 xs.append(got[0]), ys.append(got[1]), amps.append(got[2]), tails.append(np.zeros((len(got[0]), 3)))
+                phases.append(np.full(len(got[0]), self._carrier_phase(*got)))
         if not xs:
             return None
-        return np.concatenate(xs), np.concatenate(ys), np.concatenate(amps), np.concatenate(tails)
+        return (np.concatenate(xs), np.concatenate(ys), np.concatenate(amps), np.concatenate(phases),
+                np.concatenate(tails))
+
+    def _carrier_phase(self, xs, ys, amps) -> float:
+        """Carrier phase ``-2 k r`` (rad) of echo points at probe-frame ``xs, ys`` (m): ``r`` their
+        amplitude-weighted mean range (``y`` for a linear array, the distance from the apex for a
+        convex one; as the scatterers' phase in ``render.speckle``)."""
+        if self.probe.geometry == "linear":
+            r = ys - self.probe.apex_y_m
+        else:
+            r = np.hypot(xs, ys - self.probe.apex_y_m)
+        wsum = float(np.sum(amps))
+        r_mean = float(np.sum(amps * r) / wsum) if wsum > 0 else float(np.mean(r))
+        return float(-self.two_k * r_mean)
 
     def _echo_offset_m(self, refl: Reflector) -> float:
         """Distance up the beam from a reflector's axis to where its echo is centred (m)."""
@@ -441,7 +463,7 @@ class Renderer:
         got = self._reflector_points(R, t)
         if got is None:
             return
-        x, y, amp, tail = got
+        x, y, amp, phase, tail = got
         p = self.probe
         px = pixel_from_metric(np.stack([x, y], axis=1), p.center_px, p.pixel_size_m)
         tail_n = tail[:, 0].astype(np.int64)
@@ -452,8 +474,8 @@ class Renderer:
                          3.2 * self.sigma_ax / p.pixel_size_m[1]]) + 1.0
         inv = self.grid_step / self.sigma_grid
         add_point_echoes(self._refl, self.map_u, self.map_v, px[:, 0].copy(), px[:, 1].copy(), pu, pv,
-                         amp.astype(np.float64), inv[0], inv[1], half, p.geometry == "linear", tail_n, tail_px,
-                         tail_v, tail[:, 2].copy())
+                         amp.astype(np.float64), phase, inv[0], inv[1], half, p.geometry == "linear", tail_n,
+                         tail_px, tail_v, tail[:, 2].copy(), -self.two_k * tail[:, 1])
         end = px.copy()
         end[:, 1] += tail_n * tail_px
         lo = np.floor(px.min(axis=0) - half) - 1

@@ -22,23 +22,28 @@ def _gaussian_run(out, k0, k1, d0, step, scale):
 
 
 @nb.njit(cache=True)
-def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half_win_px, separable,
-                     tail_n, tail_px, tail_v, tail_ratio):
-    """Add point echoes, imaged through the Gaussian PSF, to the real echo image ``iq`` (H, W).
+def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, phase, inv_su, inv_sv, half_win_px, separable,
+                     tail_n, tail_px, tail_v, tail_ratio, tail_phase):
+    """Add point echoes, imaged through the Gaussian PSF, to the complex echo image ``iq``
+    ((H, 2W) float32: I and Q interleaved).
 
     ``px, py``: pixel position of each point; ``pu, pv``: its beam-grid coordinates; ``amp``: real
-    amplitude; ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_su, inv_sv``:
-    1 / PSF sigma in beam-grid samples; ``half_win_px``: (2,) half window in pixels (cols, rows).
+    amplitude and ``phase`` its carrier phase (rad; ``-2 k r``, as the speckle's, so that an echo
+    keeps its interference with the world-fixed speckle around it as the probe moves);
+    ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_su, inv_sv``: 1 / PSF
+    sigma in beam-grid samples; ``half_win_px``: (2,) half window in pixels (cols, rows).
     ``separable``: the maps are separable (linear array: u depends on the column only, v on the
     row only), so the PSF factors into one row and one column of exponentials per point; each
     point then also has a comet tail down the beam (the rows) of ``tail_n`` echoes spaced by
-    ``tail_px`` pixels (``tail_v`` grid samples), each ``tail_ratio`` of the one above: one
-    lateral profile for the whole tail.  (Not separable: tails come as points, ``tail_n`` 0.)
+    ``tail_px`` pixels (``tail_v`` grid samples), each ``tail_ratio`` of the one above and
+    ``tail_phase`` (rad) further in phase: one lateral profile for the whole tail.  (Not
+    separable: tails come as points, ``tail_n`` 0.)
     """
     h = iq.shape[0]
-    w = iq.shape[1]
+    w = iq.shape[1] // 2
     fu = np.empty(w)
-    fv = np.empty(h)
+    fv_re = np.empty(h)
+    fv_im = np.empty(h)
     run = np.empty(h)
     for i in range(px.shape[0]):
         n_t = tail_n[i] if separable else 0
@@ -48,28 +53,35 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half
         r1 = min(int(py[i] + n_t * tail_px[i] + half_win_px[1]) + 1, h)
         if c0 >= c1 or r0 >= r1:
             continue
-        a = amp[i]
+        a_re = amp[i] * np.cos(phase[i])
+        a_im = amp[i] * np.sin(phase[i])
         if separable:
             du = (map_u[r0, c0] - pu[i]) * inv_su
             _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
             dv_step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
             for r in range(r0, r1):
-                fv[r] = 0.0
-            scale = a
+                fv_re[r] = 0.0
+                fv_im[r] = 0.0
+            s_re, s_im = a_re, a_im
+            t_re = tail_ratio[i] * np.cos(tail_phase[i])
+            t_im = tail_ratio[i] * np.sin(tail_phase[i])
             for j in range(n_t + 1):  # the echo, then its tail
                 yj = py[i] + j * tail_px[i]
                 rj0 = max(int(yj - half_win_px[1]), r0)
                 rj1 = min(int(yj + half_win_px[1]) + 1, r1)
                 if rj0 < rj1:
                     dv = (map_v[rj0, c0] - pv[i] - j * tail_v[i]) * inv_sv
-                    _gaussian_run(run, rj0, rj1, dv, dv_step, scale)
+                    _gaussian_run(run, rj0, rj1, dv, dv_step, 1.0)
                     for r in range(rj0, rj1):
-                        fv[r] += run[r]
-                scale *= tail_ratio[i]
+                        fv_re[r] += s_re * run[r]
+                        fv_im[r] += s_im * run[r]
+                s_re, s_im = s_re * t_re - s_im * t_im, s_re * t_im + s_im * t_re
             for r in range(r0, r1):
-                g = fv[r]
+                g_re = fv_re[r]
+                g_im = fv_im[r]
                 for c in range(c0, c1):
-                    iq[r, c] += g * fu[c]
+                    iq[r, 2 * c] += g_re * fu[c]
+                    iq[r, 2 * c + 1] += g_im * fu[c]
         else:
             for r in range(r0, r1):
                 for c in range(c0, c1):
@@ -77,7 +89,9 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, inv_su, inv_sv, half
                     dv = (map_v[r, c] - pv[i]) * inv_sv
                     q = du * du + dv * dv
                     if q < 18.0:
-                        iq[r, c] += a * np.exp(-0.5 * q)
+                        e = np.exp(-0.5 * q)
+                        iq[r, 2 * c] += a_re * e
+                        iq[r, 2 * c + 1] += a_im * e
     return iq
 
 
@@ -153,8 +167,8 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
 
 @nb.njit(inline="always")
 def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re, noise_im,
-                noise_gain, refl):
-    """The echo (I, Q) of output pixel (r, c) for :func:`form_bmode`, ``refl`` its reflector echo."""
+                noise_gain, refl_re, refl_im):
+    """The echo (I, Q) of output pixel (r, c) for :func:`form_bmode`, ``refl_*`` its reflector echo."""
     i = row0[r, c]
     q = 2 * col0[r, c]
     a = frac_col[r, c]
@@ -164,7 +178,7 @@ def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain,
     eg = echo_gain[r, c]
     ng = noise_gain[r, c]
     g = level * speckle_gain[r, c] * eg
-    return sre * g + refl * eg + noise_re[r, c] * ng, sim * g + noise_im[r, c] * ng
+    return sre * g + refl_re * eg + noise_re[r, c] * ng, sim * g + refl_im * eg + noise_im[r, c] * ng
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
@@ -177,8 +191,9 @@ def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, 
     fractional offsets ``frac_row, frac_col``;
     ``echo = (speckle level speckle_gain + refl) echo_gain + noise noise_gain`` with ``level`` the
     medium's scatterer level (linear), ``speckle_gain`` the interpolation gain x acoustic shadows,
-    ``refl`` the reflector echoes (non-zero only inside ``refl_box`` = (r0, r1, c0, c1), reset to 0
-    as read), ``echo_gain`` attenuation and TGC, ``noise_gain`` TGC on the electronic noise;
+    ``refl`` the complex reflector echoes ((H, 2W) float32, I and Q interleaved; non-zero only
+    inside ``refl_box`` = (r0, r1, c0, c1), reset to 0 as read), ``echo_gain`` attenuation and
+    TGC, ``noise_gain`` TGC on the electronic noise;
     ``out_e2 = |echo|^2``, ``out_img = table[bits(out_e2) >> 16]`` (see :func:`log_table`), 0
     outside ``fov``.  :func:`form_bmode_linear` is the same for a linear array, whose maps and
     gains are separable.
@@ -188,14 +203,15 @@ def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, 
     for r in nb.prange(h):
         for c in range(w):
             x, y = _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re,
-                               noise_im, noise_gain, 0.0)
+                               noise_im, noise_gain, 0.0, 0.0)
             out_e2[r, c] = x * x + y * y
         if refl_box[0] <= r < refl_box[1]:  # reflector echoes: add them before the envelope
             for c in range(refl_box[2], refl_box[3]):
-                if refl[r, c] != 0.0:
+                if refl[r, 2 * c] != 0.0 or refl[r, 2 * c + 1] != 0.0:
                     x, y = _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain,
-                                       noise_re, noise_im, noise_gain, refl[r, c])
-                    refl[r, c] = 0.0
+                                       noise_re, noise_im, noise_gain, refl[r, 2 * c], refl[r, 2 * c + 1])
+                    refl[r, 2 * c] = 0.0
+                    refl[r, 2 * c + 1] = 0.0
                     out_e2[r, c] = x * x + y * y
         for c in range(w):
             out_img[r, c] = table[bits[r, c] >> 16] * fov[r, c]
@@ -231,9 +247,10 @@ def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain,
                 q = 2 * col0[c]
                 a = frac_col[c]
                 g = level * speckle_gain[r, c] * eg
-                x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl[r, c] * eg + noise_re[r, c] * ng
-                y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + noise_im[r, c] * ng
-                refl[r, c] = 0.0
+                x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl[r, 2 * c] * eg + noise_re[r, c] * ng
+                y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl[r, 2 * c + 1] * eg + noise_im[r, c] * ng
+                refl[r, 2 * c] = 0.0
+                refl[r, 2 * c + 1] = 0.0
                 out_e2[r, c] = x * x + y * y
         for c in range(w):
             out_img[r, c] = table[bits[r, c] >> 16] * fov[r, c]

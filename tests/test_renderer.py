@@ -1,9 +1,12 @@
+import dataclasses
+
 import numpy as np
 import pinocchio as pin
 import pytest
 from scipy import stats
 
-from render import Line, Medium, Probe, Renderer, Scene, load_scenario, string_phantom, water
+from render import Line, Medium, Probe, Renderer, Scene, load_scenario, string_phantom, tissue, water
+from render.scene import Reflector
 
 from conftest import autocov_fwhm
 
@@ -246,3 +249,24 @@ def test_echo_comes_from_the_proximal_surface_of_a_thick_string():
         rows[d] = np.argmax(f.envelope[:, 100])
     # the 2 mm string's echo is ~ (2 - 0.1) / 2 mm = 19 px higher (towards the probe)
     assert rows[1e-4] - rows[2e-3] == pytest.approx(0.95e-3 / 5e-5, abs=1.5)
+
+
+def test_echo_keeps_its_interference_with_the_speckle_as_the_probe_moves():
+    """A string and the tissue are both fixed in the world: moving the probe a quarter wavelength
+    along its beam (half a carrier turn, round trip) moves both, and the echo's interference with
+    the speckle under it is unchanged.  (An echo without the carrier phase of its range beat with
+    the speckle every half wavelength of axial motion: its energy changed by >= 40 % here.)"""
+    base = Probe(width_px=320, height_px=320, center_frequency_hz=5e6, fractional_bandwidth=0.6, f_number=2.0,
+                 elevation_fwhm_m=2.5e-3, tgc_db_cm_mhz=0.0, noise_db=-200.0)
+    lam = base.wavelength_m
+    probe = dataclasses.replace(base, pixel_size_m=(lam / 4, lam / 4))  # the quarter wavelength: one pixel
+    scene = Scene("echo in tissue", tissue(seed=5), (Reflector(Line([0, 0, 0], [0, 0, 1.0], "s"), "string", 3.0, 2e-4),))
+    r = Renderer(probe, scene)
+    for k in range(4):
+        energy = []
+        for dy in (0.0, lam / 4):
+            f = r.render(pin.SE3(np.eye(3), np.array([0.0, -k * 0.37 * lam - dy, 0.0])), 0, with_envelope=True)
+            t = f.truth[0]
+            y, x = int(round(t.echo_y_px)), int(round(t.echo_x_px))
+            energy.append(float((f.envelope[y - 2: y + 3, x - 3: x + 4] ** 2).sum()))
+        assert max(energy) / min(energy) < 1.1, (k, energy)

@@ -337,3 +337,54 @@ def test_sector_border_is_not_a_blob():
     assert within  # the noise's own maxima, the reference
     assert len(on_edge) / edge.sum() <= 3.0 * len(within) / interior.sum()
     assert max((d.contrast_db for d in on_edge), default=0.0) <= max(d.contrast_db for d in within) + 1.0
+
+
+def test_a_metal_jaw_is_located_at_its_first_echo_not_down_its_tail():
+    """Two metal jaws in water with reverberation tails: told the features are metal, the detector
+    puts each at its first echo (by its leading edge); a centroid is pulled down the tail."""
+    import pinocchio as pin
+
+    from render import Line, Probe, Scene, water
+    from render.scene import Reflector
+
+    probe = Probe(width_px=320, height_px=320, pixel_size_m=(1.5e-4, 1.5e-4), center_frequency_hz=5e6,
+                  fractional_bandwidth=0.6, f_number=2.0, elevation_fwhm_m=2.5e-3, tgc_db_cm_mhz=0.0,
+                  noise_db=-200.0, gain_db=-8.0)
+    jaws = tuple(Reflector(Line(p, d, f"j{i}"), "jaw", 25.0, 1e-3, metal=True)
+                 for i, (p, d) in enumerate((([-0.003, 0, 0], [0.05, 0.1, 1.0]), ([0.003, 0, 0], [-0.05, 0.1, 1.0]))))
+    r = Renderer(probe, Scene("jaws", water(), jaws))
+    dy = {True: [], False: []}
+    for k in range(8):
+        f = r.render(pin.SE3(np.eye(3), -np.array([0.3e-4 * k, 0.6e-4 * k, 0.0])), k)
+        for t in f.truth:
+            win = [(t.echo_x_px - 12, t.echo_y_px - 12, t.echo_x_px + 13, t.echo_y_px + 13)]
+            for metal in (True, False):
+                dets = detect_blobs(f.image, DetectorConfig(metal_echoes=metal), (1.8, 0.7), win)
+                d = min(dets, key=lambda d: np.hypot(d.x - t.echo_x_px, d.y - t.echo_y_px))
+                dy[metal].append(d.y - t.echo_y_px)
+    assert np.max(np.abs(dy[True])) < 0.5
+    assert abs(np.mean(dy[True])) < np.mean(dy[False]) - 0.2  # the tail's pull, removed
+
+
+def test_low_contrast_blobs_report_the_speckle_pull_in_their_covariance():
+    """At 10 dB over the speckle the speckle under an echo pulls its centroid by up to a grain: the
+    detection's covariance says so (error / claimed sigma between 0.5 and 2 on both axes), so
+    that the Kalman filter does not take the pull for motion."""
+    from pipeline.bench_track import CONDITIONS, _calibrated_renderer, _pose
+
+    cond = next(c for c in CONDITIONS if c.name == "contrast-10dB")
+    r = _calibrated_renderer(cond)
+    err, var = [], []
+    for k in range(0, 60, 2):
+        f = r.render(_pose(cond, k), k)
+        for t in f.truth:
+            win = [(t.echo_x_px - 16, t.echo_y_px - 16, t.echo_x_px + 17, t.echo_y_px + 17)]
+            dets = detect_blobs(f.image, DetectorConfig(), (1.8, 0.68), win)
+            d = min(dets, key=lambda d: np.hypot(d.x - t.echo_x_px, d.y - t.echo_y_px), default=None)
+            if d is not None and np.hypot(d.x - t.echo_x_px, d.y - t.echo_y_px) < 4.0:
+                err.append((d.x - t.echo_x_px, d.y - t.echo_y_px))
+                var.append(np.diag(d.cov))
+    err, var = np.array(err), np.array(var)
+    assert len(err) >= 40
+    ratio = np.sqrt(np.mean(err**2, axis=0) / np.mean(var, axis=0))
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
