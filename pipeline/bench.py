@@ -7,9 +7,36 @@ import time
 import numba
 import numpy as np
 
-__all__ = ["bench_render", "RENDER_TARGET_FPS"]
+__all__ = ["bench_render", "RENDER_TARGET_FPS", "CpuSteal"]
 
 RENDER_TARGET_FPS = 200.0
+
+
+class CpuSteal:
+    """Context manager: the share of this (virtual) machine's CPU time taken by the hypervisor for
+    other guests while the block ran (the ``steal`` column of ``/proc/stat``), ``fraction`` in
+    [0, 1], or None where the kernel does not report it.  Frames per second on a shared host move
+    with it: a benchmark quotes it beside its figures."""
+
+    @staticmethod
+    def _times():
+        try:
+            with open("/proc/stat") as fh:
+                vals = [int(v) for v in fh.readline().split()[1:]]
+        except (OSError, ValueError):
+            return None
+        return (vals[7], sum(vals[:8])) if len(vals) >= 8 else None
+
+    def __enter__(self):
+        self._t0 = self._times()
+        self.fraction = None
+        return self
+
+    def __exit__(self, *exc):
+        t1 = self._times()
+        if self._t0 is not None and t1 is not None and t1[1] > self._t0[1]:
+            self.fraction = (t1[0] - self._t0[0]) / (t1[1] - self._t0[1])
+        return False
 
 
 def _rss_mb() -> float:
@@ -62,11 +89,12 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
     rss0 = _rss_mb()
     times = np.empty(frames)
     n_path = max(sc.motion.n_frames_hint(), 1)
-    for i in tqdm(range(frames), desc="bench render", unit="frame", disable=not progress, leave=False):
-        pose = sc.motion.pose(i % n_path)
-        t0 = time.perf_counter()
-        renderer.render(pose, i)
-        times[i] = time.perf_counter() - t0
+    with CpuSteal() as steal:
+        for i in tqdm(range(frames), desc="bench render", unit="frame", disable=not progress, leave=False):
+            pose = sc.motion.pose(i % n_path)
+            t0 = time.perf_counter()
+            renderer.render(pose, i)
+            times[i] = time.perf_counter() - t0
     rss1 = _rss_mb()
     frame = renderer.render(sc.motion.pose(0), 0, with_envelope=True)
     probe_move_px = (7.0, 5.0)
@@ -84,6 +112,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         "ms_per_frame_p95": 1e3 * float(np.percentile(times, 95)),
         "target_fps": RENDER_TARGET_FPS,
         "ratio_to_target": (1.0 / med) / RENDER_TARGET_FPS,
+        "cpu_steal_fraction": steal.fraction,
         "speckle_snr": speckle_snr(frame.envelope, frame.truth),
         # the speckle under an in-plane probe motion: it moves with the tissue, by minus the motion
         "speckle_shift_px": shift.tolist(),

@@ -22,6 +22,7 @@ import pinocchio as pin
 from render import Line, Probe, Renderer, Scene, tissue
 from render.scene import Reflector
 
+from .bench import CpuSteal
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
 from .track import Tracker, TrackerConfig
 
@@ -305,11 +306,12 @@ def bench_track(frames: int = 120, conditions=None, report: str | Path | None = 
     cache: dict = {}
     rows = []
     raw = {}
-    for cond in tqdm(conds, desc="bench track", unit="condition", disable=not progress, leave=False):
-        res = _run_condition(cond, frames, cache)
-        raw[cond.name] = res
-        for name, r in res.items():
-            rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
+    with CpuSteal() as steal:
+        for cond in tqdm(conds, desc="bench track", unit="condition", disable=not progress, leave=False):
+            res = _run_condition(cond, frames, cache)
+            raw[cond.name] = res
+            for name, r in res.items():
+                rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
     by = {(r["condition"], r["tracker"]): r for r in rows}
     default = "default" if ("default", "usvs") in by else conds[0].name
     ours = by[(default, "usvs")]
@@ -319,6 +321,7 @@ def bench_track(frames: int = 120, conditions=None, report: str | Path | None = 
         "id_switches": int(sum(r["id_switches"] for r in rows if r["tracker"] == "usvs")),
         "fps": ours["fps"], "baseline_rmse_px": by[(default, "simpleblob")]["rmse_px"],
         "raw_rmse_px": by[(default, "usvs-raw")]["rmse_px"],
+        "cpu_steal_fraction": steal.fraction,
         "targets": {"rmse_px": 0.3, "p95_px": 0.7, "detection_rate": 0.995, "id_switches": 0, "fps": 500,
                     "baseline_ratio": 2.0},
         "conditions": rows,

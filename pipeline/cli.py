@@ -686,7 +686,8 @@ def _cmd_bench(args) -> int:
             print(f"default condition: RMSE {res['rmse_px']:.3f} px (target 0.3), p95 {res['p95_px']:.3f} px "
                   f"(0.7), detection rate {res['detection_rate']:.3f} (0.995), identity switches over the matrix "
                   f"{res['id_switches']} (0), {res['fps']:.0f} frames/s (500); SimpleBlobDetector RMSE "
-                  f"{res['baseline_rmse_px']:.3f} px (ratio {res['baseline_rmse_px'] / res['rmse_px']:.2f}, target 2)")
+                  f"{res['baseline_rmse_px']:.3f} px (ratio {res['baseline_rmse_px'] / res['rmse_px']:.2f}, target 2)"
+                  f"{_steal_note(res)}")
         return 0
     if args.bench == "servo":
         return _bench_servo(args)
@@ -705,20 +706,28 @@ def _cmd_bench(args) -> int:
               f"target {res['target_fps']} -> ratio {res['ratio_to_target']:.2f}; speckle SNR "
               f"{res['speckle_snr']:.3f} (Rayleigh 1.913); speckle shift under a (7, 5) px probe motion "
               f"({res['speckle_shift_px'][0]:.2f}, {res['speckle_shift_px'][1]:.2f}) px (tissue: (-7, -5)); "
-              f"memory growth {res['memory_growth_mb']:.1f} MB over {res['frames']} frames")
+              f"memory growth {res['memory_growth_mb']:.1f} MB over {res['frames']} frames{_steal_note(res)}")
     return 0
+
+
+def _steal_note(res: dict) -> str:
+    """The CPU steal during a benchmark, for its summary (rates on a shared host move with it)."""
+    f = res.get("cpu_steal_fraction")
+    return "" if f is None else f"; CPU steal during the run {100 * f:.0f} % (time the host gave other guests)"
 
 
 def _bench_servo(args) -> int:
     from .servo_instrument import load_instrument_scenario, run_instrument_servo
     from .servo_probe import load_probe_scenario, run_probe_servo
 
+    from .bench import CpuSteal
+
     target = 100.0
-    with _progress(2 * args.steps, "servo bench", not args.no_progress) as bar:
+    with _progress(2 * args.steps, "servo bench", not args.no_progress) as bar, CpuSteal() as steal:
         probe, _ = run_probe_servo(load_probe_scenario("paper-1"), "images", args.steps, progress=bar)
         ins, _ = run_instrument_servo(load_instrument_scenario("heartbeat"), source="images", steps=args.steps,
                                       progress=bar)
-    res = {"bench": "servo", "steps": args.steps, "target_hz": target,
+    res = {"bench": "servo", "steps": args.steps, "target_hz": target, "cpu_steal_fraction": steal.fraction,
            "probe_paper1_loop_hz": probe["loop_hz"], "instrument_heartbeat_loop_hz": ins["loop_hz"],
            "instrument_heartbeat_controller_hz": ins["controller_hz"],
            "ratios_to_target": {"probe_loop": probe["loop_hz"] / target, "instrument_loop": ins["loop_hz"] / target,
@@ -730,7 +739,7 @@ def _bench_servo(args) -> int:
         print(f"servo bench ({args.steps} iterations each, images rendered and tracked): probe paper-1 "
               f"{probe['loop_hz']:.0f} it/s (ratio {r['probe_loop']:.2f}); instrument heartbeat {ins['loop_hz']:.0f} "
               f"it/s (ratio {r['instrument_loop']:.2f}), controller alone {ins['controller_hz']:.0f} it/s (ratio "
-              f"{r['instrument_controller']:.2f}); target {target:.0f} it/s")
+              f"{r['instrument_controller']:.2f}); target {target:.0f} it/s{_steal_note(res)}")
     return 0
 
 

@@ -104,6 +104,8 @@ def test_demo_and_bench_json(tmp_path, capsys):
     assert res["image_size"] == [720, 576] and res["fps"] > 0
     assert abs(res["speckle_snr"] - 1.913) < 0.1
     assert res["speckle_shift_error_px"] < 0.2  # the speckle moved with the tissue, measured to sub-pixel
+    steal = res["cpu_steal_fraction"]  # the host's share of the CPU while it ran (None off Linux)
+    assert steal is None or 0.0 <= steal <= 1.0
 
 
 def test_console_script_runs():
@@ -129,3 +131,16 @@ def test_view_screenshot_shows_the_run(tmp_path, capsys):
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((800, 1280), 12, np.uint8))
     assert not image_panel_shows_content(blank)
+
+
+def test_cpu_steal_is_a_fraction_of_the_machine_time(monkeypatch):
+    """The steal share comes from two readings of /proc/stat's cpu line (steal: its 8th column)."""
+    import io
+
+    from pipeline import bench
+
+    lines = iter(["cpu  100 0 50 800 0 0 0 50 0 0\n", "cpu  200 0 100 1500 0 0 0 200 0 0\n"])
+    monkeypatch.setattr("builtins.open", lambda *a, **k: io.StringIO(next(lines)))
+    with bench.CpuSteal() as steal:
+        pass
+    assert steal.fraction == pytest.approx(150 / 1000)  # steal 50 -> 200 of a total 1000 -> 2000

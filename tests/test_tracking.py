@@ -259,7 +259,8 @@ def test_bench_track_report_and_json(tmp_path, capsys):
     assert main(["bench", "track", "--frames", "12", "--conditions", "default", "separation-8px", "--report",
                  str(report), "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
-    for key in ("rmse_px", "p95_px", "detection_rate", "id_switches", "fps", "baseline_rmse_px", "conditions"):
+    for key in ("rmse_px", "p95_px", "detection_rate", "id_switches", "fps", "baseline_rmse_px", "conditions",
+                "cpu_steal_fraction"):
         assert key in res
     names = {(r["condition"], r["tracker"]) for r in res["conditions"]}
     assert names == {(c, t) for c in ("default", "separation-8px") for t in ("usvs", "usvs-raw", "simpleblob")}
