@@ -190,28 +190,27 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
         spread = np.abs(dev[y0:y1:2, x0:x1:2])
         if outside.any():
             spread = spread[outside[y0:y1:2, x0:x1:2] == 0]
-        sd = max(1.4826 * float(np.median(spread)), 1.0) if spread.size else 1.0
-        peaks = np.zeros_like(maxima)
+        sd = max(1.4826 * _median(spread.ravel()), 1.0) if spread.size else 1.0
         sub = (slice(y0, y1), slice(x0, x1))
-        peaks[sub] = maxima[sub] & (dev[sub] > min_sigma * sd) & (dev[sub] > min_contrast_db * per_db)
-        ays, axs = np.nonzero(peaks)  # the strongest maxima of the crop: the rivals of a candidate's blob
-        top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]
-        ays, axs = ays[top], axs[top]
+        ays, axs = np.nonzero(maxima[sub] & (dev[sub] > min_sigma * sd) & (dev[sub] > min_contrast_db * per_db))
+        ays, axs = ays + y0, axs + x0  # the maxima of the crop (row-major order)
         if inner is not None:
-            keep = np.zeros_like(peaks)
-            keep[inner[1]: inner[3], inner[0]: inner[2]] = True
-            peaks &= keep
-        out.append(_refine_candidates(peaks, inner, f, s, mu, dev, sd, axs, ays, config, grain, max_candidates, per_db)
-                   if peaks.any() else [])
+            keep = (axs >= inner[0]) & (axs < inner[2]) & (ays >= inner[1]) & (ays < inner[3])
+            ys, xs = ays[keep], axs[keep]
+        else:
+            ys, xs = ays, axs
+        top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]  # the strongest: a candidate's rivals
+        out.append(_refine_candidates(xs, ys, inner, f, s, mu, dev, sd, axs[top].astype(np.int64),
+                                      ays[top].astype(np.int64), config, grain, max_candidates, per_db)
+                   if len(xs) else [])
     return out[0] if windows is None else out
 
 
-def _refine_candidates(peaks, inner, f, s, mu, dev, sd, axs, ays, config, grain, max_candidates, per_db):
-    """Refined blobs at the strongest ``max_candidates`` maxima of ``peaks`` (and, inside a
+def _refine_candidates(xs, ys, inner, f, s, mu, dev, sd, axs, ays, config, grain, max_candidates, per_db):
+    """Refined blobs at the strongest ``max_candidates`` of the maxima ``xs, ys`` (and, inside a
     search window ``inner``, at the maximum nearest its centre); ``axs, ays``: the strongest
     maxima of the whole crop, the rivals of a candidate's blob."""
     gx, gy = grain
-    ys, xs = np.nonzero(peaks)
     score = dev[ys, xs]
     order = np.argsort(-score)[: 2 * max_candidates]
     nearest = -1  # inside a search window, the maximum nearest its centre (the prediction) is
@@ -232,11 +231,9 @@ def _refine_candidates(peaks, inner, f, s, mu, dev, sd, axs, ays, config, grain,
         if n_strongest >= max_candidates and i != nearest:
             continue
         xi, yi = int(xs[i]), int(ys[i])
-        near = (np.abs(axs - xi) <= reach) & (np.abs(ays - yi) <= reach) & ((axs != xi) | (ays != yi))
         ok, x, y, vxx, vxy, vyy, area, saturated, contrast_db = refine_blob(
-            f, s, mu, xi, yi, axs[near].astype(np.int64), ays[near].astype(np.int64), config.window_px,
-            config.region_db * per_db, float(gx), float(gy), 3.0 * per_db, config.dynamic_range_db, dip,
-            config.metal_echoes)
+            f, s, mu, xi, yi, axs, ays, reach, config.window_px, config.region_db * per_db, float(gx), float(gy),
+            3.0 * per_db, config.dynamic_range_db, dip, config.metal_echoes)
         if not ok:
             continue
         # the speckle under the echo pulls its centroid by about a grain times the speckle-to-echo
@@ -249,6 +246,16 @@ def _refine_candidates(peaks, inner, f, s, mu, dev, sd, axs, ays, config, grain,
         out.append(det)
         n_strongest += i != nearest
     return out
+
+
+def _median(v: np.ndarray) -> float:
+    """``np.median`` of a 1-D array by one partial sort (a third of its time on a search window)."""
+    n = v.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(v, k)[k])
+    p = np.partition(v, [k - 1, k])
+    return float(0.5 * (p[k - 1] + p[k]))
 
 
 def _local_median(u8: np.ndarray, ksize: int, outside: np.ndarray | None = None) -> np.ndarray:

@@ -70,15 +70,15 @@ def _tail_edge(f, x, y_first, bg, per_neper, reach):
 
 
 @nb.njit(cache=True)
-def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, step_grey, dynamic_range_db, dip_grey,
+def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, gx, gy, step_grey, dynamic_range_db, dip_grey,
                 metal):
     """Weighted centroid of the blob at the maximum (xc, yc) of ``s``.
 
     Its pixels: within ``region_grey`` of the peak in the window ``xc +- win``, ``yc +- win``,
     8-connected to it; pixels nearer (in grain units ``gx, gy``) to a rival maximum
-    (``rivals_x, rivals_y``: the strongest maxima around) that ``s`` separates from this one by a
-    dip of ``dip_grey`` (but under ``3 dip_grey`` when the rival is as bright as the blob: see
-    below) belong to the rival's blob.  A blob longer along the beam than 6 grains is cut at an
+    (``rivals_x, rivals_y``: the strongest maxima around; those within ``reach`` in x and y count)
+    that ``s`` separates from this one by a dip of ``dip_grey`` (but under ``3 dip_grey`` when the
+    rival is as bright as the blob: see below) belong to the rival's blob.  A blob longer along the beam than 6 grains is cut at an
     axial valley (another echo stacked under it) of ``step_grey`` below its peak, or deeper on a
     bright echo (below), and a comet tail (brightest in its top third, ``step_grey`` dimmer in its
     bottom third) is cut to its first echo.  ``metal``: the features are metal echoes (instrument
@@ -103,6 +103,8 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, win, region_grey, gx, gy, 
     # (d^2 / 12) u u^T, d the distance to it along u
     ambig_xx = ambig_xy = ambig_yy = 0.0
     for k in range(rivals_x.shape[0]):
+        if abs(rivals_x[k] - xc) > reach or abs(rivals_y[k] - yc) > reach or (rivals_x[k] == xc and rivals_y[k] == yc):
+            continue  # too far to matter, or this maximum itself
         depth = _dip_depth(s, xc, yc, rivals_x[k], rivals_y[k])
         if depth < dip_grey:
             continue
