@@ -82,10 +82,10 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
     axial valley (another echo stacked under it) of ``step_grey`` below its peak, or deeper on a
     bright echo (below), and a comet tail (brightest in its top third, ``step_grey`` dimmer in its
     bottom third) is cut to its first echo.  ``metal``: the features are metal echoes (instrument
-    jaws), whose reverberation pulls a centroid down the beam: a tail (its top third rounded up, by
-    its peak) then has its first echo's row from its leading edge at half maximum plus a half
-    width (see :func:`_tail_edge`), unless it rises too slowly for an echo (a string lying along
-    the beam).  Weights: the linearised amplitude minus the background.
+    jaws), whose reverberation pulls a centroid down the beam: a long blob brightest in its top
+    third (rounded up; a tail may decay by less than ``step_grey`` within the blob) is a tail whose
+    first echo's row is its leading edge at half maximum plus a half width (see
+    :func:`_tail_edge`), unless it rises too slowly for an echo (a string lying along the beam).  Weights: the linearised amplitude minus the background.
     Returns ``ok, x, y, var_x, cov_xy, var_y, area_px, saturated, contrast_db``.
     """
     h, w = f.shape
@@ -187,9 +187,9 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
         n = prof.shape[0]
         if row_hi - row_lo > long_len:
             third = max(n // 3, 1)
-            n_top = (n + 2) // 3 if metal else third  # metal: the top third rounded up, its peak
-            head = np.max(prof[:n_top]) if metal else np.mean(prof[:third])
-            if np.argmax(prof) < n_top and head - np.mean(prof[n - third:]) >= step_grey:  # a comet tail
+            n_top = (n + 2) // 3 if metal else third  # metal: the top third rounded up
+            decays = metal or np.mean(prof[:third]) - np.mean(prof[n - third:]) >= step_grey
+            if np.argmax(prof) < n_top and decays:  # a comet tail
                 best = 0  # its first echo
                 for i in range(1, n):
                     if prof[i] > prof[best]:
