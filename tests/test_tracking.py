@@ -194,6 +194,21 @@ def test_track_rendered_strings_end_to_end(tmp_path, capsys):
     assert sum(r["state"] == "confirmed" for r in rows) >= 70
 
 
+def test_track_rendered_jaws_with_the_metal_option(tmp_path, capsys):
+    """The instrument scene (jaws with comet tails in heart-wall tissue) end to end: with --metal the
+    tracked points sit on the proximal echoes."""
+    seq = tmp_path / "jaws"
+    assert main(["render", "--scene", "instrument", "--frames", "30", "--out", str(seq), "--no-progress"]) == 0
+    capsys.readouterr()
+    rmse = {}
+    for flag in (["--metal"], []):
+        assert main(["track", str(seq), "--out", str(tmp_path / "j.csv"), "--json", "--no-progress", *flag]) == 0
+        res = json.loads(capsys.readouterr().out)
+        assert res["id_switches"] == 0
+        rmse[bool(flag)] = res["rmse_px"]
+    assert rmse[True] < 0.5 and rmse[True] < rmse[False]
+
+
 def test_track_folder_with_a_corrupt_frame(tmp_path, capsys):
     folder = tmp_path / "frames"
     folder.mkdir()
