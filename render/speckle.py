@@ -38,6 +38,9 @@ def _mix(h):
     return h ^ (h >> np.uint64(31))
 
 
+_CORNER_SIGNS = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])  # a box's 8 corners
+
+
 def slab_cells(rot, trans, cell_m, boxes):
     """Lattice bounds of the cells that can hold a scatterer inside each probe-frame box.
 
@@ -51,13 +54,10 @@ def slab_cells(rot, trans, cell_m, boxes):
     boxes = np.ascontiguousarray(boxes, dtype=np.float64)
     k = int(np.argmax(np.abs(rot[2])))
     axes = np.array([k] + [i for i in range(3) if i != k], np.int64)
-    signs = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])
-    lo = np.empty((len(boxes), 3), np.int64)
-    hi = np.empty((len(boxes), 3), np.int64)
-    for i, box in enumerate(boxes):
-        corners_w = (np.where(signs == 0, box[:, 0], box[:, 1]) - trans) @ rot
-        lo[i] = np.floor(corners_w.min(0) / cell_m)
-        hi[i] = np.floor(corners_w.max(0) / cell_m)
+    corners = np.where(_CORNER_SIGNS[None] == 0, boxes[:, None, :, 0], boxes[:, None, :, 1])  # (S, 8, 3)
+    corners_w = (corners - trans) @ rot
+    lo = np.floor(corners_w.min(axis=1) / cell_m).astype(np.int64)
+    hi = np.floor(corners_w.max(axis=1) / cell_m).astype(np.int64)
     return axes, lo, hi
 
 
