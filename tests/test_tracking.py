@@ -207,6 +207,15 @@ def test_track_rendered_jaws_with_the_metal_option(tmp_path, capsys):
         assert res["id_switches"] == 0
         rmse[bool(flag)] = res["rmse_px"]
     assert rmse[True] < 0.5 and rmse[True] < rmse[False]
+    # the heart moves the jaws faster than the default process noise allows: --accel lets it
+    coasting = {}
+    for accel in ("1.0", "2.0"):
+        out = tmp_path / f"j{accel}.csv"
+        assert main(["track", str(seq), "--out", str(out), "--no-progress", "--metal", "--accel", accel]) == 0
+        coasting[accel] = sum(r["state"] in ("coasting", "lost") for r in _rows(out))
+    assert coasting["2.0"] < coasting["1.0"]
+    assert main(["track", str(seq), "--out", str(out), "--no-progress", "--accel", "0"]) == 2
+    assert "--accel: must be > 0" in capsys.readouterr().err
 
 
 def test_track_folder_with_a_corrupt_frame(tmp_path, capsys):
