@@ -77,7 +77,7 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
     Its pixels: within ``region_grey`` of the peak in the window ``xc +- win``, ``yc +- win``,
     8-connected to it; pixels nearer (in grain units ``gx, gy``) to a rival maximum
     (``rivals_x, rivals_y``: the strongest maxima around; those within ``reach`` in x and y count)
-    that ``s`` separates from this one by a dip of ``dip_grey`` (but under ``3 dip_grey`` when the
+    that ``s`` separates from this one by a dip of ``dip_grey`` (but under ``2 dip_grey`` when the
     rival is as bright as the blob: see below) belong to the rival's blob.  A blob longer along the beam than 6 grains is cut at an
     axial valley (another echo stacked under it) of ``step_grey`` below its peak, or deeper on a
     bright echo (below), and a comet tail (brightest in its top third, ``step_grey`` dimmer in its
@@ -97,7 +97,7 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
     rx = np.empty(rivals_x.shape[0], np.int64)
     ry = np.empty(rivals_x.shape[0], np.int64)
     n_riv = 0
-    # a rival behind a shallow dip (under 3 dip) and as bright as this blob's region is another
+    # a rival behind a shallow dip (under 2 dip) and as bright as this blob's region is another
     # maximum of the same echo (noise bumps along a long echo, or two echoes touching): its pixels
     # stay in the blob, whose extent towards it is uncertain: the centroid's covariance grows by
     # (d^2 / 12) u u^T, d the distance to it along u
@@ -108,7 +108,7 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
         depth = _dip_depth(s, xc, yc, rivals_x[k], rivals_y[k])
         if depth < dip_grey:
             continue
-        if depth < 3.0 * dip_grey and s[rivals_y[k], rivals_x[k]] >= peak - region_grey:
+        if depth < 2.0 * dip_grey and s[rivals_y[k], rivals_x[k]] >= peak - region_grey:
             ux, uy = float(rivals_x[k] - xc), float(rivals_y[k] - yc)
             ambig_xx += ux * ux / 12.0
             ambig_xy += ux * uy / 12.0

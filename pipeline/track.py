@@ -224,6 +224,7 @@ class Tracker:
         n_t, n_d = len(self.tracks), len(dets)
         cost = np.full((n_t, n_d), _BIG)  # assignment cost; gated pairs stay _BIG
         in_gate = np.zeros((n_t, n_d), bool)
+        m2_all = [{} for _ in range(n_t)]  # each point's Mahalanobis distances to its gated blobs
         for i, t in enumerate(self.tracks):
             hx = t.kf.x[:2]
             p = t.kf.P[:2, :2]
@@ -249,15 +250,25 @@ class Tracker:
                 if ok:
                     cost[i, j] = c
                     in_gate[i, j] = True
-            n_gate = int(in_gate[i].sum())
-            if t.lost and n_gate > 1:
+            m2_all[i] = m2s
+        # the blobs the points seen last frame take (assigned among themselves) are explained: they
+        # are not clutter to a coasting or lost point
+        seen = [k for k, t in enumerate(self.tracks) if t.unseen == 0 and not t.lost]
+        explained = np.zeros(n_d, bool)
+        if seen and n_d and len(seen) < n_t:
+            for a, b in zip(*linear_sum_assignment(cost[seen])):
+                explained[b] |= cost[seen[a], b] < _BIG
+        for i, t in enumerate(self.tracks):
+            n_clutter = int((in_gate[i] & ~explained).sum())
+            if t.lost and n_clutter > 1:
                 cost[i], in_gate[i] = _BIG, False  # ambiguous: a lost point re-acquires only a lone blob
-            elif t.unseen > 0 and n_gate:
+            elif t.unseen > 0 and in_gate[i].any():
                 # a coasting point's gate has grown: a blob in it is taken only where it is likelier
-                # the point than clutter, whose density is the gate's blob count over its area
-                # (the gate holds n blobs; N(nu; S) >= n / (pi chi2 sqrt det S) <=> m2 <= 2 ln(chi2 / 2n))
-                limit = 2.0 * np.log(cfg.gate_chi2 / (2.0 * n_gate))
-                for j, m2 in m2s.items():
+                # the point than clutter, whose density is the gate's count of unexplained blobs over
+                # its area (n of them, at least 1; N(nu; S) >= n / (pi chi2 sqrt det S) <=>
+                # m2 <= 2 ln(chi2 / 2n))
+                limit = 2.0 * np.log(cfg.gate_chi2 / (2.0 * max(n_clutter, 1)))
+                for j, m2 in m2_all[i].items():
                     if in_gate[i, j] and m2 > limit:
                         cost[i, j], in_gate[i, j] = _BIG, False
         assigned = {}
@@ -315,8 +326,8 @@ class Tracker:
             if i in assigned:
                 d = dets[assigned[i]]
                 t.kf.update(np.array([d.x, d.y]), R=self._r(d))
-                if t.lost:  # re-acquired: restart the velocity
-                    t.kf.x[2:] = 0.0
+                if t.lost or t.unseen >= 2:  # re-acquired after frames unseen: restart the velocity
+                    t.kf.x[2:] = 0.0          # (a coasting point's is stale, its jump no speed)
                     t.kf.P[2:, 2:] = np.eye(2) * cfg.init_speed_px**2
                 t.lost = False
                 t.misses = 0
