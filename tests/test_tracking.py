@@ -131,6 +131,36 @@ def test_a_coasting_point_does_not_jump_onto_clutter():
     assert est.state == "confirmed" and abs(est.x - 100.2) < 0.5
 
 
+def test_a_blob_another_point_takes_is_not_clutter_to_a_coasting_one():
+    """A point coasts beside a confirmed one until the neighbour's blob enters its grown gate: that
+    blob is the other point's, not clutter, so the coasting point takes its own blob back where a
+    lone blob would be taken (it used to count the neighbour's blob as clutter and keep coasting);
+    its velocity restarts (the jump back is no speed)."""
+    import copy
+
+    tr = Tracker(TrackerConfig(n_points=2), seeds=[(100.0, 100.0), (112.0, 100.0)])
+    for _ in range(6):
+        tr.update([_det(100.0, 100.0), _det(112.0, 100.0)])
+
+    def next_gate():  # point 2's predicted position and innovation covariance inverse next frame
+        kf = copy.deepcopy(tr.tracks[1].kf)
+        kf.predict()
+        return kf.x[:2], np.linalg.inv(kf.P[:2, :2] + np.eye(2) * 0.01)
+
+    for _ in range(40):  # coast until the neighbour's blob is inside point 2's gate next frame
+        x, inv = next_gate()
+        nu = np.array([100.0, 100.0]) - x
+        if nu @ inv @ nu < 13.8:
+            break
+        assert [e.state for e in tr.update([_det(100.0, 100.0)])] == ["confirmed", "coasting"]
+    else:
+        raise AssertionError("the coasting gate never grew")
+    d = np.sqrt(3.2 / inv[1, 1])  # m2 = 3.2 along y: a lone blob there is taken, one of two would not be
+    est = tr.update([_det(100.0, 100.0), _det(x[0], x[1] + d)])
+    assert [e.state for e in est] == ["confirmed", "confirmed"]
+    assert abs(est[1].y - (x[1] + d)) < 0.5 and np.allclose(tr.tracks[1].kf.x[2:], 0.0)
+
+
 def test_a_lost_point_reacquires_only_an_unambiguous_blob():
     tr = Tracker(TrackerConfig(n_points=1, max_coast=2), seeds=[(100.0, 100.0)])
     for k in range(4):
