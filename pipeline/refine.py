@@ -70,22 +70,23 @@ def _tail_edge(f, x, y_first, bg, per_neper, reach):
 
 
 @nb.njit(cache=True)
-def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, gx, gy, step_grey, dynamic_range_db, dip_grey,
-                metal):
+def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, gx, gy, step_grey,
+                dynamic_range_db, dip_grey, metal):
     """Weighted centroid of the blob at the maximum (xc, yc) of ``s``.
 
     Its pixels: within ``region_grey`` of the peak in the window ``xc +- win``, ``yc +- win``,
     8-connected to it; pixels nearer (in grain units ``gx, gy``) to a rival maximum
     (``rivals_x, rivals_y``: the strongest maxima around; those within ``reach`` in x and y count)
     that ``s`` separates from this one by a dip of ``dip_grey`` (but under ``2 dip_grey`` when the
-    rival is as bright as the blob: see below) belong to the rival's blob.  A blob longer along the beam than 6 grains is cut at an
-    axial valley (another echo stacked under it) of ``step_grey`` below its peak, or deeper on a
-    bright echo (below), and a comet tail (brightest in its top third, ``step_grey`` dimmer in its
-    bottom third) is cut to its first echo.  ``metal``: the features are metal echoes (instrument
-    jaws), whose reverberation pulls a centroid down the beam: a long blob brightest in its top
-    third (rounded up; a tail may decay by less than ``step_grey`` within the blob) is a tail whose
-    first echo's row is its leading edge at half maximum plus a half width (see
-    :func:`_tail_edge`), unless it rises too slowly for an echo (a string lying along the beam).  Weights: the linearised amplitude minus the background.
+    rival is as bright as the blob: see below) belong to the rival's blob.  A blob longer along the
+    beam than 6 grains is cut at an axial valley (another echo stacked under it) of ``step_grey``
+    below its peak, or deeper on a bright echo (below), and a comet tail (brightest in its top
+    third, ``step_grey`` dimmer in its bottom third) is cut to its first echo.  ``metal``: the
+    features are metal echoes (instrument jaws), whose reverberation pulls a centroid down the
+    beam: a long blob brightest in its top third (rounded up; a tail may decay by less than
+    ``step_grey`` within the blob) is a tail whose first echo's row is its leading edge at half
+    maximum plus a half width (see :func:`_tail_edge`), unless it rises too slowly for an echo (a
+    string lying along the beam).  Weights: the linearised amplitude minus the background.
     Returns ``ok, x, y, var_x, cov_xy, var_y, area_px, saturated, contrast_db``.
     """
     h, w = f.shape
@@ -103,7 +104,8 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
     # (d^2 / 12) u u^T, d the distance to it along u
     ambig_xx = ambig_xy = ambig_yy = 0.0
     for k in range(rivals_x.shape[0]):
-        if abs(rivals_x[k] - xc) > reach or abs(rivals_y[k] - yc) > reach or (rivals_x[k] == xc and rivals_y[k] == yc):
+        dx_k, dy_k = rivals_x[k] - xc, rivals_y[k] - yc
+        if abs(dx_k) > reach or abs(dy_k) > reach or (dx_k == 0 and dy_k == 0):
             continue  # too far to matter, or this maximum itself
         depth = _dip_depth(s, xc, yc, rivals_x[k], rivals_y[k])
         if depth < dip_grey:
