@@ -218,6 +218,20 @@ def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, 
     return out_img
 
 
+@nb.njit(inline="always")
+def _linear_pixel_e2(l_iq, r, c, col0, frac_col, level_gain, speckle_gain, noise_re, noise_im, noise_gain, refl_re,
+                     refl_im):
+    """``|echo|^2`` of output pixel (r, c) for :func:`form_bmode_linear`: ``l_iq`` its row of the
+    grid (I, Q interleaved), ``level_gain`` the medium level x the row's echo gain, ``refl_*`` the
+    reflector echo there (with its echo gain)."""
+    q = 2 * col0[c]
+    a = frac_col[c]
+    g = level_gain * speckle_gain[r, c]
+    x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl_re + noise_re[r, c] * noise_gain
+    y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl_im + noise_im[r, c] * noise_gain
+    return x * x + y * y
+
+
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
                       noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
@@ -236,22 +250,14 @@ def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain,
         for q in range(n_iq):
             l_iq[q] = (1 - b) * f_iq[i, q] + b * f_iq[i + 1, q]
         for c in range(w):
-            q = 2 * col0[c]
-            a = frac_col[c]
-            g = level * speckle_gain[r, c] * eg
-            x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + noise_re[r, c] * ng
-            y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + noise_im[r, c] * ng
-            out_e2[r, c] = x * x + y * y
+            out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re, noise_im,
+                                            ng, 0.0, 0.0)
         if refl_box[0] <= r < refl_box[1]:  # recompute the pixels under reflector echoes with them added
             for c in range(refl_box[2], refl_box[3]):
-                q = 2 * col0[c]
-                a = frac_col[c]
-                g = level * speckle_gain[r, c] * eg
-                x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl[r, 2 * c] * eg + noise_re[r, c] * ng
-                y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl[r, 2 * c + 1] * eg + noise_im[r, c] * ng
+                out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re,
+                                                noise_im, ng, refl[r, 2 * c] * eg, refl[r, 2 * c + 1] * eg)
                 refl[r, 2 * c] = 0.0
                 refl[r, 2 * c + 1] = 0.0
-                out_e2[r, c] = x * x + y * y
         for c in range(w):
             out_img[r, c] = table[bits[r, c] >> 16] * fov[r, c]
     return out_img
