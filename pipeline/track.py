@@ -45,6 +45,7 @@ class TrackerConfig:
     n_points: int = 2
     kalman: bool = True  # False: report the associated raw detections (no smoothing)
     accel_std_px: float = 1.0  # process noise: white acceleration, px / frame^2 (heart motion ~1)
+    coast_accel_factor: float = 3.0  # a point unseen may be manoeuvring: this times accel_std_px
     gate_chi2: float = 13.8  # 99.9 % quantile of chi-square with 2 dof
     confirm_hits: int = 3
     max_coast: int = 15
@@ -213,7 +214,10 @@ class Tracker:
                 t.kf.P[:2, :2] += np.eye(2) * sig * sig
         else:
             for t in self.tracks:
-                t.kf.predict()
+                # unseen, the point may be manoeuvring (a heart beat): its prediction is given the
+                # process noise of a `coast_accel_factor` times stronger acceleration
+                f2 = cfg.coast_accel_factor**2 if t.unseen > 0 else 1.0
+                t.kf.predict(Q=t.kf.Q * f2)
         if predicted_px is not None:
             pred = np.asarray(predicted_px, dtype=np.float64).reshape(len(self.tracks), 2)
             for t, q in zip(self.tracks, pred):

@@ -443,3 +443,22 @@ def test_low_contrast_blobs_report_the_speckle_pull_in_their_covariance():
     assert len(err) >= 40
     ratio = np.sqrt(np.mean(err**2, axis=0) / np.mean(var, axis=0))
     assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+
+
+def test_a_point_that_manoeuvres_is_found_again_while_it_coasts():
+    """A blob that suddenly speeds up (a heart beat) leaves the constant-velocity gate; while the
+    point coasts, its prediction grows as for a stronger acceleration (``coast_accel_factor``), so
+    the blob is found again within a few frames (with the plain process noise it runs away)."""
+    def run(factor):
+        tr = Tracker(TrackerConfig(n_points=1, coast_accel_factor=factor), seeds=[(100.0, 100.0)])
+        x, unseen = 100.0, 0
+        for k in range(40):
+            x += 0.2 if k < 10 else 4.0  # from 0.2 to 4 px per frame at frame 10
+            est = tr.update([_det(x, 100.0)])[0]
+            unseen += est.state != "confirmed"
+        return unseen, est
+
+    unseen_plain, _ = run(1.0)
+    unseen, est = run(TrackerConfig().coast_accel_factor)
+    assert unseen <= 3 and est.state == "confirmed" and abs(est.x - (100.0 + 10 * 0.2 + 30 * 4.0)) < 1.0
+    assert unseen_plain > unseen
