@@ -10,9 +10,11 @@ Track state, per point and frame (explicit, never guessed):
 - ``tentative``: seen fewer than ``confirm_hits`` times in a row since it started (a seeded
   point is confirmed by its first detection);
 - ``confirmed``: updated by a measurement this frame;
-- ``coasting``: no measurement this frame, prediction only (covariance grows); a coasting point
-  takes a blob in its grown gate only where the blob is likelier the point than clutter (the
-  clutter density being the gate's blob count over its area), so it does not jump onto speckle;
+- ``coasting``: no measurement this frame, prediction only (covariance grows as for a
+  ``coast_accel_factor`` times stronger acceleration: the point may be manoeuvring); a coasting
+  point takes a blob in its grown gate only where the blob is likelier the point than clutter (the
+  clutter density being the gate's count of blobs the points seen last frame do not take, over its
+  area), so it does not jump onto speckle; re-acquired after 2+ unseen frames, its velocity restarts;
 - ``merged``: two points share one blob: neither is updated by it (the midpoint is never
   reported as both points); the pair keeps its relative motion from before the merge while the
   blob moves its midpoint (and, without a caller's motion, bounds both gates), until the blobs
@@ -132,6 +134,11 @@ class Tracker:
         r[1, 1] = max(r[1, 1], self.cfg.min_r_px2)
         return r
 
+    def _q(self, t: _Track) -> np.ndarray:
+        """Process noise of ``t``'s next prediction: unseen, the point may be manoeuvring (a heart
+        beat), and is given that of a ``coast_accel_factor`` times stronger acceleration."""
+        return t.kf.Q * (self.cfg.coast_accel_factor**2 if t.unseen > 0 else 1.0)
+
     def _initialise(self, dets: list[Detection]) -> bool:
         n = self.cfg.n_points
         if self._seeds is not None:
@@ -177,7 +184,7 @@ class Tracker:
         out = []
         for t in self.tracks:
             x = t.kf.F @ t.kf.x
-            p = t.kf.F @ t.kf.P @ t.kf.F.T + t.kf.Q
+            p = t.kf.F @ t.kf.P @ t.kf.F.T + self._q(t)
             half = np.clip(4.0 * np.sqrt(np.maximum(np.diag(p)[:2], 0.0)) + 4.0, min_half_px, max_half_px)
             out.append((x[0] - half[0], x[1] - half[1], x[0] + half[0] + 1, x[1] + half[1] + 1))
         return out
@@ -214,10 +221,7 @@ class Tracker:
                 t.kf.P[:2, :2] += np.eye(2) * sig * sig
         else:
             for t in self.tracks:
-                # unseen, the point may be manoeuvring (a heart beat): its prediction is given the
-                # process noise of a `coast_accel_factor` times stronger acceleration
-                f2 = cfg.coast_accel_factor**2 if t.unseen > 0 else 1.0
-                t.kf.predict(Q=t.kf.Q * f2)
+                t.kf.predict(Q=self._q(t))
         if predicted_px is not None:
             pred = np.asarray(predicted_px, dtype=np.float64).reshape(len(self.tracks), 2)
             for t, q in zip(self.tracks, pred):
@@ -232,7 +236,7 @@ class Tracker:
         for i, t in enumerate(self.tracks):
             hx = t.kf.x[:2]
             p = t.kf.P[:2, :2]
-            m2s = {}
+            m2s = m2_all[i]
             for j, d in enumerate(dets):
                 if t.misses > 0 and not d.strong:
                     continue  # a coasting or lost point re-acquires only on a clear blob
@@ -254,7 +258,6 @@ class Tracker:
                 if ok:
                     cost[i, j] = c
                     in_gate[i, j] = True
-            m2_all[i] = m2s
         # the blobs the points seen last frame take (assigned among themselves) are explained: they
         # are not clutter to a coasting or lost point
         seen = [k for k, t in enumerate(self.tracks) if t.unseen == 0 and not t.lost]
