@@ -283,13 +283,13 @@ class Renderer:
         Splat (``_g``), PSF filtering (``_f``: echo with the kernel, energy with the kernel
         squared), normalisation (skipped when calibrating the energy)."""
         boxes = self._strip_boxes()
-        axes, lo, hi = slab_cells(R, t, self.cell_m, boxes)
+        axes, lo, hi, corners = slab_cells(R, t, self.cell_m, boxes)
         splat_scatterers(
             *self._g, *self._overflow, self._strip_rows, R, t,
             self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
             1.0 / (2.0 * self.sigma_el**2), 0 if self.probe.geometry == "linear" else 1,
             self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
-            boxes, axes, lo, hi, self.regions,
+            boxes, axes, lo, hi, self.regions, corners,
         )
         psf_filter(self._g[0].view(np.float32), self._g[1], self.kernel_lat, self.kernel_ax, self.energy_mean, normalise,
                    self._f[0].view(np.float32), self._f[1])

@@ -47,7 +47,9 @@ def slab_cells(rot, trans, cell_m, boxes):
     ``boxes``: (S, 3, 2) probe-frame bounds [[x0, x1], [y0, y1], [z0, z1]] (m), one per strip.
     Cells are enumerated as columns along the world axis ``axes[0]`` most normal to the image plane
     (then ``axes[1]``, ``axes[2]``); returns ``axes (3,)``, ``lo, hi (S, 3)``: per strip, the
-    integer cell bounds along the world axes.  :func:`_column_range` clips each column.
+    integer cell bounds along the world axes, and ``corners (S, 8, 3)``: each box's corners in the
+    world frame (m).  :func:`_row_range` clips each row of columns to the box's projection,
+    :func:`_column_range` each column.
     """
     rot = np.ascontiguousarray(rot, dtype=np.float64)
     trans = np.ascontiguousarray(trans, dtype=np.float64)
@@ -58,7 +60,7 @@ def slab_cells(rot, trans, cell_m, boxes):
     corners_w = (corners - trans) @ rot
     lo = np.floor(corners_w.min(axis=1) / cell_m).astype(np.int64)
     hi = np.floor(corners_w.max(axis=1) / cell_m).astype(np.int64)
-    return axes, lo, hi
+    return axes, lo, hi, np.ascontiguousarray(corners_w)
 
 
 @nb.njit(inline="always")
@@ -73,32 +75,62 @@ def _column_range(rot, trans, c, box, axes, lo_k, hi_k, ca, cb):
     xb0 = cb * c
     klo = float(lo_k)
     khi = float(hi_k) + 1.0
+    inv_c = 1.0 / c
     empty = False
     for row in range(3):
-        na_ = rot[row, a]
-        nb_ = rot[row, b]
+        na_ = rot[row, a] * c
+        nb_ = rot[row, b] * c
         nk = rot[row, k]
-        sa0 = na_ * xa0
-        sa1 = na_ * (xa0 + c)
-        sb0 = nb_ * xb0
-        sb1 = nb_ * (xb0 + c)
-        smin = min(sa0, sa1) + min(sb0, sb1) + trans[row]
-        smax = max(sa0, sa1) + max(sb0, sb1) + trans[row]
+        s0 = rot[row, a] * xa0 + rot[row, b] * xb0 + trans[row]
+        smin = s0 + min(na_, 0.0) + min(nb_, 0.0)
+        smax = s0 + max(na_, 0.0) + max(nb_, 0.0)
         blo = box[row, 0]
         bhi = box[row, 1]
         if abs(nk) < 1e-9:
             if smax < blo or smin > bhi:
                 empty = True
             continue
-        e1 = (blo - smax) / nk
-        e2 = (bhi - smin) / nk
-        klo = max(klo, min(e1, e2) / c)
-        khi = min(khi, max(e1, e2) / c)
+        inv = inv_c / nk
+        e1 = (blo - smax) * inv
+        e2 = (bhi - smin) * inv
+        klo = max(klo, min(e1, e2))
+        khi = min(khi, max(e1, e2))
     k0 = np.int64(np.floor(klo))
     k1 = np.int64(np.floor(khi))
     if empty:
         k1 = k0 - 1
     return k0, k1
+
+
+
+@nb.njit(inline="always")
+def _row_range(corners, aa, ab, xa0, xa1, c, lo_b, hi_b):
+    """Cells ``cb`` along axis ``ab`` whose squares [xa0, xa1] x [cb c, (cb + 1) c] can meet the
+    convex hull of ``corners`` (8, 3) (world, m) projected along the column axis: the range of
+    x_b over the hull inside the band x_a in [xa0, xa1] (its vertices in the band and its
+    edges' crossings of the band's sides; all 28 segments between the corners cover the edges)."""
+    bmin = np.inf
+    bmax = -np.inf
+    for p in range(8):
+        xa = corners[p, aa]
+        xb = corners[p, ab]
+        if xa0 <= xa <= xa1:
+            bmin = min(bmin, xb)
+            bmax = max(bmax, xb)
+        for q in range(p + 1, 8):
+            ya = corners[q, aa]
+            yb = corners[q, ab]
+            if ya == xa:
+                continue
+            for side in (xa0, xa1):
+                s = (side - xa) / (ya - xa)
+                if 0.0 <= s <= 1.0:
+                    v = xb + s * (yb - xb)
+                    bmin = min(bmin, v)
+                    bmax = max(bmax, v)
+    if bmin > bmax:
+        return np.int64(1), np.int64(0)
+    return max(np.int64(np.floor(bmin / c)) - 1, lo_b), min(np.int64(np.floor(bmax / c)), hi_b)
 
 
 _K4 = np.uint64(0xD6E8FEB86659FD93)
@@ -222,7 +254,8 @@ def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g,
     ``g`` (complex64), ``energy`` (float32): the grid planes flattened (rows * cols); ``ov``,
     ``ov_en``: the overflow rows flattened (strips * cols).  Float32 arithmetic with flat indices,
     the echo one complex store per corner: mixing in float64, 2-D indexing or separate real and
-    imaginary planes made this loop 2-3x slower."""
+    imaginary planes made this loop 2-3x slower; unsigned indices spare numba's negative-index
+    wrap-around code on every access."""
     f32 = np.float32
     one = f32(1.0)
     xu_f = one - cross_u
@@ -230,15 +263,17 @@ def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g,
     c_max = f32(n_cols - 1)
     rb = f32(r_begin)
     rend = f32(r_end)
-    ov0 = s * n_cols
+    ov0 = np.uint64(s * n_cols)
+    nc = np.uint64(n_cols)
+    u1 = np.uint64(1)
     for i in range(n):
         e2 = w2[i]
         f_c = fc[i]
         f_r = fr[i]
         if e2 == f32(0.0) or f_c < f32(0.0) or f_c >= c_max or f_r < rb or f_r >= rend:
             continue
-        c0 = np.int32(f_c)
-        r0 = np.int32(f_r)
+        c0 = np.uint32(f_c)
+        r0 = np.uint32(f_r)
         dc = f_c - f32(c0)
         dr = f_r - f32(r0)
         bu0 = one - dc
@@ -250,29 +285,29 @@ def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g,
         ev0 = bv0 - xv
         ev1 = dr - xv
         z = np.complex64(complex(re[i], im[i]))
-        k = r0 * n_cols + c0
+        k = np.uint64(r0) * nc + np.uint64(c0)
         g[k] += z * (bu0 * bv0)
         energy[k] += eu0 * ev0
-        g[k + 1] += z * (dc * bv0)
-        energy[k + 1] += eu1 * ev0
+        g[k + u1] += z * (dc * bv0)
+        energy[k + u1] += eu1 * ev0
         if r0 + 1 < r_end:
-            k += n_cols
+            k += nc
             g[k] += z * (bu0 * dr)
             energy[k] += eu0 * ev1
-            g[k + 1] += z * (dc * dr)
-            energy[k + 1] += eu1 * ev1
+            g[k + u1] += z * (dc * dr)
+            energy[k + u1] += eu1 * ev1
         else:
-            k = ov0 + c0
+            k = ov0 + np.uint64(c0)
             ov[k] += z * (bu0 * dr)
             ov_en[k] += eu0 * ev1
-            ov[k + 1] += z * (dc * dr)
-            ov_en[k + 1] += eu1 * ev1
+            ov[k + u1] += z * (dc * dr)
+            ov_en[k + u1] += eu1 * ev1
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
                      half_thickness_m, inv_two_sigma_el2, grid_kind, grid_origin, grid_inv_step,
-                     apex_y_m, two_k, cross_uv, boxes, axes, lo, hi, region_params):
+                     apex_y_m, two_k, cross_uv, boxes, axes, lo, hi, region_params, corners):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
     Grid: the echo ``g`` complex64 and ``energy`` float32 (rows, cols), rows = range samples.  Each
@@ -284,7 +319,8 @@ def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
     onto the two corners.  The speckle normalisation needs it.
 
     Strip ``s`` owns rows ``strip_rows[s] .. strip_rows[s+1]-1`` and is filled by one thread from
-    its own cells (box ``boxes[s]``, lattice bounds ``lo[s], hi[s]``, see :func:`slab_cells`), in batches: a vectorised
+    its own cells (box ``boxes[s]``, its world corners ``corners[s]``, lattice bounds ``lo[s], hi[s]``,
+    see :func:`slab_cells`; whole columns of cells at a time), in batches: a vectorised
     generation pass, then the scattered writes; a splat onto the first row of the next strip goes
     to ``ov_*[s]`` and is added after the parallel loop, so the result does not depend on thread
     scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid_kind`` 0 linear
@@ -323,14 +359,21 @@ def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
         ka = axes[0]
         aa = axes[1]
         ab = axes[2]
+        row_k = cells[ka]
+        row_a = cells[aa]
+        row_b = cells[ab]
         for ca in range(lo[s, aa], hi[s, aa] + 1):
-            for cb in range(lo[s, ab], hi[s, ab] + 1):
+            cb0, cb1 = _row_range(corners[s], aa, ab, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
+            for cb in range(cb0, cb1 + 1):
                 k0, k1 = _column_range(rot, trans, cell_m, boxes[s], axes, lo[s, ka], hi[s, ka], ca, cb)
-                for ck in range(k0, k1 + 1):
-                    cells[ka, n] = ck
-                    cells[aa, n] = ca
-                    cells[ab, n] = cb
-                    n += 1
+                while k0 <= k1:  # the column's cells, as many as the batch holds
+                    m = min(k1 - k0 + 1, _BATCH - n)
+                    for j in range(m):
+                        row_k[n + j] = k0 + j
+                        row_a[n + j] = ca
+                        row_b[n + j] = cb
+                    n += m
+                    k0 += m
                     if n == _BATCH:
                         _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2,
                                   grid_kind, grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
