@@ -75,6 +75,17 @@ class Frame:
     envelope: np.ndarray | None = None  # linear envelope after TGC (float32), when requested
 
 
+def _hash64(*keys: int) -> int:
+    """SplitMix64 of integer keys: a cheap, well-mixed 64-bit hash (the noise bank's offset per frame)."""
+    h = 0x9E3779B97F4A7C15
+    for k in keys:
+        h = (h ^ (k & 0xFFFFFFFFFFFFFFFF)) + 0x9E3779B97F4A7C15 & 0xFFFFFFFFFFFFFFFF
+        h = ((h ^ (h >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+        h = ((h ^ (h >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+        h ^= h >> 31
+    return h
+
+
 def _gaussian_kernel(sigma_samples: float) -> np.ndarray:
     half = max(1, int(np.ceil(3.0 * sigma_samples)))
     x = np.arange(-half, half + 1, dtype=np.float64)
@@ -148,6 +159,7 @@ class Renderer:
         self._e2 = np.zeros((h, w), np.float32)
         self._speckle_gain = np.ones((h, w), np.float32)
         self._shadow = np.ones((h, w), np.float32)  # speckle gain x acoustic shadows of this frame
+        self._boxes = self._strip_boxes()  # pose-independent (probe frame)
         self._build_output_maps()
         self._build_row_gains()
         if probe.geometry == "linear":  # separable maps and gains: one value per pixel row or column
@@ -282,7 +294,7 @@ class Renderer:
 
         Splat (``_g``), PSF filtering (``_f``: echo with the kernel, energy with the kernel
         squared), normalisation (skipped when calibrating the energy)."""
-        boxes = self._strip_boxes()
+        boxes = self._boxes
         axes, lo, hi, corners = slab_cells(R, t, self.cell_m, boxes)
         splat_scatterers(
             *self._g, *self._overflow, self._strip_rows, R, t,
@@ -336,8 +348,7 @@ class Renderer:
         at a random offset (contiguous, so that the per-pixel pass vectorises)."""
         p = self.probe
         n = p.height_px * p.width_px
-        off = int(np.random.default_rng([self.scene.medium.seed, 0x401CE, int(frame_index)]).integers(
-            0, self._noise_bank.shape[1] - n + 1))
+        off = _hash64(self.scene.medium.seed, 0x401CE, int(frame_index)) % (self._noise_bank.shape[1] - n + 1)
         return [self._noise_bank[k, off:off + n].reshape(p.height_px, p.width_px) for k in range(2)]
 
     # --- reflectors -----------------------------------------------------------------------------
@@ -549,24 +560,26 @@ class Renderer:
     def ground_truth(self, wMs: pin.SE3) -> list[TruthPoint]:
         """True crossing of every reflector line with the image plane (Krupa & Chaumette 2006, eqs. 1-4, 6)."""
         p = self.probe
+        sMw = wMs.inverse()
         out = []
         for refl in self.scene.reflectors:
-            cr = intersect_line_plane(refl.line, wMs)
+            cr = intersect_line_plane(refl.line, wMs, sMw)
             if not np.all(np.isfinite(cr.p_s)):
                 out.append(TruthPoint(refl.name, refl.kind, np.nan, np.nan, np.nan, np.nan, False, "parallel to the image plane"))
                 continue
-            px = pixel_from_metric(cr.p_s[:2], p.center_px, p.pixel_size_m)
+            x, y = float(cr.p_s[0]), float(cr.p_s[1])
             if not cr.valid:
                 reason = "segment does not reach the image plane"
-            elif not bool(p.in_field_of_view(cr.p_s[0], cr.p_s[1])):
+            elif not bool(p.in_field_of_view(x, y)):
                 reason = "outside the field of view"
             else:
                 reason = None
-            bx, by = self._beam_direction(np.array([cr.p_s[0]]), np.array([cr.p_s[1]]))
+            bx, by = self._beam_direction(np.array([x]), np.array([y]))
             off = self._echo_offset_m(refl)
-            echo = pixel_from_metric([cr.p_s[0] - off * bx[0], cr.p_s[1] - off * by[0]], p.center_px, p.pixel_size_m)
-            out.append(TruthPoint(refl.name, refl.kind, float(px[0]), float(px[1]), float(cr.p_s[0]),
-                                  float(cr.p_s[1]), reason is None, reason, float(echo[0]), float(echo[1])))
+            (px, py), (ex, ey) = pixel_from_metric([[x, y], [x - off * bx[0], y - off * by[0]]], p.center_px,
+                                                   p.pixel_size_m)
+            out.append(TruthPoint(refl.name, refl.kind, float(px), float(py), x, y, reason is None, reason,
+                                  float(ex), float(ey)))
         return out
 
     def parameters(self) -> dict:

@@ -108,14 +108,16 @@ class Crossing:
     valid: bool  # False when the line is parallel to the plane (u_z = 0) or off its segment
 
 
-def intersect_line_plane(line: Line, wMs: pin.SE3) -> Crossing:
+def intersect_line_plane(line: Line, wMs: pin.SE3, sMw: pin.SE3 | None = None) -> Crossing:
     """Intersection ``P`` of ``line`` with the image plane of a probe at pose ``wMs``.
 
     Krupa & Chaumette 2006, eqs. (1)-(4): ``^sP = ^st_0 + ^sR_0 (^0M + l ^0u)`` with
     ``l = -u_z^T (^st_0 + ^sR_0 ^0M) / (u_z^T ^sR_0 ^0u)``.  A line parallel to the plane
     (|u_z| < PARALLEL_TOL) or a segment that does not reach the plane gives ``valid=False`` and NaNs.
+    ``sMw``: ``wMs.inverse()`` when the caller already has it (several lines, one pose).
     """
-    sMw = wMs.inverse()
+    if sMw is None:
+        sMw = wMs.inverse()
     m_s = sMw.rotation @ line.point + sMw.translation
     u_s = sMw.rotation @ line.direction
     if abs(u_s[2]) < PARALLEL_TOL:

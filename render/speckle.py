@@ -38,29 +38,48 @@ def _mix(h):
     return h ^ (h >> np.uint64(31))
 
 
-_CORNER_SIGNS = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)])  # a box's 8 corners
-
-
+@nb.njit(cache=True)
 def slab_cells(rot, trans, cell_m, boxes):
     """Lattice bounds of the cells that can hold a scatterer inside each probe-frame box.
 
-    ``boxes``: (S, 3, 2) probe-frame bounds [[x0, x1], [y0, y1], [z0, z1]] (m), one per strip.
-    Cells are enumerated as columns along the world axis ``axes[0]`` most normal to the image plane
-    (then ``axes[1]``, ``axes[2]``); returns ``axes (3,)``, ``lo, hi (S, 3)``: per strip, the
-    integer cell bounds along the world axes, and ``corners (S, 8, 3)``: each box's corners in the
-    world frame (m).  :func:`_row_range` clips each row of columns to the box's projection,
-    :func:`_column_range` each column.
+    ``boxes``: (S, 3, 2) probe-frame bounds [[x0, x1], [y0, y1], [z0, z1]] (m), one per strip;
+    ``p_s = rot p_0 + trans``.  Cells are enumerated as columns along the world axis ``axes[0]``
+    most normal to the image plane (then ``axes[1]``, ``axes[2]``); returns ``axes (3,)``,
+    ``lo, hi (S, 3)``: per strip, the integer cell bounds along the world axes, and
+    ``corners (S, 8, 3)``: each box's corners in the world frame (m).  :func:`_row_range` clips
+    each row of columns to the box's projection, :func:`_column_range` each column.
     """
-    rot = np.ascontiguousarray(rot, dtype=np.float64)
-    trans = np.ascontiguousarray(trans, dtype=np.float64)
-    boxes = np.ascontiguousarray(boxes, dtype=np.float64)
-    k = int(np.argmax(np.abs(rot[2])))
-    axes = np.array([k] + [i for i in range(3) if i != k], np.int64)
-    corners = np.where(_CORNER_SIGNS[None] == 0, boxes[:, None, :, 0], boxes[:, None, :, 1])  # (S, 8, 3)
-    corners_w = (corners - trans) @ rot
-    lo = np.floor(corners_w.min(axis=1) / cell_m).astype(np.int64)
-    hi = np.floor(corners_w.max(axis=1) / cell_m).astype(np.int64)
-    return axes, lo, hi, np.ascontiguousarray(corners_w)
+    k = 0
+    for i in range(1, 3):
+        if abs(rot[2, i]) > abs(rot[2, k]):
+            k = i
+    axes = np.empty(3, np.int64)
+    axes[0] = k
+    j = 1
+    for i in range(3):
+        if i != k:
+            axes[j] = i
+            j += 1
+    n = boxes.shape[0]
+    corners = np.empty((n, 8, 3))
+    lo = np.empty((n, 3), np.int64)
+    hi = np.empty((n, 3), np.int64)
+    for s in range(n):
+        for c in range(8):  # p_0 = rot^T (p_s - trans)
+            px = boxes[s, 0, (c >> 2) & 1] - trans[0]
+            py = boxes[s, 1, (c >> 1) & 1] - trans[1]
+            pz = boxes[s, 2, c & 1] - trans[2]
+            for ax in range(3):
+                corners[s, c, ax] = rot[0, ax] * px + rot[1, ax] * py + rot[2, ax] * pz
+        for ax in range(3):
+            cmin = corners[s, 0, ax]
+            cmax = cmin
+            for c in range(1, 8):
+                cmin = min(cmin, corners[s, c, ax])
+                cmax = max(cmax, corners[s, c, ax])
+            lo[s, ax] = np.int64(np.floor(cmin / cell_m))
+            hi[s, ax] = np.int64(np.floor(cmax / cell_m))
+    return axes, lo, hi, corners
 
 
 @nb.njit(inline="always")
