@@ -367,7 +367,7 @@ def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
         for c in range(n_cols):
             ov[s, c] = 0.0
             ov_en[s, c] = 0.0
-        cells = np.empty((3, _BATCH), np.int64)
+        cells = np.empty((3, _BATCH), np.int32)  # int32: the generation runs 8 float lanes wide, not 4
         tmp = np.empty((7, _BATCH), np.float32)
         fc = np.empty(_BATCH, np.float32)
         fr = np.empty(_BATCH, np.float32)
