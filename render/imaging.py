@@ -127,7 +127,8 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
     positions the filtered echo is circular Gaussian with variance ``f_en`` (the w^2-weighted
     scatterer count seen through |PSF|^2); dividing by its square root leaves circular Gaussian
     speckle of constant variance: fully developed (Rayleigh) speckle whatever the scatterer
-    density, with the grain and the world-fixed pattern unchanged.
+    density, with the grain and the world-fixed pattern unchanged.  The filtered energy is written
+    to ``f_en`` only when not normalising (the renderer's calibration of the mean energy reads it).
     """
     rows, cols = g_en.shape
     nl = k_lat.shape[0]
@@ -142,6 +143,7 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
         v_en = np.zeros(cols + 2 * hl, np.float32)
         vc_iq = v_iq[2 * hl:2 * (hl + cols)]
         vc_en = v_en[hl:hl + cols]
+        s_en = np.empty(cols, np.float32)  # the energy row when only the normalised echo is kept
         for r in range((ch * rows) // n_chunks, ((ch + 1) * rows) // n_chunks):
             vc_iq[:] = 0.0
             vc_en[:] = 0.0
@@ -151,7 +153,7 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
                     _axpy(vc_iq, k_ax[t], g_iq[rr], 2 * cols)  # the same real kernel on I and Q
                     _axpy(vc_en, k_ax[t] * k_ax[t], g_en[rr], cols)
             o_iq = f_iq[r]
-            o_en = f_en[r]
+            o_en = s_en if normalise else f_en[r]
             o_iq[:] = 0.0
             o_en[:] = 0.0
             for t in range(nl):
