@@ -83,33 +83,50 @@ def slab_cells(rot, trans, cell_m, boxes):
 
 
 @nb.njit(inline="always")
-def _column_range(rot, trans, c, box, axes, lo_k, hi_k, ca, cb):
-    """First and last cell index along ``axes[0]`` of column (ca, cb) that can meet ``box``:
-    the three constraints ``box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]`` are linear in
-    the position along the column."""
+def _column_coefficients(rot, trans, c, box, axes):
+    """Per-strip constants of :func:`_column_range`, one row per probe axis ``row``:
+    ``rot[row, a], rot[row, b], trans[row]``, the least and greatest offsets of a cell's square
+    ``rot[row, a] [0, c] + rot[row, b] [0, c]``, the box bounds, and ``1 / (c rot[row, k])`` (0 when
+    the column runs parallel to that face of the box)."""
     k = axes[0]
     a = axes[1]
     b = axes[2]
-    xa0 = ca * c
-    xb0 = cb * c
+    coef = np.empty((3, 8))
+    for row in range(3):
+        ra = rot[row, a]
+        rb = rot[row, b]
+        nk = rot[row, k]
+        coef[row, 0] = ra
+        coef[row, 1] = rb
+        coef[row, 2] = trans[row]
+        coef[row, 3] = min(ra * c, 0.0) + min(rb * c, 0.0)
+        coef[row, 4] = max(ra * c, 0.0) + max(rb * c, 0.0)
+        coef[row, 5] = box[row, 0]
+        coef[row, 6] = box[row, 1]
+        coef[row, 7] = 1.0 / (c * nk) if abs(nk) >= 1e-9 else 0.0
+    return coef
+
+
+@nb.njit(inline="always")
+def _column_range(coef, lo_k, hi_k, xa0, xb0):
+    """First and last cell index along ``axes[0]`` of the column whose square starts at
+    ``(xa0, xb0)`` (m) that can meet the box: the three constraints
+    ``box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]`` are linear in the position along
+    the column (``coef``: :func:`_column_coefficients`)."""
     klo = float(lo_k)
     khi = float(hi_k) + 1.0
-    inv_c = 1.0 / c
     empty = False
     for row in range(3):
-        na_ = rot[row, a] * c
-        nb_ = rot[row, b] * c
-        nk = rot[row, k]
-        s0 = rot[row, a] * xa0 + rot[row, b] * xb0 + trans[row]
-        smin = s0 + min(na_, 0.0) + min(nb_, 0.0)
-        smax = s0 + max(na_, 0.0) + max(nb_, 0.0)
-        blo = box[row, 0]
-        bhi = box[row, 1]
-        if abs(nk) < 1e-9:
+        s0 = coef[row, 0] * xa0 + coef[row, 1] * xb0 + coef[row, 2]
+        smin = s0 + coef[row, 3]
+        smax = s0 + coef[row, 4]
+        blo = coef[row, 5]
+        bhi = coef[row, 6]
+        inv = coef[row, 7]
+        if inv == 0.0:
             if smax < blo or smin > bhi:
                 empty = True
             continue
-        inv = inv_c / nk
         e1 = (blo - smax) * inv
         e2 = (bhi - smin) * inv
         klo = max(klo, min(e1, e2))
@@ -123,30 +140,51 @@ def _column_range(rot, trans, c, box, axes, lo_k, hi_k, ca, cb):
 
 
 @nb.njit(inline="always")
-def _row_range(corners, aa, ab, xa0, xa1, c, lo_b, hi_b):
-    """Cells ``cb`` along axis ``ab`` whose squares [xa0, xa1] x [cb c, (cb + 1) c] can meet the
-    convex hull of ``corners`` (8, 3) (world, m) projected along the column axis: the range of
-    x_b over the hull inside the band x_a in [xa0, xa1] (its vertices in the band and its
-    edges' crossings of the band's sides; all 28 segments between the corners cover the edges)."""
-    bmin = np.inf
-    bmax = -np.inf
+def _hull_segments(corners, aa, ab):
+    """The 28 segments between a box's 8 world corners, projected along the column axis, for
+    :func:`_row_range`: rows ``(x_a, x_b, 1 / dx_a, dx_b)`` of their first end (``1 / dx_a`` 0 when
+    the segment is parallel to the x_b axis), and the corners' ``(x_a, x_b)``."""
+    seg = np.empty((28, 4))
+    ends = np.empty((8, 2))
+    n = 0
     for p in range(8):
         xa = corners[p, aa]
         xb = corners[p, ab]
-        if xa0 <= xa <= xa1:
-            bmin = min(bmin, xb)
-            bmax = max(bmax, xb)
+        ends[p, 0] = xa
+        ends[p, 1] = xb
         for q in range(p + 1, 8):
-            ya = corners[q, aa]
-            yb = corners[q, ab]
-            if ya == xa:
-                continue
-            for side in (xa0, xa1):
-                s = (side - xa) / (ya - xa)
-                if 0.0 <= s <= 1.0:
-                    v = xb + s * (yb - xb)
-                    bmin = min(bmin, v)
-                    bmax = max(bmax, v)
+            dxa = corners[q, aa] - xa
+            seg[n, 0] = xa
+            seg[n, 1] = xb
+            seg[n, 2] = 1.0 / dxa if dxa != 0.0 else 0.0
+            seg[n, 3] = corners[q, ab] - xb
+            n += 1
+    return seg, ends
+
+
+@nb.njit(inline="always")
+def _row_range(seg, ends, xa0, xa1, c, lo_b, hi_b):
+    """Cells ``cb`` along axis ``ab`` whose squares [xa0, xa1] x [cb c, (cb + 1) c] can meet the
+    convex hull of a box projected along the column axis: the range of x_b over the hull inside
+    the band x_a in [xa0, xa1] (its corners in the band, and its edges' crossings of the band's
+    sides: all 28 segments between the corners cover the edges; ``seg, ends``:
+    :func:`_hull_segments`)."""
+    bmin = np.inf
+    bmax = -np.inf
+    for p in range(8):
+        if xa0 <= ends[p, 0] <= xa1:
+            bmin = min(bmin, ends[p, 1])
+            bmax = max(bmax, ends[p, 1])
+    for i in range(28):
+        inv = seg[i, 2]
+        if inv == 0.0:
+            continue
+        for side in (xa0, xa1):
+            t = (side - seg[i, 0]) * inv
+            if 0.0 <= t <= 1.0:
+                v = seg[i, 1] + t * seg[i, 3]
+                bmin = min(bmin, v)
+                bmax = max(bmax, v)
     if bmin > bmax:
         return np.int64(1), np.int64(0)
     return max(np.int64(np.floor(bmin / c)) - 1, lo_b), min(np.int64(np.floor(bmax / c)), hi_b)
@@ -381,10 +419,12 @@ def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
         row_k = cells[ka]
         row_a = cells[aa]
         row_b = cells[ab]
+        coef = _column_coefficients(rot, trans, cell_m, boxes[s], axes)
+        seg, ends = _hull_segments(corners[s], aa, ab)
         for ca in range(lo[s, aa], hi[s, aa] + 1):
-            cb0, cb1 = _row_range(corners[s], aa, ab, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
+            cb0, cb1 = _row_range(seg, ends, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
             for cb in range(cb0, cb1 + 1):
-                k0, k1 = _column_range(rot, trans, cell_m, boxes[s], axes, lo[s, ka], hi[s, ka], ca, cb)
+                k0, k1 = _column_range(coef, lo[s, ka], hi[s, ka], ca * cell_m, cb * cell_m)
                 while k0 <= k1:  # the column's cells, as many as the batch holds
                     m = min(k1 - k0 + 1, _BATCH - n)
                     for j in range(m):
