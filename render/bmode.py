@@ -463,7 +463,7 @@ class Renderer:
         else:
             r = np.hypot(xs, ys - self.probe.apex_y_m)
         wsum = float(np.sum(amps))
-        r_mean = float(np.sum(amps * r) / wsum) if wsum > 0 else float(np.mean(r))
+        r_mean = float(amps @ r) / wsum if wsum > 0 else float(np.mean(r))
         return float(-self.two_k * r_mean)
 
     def _echo_offset_m(self, refl: Reflector) -> float:
@@ -491,8 +491,9 @@ class Renderer:
         end[:, 1] += tail_n * tail_px
         lo = np.floor(px.min(axis=0) - half) - 1
         hi = np.floor(end.max(axis=0) + half) + 2
-        self._refl_box[:] = [np.clip(lo[1], 0, p.height_px), np.clip(hi[1], 0, p.height_px),
-                             np.clip(lo[0], 0, p.width_px), np.clip(hi[0], 0, p.width_px)]
+        h, w = p.height_px, p.width_px
+        self._refl_box[:] = [min(max(int(lo[1]), 0), h), min(max(int(hi[1]), 0), h),
+                             min(max(int(lo[0]), 0), w), min(max(int(hi[0]), 0), w)]
 
     def _plane_samples(self, plane, R, t):
         """A flat interface: its cuts at several elevations z_j, weighted by the beam profile, each

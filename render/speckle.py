@@ -138,7 +138,6 @@ def _column_range(coef, lo_k, hi_k, xa0, xb0):
     return k0, k1
 
 
-
 @nb.njit(inline="always")
 def _hull_segments(corners, aa, ab):
     """The 28 segments between a box's 8 world corners, projected along the column axis, for
