@@ -270,3 +270,31 @@ def test_echo_keeps_its_interference_with_the_speckle_as_the_probe_moves():
             y, x = int(round(t.echo_y_px)), int(round(t.echo_x_px))
             energy.append(float((f.envelope[y - 2: y + 3, x - 3: x + 4] ** 2).sum()))
         assert max(energy) / min(energy) < 1.1, (k, energy)
+
+
+def test_cell_enumeration_keeps_every_cell_that_meets_the_slab():
+    """The splat visits, per strip, the rows of cell columns clipped to the box's projection and
+    each column clipped to the box: every cell whose cube meets the box must be visited (sampled
+    points of random boxes, at random poses, all fall in enumerated cells)."""
+    from render.speckle import _column_coefficients, _column_range, _hull_segments, _row_range, slab_cells
+
+    rng = np.random.default_rng(11)
+    c = 0.0016
+    for trial in range(30):
+        R = np.ascontiguousarray(pin.exp3(rng.normal(size=3)))
+        t = rng.normal(size=3) * 0.05
+        lo_box = rng.uniform(-0.02, 0.0, size=3)
+        box = np.stack([lo_box, lo_box + rng.uniform(0.002, 0.03, size=3)], axis=1)[None]  # (1, 3, 2)
+        axes, lo, hi, corners = slab_cells(R, t, c, box)
+        ka, aa, ab = axes
+        seg, ends = _hull_segments(corners[0], aa, ab)
+        coef = _column_coefficients(R, t, c, box[0], axes)
+        # points inside the box, in the world frame: p_0 = R^T (p_s - t)
+        p_s = box[0, :, 0] + rng.uniform(size=(4000, 3)) * (box[0, :, 1] - box[0, :, 0])
+        cells = np.floor(((p_s - t) @ R) / c).astype(np.int64)
+        for cell in cells[:400]:
+            ca, cb, ck = cell[aa], cell[ab], cell[ka]
+            cb0, cb1 = _row_range(seg, ends, ca * c, (ca + 1) * c, c, lo[0, ab], hi[0, ab])
+            assert cb0 <= cb <= cb1, (trial, cell)
+            k0, k1 = _column_range(coef, lo[0, ka], hi[0, ka], ca * c, cb * c)
+            assert k0 <= ck <= k1, (trial, cell)
