@@ -26,7 +26,8 @@ import pinocchio as pin
 from .geometry import intersect_line_plane, pixel_from_metric
 from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
-from .imaging import add_point_echoes, form_bmode, form_bmode_linear, log_table, psf_filter
+from .imaging import (add_point_echoes, form_bmode, form_bmode_linear, line_echo_points, log_table,
+                      mean_range_phase, psf_filter)
 from .speckle import slab_cells, splat_scatterers
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
@@ -160,6 +161,7 @@ class Renderer:
         self._speckle_gain = np.ones((h, w), np.float32)
         self._shadow = np.ones((h, w), np.float32)  # speckle gain x acoustic shadows of this frame
         self._boxes = self._strip_boxes()  # pose-independent (probe frame)
+        self._sigma_ip = min(self.sigma_ax, probe.lateral_fwhm_m / FWHM_PER_SIGMA)  # line samples' in-plane scale
         self._build_output_maps()
         self._build_row_gains()
         if probe.geometry == "linear":  # separable maps and gains: one value per pixel row or column
@@ -268,6 +270,30 @@ class Renderer:
         self._noise_bank = (rng.standard_normal(shape) * (rms / np.sqrt(2.0))).astype(np.float32)
 
     # --- per frame --------------------------------------------------------------------------------
+    @property
+    def scene(self) -> Scene:
+        return self._scene
+
+    @scene.setter
+    def scene(self, scene: Scene):
+        """A new scene (a servo moves the instrument's jaws every frame): its lines' arrays follow."""
+        self._scene = scene
+        self._line_params = self._reflector_line_params()
+
+    def _reflector_line_params(self) -> tuple:
+        """The scene's lines as arrays for :func:`~render.imaging.line_echo_points` (the echo
+        amplitude factor ``10^(dB/20)`` without the tissue level, calibrated later)."""
+        refls = self.scene.reflectors
+        return (np.array([r.line.point for r in refls], dtype=np.float64).reshape(-1, 3),
+                np.array([r.line.direction for r in refls], dtype=np.float64).reshape(-1, 3),
+                np.array([np.nan if r.line.length_m is None else r.line.length_m for r in refls], dtype=np.float64),
+                np.array([10 ** (r.echo_db / 20.0) for r in refls], dtype=np.float64),
+                np.array([self._echo_offset_m(r) for r in refls], dtype=np.float64),
+                np.array([r.metal for r in refls], dtype=np.bool_),
+                np.array([r.reverb_count for r in refls], dtype=np.int64),
+                np.array([r.reverb_spacing_m for r in refls], dtype=np.float64),
+                np.array([10 ** (-r.reverb_decay_db / 20.0) for r in refls], dtype=np.float64))
+
     def _strip_boxes(self) -> np.ndarray:
         """Probe-frame boxes (S, 3, 2) bounding each strip of beam-grid rows and the slab."""
         p = self.probe
@@ -367,83 +393,30 @@ class Renderer:
         r = np.maximum(np.hypot(xs, dy), 1e-9)
         return xs / r, dy / r
 
-    def _line_samples(self, refl: Reflector, R, t):
-        """Points of a line inside the slab: probe-frame (n, 3) points, parameter step (m), ^su."""
-        ln = refl.line
-        m = R @ ln.point + t
-        u = R @ ln.direction
-        T = self.reflector_half_thickness
-        s_lo, s_hi = -np.inf, np.inf
-        if abs(u[2]) > 1e-12:
-            s1, s2 = (-T - m[2]) / u[2], (T - m[2]) / u[2]
-            s_lo, s_hi = min(s1, s2), max(s1, s2)
-        elif abs(m[2]) > T:
-            return None
-        # clip to the image area plus a margin (a line lying in the slab is seen where it lies)
-        x0, x1, y0, y1 = self.probe.extent_m
-        for axis, (lo, hi) in ((0, (x0 - 0.005, x1 + 0.005)), (1, (y0 - 0.005, y1 + 0.005))):
-            if abs(u[axis]) > 1e-12:
-                a1, a2 = (lo - m[axis]) / u[axis], (hi - m[axis]) / u[axis]
-                s_lo, s_hi = max(s_lo, min(a1, a2)), min(s_hi, max(a1, a2))
-            elif not lo <= m[axis] <= hi:
-                return None
-        if ln.length_m is not None:
-            s_lo, s_hi = max(s_lo, 0.0), min(s_hi, ln.length_m)
-        if not s_hi > s_lo:
-            return None
-        # samples whose images are <= 0.8 PSF sigma apart in the plane and whose elevations are
-        # <= 0.8 beam sigma apart: a sum of Gaussians spaced by 0.8 sigma is flat to
-        # 2 exp(-2 pi^2 / 0.8^2) ~ 1e-13 (Poisson summation), and a line across the plane needs
-        # far fewer samples than one lying in it
-        sig_ip = min(self.sigma_ax, self.probe.lateral_fwhm_m / FWHM_PER_SIGMA)
-        step = 0.8 * min(sig_ip / max(np.hypot(u[0], u[1]), 1e-9), self.sigma_el / max(abs(u[2]), 1e-9))
-        n = int(min(max(np.ceil((s_hi - s_lo) / step), 1), 20000))
-        s = s_lo + (np.arange(n) + 0.5) * (s_hi - s_lo) / n
-        return m[None, :] + s[:, None] * u[None, :], (s_hi - s_lo) / n, u
-
     def _reflector_points(self, R, t):
         """All reflector echo points of the frame: probe-frame x, y (m), real amplitudes, carrier
         phases (rad), and each point's comet tail down the beam (count, spacing (m), amplitude
-        ratio per echo).  With a linear array the beam runs down the columns and the tails are left
-        to the echo kernel; otherwise they are expanded into points (count 0).
+        ratio per echo).  Lines (strings, jaws): :func:`~render.imaging.line_echo_points`; with a
+        linear array the beam runs down the columns and the tails are left to the echo kernel,
+        otherwise they are expanded into points (count 0).  Planes (a tank floor):
+        :meth:`_plane_samples`.
 
         Phase: each reflector's echo carries the carrier phase ``-2 k r`` of its echo's mean range
         ``r``, as a scatterer there does (``render.speckle``): a world-fixed echo then keeps its
         interference with the world-fixed speckle as the probe moves, instead of beating with it
         every half wavelength of axial motion.  One phase per reflector: its elevation samples
         are summed as an envelope (the beam's elevation wavefront is not modelled)."""
-        level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)
         xs, ys, amps, phases, tails = [], [], [], [], []
-        kernel_tails = self.probe.geometry == "linear"
-        for refl in self.scene.reflectors:
-            got = self._line_samples(refl, R, t)
-            if got is None:
-                continue
-            pts, ds, u = got
-            bx, by = self._beam_direction(pts[:, 0], pts[:, 1])
-            # a thin cylinder echoes back the part of the beam normal to its axis: sin(angle to beam)
-            directivity = np.sqrt(np.maximum(1.0 - (u[0] * bx + u[1] * by) ** 2, 0.0))
-            amp = level * 10 ** (refl.echo_db / 20.0) * ds * np.exp(-pts[:, 2] ** 2 / (2 * self.sigma_el**2))
-            amp = amp * directivity
-            # a cylinder thicker than a wavelength echoes from its proximal surface, half a diameter
-            # up the beam (ground truth: the crossing of its axis, and the echo position)
-            off = self._echo_offset_m(refl)
-            x0 = pts[:, 0] - off * bx
-            y0 = pts[:, 1] - off * by
-            phase = np.full(len(x0), self._carrier_phase(x0, y0, amp))
-            xs.append(x0), ys.append(y0), amps.append(amp), phases.append(phase)
-            # reverberation inside the metal: a comet tail of echoes along the beam, below it
-            ratio = 10 ** (-refl.reverb_decay_db / 20.0)
-            if refl.metal and kernel_tails:
-                tails.append(np.tile([refl.reverb_count, refl.reverb_spacing_m, ratio], (len(x0), 1)))
-                continue
-            tails.append(np.zeros((len(x0), 3)))
-            if refl.metal:
-                for j in range(1, refl.reverb_count + 1):
-                    d = j * refl.reverb_spacing_m
-                    xs.append(x0 + d * bx), ys.append(y0 + d * by), amps.append(amp * ratio**j)
-                    phases.append(phase - self.two_k * d)
-                    tails.append(np.zeros((len(x0), 3)))
+        if self.scene.reflectors:
+            p = self.probe
+            pts, dirs, lengths, factor, *rest = self._line_params
+            level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)  # per metre of line
+            got = line_echo_points(R, t, pts, dirs, lengths, level * factor, *rest, self.reflector_half_thickness,
+                                   np.asarray(p.extent_m, dtype=np.float64), 0.005, self._sigma_ip, self.sigma_el,
+                                   p.geometry == "linear", p.apex_y_m, self.two_k)
+            if len(got[0]):
+                for lst, arr in zip((xs, ys, amps, phases, tails), got):
+                    lst.append(arr)
         for plane in self.scene.planes:
             got = self._plane_samples(plane, R, t)
             if got is not None:
@@ -455,16 +428,10 @@ class Renderer:
                 np.concatenate(tails))
 
     def _carrier_phase(self, xs, ys, amps) -> float:
-        """Carrier phase ``-2 k r`` (rad) of echo points at probe-frame ``xs, ys`` (m): ``r`` their
-        amplitude-weighted mean range (``y`` for a linear array, the distance from the apex for a
-        convex one; as the scatterers' phase in ``render.speckle``)."""
-        if self.probe.geometry == "linear":
-            r = ys - self.probe.apex_y_m
-        else:
-            r = np.hypot(xs, ys - self.probe.apex_y_m)
-        wsum = float(np.sum(amps))
-        r_mean = float(amps @ r) / wsum if wsum > 0 else float(np.mean(r))
-        return float(-self.two_k * r_mean)
+        """Carrier phase ``-2 k r`` (rad) of echo points (:func:`~render.imaging.mean_range_phase`)."""
+        return float(mean_range_phase(np.asarray(xs, np.float64), np.asarray(ys, np.float64),
+                                      np.asarray(amps, np.float64), self.probe.geometry == "linear",
+                                      self.probe.apex_y_m, self.two_k))
 
     def _echo_offset_m(self, refl: Reflector) -> float:
         """Distance up the beam from a reflector's axis to where its echo is centred (m)."""

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["add_point_echoes", "form_bmode", "form_bmode_linear", "log_table", "psf_filter"]
+__all__ = ["add_point_echoes", "form_bmode", "form_bmode_linear", "line_echo_points", "log_table",
+           "mean_range_phase", "psf_filter"]
 
 
 @nb.njit(inline="always")
@@ -93,6 +94,141 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, phase, inv_su, inv_s
                         iq[r, 2 * c] += a_re * e
                         iq[r, 2 * c + 1] += a_im * e
     return iq
+
+
+@nb.njit(cache=True)
+def mean_range_phase(xs, ys, amps, linear, apex_y_m, two_k):
+    """Carrier phase ``-2 k r`` (rad) of echo points at probe-frame ``xs, ys`` (m): ``r`` their
+    amplitude-weighted mean range (``y`` from the transducer for a linear array, the distance from
+    the apex for a convex one: as the scatterers' phase in ``render.speckle``)."""
+    wsum = 0.0
+    wr = 0.0
+    rsum = 0.0
+    for i in range(xs.shape[0]):
+        dy = ys[i] - apex_y_m
+        r = dy if linear else np.hypot(xs[i], dy)
+        wsum += amps[i]
+        wr += amps[i] * r
+        rsum += r
+    r_mean = wr / wsum if wsum > 0.0 else rsum / max(xs.shape[0], 1)
+    return -two_k * r_mean
+
+
+@nb.njit(inline="always")
+def _beam_dir(x, y, linear, apex_y_m):
+    """Unit beam direction (x, y) at a probe-plane point: down the columns (linear array), away
+    from the apex (convex)."""
+    if linear:
+        return 0.0, 1.0
+    dy = y - apex_y_m
+    r = max(np.hypot(x, dy), 1e-9)
+    return x / r, dy / r
+
+
+@nb.njit(cache=True)
+def line_echo_points(rot, trans, points, dirs, lengths, amp0, offsets, metal, reverb_count, reverb_spacing,
+                     reverb_ratio, half_thickness, extent, margin, sigma_ip, sigma_el, linear, apex_y_m, two_k):
+    """Echo points of straight reflectors (strings, jaws) seen from ``p_s = rot p_0 + trans``.
+
+    Line ``i``: through ``points[i]`` along the unit ``dirs[i]`` (world, m), a segment of
+    ``lengths[i]`` (NaN: infinite), echo amplitude factor ``amp0[i]`` (per metre of line at the
+    beam's centre), echo offset ``offsets[i]`` up the beam (a thick cylinder's proximal surface),
+    ``metal[i]`` with ``reverb_count[i]`` comet-tail echoes ``reverb_spacing[i]`` (m) apart, each
+    ``reverb_ratio[i]`` of the one above.  Each line is sampled inside the slab
+    ``|z_s| < half_thickness`` and the image ``extent`` (x0, x1, y0, y1) plus ``margin`` (m), at
+    steps whose images are <= 0.8 ``sigma_ip`` apart in the plane and whose elevations are <= 0.8
+    ``sigma_el`` apart (a sum of Gaussians spaced by 0.8 sigma is flat to ~1e-13, Poisson
+    summation); each sample weighs its length, the elevation profile and the directivity of a thin
+    cylinder (the part of the beam normal to its axis).  Each line's echo carries one carrier
+    phase, that of its mean range (:func:`mean_range_phase`).  Returns probe-frame ``x, y`` (m),
+    amplitudes, phases (rad) and per point its tail (count, spacing (m), ratio): left to
+    :func:`add_point_echoes` for a linear array, expanded into points (count 0) for a convex one.
+    """
+    n_l = points.shape[0]
+    s_lo = np.empty(n_l)
+    s_hi = np.empty(n_l)
+    n_s = np.zeros(n_l, np.int64)
+    total = 0
+    for i in range(n_l):
+        m = np.empty(3)
+        u = np.empty(3)
+        for a in range(3):
+            m[a] = rot[a, 0] * points[i, 0] + rot[a, 1] * points[i, 1] + rot[a, 2] * points[i, 2] + trans[a]
+            u[a] = rot[a, 0] * dirs[i, 0] + rot[a, 1] * dirs[i, 1] + rot[a, 2] * dirs[i, 2]
+        lo, hi = -np.inf, np.inf
+        if abs(u[2]) > 1e-12:
+            s1 = (-half_thickness - m[2]) / u[2]
+            s2 = (half_thickness - m[2]) / u[2]
+            lo, hi = min(s1, s2), max(s1, s2)
+        elif abs(m[2]) > half_thickness:
+            continue
+        seen = True
+        for a in range(2):  # clip to the image area plus a margin (a line lying in the slab is seen where it lies)
+            b_lo = extent[2 * a] - margin
+            b_hi = extent[2 * a + 1] + margin
+            if abs(u[a]) > 1e-12:
+                a1 = (b_lo - m[a]) / u[a]
+                a2 = (b_hi - m[a]) / u[a]
+                lo, hi = max(lo, min(a1, a2)), min(hi, max(a1, a2))
+            elif not b_lo <= m[a] <= b_hi:
+                seen = False
+        if not seen:
+            continue
+        if not np.isnan(lengths[i]):
+            lo, hi = max(lo, 0.0), min(hi, lengths[i])
+        if not hi > lo:
+            continue
+        step = 0.8 * min(sigma_ip / max(np.hypot(u[0], u[1]), 1e-9), sigma_el / max(abs(u[2]), 1e-9))
+        n = int(min(max(np.ceil((hi - lo) / step), 1.0), 20000.0))
+        s_lo[i], s_hi[i], n_s[i] = lo, hi, n
+        total += n * (1 + (reverb_count[i] if metal[i] and not linear else 0))
+    xs = np.empty(total)
+    ys = np.empty(total)
+    amps = np.empty(total)
+    phases = np.empty(total)
+    tails = np.zeros((total, 3))
+    k = 0
+    for i in range(n_l):
+        n = n_s[i]
+        if n == 0:
+            continue
+        m = np.empty(3)
+        u = np.empty(3)
+        for a in range(3):
+            m[a] = rot[a, 0] * points[i, 0] + rot[a, 1] * points[i, 1] + rot[a, 2] * points[i, 2] + trans[a]
+            u[a] = rot[a, 0] * dirs[i, 0] + rot[a, 1] * dirs[i, 1] + rot[a, 2] * dirs[i, 2]
+        span = s_hi[i] - s_lo[i]
+        ds = span / n
+        bx = np.empty(n)
+        by = np.empty(n)
+        for j in range(n):
+            s = s_lo[i] + ((j + 0.5) * span) / n
+            x = m[0] + s * u[0]
+            y = m[1] + s * u[1]
+            z = m[2] + s * u[2]
+            bx[j], by[j] = _beam_dir(x, y, linear, apex_y_m)
+            directivity = np.sqrt(max(1.0 - (u[0] * bx[j] + u[1] * by[j]) ** 2, 0.0))
+            amps[k + j] = amp0[i] * ds * np.exp(-z**2 / (2 * sigma_el**2)) * directivity
+            xs[k + j] = x - offsets[i] * bx[j]
+            ys[k + j] = y - offsets[i] * by[j]
+        phase = mean_range_phase(xs[k:k + n], ys[k:k + n], amps[k:k + n], linear, apex_y_m, two_k)
+        phases[k:k + n] = phase
+        if metal[i] and linear:
+            tails[k:k + n, 0] = reverb_count[i]
+            tails[k:k + n, 1] = reverb_spacing[i]
+            tails[k:k + n, 2] = reverb_ratio[i]
+        base = k
+        k += n
+        if metal[i] and not linear:  # reverberation: a comet tail of echoes along the beam, below it
+            for e in range(1, reverb_count[i] + 1):
+                d = e * reverb_spacing[i]
+                for j in range(n):
+                    xs[k + j] = xs[base + j] + d * bx[j]
+                    ys[k + j] = ys[base + j] + d * by[j]
+                    amps[k + j] = amps[base + j] * reverb_ratio[i] ** e
+                    phases[k + j] = phase - two_k * d
+                k += n
+    return xs, ys, amps, phases, tails
 
 
 def log_table(scale: float, offset: float) -> np.ndarray:

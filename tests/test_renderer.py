@@ -298,3 +298,18 @@ def test_cell_enumeration_keeps_every_cell_that_meets_the_slab():
             assert cb0 <= cb <= cb1, (trial, cell)
             k0, k1 = _column_range(coef, lo[0, ka], hi[0, ka], ca * c, cb * c)
             assert k0 <= ck <= k1, (trial, cell)
+
+
+def test_a_new_scene_moves_the_echoes():
+    """A servo replaces the renderer's scene every frame (the jaws move): the frame must be the
+    new scene's, as a fresh renderer of it draws it."""
+    sc = load_scenario("strings")
+    moved = string_phantom([Line((0.0, 0.004, 0.0), (1, 0, 0), "string1"), Line((0.003, 0, 0), (0, 1, 0), "string2")],
+                           sc.scene.medium)
+    r = Renderer(sc.probe, sc.scene)
+    before = r.render(sc.start, 0).image
+    r.scene = moved
+    after = r.render(sc.start, 0).image
+    fresh = Renderer(sc.probe, moved).render(sc.start, 0).image
+    assert np.array_equal(after, fresh)
+    assert np.abs(after.astype(int) - before.astype(int)).max() > 100  # the string echoes moved
