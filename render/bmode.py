@@ -26,13 +26,14 @@ import pinocchio as pin
 from .geometry import intersect_line_plane, pixel_from_metric
 from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
-from .imaging import (add_point_echoes, form_bmode, form_bmode_linear, line_echo_points, log_table,
-                      mean_range_phase, psf_filter)
+from .imaging import (add_point_echoes, beam_direction, form_bmode, form_bmode_linear, line_echo_points,
+                      log_table, mean_range_phase, psf_filter)
 from .speckle import slab_cells, splat_scatterers
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
 _DB_PER_NEPER = 20.0 / np.log(10.0)
+_REFLECTOR_MARGIN_M = 0.005  # reflectors are followed this far beyond the image area (their PSF tails)
 _NOISE_BANK_FACTOR = 4  # the noise bank holds 4 frames' worth of samples per channel
 
 
@@ -276,7 +277,13 @@ class Renderer:
 
     @scene.setter
     def scene(self, scene: Scene):
-        """A new scene (a servo moves the instrument's jaws every frame): its lines' arrays follow."""
+        """A new scene (a servo moves the instrument's jaws every frame): its lines' arrays follow.
+        The medium (speckle calibration, noise bank) is the renderer's own: a scene in another
+        medium needs a new Renderer."""
+        old = getattr(self, "_scene", None)
+        if old is not None and scene.medium is not old.medium and scene.medium != old.medium:
+            raise ValueError(f"Renderer.scene: the new scene's medium {scene.medium.name!r} differs from the one this "
+                             f"renderer was calibrated for ({old.medium.name!r}): build a new Renderer")
         self._scene = scene
         self._line_params = self._reflector_line_params()
 
@@ -387,11 +394,9 @@ class Renderer:
         return (u - self.grid_origin[0]) / self.grid_step[0], (v - self.grid_origin[1]) / self.grid_step[1]
 
     def _beam_direction(self, xs, ys):
-        if self.probe.geometry == "linear":
-            return np.zeros_like(xs), np.ones_like(ys)
-        dy = ys - self.probe.apex_y_m
-        r = np.maximum(np.hypot(xs, dy), 1e-9)
-        return xs / r, dy / r
+        """Unit beam directions at probe-plane points (:func:`~render.imaging.beam_direction`)."""
+        return beam_direction(np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64),
+                              self.probe.geometry == "linear", self.probe.apex_y_m)
 
     def _reflector_points(self, R, t):
         """All reflector echo points of the frame: probe-frame x, y (m), real amplitudes, carrier
@@ -412,8 +417,8 @@ class Renderer:
             pts, dirs, lengths, factor, *rest = self._line_params
             level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)  # per metre of line
             got = line_echo_points(R, t, pts, dirs, lengths, level * factor, *rest, self.reflector_half_thickness,
-                                   np.asarray(p.extent_m, dtype=np.float64), 0.005, self._sigma_ip, self.sigma_el,
-                                   p.geometry == "linear", p.apex_y_m, self.two_k)
+                                   np.asarray(p.extent_m, dtype=np.float64), _REFLECTOR_MARGIN_M, self._sigma_ip,
+                                   self.sigma_el, p.geometry == "linear", p.apex_y_m, self.two_k)
             if len(got[0]):
                 for lst, arr in zip((xs, ys, amps, phases, tails), got):
                     lst.append(arr)
@@ -472,7 +477,7 @@ class Renderer:
         if inplane < 1e-6:
             return None
         x0, x1, y0, y1 = self.probe.extent_m
-        margin = 0.005
+        margin = _REFLECTOR_MARGIN_M
         zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, 7)
         dz = zs[1] - zs[0]
         direction = np.array([-n[1], n[0]]) / inplane

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["add_point_echoes", "form_bmode", "form_bmode_linear", "line_echo_points", "log_table",
-           "mean_range_phase", "psf_filter"]
+__all__ = ["add_point_echoes", "beam_direction", "form_bmode", "form_bmode_linear", "line_echo_points",
+           "log_table", "mean_range_phase", "psf_filter"]
 
 
 @nb.njit(inline="always")
@@ -123,6 +123,16 @@ def _beam_dir(x, y, linear, apex_y_m):
     dy = y - apex_y_m
     r = max(np.hypot(x, dy), 1e-9)
     return x / r, dy / r
+
+
+@nb.njit(cache=True)
+def beam_direction(xs, ys, linear, apex_y_m):
+    """Unit beam directions (bx, by) at probe-plane points ``xs, ys`` (m, 1-D float64)."""
+    bx = np.empty_like(xs)
+    by = np.empty_like(ys)
+    for i in range(xs.shape[0]):
+        bx[i], by[i] = _beam_dir(xs[i], ys[i], linear, apex_y_m)
+    return bx, by
 
 
 @nb.njit(cache=True)

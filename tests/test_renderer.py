@@ -313,3 +313,5 @@ def test_a_new_scene_moves_the_echoes():
     fresh = Renderer(sc.probe, moved).render(sc.start, 0).image
     assert np.array_equal(after, fresh)
     assert np.abs(after.astype(int) - before.astype(int)).max() > 100  # the string echoes moved
+    with pytest.raises(ValueError, match="medium"):  # the speckle calibration belongs to the medium
+        r.scene = string_phantom(None, tissue())
