@@ -89,6 +89,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
     rss0 = _rss_mb()
     times = np.empty(frames)
     n_path = max(sc.motion.n_frames_hint(), 1)
+    renderer.reset_stage_times()
     with CpuSteal() as steal:
         for i in tqdm(range(frames), desc="bench render", unit="frame", disable=not progress, leave=False):
             pose = sc.motion.pose(i % n_path)
@@ -96,6 +97,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
             renderer.render(pose, i)
             times[i] = time.perf_counter() - t0
     rss1 = _rss_mb()
+    stage_ms = {k: 1e3 * v / frames for k, v in renderer.stage_seconds.items()}
     frame = renderer.render(sc.motion.pose(0), 0, with_envelope=True)
     probe_move_px = (7.0, 5.0)
     shift = speckle_shift_px(renderer, sc.motion.pose(0), probe_move_px)
@@ -110,6 +112,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         "fps": 1.0 / med,
         "ms_per_frame": 1e3 * med,
         "ms_per_frame_p95": 1e3 * float(np.percentile(times, 95)),
+        "stage_ms_per_frame": stage_ms,  # mean wall time of each stage (render.bmode.STAGES)
         "target_fps": RENDER_TARGET_FPS,
         "ratio_to_target": (1.0 / med) / RENDER_TARGET_FPS,
         "cpu_steal_fraction": steal.fraction,

@@ -713,6 +713,7 @@ def _cmd_bench(args) -> int:
               f"{res['speckle_snr']:.3f} (Rayleigh 1.913); speckle shift under a (7, 5) px probe motion "
               f"({res['speckle_shift_px'][0]:.2f}, {res['speckle_shift_px'][1]:.2f}) px (tissue: (-7, -5)); "
               f"memory growth {res['memory_growth_mb']:.1f} MB over {res['frames']} frames{_steal_note(res)}")
+        print("  per stage, mean ms/frame: " + ", ".join(f"{k} {v:.2f}" for k, v in res["stage_ms_per_frame"].items()))
     return 0
 
 

@@ -17,6 +17,7 @@ eqs. 1-4 and 6) comes with every frame.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numba as nb
@@ -34,6 +35,8 @@ __all__ = ["Renderer", "Frame", "TruthPoint"]
 
 _DB_PER_NEPER = 20.0 / np.log(10.0)
 _REFLECTOR_MARGIN_M = 0.005  # reflectors are followed this far beyond the image area (their PSF tails)
+#: the stages of a frame that :meth:`Renderer.render` times (``Renderer.stage_seconds``)
+STAGES = ("splat", "psf_filter", "ground_truth", "reflectors", "per_pixel")
 _NOISE_BANK_FACTOR = 4  # the noise bank holds 4 frames' worth of samples per channel
 
 
@@ -105,6 +108,7 @@ class Renderer:
     def __init__(self, probe: Probe, scene: Scene, n_threads: int | None = None):
         self.probe = probe
         self.scene = scene
+        self.reset_stage_times()
         self.n_threads = int(n_threads or nb.get_num_threads())
         medium = scene.medium
         self.two_k = 4.0 * np.pi / probe.wavelength_m
@@ -182,6 +186,12 @@ class Renderer:
         ref = self.tissue_rms * 10 ** ((20.0 - probe.gain_db) / 20.0)
         scale = 255.0 / probe.dynamic_range_db * _DB_PER_NEPER
         self._log_table = log_table(scale, 255.0 - scale * np.log(ref))
+        self.reset_stage_times()
+
+    def reset_stage_times(self):
+        """Zero ``stage_seconds``: wall time spent in each of :data:`STAGES` (s, summed over the
+        frames rendered since), for a benchmark's breakdown of where a frame's time goes."""
+        self.stage_seconds = dict.fromkeys(STAGES, 0.0)
 
     # --- set-up ---------------------------------------------------------------------------------
     def _build_output_maps(self):
@@ -327,6 +337,8 @@ class Renderer:
 
         Splat (``_g``), PSF filtering (``_f``: echo with the kernel, energy with the kernel
         squared), normalisation (skipped when calibrating the energy)."""
+        clock = time.perf_counter
+        t0 = clock()
         boxes = self._boxes
         axes, lo, hi, corners = slab_cells(R, t, self.cell_m, boxes)
         splat_scatterers(
@@ -336,8 +348,11 @@ class Renderer:
             self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
             boxes, axes, lo, hi, self.regions, corners,
         )
+        t1 = clock()
         psf_filter(self._g[0].view(np.float32), self._g[1], self.kernel_lat, self.kernel_ax, self.energy_mean, normalise,
                    self._f[0].view(np.float32), self._f[1])
+        self.stage_seconds["splat"] += t1 - t0
+        self.stage_seconds["psf_filter"] += clock() - t1
 
     def _form(self, speckle_level: float, frame_index: int, calibrating: bool = False) -> np.ndarray:
         """Scan conversion of the speckle in ``_f``, gains, noise, reflectors and log compression;
@@ -364,10 +379,18 @@ class Renderer:
             level = 10 ** (medium.background_db / 20.0)
         else:
             level = 0.0
+        clock, times = time.perf_counter, self.stage_seconds
+        t0 = clock()
         truth = self.ground_truth(wMs)
         touched = self._apply_shadows(truth)
+        t1 = clock()
         self._add_reflectors(R, t)
+        t2 = clock()
         img = self._form(level, frame_index)
+        t3 = clock()
+        times["ground_truth"] += t1 - t0
+        times["reflectors"] += t2 - t1
+        times["per_pixel"] += t3 - t2
         for window in touched:
             self._shadow[window] = self._speckle_gain[window]
         env = None

@@ -106,6 +106,9 @@ def test_demo_and_bench_json(tmp_path, capsys):
     assert res["speckle_shift_error_px"] < 0.2  # the speckle moved with the tissue, measured to sub-pixel
     steal = res["cpu_steal_fraction"]  # the host's share of the CPU while it ran (None off Linux)
     assert steal is None or 0.0 <= steal <= 1.0
+    stages = res["stage_ms_per_frame"]  # where a frame's time goes: every stage timed, within the frame
+    assert list(stages) == ["splat", "psf_filter", "ground_truth", "reflectors", "per_pixel"]
+    assert all(v > 0 for v in stages.values()) and sum(stages.values()) < 5 * res["ms_per_frame"]
 
 
 def test_console_script_runs():
