@@ -108,7 +108,7 @@ class Renderer:
     def __init__(self, probe: Probe, scene: Scene, n_threads: int | None = None):
         self.probe = probe
         self.scene = scene
-        self.reset_stage_times()
+        self.reset_stage_times()  # the calibration below splats too; its time is dropped at the end
         self.n_threads = int(n_threads or nb.get_num_threads())
         medium = scene.medium
         self.two_k = 4.0 * np.pi / probe.wavelength_m

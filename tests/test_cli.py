@@ -9,6 +9,7 @@ import pytest
 
 from pipeline.cli import build_parser, main
 from pipeline.sequence import iter_sequence_frames, read_sequence_header
+from render.bmode import STAGES
 
 
 def test_help_for_every_command(capsys):
@@ -107,7 +108,7 @@ def test_demo_and_bench_json(tmp_path, capsys):
     steal = res["cpu_steal_fraction"]  # the host's share of the CPU while it ran (None off Linux)
     assert steal is None or 0.0 <= steal <= 1.0
     stages = res["stage_ms_per_frame"]  # where a frame's time goes: every stage timed, within the frame
-    assert list(stages) == ["splat", "psf_filter", "ground_truth", "reflectors", "per_pixel"]
+    assert tuple(stages) == STAGES
     assert all(v > 0 for v in stages.values()) and sum(stages.values()) < 5 * res["ms_per_frame"]
 
 
