@@ -144,6 +144,9 @@ class Renderer:
         self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
         self.kernel_lat = _gaussian_kernel(sig_k[0])
         self.kernel_ax = _gaussian_kernel(sig_k[1])
+        # psf_filter's taps: float32 tuples (the echo's kernels, then their squares for the energy)
+        self._psf_taps = tuple(tuple(np.float32(v) for v in k) for k in
+                               (self.kernel_lat, self.kernel_ax, self.kernel_lat**2, self.kernel_ax**2))
         # Scatterer density: `scatterers_per_cell` per resolution cell (FWHM box).
         res_cell = probe.axial_fwhm_m * probe.lateral_fwhm_m * probe.elevation_fwhm_m
         self.cell_m = float((res_cell / medium.scatterers_per_cell) ** (1.0 / 3.0))
@@ -349,7 +352,7 @@ class Renderer:
             boxes, axes, lo, hi, self.regions, corners,
         )
         t1 = clock()
-        psf_filter(self._g[0].view(np.float32), self._g[1], self.kernel_lat, self.kernel_ax, self.energy_mean, normalise,
+        psf_filter(self._g[0].view(np.float32), self._g[1], *self._psf_taps, self.energy_mean, normalise,
                    self._f[0].view(np.float32), self._f[1])
         self.stage_seconds["splat"] += t1 - t0
         self.stage_seconds["psf_filter"] += clock() - t1

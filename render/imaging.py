@@ -255,18 +255,31 @@ def log_table(scale: float, offset: float) -> np.ndarray:
 
 
 @nb.njit(inline="always")
-def _axpy(y, a, x, n):
-    """``y[:n] += a x[:n]`` on 1-D views (written so that it vectorises)."""
-    for c in range(n):
-        y[c] += a * x[c]
+def _taps(k, x, offset, stride):
+    """``sum_t k[t] x[offset + stride t]`` for a kernel tuple ``k`` (unrolled: its length is a
+    compile-time constant)."""
+    s = np.float32(0.0)
+    for t in range(len(k)):
+        s += k[t] * x[offset + stride * t]
+    return s
+
+
+@nb.njit(inline="always")
+def _axial(k, src, r0, q):
+    """``sum_t k[t] src[r0 + t, q]`` (the axial taps of column ``q``)."""
+    s = np.float32(0.0)
+    for t in range(len(k)):
+        s += k[t] * src[r0 + t, q]
+    return s
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
+def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f_iq, f_en):
     """In-plane PSF of the splatted beam grid, and the speckle normalisation.
 
     ``g_iq, f_iq``: the complex echo as interleaved float32 (rows, 2 cols) (a complex64 grid
-    viewed as float32); ``g_en, f_en``: the energy, float32 (rows, cols).
+    viewed as float32); ``g_en, f_en``: the energy, float32 (rows, cols).  Kernels: tuples of
+    float32 taps (odd length), the squares ``k_*2`` for the energy.
     ``f = k_ax (x) k_lat * g`` (separable, zero outside the grid; lateral kernel along the
     columns, axial along the rows) for the echo; the energy with the squared kernels.
     ``normalise``: then ``f_iq *= sqrt(energy_mean / f_en)``: conditional on the scatterer
@@ -275,36 +288,44 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, energy_mean, normalise, f_iq, f_en):
     speckle of constant variance: fully developed (Rayleigh) speckle whatever the scatterer
     density, with the grain and the world-fixed pattern unchanged.  The filtered energy is written
     to ``f_en`` only when not normalising (the renderer's calibration of the mean energy reads it).
+    Each output sample sums its taps directly (tuples: the tap loops unroll and the sample loops
+    vectorise); accumulating one tap at a time over whole rows was 1.3x slower.
     """
     rows, cols = g_en.shape
-    nl = k_lat.shape[0]
-    na = k_ax.shape[0]
-    hl = nl // 2
-    ha = na // 2
+    hl = len(k_lat) // 2
+    ha = len(k_ax) // 2
     sm = np.float32(np.sqrt(energy_mean))
     floor = np.float32(1e-3 * energy_mean)
     n_chunks = min(rows, 32)
     for ch in nb.prange(n_chunks):
         v_iq = np.zeros(2 * (cols + 2 * hl), np.float32)  # one row after the axial pass, zero-padded
         v_en = np.zeros(cols + 2 * hl, np.float32)
-        vc_iq = v_iq[2 * hl:2 * (hl + cols)]
-        vc_en = v_en[hl:hl + cols]
         s_en = np.empty(cols, np.float32)  # the energy row when only the normalised echo is kept
+        # rows near the grid's ends read a zero-padded copy of their axial neighbourhood
+        pad_iq = np.zeros((2 * ha + 1, 2 * cols), np.float32)
+        pad_en = np.zeros((2 * ha + 1, cols), np.float32)
         for r in range((ch * rows) // n_chunks, ((ch + 1) * rows) // n_chunks):
-            vc_iq[:] = 0.0
-            vc_en[:] = 0.0
-            for t in range(na):
-                rr = r + t - ha
-                if 0 <= rr < rows:
-                    _axpy(vc_iq, k_ax[t], g_iq[rr], 2 * cols)  # the same real kernel on I and Q
-                    _axpy(vc_en, k_ax[t] * k_ax[t], g_en[rr], cols)
+            if ha <= r < rows - ha:
+                src_iq, src_en, r0 = g_iq, g_en, r - ha
+            else:
+                for t in range(2 * ha + 1):
+                    rr = r + t - ha
+                    inside = 0 <= rr < rows
+                    for q in range(2 * cols):
+                        pad_iq[t, q] = g_iq[rr, q] if inside else 0.0
+                    for q in range(cols):
+                        pad_en[t, q] = g_en[rr, q] if inside else 0.0
+                src_iq, src_en, r0 = pad_iq, pad_en, 0
+            for q in range(2 * cols):
+                v_iq[2 * hl + q] = _axial(k_ax, src_iq, r0, q)
+            for q in range(cols):
+                v_en[hl + q] = _axial(k_ax2, src_en, r0, q)
             o_iq = f_iq[r]
             o_en = s_en if normalise else f_en[r]
-            o_iq[:] = 0.0
-            o_en[:] = 0.0
-            for t in range(nl):
-                _axpy(o_iq, k_lat[t], v_iq[2 * t:2 * (t + cols)], 2 * cols)
-                _axpy(o_en, k_lat[t] * k_lat[t], v_en[t:t + cols], cols)
+            for q in range(2 * cols):
+                o_iq[q] = _taps(k_lat, v_iq, q, 2)
+            for q in range(cols):
+                o_en[q] = _taps(k_lat2, v_en, q, 1)
             if normalise:
                 for c in range(cols):
                     g = sm / np.sqrt(max(o_en[c], floor))
