@@ -338,12 +338,13 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
 def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re, noise_im,
                 noise_gain, refl_re, refl_im):
     """The echo (I, Q) of output pixel (r, c) for :func:`form_bmode`, ``refl_*`` its reflector echo."""
+    one = np.float32(1.0)
     i = row0[r, c]
     q = 2 * col0[r, c]
     a = frac_col[r, c]
     b = frac_row[r, c]
-    sre = (1 - b) * ((1 - a) * f_iq[i, q] + a * f_iq[i, q + 2]) + b * ((1 - a) * f_iq[i + 1, q] + a * f_iq[i + 1, q + 2])
-    sim = (1 - b) * ((1 - a) * f_iq[i, q + 1] + a * f_iq[i, q + 3]) + b * ((1 - a) * f_iq[i + 1, q + 1] + a * f_iq[i + 1, q + 3])
+    sre = (one - b) * ((one - a) * f_iq[i, q] + a * f_iq[i, q + 2]) + b * ((one - a) * f_iq[i + 1, q] + a * f_iq[i + 1, q + 2])
+    sim = (one - b) * ((one - a) * f_iq[i, q + 1] + a * f_iq[i, q + 3]) + b * ((one - a) * f_iq[i + 1, q + 1] + a * f_iq[i + 1, q + 3])
     eg = echo_gain[r, c]
     ng = noise_gain[r, c]
     g = level * speckle_gain[r, c] * eg
@@ -369,10 +370,12 @@ def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, 
     """
     h, w = out_img.shape
     bits = out_e2.view(np.uint32)
+    level = np.float32(level)
+    zero = np.float32(0.0)
     for r in nb.prange(h):
         for c in range(w):
             x, y = _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re,
-                               noise_im, noise_gain, 0.0, 0.0)
+                               noise_im, noise_gain, zero, zero)
             out_e2[r, c] = x * x + y * y
         if refl_box[0] <= r < refl_box[1]:  # reflector echoes: add them before the envelope
             for c in range(refl_box[2], refl_box[3]):
@@ -396,8 +399,8 @@ def _linear_pixel_e2(l_iq, r, c, col0, frac_col, level_gain, speckle_gain, noise
     q = 2 * col0[c]
     a = frac_col[c]
     g = level_gain * speckle_gain[r, c]
-    x = ((1 - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl_re + noise_re[r, c] * noise_gain
-    y = ((1 - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl_im + noise_im[r, c] * noise_gain
+    x = ((np.float32(1.0) - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl_re + noise_re[r, c] * noise_gain
+    y = ((np.float32(1.0) - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl_im + noise_im[r, c] * noise_gain
     return x * x + y * y
 
 
@@ -410,6 +413,8 @@ def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain,
     h, w = out_img.shape
     n_iq = f_iq.shape[1]
     bits = out_e2.view(np.uint32)
+    level = np.float32(level)
+    zero = np.float32(0.0)
     for r in nb.prange(h):
         i = row0[r]
         b = frac_row[r]
@@ -417,10 +422,10 @@ def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain,
         ng = noise_gain[r]
         l_iq = np.empty(n_iq, np.float32)  # the two grid rows interpolated to this pixel row
         for q in range(n_iq):
-            l_iq[q] = (1 - b) * f_iq[i, q] + b * f_iq[i + 1, q]
+            l_iq[q] = (np.float32(1.0) - b) * f_iq[i, q] + b * f_iq[i + 1, q]
         for c in range(w):
             out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re, noise_im,
-                                            ng, 0.0, 0.0)
+                                            ng, zero, zero)
         if refl_box[0] <= r < refl_box[1]:  # recompute the pixels under reflector echoes with them added
             for c in range(refl_box[2], refl_box[3]):
                 out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re,
