@@ -24,7 +24,7 @@ import numba as nb
 import numpy as np
 import pinocchio as pin
 
-from .geometry import intersect_line_plane, pixel_from_metric
+from .geometry import intersect_lines_plane, pixel_from_metric
 from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
 from .imaging import (add_point_echoes, beam_direction, form_bmode, form_bmode_linear, line_echo_points,
@@ -384,7 +384,7 @@ class Renderer:
             level = 0.0
         clock, times = time.perf_counter, self.stage_seconds
         t0 = clock()
-        truth = self.ground_truth(wMs)
+        truth = self.ground_truth(wMs, sMw)
         touched = self._apply_shadows(truth)
         t1 = clock()
         self._add_reflectors(R, t)
@@ -556,29 +556,36 @@ class Renderer:
         return touched
 
     # --- ground truth ---------------------------------------------------------------------------
-    def ground_truth(self, wMs: pin.SE3) -> list[TruthPoint]:
-        """True crossing of every reflector line with the image plane (Krupa & Chaumette 2006, eqs. 1-4, 6)."""
+    def ground_truth(self, wMs: pin.SE3, sMw: pin.SE3 | None = None) -> list[TruthPoint]:
+        """True crossing of every reflector line with the image plane (Krupa & Chaumette 2006,
+        eqs. 1-4, 6), all lines at once; ``sMw``: ``wMs.inverse()`` when the caller has it."""
+        refls = self.scene.reflectors
+        if not refls:
+            return []
         p = self.probe
-        sMw = wMs.inverse()
+        if sMw is None:
+            sMw = wMs.inverse()
+        pts, dirs, lengths, _, offsets = self._line_params[:5]
+        p_s, _, _, valid = intersect_lines_plane(pts, dirs, lengths, sMw.rotation, sMw.translation)
+        finite = np.isfinite(p_s[:, 0]) & np.isfinite(p_s[:, 1])
+        xs, ys = np.where(finite, p_s[:, 0], 0.0), np.where(finite, p_s[:, 1], 0.0)
+        in_fov = p.in_field_of_view(xs, ys)
+        bx, by = self._beam_direction(xs, ys)
+        px = pixel_from_metric(np.stack([xs, ys], axis=1), p.center_px, p.pixel_size_m)
+        echo = pixel_from_metric(np.stack([xs - offsets * bx, ys - offsets * by], axis=1), p.center_px, p.pixel_size_m)
         out = []
-        for refl in self.scene.reflectors:
-            cr = intersect_line_plane(refl.line, wMs, sMw)
-            if not np.all(np.isfinite(cr.p_s)):
+        for i, refl in enumerate(refls):
+            if not finite[i]:
                 out.append(TruthPoint(refl.name, refl.kind, np.nan, np.nan, np.nan, np.nan, False, "parallel to the image plane"))
                 continue
-            x, y = float(cr.p_s[0]), float(cr.p_s[1])
-            if not cr.valid:
+            if not valid[i]:
                 reason = "segment does not reach the image plane"
-            elif not bool(p.in_field_of_view(x, y)):
+            elif not in_fov[i]:
                 reason = "outside the field of view"
             else:
                 reason = None
-            bx, by = self._beam_direction(np.array([x]), np.array([y]))
-            off = self._echo_offset_m(refl)
-            (px, py), (ex, ey) = pixel_from_metric([[x, y], [x - off * bx[0], y - off * by[0]]], p.center_px,
-                                                   p.pixel_size_m)
-            out.append(TruthPoint(refl.name, refl.kind, float(px), float(py), x, y, reason is None, reason,
-                                  float(ex), float(ey)))
+            out.append(TruthPoint(refl.name, refl.kind, float(px[i, 0]), float(px[i, 1]), float(xs[i]), float(ys[i]),
+                                  reason is None, reason, float(echo[i, 0]), float(echo[i, 1])))
         return out
 
     def parameters(self) -> dict:

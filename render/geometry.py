@@ -22,6 +22,7 @@ __all__ = [
     "rotation_from_zxy_deg",
     "pose_from_rxyz_deg",
     "intersect_line_plane",
+    "intersect_lines_plane",
     "metric_from_pixel",
     "pixel_from_metric",
     "check_vector",
@@ -108,26 +109,43 @@ class Crossing:
     valid: bool  # False when the line is parallel to the plane (u_z = 0) or off its segment
 
 
-def intersect_line_plane(line: Line, wMs: pin.SE3, sMw: pin.SE3 | None = None) -> Crossing:
-    """Intersection ``P`` of ``line`` with the image plane of a probe at pose ``wMs``.
+def intersect_lines_plane(points, directions, lengths, sRw: np.ndarray, stw: np.ndarray):
+    """Crossings of ``n`` lines with the image plane of a probe, vectorised (Krupa & Chaumette
+    2006, eqs. (1)-(4)): ``^sP = ^st_0 + ^sR_0 (^0M + l ^0u)`` with
+    ``l = -u_z^T (^st_0 + ^sR_0 ^0M) / (u_z^T ^sR_0 ^0u)``.
 
-    Krupa & Chaumette 2006, eqs. (1)-(4): ``^sP = ^st_0 + ^sR_0 (^0M + l ^0u)`` with
-    ``l = -u_z^T (^st_0 + ^sR_0 ^0M) / (u_z^T ^sR_0 ^0u)``.  A line parallel to the plane
+    ``points, directions``: (n, 3) ``^0M``, unit ``^0u`` (world frame, m); ``lengths``: (n,) segment
+    lengths (m; NaN: infinite line); ``sRw, stw``: the pose ``^sR_0``, ``^st_0``.  Returns ``p_s``
+    (n, 3; z = 0, NaN where the line is parallel to the plane, |u_z| < PARALLEL_TOL), ``l`` (n,),
+    ``u_s`` (n, 3) and ``valid`` (n,): not parallel and, for a segment, ``0 <= l <= length``.
+    """
+    m_s = np.asarray(points, dtype=np.float64) @ sRw.T + stw
+    u_s = np.asarray(directions, dtype=np.float64) @ sRw.T
+    uz = u_s[:, 2]
+    crossing = np.abs(uz) >= PARALLEL_TOL
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l = np.where(crossing, -m_s[:, 2] / np.where(crossing, uz, 1.0), np.nan)
+    p_s = m_s + l[:, None] * u_s
+    p_s[:, 2] = np.where(crossing, 0.0, np.nan)
+    lengths = np.asarray(lengths, dtype=np.float64)
+    valid = crossing & (np.isnan(lengths) | ((l >= 0.0) & (l <= np.where(np.isnan(lengths), 0.0, lengths))))
+    return p_s, l, u_s, valid
+
+
+def intersect_line_plane(line: Line, wMs: pin.SE3, sMw: pin.SE3 | None = None) -> Crossing:
+    """Intersection ``P`` of ``line`` with the image plane of a probe at pose ``wMs``
+    (:func:`intersect_lines_plane`, eqs. (1)-(4), for one line).  A line parallel to the plane
     (|u_z| < PARALLEL_TOL) or a segment that does not reach the plane gives ``valid=False`` and NaNs.
     ``sMw``: ``wMs.inverse()`` when the caller already has it (several lines, one pose).
     """
     if sMw is None:
         sMw = wMs.inverse()
-    m_s = sMw.rotation @ line.point + sMw.translation
-    u_s = sMw.rotation @ line.direction
-    if abs(u_s[2]) < PARALLEL_TOL:
-        nan = np.full(3, np.nan)
-        return Crossing(nan, float("nan"), u_s, False)
-    l = -m_s[2] / u_s[2]
-    p_s = m_s + l * u_s
-    p_s[2] = 0.0
-    valid = line.length_m is None or (0.0 <= l <= line.length_m)
-    return Crossing(p_s, float(l), u_s, bool(valid))
+    length = np.nan if line.length_m is None else line.length_m
+    p_s, l, u_s, valid = intersect_lines_plane(line.point[None], line.direction[None], [length], sMw.rotation,
+                                               sMw.translation)
+    if not np.isfinite(l[0]):
+        return Crossing(np.full(3, np.nan), float("nan"), u_s[0], False)
+    return Crossing(p_s[0], float(l[0]), u_s[0], bool(valid[0]))
 
 
 def metric_from_pixel(xy_px, center_px, pixel_size_m) -> np.ndarray:

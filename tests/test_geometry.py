@@ -2,6 +2,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from render.geometry import intersect_lines_plane
 from render import (Line, intersect_line_plane, metric_from_pixel, pixel_from_metric, pose_from_rxyz_deg,
                     rotation_from_rxyz_deg, rotation_from_zxy_deg, rxyz_deg_from_rotation)
 
@@ -58,6 +59,29 @@ def test_crossing_lies_on_line_and_plane():
         assert abs((pose.inverse().act(p_w))[2]) < 1e-9
         np.testing.assert_allclose(p_w, line.point + cr.l_m * line.direction, atol=1e-9)
         np.testing.assert_allclose(cr.u_s, pose.rotation.T @ line.direction, atol=1e-12)
+
+
+def test_lines_at_once_lie_on_their_lines_and_the_plane():
+    """The vectorised crossing (the renderer's ground truth): infinite lines, segments that do and
+    do not reach the plane, and a line parallel to it, in one call."""
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        pose = pin.SE3.Random()
+        sMw = pose.inverse()
+        pts = rng.normal(size=(5, 3))
+        dirs = rng.normal(size=(5, 3))
+        dirs /= np.linalg.norm(dirs, axis=1)[:, None]
+        dirs[4] = np.cross(pose.rotation[:, 2], rng.normal(size=3))  # parallel to the image plane
+        dirs[4] /= np.linalg.norm(dirs[4])
+        lengths = np.array([np.nan, np.nan, 1e3, 1e-3, np.nan])
+        p_s, l, u_s, valid = intersect_lines_plane(pts, dirs, lengths, sMw.rotation, sMw.translation)
+        for i in range(4):
+            np.testing.assert_allclose(pose.act(p_s[i]), pts[i] + l[i] * dirs[i], atol=1e-9)  # eq. 1
+            assert p_s[i, 2] == 0.0  # eq. 3
+            reaches = np.isnan(lengths[i]) or 0.0 <= l[i] <= lengths[i]
+            assert valid[i] == reaches
+        np.testing.assert_allclose(u_s, dirs @ pose.rotation, atol=1e-12)
+        assert not valid[4] and np.all(np.isnan(p_s[4])) and np.isnan(l[4])
 
 
 def test_parallel_line_is_not_visible_and_finite_safe():
