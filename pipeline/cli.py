@@ -348,6 +348,9 @@ def _servo_line(res) -> str:
             f"{res['iterations_to_5px']}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
             f"{', '.join(f'{v:.2f}' for v in d['after_10'] or [])} deg after 10 iterations, {res['loop_hz']:.0f} "
             f"iterations/s, {res['lost_frames']} lost frames, {res['id_switches']} identity switches")
+    fits = res.get("pair_fits") or {}
+    if fits.get("tried"):
+        line += f", the pair near its join fitted in {fits['taken']} of {fits['tried']} frames"
     if res.get("stopped_reason"):
         line += f"; held still {res['stopped_steps']} times (last: {res['stopped_reason']})"
     if res.get("rrd"):

@@ -15,8 +15,8 @@ import rerun as rr
 __all__ = ["Recorder", "default_blueprint", "instrument_blueprint"]
 
 _COLORS = [(255, 80, 80), (80, 160, 255), (80, 220, 120), (250, 200, 60)]
-#: track states as numbers for the time series: 0 confirmed, 1 merged, 2 coasting, 3 tentative, 4 lost
-_STATE_CODES = {"confirmed": 0, "merged": 1, "coasting": 2, "tentative": 3, "lost": 4, "ideal": 0}
+#: track states as numbers for the time series: 0 confirmed, 1 merged, 2 coasting, 3 tentative, 4 lost, 5 fitted
+_STATE_CODES = {"confirmed": 0, "merged": 1, "coasting": 2, "tentative": 3, "lost": 4, "fitted": 5, "ideal": 0}
 
 
 def _layout(image_name: str, series, column_shares):

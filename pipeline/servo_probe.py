@@ -5,9 +5,10 @@ One iteration, top to bottom in :meth:`ProbeServo.step`:
    crossings (``ideal`` features) or a rendered B-mode frame tracked by the blob tracker
    (``images``), in pixels; the tracker's prediction is the image motion the last command should
    cause, then, once the line estimates have settled, each estimated line's crossing with the
-   estimated image plane (identities then follow the geometry through merges; with a wrong
-   assumed calibration that model is wrong too, and the merged pair can settle away from the true
-   crossings: ``final_true_error_px`` in the summary says so);
+   estimated image plane.  Closer than 20 px the two crossings are tracked as a pair through
+   their join (:mod:`pipeline.pair_tracking`): a two-template fit of their overlapping echoes,
+   predicted by the estimated lines' motion (not their absolute crossings: with a wrong assumed
+   calibration those are several pixels off), measures both points and tells which is which;
 2. pixels -> metres with the *assumed* pixel size (eq. 6); the estimated probe pose
    ``^0T_n ^nT_s`` (assumed calibration) places the points in ``F_f = F_s(t=0)`` for the RLS
    estimate of each line direction (eqs. 25-33), expressed back in ``F_s`` (eq. 33);
@@ -32,9 +33,12 @@ import pinocchio as pin
 from control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, pixel_from_metric,
                      redundancy_law, stacked_interaction, theta_u)
 from render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
+from render.probe import FWHM_PER_SIGMA
 from render.presets import take_fields
 
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
+from .pair_tracking import PairTracker
+from .pairfit import echo_covariance_px
 from .scenarios import load_scenario_file
 from .track import Tracker, TrackerConfig, hold_reason
 
@@ -45,6 +49,7 @@ SCENARIO_DIR = Path(__file__).parent / "scenarios"
 MODEL_AFTER = 10
 #: consecutive frames a point may coast (prediction only) before the loop holds still
 COAST_FRAMES = 3
+DETECTOR = DetectorConfig()
 
 
 def _pose(t, rxyz, where) -> pin.SE3:
@@ -190,6 +195,8 @@ class ProbeServo:
         self.grain = None
         self._expected_motion_px = None  # image motion the last command should cause (tracker input)
         self._coasting = [0] * len(self.lines)
+        self._pose_prev = None  # last frame's estimated probe pose (the pair tracker's model motion)
+        self.pair_tracker = PairTracker(255.0 / (DETECTOR.dynamic_range_db / 20.0 * np.log(10.0)))
         self._detections = []
         self._rng = np.random.default_rng(sc.noise_seed)
         self.k = 0
@@ -221,13 +228,57 @@ class ProbeServo:
             self.tracker = Tracker(TrackerConfig(len(self.lines)), seeds=truth)
             self.grain = estimate_grain_px(frame.image)
         predicted = self._model_prediction_px(self.wMn * self.sc.nMs_assumed) if self.merge_model else None
-        dets = detect_blobs(frame.image, DetectorConfig(), self.grain, self.tracker.search_regions())
+        dets = detect_blobs(frame.image, DETECTOR, self.grain, self.tracker.search_regions())
         self._detections = [(d.x, d.y) for d in dets]
         est = self.tracker.update(dets, self._expected_motion_px, predicted)
         s = np.array([[e.x, e.y] for e in est])
         states = [e.state for e in est]
+        if self.merge_model and len(est) == 2:
+            pair = self._track_pair(frame.image, s, states)
+            if pair is not None:
+                s, states = pair.xy, pair.states
         reason = hold_reason(states, self._coasting, COAST_FRAMES, merged_ok=True)
         return s, truth, states, frame, reason
+
+    def _track_pair(self, image: np.ndarray, s_px: np.ndarray, states: list):
+        """The two crossings near their join, tracked as a pair (:mod:`pipeline.pair_tracking`)
+        from where the tracker had them apart; the model's motion and echo shapes come from the
+        estimated lines at this frame's and the last frame's estimated pose.  Returns the pair's
+        state (and sets the tracker's points to it), or None where the tracker's points stand."""
+        wMs_hat = self.wMn * self.sc.nMs_assumed
+        prev, self._pose_prev = self._pose_prev, wMs_hat
+        if prev is None or any(r.n < MODEL_AFTER for r in self.rls):
+            return None
+        pt = self.pair_tracker
+        shapes = self._echo_shapes_px(wMs_hat, pt.xy if pt.active else s_px)
+        if not pt.active:
+            apart = float(np.hypot(*(s_px[0] - s_px[1])))
+            if states == ["confirmed", "confirmed"] and apart < pt.cfg.enter_px:
+                pt.start(s_px, shapes)
+            return None
+        motion = self._model_prediction_px(wMs_hat) - self._model_prediction_px(prev)
+        change = [a - b for a, b in zip(shapes, self._echo_shapes_px(prev, pt.xy))]
+        got = pt.step(image, np.where(np.isfinite(motion), motion, 0.0), change)
+        if got is not None:
+            self.tracker.resolve(got.xy)
+        return got
+
+    def _echo_shapes_px(self, wMs_hat: pin.SE3, xy_px: np.ndarray) -> list:
+        """Each estimated line's echo shape (px^2) at ``xy_px`` (its point, px) seen from the
+        estimated pose ``wMs_hat`` (:func:`~pipeline.pairfit.echo_covariance_px`: the probe's PSF,
+        along the beam there for a convex probe, and elevation beam; the assumed pixel size)."""
+        sRf = wMs_hat.rotation.T @ self.wMf.rotation
+        p = self.probe
+        out = []
+        for r, xy in zip(self.rls, np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)):
+            lateral, angle = p.lateral_fwhm_m, 0.0
+            if p.geometry != "linear":  # the beam through the point, and the lateral width at its range
+                x, y = metric_from_pixel(xy, p.center_px, self.sc.pixel_assumed_m)
+                angle = float(np.arctan2(x, y - p.apex_y_m))
+                lateral = p.angular_fwhm_rad * float(np.hypot(x, y - p.apex_y_m))
+            out.append(echo_covariance_px(sRf @ r.direction_f(), lateral / FWHM_PER_SIGMA, p.axial_fwhm_m / FWHM_PER_SIGMA,
+                                          p.sigma_elevation_m, self.sc.pixel_assumed_m, angle))
+        return out
 
     def _model_prediction_px(self, wMs_hat: pin.SE3):
         """Where each estimated line (RLS, once fed ``MODEL_AFTER`` points) cuts the estimated image
@@ -371,6 +422,7 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
                 switches += 1
             owner[i] = now
     stops = [r.stopped for r in recs if r.stopped]
+    pt = loop.pair_tracker
     return {
         "scenario": sc.name, "features": loop.features, "robot": "ur5" if loop.robot else "none", "steps": len(recs),
         "converged": bool(final_px <= 1.5 and final_true_px <= 1.5 and last.theta_u_deg <= 0.5 and not last.stopped),
@@ -379,4 +431,6 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
         "line_direction_error_deg": {"after_2": dir_err(1), "after_10": dir_err(9)},
         "loop_hz": len(recs) / busy if busy > 0 else None, "lost_frames": lost, "id_switches": switches,
         "stopped_reason": stops[-1] if stops else None, "stopped_steps": len(stops),
+        # frames the pair near the join was measured by the two-template fit (tried, taken)
+        "pair_fits": {"tried": pt.fits, "taken": pt.fits_taken},
     }

@@ -19,6 +19,8 @@ Track state, per point and frame (explicit, never guessed):
   reported as both points); the pair keeps its relative motion from before the merge while the
   blob moves its midpoint (and, without a caller's motion, bounds both gates), until the blobs
   separate;
+- ``fitted``: measured by the caller (:meth:`Tracker.resolve`): two overlapping echoes told apart
+  by a joint fit of their shapes (:mod:`pipeline.pair_tracking`) where the detector sees one blob;
 - ``lost``: coasting for more than ``max_coast`` frames; re-acquired by the one clear detection
   within ``reacquire_px`` of the last estimate (two or more there: still lost, never a guess);
 - ``missing``: no usable frame (set by the caller for unreadable frames).
@@ -38,7 +40,7 @@ from .detect import Detection
 
 __all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES", "hold_reason"]
 
-STATES = ("tentative", "confirmed", "coasting", "merged", "lost", "missing")
+STATES = ("tentative", "confirmed", "coasting", "merged", "fitted", "lost", "missing")
 _BIG = 1e12
 
 
@@ -167,6 +169,20 @@ class Tracker:
             t.contrast_db = d.contrast_db
             self.tracks.append(t)
         return True
+
+    def resolve(self, xy_px, sigma_px: float = 0.5) -> None:
+        """Set every point to ``xy_px`` ((n_points, 2), px) measured by the caller (the pair
+        tracker, :mod:`pipeline.pair_tracking`, where the detector sees the two echoes as one
+        blob), standard deviation ``sigma_px``, seen this frame; velocities kept."""
+        for t, xy in zip(self.tracks, np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)):
+            t.kf.x[:2] = xy
+            t.kf.P[:2, :] = 0.0
+            t.kf.P[:, :2] = 0.0
+            t.kf.P[0, 0] = t.kf.P[1, 1] = sigma_px**2
+            t.lost = False
+            t.misses = 0
+            t.unseen = 0
+            t.confirmed = True
 
     # --- per frame ------------------------------------------------------------------------------
     def search_regions(self, min_half_px: float = 16.0, max_half_px: float = 64.0):
@@ -375,7 +391,7 @@ def hold_reason(states, coasting: list, max_coast: int, merged_ok: bool, name: s
     for i, st in enumerate(states):
         coasting[i] = coasting[i] + 1 if st == "coasting" else 0
     for i, st in enumerate(states):
-        if st == "confirmed" or (st == "merged" and merged_ok) or (st == "coasting" and coasting[i] <= max_coast):
+        if st in ("confirmed", "fitted") or (st == "merged" and merged_ok) or (st == "coasting" and coasting[i] <= max_coast):
             continue
         if st == "merged":
             return "the two blobs merged in the image: only one point is measured, holding still"

@@ -29,10 +29,10 @@ def test_paper2_ideal_converges_with_directions_off():
     assert res["theta_u_true_final_deg"] > 5.0  # the true orientation differs by the calibration error
 
 
-# paper-2 on images is not here: with the assumed calibration ~10 % off, the tracker's merged
-# pair follows the (miscalibrated) line model and the loop settles on tracked points 10-17 px from
-# the true crossings; the summary reports it (final_true_error_px, converged false).  Open work.
-@pytest.mark.parametrize("scenario", ["paper-1"])
+# paper-2: the assumed calibration ~10 % off puts the estimated lines' crossings several pixels
+# off once the probe turns; the pair tracker (two-template fit near the join, predicted by the
+# lines' motion only) must still bring the true crossings to the target
+@pytest.mark.parametrize("scenario", ["paper-1", "paper-2"])
 def test_closed_loop_on_rendered_and_tracked_images(scenario, tmp_path):
     from pipeline.cli import main
     import json
@@ -46,6 +46,7 @@ def test_closed_loop_on_rendered_and_tracked_images(scenario, tmp_path):
     res = json.loads(buf.getvalue())
     assert res["converged"] and res["final_error_px"] <= 1.5 and res["final_true_error_px"] <= 1.5
     assert res["id_switches"] == 0 and res["lost_frames"] == 0
+    assert res["pair_fits"]["taken"] > 0.9 * res["pair_fits"]["tried"] > 0  # the join was tracked as a pair
     from rerun.chunk import RrdReader
 
     rows = {}
