@@ -195,7 +195,7 @@ class ProbeServo:
         self.grain = None
         self._expected_motion_px = None  # image motion the last command should cause (tracker input)
         self._coasting = [0] * len(self.lines)
-        self._pose_prev = None  # last frame's estimated probe pose (the pair tracker's model motion)
+        self._pair_model = None  # last frame's (RLS counts, estimated pose, model crossings, echo shapes)
         self.pair_tracker = PairTracker(255.0 / (DETECTOR.dynamic_range_db / 20.0 * np.log(10.0)))
         self._detections = []
         self._rng = np.random.default_rng(sc.noise_seed)
@@ -245,20 +245,27 @@ class ProbeServo:
         from where the tracker had them apart; the model's motion and echo shapes come from the
         estimated lines at this frame's and the last frame's estimated pose.  Returns the pair's
         state (and sets the tracker's points to it), or None where the tracker's points stand."""
-        wMs_hat = self.wMn * self.sc.nMs_assumed
-        prev, self._pose_prev = self._pose_prev, wMs_hat
-        if prev is None or any(r.n < MODEL_AFTER for r in self.rls):
+        if any(r.n < MODEL_AFTER for r in self.rls):
             return None
         pt = self.pair_tracker
-        shapes = self._echo_shapes_px(wMs_hat, pt.xy if pt.active else s_px)
-        if not pt.active:
-            apart = float(np.hypot(*(s_px[0] - s_px[1])))
-            if states == ["confirmed", "confirmed"] and apart < pt.cfg.enter_px:
-                pt.start(s_px, shapes)
+        wMs_hat = self.wMn * self.sc.nMs_assumed
+        lines = tuple(r.n for r in self.rls)  # the estimates change only when the RLS is fed
+        prev, now = self._pair_model, None
+        if pt.active or float(np.hypot(*(s_px[0] - s_px[1]))) < pt.cfg.enter_px:
+            at = pt.xy if pt.active else s_px
+            now = (lines, wMs_hat, self._model_prediction_px(wMs_hat), self._echo_shapes_px(wMs_hat, at))
+        self._pair_model = now
+        if now is None:
             return None
-        motion = self._model_prediction_px(wMs_hat) - self._model_prediction_px(prev)
-        change = [a - b for a, b in zip(shapes, self._echo_shapes_px(prev, pt.xy))]
-        got = pt.step(image, np.where(np.isfinite(motion), motion, 0.0), change)
+        if not pt.active:
+            if states == ["confirmed", "confirmed"]:
+                pt.start(s_px, now[3])
+            return None
+        if prev is None or prev[0] != lines:  # the same lines at the last pose
+            prev = (lines, prev[1] if prev else wMs_hat, self._model_prediction_px(prev[1] if prev else wMs_hat),
+                    self._echo_shapes_px(prev[1] if prev else wMs_hat, pt.xy))
+        motion = now[2] - prev[2]
+        got = pt.step(image, np.where(np.isfinite(motion), motion, 0.0), [a - b for a, b in zip(now[3], prev[3])])
         if got is not None:
             self.tracker.resolve(got.xy)
         return got

@@ -428,10 +428,11 @@ def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain,
                                             ng, zero, zero)
         if refl_box[0] <= r < refl_box[1]:  # recompute the pixels under reflector echoes with them added
             for c in range(refl_box[2], refl_box[3]):
-                out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re,
-                                                noise_im, ng, refl[r, 2 * c] * eg, refl[r, 2 * c + 1] * eg)
-                refl[r, 2 * c] = 0.0
-                refl[r, 2 * c + 1] = 0.0
+                if refl[r, 2 * c] != 0.0 or refl[r, 2 * c + 1] != 0.0:  # (the box is mostly empty)
+                    out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re,
+                                                    noise_im, ng, refl[r, 2 * c] * eg, refl[r, 2 * c + 1] * eg)
+                    refl[r, 2 * c] = 0.0
+                    refl[r, 2 * c + 1] = 0.0
         for c in range(w):
             out_img[r, c] = table[bits[r, c] >> 16] * fov[r, c]
     return out_img
