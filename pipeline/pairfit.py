@@ -225,6 +225,8 @@ def fit_pair(image: np.ndarray, p1, p2, cov1: np.ndarray, cov2: np.ndarray, grey
     rms residual exceeds ``max_residual`` of the brighter echo (a wrong local minimum: the fits
     that find both echoes leave a few 1e-3), or an echo is under ``MIN_CONTRAST`` times the
     floor (no echo there)."""
+    if image.ndim != 2:
+        raise ValueError(f"fit_pair: expected a 2-D grey-level frame, got shape {image.shape}")
     p1 = np.asarray(p1, dtype=np.float64)
     p2 = np.asarray(p2, dtype=np.float64)
     start = np.r_[p1, p2]
@@ -264,11 +266,10 @@ def fit_pair(image: np.ndarray, p1, p2, cov1: np.ndarray, cov2: np.ndarray, grey
     rho = c3 / (2.0 * np.sqrt(c1 * c2)) if c1 > 0 and c2 > 0 else np.nan
     residual = float(np.sqrt(cost / obs.size)) * peak / max(c1, c2, 1e-300)
     inside = all(x0 <= q[0] < x1 - 1 and y0 <= q[1] < y1 - 1 for q in (q1, q2))
-    bound = (MAX_AMPLITUDE * peak, MAX_AMPLITUDE * peak)
     why = ""
     if not inside:
         why = "a point left the fit window"
-    elif not (0 < c1 <= bound[0] and 0 < c2 <= bound[1]
+    elif not (0 < c1 <= MAX_AMPLITUDE * peak and 0 < c2 <= MAX_AMPLITUDE * peak
               and abs(c3) <= 2.0 * RHO_TOLERANCE * np.sqrt(c1 * c2) + CROSS_FLOOR * peak):
         why = "amplitudes not physical"
     elif residual > max_residual:

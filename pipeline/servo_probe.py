@@ -262,8 +262,8 @@ class ProbeServo:
                 pt.start(s_px, now[3])
             return None
         if prev is None or prev[0] != lines:  # the same lines at the last pose
-            prev = (lines, prev[1] if prev else wMs_hat, self._model_prediction_px(prev[1] if prev else wMs_hat),
-                    self._echo_shapes_px(prev[1] if prev else wMs_hat, pt.xy))
+            pose = prev[1] if prev is not None else wMs_hat
+            prev = (lines, pose, self._model_prediction_px(pose), self._echo_shapes_px(pose, pt.xy))
         motion = now[2] - prev[2]
         got = pt.step(image, np.where(np.isfinite(motion), motion, 0.0), [a - b for a, b in zip(now[3], prev[3])])
         if got is not None:

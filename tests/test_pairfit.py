@@ -84,6 +84,8 @@ def test_bad_input_is_a_failed_fit_not_a_crash(near_join):
     truth, image, shapes = near_join(0.0)
     assert fit_pair(image, [np.nan, 1.0], truth[1], *shapes, GREY_PER_NEPER).why == "no starting positions"
     assert fit_pair(image, [3.0, 3.0], [4.0, 4.0], *shapes, GREY_PER_NEPER).why == "window outside the image"
+    with pytest.raises(ValueError, match="2-D grey-level frame"):
+        fit_pair(np.dstack([image] * 3), truth[0], truth[1], *shapes, GREY_PER_NEPER)
     blank = np.full_like(image, 20)  # no echo at all
     blank[::3, ::2] = 24
     assert not fit_pair(blank, truth[0], truth[1], *shapes, GREY_PER_NEPER).ok
