@@ -159,6 +159,26 @@ def _jacobian(xs, ys, theta, prior_w, jac):
 
 
 @nb.njit(cache=True)
+def _normal(jac, r):
+    """``J^T J`` and ``J^T r`` by explicit loops (compiles much faster than numba's matmul)."""
+    m, k = jac.shape
+    jtj = np.zeros((k, k))
+    jtr = np.zeros(k)
+    for i in range(m):
+        for a in range(k):
+            ja = jac[i, a]
+            if ja == 0.0:
+                continue
+            jtr[a] += ja * r[i]
+            for b in range(a, k):
+                jtj[a, b] += ja * jac[i, b]
+    for a in range(k):
+        for b in range(a):
+            jtj[a, b] = jtj[b, a]
+    return jtj, jtr
+
+
+@nb.njit(cache=True)
 def _levenberg_marquardt(xs, ys, obs, q0, prior, prior_w, iterations):
     """Least squares in (p1, p2, P1, P2, c1, c2, c3, b) by Levenberg-Marquardt with the analytic
     Jacobian, the shapes held near ``prior`` (P1, P2) with weights ``prior_w``; returns the parameters, the data's sum of squares and J^T J at the solution."""
@@ -167,21 +187,28 @@ def _levenberg_marquardt(xs, ys, obs, q0, prior, prior_w, iterations):
     theta[:4] = q0
     theta[4:10] = prior[:6]
     t1, t2 = _templates(xs, ys, theta)
-    basis = np.empty((n, 4))
+    btb = np.zeros((4, 4))  # linear amplitudes for the start: normal equations of the 4 bases
+    bto = np.zeros(4)
+    basis = np.empty(4)
     for i in range(n):
-        basis[i, 0] = t1[i] * t1[i]
-        basis[i, 1] = t2[i] * t2[i]
-        basis[i, 2] = t1[i] * t2[i]
-        basis[i, 3] = 1.0
-    theta[10:] = np.linalg.lstsq(basis, obs)[0]  # linear amplitudes for the start
+        basis[0] = t1[i] * t1[i]
+        basis[1] = t2[i] * t2[i]
+        basis[2] = t1[i] * t2[i]
+        basis[3] = 1.0
+        for a in range(4):
+            bto[a] += basis[a] * obs[i]
+            for b in range(4):
+                btb[a, b] += basis[a] * basis[b]
+    for a in range(4):
+        btb[a, a] += 1e-12 * (btb[a, a] + 1.0)
+    theta[10:] = np.linalg.solve(btb, bto)
     r = _residual(xs, ys, obs, theta, prior, prior_w)
     cost = np.dot(r, r)
     lam = 1e-3
     jac = np.empty((n + 6, 14))
     for _ in range(iterations):
         _jacobian(xs, ys, theta, prior_w, jac)
-        jtj = jac.T @ jac
-        jtr = jac.T @ r
+        jtj, jtr = _normal(jac, r)
         improved = False
         for _ in range(10):
             a = jtj.copy()
@@ -207,7 +234,7 @@ def _levenberg_marquardt(xs, ys, obs, q0, prior, prior_w, iterations):
             break
     _jacobian(xs, ys, theta, prior_w, jac)
     data = r[:n]
-    return theta, np.dot(data, data), jac.T @ jac
+    return theta, np.dot(data, data), _normal(jac, r)[0]
 
 
 def fit_pair(image: np.ndarray, p1, p2, cov1: np.ndarray, cov2: np.ndarray, grey_per_neper: float,
