@@ -234,17 +234,18 @@ class ProbeServo:
         s = np.array([[e.x, e.y] for e in est])
         states = [e.state for e in est]
         if self.merge_model and len(est) == 2:
-            pair = self._track_pair(frame.image, s, states)
+            pair = self._track_pair(frame.image, s, states, predicted)
             if pair is not None:
                 s, states = pair.xy, pair.states
         reason = hold_reason(states, self._coasting, COAST_FRAMES, merged_ok=True)
         return s, truth, states, frame, reason
 
-    def _track_pair(self, image: np.ndarray, s_px: np.ndarray, states: list):
+    def _track_pair(self, image: np.ndarray, s_px: np.ndarray, states: list, model_px: np.ndarray):
         """The two crossings near their join, tracked as a pair (:mod:`pipeline.pair_tracking`)
         from where the tracker had them apart; the model's motion and echo shapes come from the
-        estimated lines at this frame's and the last frame's estimated pose.  Returns the pair's
-        state (and sets the tracker's points to it), or None where the tracker's points stand."""
+        estimated lines at this frame's (``model_px``: their crossings, px) and the last frame's
+        estimated pose.  Returns the pair's state (and sets the tracker's points to it), or None
+        where the tracker's points stand."""
         if any(r.n < MODEL_AFTER for r in self.rls):
             return None
         pt = self.pair_tracker
@@ -253,7 +254,7 @@ class ProbeServo:
         prev, now = self._pair_model, None
         if pt.active or float(np.hypot(*(s_px[0] - s_px[1]))) < pt.cfg.enter_px:
             at = pt.xy if pt.active else s_px
-            now = (lines, wMs_hat, self._model_prediction_px(wMs_hat), self._echo_shapes_px(wMs_hat, at))
+            now = (lines, wMs_hat, model_px, self._echo_shapes_px(wMs_hat, at))
         self._pair_model = now
         if now is None:
             return None

@@ -266,7 +266,8 @@ def _taps(k, x, offset, stride):
 
 @nb.njit(inline="always")
 def _axial(k, src, r0, q):
-    """``sum_t k[t] src[r0 + t, q]`` (the axial taps of column ``q``)."""
+    """``sum_t k[t] src[r0 + t, q]`` (the axial taps of column ``q``; not :func:`_taps` on a flat
+    view: with a runtime stride the loop over ``q`` no longer vectorises, 5x slower)."""
     s = np.float32(0.0)
     for t in range(len(k)):
         s += k[t] * src[r0 + t, q]
