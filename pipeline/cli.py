@@ -246,8 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
     _add_output_options(b)
     b = bsub.add_parser("servo", help="closed-loop rates on rendered and tracked images, against 100 iterations/s",
-                        description="Run the closed loops on rendered and tracked images (the probe on paper-1, "
-                                    "the instrument on heartbeat) and print their rates: the whole loop (rendering "
+                        description="Run the closed loops on rendered and tracked images (the probe on paper-1 "
+                                    "and on paper-2, whose assumed calibration is ~10 % off, the instrument on "
+                                    "heartbeat) and print their rates: the whole loop (rendering "
                                     "the frame included) and the controller alone (tracking, control, robot: what "
                                     "runs against a real scanner), with their ratios to 100 iterations/s.")
     b.add_argument("--steps", type=_positive_int, default=300, help="iterations per loop (default: 300)")
@@ -733,21 +734,24 @@ def _bench_servo(args) -> int:
     from .bench import CpuSteal
 
     target = 100.0
-    with _progress(2 * args.steps, "servo bench", not args.no_progress) as bar, CpuSteal() as steal:
+    with _progress(3 * args.steps, "servo bench", not args.no_progress) as bar, CpuSteal() as steal:
         probe, _ = run_probe_servo(load_probe_scenario("paper-1"), "images", args.steps, progress=bar)
+        probe2, _ = run_probe_servo(load_probe_scenario("paper-2"), "images", args.steps, progress=bar)
         ins, _ = run_instrument_servo(load_instrument_scenario("heartbeat"), source="images", steps=args.steps,
                                       progress=bar)
     res = {"bench": "servo", "steps": args.steps, "target_hz": target, "cpu_steal_fraction": steal.fraction,
-           "probe_paper1_loop_hz": probe["loop_hz"], "instrument_heartbeat_loop_hz": ins["loop_hz"],
-           "instrument_heartbeat_controller_hz": ins["controller_hz"],
-           "ratios_to_target": {"probe_loop": probe["loop_hz"] / target, "instrument_loop": ins["loop_hz"] / target,
+           "probe_paper1_loop_hz": probe["loop_hz"], "probe_paper2_loop_hz": probe2["loop_hz"],
+           "instrument_heartbeat_loop_hz": ins["loop_hz"], "instrument_heartbeat_controller_hz": ins["controller_hz"],
+           "ratios_to_target": {"probe_loop": probe["loop_hz"] / target, "probe_paper2_loop": probe2["loop_hz"] / target,
+                                "instrument_loop": ins["loop_hz"] / target,
                                 "instrument_controller": ins["controller_hz"] / target}}
     if args.json:
         print(json.dumps(res))
     else:
         r = res["ratios_to_target"]
         print(f"servo bench ({args.steps} iterations each, images rendered and tracked): probe paper-1 "
-              f"{probe['loop_hz']:.0f} it/s (ratio {r['probe_loop']:.2f}); instrument heartbeat {ins['loop_hz']:.0f} "
+              f"{probe['loop_hz']:.0f} it/s (ratio {r['probe_loop']:.2f}), paper-2 {probe2['loop_hz']:.0f} it/s (ratio "
+              f"{r['probe_paper2_loop']:.2f}); instrument heartbeat {ins['loop_hz']:.0f} "
               f"it/s (ratio {r['instrument_loop']:.2f}), controller alone {ins['controller_hz']:.0f} it/s (ratio "
               f"{r['instrument_controller']:.2f}); target {target:.0f} it/s{_steal_note(res)}")
     return 0

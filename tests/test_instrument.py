@@ -205,7 +205,8 @@ def test_cli_bench_servo_prints_rates_and_ratios(capsys):
     assert main(["bench", "servo", "--steps", "15", "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["target_hz"] == 100.0
-    for key in ("probe_paper1_loop_hz", "instrument_heartbeat_loop_hz", "instrument_heartbeat_controller_hz"):
+    for key in ("probe_paper1_loop_hz", "probe_paper2_loop_hz", "instrument_heartbeat_loop_hz",
+                "instrument_heartbeat_controller_hz"):
         assert res[key] > 0
     # the controller alone (no simulated rendering) is faster than the whole loop
     assert res["instrument_heartbeat_controller_hz"] > res["instrument_heartbeat_loop_hz"]
