@@ -47,6 +47,12 @@ class DetectorConfig:
     interference_db: float = 6.0  # contrast at which speckle moves a blob's centroid by one grain
     metal_echoes: bool = False  # the features are metal (jaws): a comet tail's first echo by its leading edge
 
+    @property
+    def grey_per_neper(self) -> float:
+        """Grey levels per neper of echo amplitude under the log compression (255 grey levels
+        span ``dynamic_range_db``)."""
+        return 255.0 / (self.dynamic_range_db / 20.0 * np.log(10.0))
+
     def __post_init__(self):
         if self.background_px < 5 or self.background_px % 2 == 0:
             raise ValueError(f"detector background_px: must be odd and >= 5, got {self.background_px}")

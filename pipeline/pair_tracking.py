@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .pairfit import PairFit, fit_pair
+from .pairfit import fit_pair
 
 __all__ = ["PairConfig", "PairTracker"]
 
@@ -44,12 +44,11 @@ class PairConfig:
 
 @dataclass
 class PairState:
-    """What the pair tracker reports for one frame: positions (2, 2) px, state per point
-    (``fitted``, ``merged`` or ``lost``), and the fit tried (or None)."""
+    """What the pair tracker reports for one frame: positions (2, 2) px and the state per point
+    (``fitted``, ``merged`` or ``lost``)."""
 
     xy: np.ndarray
     states: list
-    fit: PairFit | None
 
 
 class PairTracker:
@@ -109,13 +108,13 @@ class PairTracker:
                 xy.append(q + gain @ (m - q))
                 cov.append((np.eye(2) - gain) @ P)
             self.xy, self.cov = np.array(xy), cov
-            return PairState(self.xy.copy(), ["fitted", "fitted"], fit)
+            return PairState(self.xy.copy(), ["fitted", "fitted"])
         self.misses += 1
         self.xy, self.cov, self.shapes = pred, pred_cov, shapes
         if self.misses > cfg.max_misses:  # given up: the caller's tracker takes over from here
             self.active = False
-            return PairState(self.xy.copy(), ["lost", "lost"], fit)
-        return PairState(self.xy.copy(), ["merged", "merged"], fit)
+            return PairState(self.xy.copy(), ["lost", "lost"])
+        return PairState(self.xy.copy(), ["merged", "merged"])
 
 
 def _positive(cov: np.ndarray, fallback: np.ndarray) -> np.ndarray:

@@ -196,7 +196,7 @@ class ProbeServo:
         self._expected_motion_px = None  # image motion the last command should cause (tracker input)
         self._coasting = [0] * len(self.lines)
         self._pair_model = None  # last frame's (RLS counts, estimated pose, model crossings, echo shapes)
-        self.pair_tracker = PairTracker(255.0 / (DETECTOR.dynamic_range_db / 20.0 * np.log(10.0)))
+        self.pair_tracker = PairTracker(DETECTOR.grey_per_neper)
         self._detections = []
         self._rng = np.random.default_rng(sc.noise_seed)
         self.k = 0

@@ -142,11 +142,10 @@ class Renderer:
         # ~step^2/6 that bilinear resampling to the output pixels adds.
         sig_k = np.sqrt(np.maximum(self.sigma_grid**2 - step**2 / 3.0, (0.3 * step) ** 2)) / step
         self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
-        self.kernel_lat = _gaussian_kernel(sig_k[0])
-        self.kernel_ax = _gaussian_kernel(sig_k[1])
+        k_lat, k_ax = _gaussian_kernel(sig_k[0]), _gaussian_kernel(sig_k[1])
         # psf_filter's taps: float32 tuples (the echo's kernels, then their squares for the energy)
         self._psf_taps = tuple(tuple(np.float32(v) for v in k) for k in
-                               (self.kernel_lat, self.kernel_ax, self.kernel_lat**2, self.kernel_ax**2))
+                               (k_lat, k_ax, k_lat**2, k_ax**2))
         # Scatterer density: `scatterers_per_cell` per resolution cell (FWHM box).
         res_cell = probe.axial_fwhm_m * probe.lateral_fwhm_m * probe.elevation_fwhm_m
         self.cell_m = float((res_cell / medium.scatterers_per_cell) ** (1.0 / 3.0))

@@ -9,7 +9,7 @@ from pipeline.pairfit import echo_covariance_px, fit_pair
 from pipeline.servo_probe import ProbeServo, load_probe_scenario
 from render.probe import FWHM_PER_SIGMA
 
-GREY_PER_NEPER = 255.0 / (DetectorConfig().dynamic_range_db / 20.0 * np.log(10.0))
+GREY_PER_NEPER = DetectorConfig().grey_per_neper
 
 
 @pytest.fixture(scope="module")
