@@ -156,10 +156,10 @@ class Renderer:
         rows, cols = self.grid_shape
         n_strips = 2 * self.n_threads
         self._strip_rows = np.linspace(0, rows - 1, n_strips + 1).round().astype(np.int64)
-        # beam grid: splatted (_g) and PSF-filtered (_f): the complex echo and the scatterer energy
-        self._g = [np.zeros((rows, cols), np.complex64), np.zeros((rows, cols), np.float32)]
+        # beam grid: splatted (_g, then one overflow row per strip) and PSF-filtered (_f): the
+        # complex echo and the scatterer energy
+        self._g = [np.zeros((rows + n_strips, cols), np.complex64), np.zeros((rows + n_strips, cols), np.float32)]
         self._f = [np.zeros((rows, cols), np.complex64), np.zeros((rows, cols), np.float32)]
-        self._overflow = [np.zeros((n_strips, cols), np.complex64), np.zeros((n_strips, cols), np.float32)]
         h, w = probe.height_px, probe.width_px
         self._zero_noise = [np.zeros((h, w), np.float32) for _ in range(2)]
         self._refl = np.zeros((h, 2 * w), np.float32)  # complex reflector echoes, I and Q interleaved
@@ -344,14 +344,15 @@ class Renderer:
         boxes = self._boxes
         axes, lo, hi, corners = slab_cells(R, t, self.cell_m, boxes)
         splat_scatterers(
-            *self._g, *self._overflow, self._strip_rows, R, t,
+            *self._g, self._strip_rows, R, t,
             self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
             1.0 / (2.0 * self.sigma_el**2), 0 if self.probe.geometry == "linear" else 1,
             self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
             boxes, axes, lo, hi, self.regions, corners,
         )
         t1 = clock()
-        psf_filter(self._g[0].view(np.float32), self._g[1], *self._psf_taps, self.energy_mean, normalise,
+        rows = self.grid_shape[0]
+        psf_filter(self._g[0][:rows].view(np.float32), self._g[1][:rows], *self._psf_taps, self.energy_mean, normalise,
                    self._f[0].view(np.float32), self._f[1])
         self.stage_seconds["splat"] += t1 - t0
         self.stage_seconds["psf_filter"] += clock() - t1

@@ -192,6 +192,10 @@ def _row_range(seg, ends, xa0, xa1, c, lo_b, hi_b):
 _K4 = np.uint64(0xD6E8FEB86659FD93)
 _MASK8 = np.uint64(0xFF)
 _BATCH = 2048
+#: cells a column adds to the batch at a time (written as whole vectors; longer columns loop)
+_LANES = 8
+#: ``k0`` of a scatterer that splats nothing (outside the slab, or off its strip)
+_SKIP = np.uint32(0xFFFFFFFF)
 #: Irwin-Hall(4) of bytes: sum of 4 bytes has mean 510 and std sqrt(4 (256^2 - 1) / 12) = 147.8;
 #: scaled so that each of re, im has variance 1/2 (unit complex variance)
 _IH_SCALE = 1.0 / (147.80167 * np.sqrt(2.0))
@@ -199,9 +203,17 @@ _IH_SCALE = 1.0 / (147.80167 * np.sqrt(2.0))
 
 @nb.njit(fastmath=True, cache=True)
 def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
-              grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, tmp, fc, fr, re, im, w2):
-    """Scatterers of ``n`` cells (``cells[:, :n]`` = x, y, z indices): beam-grid coordinates,
-    complex echo ``w a exp(-2j k r)`` and energy ``w^2`` (0 outside the slab).
+              grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, r_begin, r_end, n_cols, ov_row,
+              tmp, k0, k1, dc, dr, re, im, w2):
+    """Scatterers of ``n`` cells (``cells[:, :n]`` = x, y, z indices): where they splat, their
+    complex echo ``w a exp(-2j k r)`` and energy ``w^2``.
+
+    Splat position on the flattened beam grid (``n_cols`` columns): ``k0`` the index of the upper
+    left of the four grid samples (:data:`_SKIP` for a scatterer outside the slab or off the rows
+    ``r_begin .. r_end - 1`` and columns of this strip), ``k1`` that of the lower left (the next
+    row, or row ``ov_row`` when the next row is the following strip's), ``dc, dr`` the fractional
+    offsets (columns, rows).  Computed here, in a vectorised pass, so that :func:`_scatter` is left
+    with the scattered writes.
 
     Written as branch-free float32 passes so that they vectorise: ``exp`` and ``sincos`` are short
     polynomials (relative error < 1e-5 on the ranges used), the amplitude a sum of hashed bytes.
@@ -282,7 +294,10 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
     two_pi = f32(2.0 * np.pi)
     half = f32(0.5)
     quarter = f32(0.25)
-    for i in range(n):  # 3. grid coordinates and carrier phase -2 k r, in turns reduced to [-1/4, 1/4]
+    c_max = f32(n_cols - 1)
+    rb = f32(r_begin)
+    rend = f32(r_end)
+    for i in range(n):  # 3. grid position and carrier phase -2 k r, in turns reduced to [-1/4, 1/4]
         gu = tmp[3, i]
         gv = tmp[4, i]
         t = (gv - apex) * tpm
@@ -297,80 +312,74 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
         cs = -cs if flip else cs
         a = tmp[5, i]
         b = tmp[6, i]
-        fc[i] = (gu - u0) * iu
-        fr[i] = (gv - v0) * iv
+        f_c = (gu - u0) * iu
+        f_r = (gv - v0) * iv
+        inside = (w2[i] > zero) & (f_c >= zero) & (f_c < c_max) & (f_r >= rb) & (f_r < rend)
+        f_c = min(max(f_c, zero), c_max)  # clamped: the conversions below stay defined when skipped
+        f_r = min(max(f_r, rb), rend)
+        col = np.int32(f_c)
+        row = np.int32(f_r)
+        dc[i] = f_c - f32(col)
+        dr[i] = f_r - f32(row)
+        k = row * n_cols + col
+        k0[i] = np.uint32(k) if inside else _SKIP
+        k1[i] = np.uint32(k + n_cols if row + 1 < r_end else ov_row * n_cols + col)
         re[i] = a * cs + b * sn
         im[i] = b * cs - a * sn
 
 
 @nb.njit(fastmath=True, cache=True)
-def _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, g, energy, ov, ov_en, s):
-    """Bilinear splat of generated scatterers onto the rows ``r_begin .. r_end - 1`` this strip owns.
+def _scatter(n, k0, k1, dc, dr, re, im, w2, cross_u, cross_v, g, energy):
+    """Bilinear splat of generated scatterers (:func:`_generate`: ``k0, k1, dc, dr``) onto the
+    flattened grid planes ``g`` (complex64) and ``energy`` (float32).
 
-    ``g`` (complex64), ``energy`` (float32): the grid planes flattened (rows * cols); ``ov``,
-    ``ov_en``: the overflow rows flattened (strips * cols).  Float32 arithmetic with flat indices,
-    the echo one complex store per corner: mixing in float64, 2-D indexing or separate real and
-    imaginary planes made this loop 2-3x slower; unsigned indices spare numba's negative-index
-    wrap-around code on every access."""
-    f32 = np.float32
-    one = f32(1.0)
+    Float32 arithmetic with flat unsigned indices, the echo one complex store per corner: mixing in
+    float64, 2-D indexing or separate real and imaginary planes made this loop 2-3x slower; the
+    grid positions computed in the vectorised generation pass instead of here: 1.4x faster."""
+    one = np.float32(1.0)
     xu_f = one - cross_u
     xv_f = one - cross_v
-    c_max = f32(n_cols - 1)
-    rb = f32(r_begin)
-    rend = f32(r_end)
-    ov0 = np.uint64(s * n_cols)
-    nc = np.uint64(n_cols)
     u1 = np.uint64(1)
     for i in range(n):
-        e2 = w2[i]
-        f_c = fc[i]
-        f_r = fr[i]
-        if e2 == f32(0.0) or f_c < f32(0.0) or f_c >= c_max or f_r < rb or f_r >= rend:
+        k = k0[i]
+        if k == _SKIP:
             continue
-        c0 = np.uint32(f_c)
-        r0 = np.uint32(f_r)
-        dc = f_c - f32(c0)
-        dr = f_r - f32(r0)
-        bu0 = one - dc
-        bv0 = one - dr
-        xu = dc * bu0 * xu_f
-        xv = dr * bv0 * xv_f
+        e2 = w2[i]
+        d_c = dc[i]
+        d_r = dr[i]
+        bu0 = one - d_c
+        bv0 = one - d_r
+        xu = d_c * bu0 * xu_f
+        xv = d_r * bv0 * xv_f
         eu0 = e2 * (bu0 - xu)
-        eu1 = e2 * (dc - xu)
+        eu1 = e2 * (d_c - xu)
         ev0 = bv0 - xv
-        ev1 = dr - xv
+        ev1 = d_r - xv
         z = np.complex64(complex(re[i], im[i]))
-        k = np.uint64(r0) * nc + np.uint64(c0)
-        g[k] += z * (bu0 * bv0)
-        energy[k] += eu0 * ev0
-        g[k + u1] += z * (dc * bv0)
-        energy[k + u1] += eu1 * ev0
-        if r0 + 1 < r_end:
-            k += nc
-            g[k] += z * (bu0 * dr)
-            energy[k] += eu0 * ev1
-            g[k + u1] += z * (dc * dr)
-            energy[k + u1] += eu1 * ev1
-        else:
-            k = ov0 + np.uint64(c0)
-            ov[k] += z * (bu0 * dr)
-            ov_en[k] += eu0 * ev1
-            ov[k + u1] += z * (dc * dr)
-            ov_en[k + u1] += eu1 * ev1
+        ka = np.uint64(k)
+        g[ka] += z * (bu0 * bv0)
+        energy[ka] += eu0 * ev0
+        g[ka + u1] += z * (d_c * bv0)
+        energy[ka + u1] += eu1 * ev0
+        kb = np.uint64(k1[i])
+        g[kb] += z * (bu0 * d_r)
+        energy[kb] += eu0 * ev1
+        g[kb + u1] += z * (d_c * d_r)
+        energy[kb + u1] += eu1 * ev1
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
+def splat_scatterers(g, energy, strip_rows, rot, trans, cell_m, seed,
                      half_thickness_m, inv_two_sigma_el2, grid_kind, grid_origin, grid_inv_step,
                      apex_y_m, two_k, cross_uv, boxes, axes, lo, hi, region_params, corners):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
-    Grid: the echo ``g`` complex64 and ``energy`` float32 (rows, cols), rows = range samples.  Each
-    scatterer adds ``w a exp(-2j k r)`` to ``g`` (w: elevation weight, a: complex amplitude, r: range)
-    with bilinear weights b, and ``w^2`` to ``energy`` with the weights ``b - d (1 - d) (1 - C)``
-    per axis (d: fractional offset, ``C = cross_uv``): filtered by |kernel|^2, ``energy`` is then
-    the conditional variance of the filtered echo, because for a Gaussian kernel
+    Grid: the echo ``g`` complex64 and ``energy`` float32, (rows + strips, cols): the beam grid's
+    rows (range samples), then one overflow row per strip.  Each scatterer adds
+    ``w a exp(-2j k r)`` to ``g`` (w: elevation weight, a: complex amplitude, r: range) with
+    bilinear weights b, and ``w^2`` to ``energy`` with the weights ``b - d (1 - d) (1 - C)`` per
+    axis (d: fractional offset, ``C = cross_uv``): filtered by |kernel|^2, ``energy`` is then the
+    conditional variance of the filtered echo, because for a Gaussian kernel
     ``k(m) k(m-1) = C k(m - 1/2)^2`` and the bilinear cross term ``2 d (1-d) k0 k1`` splits evenly
     onto the two corners.  The speckle normalisation needs it.
 
@@ -378,18 +387,16 @@ def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
     its own cells (box ``boxes[s]``, its world corners ``corners[s]``, lattice bounds ``lo[s], hi[s]``,
     see :func:`slab_cells`; whole columns of cells at a time), in batches: a vectorised
     generation pass, then the scattered writes; a splat onto the first row of the next strip goes
-    to ``ov_*[s]`` and is added after the parallel loop, so the result does not depend on thread
-    scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid_kind`` 0 linear
-    (u = x, v = y), 1 sector (u = beam angle about (0, apex_y_m), v = range).
+    to the strip's overflow row and is added after the parallel loop, so the result does not
+    depend on thread scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``);
+    ``grid_kind`` 0 linear (u = x, v = y), 1 sector (u = beam angle about (0, apex_y_m), v = range).
     ``region_params``: (n, 8) ellipsoids in F_0: centre (3), semi-axes (3), amplitude factor, 0.
     """
-    n_rows = g.shape[0]
-    n_cols = g.shape[1]
     n_strips = strip_rows.shape[0] - 1
+    n_rows = g.shape[0] - n_strips
+    n_cols = g.shape[1]
     gf = g.reshape(-1)
     gf_en = energy.reshape(-1)
-    of = ov.reshape(-1)
-    of_en = ov_en.reshape(-1)
     cross_u = np.float32(cross_uv[0])
     cross_v = np.float32(cross_uv[1])
     turns_per_m = two_k / (2.0 * np.pi)
@@ -397,17 +404,20 @@ def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
     for s in nb.prange(n_strips):
         r_begin = strip_rows[s]
         r_end = strip_rows[s + 1]
+        ov_row = n_rows + s
         for r in range(r_begin, r_end):
             for c in range(n_cols):
                 g[r, c] = 0.0
                 energy[r, c] = 0.0
         for c in range(n_cols):
-            ov[s, c] = 0.0
-            ov_en[s, c] = 0.0
-        cells = np.empty((3, _BATCH), np.int32)  # int32: the generation runs 8 float lanes wide, not 4
+            g[ov_row, c] = 0.0
+            energy[ov_row, c] = 0.0
+        cells = np.empty((3, _BATCH + _LANES), np.int32)  # int32: the generation runs 8 float lanes wide, not 4
         tmp = np.empty((7, _BATCH), np.float32)
-        fc = np.empty(_BATCH, np.float32)
-        fr = np.empty(_BATCH, np.float32)
+        k0s = np.empty(_BATCH, np.uint32)
+        k1s = np.empty(_BATCH, np.uint32)
+        dc = np.empty(_BATCH, np.float32)
+        dr = np.empty(_BATCH, np.float32)
         re = np.empty(_BATCH, np.float32)
         im = np.empty(_BATCH, np.float32)
         w2 = np.empty(_BATCH, np.float32)
@@ -424,34 +434,37 @@ def splat_scatterers(g, energy, ov, ov_en, strip_rows, rot, trans, cell_m, seed,
             cb0, cb1 = _row_range(seg, ends, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
             for cb in range(cb0, cb1 + 1):
                 k0, k1 = _column_range(coef, lo[s, ka], hi[s, ka], ca * cell_m, cb * cell_m)
-                while k0 <= k1:  # the column's cells, as many as the batch holds
-                    m = min(k1 - k0 + 1, _BATCH - n)
-                    for j in range(m):
-                        row_k[n + j] = k0 + j
-                        row_a[n + j] = ca
-                        row_b[n + j] = cb
+                while k0 <= k1:  # the column's cells, _LANES at a time (whole vector stores)
+                    un = np.uint64(n)
+                    for j in range(_LANES):
+                        row_k[un + np.uint64(j)] = k0 + j
+                        row_a[un + np.uint64(j)] = ca
+                        row_b[un + np.uint64(j)] = cb
+                    m = min(k1 - k0 + 1, _LANES)
                     n += m
                     k0 += m
-                    if n == _BATCH:
+                    if n > _BATCH - _LANES:
                         _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2,
                                   grid_kind, grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
-                                  tmp, fc, fr, re, im, w2)
-                        _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf, gf_en, of, of_en, s)
+                                  r_begin, r_end, n_cols, ov_row, tmp, k0s, k1s, dc, dr, re, im, w2)
+                        _scatter(n, k0s, k1s, dc, dr, re, im, w2, cross_u, cross_v, gf, gf_en)
                         n = 0
         if n > 0:
             _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
-                      grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, tmp, fc, fr, re, im, w2)
-            _scatter(n, fc, fr, re, im, w2, cross_u, cross_v, r_begin, r_end, n_cols, gf, gf_en, of, of_en, s)
+                      grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
+                      r_begin, r_end, n_cols, ov_row, tmp, k0s, k1s, dc, dr, re, im, w2)
+            _scatter(n, k0s, k1s, dc, dr, re, im, w2, cross_u, cross_v, gf, gf_en)
     for s in range(n_strips):
         r = strip_rows[s + 1]
         if r >= n_rows:
             continue
+        ov_row = n_rows + s
         if s == n_strips - 1:  # the last grid row is owned by no strip: it holds only overflow
             for c in range(n_cols):
-                g[r, c] = ov[s, c]
-                energy[r, c] = ov_en[s, c]
+                g[r, c] = g[ov_row, c]
+                energy[r, c] = energy[ov_row, c]
         else:
             for c in range(n_cols):
-                g[r, c] += ov[s, c]
-                energy[r, c] += ov_en[s, c]
+                g[r, c] += g[ov_row, c]
+                energy[r, c] += energy[ov_row, c]
     return g
