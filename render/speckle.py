@@ -24,9 +24,6 @@ __all__ = ["splat_scatterers", "slab_cells"]
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
-_K1 = np.uint64(0x9E3779B97F4A7C15)
-_K2 = np.uint64(0xC2B2AE3D27D4EB4F)
-_K3 = np.uint64(0x165667B19E3779F9)
 _MASK16 = np.uint64(0xFFFF)
 _INV16 = 1.0 / 65536.0
 
@@ -190,7 +187,12 @@ def _row_range(seg, ends, xa0, xa1, c, lo_b, hi_b):
 
 
 _K4 = np.uint64(0xD6E8FEB86659FD93)
-_MASK8 = np.uint64(0xFF)
+_MASK21 = np.uint64((1 << 21) - 1)
+_S21 = np.uint64(21)
+_S42 = np.uint64(42)
+_MASK32 = np.uint64(0xFFFFFFFF)
+_BYTES_EVEN = np.uint64(0x00FF00FF00FF00FF)
+_PAIRS_EVEN = np.uint64(0x0000FFFF0000FFFF)
 _BATCH = 2048
 #: cells a column adds to the batch at a time (written as whole vectors; longer columns loop)
 _LANES = 8
@@ -243,8 +245,13 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
         cx = cells[0, i]
         cy = cells[1, i]
         cz = cells[2, i]
-        h = _mix(np.uint64(cx) * _K1 ^ np.uint64(cy) * _K2 ^ np.uint64(cz) * _K3 ^ seed)
+        # the cell's key: its three indices packed into 21 bits each (bijective for |index| < 2^20)
+        h = _mix(((np.uint64(cx) & _MASK21) | ((np.uint64(cy) & _MASK21) << _S21)
+                  | ((np.uint64(cz) & _MASK21) << _S42)) ^ seed)
         g = _mix(h ^ _K4)
+        # byte sums of g's two halves, four bytes each, without unpacking them one by one
+        g = (g & _BYTES_EVEN) + ((g >> np.uint64(8)) & _BYTES_EVEN)
+        g = (g & _PAIRS_EVEN) + ((g >> np.uint64(16)) & _PAIRS_EVEN)
         dx = (f32(cx - c0x) + f32(h & _MASK16) * inv16) * c
         dy = (f32(cy - c0y) + f32((h >> np.uint64(16)) & _MASK16) * inv16) * c
         dz = (f32(cz - c0z) + f32((h >> np.uint64(32)) & _MASK16) * inv16) * c
@@ -254,10 +261,8 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
         e = one - q * (one - q * (f32(0.5) - q * (f32(1.0 / 6.0) - q * (f32(1.0 / 24.0) - q * f32(1.0 / 120.0)))))
         e = e * e
         w = e * e if zs * zs <= T2 else zero
-        ga = (f32(g & _MASK8) + f32((g >> np.uint64(8)) & _MASK8) + f32((g >> np.uint64(16)) & _MASK8)
-              + f32((g >> np.uint64(24)) & _MASK8) - f32(510.0)) * ih
-        gb = (f32((g >> np.uint64(32)) & _MASK8) + f32((g >> np.uint64(40)) & _MASK8)
-              + f32((g >> np.uint64(48)) & _MASK8) + f32((g >> np.uint64(56)) & _MASK8) - f32(510.0)) * ih
+        ga = (f32(g & _MASK32) - f32(510.0)) * ih
+        gb = (f32(g >> np.uint64(32)) - f32(510.0)) * ih
         tmp[0, i] = dx
         tmp[1, i] = dy
         tmp[2, i] = dz
