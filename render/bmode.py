@@ -34,6 +34,9 @@ from .speckle import slab_cells, splat_scatterers
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
 _DB_PER_NEPER = 20.0 / np.log(10.0)
+#: echo points are imaged this many PSF sigmas around them (beyond it the PSF is under the display's
+#: dynamic range: a wider window changes no grey level of the default scenes)
+_ECHO_WINDOW_SIGMA = 3.2
 _REFLECTOR_MARGIN_M = 0.005  # reflectors are followed this far beyond the image area (their PSF tails)
 #: the stages of a frame that :meth:`Renderer.render` times (``Renderer.stage_seconds``)
 STAGES = ("splat", "psf_filter", "ground_truth", "reflectors", "per_pixel")
@@ -478,20 +481,36 @@ class Renderer:
         tail_n = tail[:, 0].astype(np.int64)
         tail_px, tail_v = tail[:, 1] / p.pixel_size_m[1], tail[:, 1] / self.grid_step[1]  # down the rows (linear)
         pu, pv = self._grid_coords(x, y)
-        lat_m = p.lateral_fwhm_m if p.geometry == "linear" else p.angular_fwhm_rad * (p.depth_m + p.convex_radius_m)
-        half = np.array([3.2 * lat_m / FWHM_PER_SIGMA / p.pixel_size_m[0],
-                         3.2 * self.sigma_ax / p.pixel_size_m[1]]) + 1.0
+        half = self._echo_windows_px(x, y)
         inv = self.grid_step / self.sigma_grid
         add_point_echoes(self._refl, self.map_u, self.map_v, px[:, 0].copy(), px[:, 1].copy(), pu, pv,
                          amp.astype(np.float64), phase, inv[0], inv[1], half, p.geometry == "linear", tail_n,
                          tail_px, tail_v, tail[:, 2].copy(), -self.two_k * tail[:, 1])
         end = px.copy()
         end[:, 1] += tail_n * tail_px
-        lo = np.floor(px.min(axis=0) - half) - 1
-        hi = np.floor(end.max(axis=0) + half) + 2
+        lo = np.floor((px - half).min(axis=0)) - 1
+        hi = np.floor((end + half).max(axis=0)) + 2
         h, w = p.height_px, p.width_px
         self._refl_box[:] = [min(max(int(lo[1]), 0), h), min(max(int(hi[1]), 0), h),
                              min(max(int(lo[0]), 0), w), min(max(int(hi[0]), 0), w)]
+
+    def _echo_windows_px(self, x, y) -> np.ndarray:
+        """Half sizes (n, 2: columns, rows; px) of the windows that hold the PSF of echo points at
+        probe-plane ``x, y`` (m) to ``_ECHO_WINDOW_SIGMA`` sigmas: the bounding box of the PSF
+        ellipse, which a convex array tilts by the beam angle (and widens with the range)."""
+        p = self.probe
+        if p.geometry == "linear":
+            sx = np.full(len(x), p.lateral_fwhm_m / FWHM_PER_SIGMA)
+            sy = np.full(len(x), self.sigma_ax)
+        else:
+            dy = y - p.apex_y_m
+            theta, rng = np.arctan2(x, dy), np.hypot(x, dy)
+            s_lat = p.angular_fwhm_rad / FWHM_PER_SIGMA * rng
+            c, s = np.cos(theta), np.sin(theta)
+            sx = np.hypot(s_lat * c, self.sigma_ax * s)
+            sy = np.hypot(s_lat * s, self.sigma_ax * c)
+        return np.stack([_ECHO_WINDOW_SIGMA * sx / p.pixel_size_m[0],
+                         _ECHO_WINDOW_SIGMA * sy / p.pixel_size_m[1]], axis=1) + 1.0
 
     def _plane_samples(self, plane, R, t):
         """A flat interface: its cuts at several elevations z_j, weighted by the beam profile, each
@@ -566,13 +585,14 @@ class Renderer:
         if sMw is None:
             sMw = wMs.inverse()
         pts, dirs, lengths, _, offsets = self._line_params[:5]
-        p_s, _, _, valid = intersect_lines_plane(pts, dirs, lengths, sMw.rotation, sMw.translation)
-        finite = np.isfinite(p_s[:, 0]) & np.isfinite(p_s[:, 1])
-        xs, ys = np.where(finite, p_s[:, 0], 0.0), np.where(finite, p_s[:, 1], 0.0)
+        p_s, l, _, valid = intersect_lines_plane(pts, dirs, lengths, sMw.rotation, sMw.translation)
+        finite = np.isfinite(l)
+        xy = np.where(finite[:, None], p_s[:, :2], 0.0)
+        xs, ys = xy[:, 0], xy[:, 1]
         in_fov = p.in_field_of_view(xs, ys)
         bx, by = self._beam_direction(xs, ys)
-        px = pixel_from_metric(np.stack([xs, ys], axis=1), p.center_px, p.pixel_size_m)
-        echo = pixel_from_metric(np.stack([xs - offsets * bx, ys - offsets * by], axis=1), p.center_px, p.pixel_size_m)
+        px = pixel_from_metric(xy, p.center_px, p.pixel_size_m)
+        echo = pixel_from_metric(xy - offsets[:, None] * np.stack([bx, by], axis=1), p.center_px, p.pixel_size_m)
         out = []
         for i, refl in enumerate(refls):
             if not finite[i]:

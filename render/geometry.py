@@ -123,12 +123,13 @@ def intersect_lines_plane(points, directions, lengths, sRw: np.ndarray, stw: np.
     u_s = np.asarray(directions, dtype=np.float64) @ sRw.T
     uz = u_s[:, 2]
     crossing = np.abs(uz) >= PARALLEL_TOL
-    with np.errstate(divide="ignore", invalid="ignore"):
-        l = np.where(crossing, -m_s[:, 2] / np.where(crossing, uz, 1.0), np.nan)
+    l = -m_s[:, 2] / np.where(crossing, uz, 1.0)
+    l[~crossing] = np.nan
     p_s = m_s + l[:, None] * u_s
     p_s[:, 2] = np.where(crossing, 0.0, np.nan)
     lengths = np.asarray(lengths, dtype=np.float64)
-    valid = crossing & (np.isnan(lengths) | ((l >= 0.0) & (l <= np.where(np.isnan(lengths), 0.0, lengths))))
+    infinite = np.isnan(lengths)
+    valid = crossing & (infinite | ((l >= 0.0) & (l <= lengths)))  # (NaN compares False)
     return p_s, l, u_s, valid
 
 

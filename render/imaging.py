@@ -32,7 +32,8 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, phase, inv_su, inv_s
     amplitude and ``phase`` its carrier phase (rad; ``-2 k r``, as the speckle's, so that an echo
     keeps its interference with the world-fixed speckle around it as the probe moves);
     ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_su, inv_sv``: 1 / PSF
-    sigma in beam-grid samples; ``half_win_px``: (2,) half window in pixels (cols, rows).
+    sigma in beam-grid samples; ``half_win_px``: (n, 2) each point's half window in pixels (cols,
+    rows).
     ``separable``: the maps are separable (linear array: u depends on the column only, v on the
     row only), so the PSF factors into one row and one column of exponentials per point; each
     point then also has a comet tail down the beam (the rows) of ``tail_n`` echoes spaced by
@@ -48,10 +49,12 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, phase, inv_su, inv_s
     run = np.empty(h)
     for i in range(px.shape[0]):
         n_t = tail_n[i] if separable else 0
-        c0 = max(int(px[i] - half_win_px[0]), 0)
-        c1 = min(int(px[i] + half_win_px[0]) + 1, w)
-        r0 = max(int(py[i] - half_win_px[1]), 0)
-        r1 = min(int(py[i] + n_t * tail_px[i] + half_win_px[1]) + 1, h)
+        hw_c = half_win_px[i, 0]
+        hw_r = half_win_px[i, 1]
+        c0 = max(int(px[i] - hw_c), 0)
+        c1 = min(int(px[i] + hw_c) + 1, w)
+        r0 = max(int(py[i] - hw_r), 0)
+        r1 = min(int(py[i] + n_t * tail_px[i] + hw_r) + 1, h)
         if c0 >= c1 or r0 >= r1:
             continue
         a_re = amp[i] * np.cos(phase[i])
@@ -68,8 +71,8 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, phase, inv_su, inv_s
             t_im = tail_ratio[i] * np.sin(tail_phase[i])
             for j in range(n_t + 1):  # the echo, then its tail
                 yj = py[i] + j * tail_px[i]
-                rj0 = max(int(yj - half_win_px[1]), r0)
-                rj1 = min(int(yj + half_win_px[1]) + 1, r1)
+                rj0 = max(int(yj - hw_r), r0)
+                rj1 = min(int(yj + hw_r) + 1, r1)
                 if rj0 < rj1:
                     dv = (map_v[rj0, c0] - pv[i] - j * tail_v[i]) * inv_sv
                     _gaussian_run(run, rj0, rj1, dv, dv_step, 1.0)
@@ -135,6 +138,10 @@ def beam_direction(xs, ys, linear, apex_y_m):
     return bx, by
 
 
+#: line samples' spacing in PSF sigmas (in the plane and in elevation)
+_LINE_STEP_SIGMA = 1.25
+
+
 @nb.njit(cache=True)
 def line_echo_points(rot, trans, points, dirs, lengths, amp0, offsets, metal, reverb_count, reverb_spacing,
                      reverb_ratio, half_thickness, extent, margin, sigma_ip, sigma_el, linear, apex_y_m, two_k):
@@ -146,9 +153,9 @@ def line_echo_points(rot, trans, points, dirs, lengths, amp0, offsets, metal, re
     ``metal[i]`` with ``reverb_count[i]`` comet-tail echoes ``reverb_spacing[i]`` (m) apart, each
     ``reverb_ratio[i]`` of the one above.  Each line is sampled inside the slab
     ``|z_s| < half_thickness`` and the image ``extent`` (x0, x1, y0, y1) plus ``margin`` (m), at
-    steps whose images are <= 0.8 ``sigma_ip`` apart in the plane and whose elevations are <= 0.8
-    ``sigma_el`` apart (a sum of Gaussians spaced by 0.8 sigma is flat to ~1e-13, Poisson
-    summation); each sample weighs its length, the elevation profile and the directivity of a thin
+    steps whose images are <= 1.25 ``sigma_ip`` apart in the plane and whose elevations are <= 1.25
+    ``sigma_el`` apart (a sum of Gaussians spaced by 1.25 sigma ripples by 2 exp(-2 pi^2 / 1.25^2)
+    = 7e-6 of its mean, Poisson summation); each sample weighs its length, the elevation profile and the directivity of a thin
     cylinder (the part of the beam normal to its axis).  Each line's echo carries one carrier
     phase, that of its mean range (:func:`mean_range_phase`).  Returns probe-frame ``x, y`` (m),
     amplitudes, phases (rad) and per point its tail (count, spacing (m), ratio): left to
@@ -188,7 +195,7 @@ def line_echo_points(rot, trans, points, dirs, lengths, amp0, offsets, metal, re
             lo, hi = max(lo, 0.0), min(hi, lengths[i])
         if not hi > lo:
             continue
-        step = 0.8 * min(sigma_ip / max(np.hypot(u[0], u[1]), 1e-9), sigma_el / max(abs(u[2]), 1e-9))
+        step = _LINE_STEP_SIGMA * min(sigma_ip / max(np.hypot(u[0], u[1]), 1e-9), sigma_el / max(abs(u[2]), 1e-9))
         n = int(min(max(np.ceil((hi - lo) / step), 1.0), 20000.0))
         s_lo[i], s_hi[i], n_s[i] = lo, hi, n
         total += n * (1 + (reverb_count[i] if metal[i] and not linear else 0))

@@ -24,6 +24,9 @@ __all__ = ["splat_scatterers", "slab_cells"]
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
+_K1 = np.uint64(0x9E3779B97F4A7C15)
+_K2 = np.uint64(0xC2B2AE3D27D4EB4F)
+_K3 = np.uint64(0x165667B19E3779F9)
 _MASK16 = np.uint64(0xFFFF)
 _INV16 = 1.0 / 65536.0
 
@@ -187,9 +190,6 @@ def _row_range(seg, ends, xa0, xa1, c, lo_b, hi_b):
 
 
 _K4 = np.uint64(0xD6E8FEB86659FD93)
-_MASK21 = np.uint64((1 << 21) - 1)
-_S21 = np.uint64(21)
-_S42 = np.uint64(42)
 _MASK32 = np.uint64(0xFFFFFFFF)
 _BYTES_EVEN = np.uint64(0x00FF00FF00FF00FF)
 _PAIRS_EVEN = np.uint64(0x0000FFFF0000FFFF)
@@ -245,9 +245,7 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
         cx = cells[0, i]
         cy = cells[1, i]
         cz = cells[2, i]
-        # the cell's key: its three indices packed into 21 bits each (bijective for |index| < 2^20)
-        h = _mix(((np.uint64(cx) & _MASK21) | ((np.uint64(cy) & _MASK21) << _S21)
-                  | ((np.uint64(cz) & _MASK21) << _S42)) ^ seed)
+        h = _mix(np.uint64(cx) * _K1 ^ np.uint64(cy) * _K2 ^ np.uint64(cz) * _K3 ^ seed)
         g = _mix(h ^ _K4)
         # byte sums of g's two halves, four bytes each, without unpacking them one by one
         g = (g & _BYTES_EVEN) + ((g >> np.uint64(8)) & _BYTES_EVEN)

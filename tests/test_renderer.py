@@ -315,3 +315,46 @@ def test_a_new_scene_moves_the_echoes():
     assert np.abs(after.astype(int) - before.astype(int)).max() > 100  # the string echoes moved
     with pytest.raises(ValueError, match="medium"):  # the speckle calibration belongs to the medium
         r.scene = string_phantom(None, tissue())
+
+
+def test_splat_does_not_depend_on_the_strip_split(paper_pose):
+    """The scatter kernel splits the beam grid into row strips (two per thread), each filled from its
+    own cells, with an overflow row for the splats that reach the next strip: 2, 4 or 6 strips must
+    give the same grid (up to the float32 rounding of positions, which may move a scatterer lying on
+    the slab's edge in or out: a handful of samples, where a lost overflow row is a whole row)."""
+    probe = Probe(width_px=240, height_px=200, noise_db=-300.0, tgc_db_cm_mhz=0.0)
+    scene = Scene("tissue", Medium("tissue", 0.0, 0.0, (), 1.0, 3))
+    sMw = paper_pose.inverse()
+    R, t = np.ascontiguousarray(sMw.rotation), np.ascontiguousarray(sMw.translation)
+    grids = {}
+    for n_threads in (1, 2, 3):
+        r = Renderer(probe, scene, n_threads=n_threads)
+        assert len(r._strip_rows) == 2 * n_threads + 1
+        r._speckle(R, t)
+        grids[n_threads] = r._g[0][: r.grid_shape[0]].copy()
+    ref = grids[2]
+    rms = np.sqrt(np.mean(np.abs(ref) ** 2))
+    assert rms > 0
+    for n_threads in (1, 3):
+        off = np.abs(grids[n_threads] - ref) > 1e-3 * rms
+        assert off.sum() <= 16, (n_threads, int(off.sum()), np.unique(np.nonzero(off)[0]))
+
+
+def test_convex_echo_window_holds_the_tilted_psf():
+    """A convex array's PSF is tilted by the beam angle: each echo point is imaged in a window
+    holding its tilted ellipse (rendering with a window twice as wide changes no grey level by more
+    than 2; the axial-only window used before changed string echoes by up to 49)."""
+    import render.bmode as bmode
+
+    sc = load_scenario("strings", geometry="convex", medium="water")
+    r = Renderer(sc.probe, sc.scene)
+    pose = sc.motion.pose(30)
+    assert any(t.visible for t in r.ground_truth(pose))
+    default = r.render(pose, 0).image.astype(int)
+    wide = bmode._ECHO_WINDOW_SIGMA
+    try:
+        bmode._ECHO_WINDOW_SIGMA = 2.0 * wide
+        wider = r.render(pose, 0).image.astype(int)
+    finally:
+        bmode._ECHO_WINDOW_SIGMA = wide
+    assert np.abs(default - wider).max() <= 2
