@@ -380,11 +380,6 @@ class Renderer:
         R = np.ascontiguousarray(sMw.rotation)
         t = np.ascontiguousarray(sMw.translation)
         medium = self.scene.medium
-        if medium.background_db is not None:
-            self._speckle(R, t)
-            level = 10 ** (medium.background_db / 20.0)
-        else:
-            level = 0.0
         clock, times = time.perf_counter, self.stage_seconds
         t0 = clock()
         truth = self.ground_truth(wMs, sMw)
@@ -392,11 +387,16 @@ class Renderer:
         t1 = clock()
         self._add_reflectors(R, t)
         t2 = clock()
-        img = self._form(level, frame_index)
+        if medium.background_db is not None:
+            self._speckle(R, t)
+            level = 10 ** (medium.background_db / 20.0)
+        else:
+            level = 0.0
         t3 = clock()
+        img = self._form(level, frame_index)
         times["ground_truth"] += t1 - t0
         times["reflectors"] += t2 - t1
-        times["per_pixel"] += t3 - t2
+        times["per_pixel"] += clock() - t3
         for window in touched:
             self._shadow[window] = self._speckle_gain[window]
         env = None

@@ -272,13 +272,21 @@ def _taps(k, x, offset, stride):
 
 
 @nb.njit(inline="always")
-def _axial(k, src, r0, q):
-    """``sum_t k[t] src[r0 + t, q]`` (the axial taps of column ``q``; not :func:`_taps` on a flat
-    view: with a runtime stride the loop over ``q`` no longer vectorises, 5x slower)."""
-    s = np.float32(0.0)
-    for t in range(len(k)):
-        s += k[t] * src[r0 + t, q]
-    return s
+def _axial(k, src, r0, out, offset):
+    """``out[offset + q] = sum_t k[t] src[r0 + t, q]`` for every column ``q`` of ``src``: the axial
+    taps, one tap (one contiguous grid row) at a time (each a plain vectorised multiply-add; summing
+    each sample's taps in turn, across rows, was ~15 % slower here)."""
+    n = src.shape[1]
+    o = out[offset:offset + n]
+    row = src[r0]
+    k0 = k[0]
+    for q in range(n):
+        o[q] = k0 * row[q]
+    for t in range(1, len(k)):
+        row = src[r0 + t]
+        kt = k[t]
+        for q in range(n):
+            o[q] += kt * row[q]
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
@@ -296,8 +304,9 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
     speckle of constant variance: fully developed (Rayleigh) speckle whatever the scatterer
     density, with the grain and the world-fixed pattern unchanged.  The filtered energy is written
     to ``f_en`` only when not normalising (the renderer's calibration of the mean energy reads it).
-    Each output sample sums its taps directly (tuples: the tap loops unroll and the sample loops
-    vectorise); accumulating one tap at a time over whole rows was 1.3x slower.
+    Kernels as tuples (the tap loops unroll); the lateral pass sums each sample's taps directly
+    (accumulating one tap at a time over the row was 1.3x slower), the axial pass one grid row at a
+    time (:func:`_axial`).
     """
     rows, cols = g_en.shape
     hl = len(k_lat) // 2
@@ -324,10 +333,8 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
                     for q in range(cols):
                         pad_en[t, q] = g_en[rr, q] if inside else 0.0
                 src_iq, src_en, r0 = pad_iq, pad_en, 0
-            for q in range(2 * cols):
-                v_iq[2 * hl + q] = _axial(k_ax, src_iq, r0, q)
-            for q in range(cols):
-                v_en[hl + q] = _axial(k_ax2, src_en, r0, q)
+            _axial(k_ax, src_iq, r0, v_iq, 2 * hl)
+            _axial(k_ax2, src_en, r0, v_en, hl)
             o_iq = f_iq[r]
             o_en = s_en if normalise else f_en[r]
             for q in range(2 * cols):
