@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import pinocchio as pin
 
@@ -119,17 +120,37 @@ def intersect_lines_plane(points, directions, lengths, sRw: np.ndarray, stw: np.
     (n, 3; z = 0, NaN where the line is parallel to the plane, |u_z| < PARALLEL_TOL), ``l`` (n,),
     ``u_s`` (n, 3) and ``valid`` (n,): not parallel and, for a segment, ``0 <= l <= length``.
     """
-    m_s = np.asarray(points, dtype=np.float64) @ sRw.T + stw
-    u_s = np.asarray(directions, dtype=np.float64) @ sRw.T
-    uz = u_s[:, 2]
-    crossing = np.abs(uz) >= PARALLEL_TOL
-    l = -m_s[:, 2] / np.where(crossing, uz, 1.0)
-    l[~crossing] = np.nan
-    p_s = m_s + l[:, None] * u_s
-    p_s[:, 2] = np.where(crossing, 0.0, np.nan)
-    lengths = np.asarray(lengths, dtype=np.float64)
-    infinite = np.isnan(lengths)
-    valid = crossing & (infinite | ((l >= 0.0) & (l <= lengths)))  # (NaN compares False)
+    return _crossings(np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3),
+                      np.ascontiguousarray(directions, dtype=np.float64).reshape(-1, 3),
+                      np.ascontiguousarray(lengths, dtype=np.float64).reshape(-1),
+                      np.ascontiguousarray(sRw, dtype=np.float64), np.ascontiguousarray(stw, dtype=np.float64))
+
+
+@nb.njit(cache=True)
+def _crossings(points, directions, lengths, sRw, stw):
+    """The loop of :func:`intersect_lines_plane` (compiled: it runs for every rendered frame and
+    servo iteration)."""
+    n = points.shape[0]
+    p_s = np.empty((n, 3))
+    l = np.empty(n)
+    u_s = np.empty((n, 3))
+    valid = np.zeros(n, np.bool_)
+    m = np.empty(3)
+    for i in range(n):
+        for a in range(3):
+            m[a] = sRw[a, 0] * points[i, 0] + sRw[a, 1] * points[i, 1] + sRw[a, 2] * points[i, 2] + stw[a]
+            u_s[i, a] = sRw[a, 0] * directions[i, 0] + sRw[a, 1] * directions[i, 1] + sRw[a, 2] * directions[i, 2]
+        uz = u_s[i, 2]
+        if abs(uz) < PARALLEL_TOL:
+            l[i] = np.nan
+            p_s[i, :] = np.nan
+            continue
+        li = -m[2] / uz
+        l[i] = li
+        p_s[i, 0] = m[0] + li * u_s[i, 0]
+        p_s[i, 1] = m[1] + li * u_s[i, 1]
+        p_s[i, 2] = 0.0
+        valid[i] = np.isnan(lengths[i]) or 0.0 <= li <= lengths[i]
     return p_s, l, u_s, valid
 
 
