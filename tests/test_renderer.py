@@ -276,7 +276,7 @@ def test_cell_enumeration_keeps_every_cell_that_meets_the_slab():
     """The splat visits, per strip, the rows of cell columns clipped to the box's projection and
     each column clipped to the box: every cell whose cube meets the box must be visited (sampled
     points of random boxes, at random poses, all fall in enumerated cells)."""
-    from render.speckle import _column_coefficients, _column_range, _hull_segments, _row_range, slab_cells
+    from render.speckle import _column_coefficients, _column_ranges, _hull_segments, _row_range, slab_cells
 
     rng = np.random.default_rng(11)
     c = 0.0016
@@ -296,8 +296,9 @@ def test_cell_enumeration_keeps_every_cell_that_meets_the_slab():
             ca, cb, ck = cell[aa], cell[ab], cell[ka]
             cb0, cb1 = _row_range(seg, ends, ca * c, (ca + 1) * c, c, lo[0, ab], hi[0, ab])
             assert cb0 <= cb <= cb1, (trial, cell)
-            k0, k1 = _column_range(coef, lo[0, ka], hi[0, ka], ca * c, cb * c)
-            assert k0 <= ck <= k1, (trial, cell)
+            k0, k1 = np.empty(3, np.int64), np.empty(3, np.int64)  # the column and its two neighbours
+            _column_ranges(coef, lo[0, ka], hi[0, ka], ca * c, cb - 1, 3, c, k0, k1)
+            assert k0[1] <= ck <= k1[1], (trial, cell)
 
 
 def test_a_new_scene_moves_the_echoes():
