@@ -27,8 +27,8 @@ import pinocchio as pin
 from .geometry import intersect_lines_plane, pixel_from_metric
 from .probe import FWHM_PER_SIGMA, Probe
 from .scene import Reflector, Scene
-from .imaging import (add_point_echoes, beam_direction, form_bmode, form_bmode_linear, line_echo_points,
-                      log_table, mean_range_phase, psf_filter)
+from .imaging import (add_point_echoes, beam_direction, echo_box, echo_windows, form_bmode, form_bmode_linear,
+                      line_echo_points, log_table, mean_range_phase, psf_filter)
 from .speckle import slab_cells, splat_scatterers
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
@@ -481,36 +481,17 @@ class Renderer:
         tail_n = tail[:, 0].astype(np.int64)
         tail_px, tail_v = tail[:, 1] / p.pixel_size_m[1], tail[:, 1] / self.grid_step[1]  # down the rows (linear)
         pu, pv = self._grid_coords(x, y)
-        half = self._echo_windows_px(x, y)
+        linear = p.geometry == "linear"
+        # each point's PSF window, to _ECHO_WINDOW_SIGMA sigmas (a convex array tilts the PSF)
+        sigma_lat = (p.lateral_fwhm_m if linear else p.angular_fwhm_rad) / FWHM_PER_SIGMA
+        half = echo_windows(x, y, linear, p.apex_y_m, sigma_lat, self.sigma_ax, _ECHO_WINDOW_SIGMA,
+                            np.asarray(p.pixel_size_m, dtype=np.float64))
         inv = self.grid_step / self.sigma_grid
-        add_point_echoes(self._refl, self.map_u, self.map_v, px[:, 0].copy(), px[:, 1].copy(), pu, pv,
-                         amp.astype(np.float64), phase, inv[0], inv[1], half, p.geometry == "linear", tail_n,
-                         tail_px, tail_v, tail[:, 2].copy(), -self.two_k * tail[:, 1])
-        end = px.copy()
-        end[:, 1] += tail_n * tail_px
-        lo = np.floor((px - half).min(axis=0)) - 1
-        hi = np.floor((end + half).max(axis=0)) + 2
-        h, w = p.height_px, p.width_px
-        self._refl_box[:] = [min(max(int(lo[1]), 0), h), min(max(int(hi[1]), 0), h),
-                             min(max(int(lo[0]), 0), w), min(max(int(hi[0]), 0), w)]
-
-    def _echo_windows_px(self, x, y) -> np.ndarray:
-        """Half sizes (n, 2: columns, rows; px) of the windows that hold the PSF of echo points at
-        probe-plane ``x, y`` (m) to ``_ECHO_WINDOW_SIGMA`` sigmas: the bounding box of the PSF
-        ellipse, which a convex array tilts by the beam angle (and widens with the range)."""
-        p = self.probe
-        if p.geometry == "linear":
-            sx = np.full(len(x), p.lateral_fwhm_m / FWHM_PER_SIGMA)
-            sy = np.full(len(x), self.sigma_ax)
-        else:
-            dy = y - p.apex_y_m
-            theta, rng = np.arctan2(x, dy), np.hypot(x, dy)
-            s_lat = p.angular_fwhm_rad / FWHM_PER_SIGMA * rng
-            c, s = np.cos(theta), np.sin(theta)
-            sx = np.hypot(s_lat * c, self.sigma_ax * s)
-            sy = np.hypot(s_lat * s, self.sigma_ax * c)
-        return np.stack([_ECHO_WINDOW_SIGMA * sx / p.pixel_size_m[0],
-                         _ECHO_WINDOW_SIGMA * sy / p.pixel_size_m[1]], axis=1) + 1.0
+        px_x, px_y = px[:, 0].copy(), px[:, 1].copy()
+        add_point_echoes(self._refl, self.map_u, self.map_v, px_x, px_y, pu, pv, amp.astype(np.float64), phase,
+                         inv[0], inv[1], half, linear, tail_n, tail_px, tail_v, tail[:, 2].copy(),
+                         -self.two_k * tail[:, 1])
+        echo_box(px_x, px_y, half, tail_n, tail_px, p.height_px, p.width_px, self._refl_box)
 
     def _plane_samples(self, plane, R, t):
         """A flat interface: its cuts at several elevations z_j, weighted by the beam profile, each

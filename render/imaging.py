@@ -5,8 +5,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-__all__ = ["add_point_echoes", "beam_direction", "form_bmode", "form_bmode_linear", "line_echo_points",
-           "log_table", "mean_range_phase", "psf_filter"]
+__all__ = ["add_point_echoes", "beam_direction", "echo_box", "echo_windows", "form_bmode", "form_bmode_linear",
+           "line_echo_points", "log_table", "mean_range_phase", "psf_filter"]
 
 
 @nb.njit(inline="always")
@@ -97,6 +97,45 @@ def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, phase, inv_su, inv_s
                         iq[r, 2 * c] += a_re * e
                         iq[r, 2 * c + 1] += a_im * e
     return iq
+
+
+@nb.njit(cache=True)
+def echo_windows(xs, ys, linear, apex_y_m, sigma_lat, sigma_ax, n_sigma, pixel_m):
+    """Half sizes (n, 2: columns, rows; px) of the windows holding the PSF of echo points at
+    probe-plane ``xs, ys`` (m) to ``n_sigma`` sigmas: the bounding box of the PSF ellipse (axial
+    ``sigma_ax`` m; lateral ``sigma_lat``: m for a linear array, rad for a convex one, whose PSF
+    the beam angle tilts and the range widens).  ``pixel_m``: (S_x, S_y)."""
+    n = xs.shape[0]
+    out = np.empty((n, 2))
+    for i in range(n):
+        if linear:
+            sx, sy = sigma_lat, sigma_ax
+        else:
+            dy = ys[i] - apex_y_m
+            theta = np.arctan2(xs[i], dy)
+            s_lat = sigma_lat * np.hypot(xs[i], dy)
+            c, s = np.cos(theta), np.sin(theta)
+            sx, sy = np.hypot(s_lat * c, sigma_ax * s), np.hypot(s_lat * s, sigma_ax * c)
+        out[i, 0] = n_sigma * sx / pixel_m[0] + 1.0
+        out[i, 1] = n_sigma * sy / pixel_m[1] + 1.0
+    return out
+
+
+@nb.njit(cache=True)
+def echo_box(px, py, half, tail_n, tail_px, h, w, box):
+    """``box`` (4,) := rows r0:r1, columns c0:c1 of the image that echo points at pixels
+    ``px, py`` with half windows ``half`` (n, 2) and comet tails (``tail_n`` echoes ``tail_px``
+    apart down the rows) can touch, clipped to the (h, w) image."""
+    lo_c, lo_r, hi_c, hi_r = np.inf, np.inf, -np.inf, -np.inf
+    for i in range(px.shape[0]):
+        lo_c = min(lo_c, px[i] - half[i, 0])
+        hi_c = max(hi_c, px[i] + half[i, 0])
+        lo_r = min(lo_r, py[i] - half[i, 1])
+        hi_r = max(hi_r, py[i] + tail_n[i] * tail_px[i] + half[i, 1])
+    box[0] = min(max(int(np.floor(lo_r)) - 1, 0), h)
+    box[1] = min(max(int(np.floor(hi_r)) + 2, 0), h)
+    box[2] = min(max(int(np.floor(lo_c)) - 1, 0), w)
+    box[3] = min(max(int(np.floor(hi_c)) + 2, 0), w)
 
 
 @nb.njit(cache=True)
