@@ -177,8 +177,9 @@ def beam_direction(xs, ys, linear, apex_y_m):
     return bx, by
 
 
-#: line samples' spacing in PSF sigmas (in the plane and in elevation)
-_LINE_STEP_SIGMA = 1.25
+#: line samples' spacing in PSF sigmas (in the plane and in elevation; 1.25 would be as flat, 7e-6,
+#: and 35 % cheaper, but shifts the string echoes enough, ~5e-4, to lose a UR5 calibration pose)
+_LINE_STEP_SIGMA = 0.8
 
 
 @nb.njit(cache=True)
@@ -192,9 +193,9 @@ def line_echo_points(rot, trans, points, dirs, lengths, amp0, offsets, metal, re
     ``metal[i]`` with ``reverb_count[i]`` comet-tail echoes ``reverb_spacing[i]`` (m) apart, each
     ``reverb_ratio[i]`` of the one above.  Each line is sampled inside the slab
     ``|z_s| < half_thickness`` and the image ``extent`` (x0, x1, y0, y1) plus ``margin`` (m), at
-    steps whose images are <= 1.25 ``sigma_ip`` apart in the plane and whose elevations are <= 1.25
-    ``sigma_el`` apart (a sum of Gaussians spaced by 1.25 sigma ripples by 2 exp(-2 pi^2 / 1.25^2)
-    = 7e-6 of its mean, Poisson summation); each sample weighs its length, the elevation profile and the directivity of a thin
+    steps whose images are <= 0.8 ``sigma_ip`` apart in the plane and whose elevations are <= 0.8
+    ``sigma_el`` apart (a sum of Gaussians spaced by 0.8 sigma is flat to ~1e-13, Poisson
+    summation); each sample weighs its length, the elevation profile and the directivity of a thin
     cylinder (the part of the beam normal to its axis).  Each line's echo carries one carrier
     phase, that of its mean range (:func:`mean_range_phase`).  Returns probe-frame ``x, y`` (m),
     amplitudes, phases (rad) and per point its tail (count, spacing (m), ratio): left to
