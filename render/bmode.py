@@ -35,7 +35,7 @@ __all__ = ["Renderer", "Frame", "TruthPoint"]
 
 _DB_PER_NEPER = 20.0 / np.log(10.0)
 #: echo points are imaged this many PSF sigmas around them (beyond it the PSF is under the display's
-#: dynamic range: a wider window changes no grey level of the default scenes)
+#: dynamic range: a 6-sigma window moved 1-2 pixels by one grey level in the default string scenes)
 _ECHO_WINDOW_SIGMA = 3.2
 _REFLECTOR_MARGIN_M = 0.005  # reflectors are followed this far beyond the image area (their PSF tails)
 #: the stages of a frame that :meth:`Renderer.render` times (``Renderer.stage_seconds``)

@@ -178,7 +178,8 @@ def beam_direction(xs, ys, linear, apex_y_m):
 
 
 #: line samples' spacing in PSF sigmas (in the plane and in elevation; 1.25 would be as flat, 7e-6,
-#: and 35 % cheaper, but shifts the string echoes enough, ~5e-4, to lose a UR5 calibration pose)
+#: and 35 % cheaper, but moves the linear probe's string echoes by up to 1e-4 of their amplitude,
+#: enough to lose a UR5 calibration pose: session 7's note)
 _LINE_STEP_SIGMA = 0.8
 
 

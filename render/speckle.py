@@ -113,7 +113,7 @@ def _column_ranges(coef, lo_k, hi_k, xa0, cb0, n, c, k0s, k1s):
     whose squares start at ``(xa0, (cb0 + j) c)`` (m) that can meet the box: the three
     constraints ``box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]`` are linear in the
     position along the column (``coef``: :func:`_column_coefficients`); ``k1 < k0``: none.  A row
-    of columns at a time, so that the loop vectorises (3.4x faster than one column per call)."""
+    of columns at a time, so that the loop vectorises (3.3x faster than one column per call)."""
     for j in range(n):
         xb0 = (cb0 + j) * c
         klo = float(lo_k)
