@@ -6,7 +6,8 @@ Twists are ``[v; w]`` (pinocchio order), expressed in ``F_n`` (``LOCAL``).  Join
 from the end-effector twist by damped least squares, with a damping that grows near singularities
 (Nakamura & Hanafusa / Chiaverini); joint velocity limits are met by scaling the whole step, and a
 step that would cross a joint position limit or come too close to a singularity is refused: the
-arm holds still and the reason is returned.
+arm holds still and the reason is returned.  Each step's constant joint velocities end exactly
+where its twist, held for the period, takes the end-effector.
 """
 from __future__ import annotations
 
@@ -20,6 +21,8 @@ import pinocchio as pin
 __all__ = ["ur5_urdf_path", "Robot", "RobotStep"]
 
 _URDF = "cmeel.prefix/share/example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
+#: Newton iterations that make a joint step end exactly where its twist takes the end-effector
+_STEP_NEWTON_ITERS = 3
 
 
 def ur5_urdf_path() -> Path:
@@ -114,7 +117,7 @@ class Robot:
         ratio = np.max(np.abs(dq) / self.model.velocityLimit)
         if ratio > 1.0:  # keep the direction, meet every joint's velocity limit
             dq = dq / ratio
-        q_next = pin.integrate(self.model, self.q, dq * dt)
+        q_next = self._exact_step(dq, dt, J, lam2)
         lo = self.model.lowerPositionLimit + self.margin
         hi = self.model.upperPositionLimit - self.margin
         bad = np.nonzero((q_next < lo) | (q_next > hi))[0]
@@ -122,5 +125,26 @@ class Robot:
             j = int(bad[0])
             name = self.model.names[j + 1]
             return RobotStep(zero, np.zeros(6), f"joint {name} at its position limit ({self.q[j]:.3f} rad)", smin)
+        dq_step = pin.difference(self.model, self.q, q_next) / dt
         self.q = q_next
-        return RobotStep(dq, J @ dq, None, smin)
+        return RobotStep(dq_step, J @ dq, None, smin)
+
+    def _exact_step(self, dq: np.ndarray, dt: float, J: np.ndarray, lam2: float) -> np.ndarray:
+        """The configuration after ``dt`` s, at constant joint velocities ending where the twist
+        ``J dq``, held for ``dt``, takes the end-effector: ``^0T_n exp(J dq dt)`` (Newton on the pose
+        error from the first-order ``q + dq dt``, which is off by O(|w|^2 dt^2 r): a fast rotation
+        about a point r away from the flange, such as the probe servo's theta-u task turning about
+        the string crossing, drifted the crossing by ~0.1 px a frame, more than its loop rejects).
+        Falls back to the first-order step when the correction would exceed a joint velocity
+        limit."""
+        first = pin.integrate(self.model, self.q, dq * dt)
+        target = self.placement() * pin.exp6(pin.Motion(J @ dq * dt))
+        q = first
+        for _ in range(_STEP_NEWTON_ITERS):
+            err = pin.log6(self.placement(q).inverse() * target).vector
+            if np.linalg.norm(err) < 1e-12:
+                break
+            Jq = self.jacobian(q)
+            q = pin.integrate(self.model, q, Jq.T @ np.linalg.solve(Jq @ Jq.T + lam2 * np.eye(6), err))
+        speed = np.abs(pin.difference(self.model, self.q, q) / dt) / self.model.velocityLimit
+        return q if np.max(speed) <= 1.0 + 1e-9 else first

@@ -38,6 +38,24 @@ def test_velocity_step_achieves_the_twist(robot):
     np.testing.assert_allclose(moved, twist, atol=1e-4)
 
 
+def test_a_long_step_ends_where_the_twist_takes_the_flange(robot):
+    """A 40 ms step of a fast rotation (0.7 rad/s, as the probe servo's theta-u task commands):
+    the joint step ends at ^0T_n exp(twist dt) to 1e-9, where a first-order step q + dq dt is off
+    by O(|w|^2 dt^2 r), ~1e-4 m here."""
+    robot.q = Q0.copy()
+    twist = np.array([0.01, -0.02, 0.005, 0.4, -0.3, 0.5])
+    dt = 0.04
+    M0 = robot.placement()
+    target = M0 * pin.exp6(pin.Motion(twist * dt))
+    dq = np.linalg.solve(robot.jacobian(Q0), twist)  # far from singular: no damping
+    first = robot.placement(pin.integrate(robot.model, Q0, dq * dt))
+    assert np.linalg.norm(pin.log6(first.inverse() * target).vector) > 1e-5  # what a first-order step misses
+    st = robot.step(twist, dt)
+    assert st.stopped is None
+    assert np.linalg.norm(pin.log6(robot.placement().inverse() * target).vector) < 1e-9
+    np.testing.assert_allclose(pin.log6(M0.inverse() * robot.placement()).vector / dt, twist, atol=1e-8)
+
+
 def test_joint_velocity_limits_scale_the_step(robot):
     robot.q = Q0.copy()
     st = robot.step(np.array([0, 0, 0, 40.0, 0, 0]), 1e-3)  # far beyond what the wrist can do
