@@ -132,11 +132,10 @@ class Robot:
     def _exact_step(self, dq: np.ndarray, dt: float, J: np.ndarray, lam2: float) -> np.ndarray:
         """The configuration after ``dt`` s, at constant joint velocities ending where the twist
         ``J dq``, held for ``dt``, takes the end-effector: ``^0T_n exp(J dq dt)`` (Newton on the pose
-        error from the first-order ``q + dq dt``, which is off by O(|w|^2 dt^2 r): a fast rotation
-        about a point r away from the flange, such as the probe servo's theta-u task turning about
-        the string crossing, drifted the crossing by ~0.1 px a frame, more than its loop rejects).
-        Falls back to the first-order step when the correction would exceed a joint velocity
-        limit."""
+        error from the first-order ``q + dq dt``, which is off by O(|w|^2 dt^2 r), 1.7e-4 m on a 40 ms
+        step of a 0.7 rad/s rotation: the probe servo's theta-u task, turning about the string
+        crossing, drifted the crossing by 0.6-0.9 px through the arm and never settled).  Falls back
+        to the first-order step when the correction would exceed a joint velocity limit."""
         first = pin.integrate(self.model, self.q, dq * dt)
         target = self.placement() * pin.exp6(pin.Motion(J @ dq * dt))
         q = first
