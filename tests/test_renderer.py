@@ -341,7 +341,7 @@ def test_splat_does_not_depend_on_the_strip_split(paper_pose):
         assert off.sum() <= 16, (n_threads, int(off.sum()), np.unique(np.nonzero(off)[0]))
 
 
-def test_convex_echo_window_holds_the_tilted_psf():
+def test_convex_echo_window_holds_the_tilted_psf(monkeypatch):
     """A convex array's PSF is tilted by the beam angle: each echo point is imaged in a window
     holding its tilted ellipse (rendering with a window twice as wide changes no grey level by more
     than 2; the axial-only window used before changed string echoes by up to 49)."""
@@ -352,10 +352,6 @@ def test_convex_echo_window_holds_the_tilted_psf():
     pose = sc.motion.pose(30)
     assert any(t.visible for t in r.ground_truth(pose))
     default = r.render(pose, 0).image.astype(int)
-    wide = bmode._ECHO_WINDOW_SIGMA
-    try:
-        bmode._ECHO_WINDOW_SIGMA = 2.0 * wide
-        wider = r.render(pose, 0).image.astype(int)
-    finally:
-        bmode._ECHO_WINDOW_SIGMA = wide
+    monkeypatch.setattr(bmode, "_ECHO_WINDOW_SIGMA", 2.0 * bmode._ECHO_WINDOW_SIGMA)
+    wider = r.render(pose, 0).image.astype(int)
     assert np.abs(default - wider).max() <= 2
