@@ -7,7 +7,9 @@ from the end-effector twist by damped least squares, with a damping that grows n
 (Nakamura & Hanafusa / Chiaverini); joint velocity limits are met by scaling the whole step, and a
 step that would cross a joint position limit or come too close to a singularity is refused: the
 arm holds still and the reason is returned.  Each step's constant joint velocities end exactly
-where its twist, held for the period, takes the end-effector.
+where its twist, held for the period, takes the end-effector, as an arm whose controller follows
+the Cartesian velocity command at its own, faster servo rate does (both papers send the robot a
+Cartesian velocity), rather than joint velocities frozen at the period's start.
 """
 from __future__ import annotations
 
