@@ -6,10 +6,17 @@ Twists are ``[v; w]`` (pinocchio order), expressed in ``F_n`` (``LOCAL``).  Join
 from the end-effector twist by damped least squares, with a damping that grows near singularities
 (Nakamura & Hanafusa / Chiaverini); joint velocity limits are met by scaling the whole step, and a
 step that would cross a joint position limit or come too close to a singularity is refused: the
-arm holds still and the reason is returned.  Each step's constant joint velocities end exactly
-where its twist, held for the period, takes the end-effector, as an arm whose controller follows
-the Cartesian velocity command at its own, faster servo rate does (both papers send the robot a
-Cartesian velocity), rather than joint velocities frozen at the period's start.
+arm holds still and the reason is returned.
+
+How a step turns the twist into joint motion (``integration_hz``):
+- ``None`` (default): an ideal Cartesian velocity controller.  The step's constant joint velocities
+  end exactly where the twist, held for the period, takes the end-effector (``^0T_n exp(v dt)``),
+  as an arm whose controller follows the Cartesian command at its own, much faster servo rate does.
+- a rate (Hz): the scheme of Vitrani et al. 2007, Fig. 6: the twist goes through the inverse
+  Jacobian into joint velocities, integrated numerically (first order) into the joint position
+  set-point, ``round(dt * integration_hz)`` times per period, the Jacobian re-evaluated each time.
+  The integration error, O(|w|^2 h^2 r) per integration step h, is what makes the fulcrum drift
+  when u_T = 0 (their Sec. IV-A, Fig. 7b); it vanishes as the rate grows.
 """
 from __future__ import annotations
 
@@ -20,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["ur5_urdf_path", "Robot", "RobotStep"]
+__all__ = ["ur5_urdf_path", "integration_rate", "Robot", "RobotStep"]
 
 _URDF = "cmeel.prefix/share/example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
 #: Newton iterations that make a joint step end exactly where its twist takes the end-effector
@@ -34,6 +41,20 @@ def ur5_urdf_path() -> Path:
         if p.is_file():
             return p
     raise ValueError("UR5 model not found: pip install example-robot-data (it ships the URDF)")
+
+
+def integration_rate(value) -> float | None:
+    """A robot's ``integration_hz`` (a scenario's ``[robot]`` field): None (absent: exact steps) or a
+    positive rate (Hz); ValueError otherwise."""
+    if value is None:
+        return None
+    try:
+        hz = float(value)
+    except (TypeError, ValueError):
+        hz = float("nan")
+    if not (np.isfinite(hz) and hz > 0):
+        raise ValueError(f"robot.integration_hz: must be a positive rate (Hz) or absent, got {value!r}")
+    return hz
 
 
 @dataclass(frozen=True)
@@ -51,9 +72,12 @@ class Robot:
 
     def __init__(self, urdf: str | Path | None = None, ee_frame: str = "tool0", wMb: pin.SE3 | None = None,
                  damping: float = 0.05, sigma_warn: float = 0.08, sigma_stop: float = 0.01,
-                 limit_margin_rad: float = 0.02, tool: tuple[str, pin.SE3] | None = None):
+                 limit_margin_rad: float = 0.02, tool: tuple[str, pin.SE3] | None = None,
+                 integration_hz: float | None = None):
         """``tool``: (name, placement in ``ee_frame``) of a tool frame added to the model on the
-        flange (an instrument's tip): it becomes the controlled frame ``F_n``."""
+        flange (an instrument's tip): it becomes the controlled frame ``F_n``.  ``integration_hz``:
+        None for exact steps, or the rate of the first-order joint integration (module docstring)."""
+        self.integration_hz = integration_rate(integration_hz)
         path = Path(urdf) if urdf is not None else ur5_urdf_path()
         self.urdf_path = path
         self.model = pin.buildModelFromUrdf(str(path))
@@ -115,11 +139,11 @@ class Robot:
         if smin < self.sigma_stop:
             return RobotStep(zero, np.zeros(6), f"near a singularity (smallest singular value {smin:.4f})", smin)
         lam2 = 0.0 if smin >= self.sigma_warn else self.damping**2 * (1.0 - (smin / self.sigma_warn) ** 2)
-        dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), v)
-        ratio = np.max(np.abs(dq) / self.model.velocityLimit)
-        if ratio > 1.0:  # keep the direction, meet every joint's velocity limit
-            dq = dq / ratio
-        q_next = self._exact_step(dq, dt, J, lam2)
+        dq = self._joint_velocities(J, lam2, v)
+        if self.integration_hz is None:
+            q_next = self._exact_step(dq, dt, J, lam2)
+        else:
+            q_next = self._integrated_step(dq, dt, lam2, v)
         lo = self.model.lowerPositionLimit + self.margin
         hi = self.model.upperPositionLimit - self.margin
         bad = np.nonzero((q_next < lo) | (q_next > hi))[0]
@@ -130,6 +154,25 @@ class Robot:
         dq_step = pin.difference(self.model, self.q, q_next) / dt
         self.q = q_next
         return RobotStep(dq_step, J @ dq, None, smin)
+
+    def _joint_velocities(self, J: np.ndarray, lam2: float, v: np.ndarray) -> np.ndarray:
+        """Damped least-squares joint velocities of the twist ``v``, scaled as a whole to meet every
+        joint's velocity limit (the direction kept)."""
+        dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(6), v)
+        ratio = np.max(np.abs(dq) / self.model.velocityLimit)
+        return dq / ratio if ratio > 1.0 else dq
+
+    def _integrated_step(self, dq: np.ndarray, dt: float, lam2: float, v: np.ndarray) -> np.ndarray:
+        """The configuration after ``dt`` s of first-order integration of the inverse-Jacobian joint
+        velocities at ``integration_hz`` (Vitrani et al. 2007, Fig. 6): ``n = round(dt *
+        integration_hz)`` (>= 1) steps of ``dt / n``, the twist ``v`` held in ``F_n``, the Jacobian
+        re-evaluated after the first (``dq``: the first step's joint velocities)."""
+        n = max(1, int(round(dt * self.integration_hz)))
+        h = dt / n
+        q = pin.integrate(self.model, self.q, dq * h)
+        for _ in range(n - 1):
+            q = pin.integrate(self.model, q, self._joint_velocities(self.jacobian(q), lam2, v) * h)
+        return q
 
     def _exact_step(self, dq: np.ndarray, dt: float, J: np.ndarray, lam2: float) -> np.ndarray:
         """The configuration after ``dt`` s, at constant joint velocities ending where the twist

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from control import Robot
+from control import Robot, integration_rate
 from control import metric_from_pixel
 from control.instrument import (InstrumentPose, control_law, crossings, feature_error, features, fulcrum_error,
                                 gain_adaptation, jacobian_simplified, rotation_R, rotation_zxy, trocar_twist)
@@ -79,6 +79,7 @@ class InstrumentScenario:
     render: str = "instrument"  # --source images: the render scenario (probe, medium; its world = F_P at start)
     source: str = "ideal"  # the scenario's feature source (--source overrides): ideal or images
     motion: dict = field(default_factory=dict)  # the probe's (and trocar's) physiological motion, render.Motion fields
+    robot_integration_hz: float | None = None  # None: exact joint steps; a rate: Fig. 6's first-order integration
 
     def target(self, k: int) -> dict:
         if self.alternate_every_steps > 0:
@@ -149,7 +150,7 @@ def _build(cfg: dict, path: Path) -> InstrumentScenario:
                                              "converge_mm", "converge_rad", "alternate_every_steps", "band_steps",
                                              "source"},
                      "task")
-    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
+    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad", "integration_hz"}, "robot")
     phi = np.radians(float(ins.get("half_opening_deg", 15.0)))
     trocar = np.asarray(ins.get("trocar_m", (0.0, 0.0, 0.04)), dtype=np.float64)
     start_zxy = _angles(st.get("zxy_deg", (0.0, 180.0, 0.0)), "start.zxy_deg")
@@ -185,7 +186,7 @@ def _build(cfg: dict, path: Path) -> InstrumentScenario:
         tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.57, 1.57, -1.57, -1.57, 0.0))),
         int(task.get("alternate_every_steps", 0)), tuple(dict(t) for t in cfg.get("targets", [])),
         int(task.get("band_steps", 0)),
-        str(cfg.get("render", "instrument")), source, dict(motion))
+        str(cfg.get("render", "instrument")), source, dict(motion), integration_rate(rob.get("integration_hz")))
 
 
 @dataclass
@@ -231,7 +232,7 @@ class InstrumentServo:
         self.nMi = pin.SE3(np.eye(3), np.array([0.0, 0.0, sc.tool_length_m]))
         start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
         wMi0 = sc.wMp * pin.SE3(start.R, start.apex)
-        self.robot = Robot(wMb=sc.robot_base, tool=("instrument", self.nMi))
+        self.robot = Robot(wMb=sc.robot_base, tool=("instrument", self.nMi), integration_hz=sc.robot_integration_hz)
         self.robot.q = self.robot.inverse_kinematics(wMi0, np.array(sc.robot_q0))
         self.k = 0
         self.held = None  # a latched stop: the loop holds still from then on

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, pixel_from_metric,
+from control import (LineRLS, Robot, ee_screw_from_probe_screw, integration_rate, metric_from_pixel, pixel_from_metric,
                      redundancy_law, stacked_interaction, theta_u)
 from render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
 from render.probe import FWHM_PER_SIGMA
@@ -82,6 +82,7 @@ class ProbeServoScenario:
     noise_seed: int = 0
     robot_base: pin.SE3 = pin.SE3(np.eye(3), np.array([-0.45, -0.1, -0.1]))  # UR5 base in F_0
     robot_q0: tuple = (0.0, -1.2, 1.5, -1.9, -1.57, 0.0)  # IK initial guess (rad)
+    robot_integration_hz: float | None = None  # None: exact joint steps; a rate: first-order integration (control.robot)
 
     def reference(self, k: int) -> np.ndarray:
         rot = self.references[0][1]
@@ -98,7 +99,7 @@ def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
 
 def _build(cfg: dict, path: Path) -> ProbeServoScenario:
     take_fields(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator", "robot"}, "top level")
-    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad"}, "robot")
+    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad", "integration_hz"}, "robot")
     start = take_fields(cfg.get("start", {}), {"translation_m", "rxyz_deg"}, "start")
     cal = {}
     for key in ("true_calibration", "assumed_calibration"):
@@ -132,7 +133,8 @@ def _build(cfg: dict, path: Path) -> ProbeServoScenario:
         float(est.get("f0", 1e8)), int(task.get("soft_start_steps", 0)), float(task.get("feature_noise_px", 0.0)),
         int(task.get("noise_seed", 0)),
         _pose(rob.get("base_m", (-0.45, -0.1, -0.1)), rob.get("base_rxyz_deg", (0, 0, 0)), "robot"),
-        tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.2, 1.5, -1.9, -1.57, 0.0))))
+        tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.2, 1.5, -1.9, -1.57, 0.0))),
+        integration_rate(rob.get("integration_hz")))
 
 
 @dataclass
@@ -186,7 +188,7 @@ class ProbeServo:
         self.wMn = sc.start * sc.nMs_true.inverse()  # the robot's (exactly measured) end-effector pose
         self.robot = None
         if robot == "ur5":  # the end-effector screw goes through the arm: joint velocities, limits
-            self.robot = Robot(wMb=sc.robot_base)
+            self.robot = Robot(wMb=sc.robot_base, integration_hz=sc.robot_integration_hz)
             self.robot.q = self.robot.inverse_kinematics(self.wMn, np.array(sc.robot_q0))
             self.wMn = self.robot.placement()
         self.wMf = self.wMn * sc.nMs_assumed  # F_f = F_s(t=0), as the controller knows it

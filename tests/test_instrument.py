@@ -151,12 +151,16 @@ def test_large_displacement_needs_gain_adaptation():
 
 
 def test_fulcrum_open_loop_drifts_closed_loop_holds():
+    """Sec. IV-A, Fig. 7: with the robot's first-order joint integration (Fig. 6), u_T = 0 lets the
+    shaft drift off T, further every cycle and past the 0.25 mm that eq. 19 then keeps it within."""
     sc = load_instrument_scenario("fulcrum")
+    assert sc.robot_integration_hz == 25.0
     op, r_open = run_instrument_servo(sc, fulcrum="open", steps=3000)
     cl, _ = run_instrument_servo(sc, fulcrum="closed", steps=3000)
     fe = np.array([r.fulcrum_error_m for r in r_open])
     per_cycle = fe[: 3000 // 300 * 300].reshape(-1, 300).max(axis=1)
     assert np.all(np.diff(per_cycle) > 0) and per_cycle[-1] > 5 * per_cycle[0]  # grows with the cycles (Fig. 7b)
+    assert op["fulcrum_error_max_mm"] > 0.25
     assert cl["fulcrum_error_max_mm"] <= 0.25 and cl["fulcrum_error_max_mm"] < 0.1 * op["fulcrum_error_max_mm"]
 
 

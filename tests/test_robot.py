@@ -2,7 +2,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control import Robot
+from control import Robot, integration_rate
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +54,33 @@ def test_a_long_step_ends_where_the_twist_takes_the_flange(robot):
     assert st.stopped is None
     assert np.linalg.norm(pin.log6(robot.placement().inverse() * target).vector) < 1e-9
     np.testing.assert_allclose(pin.log6(M0.inverse() * robot.placement()).vector / dt, twist, atol=1e-8)
+
+
+def test_first_order_integration_converges_to_the_exact_step():
+    """Vitrani et al.'s Fig. 6 (inverse Jacobian, numerical integration): once per period the step
+    is the plain first-order one and misses ``exp(twist dt)``; integrated 10x faster the miss falls
+    about tenfold (first order in the integration step); no rate: exact."""
+    twist = np.array([0.01, -0.02, 0.005, 0.4, -0.3, 0.5])
+    dt = 0.04
+    miss = {}
+    for hz in (25.0, 250.0, None):
+        arm = Robot(wMb=pin.SE3(np.eye(3), np.array([-0.45, -0.1, -0.1])), integration_hz=hz)
+        arm.q = Q0.copy()
+        target = arm.placement() * pin.exp6(pin.Motion(twist * dt))
+        if hz == 25.0:
+            dq = np.linalg.solve(arm.jacobian(Q0), twist)
+            first = arm.placement(pin.integrate(arm.model, Q0, dq * dt))
+        assert arm.step(twist, dt).stopped is None
+        miss[hz] = np.linalg.norm(pin.log6(arm.placement().inverse() * target).vector)
+    np.testing.assert_allclose(miss[25.0], np.linalg.norm(pin.log6(first.inverse() * target).vector), rtol=1e-9)
+    assert miss[25.0] > 1e-5 and 6.0 < miss[25.0] / miss[250.0] < 15.0 and miss[None] < 1e-9
+
+
+@pytest.mark.parametrize("bad", [0.0, -25.0, float("nan"), float("inf"), "fast"])
+def test_integration_rate_must_be_a_positive_rate(bad):
+    with pytest.raises(ValueError, match="robot.integration_hz"):
+        integration_rate(bad)
+    assert integration_rate(None) is None and integration_rate(125) == 125.0
 
 
 def test_joint_velocity_limits_scale_the_step(robot):

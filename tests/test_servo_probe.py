@@ -70,6 +70,9 @@ def test_servo_scenario_errors_name_the_field(tmp_path):
     bad.write_text('[tsk]\n')
     with pytest.raises(ValueError, match="unknown field"):
         load_probe_scenario(str(bad))
+    bad.write_text('[robot]\nintegration_hz = 0\n')
+    with pytest.raises(ValueError, match=r"bad.toml: robot.integration_hz"):
+        load_probe_scenario(str(bad))
     with pytest.raises(ValueError, match="not a file"):
         load_probe_scenario("paper-9")
 
