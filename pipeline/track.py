@@ -11,7 +11,9 @@ Track state, per point and frame (explicit, never guessed):
   point is confirmed by its first detection);
 - ``confirmed``: updated by a measurement this frame;
 - ``coasting``: no measurement this frame, prediction only (covariance grows as for a
-  ``coast_accel_factor`` times stronger acceleration: the point may be manoeuvring); a coasting
+  ``coast_accel_factor`` times stronger acceleration: the point may be manoeuvring; its velocity
+  decays by ``coast_velocity_decay`` per frame, since a stale velocity extrapolated through a
+  bounded motion such as a heart beat runs away from where the point turns back); a coasting
   point takes a blob in its grown gate only where the blob is likelier the point than clutter (the
   clutter density being the gate's count of blobs the points seen last frame do not take, over its
   area), so it does not jump onto speckle; re-acquired after 2+ unseen frames, its velocity restarts;
@@ -50,6 +52,7 @@ class TrackerConfig:
     kalman: bool = True  # False: report the associated raw detections (no smoothing)
     accel_std_px: float = 1.0  # process noise: white acceleration, px / frame^2 (heart motion ~1)
     coast_accel_factor: float = 3.0  # a point unseen may be manoeuvring: this times accel_std_px
+    coast_velocity_decay: float = 0.5  # an unseen point's velocity is multiplied by this each frame
     gate_chi2: float = 13.8  # 99.9 % quantile of chi-square with 2 dof
     confirm_hits: int = 3
     max_coast: int = 15
@@ -67,6 +70,8 @@ class TrackerConfig:
             raise ValueError(f"tracker n_points: must be >= 1, got {self.n_points}")
         if not self.gate_chi2 > 0:
             raise ValueError(f"tracker gate_chi2: must be > 0, got {self.gate_chi2}")
+        if not 0.0 <= self.coast_velocity_decay <= 1.0:
+            raise ValueError(f"tracker coast_velocity_decay: must be in [0, 1], got {self.coast_velocity_decay}")
 
 
 @dataclass(frozen=True)
@@ -237,6 +242,8 @@ class Tracker:
                 t.kf.P[:2, :2] += np.eye(2) * sig * sig
         else:
             for t in self.tracks:
+                if t.unseen > 0:  # its velocity is stale: bounded motion (a heart's) turns back
+                    t.kf.x[2:] *= cfg.coast_velocity_decay
                 t.kf.predict(Q=self._q(t))
         if predicted_px is not None:
             pred = np.asarray(predicted_px, dtype=np.float64).reshape(len(self.tracks), 2)

@@ -462,3 +462,24 @@ def test_a_point_that_manoeuvres_is_found_again_while_it_coasts():
     unseen, est = run(TrackerConfig().coast_accel_factor)
     assert unseen <= 3 and est.state == "confirmed" and abs(est.x - (100.0 + 10 * 0.2 + 30 * 4.0)) < 1.0
     assert unseen_plain > unseen
+
+
+def test_a_coasting_point_does_not_run_on_along_a_stale_velocity():
+    """A blob in bounded periodic motion (a heart beat: 12 px, 30 frames) unseen for 7 frames across
+    its turn-around: the point's velocity decays while it coasts (``coast_velocity_decay``), so its
+    prediction stays within half the amplitude of the blob (a constant velocity overshoots by more
+    than the amplitude), and the blob is taken back at once."""
+    def run(decay):
+        tr = Tracker(TrackerConfig(n_points=1, coast_velocity_decay=decay), seeds=[(100.0, 100.0)])
+        errs, states = [], []
+        for k in range(20):
+            y = 100.0 + 12.0 * np.sin(2 * np.pi * k / 30.0)
+            est = tr.update([] if 6 <= k <= 12 else [_det(100.0, y)])[0]
+            errs.append(abs(est.y - y))
+            states.append(est.state)
+        return max(errs[6:13]), states
+
+    err, states = run(TrackerConfig().coast_velocity_decay)
+    err_constant, _ = run(1.0)
+    assert err < 6.5 and err_constant > 12.0
+    assert states[6:13] == ["coasting"] * 7 and states[13] == "confirmed"
