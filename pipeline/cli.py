@@ -401,7 +401,9 @@ def _cmd_servo_instrument(args) -> int:
         fe = res["final_error"]
         line = (f"{res['scenario']} ({res['features']} on {res['source']} features, gain adaptation "
                 f"{'on' if res['gain_adaptation'] else 'off'}, "
-                f"fulcrum {res['fulcrum']}): {'converged' if res['converged'] else 'NOT converged'} after "
+                f"fulcrum {res['fulcrum']}"
+                + (f", joints integrated at {res['robot_integration_hz']:g} Hz" if res["robot_integration_hz"] else "")
+                + f"): {'converged' if res['converged'] else 'NOT converged'} after "
                 f"{res['steps']} iterations, final error {fe['mm']:.4f} mm / {fe['rad']:.5f} rad, delta "
                 f"{res['delta_start_mm']:.2f} mm at start, {res['min_delta_mm']:.2f} mm at least"
                 f"{' (the blobs merged)' if res['points_merged'] else ''}, fulcrum error at most "

@@ -412,7 +412,7 @@ def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
     lost = sum(1 for r in recs if r.lost)
     return {
         "scenario": sc.name, "features": sc.features, "source": source, "gain_adaptation": sc.gain_adaptation,
-        "fulcrum": sc.fulcrum, "steps": len(recs),
+        "fulcrum": sc.fulcrum, "robot_integration_hz": sc.robot_integration_hz, "steps": len(recs),
         "converged": bool(recs[-1].stopped is None and band_mm <= sc.converge_m * 1e3 and band_rad <= sc.converge_rad),
         "final_error": {"mm": final_mm, "rad": final_rad},
         "band": {"mm": band_mm, "rad": band_rad, "over_last_steps": len(tail)},

@@ -434,7 +434,8 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
     stops = [r.stopped for r in recs if r.stopped]
     pt = loop.pair_tracker
     return {
-        "scenario": sc.name, "features": loop.features, "robot": "ur5" if loop.robot else "none", "steps": len(recs),
+        "scenario": sc.name, "features": loop.features, "robot": "ur5" if loop.robot else "none",
+        "robot_integration_hz": sc.robot_integration_hz if loop.robot else None, "steps": len(recs),
         "converged": bool(final_px <= 1.5 and final_true_px <= 1.5 and last.theta_u_deg <= 0.5 and not last.stopped),
         "final_error_px": final_px, "final_true_error_px": final_true_px, "iterations_to_5px": to5, "theta_u_final_deg": last.theta_u_deg,
         "theta_u_true_final_deg": last.theta_u_true_deg,

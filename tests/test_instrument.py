@@ -160,7 +160,7 @@ def test_fulcrum_open_loop_drifts_closed_loop_holds():
     fe = np.array([r.fulcrum_error_m for r in r_open])
     per_cycle = fe[: 3000 // 300 * 300].reshape(-1, 300).max(axis=1)
     assert np.all(np.diff(per_cycle) > 0) and per_cycle[-1] > 5 * per_cycle[0]  # grows with the cycles (Fig. 7b)
-    assert op["fulcrum_error_max_mm"] > 0.25
+    assert op["fulcrum_error_max_mm"] > 0.25 and op["robot_integration_hz"] == 25.0
     assert cl["fulcrum_error_max_mm"] <= 0.25 and cl["fulcrum_error_max_mm"] < 0.1 * op["fulcrum_error_max_mm"]
 
 
