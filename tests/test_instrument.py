@@ -225,3 +225,20 @@ def test_rotate180_s2_on_images_keeps_both_jaws():
     res, recs = run_instrument_servo(sc, "s2", source="images")
     assert res["lost_frames"] == 0 and res["id_switches"] == 0 and res["converged"]
     assert res["final_error"]["mm"] < 0.1 and res["final_error"]["rad"] < 0.02
+
+
+def test_instrument_scenario_errors_name_the_file_and_field(tmp_path):
+    from pipeline.servo_instrument import INSTRUMENT_SCENARIO_DIR
+
+    good = (INSTRUMENT_SCENARIO_DIR / "fulcrum.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    for old, new, what in (("integration_hz = 25.0", 'integration_hz = "fast"', "robot.integration_hz"),
+                           ("integration_hz = 25.0", "integration_hz = 0.0", "robot.integration_hz"),
+                           ("gain = 2.0 ", "gain = -2.0 ", "task.gain"),
+                           ("\n[robot]\n", "\n[robot]\nspeed = 1\n", "robot: unknown field")):
+        assert old in good
+        bad.write_text(good.replace(old, new, 1))
+        with pytest.raises(ValueError, match=f"bad.toml: {what}"):
+            load_instrument_scenario(str(bad))
+    bad.write_text(good)
+    assert load_instrument_scenario(str(bad)).robot_integration_hz == 25.0
