@@ -226,7 +226,7 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
     plus the scenario's ``feature_noise_px``).
     """
     rng = np.random.default_rng(seed)
-    loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed), features, robot=robot, merge_model=False)
+    loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed, render_seed=seed), features, robot=robot, merge_model=False)
     probe = loop.probe
     size, center = (probe.width_px, probe.height_px), probe.center_px
     plan = make_plan(n_poses, [ln.direction for ln in loop.lines], size, center, seed, tilt_deg=tilt_deg, spread=spread)

@@ -7,6 +7,7 @@ stdout), shows a progress bar on stderr for long runs, and turns bad input into 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -101,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--connect", default=None, metavar="URL",
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
+    q.add_argument("--seed", type=int, default=None, help="seed of the rendered scatterer field and electronic noise (default: the render scenario's); another seed, another speckle realisation")
     _add_output_options(q)
 
     q = ssub.add_parser("instrument", help="instrument guidance through a trocar (Vitrani et al. 2007) with a UR5",
@@ -123,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
+    q.add_argument("--seed", type=int, default=None, help="--source images: " + "seed of the rendered scatterer field and electronic noise (default: the render scenario's); another seed, another speckle realisation")
     _add_output_options(q)
 
     p = sub.add_parser("analyse", help="analyses of the control laws",
@@ -313,19 +316,18 @@ def _cmd_render(args) -> int:
     return 0
 
 
-def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="none", spawn=False, connect=None):
+def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="none", spawn=False, connect=None,
+                     seed=None):
     from .recording import Recorder
     from .servo_plots import write_probe_plots
     from .servo_probe import load_probe_scenario, run_probe_servo
 
-    sc = load_probe_scenario(scenario)
+    sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
     # a servo recording keeps every iteration's tracks and series, every 2nd frame image (JPEG 70)
     recorder = (Recorder(rrd, jpeg_quality=70, image_every=2, spawn=spawn, connect=connect)
                 if (rrd or spawn or connect) else None)
     if recorder:
-        from render import load_scenario
-
-        rs = load_scenario(sc.render)
+        rs = sc.render_scenario()
         recorder.log_scene(rs.probe, rs.scene)
     try:
         with _progress(int(steps or sc.steps), f"servo {sc.name}", progress) as bar:
@@ -334,9 +336,7 @@ def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="non
         if recorder:
             recorder.close()
     if plots:
-        from render import load_scenario
-
-        summary["plots"] = [str(p) for p in write_probe_plots(plots, recs, sc, [r.line for r in load_scenario(sc.render).scene.reflectors])]
+        summary["plots"] = [str(p) for p in write_probe_plots(plots, recs, sc, [r.line for r in sc.render_scenario().scene.reflectors])]
     summary["rrd"] = str(rrd) if rrd else None
     return summary
 
@@ -366,7 +366,7 @@ def _cmd_servo(args) -> int:
         build_parser().parse_args(["servo", "--help"])
         return 2
     res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
-                           args.robot, args.spawn, args.connect)
+                           args.robot, args.spawn, args.connect, args.seed)
     print(json.dumps(res) if args.json else _servo_line(res))
     return 0
 
@@ -375,7 +375,7 @@ def _cmd_servo_instrument(args) -> int:
     from .servo_instrument import load_instrument_scenario, run_instrument_servo
     from .servo_plots import write_instrument_plots
 
-    sc = load_instrument_scenario(args.scenario)
+    sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
     recorder = None
     if args.rrd:
@@ -468,8 +468,6 @@ def _parse_pose_noise(text: str) -> tuple[float, float]:
 
 
 def _cmd_calibrate(args) -> int:
-    import dataclasses
-
     from .calibrate import run_calibration, run_trials
     from .servo_probe import load_probe_scenario
 
@@ -491,12 +489,10 @@ def _cmd_calibrate(args) -> int:
     else:
         recorder = None
         if args.rrd:
-            from render import load_scenario
-
             from .recording import Recorder
 
             recorder = Recorder(args.rrd, jpeg_quality=70, image_every=4)
-            rs = load_scenario(sc.render)
+            rs = dataclasses.replace(sc, render_seed=args.seed).render_scenario()
             recorder.log_scene(rs.probe, rs.scene)
         try:
             with _progress(args.poses, f"calibration {sc.name}", not args.no_progress) as bar:

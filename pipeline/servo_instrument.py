@@ -80,6 +80,11 @@ class InstrumentScenario:
     source: str = "ideal"  # the scenario's feature source (--source overrides): ideal or images
     motion: dict = field(default_factory=dict)  # the probe's (and trocar's) physiological motion, render.Motion fields
     robot_integration_hz: float | None = None  # None: exact joint steps; a rate: Fig. 6's first-order integration
+    render_seed: int | None = None  # --source images: seed of the scatterer field and noise (None: the render scenario's)
+
+    def render_scenario(self):
+        """The render scenario of ``--source images`` (``render``, its seed replaced by ``render_seed``)."""
+        return load_scenario(self.render, seed=self.render_seed)
 
     def target(self, k: int) -> dict:
         if self.alternate_every_steps > 0:
@@ -243,7 +248,7 @@ class InstrumentServo:
         self.expected_px = None
         self.renderer = self.tracker = None
         if source == "images":
-            rs = load_scenario(sc.render)
+            rs = sc.render_scenario()
             self.probe = rs.probe
             med = rs.scene.medium  # its world is the probe frame at the start: regions into F_0
             self.medium = replace(med, regions=tuple(replace(r, center_m=tuple(sc.wMp.act(np.asarray(r.center_m))))
@@ -412,7 +417,8 @@ def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
     lost = sum(1 for r in recs if r.lost)
     return {
         "scenario": sc.name, "features": sc.features, "source": source, "gain_adaptation": sc.gain_adaptation,
-        "fulcrum": sc.fulcrum, "robot_integration_hz": sc.robot_integration_hz, "steps": len(recs),
+        "fulcrum": sc.fulcrum, "robot_integration_hz": sc.robot_integration_hz,
+        "render_seed": loop.medium.seed if source == "images" else None, "steps": len(recs),
         "converged": bool(recs[-1].stopped is None and band_mm <= sc.converge_m * 1e3 and band_rad <= sc.converge_rad),
         "final_error": {"mm": final_mm, "rad": final_rad},
         "band": {"mm": band_mm, "rad": band_rad, "over_last_steps": len(tail)},

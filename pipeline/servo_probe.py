@@ -83,6 +83,11 @@ class ProbeServoScenario:
     robot_base: pin.SE3 = pin.SE3(np.eye(3), np.array([-0.45, -0.1, -0.1]))  # UR5 base in F_0
     robot_q0: tuple = (0.0, -1.2, 1.5, -1.9, -1.57, 0.0)  # IK initial guess (rad)
     robot_integration_hz: float | None = None  # None: exact joint steps; a rate: first-order integration (control.robot)
+    render_seed: int | None = None  # seed of the rendered scatterer field and noise (None: the render scenario's)
+
+    def render_scenario(self):
+        """The render scenario the images come from (``render``, its seed replaced by ``render_seed``)."""
+        return load_scenario(self.render, seed=self.render_seed)
 
     def reference(self, k: int) -> np.ndarray:
         rot = self.references[0][1]
@@ -173,7 +178,7 @@ class ProbeServo:
             raise ValueError(f"--robot: must be none or ur5, got {robot!r}")
         self.sc = sc
         self.features = features
-        rs = load_scenario(sc.render)
+        rs = sc.render_scenario()
         if tuple(rs.probe.pixel_size_m) != tuple(sc.pixel_true_m):
             import dataclasses
 
@@ -435,7 +440,8 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
     pt = loop.pair_tracker
     return {
         "scenario": sc.name, "features": loop.features, "robot": "ur5" if loop.robot else "none",
-        "robot_integration_hz": sc.robot_integration_hz if loop.robot else None, "steps": len(recs),
+        "robot_integration_hz": sc.robot_integration_hz if loop.robot else None,
+        "render_seed": loop.scene.medium.seed if loop.features == "images" else None, "steps": len(recs),
         "converged": bool(final_px <= 1.5 and final_true_px <= 1.5 and last.theta_u_deg <= 0.5 and not last.stopped),
         "final_error_px": final_px, "final_true_error_px": final_true_px, "iterations_to_5px": to5, "theta_u_final_deg": last.theta_u_deg,
         "theta_u_true_final_deg": last.theta_u_true_deg,

@@ -1,4 +1,6 @@
 """The probe-guidance loop (Krupa & Chaumette 2006, section 4) end to end."""
+import json
+
 import numpy as np
 import pytest
 
@@ -122,3 +124,25 @@ def test_plots_write_the_papers_figures(tmp_path, capsys):
     for n in names:
         img = cv2.imread(str(tmp_path / n))
         assert img is not None and img.shape[0] > 300 and img.std() > 5  # a figure, not a blank page
+
+
+def test_seed_renders_another_speckle_realisation(capsys):
+    """``--seed`` replaces the render scenario's scatterer and noise seed: another speckle, the same
+    strings; the loops report the seed they rendered with."""
+    import dataclasses
+
+    from pipeline.cli import main
+    from pipeline.servo_probe import ProbeServo, load_probe_scenario
+
+    sc = load_probe_scenario("paper-1")
+    frames = {}
+    for seed in (None, 3):
+        loop = ProbeServo(dataclasses.replace(sc, render_seed=seed))
+        frames[seed] = loop.renderer.render(sc.start, 0).image.astype(np.int16)
+        assert loop.scene.medium.seed == (0 if seed is None else 3)
+    assert np.mean(np.abs(frames[None] - frames[3])) > 10.0  # the speckle differs everywhere
+    assert main(["servo", "probe", "--steps", "3", "--seed", "3", "--json", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["render_seed"] == 3
+    assert main(["servo", "instrument", "--scenario", "heartbeat", "--steps", "3", "--seed", "5", "--json",
+                 "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["render_seed"] == 5
