@@ -11,7 +11,9 @@ the pair is tracked as a pair instead:
 - measurement: the two-template fit started at the prediction, the shapes held loosely while the
   echoes are apart (they are learnt there: the model's shapes are biased like its positions) and
   firmly once they overlap; a fit is taken when physical and within ``max_jump_px`` of the
-  prediction, combined with the prediction by their covariances;
+  prediction (plus 3 sigma of the prediction's random walk, ``predicted_sigma_px`` a frame, over
+  the frames the pair went unmeasured: a faint echo whose fits drifted is taken back), combined
+  with the prediction by their covariances;
 - no fit taken: the points go on with the prediction (``merged``) for at most ``max_misses``
   frames, then the pair is given up (``lost`` that frame: the caller holds still) and handed
   back to the caller's tracker.
@@ -37,7 +39,7 @@ class PairConfig:
     shape_prior_apart: float = 0.03  # relative weight of the shape prior (pipeline.pairfit.fit_pair)
     shape_prior_overlap: float = 3.0
     predicted_sigma_px: float = 1.0  # std of the prediction, per axis, per frame
-    max_jump_px: float = 4.0  # a fit farther than this from the prediction is not taken
+    max_jump_px: float = 4.0  # a fit farther than this (+ 3 predicted_sigma_px sqrt(misses)) from the prediction is not taken
     max_misses: int = 30  # frames in a row without a fit before the pair is given up
     min_fit_sigma_px: float = 0.2  # floor of a fitted position's std (least squares: overconfident)
 
@@ -95,7 +97,9 @@ class PairTracker:
             fit = fit_pair(image, pred[0], pred[1], *shapes, self.grey_per_neper, half_px=half,
                            shape_prior=cfg.shape_prior_apart)
         self.fits += 1
-        taken = fit.ok and max(np.hypot(*(fit.p1 - pred[0])), np.hypot(*(fit.p2 - pred[1]))) <= cfg.max_jump_px
+        # unmeasured, the prediction walks by predicted_sigma_px a frame: a fit that far off 3 sigma is taken
+        jump = cfg.max_jump_px + 3.0 * cfg.predicted_sigma_px * np.sqrt(self.misses)
+        taken = fit.ok and max(np.hypot(*(fit.p1 - pred[0])), np.hypot(*(fit.p2 - pred[1]))) <= jump
         if taken:
             self.fits_taken += 1
             self.misses = 0

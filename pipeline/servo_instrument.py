@@ -240,7 +240,7 @@ class InstrumentServo:
         self.robot = Robot(wMb=sc.robot_base, tool=("instrument", self.nMi), integration_hz=sc.robot_integration_hz)
         self.robot.q = self.robot.inverse_kinematics(wMi0, np.array(sc.robot_q0))
         self.k = 0
-        self.held = None  # a latched stop: the loop holds still from then on
+        self.held = None  # a latched stop (merge, robot, geometry): the loop holds still from then on
         m = dict(sc.motion)
         self.motion = Motion(m.pop("kind", "static"), sc.wMp, frame_rate_hz=1.0 / sc.period_s, **m)
         self.coasting = [0, 0]
@@ -310,6 +310,7 @@ class InstrumentServo:
         s_px = truth = frame = None
         states = ()
         lost = False
+        why = None  # a tracking loss: holds this frame only, the loop goes on once the jaws are tracked again
         if self.source == "images":
             M, s_px, truth, states, frame, why = self._measure_images(wMp, wMi, pose.d)
             lost = why is not None
@@ -344,7 +345,8 @@ class InstrumentServo:
             if rs.stopped:
                 stopped = f"robot: {rs.stopped}; holding still"
         if stopped is not None:
-            self.held = stopped
+            if stopped != why:
+                self.held = stopped
             u, u_T = np.zeros(4), np.zeros(2)
         if self.source == "images":  # the image motion this command should cause: R_1 J_1(pi,0) u dt, px
             self.expected_px = None

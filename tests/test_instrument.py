@@ -205,6 +205,18 @@ def test_heartbeat_on_rendered_and_tracked_images():
     assert img["min_delta_mm"] > 4.0
 
 
+def test_a_transient_tracking_loss_holds_still_only_while_it_lasts():
+    """heartbeat with render seed 2: a jaw's echo fades for a few frames of the heart motion; the
+    loop holds still while that jaw coasts and goes on once it is tracked again (a merge, a robot
+    limit or the geometry stop it for good), and ends in the band of the default realisation."""
+    import dataclasses
+
+    sc = dataclasses.replace(load_instrument_scenario("heartbeat"), render_seed=2)
+    res, _ = run_instrument_servo(sc, source="images")
+    assert res["lost_frames"] > 0 and res["stopped_steps"] == res["lost_frames"]
+    assert res["converged"] and res["band"]["mm"] <= 2.5 and res["id_switches"] == 0
+
+
 def test_cli_bench_servo_prints_rates_and_ratios(capsys):
     assert main(["bench", "servo", "--steps", "15", "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)

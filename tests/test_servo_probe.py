@@ -146,3 +146,19 @@ def test_seed_renders_another_speckle_realisation(capsys):
     assert main(["servo", "instrument", "--scenario", "heartbeat", "--steps", "3", "--seed", "5", "--json",
                  "--no-progress"]) == 0
     assert json.loads(capsys.readouterr().out)["render_seed"] == 5
+
+
+def test_a_faint_echo_at_the_join_is_fitted_again_after_the_prediction_drifts():
+    """paper-2 with render seed 8: near the join one string's echo is cancelled by the speckle
+    under it (14-16 dB under the other); two fits drift with it and the next are refused, while the
+    prediction walks off the echo. The jump a fit may make grows with the frames the pair went
+    unmeasured (``PairTracker``), so the echo is taken back; with a fixed 4 px the pair was lost
+    (32 px final error, 60 identity switches)."""
+    import dataclasses
+
+    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+
+    sc = dataclasses.replace(load_probe_scenario("paper-2"), render_seed=8)
+    res, _ = run_probe_servo(sc, "images")
+    assert res["converged"] and res["final_true_error_px"] <= 1.5
+    assert res["id_switches"] == 0 and res["lost_frames"] == 0
