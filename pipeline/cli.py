@@ -40,6 +40,10 @@ def _add_output_options(p: argparse.ArgumentParser, progress: bool = True):
         p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+_RENDER_SEED_HELP = ("seed of the rendered scatterer field and electronic noise (default: the render scenario's): "
+                     "another seed, another speckle realisation")
+
+
 def _add_scene_options(p: argparse.ArgumentParser, default_scene: str = "strings"):
     p.add_argument("--scene", default=default_scene, metavar="NAME|PATH",
                    help=f"built-in scenario (strings, instrument) or a scenario TOML file (default: {default_scene})")
@@ -102,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--connect", default=None, metavar="URL",
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
-    q.add_argument("--seed", type=int, default=None, help="seed of the rendered scatterer field and electronic noise (default: the render scenario's); another seed, another speckle realisation")
+    q.add_argument("--seed", type=int, default=None, help=_RENDER_SEED_HELP)
     _add_output_options(q)
 
     q = ssub.add_parser("instrument", help="instrument guidance through a trocar (Vitrani et al. 2007) with a UR5",
@@ -125,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
-    q.add_argument("--seed", type=int, default=None, help="--source images: " + "seed of the rendered scatterer field and electronic noise (default: the render scenario's); another seed, another speckle realisation")
+    q.add_argument("--seed", type=int, default=None, help="--source images: " + _RENDER_SEED_HELP)
     _add_output_options(q)
 
     p = sub.add_parser("analyse", help="analyses of the control laws",
