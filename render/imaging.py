@@ -179,7 +179,7 @@ def beam_direction(xs, ys, linear, apex_y_m):
 
 #: line samples' spacing in PSF sigmas (in the plane and in elevation; 1.25 would be as flat, 7e-6,
 #: and 35 % cheaper, but moves the linear probe's string echoes by up to 1e-4 of their amplitude,
-#: enough to lose a UR5 calibration pose: session 7's note)
+#: which was enough for `usvs calibrate --robot ur5` to lose its pose 11 to a merged sweep)
 _LINE_STEP_SIGMA = 0.8
 
 
