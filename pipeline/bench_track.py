@@ -9,7 +9,6 @@ Scores are against the echo centre of each truth point (see ``render.bmode.Truth
 """
 from __future__ import annotations
 
-import json
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -23,6 +22,7 @@ from render import Line, Probe, Renderer, Scene, tissue
 from render.scene import Reflector
 
 from .bench import CpuSteal
+from .jsonout import json_text
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
 from .track import Tracker, TrackerConfig
 
@@ -355,7 +355,7 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
         raise ValueError("bench track --report needs matplotlib: pip install 'usvs[bench]'") from None
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "track_bench.md").write_text(table(out) + "\n")
-    (folder / "track_bench.json").write_text(json.dumps(out, indent=1))
+    (folder / "track_bench.json").write_text(json_text(out, indent=1))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for cname, res in raw.items():
         e = np.sort(res["usvs"]["_score"].errors)

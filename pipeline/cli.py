@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .jsonout import json_text
 
 __all__ = ["main", "build_parser"]
 
@@ -311,7 +312,7 @@ def _render_sequence(args, out_dir, rrd, n_frames, progress_desc):
 def _cmd_render(args) -> int:
     res = _render_sequence(args, Path(args.out), args.rrd, args.frames, "render")
     if args.json:
-        print(json.dumps(res))
+        print(json_text(res))
     else:
         vis = ", ".join(f"{k} visible in {v}" for k, v in res["visible_frames"].items())
         print(f"rendered {res['frames']} frames of '{res['scenario']}' ({res['medium']}, {res['geometry']}, "
@@ -371,7 +372,7 @@ def _cmd_servo(args) -> int:
         return 2
     res = _run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
                            args.robot, args.spawn, args.connect, args.seed)
-    print(json.dumps(res) if args.json else _servo_line(res))
+    print(json_text(res) if args.json else _servo_line(res))
     return 0
 
 
@@ -400,7 +401,7 @@ def _cmd_servo_instrument(args) -> int:
         res["plots"] = [str(p) for p in write_instrument_plots(args.plots, recs, res)]
     res["rrd"] = args.rrd
     if args.json:
-        print(json.dumps(res))
+        print(json_text(res))
     else:
         fe = res["final_error"]
         line = (f"{res['scenario']} ({res['features']} on {res['source']} features, gain adaptation "
@@ -408,13 +409,19 @@ def _cmd_servo_instrument(args) -> int:
                 f"fulcrum {res['fulcrum']}"
                 + (f", joints integrated at {res['robot_integration_hz']:g} Hz" if res["robot_integration_hz"] else "")
                 + f"): {'converged' if res['converged'] else 'NOT converged'} after "
-                f"{res['steps']} iterations, final error {fe['mm']:.4f} mm / {fe['rad']:.5f} rad, delta "
-                f"{res['delta_start_mm']:.2f} mm at start, {res['min_delta_mm']:.2f} mm at least"
-                f"{' (the blobs merged)' if res['points_merged'] else ''}, fulcrum error at most "
+                f"{res['steps']} iterations, "
+                + (f"final error {fe['mm']:.4f} mm / {fe['rad']:.5f} rad, " if np.isfinite(fe["mm"])
+                   else "final error not measured, ")
+                + (f"delta {res['delta_start_mm']:.2f} mm at start, {res['min_delta_mm']:.2f} mm at least"
+                   if res["delta_start_mm"] is not None else "delta never measured")
+                + f"{' (the blobs merged)' if res['points_merged'] else ''}, fulcrum error at most "
                 f"{res['fulcrum_error_max_mm']:.4f} mm, {res['loop_hz']:.0f} iterations/s"
                 + (f" ({res['controller_hz']:.0f} without rendering)" if res["source"] == "images" else "")
-                + (f", error band {res['band']['mm']:.2f} mm / {res['band']['rad']:.3f} rad over the last "
-                   f"{res['band']['over_last_steps']} iterations" if res["source"] == "images" else "")
+                + (f", error band {res['band']['mm']:.3f} mm / {res['band']['rad']:.4f} rad over the last "
+                   f"{res['band']['over_last_steps']} iterations (allowed {res['band_allowed']['mm']:.3f} mm / "
+                   f"{res['band_allowed']['rad']:.4f} rad)" if res["source"] == "images" else "")
+                + (f", tracked jaws off the true echoes by {tr['bias_mm']:.3f} mm / {tr['bias_rad']:.4f} rad "
+                   f"(jitter {tr['jitter_mm']:.3f} mm / {tr['jitter_rad']:.4f} rad)" if (tr := res["tracking"]) else "")
                 + (f", {res['lost_frames']} lost frames, {res['id_switches']} identity switches"
                    if res["source"] == "images" else ""))
         if res["stopped_reason"]:
@@ -450,7 +457,7 @@ def _cmd_analyse(args) -> int:
 
         res["plot"] = str(write_p1_map(args.plot, res))
     if args.json:
-        print(json.dumps(res))
+        print(json_text(res))
     else:
         for fs in ("s1", "s2"):
             r = res[fs]
@@ -506,10 +513,10 @@ def _cmd_calibrate(args) -> int:
             if recorder:
                 recorder.close()
         res["rrd"] = args.rrd
-    out_path.write_text(json.dumps(res, indent=1))
+    out_path.write_text(json_text(res, indent=1))
     res["out"] = str(out_path)
     if args.json:
-        print(json.dumps(res))
+        print(json_text(res))
     elif args.trials > 1:
         st = res["stats"]
         print(f"calibration {res['scenario']}, {res['trials']} trials: " + ", ".join(
@@ -532,7 +539,7 @@ def _cmd_calibrate(args) -> int:
 def _cmd_demo(args) -> int:
     res = _run_servo_probe("paper-1", "images", args.steps, args.rrd, None, not args.no_progress)
     if args.json:
-        print(json.dumps(res))
+        print(json_text(res))
     else:
         print("demo: " + _servo_line(res) + f" (open it with: rerun {res['rrd']})")
     return 0
@@ -591,7 +598,7 @@ def _cmd_track(args) -> int:
                 "p95_px": float(np.percentile(errs, 95)) if errs.size else None,
                 "scored_estimates": int(errs.size), "id_switches": res.id_switches}
     if args.json:
-        print(json.dumps(out))
+        print(json_text(out))
     else:
         conf = ", ".join(f"p{k}: {v.get('confirmed', 0)}/{res.frames} confirmed" for k, v in sorted(res.states.items()))
         line = f"tracked {res.frames} frames ({src.kind}) at {out['fps']} frames/s: {conf}; rows in {args.out}"
@@ -677,7 +684,7 @@ def _cmd_scenes(args) -> int:
             first = path.read_text().splitlines()[0].lstrip("# ")
             listing[kind][path.stem] = first
     if args.json:
-        print(json.dumps({kind: {"folder": str(groups[kind]), "scenarios": sorted(v)} for kind, v in listing.items()}))
+        print(json_text({kind: {"folder": str(groups[kind]), "scenarios": sorted(v)} for kind, v in listing.items()}))
     else:
         for kind, items in listing.items():
             print(f"{kind} ({groups[kind]}):")
@@ -692,7 +699,7 @@ def _cmd_bench(args) -> int:
 
         res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress)
         if args.json:
-            print(json.dumps(res))
+            print(json_text(res))
         else:
             print(table(res))
             print(f"default condition: RMSE {res['rmse_px']:.3f} px (target 0.3), p95 {res['p95_px']:.3f} px "
@@ -710,7 +717,7 @@ def _cmd_bench(args) -> int:
 
     res = bench_render(args.scene, args.frames, progress=not args.no_progress)
     if args.json:
-        print(json.dumps(res))
+        print(json_text(res))
     else:
         print(f"render bench ({res['image_size'][0]}x{res['image_size'][1]}, {res['scene']}, "
               f"{res['threads']} threads): {res['fps']:.1f} frames/s median "
@@ -748,7 +755,7 @@ def _bench_servo(args) -> int:
                                 "instrument_loop": ins["loop_hz"] / target,
                                 "instrument_controller": ins["controller_hz"] / target}}
     if args.json:
-        print(json.dumps(res))
+        print(json_text(res))
     else:
         r = res["ratios_to_target"]
         print(f"servo bench ({args.steps} iterations each, images rendered and tracked): probe paper-1 "

@@ -398,22 +398,56 @@ def _id_switches(recs) -> int:
     return switches
 
 
+def _true_features(r: InstrumentStep, probe, fs: str) -> np.ndarray | None:
+    """The features of a step's true jaw echoes (``true_px``), or None when a jaw is not seen."""
+    if r.true_px is None or not np.all(np.isfinite(r.true_px)):
+        return None
+    xy = metric_from_pixel(r.true_px, probe.center_px, probe.pixel_size_m)
+    return features(np.column_stack([xy, np.zeros(2)]), fs)
+
+
 def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
+    """Results of a run.  Converged: not held still at the end, and over the final band (the last
+    ``band_steps``) the 95th percentile of the error stays within ``converge_mm`` / ``converge_rad``.
+    On tracked images the loop can hold its measured error no closer than the tracker's own jitter,
+    so the criterion there is ``converge + jitter``: jitter the 95th percentile, over the same
+    steps, of the tracked-minus-true feature difference with its mean (the steady localisation
+    bias) removed.  The band on the true echoes (``band_true``) and that bias are reported too."""
     sc = loop.sc
-    ang = 3 if sc.features == "s2" else None
+    fs = sc.features
+    ang = 3 if fs == "s2" else None
     lin_idx = [i for i in range(4) if i != ang]
 
-    def err_of(r):
-        e = r.error
+    def norms(e):
         lin = float(np.linalg.norm(e[lin_idx]) * 1e3) if np.all(np.isfinite(e[lin_idx])) else float("inf")
         rad = float(abs(e[ang])) if ang is not None and np.isfinite(e[ang]) else 0.0
         return lin, rad
 
-    final_mm, final_rad = err_of(recs[-1])
+    def p95(pairs):  # inf when some step has no error (a jaw not seen, the loop held from the start)
+        def one(v):
+            return float(np.percentile(v, 95)) if np.all(np.isfinite(v)) else float("inf")
+        return {"mm": one([t[0] for t in pairs]), "rad": one([t[1] for t in pairs])}
+
+    final_mm, final_rad = norms(recs[-1].error)
     n_band = sc.band_steps if sc.band_steps > 0 else max(len(recs) // 10, 1)
-    tail = [err_of(r) for r in recs[-n_band:]]  # the band it stays in at the end
-    band_mm = float(np.percentile([t[0] for t in tail], 95))
-    band_rad = float(np.percentile([t[1] for t in tail], 95))
+    tail = recs[-n_band:]  # the band it stays in at the end
+    band = p95([norms(r.error) for r in tail]) | {"over_last_steps": len(tail)}
+    allow_mm, allow_rad = sc.converge_m * 1e3, sc.converge_rad
+    tracking = band_true = None
+    if source == "images":
+        pairs = [(r, _true_features(r, loop.probe, fs)) for r in tail if np.all(np.isfinite(r.s))]
+        pairs = [(r, st) for r, st in pairs if st is not None]
+        if pairs:
+            diff = np.array([feature_error(r.s, st, fs) for r, st in pairs])  # tracked - true
+            bias = diff.mean(axis=0)
+            if ang is not None:  # the mean of a wrapped angle difference: about its circular mean
+                bias[ang] = float(np.arctan2(np.sin(diff[:, ang]).mean(), np.cos(diff[:, ang]).mean()))
+            jitter = p95([norms(feature_error(d, bias, fs)) for d in diff])
+            bias_mm, bias_rad = norms(bias)
+            tracking = {"jitter_mm": jitter["mm"], "jitter_rad": jitter["rad"], "bias_mm": bias_mm,
+                        "bias_rad": bias_rad, "over_steps": len(pairs)}
+            band_true = p95([norms(feature_error(st, r.s_d, fs)) for r, st in pairs])
+            allow_mm, allow_rad = allow_mm + jitter["mm"], allow_rad + jitter["rad"]
     deltas = [r.delta for r in recs if np.isfinite(r.delta)]
     stops = [r.stopped for r in recs if r.stopped]
     lost = sum(1 for r in recs if r.lost)
@@ -421,9 +455,10 @@ def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
         "scenario": sc.name, "features": sc.features, "source": source, "gain_adaptation": sc.gain_adaptation,
         "fulcrum": sc.fulcrum, "robot_integration_hz": sc.robot_integration_hz,
         "render_seed": loop.medium.seed if source == "images" else None, "steps": len(recs),
-        "converged": bool(recs[-1].stopped is None and band_mm <= sc.converge_m * 1e3 and band_rad <= sc.converge_rad),
+        "converged": bool(recs[-1].stopped is None and band["mm"] <= allow_mm and band["rad"] <= allow_rad),
         "final_error": {"mm": final_mm, "rad": final_rad},
-        "band": {"mm": band_mm, "rad": band_rad, "over_last_steps": len(tail)},
+        "band": band, "band_allowed": {"mm": allow_mm, "rad": allow_rad},
+        "band_true": band_true, "tracking": tracking,
         "min_delta_mm": float(min(deltas) * 1e3) if deltas else None,
         "delta_start_mm": float(deltas[0] * 1e3) if deltas else None,
         "points_merged": bool(deltas and min(deltas) < sc.merge_below_m) or any("merged" in s for s in stops),

@@ -239,6 +239,47 @@ def test_rotate180_s2_on_images_keeps_both_jaws():
     assert res["final_error"]["mm"] < 0.1 and res["final_error"]["rad"] < 0.02
 
 
+def test_on_images_the_band_criterion_allows_the_trackers_own_jitter():
+    """rotate180 on the render seed 3's speckle: the loop holds the tracked error within the
+    tracker's jitter (the 0.05 mm of exact crossings cannot be met by a measured error that
+    jitters by more), so converged is judged on ``converge + jitter``; the true echoes settle at
+    the tracker's steady bias off the target.  Mid-turn (200 steps) the same criterion says no."""
+    import dataclasses
+
+    sc = dataclasses.replace(load_instrument_scenario("rotate180"), render_seed=3)
+    res, _ = run_instrument_servo(sc, "s2", source="images")
+    tr, band, allowed = res["tracking"], res["band"], res["band_allowed"]
+    assert band["mm"] > sc.converge_m * 1e3  # the bare criterion would call it not converged
+    assert allowed["mm"] == pytest.approx(sc.converge_m * 1e3 + tr["jitter_mm"])
+    assert allowed["rad"] == pytest.approx(sc.converge_rad + tr["jitter_rad"])
+    assert res["converged"] and band["mm"] <= allowed["mm"] and band["rad"] <= allowed["rad"]
+    assert 0.02 < tr["jitter_mm"] < 0.2 and tr["over_steps"] == band["over_last_steps"]
+    # the measured error is the jitter; the true echoes stay at the bias (within the jitter)
+    assert abs(res["band_true"]["mm"] - tr["bias_mm"]) < tr["jitter_mm"]
+    mid, _ = run_instrument_servo(sc, "s2", source="images", steps=200)
+    assert not mid["converged"] and mid["band"]["rad"] > 2 * mid["band_allowed"]["rad"]
+
+
+def test_a_loop_that_never_sees_both_jaws_reports_it_in_strict_json(capsys):
+    """large-displacement starts 70 deg off the normal: on images a jaw does not cross the plane,
+    so the tracker has nothing to seed and the loop holds still; the summary says why, and
+    ``--json`` stays strict JSON (null, not Infinity, for what was never measured)."""
+    args = ["servo", "instrument", "--scenario", "large-displacement", "--source", "images", "--steps", "3",
+            "--no-progress"]
+    assert main(args) == 0
+    line = capsys.readouterr().out
+    assert "NOT converged" in line and "final error not measured" in line and "delta never measured" in line
+    assert "held still: a jaw is not in the first image" in line
+    assert main(args + ["--json"]) == 0
+
+    def refuse(name):
+        raise AssertionError(f"not strict JSON: {name}")
+
+    res = json.loads(capsys.readouterr().out, parse_constant=refuse)
+    assert res["final_error"]["mm"] is None and res["band"]["mm"] is None and res["tracking"] is None
+    assert not res["converged"] and res["lost_frames"] == 3
+
+
 def test_instrument_scenario_errors_name_the_file_and_field(tmp_path):
     from pipeline.servo_instrument import INSTRUMENT_SCENARIO_DIR
 
