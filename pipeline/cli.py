@@ -210,9 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--accel", type=float, default=None, metavar="PX",
                    help="process noise of the constant-velocity Kalman filter: white acceleration in px per "
                         "frame^2 (default 1.0); raise it for fast motion such as a beating heart at a high zoom")
-    p.add_argument("--metal", action="store_true",
+    p.add_argument("--metal", action=argparse.BooleanOptionalAction, default=None,
                    help="the points are metal echoes (instrument jaws): a reverberation tail's first echo is "
-                        "located by its leading edge, which the tail does not pull down the beam")
+                        "located by its leading edge, which the tail does not pull down the beam (default: on "
+                        "for a usvs sequence whose reflectors are metal, off for any other input)")
     _add_output_options(p)
 
     p = sub.add_parser("view", help="open a Rerun recording (native viewer, web viewer, or a headless screenshot)",
@@ -560,6 +561,15 @@ def _parse_seeds(seeds, n_points):
     return pts
 
 
+def _metal_echoes(flag: bool | None, src) -> bool:
+    """``--metal`` / ``--no-metal`` as given; unset: whether a usvs sequence's reflectors are metal
+    (its render parameters say so), else off."""
+    if flag is not None:
+        return flag
+    header = src.header or {}
+    return any(r.get("metal") for r in header.get("parameters", {}).get("reflectors", []))
+
+
 def _cmd_track(args) -> int:
     from .detect import DetectorConfig
     from .recording import Recorder
@@ -578,7 +588,8 @@ def _cmd_track(args) -> int:
     motion = {} if args.accel is None else {"accel_std_px": args.accel}
     tracker = Tracker(TrackerConfig(n_points=args.points, kalman=not args.no_kalman, **motion),
                       seeds=_parse_seeds(args.seed, args.points))
-    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=args.metal)
+    metal = _metal_echoes(args.metal, src)
+    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal)
     writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence")
     recorder = Recorder(args.rrd) if args.rrd else None
     try:
@@ -592,7 +603,7 @@ def _cmd_track(args) -> int:
     out = {"input": str(args.input), "kind": src.kind, "frames": res.frames, "missing_frames": res.missing,
            "points": args.points, "states": {f"p{k}": v for k, v in sorted(res.states.items())},
            "fps": round(res.frames / res.track_seconds, 1) if res.track_seconds > 0 else None,
-           "out": str(args.out), "rrd": args.rrd, "skipped": res.errors[:20]}
+           "metal_echoes": metal, "out": str(args.out), "rrd": args.rrd, "skipped": res.errors[:20]}
     if src.kind == "usvs-sequence":
         out |= {"rmse_px": float(np.sqrt(np.mean(errs**2))) if errs.size else None,
                 "p95_px": float(np.percentile(errs, 95)) if errs.size else None,
@@ -601,7 +612,8 @@ def _cmd_track(args) -> int:
         print(json_text(out))
     else:
         conf = ", ".join(f"p{k}: {v.get('confirmed', 0)}/{res.frames} confirmed" for k, v in sorted(res.states.items()))
-        line = f"tracked {res.frames} frames ({src.kind}) at {out['fps']} frames/s: {conf}; rows in {args.out}"
+        line = (f"tracked {res.frames} frames ({src.kind}{', metal echoes' if metal else ''}) at {out['fps']} "
+                f"frames/s: {conf}; rows in {args.out}")
         if res.missing:
             line += f"; {res.missing} frames skipped (first: {res.errors[0]})"
         if out.get("rmse_px") is not None:

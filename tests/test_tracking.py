@@ -226,17 +226,19 @@ def test_track_rendered_strings_end_to_end(tmp_path, capsys):
 
 def test_track_rendered_jaws_with_the_metal_option(tmp_path, capsys):
     """The instrument scene (jaws with comet tails in heart-wall tissue) end to end: with --metal the
-    tracked points sit on the proximal echoes."""
+    tracked points sit on the proximal echoes; a usvs sequence of metal jaws turns it on by itself."""
     seq = tmp_path / "jaws"
     assert main(["render", "--scene", "instrument", "--frames", "30", "--out", str(seq), "--no-progress"]) == 0
     capsys.readouterr()
-    rmse = {}
-    for flag in (["--metal"], []):
-        assert main(["track", str(seq), "--out", str(tmp_path / "j.csv"), "--json", "--no-progress", *flag]) == 0
+    rmse, used = {}, {}
+    for flag in ("--metal", "--no-metal", None):
+        args = ["track", str(seq), "--out", str(tmp_path / "j.csv"), "--json", "--no-progress"]
+        assert main(args + ([flag] if flag else [])) == 0
         res = json.loads(capsys.readouterr().out)
         assert res["id_switches"] == 0
-        rmse[bool(flag)] = res["rmse_px"]
-    assert rmse[True] < 0.5 and rmse[True] < rmse[False]
+        rmse[flag], used[flag] = res["rmse_px"], res["metal_echoes"]
+    assert used == {"--metal": True, "--no-metal": False, None: True}
+    assert rmse["--metal"] < 0.5 and rmse["--metal"] < rmse["--no-metal"] and rmse[None] == rmse["--metal"]
     # the heart moves the jaws faster than the default process noise allows: --accel lets it
     coasting = {}
     for accel in ("1.0", "2.0"):
