@@ -35,6 +35,26 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _nonnegative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (v > 0 and np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return v
+
+
 def _add_output_options(p: argparse.ArgumentParser, progress: bool = True):
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     if progress:
@@ -55,7 +75,7 @@ def _add_scene_options(p: argparse.ArgumentParser, default_scene: str = "strings
     p.add_argument("--motion", choices=("static", "path", "periodic"), default=None,
                    help="override the probe motion: static pose, the scenario's scripted path, or periodic "
                         "beating-heart-like motion")
-    p.add_argument("--seed", type=int, default=None, help="seed of the scatterer field and noise (default: scenario's)")
+    p.add_argument("--seed", type=_nonnegative_int, default=None, help="seed of the scatterer field and noise (default: scenario's)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--connect", default=None, metavar="URL",
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
-    q.add_argument("--seed", type=int, default=None, help=_RENDER_SEED_HELP)
+    q.add_argument("--seed", type=_nonnegative_int, default=None, help=_RENDER_SEED_HELP)
     _add_output_options(q)
 
     q = ssub.add_parser("instrument", help="instrument guidance through a trocar (Vitrani et al. 2007) with a UR5",
@@ -130,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--steps", type=_positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
-    q.add_argument("--seed", type=int, default=None, help="--source images: " + _RENDER_SEED_HELP)
+    q.add_argument("--seed", type=_nonnegative_int, default=None, help="--source images: " + _RENDER_SEED_HELP)
     _add_output_options(q)
 
     p = sub.add_parser("analyse", help="analyses of the control laws",
@@ -168,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="--features ideal: Gaussian noise on the crossings, px (default: the scenario's)")
     p.add_argument("--pose-noise", default="0,0", metavar="MM,DEG",
                    help="Gaussian noise on each recorded end-effector pose: translation mm, rotation deg (default 0,0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the plan, scatterers and noise (default 0)")
+    p.add_argument("--seed", type=_nonnegative_int, default=0, help="seed of the plan, scatterers and noise (default 0)")
     p.add_argument("--trials", type=_positive_int, default=1,
                    help="Monte-Carlo: this many runs over seeds seed, seed+1, ...; reports mean and 95th percentile")
     p.add_argument("--max-steps", type=_positive_int, default=600, help="iterations allowed per plan entry (default 600)")
@@ -205,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an unreadable or mismatched frame stops the run (default) or becomes rows with state "
                         "'missing'")
     p.add_argument("--no-kalman", action="store_true", help="report the raw associated detections (no smoothing)")
-    p.add_argument("--grain", type=float, nargs=2, default=None, metavar=("SX", "SY"),
+    p.add_argument("--grain", type=_positive_float, nargs=2, default=None, metavar=("SX", "SY"),
                    help="speckle grain sigma in pixels (default: estimated from the first frame)")
     p.add_argument("--accel", type=float, default=None, metavar="PX",
                    help="process noise of the constant-velocity Kalman filter: white acceleration in px per "

@@ -134,6 +134,16 @@ class Tracker:
                 raise ValueError(f"tracker seeds: need {config.n_points} finite (x, y) pairs, got {s.tolist()}")
             self._seeds = s
 
+    def check_seeds(self, shape: tuple, where: str):
+        """Refuse seeds outside an image of ``shape`` (rows, cols), naming the seed and ``where``
+        (the first frame): such a point could never be found and the run would track nothing."""
+        if self._seeds is None:
+            return
+        h, w = shape[:2]
+        for x, y in self._seeds:
+            if not (0.0 <= x < w and 0.0 <= y < h):
+                raise ValueError(f"seed {x:g},{y:g}: outside the {w} x {h} image ({where})")
+
     # --- helpers ------------------------------------------------------------------------------
     def _r(self, det: Detection) -> np.ndarray:
         r = np.array(det.cov, dtype=np.float64)

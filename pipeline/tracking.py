@@ -112,6 +112,8 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             est = [PointEstimate(i, "missing", float("nan"), float("nan"), np.full((2, 2), np.nan), None) for i in range(n)]
         else:
             t1 = time.perf_counter()
+            if not res.frames - res.missing:  # the first image
+                tracker.check_seeds(fr.image.shape, f"frame {fr.index}: {fr.name}")
             if grain is None:
                 grain = estimate_grain_px(fr.image)
             dets = detect_blobs(fr.image, detector, grain, tracker.search_regions())

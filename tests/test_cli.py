@@ -75,6 +75,13 @@ def test_bad_scenario_file_gives_one_line_error(tmp_path, capsys):
     assert "nosuchscene" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("cmd", [["render", "--out", "o"], ["servo", "probe"], ["servo", "instrument"], ["calibrate"]])
+def test_a_negative_seed_is_refused_before_anything_runs(cmd, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(cmd + ["--seed", "-1", "--no-progress"])
+    assert exc.value.code == 2 and "argument --seed: must be >= 0, got -1" in capsys.readouterr().err
+
+
 def test_bad_value_in_scenario_names_the_field(tmp_path, capsys):
     bad = tmp_path / "neg.toml"
     bad.write_text("[probe]\ncenter_frequency_hz = -3\n[strings]\n")

@@ -248,6 +248,13 @@ def test_track_rendered_jaws_with_the_metal_option(tmp_path, capsys):
     assert coasting["2.0"] < coasting["1.0"]
     assert main(["track", str(seq), "--out", str(out), "--no-progress", "--accel", "0"]) == 2
     assert "--accel: must be > 0" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse refuses a zero grain before anything runs
+        main(["track", str(seq), "--out", str(out), "--no-progress", "--grain", "0", "1"])
+    assert "--grain: must be a finite number > 0, got 0" in capsys.readouterr().err
+    for grain in ([], ["--grain", "2", "1"]):  # a seed no frame can hold: one line naming it, nothing tracked
+        args = ["track", str(seq), "--out", str(out), "--no-progress", "--seed", "900,100", "--seed", "300,200"]
+        assert main(args + grain) == 2
+        assert "seed 900,100: outside the 720 x 576 image (frame 0: frame_000000.png)" in capsys.readouterr().err
 
 
 def test_track_folder_with_a_corrupt_frame(tmp_path, capsys):
