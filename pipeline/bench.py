@@ -112,6 +112,9 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         "fps": 1.0 / med,
         "ms_per_frame": 1e3 * med,
         "ms_per_frame_p95": 1e3 * float(np.percentile(times, 95)),
+        # the fastest frame: what the code does when the shared host leaves it alone (the median,
+        # the figure the target is set on, moves with the host's load on caches and memory)
+        "ms_per_frame_min": 1e3 * float(times.min()),
         "stage_ms_per_frame": stage_ms,  # mean wall time of each stage (render.bmode.STAGES)
         "target_fps": RENDER_TARGET_FPS,
         "ratio_to_target": (1.0 / med) / RENDER_TARGET_FPS,

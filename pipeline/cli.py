@@ -753,7 +753,8 @@ def _cmd_bench(args) -> int:
     else:
         print(f"render bench ({res['image_size'][0]}x{res['image_size'][1]}, {res['scene']}, "
               f"{res['threads']} threads): {res['fps']:.1f} frames/s median "
-              f"({res['ms_per_frame']:.2f} ms/frame, p95 {res['ms_per_frame_p95']:.2f} ms), "
+              f"({res['ms_per_frame']:.2f} ms/frame, fastest {res['ms_per_frame_min']:.2f}, p95 "
+              f"{res['ms_per_frame_p95']:.2f} ms), "
               f"target {res['target_fps']} -> ratio {res['ratio_to_target']:.2f}; speckle SNR "
               f"{res['speckle_snr']:.3f} (Rayleigh 1.913); speckle shift under a (7, 5) px probe motion "
               f"({res['speckle_shift_px'][0]:.2f}, {res['speckle_shift_px'][1]:.2f}) px (tissue: (-7, -5)); "

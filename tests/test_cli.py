@@ -107,6 +107,7 @@ def test_demo_and_bench_json(tmp_path, capsys):
     assert res["steps"] == 5 and res["features"] == "images" and rrd.exists()
     assert main(["bench", "render", "--frames", "5", "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
+    assert res["ms_per_frame_min"] <= res["ms_per_frame"] <= res["ms_per_frame_p95"]
     for key in ("fps", "ms_per_frame", "speckle_snr", "image_size", "ratio_to_target", "memory_growth_mb"):
         assert key in res
     assert res["image_size"] == [720, 576] and res["fps"] > 0
