@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-kalman", action="store_true", help="report the raw associated detections (no smoothing)")
     p.add_argument("--grain", type=_positive_float, nargs=2, default=None, metavar=("SX", "SY"),
                    help="speckle grain sigma in pixels (default: estimated from the first frame)")
-    p.add_argument("--accel", type=float, default=None, metavar="PX",
+    p.add_argument("--accel", type=_positive_float, default=None, metavar="PX",
                    help="process noise of the constant-velocity Kalman filter: white acceleration in px per "
                         "frame^2 (default 1.0); raise it for fast motion such as a beating heart at a high zoom")
     p.add_argument("--metal", action=argparse.BooleanOptionalAction, default=None,
@@ -603,8 +603,6 @@ def _cmd_track(args) -> int:
         if len(args.pixel_size) > 2 or any(not v > 0 for v in args.pixel_size):
             raise ValueError(f"--pixel-size: one or two positive numbers (mm), got {args.pixel_size}")
         pixel = (args.pixel_size[0], args.pixel_size[-1])
-    if args.accel is not None and not args.accel > 0:
-        raise ValueError(f"--accel: must be > 0 px/frame^2, got {args.accel}")
     motion = {} if args.accel is None else {"accel_std_px": args.accel}
     tracker = Tracker(TrackerConfig(n_points=args.points, kalman=not args.no_kalman, **motion),
                       seeds=_parse_seeds(args.seed, args.points))

@@ -246,11 +246,10 @@ def test_track_rendered_jaws_with_the_metal_option(tmp_path, capsys):
         assert main(["track", str(seq), "--out", str(out), "--no-progress", "--metal", "--accel", accel]) == 0
         coasting[accel] = sum(r["state"] in ("coasting", "lost") for r in _rows(out))
     assert coasting["2.0"] < coasting["1.0"]
-    assert main(["track", str(seq), "--out", str(out), "--no-progress", "--accel", "0"]) == 2
-    assert "--accel: must be > 0" in capsys.readouterr().err
-    with pytest.raises(SystemExit):  # argparse refuses a zero grain before anything runs
-        main(["track", str(seq), "--out", str(out), "--no-progress", "--grain", "0", "1"])
-    assert "--grain: must be a finite number > 0, got 0" in capsys.readouterr().err
+    for option in (["--accel", "0"], ["--grain", "0", "1"]):  # argparse refuses them before anything runs
+        with pytest.raises(SystemExit):
+            main(["track", str(seq), "--out", str(out), "--no-progress", *option])
+        assert f"argument {option[0]}: must be a finite number > 0, got 0" in capsys.readouterr().err
     for grain in ([], ["--grain", "2", "1"]):  # a seed no frame can hold: one line naming it, nothing tracked
         args = ["track", str(seq), "--out", str(out), "--no-progress", "--seed", "900,100", "--seed", "300,200"]
         assert main(args + grain) == 2
