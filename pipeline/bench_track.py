@@ -22,8 +22,8 @@ from render import Line, Probe, Renderer, Scene, tissue
 from render.scene import Reflector
 
 from .bench import CpuSteal
-from .jsonout import json_text
 from .detect import DetectorConfig, detect_blobs, estimate_grain_px
+from .jsonout import json_text
 from .track import Tracker, TrackerConfig
 
 __all__ = ["Condition", "CONDITIONS", "bench_track", "MATCH_PX"]

@@ -112,7 +112,7 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             est = [PointEstimate(i, "missing", float("nan"), float("nan"), np.full((2, 2), np.nan), None) for i in range(n)]
         else:
             t1 = time.perf_counter()
-            if not res.frames - res.missing:  # the first image
+            if res.frames == res.missing:  # the first image (only missing frames before it)
                 tracker.check_seeds(fr.image.shape, f"frame {fr.index}: {fr.name}")
             if grain is None:
                 grain = estimate_grain_px(fr.image)
