@@ -216,6 +216,7 @@ class InstrumentStep:
     frame: object = None
     target_s1: np.ndarray | None = None  # the target as s1 (the two target points), for plots
     lost: bool = False  # this frame's tracked points could not be servoed on (images)
+    M_true: np.ndarray | None = None  # (2, 3) the true jaw echoes in F_P (images; NaN where not seen)
 
 
 class InstrumentServo:
@@ -285,9 +286,11 @@ class InstrumentServo:
         s_px = np.array([[e.x, e.y] for e in est])
         states = tuple(e.state for e in est)
         reason = hold_reason(states, self.coasting, COAST_FRAMES, merged_ok=False, name="jaw")
-        xy = metric_from_pixel(s_px, self.probe.center_px, self.probe.pixel_size_m)
-        M = np.column_stack([xy, np.zeros(2)])
-        return M, s_px, truth, states, frame, reason
+        return self._in_plane(s_px), s_px, truth, states, frame, reason
+
+    def _in_plane(self, px: np.ndarray) -> np.ndarray:
+        """(2, 3) points of the image plane in F_P (m) at pixels ``px`` (2, 2) (eq. 6)."""
+        return np.column_stack([metric_from_pixel(px, self.probe.center_px, self.probe.pixel_size_m), np.zeros(2)])
 
     def instrument_pose(self, wMp: pin.SE3 | None = None) -> tuple[pin.SE3, InstrumentPose]:
         """The instrument in F_0 and in the probe frame (its shaft point nearest T as 'T')."""
@@ -358,7 +361,8 @@ class InstrumentServo:
         joints = np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
                            for j in range(self.robot.model.njoints)] + [wMi.translation])
         return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi, joints,
-                              wMp, s_px, truth, states, frame, sc.target(k)["s1"], lost)
+                              wMp, s_px, truth, states, frame, sc.target(k)["s1"], lost,
+                              None if truth is None else self._in_plane(truth))
 
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
@@ -398,12 +402,11 @@ def _id_switches(recs) -> int:
     return switches
 
 
-def _true_features(r: InstrumentStep, probe, fs: str) -> np.ndarray | None:
-    """The features of a step's true jaw echoes (``true_px``), or None when a jaw is not seen."""
-    if r.true_px is None or not np.all(np.isfinite(r.true_px)):
+def _true_features(r: InstrumentStep, fs: str) -> np.ndarray | None:
+    """The features of a step's true jaw echoes, or None when a jaw is not seen."""
+    if r.M_true is None or not np.all(np.isfinite(r.M_true)):
         return None
-    xy = metric_from_pixel(r.true_px, probe.center_px, probe.pixel_size_m)
-    return features(np.column_stack([xy, np.zeros(2)]), fs)
+    return features(r.M_true, fs)
 
 
 def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
@@ -435,7 +438,7 @@ def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
     allow_mm, allow_rad = sc.converge_m * 1e3, sc.converge_rad
     tracking = band_true = None
     if source == "images":
-        pairs = [(r, _true_features(r, loop.probe, fs)) for r in tail if np.all(np.isfinite(r.s))]
+        pairs = [(r, _true_features(r, fs)) for r in tail if np.all(np.isfinite(r.s))]
         pairs = [(r, st) for r, st in pairs if st is not None]
         if pairs:
             diff = np.array([feature_error(r.s, st, fs) for r, st in pairs])  # tracked - true

@@ -21,8 +21,9 @@ def _pyplot():
 
 
 def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
-    """Image trajectories of M1, M2 with the targets (Figs. 4, 5 style), the feature errors and
-    delta over time, and the fulcrum error over time (Fig. 7 style)."""
+    """Image trajectories of M1, M2 with the targets (Figs. 4, 5 style; on images the true echoes
+    dotted beside the tracked points), the feature errors and delta over time, and the fulcrum
+    error over time (Fig. 7 style)."""
     plt = _pyplot()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -32,10 +33,14 @@ def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
     t = np.array([r.k for r in records])
     out = []
     fig, ax = plt.subplots(figsize=(6, 6))
+    true = np.array([r.M_true[:, :2] * 1e3 if r.M_true is not None else np.full((2, 2), np.nan) for r in records])
+    tracked = summary["source"] == "images"
     for i, c in enumerate(("tab:red", "tab:blue")):
-        ax.plot(M[:, i, 0], M[:, i, 1], color=c, label=f"M{i + 1}")
+        ax.plot(M[:, i, 0], M[:, i, 1], color=c, label=f"M{i + 1}" + (" tracked" if tracked else ""))
         ax.plot(M[0, i, 0], M[0, i, 1], "o", color=c)
         ax.plot(M[-1, i, 0], M[-1, i, 1], "x", color=c, ms=10)
+        if np.isfinite(true[:, i]).any():  # on images: where the jaws' echoes really were
+            ax.plot(true[:, i, 0], true[:, i, 1], color=c, ls=":", lw=1.0, label=f"M{i + 1} true echo")
     for j, (x, y) in enumerate(np.unique(np.round(tgt.reshape(-1, 2), 6), axis=0)):
         ax.plot(x, y, "g+", ms=14, mew=2, label="targets" if j == 0 else None)
     ax.set_xlabel("x (mm, F_P)")

@@ -239,7 +239,7 @@ def test_rotate180_s2_on_images_keeps_both_jaws():
     assert res["final_error"]["mm"] < 0.1 and res["final_error"]["rad"] < 0.02
 
 
-def test_on_images_the_band_criterion_allows_the_trackers_own_jitter():
+def test_on_images_the_band_criterion_allows_the_trackers_own_jitter(tmp_path):
     """rotate180 on the render seed 3's speckle: the loop holds the tracked error within the
     tracker's jitter (the 0.05 mm of exact crossings cannot be met by a measured error that
     jitters by more), so converged is judged on ``converge + jitter``; the true echoes settle at
@@ -247,7 +247,7 @@ def test_on_images_the_band_criterion_allows_the_trackers_own_jitter():
     import dataclasses
 
     sc = dataclasses.replace(load_instrument_scenario("rotate180"), render_seed=3)
-    res, _ = run_instrument_servo(sc, "s2", source="images")
+    res, recs = run_instrument_servo(sc, "s2", source="images")
     tr, band, allowed = res["tracking"], res["band"], res["band_allowed"]
     assert band["mm"] > sc.converge_m * 1e3  # the bare criterion would call it not converged
     assert allowed["mm"] == pytest.approx(sc.converge_m * 1e3 + tr["jitter_mm"])
@@ -256,6 +256,15 @@ def test_on_images_the_band_criterion_allows_the_trackers_own_jitter():
     assert 0.02 < tr["jitter_mm"] < 0.2 and tr["over_steps"] == band["over_last_steps"]
     # the measured error is the jitter; the true echoes stay at the bias (within the jitter)
     assert abs(res["band_true"]["mm"] - tr["bias_mm"]) < tr["jitter_mm"]
+    # the true echoes in F_P (eq. 6 on their pixels), plotted dotted beside the tracked points
+    probe = sc.render_scenario().probe
+    from control.features import pixel_from_metric
+
+    px = pixel_from_metric(recs[-1].M_true[:, :2], probe.center_px, probe.pixel_size_m)
+    assert np.allclose(px, recs[-1].true_px, atol=1e-9) and np.all(recs[-1].M_true[:, 2] == 0.0)
+    from pipeline.servo_plots import write_instrument_plots
+
+    assert all(p.stat().st_size > 10000 for p in write_instrument_plots(tmp_path, recs, res))
     mid, _ = run_instrument_servo(sc, "s2", source="images", steps=200)
     assert not mid["converged"] and mid["band"]["rad"] > 2 * mid["band_allowed"]["rad"]
 
