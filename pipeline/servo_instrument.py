@@ -27,8 +27,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from control import Robot, integration_rate
-from control import metric_from_pixel
+from control import Robot, integration_rate, metric_from_pixel
 from control.instrument import (InstrumentPose, control_law, crossings, feature_error, features, fulcrum_error,
                                 gain_adaptation, jacobian_simplified, rotation_R, rotation_zxy, trocar_twist)
 from render import Renderer, load_scenario, pose_from_rxyz_deg
