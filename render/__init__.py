@@ -2,15 +2,15 @@
 
 It knows nothing of tracking or control; every frame comes with its ground truth.
 """
-from .geometry import (Crossing, Line, intersect_line_plane, metric_from_pixel, pixel_from_metric,
+from usvs.render.geometry import (Crossing, Line, intersect_line_plane, metric_from_pixel, pixel_from_metric,
                        pose_from_rxyz_deg, rotation_from_rxyz_deg, rotation_from_zxy_deg,
                        rxyz_deg_from_rotation)
-from .probe import Probe
-from .scene import (Instrument, Medium, PlaneReflector, Reflector, Region, Scene, instrument_scene,
+from usvs.render.probe import Probe
+from usvs.render.scene import (Instrument, Medium, PlaneReflector, Reflector, Region, Scene, instrument_scene,
                     string_phantom, tissue, water)
-from .bmode import Frame, Renderer, TruthPoint
-from .motion import Motion
-from .presets import Scenario, builtin_scenarios, load_scenario
+from usvs.render.bmode import Frame, Renderer, TruthPoint
+from usvs.render.motion import Motion
+from usvs.render.presets import Scenario, builtin_scenarios, load_scenario
 
 __all__ = [
     "Crossing", "Line", "intersect_line_plane", "metric_from_pixel", "pixel_from_metric",

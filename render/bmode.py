@@ -3,13 +3,13 @@
 One frame (``Renderer.render``):
 1. every scatterer of the elevation slab is splatted, with its elevation weight and carrier phase,
    onto the *beam grid* (rows: range, columns: beam lines) sampled at the PSF's Nyquist rate, not
-   at the output pixel size (``render.speckle``);
+   at the output pixel size (``usvs.render.speckle``);
 2. the in-plane PSF is applied by separable Gaussian filtering (``psf_filter``) to the complex echo, the
    local scatterer energy with the squared kernel, and the speckle is normalised by it (fully
    developed at any scatterer density);
 3. the echo is resampled to the output pixels (bilinear; scan conversion for a convex probe);
    strings, jaws and the tank floor are added there through the same Gaussian PSF, evaluated at
-   each pixel (``render.imaging.add_point_echoes``), with comet tails and acoustic shadows;
+   each pixel (``usvs.render.imaging.add_point_echoes``), with comet tails and acoustic shadows;
 4. attenuation, electronic noise and time-gain compensation per pixel, envelope ``|echo|``, log
    compression over ``dynamic_range_db`` by table, 8-bit output.
 The ground truth (true sub-pixel crossing of every line with the plane, Krupa & Chaumette 2006
@@ -24,12 +24,12 @@ import numba as nb
 import numpy as np
 import pinocchio as pin
 
-from .geometry import intersect_lines_plane, pixel_from_metric
-from .probe import FWHM_PER_SIGMA, Probe
-from .scene import Reflector, Scene
-from .imaging import (add_point_echoes, beam_direction, echo_box, echo_windows, form_bmode, form_bmode_linear,
+from usvs.render.geometry import intersect_lines_plane, pixel_from_metric
+from usvs.render.probe import FWHM_PER_SIGMA, Probe
+from usvs.render.scene import Reflector, Scene
+from usvs.render.imaging import (add_point_echoes, beam_direction, echo_box, echo_windows, form_bmode, form_bmode_linear,
                       line_echo_points, log_table, mean_range_phase, psf_filter)
-from .speckle import slab_cells, splat_scatterers
+from usvs.render.speckle import slab_cells, splat_scatterers
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
@@ -101,7 +101,7 @@ def _gaussian_kernel(sigma_samples: float) -> np.ndarray:
 
 
 class Renderer:
-    """Speckle-based B-mode renderer of a :class:`~render.scene.Scene` seen by a :class:`~render.probe.Probe`.
+    """Speckle-based B-mode renderer of a :class:`~usvs.render.scene.Scene` seen by a :class:`~usvs.render.probe.Probe`.
 
     ``n_threads``: threads of the scatterer kernel (default: numba's thread count).
     The same ``(wMs, frame_index)`` always gives the same frame; ``frame_index`` only seeds the
@@ -303,7 +303,7 @@ class Renderer:
         self._line_params = self._reflector_line_params()
 
     def _reflector_line_params(self) -> tuple:
-        """The scene's lines as arrays for :func:`~render.imaging.line_echo_points` (the echo
+        """The scene's lines as arrays for :func:`~usvs.render.imaging.line_echo_points` (the echo
         amplitude factor ``10^(dB/20)`` without the tissue level, calibrated later)."""
         refls = self.scene.reflectors
         return (np.array([r.line.point for r in refls], dtype=np.float64).reshape(-1, 3),
@@ -423,20 +423,20 @@ class Renderer:
         return (u - self.grid_origin[0]) / self.grid_step[0], (v - self.grid_origin[1]) / self.grid_step[1]
 
     def _beam_direction(self, xs, ys):
-        """Unit beam directions at probe-plane points (:func:`~render.imaging.beam_direction`)."""
+        """Unit beam directions at probe-plane points (:func:`~usvs.render.imaging.beam_direction`)."""
         return beam_direction(np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64),
                               self.probe.geometry == "linear", self.probe.apex_y_m)
 
     def _reflector_points(self, R, t):
         """All reflector echo points of the frame: probe-frame x, y (m), real amplitudes, carrier
         phases (rad), and each point's comet tail down the beam (count, spacing (m), amplitude
-        ratio per echo).  Lines (strings, jaws): :func:`~render.imaging.line_echo_points`; with a
+        ratio per echo).  Lines (strings, jaws): :func:`~usvs.render.imaging.line_echo_points`; with a
         linear array the beam runs down the columns and the tails are left to the echo kernel,
         otherwise they are expanded into points (count 0).  Planes (a tank floor):
         :meth:`_plane_samples`.
 
         Phase: each reflector's echo carries the carrier phase ``-2 k r`` of its echo's mean range
-        ``r``, as a scatterer there does (``render.speckle``): a world-fixed echo then keeps its
+        ``r``, as a scatterer there does (``usvs.render.speckle``): a world-fixed echo then keeps its
         interference with the world-fixed speckle as the probe moves, instead of beating with it
         every half wavelength of axial motion.  One phase per reflector: its elevation samples
         are summed as an envelope (the beam's elevation wavefront is not modelled)."""
@@ -462,7 +462,7 @@ class Renderer:
                 np.concatenate(tails))
 
     def _carrier_phase(self, xs, ys, amps) -> float:
-        """Carrier phase ``-2 k r`` (rad) of echo points (:func:`~render.imaging.mean_range_phase`)."""
+        """Carrier phase ``-2 k r`` (rad) of echo points (:func:`~usvs.render.imaging.mean_range_phase`)."""
         return float(mean_range_phase(np.asarray(xs, np.float64), np.asarray(ys, np.float64),
                                       np.asarray(amps, np.float64), self.probe.geometry == "linear",
                                       self.probe.apex_y_m, self.two_k))

@@ -142,7 +142,7 @@ def echo_box(px, py, half, tail_n, tail_px, h, w, box):
 def mean_range_phase(xs, ys, amps, linear, apex_y_m, two_k):
     """Carrier phase ``-2 k r`` (rad) of echo points at probe-frame ``xs, ys`` (m): ``r`` their
     amplitude-weighted mean range (``y`` from the transducer for a linear array, the distance from
-    the apex for a convex one: as the scatterers' phase in ``render.speckle``)."""
+    the apex for a convex one: as the scatterers' phase in ``usvs.render.speckle``)."""
     wsum = 0.0
     wr = 0.0
     rsum = 0.0

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pinocchio as pin
 
-from .geometry import Line, pose_from_rxyz_deg, rotation_from_zxy_deg
-from .motion import Motion
-from .probe import Probe
-from .scene import Instrument, Medium, Region, Scene, instrument_scene, string_phantom
+from usvs.render.geometry import Line, pose_from_rxyz_deg, rotation_from_zxy_deg
+from usvs.render.motion import Motion
+from usvs.render.probe import Probe
+from usvs.render.scene import Instrument, Medium, Region, Scene, instrument_scene, string_phantom
 
 __all__ = ["Scenario", "load_scenario", "builtin_scenarios", "take_fields", "SCENE_DIR"]
 

@@ -1,7 +1,7 @@
 """What the probe looks at: media (water tank, tissue), strings, planes and the two-jaw instrument.
 
 Everything here is in the world frame F_0 (metres).  A scene is a medium plus a list of reflectors;
-the renderer (``render.bmode``) images them through one point-spread function.
+the renderer (``usvs.render.bmode``) images them through one point-spread function.
 """
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Line, check_vector
+from usvs.render.geometry import Line, check_vector
 
 __all__ = ["Region", "Medium", "Reflector", "PlaneReflector", "Scene", "water", "tissue",
            "string_phantom", "Instrument", "instrument_scene"]

@@ -10,7 +10,7 @@ of the image plane are visited.
 Each scatterer is weighted by the two-way elevation beam profile ``exp(-z_s^2 / (2 sigma_el^2))``,
 rotated by its carrier phase ``exp(-2j k r)`` (k = 2 pi f0 / c, r its range from the transducer) and
 splatted bilinearly onto the beam grid (rows: range samples, columns: beam lines).  The in-plane
-point-spread function is applied afterwards by separable filtering (see ``render.bmode``).
+point-spread function is applied afterwards by separable filtering (see ``usvs.render.bmode``).
 A second, real channel accumulates ``w^2`` (the conditional variance of the echo before filtering),
 used to normalise the local scatterer-density fluctuations so that the speckle is fully developed.
 """

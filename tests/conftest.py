@@ -1,7 +1,10 @@
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from render import Medium, Probe, Renderer, Scene, pose_from_rxyz_deg
+from usvs.render import Medium, Probe, Renderer, Scene, pose_from_rxyz_deg
 
 
 def autocov_fwhm(signal_2d: np.ndarray, axis: int) -> float:
@@ -28,3 +31,19 @@ def tissue_renderer():
 @pytest.fixture(scope="session")
 def paper_pose():
     return pose_from_rxyz_deg([-0.12, -0.08, 0.1], [-60, -160, 90])
+
+
+#: where the Vulkan loader looks for installable client drivers (ICD manifests)
+VULKAN_ICD_DIRS = ("/usr/share/vulkan/icd.d", "/etc/vulkan/icd.d", "/usr/local/share/vulkan/icd.d")
+
+
+def vulkan_driver_available() -> bool:
+    """True when a Vulkan driver is installed (the headless Rerun viewer needs one)."""
+    if os.environ.get("VK_ICD_FILENAMES") or os.environ.get("VK_DRIVER_FILES"):
+        return True
+    return any(Path(d).is_dir() and any(Path(d).glob("*.json")) for d in VULKAN_ICD_DIRS)
+
+
+needs_vulkan = pytest.mark.skipif(
+    not vulkan_driver_available(),
+    reason="no Vulkan driver found (the headless viewer needs one: Debian's mesa-vulkan-drivers; .ci/run installs it)")

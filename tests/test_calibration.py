@@ -6,10 +6,10 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control.calibration import image_point_in_world, plan_conditioning, solve_calibration
-from pipeline.calibrate import make_plan, run_calibration
-from pipeline.cli import main
-from pipeline.servo_probe import load_probe_scenario
+from usvs.control.calibration import image_point_in_world, plan_conditioning, solve_calibration
+from usvs.pipeline.servo.calibration import make_plan, run_calibration
+from usvs.pipeline.cli import main
+from usvs.pipeline.servo.probe import load_probe_scenario
 
 CENTER = (360.0, 288.0)
 NMS_TRUE = pin.SE3(pin.exp3(np.array([0.02, -0.03, 0.05])), np.array([0.05, 0.003, -0.002]))

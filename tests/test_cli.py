@@ -6,10 +6,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import needs_vulkan
 
-from pipeline.cli import build_parser, main
-from pipeline.sequence import iter_sequence_frames, read_sequence_header
-from render.bmode import STAGES
+from usvs.pipeline.cli import build_parser, main
+from usvs.pipeline.io.sequence import iter_sequence_frames, read_sequence_header
+from usvs.render.bmode import STAGES
 
 
 def test_help_for_every_command(capsys):
@@ -121,7 +122,7 @@ def test_demo_and_bench_json(tmp_path, capsys):
 
 
 def test_console_script_runs():
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "scenes", "--json"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "usvs.pipeline.cli", "scenes", "--json"], capture_output=True, text=True)
     assert r.returncode == 0
     listing = json.loads(r.stdout)
     assert set(listing["render"]["scenarios"]) >= {"strings", "instrument"}
@@ -129,9 +130,10 @@ def test_console_script_runs():
     assert set(listing["servo instrument"]["scenarios"]) >= {"rotate180", "large-displacement", "fulcrum", "heartbeat"}
 
 
+@needs_vulkan
 def test_view_screenshot_shows_the_run(tmp_path, capsys):
     # what a user sees on opening a recording: the layout is there and the image panel is not blank
-    from pipeline.cli import image_panel_shows_content
+    from usvs.pipeline.cli import image_panel_shows_content
 
     rrd = tmp_path / "run.rrd"
     assert main(["servo", "probe", "--steps", "30", "--rrd", str(rrd), "--no-progress"]) == 0
@@ -149,7 +151,7 @@ def test_cpu_steal_is_a_fraction_of_the_machine_time(monkeypatch):
     """The steal share comes from two readings of /proc/stat's cpu line (steal: its 8th column)."""
     import io
 
-    from pipeline import bench
+    from usvs.pipeline.bench import render as bench
 
     lines = iter(["cpu  100 0 50 800 0 0 0 50 0 0\n", "cpu  200 0 100 1500 0 0 0 200 0 0\n"])
     monkeypatch.setattr("builtins.open", lambda *a, **k: io.StringIO(next(lines)))

@@ -2,7 +2,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control import (LineRLS, ee_screw_from_probe_screw, pinv_rank, point_interaction, redundancy_law,
+from usvs.control import (LineRLS, ee_screw_from_probe_screw, pinv_rank, point_interaction, redundancy_law,
                      stacked_interaction, theta_u)
 
 

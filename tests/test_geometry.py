@@ -2,8 +2,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from render.geometry import intersect_lines_plane
-from render import (Line, intersect_line_plane, metric_from_pixel, pixel_from_metric, pose_from_rxyz_deg,
+from usvs.render.geometry import intersect_lines_plane
+from usvs.render import (Line, intersect_line_plane, metric_from_pixel, pixel_from_metric, pose_from_rxyz_deg,
                     rotation_from_rxyz_deg, rotation_from_zxy_deg, rxyz_deg_from_rotation)
 
 

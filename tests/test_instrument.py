@@ -6,11 +6,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control.instrument import (FEATURE_SETS, InstrumentPose, control_law, crossings, feature_error, features,
+from usvs.control.instrument import (FEATURE_SETS, InstrumentPose, control_law, crossings, feature_error, features,
                                 fulcrum_error, gain_adaptation, jacobian, jacobian_simplified, p1_grid, p1_property,
                                 rotation_R, rotation_zxy, trocar_twist, zxy_angles)
-from pipeline.cli import main
-from pipeline.servo_instrument import load_instrument_scenario, run_instrument_servo
+from usvs.pipeline.cli import main
+from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
 
 T = np.array([0.0, 0.0, 0.04])
 PHI = np.radians(15.0)
@@ -258,11 +258,11 @@ def test_on_images_the_band_criterion_allows_the_trackers_own_jitter(tmp_path):
     assert abs(res["band_true"]["mm"] - tr["bias_mm"]) < tr["jitter_mm"]
     # the true echoes in F_P (eq. 6 on their pixels), plotted dotted beside the tracked points
     probe = sc.render_scenario().probe
-    from control.features import pixel_from_metric
+    from usvs.control.features import pixel_from_metric
 
     px = pixel_from_metric(recs[-1].M_true[:, :2], probe.center_px, probe.pixel_size_m)
     assert np.allclose(px, recs[-1].true_px, atol=1e-9) and np.all(recs[-1].M_true[:, 2] == 0.0)
-    from pipeline.servo_plots import write_instrument_plots
+    from usvs.pipeline.io.plots import write_instrument_plots
 
     assert all(p.stat().st_size > 10000 for p in write_instrument_plots(tmp_path, recs, res))
     mid, _ = run_instrument_servo(sc, "s2", source="images", steps=200)
@@ -290,7 +290,7 @@ def test_a_loop_that_never_sees_both_jaws_reports_it_in_strict_json(capsys):
 
 
 def test_instrument_scenario_errors_name_the_file_and_field(tmp_path):
-    from pipeline.servo_instrument import INSTRUMENT_SCENARIO_DIR
+    from usvs.pipeline.servo.instrument import INSTRUMENT_SCENARIO_DIR
 
     good = (INSTRUMENT_SCENARIO_DIR / "fulcrum.toml").read_text()
     bad = tmp_path / "bad.toml"

@@ -3,11 +3,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from pipeline.detect import DetectorConfig, detect_blobs, estimate_grain_px
-from pipeline.pair_tracking import PairConfig, PairTracker
-from pipeline.pairfit import echo_covariance_px, fit_pair
-from pipeline.servo_probe import ProbeServo, load_probe_scenario
-from render.probe import FWHM_PER_SIGMA
+from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.vision.pair_tracker import PairConfig, PairTracker
+from usvs.pipeline.vision.pairfit import echo_covariance_px, fit_pair
+from usvs.pipeline.servo.probe import ProbeServo, load_probe_scenario
+from usvs.render.probe import FWHM_PER_SIGMA
 
 GREY_PER_NEPER = DetectorConfig().grey_per_neper
 

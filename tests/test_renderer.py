@@ -5,8 +5,8 @@ import pinocchio as pin
 import pytest
 from scipy import stats
 
-from render import Line, Medium, Probe, Renderer, Scene, load_scenario, string_phantom, tissue, water
-from render.scene import Reflector
+from usvs.render import Line, Medium, Probe, Renderer, Scene, load_scenario, string_phantom, tissue, water
+from usvs.render.scene import Reflector
 
 from conftest import autocov_fwhm
 
@@ -276,7 +276,7 @@ def test_cell_enumeration_keeps_every_cell_that_meets_the_slab():
     """The splat visits, per strip, the rows of cell columns clipped to the box's projection and
     each column clipped to the box: every cell whose cube meets the box must be visited (sampled
     points of random boxes, at random poses, all fall in enumerated cells)."""
-    from render.speckle import _column_coefficients, _column_ranges, _hull_segments, _row_range, slab_cells
+    from usvs.render.speckle import _column_coefficients, _column_ranges, _hull_segments, _row_range, slab_cells
 
     rng = np.random.default_rng(11)
     c = 0.0016
@@ -345,7 +345,7 @@ def test_convex_echo_window_holds_the_tilted_psf(monkeypatch):
     """A convex array's PSF is tilted by the beam angle: each echo point is imaged in a window
     holding its tilted ellipse (rendering with a window twice as wide changes no grey level by more
     than 2; the axial-only window used before changed string echoes by up to 49)."""
-    import render.bmode as bmode
+    import usvs.render.bmode as bmode
 
     sc = load_scenario("strings", geometry="convex", medium="water")
     r = Renderer(sc.probe, sc.scene)

@@ -2,7 +2,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from control import Robot, integration_rate
+from usvs.control import Robot, integration_rate
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +117,7 @@ def test_inverse_kinematics_and_unreachable_pose(robot):
 
 
 def test_probe_servo_through_the_ur5():
-    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     res, _ = run_probe_servo(load_probe_scenario("paper-1"), "ideal", robot="ur5")
     assert res["robot"] == "ur5" and res["converged"] and res["final_error_px"] <= 0.5

@@ -6,7 +6,7 @@ import pytest
 
 
 def test_paper1_ideal_reproduces_section4():
-    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     res, recs = run_probe_servo(load_probe_scenario("paper-1"), "ideal")
     assert res["converged"] and res["final_error_px"] <= 0.5
@@ -23,7 +23,7 @@ def test_paper1_ideal_reproduces_section4():
 
 
 def test_paper2_ideal_converges_with_directions_off():
-    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     res, _ = run_probe_servo(load_probe_scenario("paper-2"), "ideal")
     assert res["converged"] and res["final_error_px"] <= 1.0
@@ -36,7 +36,7 @@ def test_paper2_ideal_converges_with_directions_off():
 # lines' motion only) must still bring the true crossings to the target
 @pytest.mark.parametrize("scenario", ["paper-1", "paper-2"])
 def test_closed_loop_on_rendered_and_tracked_images(scenario, tmp_path):
-    from pipeline.cli import main
+    from usvs.pipeline.cli import main
     import json
     import contextlib
     import io
@@ -60,7 +60,7 @@ def test_closed_loop_on_rendered_and_tracked_images(scenario, tmp_path):
 
 
 def test_servo_scenario_errors_name_the_field(tmp_path):
-    from pipeline.servo_probe import load_probe_scenario
+    from usvs.pipeline.servo.probe import load_probe_scenario
 
     bad = tmp_path / "bad.toml"
     bad.write_text('render = "strings"\n[task]\ngain = -1\n')
@@ -82,7 +82,7 @@ def test_servo_scenario_errors_name_the_field(tmp_path):
 def test_robot_is_drawn_in_the_recording(tmp_path):
     from rerun.chunk import RrdReader
 
-    from pipeline.cli import main
+    from usvs.pipeline.cli import main
 
     rrd = tmp_path / "ur5.rrd"
     assert main(["servo", "probe", "--robot", "ur5", "--features", "ideal", "--steps", "20", "--rrd", str(rrd),
@@ -94,7 +94,7 @@ def test_robot_is_drawn_in_the_recording(tmp_path):
 
 
 def test_user_scenario_with_feature_noise(tmp_path):
-    from pipeline.servo_probe import SCENARIO_DIR, load_probe_scenario, run_probe_servo
+    from usvs.pipeline.servo.probe import SCENARIO_DIR, load_probe_scenario, run_probe_servo
 
     text = (SCENARIO_DIR / "paper-1.toml").read_text()
     assert "feature_noise_px = 0.0" in text and "noise_seed = 0" in text
@@ -112,7 +112,7 @@ def test_user_scenario_with_feature_noise(tmp_path):
 def test_plots_write_the_papers_figures(tmp_path, capsys):
     import cv2
 
-    from pipeline.cli import main
+    from usvs.pipeline.cli import main
 
     assert main(["servo", "probe", "--features", "ideal", "--steps", "120", "--plots", str(tmp_path), "--json",
                  "--no-progress"]) == 0
@@ -131,8 +131,8 @@ def test_seed_renders_another_speckle_realisation(capsys):
     strings; the loops report the seed they rendered with."""
     import dataclasses
 
-    from pipeline.cli import main
-    from pipeline.servo_probe import ProbeServo, load_probe_scenario
+    from usvs.pipeline.cli import main
+    from usvs.pipeline.servo.probe import ProbeServo, load_probe_scenario
 
     sc = load_probe_scenario("paper-1")
     frames = {}
@@ -156,7 +156,7 @@ def test_a_faint_echo_at_the_join_is_fitted_again_after_the_prediction_drifts():
     (32 px final error, 60 identity switches)."""
     import dataclasses
 
-    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     sc = dataclasses.replace(load_probe_scenario("paper-2"), render_seed=8)
     res, _ = run_probe_servo(sc, "images")

@@ -1,9 +1,9 @@
 """Long runs (``pytest -m slow``): not part of the default suite."""
 import pytest
 
-from pipeline.bench import _rss_mb
-from pipeline.sequence import SequenceWriter, iter_sequence_frames
-from render import Renderer, load_scenario
+from usvs.pipeline.bench.render import _rss_mb
+from usvs.pipeline.io.sequence import SequenceWriter, iter_sequence_frames
+from usvs.render import Renderer, load_scenario
 
 
 @pytest.mark.slow
@@ -35,7 +35,7 @@ def test_probe_loop_on_images_from_perturbed_starts(scenario):
     import numpy as np
     import pinocchio as pin
 
-    from pipeline.servo_probe import load_probe_scenario, run_probe_servo
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     rng = np.random.default_rng(0)
     for i in range(4):

@@ -5,10 +5,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.cli import main
-from pipeline.detect import Detection, DetectorConfig, detect_blobs, estimate_grain_px
-from pipeline.track import Tracker, TrackerConfig
-from render import Renderer
+from usvs.pipeline.cli import main
+from usvs.pipeline.vision.detect import Detection, DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
+from usvs.render import Renderer
 
 
 def _gaussian_blob_image(centres, sigma=(1.5, 1.0), shape=(200, 240), seed=0, level=200, bg=40):
@@ -47,7 +47,7 @@ def test_detector_rejects_bad_input():
 
 @pytest.mark.parametrize("pixel_m", [0.1e-3, 0.15e-3])
 def test_grain_estimate_follows_the_psf(pixel_m):
-    from render import Medium, Probe, Scene, pose_from_rxyz_deg
+    from usvs.render import Medium, Probe, Scene, pose_from_rxyz_deg
 
     probe = Probe(width_px=512, height_px=512, pixel_size_m=(pixel_m, pixel_m), noise_db=-300, tgc_db_cm_mhz=0)
     r = Renderer(probe, Scene("tissue", Medium("tissue", 0.0, 0.0, (), 1.0, 3)))
@@ -184,7 +184,7 @@ def test_the_blob_nearest_a_prediction_is_a_candidate_among_brighter_ones():
 
 
 def test_overlapping_search_windows_share_one_pass():
-    from pipeline.detect import _overlapping
+    from usvs.pipeline.vision.detect import _overlapping
 
     wins = [((10, 10, 20, 20), (0, 0, 40, 40)), ((30, 10, 40, 20), (20, 0, 60, 40)), ((200, 10, 210, 20), (180, 0, 230, 40))]
     groups = _overlapping(wins)
@@ -407,8 +407,8 @@ def test_a_metal_jaw_is_located_at_its_first_echo_not_down_its_tail():
     puts each at its first echo (by its leading edge); a centroid is pulled down the tail."""
     import pinocchio as pin
 
-    from render import Line, Probe, Scene, water
-    from render.scene import Reflector
+    from usvs.render import Line, Probe, Scene, water
+    from usvs.render.scene import Reflector
 
     probe = Probe(width_px=320, height_px=320, pixel_size_m=(1.5e-4, 1.5e-4), center_frequency_hz=5e6,
                   fractional_bandwidth=0.6, f_number=2.0, elevation_fwhm_m=2.5e-3, tgc_db_cm_mhz=0.0,
@@ -433,7 +433,7 @@ def test_low_contrast_blobs_report_the_speckle_pull_in_their_covariance():
     """At 10 dB over the speckle the speckle under an echo pulls its centroid by up to a grain: the
     detection's covariance says so (error / claimed sigma between 0.5 and 2 on both axes), so
     that the Kalman filter does not take the pull for motion."""
-    from pipeline.bench_track import CONDITIONS, _calibrated_renderer, _pose
+    from usvs.pipeline.bench.track import CONDITIONS, _calibrated_renderer, _pose
 
     cond = next(c for c in CONDITIONS if c.name == "contrast-10dB")
     r = _calibrated_renderer(cond)

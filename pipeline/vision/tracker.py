@@ -22,7 +22,7 @@ Track state, per point and frame (explicit, never guessed):
   blob moves its midpoint (and, without a caller's motion, bounds both gates), until the blobs
   separate;
 - ``fitted``: measured by the caller (:meth:`Tracker.resolve`): two overlapping echoes told apart
-  by a joint fit of their shapes (:mod:`pipeline.pair_tracking`) where the detector sees one blob;
+  by a joint fit of their shapes (:mod:`usvs.pipeline.vision.pair_tracker`) where the detector sees one blob;
 - ``lost``: coasting for more than ``max_coast`` frames; re-acquired by the one clear detection
   within ``reacquire_px`` of the last estimate (two or more there: still lost, never a guess);
 - ``missing``: no usable frame (set by the caller for unreadable frames).
@@ -38,7 +38,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
-from .detect import Detection
+from usvs.pipeline.vision.detect import Detection
 
 __all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES", "hold_reason"]
 
@@ -187,7 +187,7 @@ class Tracker:
 
     def resolve(self, xy_px, sigma_px: float = 0.5) -> None:
         """Set every point to ``xy_px`` ((n_points, 2), px) measured by the caller (the pair
-        tracker, :mod:`pipeline.pair_tracking`, where the detector sees the two echoes as one
+        tracker, :mod:`usvs.pipeline.vision.pair_tracker`, where the detector sees the two echoes as one
         blob), standard deviation ``sigma_px``, seen this frame; velocities kept."""
         for t, xy in zip(self.tracks, np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)):
             t.kf.x[:2] = xy

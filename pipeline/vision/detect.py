@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .refine import refine_blob
+from usvs.pipeline.vision.refine import refine_blob
 
 __all__ = ["Detection", "DetectorConfig", "detect_blobs", "estimate_grain_px"]
 

@@ -1,12 +1,12 @@
 """Automatic spatial calibration (Krupa & Chaumette 2006, section 1): the probe-guidance task at
-many orientations and image targets, then the off-line solve (``control.calibration``).
+many orientations and image targets, then the off-line solve (``usvs.control.calibration``).
 
 1. A plan: orientations ``^0R_s*(k)`` (the theta-u secondary task's references, eqs. 22-24) and
    image targets ``s*(k)`` of the crossing ``^0P*``, spread over the image so that ``S_x, S_y`` are
    observable and rotated enough that the translation is; every orientation keeps both strings
    crossing the plane steeply (``|u_z| >= min_uz``).  Its conditioning is reported before anything
    runs (``plan_condition_number``).
-2. For each entry, the loop of ``pipeline.servo_probe`` (from where the last entry ended) brings
+2. For each entry, the loop of ``usvs.pipeline.servo.probe`` (from where the last entry ended) brings
    the probe to the entry's orientation with its plane a few mm along its normal from ``^0P*``:
    the targets are the two crossings' pixels there, ``s* + offset u_xy / u_z / S`` from the
    estimated lines, so the two echoes stay apart and are tracked as two blobs.
@@ -30,11 +30,11 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from control import pixel_from_metric
-from render import intersect_line_plane
-from control.calibration import POOR_CONDITION, image_point_in_world, plan_conditioning, solve_calibration
+from usvs.control import pixel_from_metric
+from usvs.render import intersect_line_plane
+from usvs.control.calibration import POOR_CONDITION, image_point_in_world, plan_conditioning, solve_calibration
 
-from .servo_probe import ProbeServo, ProbeServoScenario
+from usvs.pipeline.servo.probe import ProbeServo, ProbeServoScenario
 
 __all__ = ["PlanEntry", "make_plan", "run_calibration", "calibration_errors"]
 
@@ -216,7 +216,7 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
                     spread: float = 0.3, robot: str = "none", progress=None, recorder=None, warn=None) -> dict:
     """The whole calibration on one scenario; returns a JSON-ready dict (see the module docstring).
 
-    ``recorder``: a ``pipeline.recording.Recorder`` that gets every iteration (as the servo's);
+    ``recorder``: a ``usvs.pipeline.io.recording.Recorder`` that gets every iteration (as the servo's);
     ``warn``: called with a one-line message when the plan is poorly conditioned.  ``tilt_deg``,
     ``spread``: the plan's rotation range and target spread (:func:`make_plan`).  ``robot``: ``none``
     (the end-effector pose integrated exactly, the paper's simulator) or ``ur5`` (the arm driven in

@@ -14,7 +14,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from .sequence import SEQUENCE_FILE, iter_sequence_frames, read_sequence_header
+from usvs.pipeline.io.sequence import SEQUENCE_FILE, iter_sequence_frames, read_sequence_header
 
 __all__ = ["SourceFrame", "open_source", "IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS"]
 

@@ -1,4 +1,4 @@
-"""Two crossings tracked through their join by the two-template fit (:mod:`pipeline.pairfit`).
+"""Two crossings tracked through their join by the two-template fit (:mod:`usvs.pipeline.vision.pairfit`).
 
 The probe task of Krupa & Chaumette 2006 (section 4) drives the two string crossings to one image
 point; there their echoes overlap, a blob detector sees one blob, and a scene model made with a
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .pairfit import fit_pair
+from usvs.pipeline.vision.pairfit import fit_pair
 
 __all__ = ["PairConfig", "PairTracker"]
 
@@ -36,7 +36,7 @@ class PairConfig:
     enter_px: float = 20.0  # the pair is tracked as a pair closer than this...
     exit_px: float = 26.0  # ...and until farther than this
     overlap_px: float = 8.0  # closer than this the echoes overlap: shapes held firmly
-    shape_prior_apart: float = 0.03  # relative weight of the shape prior (pipeline.pairfit.fit_pair)
+    shape_prior_apart: float = 0.03  # relative weight of the shape prior (usvs.pipeline.vision.pairfit.fit_pair)
     shape_prior_overlap: float = 3.0
     predicted_sigma_px: float = 1.0  # std of the prediction, per axis, per frame
     max_jump_px: float = 4.0  # a fit farther than this (+ 3 predicted_sigma_px sqrt(misses)) from the prediction is not taken

@@ -14,7 +14,7 @@ One iteration (:meth:`InstrumentServo.step`):
 4. the instrument twist at ``T`` (eqs. 17-18) is moved to the instrument frame (``pin.SE3.act``) and
    the UR5 follows it by damped least squares on that frame's Jacobian and integration of its
    joint positions (Fig. 6); joint
-   limits and singularities stop it with a reason (``control.robot``).
+   limits and singularities stop it with a reason (``usvs.control.robot``).
 The loop holds still, saying why, when the two blobs merge (``delta`` below ``merge_below_mm``), a
 jaw leaves the plane, or the robot stops.
 """
@@ -27,18 +27,18 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from control import Robot, integration_rate, metric_from_pixel
-from control.instrument import (InstrumentPose, control_law, crossings, feature_error, features, fulcrum_error,
+from usvs.control import Robot, integration_rate, metric_from_pixel
+from usvs.control.instrument import (InstrumentPose, control_law, crossings, feature_error, features, fulcrum_error,
                                 gain_adaptation, jacobian_simplified, rotation_R, rotation_zxy, trocar_twist)
-from render import Renderer, load_scenario, pose_from_rxyz_deg
-from render.motion import Motion
-from render.scene import Instrument, instrument_scene
-from render.presets import take_fields
+from usvs.render import Renderer, load_scenario, pose_from_rxyz_deg
+from usvs.render.motion import Motion
+from usvs.render.scene import Instrument, instrument_scene
+from usvs.render.presets import take_fields
 
-from .detect import DetectorConfig, detect_blobs, estimate_grain_px
-from .scenarios import load_scenario_file
-from .servo_probe import COAST_FRAMES
-from .track import Tracker, TrackerConfig, hold_reason
+from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.servo.scenarios import load_scenario_file
+from usvs.pipeline.servo.probe import COAST_FRAMES
+from usvs.pipeline.vision.tracker import Tracker, TrackerConfig, hold_reason
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "run_instrument_servo",
            "INSTRUMENT_SCENARIO_DIR"]

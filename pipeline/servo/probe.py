@@ -6,7 +6,7 @@ One iteration, top to bottom in :meth:`ProbeServo.step`:
    (``images``), in pixels; the tracker's prediction is the image motion the last command should
    cause, then, once the line estimates have settled, each estimated line's crossing with the
    estimated image plane.  Closer than 20 px the two crossings are tracked as a pair through
-   their join (:mod:`pipeline.pair_tracking`): a two-template fit of their overlapping echoes,
+   their join (:mod:`usvs.pipeline.vision.pair_tracker`): a two-template fit of their overlapping echoes,
    predicted by the estimated lines' motion (not their absolute crossings: with a wrong assumed
    calibration those are several pixels off), measures both points and tells which is which;
 2. pixels -> metres with the *assumed* pixel size (eq. 6); the estimated probe pose
@@ -17,7 +17,7 @@ One iteration, top to bottom in :meth:`ProbeServo.step`:
    ``secondary_below_px`` (eqs. 19-24);
 4. the probe screw -> end-effector screw with the assumed ``^nT_s`` (eq. 21); the end-effector
    moves by integrating it over SE3 for one period (``pin.exp6``), as in the paper's simulator, or,
-   with a robot, through the UR5's joint velocities (damped least squares, limits; ``control.robot``).
+   with a robot, through the UR5's joint velocities (damped least squares, limits; ``usvs.control.robot``).
 If the tracker loses a point (lost, or coasting more than ``COAST_FRAMES`` frames), the commanded
 screw is zero and the reason is recorded; ``lost_frames`` counts those frames.
 """
@@ -30,17 +30,17 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from control import (LineRLS, Robot, ee_screw_from_probe_screw, integration_rate, metric_from_pixel, pixel_from_metric,
+from usvs.control import (LineRLS, Robot, ee_screw_from_probe_screw, integration_rate, metric_from_pixel, pixel_from_metric,
                      redundancy_law, stacked_interaction, theta_u)
-from render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
-from render.probe import FWHM_PER_SIGMA
-from render.presets import take_fields
+from usvs.render import Renderer, intersect_line_plane, load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
+from usvs.render.probe import FWHM_PER_SIGMA
+from usvs.render.presets import take_fields
 
-from .detect import DetectorConfig, detect_blobs, estimate_grain_px
-from .pair_tracking import PairTracker
-from .pairfit import echo_covariance_px
-from .scenarios import load_scenario_file
-from .track import Tracker, TrackerConfig, hold_reason
+from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.vision.pair_tracker import PairTracker
+from usvs.pipeline.vision.pairfit import echo_covariance_px
+from usvs.pipeline.servo.scenarios import load_scenario_file
+from usvs.pipeline.vision.tracker import Tracker, TrackerConfig, hold_reason
 
 __all__ = ["ProbeServoScenario", "load_probe_scenario", "ProbeServo", "SCENARIO_DIR", "run_probe_servo"]
 
@@ -82,7 +82,7 @@ class ProbeServoScenario:
     noise_seed: int = 0
     robot_base: pin.SE3 = pin.SE3(np.eye(3), np.array([-0.45, -0.1, -0.1]))  # UR5 base in F_0
     robot_q0: tuple = (0.0, -1.2, 1.5, -1.9, -1.57, 0.0)  # IK initial guess (rad)
-    robot_integration_hz: float | None = None  # None: exact joint steps; a rate: first-order integration (control.robot)
+    robot_integration_hz: float | None = None  # None: exact joint steps; a rate: first-order integration (usvs.control.robot)
     render_seed: int | None = None  # seed of the rendered scatterer field and noise (None: the render scenario's)
 
     def render_scenario(self):
@@ -248,7 +248,7 @@ class ProbeServo:
         return s, truth, states, frame, reason
 
     def _track_pair(self, image: np.ndarray, s_px: np.ndarray, states: list, model_px: np.ndarray):
-        """The two crossings near their join, tracked as a pair (:mod:`pipeline.pair_tracking`)
+        """The two crossings near their join, tracked as a pair (:mod:`usvs.pipeline.vision.pair_tracker`)
         from where the tracker had them apart; the model's motion and echo shapes come from the
         estimated lines at this frame's (``model_px``: their crossings, px) and the last frame's
         estimated pose.  Returns the pair's state (and sets the tracker's points to it), or None
@@ -280,7 +280,7 @@ class ProbeServo:
 
     def _echo_shapes_px(self, wMs_hat: pin.SE3, xy_px: np.ndarray) -> list:
         """Each estimated line's echo shape (px^2) at ``xy_px`` (its point, px) seen from the
-        estimated pose ``wMs_hat`` (:func:`~pipeline.pairfit.echo_covariance_px`: the probe's PSF,
+        estimated pose ``wMs_hat`` (:func:`~usvs.pipeline.vision.pairfit.echo_covariance_px`: the probe's PSF,
         along the beam there for a convex probe, and elevation beam; the assumed pixel size)."""
         sRf = wMs_hat.rotation.T @ self.wMf.rotation
         p = self.probe

@@ -78,7 +78,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
     """Time the renderer on ``scene`` with a tissue speckle background (single process)."""
     from tqdm import tqdm
 
-    from render import Renderer, load_scenario
+    from usvs.render import Renderer, load_scenario
 
     sc = load_scenario(scene, medium="tissue")
     t_init = time.perf_counter()
@@ -115,7 +115,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         # the fastest frame: what the code does when the shared host leaves it alone (the median,
         # the figure the target is set on, moves with the host's load on caches and memory)
         "ms_per_frame_min": 1e3 * float(times.min()),
-        "stage_ms_per_frame": stage_ms,  # mean wall time of each stage (render.bmode.STAGES)
+        "stage_ms_per_frame": stage_ms,  # mean wall time of each stage (usvs.render.bmode.STAGES)
         "target_fps": RENDER_TARGET_FPS,
         "ratio_to_target": (1.0 / med) / RENDER_TARGET_FPS,
         "cpu_steal_fraction": steal.fraction,

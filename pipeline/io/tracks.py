@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .detect import DetectorConfig, detect_blobs, estimate_grain_px
-from .sources import Source
-from .track import PointEstimate, Tracker
+from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.io.sources import Source
+from usvs.pipeline.vision.tracker import PointEstimate, Tracker
 
 __all__ = ["TrackWriter", "TrackRunResult", "run_tracking", "CSV_COLUMNS"]
 

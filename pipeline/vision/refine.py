@@ -1,4 +1,4 @@
-"""Sub-pixel refinement of one blob (numba kernels behind :func:`pipeline.detect.detect_blobs`).
+"""Sub-pixel refinement of one blob (numba kernels behind :func:`usvs.pipeline.vision.detect.detect_blobs`).
 
 All positions in pixels of the (cropped) frame: ``x`` column, ``y`` row, pixel centres at integers.
 ``f``: the 8-bit frame as float32, ``s``: it Gaussian-filtered at the speckle grain, ``mu``: the

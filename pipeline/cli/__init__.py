@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .jsonout import json_text
+import usvs
+
+from usvs.pipeline.io.jsonout import json_text
 
 __all__ = ["main", "build_parser"]
 
@@ -81,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="usvs: visual servoing on 2-D ultrasound images. Render speckle B-mode sequences with "
                     "ground truth, record runs to Rerun, benchmark.",
     )
+    parser.add_argument("--version", action="version", version=f"usvs {usvs.__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     p = sub.add_parser("demo", help="main job on built-in defaults: the closed probe-guidance loop (paper-1 on "
@@ -283,10 +286,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _render_sequence(args, out_dir, rrd, n_frames, progress_desc):
-    from render import Renderer, load_scenario
+    from usvs.render import Renderer, load_scenario
 
-    from .recording import Recorder
-    from .sequence import SequenceWriter
+    from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.io.sequence import SequenceWriter
 
     sc = load_scenario(args.scene, medium=getattr(args, "medium", None), seed=getattr(args, "seed", None),
                        motion=getattr(args, "motion", None), geometry=getattr(args, "geometry", None))
@@ -341,9 +344,9 @@ def _cmd_render(args) -> int:
 
 def _run_servo_probe(scenario, features, steps, rrd, plots, progress, robot="none", spawn=False, connect=None,
                      seed=None):
-    from .recording import Recorder
-    from .servo_plots import write_probe_plots
-    from .servo_probe import load_probe_scenario, run_probe_servo
+    from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.io.plots import write_probe_plots
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
     # a servo recording keeps every iteration's tracks and series, every 2nd frame image (JPEG 70)
@@ -395,16 +398,16 @@ def _cmd_servo(args) -> int:
 
 
 def _cmd_servo_instrument(args) -> int:
-    from .servo_instrument import load_instrument_scenario, run_instrument_servo
-    from .servo_plots import write_instrument_plots
+    from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
+    from usvs.pipeline.io.plots import write_instrument_plots
 
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
     recorder = None
     if args.rrd:
-        from control import Robot
+        from usvs.control import Robot
 
-        from .recording import Recorder, instrument_blueprint
+        from usvs.pipeline.io.recording import Recorder, instrument_blueprint
 
         recorder = Recorder(args.rrd, blueprint=instrument_blueprint(), jpeg_quality=70, image_every=2)
         recorder.log_instrument_scene(sc, Robot(wMb=sc.robot_base))
@@ -466,12 +469,12 @@ def _cmd_analyse(args) -> int:
     if args.analysis != "p1":
         build_parser().parse_args(["analyse", "--help"])
         return 2
-    from control.instrument import p1_grid
+    from usvs.control.instrument import p1_grid
 
     res = p1_grid(_grid(args.alpha_deg, "--alpha-deg"), _grid(args.beta_deg, "--beta-deg"),
                   _grid(args.depth_mm, "--depth-mm") * 1e-3, args.trocar_height_mm * 1e-3, np.radians(args.phi_deg))
     if args.plot:
-        from .servo_plots import write_p1_map
+        from usvs.pipeline.io.plots import write_p1_map
 
         res["plot"] = str(write_p1_map(args.plot, res))
     if args.json:
@@ -497,8 +500,8 @@ def _parse_pose_noise(text: str) -> tuple[float, float]:
 
 
 def _cmd_calibrate(args) -> int:
-    from .calibrate import run_calibration, run_trials
-    from .servo_probe import load_probe_scenario
+    from usvs.pipeline.servo.calibration import run_calibration, run_trials
+    from usvs.pipeline.servo.probe import load_probe_scenario
 
     sc = load_probe_scenario(args.scenario)
     if args.noise is not None:
@@ -518,7 +521,7 @@ def _cmd_calibrate(args) -> int:
     else:
         recorder = None
         if args.rrd:
-            from .recording import Recorder
+            from usvs.pipeline.io.recording import Recorder
 
             recorder = Recorder(args.rrd, jpeg_quality=70, image_every=4)
             rs = dataclasses.replace(sc, render_seed=args.seed).render_scenario()
@@ -588,11 +591,11 @@ def _metal_echoes(flag: bool | None, src) -> bool:
 
 
 def _cmd_track(args) -> int:
-    from .detect import DetectorConfig
-    from .recording import Recorder
-    from .sources import open_source
-    from .track import Tracker, TrackerConfig
-    from .tracking import TrackWriter, run_tracking
+    from usvs.pipeline.vision.detect import DetectorConfig
+    from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.io.sources import open_source
+    from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
+    from usvs.pipeline.io.tracks import TrackWriter, run_tracking
 
     src = open_source(args.input)
     pixel = src.pixel_size_mm
@@ -698,10 +701,10 @@ def _cmd_view(args) -> int:
 
 
 def _cmd_scenes(args) -> int:
-    from render.presets import SCENE_DIR
+    from usvs.render.presets import SCENE_DIR
 
-    from .servo_instrument import INSTRUMENT_SCENARIO_DIR
-    from .servo_probe import SCENARIO_DIR
+    from usvs.pipeline.servo.instrument import INSTRUMENT_SCENARIO_DIR
+    from usvs.pipeline.servo.probe import SCENARIO_DIR
 
     groups = {"render": SCENE_DIR, "servo probe": SCENARIO_DIR, "servo instrument": INSTRUMENT_SCENARIO_DIR}
     listing = {}
@@ -722,7 +725,7 @@ def _cmd_scenes(args) -> int:
 
 def _cmd_bench(args) -> int:
     if args.bench == "track":
-        from .bench_track import bench_track, table
+        from usvs.pipeline.bench.track import bench_track, table
 
         res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress)
         if args.json:
@@ -740,7 +743,7 @@ def _cmd_bench(args) -> int:
     if args.bench != "render":
         build_parser().parse_args(["bench", "--help"])
         return 2
-    from .bench import bench_render
+    from usvs.pipeline.bench.render import bench_render
 
     res = bench_render(args.scene, args.frames, progress=not args.no_progress)
     if args.json:
@@ -765,10 +768,10 @@ def _steal_note(res: dict) -> str:
 
 
 def _bench_servo(args) -> int:
-    from .servo_instrument import load_instrument_scenario, run_instrument_servo
-    from .servo_probe import load_probe_scenario, run_probe_servo
+    from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
-    from .bench import CpuSteal
+    from usvs.pipeline.bench.render import CpuSteal
 
     target = 100.0
     with _progress(3 * args.steps, "servo bench", not args.no_progress) as bar, CpuSteal() as steal:

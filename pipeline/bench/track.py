@@ -5,7 +5,7 @@ Every condition is a seeded sequence rendered with ground truth (720 x 576, 5 MH
 - ``usvs``: blob detection + Kalman tracking (the project's tracker),
 - ``usvs-raw``: the same detections and association, no Kalman smoothing,
 - ``simpleblob``: ``cv2.SimpleBlobDetector`` (bright blobs) with nearest-neighbour association.
-Scores are against the echo centre of each truth point (see ``render.bmode.TruthPoint``).
+Scores are against the echo centre of each truth point (see ``usvs.render.bmode.TruthPoint``).
 """
 from __future__ import annotations
 
@@ -18,13 +18,13 @@ import cv2
 import numpy as np
 import pinocchio as pin
 
-from render import Line, Probe, Renderer, Scene, tissue
-from render.scene import Reflector
+from usvs.render import Line, Probe, Renderer, Scene, tissue
+from usvs.render.scene import Reflector
 
-from .bench import CpuSteal
-from .detect import DetectorConfig, detect_blobs, estimate_grain_px
-from .jsonout import json_text
-from .track import Tracker, TrackerConfig
+from usvs.pipeline.bench.render import CpuSteal
+from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.io.jsonout import json_text
+from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
 __all__ = ["Condition", "CONDITIONS", "bench_track", "MATCH_PX"]
 

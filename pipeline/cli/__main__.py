@@ -1,0 +1,6 @@
+"""``python -m usvs.pipeline.cli``: the ``usvs`` command line."""
+import sys
+
+from usvs.pipeline.cli import main
+
+sys.exit(main())
