@@ -37,8 +37,8 @@ from usvs.render.presets import take_fields
 
 from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
 from usvs.pipeline.servo.scenarios import load_scenario_file
-from usvs.pipeline.servo.probe import COAST_FRAMES
-from usvs.pipeline.vision.tracker import Tracker, TrackerConfig, hold_reason
+from usvs.pipeline.servo.loop import COAST_FRAMES, count_id_switches, hold_reason
+from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "run_instrument_servo",
            "INSTRUMENT_SCENARIO_DIR"]
@@ -381,26 +381,6 @@ def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptat
     return _summary(recs, loop, busy, loop.source), recs
 
 
-def _id_switches(recs) -> int:
-    """Identity switch events: a tracked jaw nearer the other jaw's true echo than its own (by more
-    than 3 px), counted when the owner changes; none while the true echoes are within 6 px."""
-    switches, owner = 0, {0: 0, 1: 1}
-    for r in recs:
-        if r.s_px is None or r.true_px is None or not np.all(np.isfinite(r.true_px)):
-            continue
-        if np.hypot(*(r.true_px[0] - r.true_px[1])) < 6.0:
-            continue
-        for i in range(2):
-            if not np.all(np.isfinite(r.s_px[i])) or (r.states and r.states[i] == "merged"):
-                continue
-            d = np.hypot(*(r.true_px - r.s_px[i]).T)
-            now = int(np.argmin(d)) if d.min() + 3.0 < d[i] else i
-            if now != owner[i]:
-                switches += 1
-            owner[i] = now
-    return switches
-
-
 def _true_features(r: InstrumentStep, fs: str) -> np.ndarray | None:
     """The features of a step's true jaw echoes, or None when a jaw is not seen."""
     if r.M_true is None or not np.all(np.isfinite(r.M_true)):
@@ -468,6 +448,6 @@ def _summary(recs, loop: InstrumentServo, busy: float, source: str) -> dict:
         "loop_hz": len(recs) / busy if busy > 0 else None,
         # without the simulated scanner's rendering: tracking, control and the robot, what a real loop runs
         "controller_hz": len(recs) / (busy - loop.render_s) if busy - loop.render_s > 0 else None,
-        "lost_frames": lost, "id_switches": _id_switches(recs),
+        "lost_frames": lost, "id_switches": count_id_switches((r.s_px, r.true_px, r.states) for r in recs),
         "stopped_reason": stops[0] if stops else None, "stopped_steps": len(stops),
     }

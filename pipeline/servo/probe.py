@@ -40,15 +40,14 @@ from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_g
 from usvs.pipeline.vision.pair_tracker import PairTracker
 from usvs.pipeline.vision.pairfit import echo_covariance_px
 from usvs.pipeline.servo.scenarios import load_scenario_file
-from usvs.pipeline.vision.tracker import Tracker, TrackerConfig, hold_reason
+from usvs.pipeline.servo.loop import COAST_FRAMES, count_id_switches, hold_reason
+from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
 __all__ = ["ProbeServoScenario", "load_probe_scenario", "ProbeServo", "SCENARIO_DIR", "run_probe_servo"]
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 #: the estimated lines predict the tracked points once each has been fed this many points
 MODEL_AFTER = 10
-#: consecutive frames a point may coast (prediction only) before the loop holds still
-COAST_FRAMES = 3
 DETECTOR = DetectorConfig()
 
 
@@ -422,20 +421,7 @@ def _summary(recs, loop: ProbeServo, busy: float) -> dict:
         return [float(np.degrees(np.arccos(np.clip(abs(a @ b), -1.0, 1.0)))) for a, b in zip(recs[k].u0_hat, u_true)]
 
     lost = sum(1 for r in recs if r.stopped)
-    # identity switches: a measured point nearer another point's truth than its own (events)
-    switches, owner = 0, {}
-    for r in recs:
-        for i in range(len(r.s_px)):
-            if r.states[i] == "merged" or not np.all(np.isfinite(r.s_px[i])) or not np.all(np.isfinite(r.true_px)):
-                continue  # merged points share one blob: no identity to switch
-            if len(r.true_px) > 1 and min(np.hypot(*(r.true_px[a] - r.true_px[b]))
-                                          for a in range(len(r.true_px)) for b in range(a)) < 6.0:
-                continue  # the true points are within two blob radii: identities are not defined
-            d = np.hypot(*(r.true_px - r.s_px[i]).T)
-            now = int(np.argmin(d)) if d.min() + 3.0 < d[i] else i
-            if now != owner.get(i, i):
-                switches += 1
-            owner[i] = now
+    switches = count_id_switches((r.s_px, r.true_px, r.states) for r in recs)
     stops = [r.stopped for r in recs if r.stopped]
     pt = loop.pair_tracker
     return {

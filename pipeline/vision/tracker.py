@@ -40,7 +40,7 @@ from scipy.optimize import linear_sum_assignment
 
 from usvs.pipeline.vision.detect import Detection
 
-__all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES", "hold_reason"]
+__all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES"]
 
 STATES = ("tentative", "confirmed", "coasting", "merged", "fitted", "lost", "missing")
 _BIG = 1e12
@@ -397,21 +397,3 @@ class Tracker:
             x, y = (float(t.raw_xy[0]), float(t.raw_xy[1]))
             cov = self._r(det) if det is not None else t.kf.P[:2, :2].copy()
         return PointEstimate(t.point, state, x, y, cov, det)
-
-
-def hold_reason(states, coasting: list, max_coast: int, merged_ok: bool, name: str = "point") -> str | None:
-    """Why a servo loop closed on these tracked points must hold still this frame, or None.
-
-    ``coasting``: per-point count of consecutive coasting frames, updated in place; a point may
-    coast ``max_coast`` frames on its prediction; ``merged_ok``: a merged pair is still a
-    measurement (the probe task joins its two points) or not (two jaws must be seen apart)."""
-    for i, st in enumerate(states):
-        coasting[i] = coasting[i] + 1 if st == "coasting" else 0
-    for i, st in enumerate(states):
-        if st in ("confirmed", "fitted") or (st == "merged" and merged_ok) or (st == "coasting" and coasting[i] <= max_coast):
-            continue
-        if st == "merged":
-            return "the two blobs merged in the image: only one point is measured, holding still"
-        why = f" for {coasting[i]} frames" if st == "coasting" else ""
-        return f"{name} {i + 1} is {st}{why}: tracking lost, holding still"
-    return None
