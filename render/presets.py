@@ -17,7 +17,8 @@ from usvs.render.motion import Motion
 from usvs.render.probe import Probe
 from usvs.render.scene import Instrument, Medium, Region, Scene, instrument_scene, string_phantom
 
-__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "take_fields", "SCENE_DIR"]
+__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "take_fields", "SCENE_DIR", "load_toml_scenario",
+           "resolve_scenario_path"]
 
 SCENE_DIR = Path(__file__).parent / "scenes"
 _SCANNER_FOR_MEDIUM = {"water": dict(tgc_db_cm_mhz=0.0, noise_db=-15.0, gain_db=-20.0),
@@ -42,16 +43,42 @@ def builtin_scenarios() -> list[str]:
     return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
 
 
-def _resolve(name_or_path: str) -> Path:
+def resolve_scenario_path(name_or_path: str, directory: Path, what: str) -> Path:
+    """A TOML file given by path, or the built-in ``directory/NAME.toml``; ValueError naming it if neither."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         if not p.is_file():
-            raise ValueError(f"scenario file {p}: not found")
+            raise ValueError(f"{what} file {p}: not found")
         return p
-    cand = SCENE_DIR / f"{name_or_path}.toml"
+    cand = directory / f"{name_or_path}.toml"
     if not cand.is_file():
-        raise ValueError(f"scenario {name_or_path!r}: not a file and not one of {', '.join(builtin_scenarios())}")
+        known = ", ".join(sorted(f.stem for f in directory.glob("*.toml")))
+        raise ValueError(f"{what} {name_or_path!r}: not a file and not one of {known}")
     return cand
+
+
+def load_toml_scenario(name_or_path: str, directory: Path, what: str, build):
+    """The one scenario loader (render scenes and servo scenarios): ``build(cfg, path)`` on a
+    built-in scenario (``directory/NAME.toml``) or a TOML file.
+
+    Every error is one ValueError naming the file and, from ``build``, the field: an unreadable or
+    invalid file, an unknown, missing or badly typed field.
+    """
+    path = resolve_scenario_path(name_or_path, directory, what)
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{what} file {path}: cannot read ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{what} file {path}: not valid TOML ({exc})") from None
+    try:
+        return build(cfg, path)
+    except ValueError as exc:
+        raise ValueError(f"{what} file {path}: {exc}") from None
+    except KeyError as exc:
+        raise ValueError(f"{what} file {path}: missing field {exc}") from None
+    except TypeError as exc:  # wrong value type deep in a constructor
+        raise ValueError(f"{what} file {path}: bad value ({exc})") from None
 
 
 def take_fields(table: dict, allowed: set[str], where: str) -> dict:
@@ -66,19 +93,8 @@ def load_scenario(name_or_path: str, medium: str | None = None, seed: int | None
                   motion: str | None = None, geometry: str | None = None) -> Scenario:
     """Load a built-in scenario by name or a TOML file; optional overrides of medium, seed, motion kind
     and probe geometry (``linear`` / ``convex``)."""
-    path = _resolve(name_or_path)
-    try:
-        cfg = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"scenario file {path}: cannot read ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"scenario file {path}: not valid TOML ({exc})") from None
-    try:
-        return _build(cfg, path, medium, seed, motion, geometry)
-    except ValueError as exc:
-        raise ValueError(f"scenario file {path}: {exc}") from None
-    except TypeError as exc:  # wrong value type deep in a constructor
-        raise ValueError(f"scenario file {path}: bad value ({exc})") from None
+    return load_toml_scenario(name_or_path, SCENE_DIR, "scenario",
+                              lambda cfg, path: _build(cfg, path, medium, seed, motion, geometry))
 
 
 def _build(cfg, path, medium_override, seed, motion_kind, geometry) -> Scenario:

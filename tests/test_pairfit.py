@@ -6,7 +6,7 @@ import pytest
 from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
 from usvs.pipeline.vision.pair_tracker import PairConfig, PairTracker
 from usvs.pipeline.vision.pairfit import echo_covariance_px, fit_pair
-from usvs.pipeline.servo.probe import ProbeServo, load_probe_scenario
+from usvs.pipeline.servo.probe import ProbeLoop, load_probe_scenario
 from usvs.render.probe import FWHM_PER_SIGMA
 
 GREY_PER_NEPER = DetectorConfig().grey_per_neper
@@ -18,11 +18,11 @@ def near_join():
     function rendering the frame with the image plane moved out of plane by dz (m): the
     crossings (px), the frame and the two echoes' true shapes."""
     sc = load_probe_scenario("paper-2")
-    ideal = ProbeServo(sc, "ideal")
+    ideal = ProbeLoop(sc, "ideal")
     for _ in range(300):
         ideal.step()
-    wMs = ideal.wMn * sc.nMs_true
-    loop = ProbeServo(sc, "images")
+    wMs = ideal.servo.wMn * sc.nMs_true
+    loop = ProbeLoop(sc, "images").world
     p = loop.probe
 
     def frame(dz, index=0):

@@ -132,14 +132,14 @@ def test_seed_renders_another_speckle_realisation(capsys):
     import dataclasses
 
     from usvs.pipeline.cli import main
-    from usvs.pipeline.servo.probe import ProbeServo, load_probe_scenario
+    from usvs.pipeline.servo.probe import ProbeLoop, load_probe_scenario
 
     sc = load_probe_scenario("paper-1")
     frames = {}
     for seed in (None, 3):
-        loop = ProbeServo(dataclasses.replace(sc, render_seed=seed))
-        frames[seed] = loop.renderer.render(sc.start, 0).image.astype(np.int16)
-        assert loop.scene.medium.seed == (0 if seed is None else 3)
+        loop = ProbeLoop(dataclasses.replace(sc, render_seed=seed))
+        frames[seed] = loop.world.renderer.render(sc.start, 0).image.astype(np.int16)
+        assert loop.world.scene.medium.seed == (0 if seed is None else 3)
     assert np.mean(np.abs(frames[None] - frames[3])) > 10.0  # the speckle differs everywhere
     assert main(["servo", "probe", "--steps", "3", "--seed", "3", "--json", "--no-progress"]) == 0
     assert json.loads(capsys.readouterr().out)["render_seed"] == 3

@@ -17,6 +17,8 @@ __all__ = ["Recorder", "default_blueprint", "instrument_blueprint"]
 _COLORS = [(255, 80, 80), (80, 160, 255), (80, 220, 120), (250, 200, 60)]
 #: track states as numbers for the time series: 0 confirmed, 1 merged, 2 coasting, 3 tentative, 4 lost, 5 fitted
 _STATE_CODES = {"confirmed": 0, "merged": 1, "coasting": 2, "tentative": 3, "lost": 4, "fitted": 5, "ideal": 0}
+#: length of each jaw as drawn in the 3-D view (m)
+JAW_DRAWN_M = 0.02
 
 
 def _layout(image_name: str, series, column_shares):
@@ -87,9 +89,13 @@ class Recorder:
         self.rec.send_blueprint(bp)
         self.jpeg_quality = int(jpeg_quality)
         self.image_every = max(int(image_every), 1)  # servo runs: log every n-th frame image
+        self._probe = None  # the probe of log_scene (the image-plane texture)
+        self._instrument = None  # (tool length m, jaw half-opening rad) of log_instrument_scene
 
     def log_scene(self, probe, scene):
-        """Static 3-D context: the reflector lines (clipped to +-0.3 m) and the image-plane outline."""
+        """Static 3-D context: the reflector lines (clipped to +-0.3 m) and the image-plane outline;
+        ``probe`` is kept for the image-plane texture of later steps."""
+        self._probe = probe
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         strips, labels = [], []
         for refl in scene.reflectors:
@@ -168,22 +174,23 @@ class Recorder:
             vertex_texcoords=[[0, 0], [1, 0], [1, 1], [0, 1]],
             albedo_texture=rgb))
 
-    def log_servo_step(self, rec, sc, loop):
-        """One probe-servo iteration: image with tracks, target and truth; probe pose; series of
-        the feature errors, theta u, the velocity screw and the estimated line directions."""
+    def log_probe_step(self, rec):
+        """One probe-servo iteration (a :class:`usvs.pipeline.servo.probe.StepRecord`): image with
+        tracks, target and truth; probe pose; series of the feature errors, theta u, the velocity
+        screw and the estimated line directions."""
         self.rec.set_time("iteration", sequence=int(rec.k))
-        self.rec.set_time("time", duration=float(rec.k * sc.period_s))
+        self.rec.set_time("time", duration=float(rec.t_s))
         self.rec.log("world/probe", rr.Transform3D(translation=rec.wMs.translation, mat3x3=rec.wMs.rotation))
         if rec.frame is not None and rec.k % self.image_every == 0:
             self._log_image(rec.k, rec.frame.image)
-        if rec.frame is not None and rec.k % (10 * self.image_every) == 0:
-            self._log_plane_texture(rec.frame.image, loop.probe)
+        if rec.frame is not None and rec.k % (10 * self.image_every) == 0 and self._probe is not None:
+            self._log_plane_texture(rec.frame.image, self._probe)
         good = [i for i in range(len(rec.s_px)) if np.all(np.isfinite(rec.s_px[i]))]
         if good:
             self.rec.log("image/tracks", rr.Points2D([rec.s_px[i] for i in good], radii=3.0,
                                                      labels=[f"P{i + 1} {rec.states[i]}" for i in good],
                                                      colors=[_COLORS[i % 4] for i in good]))
-        self.rec.log("image/target", rr.Points2D(sc.target_px, radii=5.0, colors=[(60, 255, 60)]))
+        self.rec.log("image/target", rr.Points2D(rec.target_px, radii=5.0, colors=[(60, 255, 60)]))
         self.rec.log("image/detections", rr.Points2D(rec.detections, radii=1.5, colors=[(255, 255, 255)])
                      if rec.detections else rr.Clear(recursive=False))
         for i, st in enumerate(rec.states):
@@ -236,44 +243,19 @@ class Recorder:
         outline = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0], [x0, y0, 0]])
         self.rec.log("world/probe/plane", rr.LineStrips3D([outline], colors=[(200, 200, 200)]), static=True)
         self.log_robot_model(robot)
+        self._instrument = (sc.tool_length_m, sc.phi)
 
-    def log_instrument_step(self, rec, loop):
-        """One instrument-servo iteration: the crossings and target in the image plane (mm), the
-        instrument (shaft from the flange, jaws), the robot joints, series of the features, errors,
-        delta, rho, the command and the fulcrum error."""
-        sc = loop.sc
+    def log_instrument_step(self, rec):
+        """One instrument-servo iteration (a :class:`usvs.pipeline.servo.instrument.InstrumentStep`,
+        after :meth:`log_instrument_scene`): the crossings and target in the image plane (px on
+        images, mm otherwise), the instrument (shaft from the flange, jaws), the robot joints, and
+        series of the features, errors, delta, rho, the command and the fulcrum error."""
         self.rec.set_time("iteration", sequence=int(rec.k))
-        self.rec.set_time("time", duration=float(rec.k * sc.period_s))
-        tgt = sc.target(rec.k)["s1"]
-        tgt_m = np.array([[tgt[0], tgt[2]], [tgt[1], tgt[3]]])
-        if rec.frame is not None:  # images: the B-mode frame, tracked and true echoes, target, in px
-            probe = loop.probe
-            if rec.k % self.image_every == 0:
-                self._log_image(rec.k, rec.frame.image)
-            px = tgt_m / np.asarray(probe.pixel_size_m) + np.asarray(probe.center_px)
-            self.rec.log("image/crossings", rr.Points2D(rec.s_px, radii=3.0, colors=_COLORS[:2],
-                                                       labels=[f"M{i + 1} {st}" for i, st in enumerate(rec.states)]))
-            if rec.true_px is not None and np.all(np.isfinite(rec.true_px)):
-                self.rec.log("image/truth", rr.Points2D(rec.true_px, radii=1.5, colors=[(255, 255, 0)]))
-            self.rec.log("image/target", rr.Points2D(px, radii=5.0, colors=[(60, 255, 60)], labels=["M1*", "M2*"]))
-            self.rec.log("world/probe", rr.Transform3D(translation=rec.wMp.translation, mat3x3=rec.wMp.rotation))
-        else:  # ideal: the crossings in the image plane, mm
-            if rec.M is not None:
-                self.rec.log("image/crossings", rr.Points2D(rec.M[:, :2] * 1e3, radii=0.4, labels=["M1", "M2"],
-                                                           colors=_COLORS[:2]))
-            self.rec.log("image/target", rr.Points2D(tgt_m * 1e3, radii=0.6, colors=[(60, 255, 60)], labels=["M1*", "M2*"]))
-        wMi = rec.wMi
-        apex = wMi.translation
-        k = wMi.rotation[:, 2]
-        shaft = [apex - sc.tool_length_m * k, apex]
-        s, c = np.sin(sc.phi), np.cos(sc.phi)
-        jaws = [[apex, apex + 0.02 * (wMi.rotation @ [-s, 0, c])], [apex, apex + 0.02 * (wMi.rotation @ [s, 0, c])]]
-        self.rec.log("world/instrument", rr.LineStrips3D([shaft] + jaws, colors=[(180, 180, 180), _COLORS[0], _COLORS[1]],
-                                                         radii=[0.0025, 0.0008, 0.0008]))
-        if rec.M is not None:
-            self.rec.log("world/crossings", rr.Points3D([sc.wMp.act(m) for m in rec.M], radii=0.0015, colors=_COLORS[:2]))
-        self.log_robot_joints(loop.robot.q)
-        names = ("x_M1", "x_M2", "y_M1", "y_M2") if sc.features == "s1" else ("x_Mbar", "delta", "y_Mbar", "theta")
+        self.rec.set_time("time", duration=float(rec.t_s))
+        self._log_instrument_image(rec)
+        self._log_instrument_3d(rec)
+        self.log_robot_joints(rec.q)
+        names = ("x_M1", "x_M2", "y_M1", "y_M2") if rec.features == "s1" else ("x_Mbar", "delta", "y_Mbar", "theta")
         for i, n in enumerate(names):
             scale = 1.0 if n == "theta" else 1e3
             if np.isfinite(rec.s[i]):
@@ -288,6 +270,43 @@ class Recorder:
             self.rec.log(f"plots/screw/{n}", rr.Scalars(float(v)))
         if rec.stopped:
             self.rec.log("log", rr.TextLog(rec.stopped, level="WARN"))
+
+    def _log_instrument_image(self, rec):
+        """The image panel of an instrument step: the B-mode frame, tracked and true echoes and the
+        target in px (images), or the crossings and target in the image plane in mm (ideal)."""
+        tgt = rec.target_s1
+        tgt_m = np.array([[tgt[0], tgt[2]], [tgt[1], tgt[3]]])
+        if rec.frame is not None:
+            if rec.k % self.image_every == 0:
+                self._log_image(rec.k, rec.frame.image)
+            self.rec.log("image/crossings", rr.Points2D(rec.s_px, radii=3.0, colors=_COLORS[:2],
+                                                       labels=[f"M{i + 1} {st}" for i, st in enumerate(rec.states)]))
+            if rec.true_px is not None and np.all(np.isfinite(rec.true_px)):
+                self.rec.log("image/truth", rr.Points2D(rec.true_px, radii=1.5, colors=[(255, 255, 0)]))
+            self.rec.log("image/target", rr.Points2D(rec.target_px, radii=5.0, colors=[(60, 255, 60)],
+                                                     labels=["M1*", "M2*"]))
+            self.rec.log("world/probe", rr.Transform3D(translation=rec.wMp.translation, mat3x3=rec.wMp.rotation))
+            return
+        if rec.M is not None:
+            self.rec.log("image/crossings", rr.Points2D(rec.M[:, :2] * 1e3, radii=0.4, labels=["M1", "M2"],
+                                                       colors=_COLORS[:2]))
+        self.rec.log("image/target", rr.Points2D(tgt_m * 1e3, radii=0.6, colors=[(60, 255, 60)], labels=["M1*", "M2*"]))
+
+    def _log_instrument_3d(self, rec):
+        """The instrument (shaft, jaws) and the crossings in 3-D, F_0."""
+        tool_length_m, phi = self._instrument
+        wMi = rec.wMi
+        apex = wMi.translation
+        k = wMi.rotation[:, 2]
+        shaft = [apex - tool_length_m * k, apex]
+        s, c = np.sin(phi), np.cos(phi)
+        jaws = [[apex, apex + JAW_DRAWN_M * (wMi.rotation @ [-s, 0, c])],
+                [apex, apex + JAW_DRAWN_M * (wMi.rotation @ [s, 0, c])]]
+        self.rec.log("world/instrument", rr.LineStrips3D([shaft] + jaws, colors=[(180, 180, 180), _COLORS[0], _COLORS[1]],
+                                                         radii=[0.0025, 0.0008, 0.0008]))
+        if rec.M is not None:
+            self.rec.log("world/crossings", rr.Points3D([rec.wMp.act(m) for m in rec.M], radii=0.0015,
+                                                        colors=_COLORS[:2]))
 
     def close(self):
         self.rec.flush()

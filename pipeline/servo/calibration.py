@@ -34,9 +34,29 @@ from usvs.control import pixel_from_metric
 from usvs.render import intersect_line_plane
 from usvs.control.calibration import POOR_CONDITION, image_point_in_world, plan_conditioning, solve_calibration
 
-from usvs.pipeline.servo.probe import ProbeServo, ProbeServoScenario
+from usvs.pipeline.servo.probe import MODEL_AFTER, ProbeLoop, ProbeServo, ProbeServoScenario
 
-__all__ = ["PlanEntry", "make_plan", "run_calibration", "calibration_errors"]
+__all__ = ["PlanEntry", "make_plan", "run_calibration", "run_trials", "calibration_errors"]
+
+#: the crossing rates need line estimates fed this many points
+RATES_AFTER = 3
+#: a line steeper than this (|u_z|) to the plane gives a usable crossing rate
+MIN_RATE_UZ = 0.1
+#: the servo's targets are re-aimed every this many steps
+RETARGET_EVERY = 10
+#: theta-u counts as stalled when it moved less than STALL_DEG over STALL_STEPS steps
+STALL_STEPS = 10
+STALL_DEG = 0.1
+#: the plane offset of an entry (m), at least and at most
+MIN_OFFSET_M, MAX_OFFSET_M = 0.5e-3, 6e-3
+#: the sweep goes this many times as far as the estimated offset of the crossing
+SWEEP_REACH = 2.4
+#: sweep steps: at least this many, and about this far each (m)
+MIN_SWEEP_STEPS, SWEEP_STEP_M = 40, 0.15e-3
+#: the sweep's fit needs this many frames with both crossings apart, and must fit within (px)
+MIN_SWEEP_FRAMES, MAX_SWEEP_FIT_PX = 8, 1.0
+#: the solve needs this many poses
+MIN_SOLVE_POSES = 4
 
 
 @dataclass(frozen=True)
@@ -119,62 +139,59 @@ def calibration_errors(sol, sc: ProbeServoScenario, poses, image_size_px, center
             "reconstruction_improvement": ass["mean"] / max(est["mean"], 1e-12)}
 
 
-def crossing_rates_px(loop: ProbeServo, rotation: np.ndarray) -> np.ndarray | None:
+def crossing_rates_px(servo: ProbeServo, rotation: np.ndarray) -> np.ndarray | None:
     """How fast each string crossing moves in the image (n, 2) px per metre when the probe, with
     orientation ``rotation`` (``^0R_s``, as the controller knows it), translates along its normal:
     ``u_xy / u_z / S`` for each line's estimated direction ``u`` in that frame (eqs. 1-4, 33; the
     line's point at elevation z images z u_xy / u_z away).  None before the lines are estimated or
     for a line nearly parallel to the plane."""
-    if any(r.n < 3 for r in loop.rls):
+    counts, u0 = servo.line_directions_world()
+    if any(n < RATES_AFTER for n in counts):
         return None
     out = []
-    for r in loop.rls:
-        u = rotation.T @ (loop.wMf.rotation @ r.direction_f())
-        if abs(u[2]) < 0.1:
+    for u_w in u0:
+        u = rotation.T @ u_w
+        if abs(u[2]) < MIN_RATE_UZ:
             return None
-        out.append(u[:2] / u[2] / np.asarray(loop.sc.pixel_assumed_m))
+        out.append(u[:2] / u[2] / np.asarray(servo.sc.pixel_assumed_m))
     return np.array(out)
 
 
-def apart_targets(loop: ProbeServo, rotation: np.ndarray, target_px, offset_m: float) -> np.ndarray | None:
+def apart_targets(servo: ProbeServo, rotation: np.ndarray, target_px, offset_m: float) -> np.ndarray | None:
     """Image targets (n, 2) px of the string crossings when the probe has orientation ``rotation``
     and its plane is ``offset_m`` along its normal from the crossing ``^0P*`` seen at ``target_px``:
     ``s_i* = s* + offset * rate_i`` (:func:`crossing_rates_px`)."""
-    rates = crossing_rates_px(loop, rotation)
+    rates = crossing_rates_px(servo, rotation)
     return None if rates is None else np.asarray(target_px) + offset_m * rates
 
 
-def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px: float = 10.0):
-    """Measure where the image plane passes through the string crossing by a sweep of the probe
-    along its normal (as the controller knows it) by ``travel_m`` in ``frames`` frames, from a plane
-    offset where the two crossings are seen apart, through the crossing, to where they are apart
-    again on the other side.  The robot's displacement is a pure flange
-    translation along a fixed direction, so each crossing's pixel is exactly linear in the sweep
-    offset (a straight line cut by a translated plane, eqs. 1-4): the two fitted lines meet at
-    the offset where the plane contains the crossing.  Only frames where both points are tracked
-    apart (``confirmed``, >= ``min_sep_px``) enter, so a merged blob is never taken for the
-    crossing.  Returns (pose ^0T_n at the meeting offset, its pixel, diagnostics, the last step's
-    record) or (None, None, diagnostics with the reason, the last record)."""
-    sc = loop.sc
+def _sweep_frames(loop: ProbeLoop, recorder, travel_m: float, frames: int, min_sep_px: float):
+    """The sweep's frames: the probe moved along its normal (as the controller knows it) by
+    ``travel_m`` in ``frames`` steps; (rows of (offset m, both pixels (2, 2), pose ^0T_n) where both
+    points are tracked apart, the last record, a reason it stopped or None)."""
+    sc = loop.servo.sc
     d_n = sc.nMs_assumed.rotation[:, 2]  # the plane normal in F_n, as the controller knows it
-    wMn0 = loop.wMn.copy()
-    schedule = [travel_m / frames] * frames
-    rows = []
-    for dv in schedule:
-        pose_before = loop.wMn.copy()  # the frame of this step is measured at this pose
+    wMn0 = loop.servo.wMn.copy()
+    rows, rec = [], None
+    for dv in [travel_m / frames] * frames:
+        pose_before = loop.servo.wMn.copy()  # the frame of this step is measured at this pose
         lam = float((wMn0.inverse() * pose_before).translation @ d_n)
         v = np.zeros(6)
         v[2] = dv / sc.period_s  # probe-frame z velocity: this frame's step of the sweep
         rec = loop.step(commanded=v)
         if recorder is not None:
-            recorder.log_servo_step(rec, sc, loop)
+            recorder.log_probe_step(rec)
         if rec.stopped:
-            return None, None, {"reason": f"sweep: {rec.stopped}"}, rec
+            return rows, rec, f"sweep: {rec.stopped}"
         if all(st in ("confirmed", "ideal") for st in rec.states) and np.hypot(*(rec.s_px[0] - rec.s_px[1])) >= min_sep_px:
             rows.append((lam, rec.s_px.copy(), pose_before))
+    return rows, rec, None
+
+
+def _meeting_point(rows):
+    """Fit each crossing's pixel as a straight line of the sweep offset (both identity assignments
+    through the join: the one the lines agree with); (rms px, fitted coefficients (a, b) per point)."""
     lams = np.array([r[0] for r in rows])
-    if len(rows) < 8:
-        return None, None, {"reason": f"sweep: only {len(rows)} frames with both crossings apart"}, rec
     A = np.column_stack([np.ones_like(lams), lams])
     best = None
     for swap_far in (False, True):  # identities through the join: the assignment the lines agree with
@@ -187,7 +204,27 @@ def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px:
         rms = float(np.sqrt(np.mean(res**2)))
         if best is None or rms < best[0]:
             best = (rms, coef)
-    rms, (c1, c2) = best
+    return best
+
+
+def _sweep(loop: ProbeLoop, recorder, travel_m: float, frames: int, min_sep_px: float = 10.0):
+    """Measure where the image plane passes through the string crossing by a sweep of the probe
+    along its normal (as the controller knows it) by ``travel_m`` in ``frames`` frames, from a plane
+    offset where the two crossings are seen apart, through the crossing, to where they are apart
+    again on the other side.  The robot's displacement is a pure flange translation along a fixed
+    direction, so each crossing's pixel is exactly linear in the sweep offset (a straight line cut
+    by a translated plane, eqs. 1-4): the two fitted lines meet at the offset where the plane
+    contains the crossing.  Only frames where both points are tracked apart (``confirmed``, >=
+    ``min_sep_px``) enter, so a merged blob is never taken for the crossing.  Returns (pose ^0T_n at
+    the meeting offset, its pixel, diagnostics, the last step's record) or (None, None,
+    diagnostics with the reason, the last record)."""
+    rows, rec, reason = _sweep_frames(loop, recorder, travel_m, frames, min_sep_px)
+    if reason is not None:
+        return None, None, {"reason": reason}, rec
+    if len(rows) < MIN_SWEEP_FRAMES:
+        return None, None, {"reason": f"sweep: only {len(rows)} frames with both crossings apart"}, rec
+    lams = np.array([r[0] for r in rows])
+    rms, (c1, c2) = _meeting_point(rows)
     da, db = c1[0] - c2[0], c1[1] - c2[1]
     lam_star = float(-(da @ db) / (db @ db))
     p1, p2 = c1[0] + lam_star * c1[1], c2[0] + lam_star * c2[1]
@@ -196,7 +233,7 @@ def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px:
             "lines_miss_px": miss, "plane_offset_mm": lam_star * 1e3}
     if not (lams.min() < lam_star < lams.max()):
         return None, None, dict(diag, reason="sweep: the crossing is outside the swept range"), rec
-    if rms > 1.0 or miss > 1.0:
+    if rms > MAX_SWEEP_FIT_PX or miss > MAX_SWEEP_FIT_PX:
         return None, None, dict(diag, reason=f"sweep: the crossings' lines do not meet (rms {rms:.2f} px, "
                                              f"miss {miss:.2f} px)"), rec
     # the pose at the meeting offset: the recorded poses interpolated there (a pure translation along
@@ -206,8 +243,110 @@ def _sweep(loop: ProbeServo, recorder, travel_m: float, frames: int, min_sep_px:
     j = min(max(j, 1), len(rows) - 1)
     a, b = poses[j - 1], poses[j]
     w = (lam_star - lams[j - 1]) / (lams[j] - lams[j - 1]) if lams[j] != lams[j - 1] else 0.0
-    wMn_star = a * pin.exp6(w * pin.log6(a.inverse() * b))
-    return wMn_star, 0.5 * (p1 + p2), diag, rec
+    return a * pin.exp6(w * pin.log6(a.inverse() * b)), 0.5 * (p1 + p2), diag, rec
+
+
+@dataclass(frozen=True)
+class _Settling:
+    """When an entry's servo counts as settled (see :func:`run_calibration`)."""
+
+    max_steps: int
+    settle_steps: int
+    converge_px: float
+    converge_deg: float
+    sweep_sep_px: float
+
+
+def _apart_offset(servo: ProbeServo, entry: PlanEntry, sweep_sep_px: float, rec) -> float | None:
+    """The plane offset (m, signed: the side the crossings are on now, so they never cross on the
+    way) at which the two crossings are ``sweep_sep_px / 2`` apart; None before the lines are known."""
+    rates = crossing_rates_px(servo, entry.rotation)
+    if rates is None:
+        return None
+    r = rates[0] - rates[1]  # px of separation per m of offset
+    offset = float(np.clip(0.5 * sweep_sep_px / max(np.hypot(*r), 1e-9), MIN_OFFSET_M, MAX_OFFSET_M))
+    d_now = rec.s_px[0] - rec.s_px[1] if rec is not None else None
+    if d_now is not None and np.all(np.isfinite(d_now)) and r @ d_now < 0:
+        offset = -offset
+    return offset
+
+
+def _servo_to_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: _Settling, recorder, rec):
+    """Step 1 of an entry: the probe to the entry's orientation with its plane offset from the
+    crossing (the two crossings apart around the target: tracked as two blobs, never through a
+    merge).  Returns (settled, steps, reason it held or None, theta-u history deg, last record)."""
+    servo = loop.servo
+    settled, steps, reason, tu_hist = 0, 0, None, []
+    targets = np.tile(entry.target_px, (len(loop.world.lines), 1))
+    offset = None
+    while steps < st.max_steps:
+        if steps % RETARGET_EVERY == 0:
+            if offset is None and all(n >= MODEL_AFTER for n in servo.line_directions_world()[0]):
+                offset = _apart_offset(servo, entry, st.sweep_sep_px, rec)
+            if offset is not None:
+                t = apart_targets(servo, entry.rotation, entry.target_px, offset)
+                targets = t if t is not None else targets
+            servo.set_task(target_px=targets, reference=entry.rotation, soft_start_steps=0 if k else sc.soft_start_steps)
+        rec = loop.step()
+        steps += 1
+        if recorder is not None:
+            recorder.log_probe_step(rec)
+        if rec.stopped:
+            reason = rec.stopped
+        err = float(np.max(np.abs(rec.s_px - rec.target_px))) if np.all(np.isfinite(rec.s_px)) else np.inf
+        tu_hist.append(rec.theta_u_deg)
+        # theta-u goes to 0 when the estimated lines are exact; otherwise it stalls where the
+        # primary task allows: settled when it no longer moves
+        still = len(tu_hist) > STALL_STEPS and abs(tu_hist[-1] - tu_hist[-STALL_STEPS - 1]) < STALL_DEG
+        ok = offset is not None and err <= st.converge_px and (rec.theta_u_deg <= st.converge_deg or still)
+        settled = settled + 1 if ok and not rec.stopped else 0
+        if settled >= st.settle_steps:
+            break
+    return settled >= st.settle_steps, steps, reason, tu_hist, rec
+
+
+def _calibrate_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: _Settling, recorder, rec, truth):
+    """One plan entry: servo to it, then the sweep through the crossing.  Returns (the entry's
+    row, its failure row or None, (pose ^0T_n, pixel) or None, the last record); ``truth(wMn)``
+    gives the simulator's true pixel of the crossing and plane-to-crossing distance (mm) there."""
+    ok, steps, reason, tu_hist, rec = _servo_to_entry(loop, k, entry, sc, st, recorder, rec)
+    if not ok:
+        return {"entry": k, "converged": False, "steps": steps}, \
+            {"entry": k, "steps": steps, "reason": reason or f"not converged in {st.max_steps} steps"}, None, rec
+    # 2. the sweep through the crossing measures the pose and pixel where the plane contains it;
+    # where the crossings would meet, from their separation now and the estimated lines: the
+    # sweep goes SWEEP_REACH times as far (the estimated rate can be off by the calibration error)
+    e_now = crossing_rates_px(loop.servo, loop.servo.estimated_pose().rotation)
+    if e_now is None:
+        return {"entry": k, "converged": False, "steps": steps}, \
+            {"entry": k, "steps": steps, "reason": "a line is nearly parallel to the image plane"}, None, rec
+    d_now, rate = rec.s_px[0] - rec.s_px[1], e_now[0] - e_now[1]  # px, px per m along the normal
+    travel = SWEEP_REACH * (-float(d_now @ rate) / float(rate @ rate))
+    wMn, px, diag, rec = _sweep(loop, recorder, travel, max(MIN_SWEEP_STEPS, int(abs(travel) / SWEEP_STEP_M)))
+    diag["theta_u_deg"] = float(tu_hist[-1])
+    if wMn is None:
+        return {"entry": k, "converged": False, "steps": steps, **diag}, \
+            {"entry": k, "steps": steps, "reason": diag["reason"]}, None, rec
+    true_px, plane_mm = truth(wMn)
+    return {"entry": k, "converged": True, "steps": steps, "pixel": px.tolist(), "true_pixel": true_px.tolist(),
+            "target_px": entry.target_px.tolist(), "plane_to_crossing_mm": plane_mm, **diag}, None, (wMn, px), rec
+
+
+def _plan_condition(plan, sc, center, warn) -> dict:
+    """The plan's conditioning at the assumed parameters (the crossing at its targets); ``warn``
+    gets one line when it is poor."""
+    plan_poses = []
+    for e in plan:
+        ps = np.array([sc.pixel_assumed_m[0] * (e.target_px[0] - center[0]),
+                       sc.pixel_assumed_m[1] * (e.target_px[1] - center[1]), 0.0])
+        wMs = pin.SE3(e.rotation, -e.rotation @ ps)  # the crossing at the world origin, for the planning only
+        plan_poses.append(wMs * sc.nMs_assumed.inverse())
+    cond = plan_conditioning(plan_poses, [e.target_px for e in plan], center, sc.nMs_assumed, sc.pixel_assumed_m)
+    if cond["poor"] and warn is not None:
+        dead = f"; unobservable: {', '.join(cond['unobservable'])}" if cond["unobservable"] else ""
+        warn(f"poor calibration plan: condition number {cond['condition_number']:.3g} "
+             f"(> {POOR_CONDITION:.0f}){dead}; spread the targets (--spread) or rotate more (--tilt-deg)")
+    return cond
 
 
 def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "images", seed: int = 0,
@@ -220,104 +359,42 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
     ``warn``: called with a one-line message when the plan is poorly conditioned.  ``tilt_deg``,
     ``spread``: the plan's rotation range and target spread (:func:`make_plan`).  ``robot``: ``none``
     (the end-effector pose integrated exactly, the paper's simulator) or ``ur5`` (the arm driven in
-    joint velocity; ``^0T_n`` read from its forward kinematics).
+    joint velocity; ``^0T_n`` read from its forward kinematics).  An entry counts as reached after
+    ``settle_steps`` steps within ``converge_px`` and ``converge_deg`` (or theta-u stalled), within
+    ``max_steps``; ``sweep_sep_px`` is the crossings' separation at the sweep's start.
     ``pose_noise``: (mm, deg) Gaussian noise on each recorded ``^0T_n`` (the robot's or tracker's
     pose error).  ``features``: ``images`` (rendered and tracked) or ``ideal`` (exact crossings,
     plus the scenario's ``feature_noise_px``).
     """
     rng = np.random.default_rng(seed)
-    loop = ProbeServo(dataclasses.replace(sc, noise_seed=seed, render_seed=seed), features, robot=robot, merge_model=False)
-    probe = loop.probe
+    loop = ProbeLoop(dataclasses.replace(sc, noise_seed=seed, render_seed=seed), features, robot=robot, merge_model=False)
+    probe = loop.world.probe
     size, center = (probe.width_px, probe.height_px), probe.center_px
-    plan = make_plan(n_poses, [ln.direction for ln in loop.lines], size, center, seed, tilt_deg=tilt_deg, spread=spread)
-    # the plan's conditioning at the assumed parameters, the crossing at its targets
-    plan_poses = []
-    for e in plan:
-        ps = np.array([sc.pixel_assumed_m[0] * (e.target_px[0] - center[0]),
-                       sc.pixel_assumed_m[1] * (e.target_px[1] - center[1]), 0.0])
-        wMs = pin.SE3(e.rotation, -e.rotation @ ps)  # the crossing at the world origin, for the planning only
-        plan_poses.append(wMs * sc.nMs_assumed.inverse())
-    cond_plan = plan_conditioning(plan_poses, [e.target_px for e in plan], center, sc.nMs_assumed, sc.pixel_assumed_m)
-    if cond_plan["poor"] and warn is not None:
-        dead = f"; unobservable: {', '.join(cond_plan['unobservable'])}" if cond_plan["unobservable"] else ""
-        warn(f"poor calibration plan: condition number {cond_plan['condition_number']:.3g} "
-             f"(> {POOR_CONDITION:.0f}){dead}; spread the targets (--spread) or rotate more (--tilt-deg)")
+    plan = make_plan(n_poses, [ln.direction for ln in loop.world.lines], size, center, seed, tilt_deg=tilt_deg,
+                     spread=spread)
+    cond_plan = _plan_condition(plan, sc, center, warn)
+    settling = _Settling(max_steps, settle_steps, converge_px, converge_deg, sweep_sep_px)
+
+    def truth(wMn):  # the simulator's truth at the measured pose
+        wMs_true = wMn * sc.nMs_true
+        cr = [intersect_line_plane(ln, wMs_true) for ln in loop.world.lines]
+        return (np.mean([pixel_from_metric(c.p_s[:2], center, probe.pixel_size_m) for c in cr], axis=0),
+                float(abs(wMs_true.inverse().act(_crossing(loop.world.lines))[2]) * 1e3))
+
     poses, pixels, failed, entries = [], [], [], []
     rec = None
     for k, entry in enumerate(plan):
-        # 1. the probe to the entry's orientation with its plane `offset` from the crossing (the two
-        #    crossings apart around the target: tracked as two blobs, never through a merge)
-        settled, steps, reason, tu_hist = 0, 0, None, []
-        targets = np.tile(entry.target_px, (len(loop.lines), 1))
-        offset = None
-        while steps < max_steps:
-            if steps % 10 == 0:
-                if offset is None and all(r.n >= 10 for r in loop.rls):
-                    rates = crossing_rates_px(loop, entry.rotation)
-                    if rates is not None:
-                        r = rates[0] - rates[1]  # px of separation per m of offset
-                        offset = float(np.clip(0.5 * sweep_sep_px / max(np.hypot(*r), 1e-9), 0.5e-3, 6e-3))
-                        d_now = rec.s_px[0] - rec.s_px[1] if rec is not None else None
-                        if d_now is not None and np.all(np.isfinite(d_now)) and r @ d_now < 0:
-                            offset = -offset  # the side the crossings are on now: they never cross on the way
-                if offset is not None:
-                    t = apart_targets(loop, entry.rotation, entry.target_px, offset)
-                    targets = t if t is not None else targets
-                loop.sc = dataclasses.replace(sc, target_px=targets, references=((0, entry.rotation),),
-                                              soft_start_steps=0 if k else sc.soft_start_steps)
-            rec = loop.step()
-            steps += 1
-            if recorder is not None:
-                recorder.log_servo_step(rec, loop.sc, loop)
-            if rec.stopped:
-                reason = rec.stopped
-            err = float(np.max(np.abs(rec.s_px - loop.sc.target_px))) if np.all(np.isfinite(rec.s_px)) else np.inf
-            tu_hist.append(rec.theta_u_deg)
-            # theta-u goes to 0 when the estimated lines are exact; otherwise it stalls where the
-            # primary task allows: settled when it no longer moves
-            still = len(tu_hist) > 10 and abs(tu_hist[-1] - tu_hist[-11]) < 0.1
-            ok = offset is not None and err <= converge_px and (rec.theta_u_deg <= converge_deg or still)
-            settled = settled + 1 if ok and not rec.stopped else 0
-            if settled >= settle_steps:
-                break
-        if settled < settle_steps:
-            failed.append({"entry": k, "steps": steps, "reason": reason or f"not converged in {max_steps} steps"})
-            entries.append({"entry": k, "converged": False, "steps": steps})
-            if progress is not None:
-                progress.update(1)
-            continue
-        # 2. the sweep through the crossing measures the pose and pixel where the plane contains it
-        # where the crossings would meet, from their separation now and the estimated lines: the
-        # sweep goes 2.4x as far (the estimated rate can be off by the calibration error)
-        e_now = crossing_rates_px(loop, (loop.wMn * sc.nMs_assumed).rotation)
-        if e_now is None:
-            failed.append({"entry": k, "steps": steps, "reason": "a line is nearly parallel to the image plane"})
-            entries.append({"entry": k, "converged": False, "steps": steps})
-            if progress is not None:
-                progress.update(1)
-            continue
-        d_now, rate = rec.s_px[0] - rec.s_px[1], e_now[0] - e_now[1]  # px, px per m along the normal
-        lam_est = -float(d_now @ rate) / float(rate @ rate)
-        travel = 2.4 * lam_est
-        wMn, px, diag, rec = _sweep(loop, recorder, travel, max(40, int(abs(travel) / 0.15e-3)))
-        diag["theta_u_deg"] = float(tu_hist[-1])
-        if wMn is None:
-            failed.append({"entry": k, "steps": steps, "reason": diag["reason"]})
-            entries.append({"entry": k, "converged": False, "steps": steps, **diag})
-            if progress is not None:
-                progress.update(1)
-            continue
-        wMs_true = wMn * sc.nMs_true
-        cr = [intersect_line_plane(ln, wMs_true) for ln in loop.lines]  # truth at the measured pose
-        true_px = np.mean([pixel_from_metric(c.p_s[:2], center, probe.pixel_size_m) for c in cr], axis=0)
-        if pose_noise[0] > 0 or pose_noise[1] > 0:
-            wMn = wMn * pin.SE3(pin.exp3(np.radians(rng.normal(0, pose_noise[1], 3))), rng.normal(0, pose_noise[0] * 1e-3, 3))
-        poses.append(wMn)
-        pixels.append(px)
-        entries.append({"entry": k, "converged": True, "steps": steps, "pixel": px.tolist(),
-                        "true_pixel": true_px.tolist(), "target_px": entry.target_px.tolist(),
-                        "plane_to_crossing_mm": float(abs(wMs_true.inverse().act(_crossing(loop.lines))[2]) * 1e3),
-                        **diag})
+        row, failure, measured, rec = _calibrate_entry(loop, k, entry, sc, settling, recorder, rec, truth)
+        if measured is not None:
+            wMn, px = measured
+            if pose_noise[0] > 0 or pose_noise[1] > 0:
+                wMn = wMn * pin.SE3(pin.exp3(np.radians(rng.normal(0, pose_noise[1], 3))),
+                                    rng.normal(0, pose_noise[0] * 1e-3, 3))
+            poses.append(wMn)
+            pixels.append(px)
+        if failure is not None:
+            failed.append(failure)
+        entries.append(row)
         if progress is not None:
             progress.update(1)
     out = {"scenario": sc.name, "features": features, "seed": seed, "poses_planned": len(plan),
@@ -327,9 +404,14 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
            # the simulator's check of the measurements themselves: tracked crossing vs the true one
            "tracked_vs_true_px_max": max((float(np.hypot(*(np.subtract(e["pixel"], e["true_pixel"]))))
                                           for e in entries if e["converged"]), default=None)}
-    if len(poses) < 4:
-        out["error"] = f"only {len(poses)} poses converged: the solve needs at least 4"
+    if len(poses) < MIN_SOLVE_POSES:
+        out["error"] = f"only {len(poses)} poses converged: the solve needs at least {MIN_SOLVE_POSES}"
         return out
+    return _solve(out, poses, pixels, sc, size, center)
+
+
+def _solve(out: dict, poses, pixels, sc, size, center) -> dict:
+    """The off-line solve and its errors against the simulator's truth, added to ``out``."""
     sol = solve_calibration(poses, pixels, center, sc.nMs_assumed, sc.pixel_assumed_m)
     out.update({
         "nTs": np.asarray(sol.nMs.homogeneous).tolist(), "nts_m": sol.nMs.translation.tolist(),

@@ -6,10 +6,13 @@ the measurement may be servoed on, and score a finished run's identities against
 """
 from __future__ import annotations
 
+import time
+from dataclasses import dataclass
+
 import numpy as np
 
 __all__ = ["COAST_FRAMES", "SERVO_STATES", "hold_reason", "count_id_switches", "ID_SWITCH_MARGIN_PX",
-           "ID_UNDEFINED_BELOW_PX"]
+           "ID_UNDEFINED_BELOW_PX", "Prediction", "Measurement", "run_loop"]
 
 #: consecutive frames a point may coast (prediction only) before the loop holds still
 COAST_FRAMES = 3
@@ -75,3 +78,106 @@ def count_id_switches(steps) -> int:
                 switches += 1
             owner[i] = now
     return switches
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What the loop expects the next image to show, given to the tracker with that image.
+
+    Attributes
+    ----------
+    motion_px : ndarray (n, 2) or None
+        Image motion (px, column and row) the last command should cause by the next frame: the
+        interaction matrix times the command times the period; None when nothing was commanded.
+    model : object or None
+        A task-specific model of where the points are (the probe task: the estimated lines,
+        :class:`usvs.pipeline.servo.probe.LineModel`); None when the task has none yet.
+    """
+
+    motion_px: np.ndarray | None = None
+    model: object = None
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One image's measurement of the feature points: the explicit input of a servo ``step``.
+
+    Attributes
+    ----------
+    k : int
+        Iteration (frame) index.
+    s_px : ndarray (n, 2) or None
+        Measured points (px: column, row; NaN where not measured); None where the features are
+        not pixels (the instrument task's exact crossings).
+    states : tuple of str
+        Each point's track state (``confirmed``, ``fitted``, ``merged``, ``coasting``,
+        ``tentative``, ``lost``; ``ideal`` for exact features).
+    hold : str or None
+        Why this measurement may not be servoed on, said by the sensor (a line that does not cross
+        the image, a jaw not in the first image); None when it may.
+    points_m : ndarray (n, 3) or None
+        The points in the probe frame (m, image plane z = 0) where the sensor knows the pixel size
+        (the instrument task); None where the controller converts ``s_px`` itself.
+    prediction : Prediction or None
+        The prediction the image was tracked with.
+    frame : object
+        The image (:class:`usvs.render.Frame` in simulation), kept for the sinks; may be None.
+    true_px : ndarray (n, 2) or None
+        Ground truth of the points (px) where known (simulation), for scoring only.
+    true_points_m : ndarray (n, 3) or None
+        Ground truth of the points in the probe frame (m) where known.
+    detections : tuple
+        Raw detections of the frame, ``(x_px, y_px)`` each.
+    probe_pose : pinocchio.SE3 or None
+        The probe pose ``^0T_P`` of the frame where it is known apart from the robot (a probe moving
+        with the heart, a tracked probe); None: the task's fixed probe.
+    """
+
+    k: int
+    s_px: np.ndarray | None
+    states: tuple
+    hold: str | None = None
+    points_m: np.ndarray | None = None
+    prediction: Prediction | None = None
+    frame: object = None
+    true_px: np.ndarray | None = None
+    true_points_m: np.ndarray | None = None
+    detections: tuple = ()
+    probe_pose: object = None
+
+
+def run_loop(iterate, n_steps: int, on_step=None, progress=None, keep=None) -> tuple[list, float]:
+    """Run a closed loop: ``n_steps`` calls of ``iterate()`` (measure -> features -> law -> robot),
+    each returning a step record.
+
+    Parameters
+    ----------
+    iterate : callable
+        One iteration; returns the step record.
+    n_steps : int
+        Iterations to run.
+    on_step : callable, optional
+        A sink called with each record (a Rerun recorder's ``log_*_step``).
+    progress : object, optional
+        Anything with ``update(1)`` (a tqdm bar).
+    keep : callable, optional
+        Maps each record to what is kept in the returned list (e.g. the record without its image).
+
+    Returns
+    -------
+    records : list
+        The kept records, in order.
+    busy_s : float
+        Wall time spent in ``iterate`` (s), the sinks excluded.
+    """
+    records, busy = [], 0.0
+    for _ in range(int(n_steps)):
+        t0 = time.perf_counter()
+        rec = iterate()
+        busy += time.perf_counter() - t0
+        if on_step is not None:
+            on_step(rec)
+        records.append(rec if keep is None else keep(rec))
+        if progress is not None:
+            progress.update(1)
+    return records, busy
