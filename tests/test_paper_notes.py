@@ -64,7 +64,9 @@ def _orientation_error_deg(desired_to_current: bool, steps: int = 12):
         e1 = pts.ravel() - target
         worst_e1 = max(worst_e1, float(np.abs(e1).max()))
         v = redundancy_law(stacked_interaction(pts, dirs), e1, gain, tu).v
-        wMs = wMs * pin.exp6(pin.Motion(v * dt))  # the screw held for one period; its rotation is exp3(w dt)
+        step = pin.exp6(pin.Motion(v * dt))  # the screw held for one period, in the probe frame
+        np.testing.assert_allclose(step.rotation, pin.exp3(v[3:] * dt), atol=1e-14)  # the rotation: exp3(w dt)
+        wMs = wMs * step
     return np.array(angles), worst_e1
 
 
