@@ -16,11 +16,14 @@ vector form: a point ``X`` of the instrument moves at ``V(X) = Omega x (X - T) +
 crossing slides along its jaw so that it stays in the plane, ``M_i_dot = V(M_i) - V_z(M_i) t_i / t_iz``;
 ``delta_dot = i_M . (M2_dot - M1_dot)``, ``theta_dot = j_M . (M2_dot - M1_dot) / delta``.  It is
 checked against central finite differences of the model (tests), and ``J_i = R_i(theta)^T J_si``
-is block triangular as the paper states.  The printed appendix scalar forms agree with it at
-``(alpha, beta) = (pi, 0)`` (eqs. 7, 8, reproduced exactly by :func:`jacobian_simplified`) but not
-elsewhere: with this frame convention (the one eqs. 7-8 need) ``J_Mix`` needs ``-D`` for ``D``,
-``J_Miy`` needs ``-cos alpha``, and several ``J_2`` entries differ (``usvs analyse p1`` reports P1
-with the exact Jacobian).
+is block triangular as the paper states.  :func:`jacobian_simplified` gives eqs. 7-8, exact at
+``(alpha, beta) = (pi, 0)``.  The printed appendix scalar forms differ from the exact Jacobian
+(checked in ``tests/test_paper_notes.py``): the printed ``J_1`` is the exact one times
+``diag(-1, 1, -1, 1)`` everywhere (its ``w_y`` and ``w_x`` columns have the opposite sign, so at
+``(pi, 0)`` it is eq. 7 with those two columns reversed); the printed ``J_2`` differs in five
+entries (``J_Px``'s ``w_z`` and ``J_theta``'s ``w_x`` by sign; ``J_Px``'s ``w_x``, ``J_delta``'s
+``w_y`` and ``J_Py``'s ``w_x`` by other terms; at ``(pi, 0)`` only ``J_Py``'s ``w_x``).  The law uses
+eqs. 7-8, property P1 (``usvs analyse p1``) the exact Jacobian.
 """
 from __future__ import annotations
 
