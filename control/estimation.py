@@ -13,7 +13,28 @@ __all__ = ["LineRLS"]
 
 
 class LineRLS:
-    """Recursive least squares of ``theta = (a, b, c, d)`` (eqs. 30-31), ``F_0 = f0 I``."""
+    """Recursive least squares of one line's parameters (Krupa & Chaumette eqs. 25-33).
+
+    The line ``x = a z + c``, ``y = b z + d`` in the frame ``F_f`` (the probe frame at the start,
+    fixed) is estimated from points of it, ``theta = (a, b, c, d)`` (eqs. 30-31), its direction
+    ``^fu = (a, b, 1) / |(a, b, 1)|`` (eq. 32).
+
+    Parameters
+    ----------
+    theta0 : array_like (4,)
+        The initial estimate.
+    f0 : float
+        The initial covariance ``F_0 = f0 I`` (large: little trust in ``theta0``).
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> rls = usvs.LineRLS()
+    >>> for z in (0.0, 0.01, 0.02):  # points of the line x = 0.5 z + 0.001, y = 0.002 (m, F_f)
+    ...     _ = rls.update([0.5 * z + 0.001, 0.002, z])
+    >>> np.round(rls.direction_f(), 4), rls.n
+    (array([0.4472, 0.    , 0.8944]), 3)
+    """
 
     def __init__(self, theta0=(1.0, 1.0, 1.0, 1.0), f0: float = 1e8):
         self.theta = np.asarray(theta0, dtype=np.float64).copy()

@@ -61,8 +61,27 @@ def zxy_angles(R: np.ndarray) -> tuple[float, float, float]:
 
 @dataclass(frozen=True)
 class InstrumentPose:
-    """The instrument in the probe frame: trocar ``T`` (3, m), ``R`` = ``^P R_I``, depth ``d`` (m),
-    half opening ``phi`` (rad)."""
+    """The instrument in the probe frame ``F_P`` (Vitrani et al. section II-A).
+
+    Parameters
+    ----------
+    T : ndarray (3,)
+        The trocar (fulcrum) point in ``F_P`` (m).
+    R : ndarray (3, 3)
+        ``^P R_I``, the instrument's orientation (ZXY angles ``(theta, alpha, beta)``: :func:`rotation_zxy`).
+    d : float
+        Depth: the apex ``I = T + d k_I`` (m).
+    phi : float
+        The jaws' half opening (rad).
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> from usvs.control.instrument import rotation_zxy
+    >>> pose = usvs.InstrumentPose(np.array([0, 0, 0.04]), rotation_zxy(0.0, np.pi, 0.0), 0.03, np.radians(15))
+    >>> np.round(pose.apex * 1e3, 3) + 0.0  # mm, F_P
+    array([ 0.,  0., 10.])
+    """
 
     T: np.ndarray
     R: np.ndarray
@@ -86,8 +105,33 @@ class InstrumentPose:
 
 
 def crossings(pose: InstrumentPose) -> tuple[np.ndarray, np.ndarray]:
-    """``M_i`` (2, 3) in ``F_P`` and ``l_i`` (2,) (m).  ValueError when a jaw is parallel to the
-    image plane or crosses it behind the apex (``l_i <= 0``)."""
+    """Where the two jaws cut the image plane (Vitrani et al. eq. 1): ``M_i = I + l_i t_i``.
+
+    Parameters
+    ----------
+    pose : InstrumentPose
+
+    Returns
+    -------
+    M : ndarray (2, 3)
+        The crossings in ``F_P`` (m, ``z = 0``).
+    l : ndarray (2,)
+        Each crossing's distance from the apex along its jaw (m).
+
+    Raises
+    ------
+    ValueError
+        A jaw parallel to the image plane, or crossing it behind the apex (``l_i <= 0``).
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> from usvs.control.instrument import rotation_zxy
+    >>> pose = usvs.InstrumentPose(np.array([0, 0, 0.04]), rotation_zxy(0.0, np.pi, 0.0), 0.03, np.radians(15))
+    >>> M, l = usvs.instrument_crossings(pose)
+    >>> np.round(M[:, 0] * 1e3, 3), np.round(l * 1e3, 3)  # x of M1, M2 and l (mm)
+    (array([-2.679,  2.679]), array([10.353, 10.353]))
+    """
     I = pose.apex
     t = pose.jaw_directions()
     out, ls = [], []
@@ -103,7 +147,26 @@ def crossings(pose: InstrumentPose) -> tuple[np.ndarray, np.ndarray]:
 
 
 def features(M: np.ndarray, feature_set: str) -> np.ndarray:
-    """``s1`` or ``s2`` (eq. 2) from the crossings ``M`` (2, >=2) in ``F_P`` (m, rad)."""
+    """The features of Vitrani et al. eq. (2) from the two crossings.
+
+    Parameters
+    ----------
+    M : array_like (2, >=2)
+        The crossings ``M_1, M_2`` in ``F_P`` (m).
+    feature_set : str
+        ``s1`` = ``(x_M1, x_M2, y_M1, y_M2)`` (m) or ``s2`` = ``(x_Mbar, delta, y_Mbar, theta)`` (m, m,
+        m, rad; ``theta`` the angle from ``i_P`` to ``M1 M2``).
+
+    Returns
+    -------
+    ndarray (4,)
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> np.round(usvs.instrument_features([[-0.002, 0.0, 0.0], [0.002, 0.0, 0.0]], "s2"), 4)
+    array([0.   , 0.004, 0.   , 0.   ])
+    """
     M = np.asarray(M, dtype=np.float64)
     if feature_set == "s1":
         return np.array([M[0, 0], M[1, 0], M[0, 1], M[1, 1]])
@@ -188,8 +251,42 @@ def _theta_img(M) -> float:
 
 def control_law(feature_set: str, error: np.ndarray, theta_img: float, delta: float, d: float, phi: float,
                 gain: float) -> np.ndarray:
-    """Eq. (9): ``u = -lambda J_i(pi,0)^-1 R_i(theta)^T (s - s_d)``.  ValueError when the simplified
-    Jacobian is singular (``delta = 0``: the two blobs are one)."""
+    """The control law of Vitrani et al. eq. (9): ``u = -lambda J_i(pi,0)^-1 R_i(theta)^T (s - s_d)``.
+
+    Parameters
+    ----------
+    feature_set : str
+        ``s1`` or ``s2``.
+    error : array_like (4,)
+        ``s - s_d`` (m, rad; the angle wrapped to (-pi, pi]).
+    theta_img : float
+        The measured image angle of ``M1 M2`` (rad).
+    delta : float
+        The measured distance ``M1 M2`` (m).
+    d : float
+        The depth of the apex from the trocar (m), from the robot and the recorded trocar.
+    phi : float
+        The jaws' half opening (rad).
+    gain : float
+        ``lambda`` (1/s).
+
+    Returns
+    -------
+    ndarray (4,)
+        ``u = (w_y, d_dot, w_x, w_z)`` (eq. 5): rad/s about ``F_I``'s axes, m/s along the shaft.
+
+    Raises
+    ------
+    ValueError
+        The simplified Jacobian is singular (``delta = 0``: the two blobs are one).
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> u = usvs.instrument_control_law("s2", [0.001, 0.0, 0.0, 0.0], 0.0, 0.00536, 0.03, np.radians(15), 1.0)
+    >>> np.round(u, 5)  # 1 mm too far along x_P: a turn about y_I
+    array([-0.02456,  0.     , -0.     ,  0.     ])
+    """
     J = jacobian_simplified(feature_set, delta, d, phi)
     if abs(np.linalg.det(J)) < 1e-18:
         raise ValueError(f"simplified Jacobian singular (delta = {delta * 1e3:.3f} mm)")

@@ -18,7 +18,24 @@ __all__ = ["LawResult", "redundancy_law", "theta_u", "pinv_rank"]
 
 
 def theta_u(rot: np.ndarray) -> np.ndarray:
-    """Rotation vector ``theta u`` of a rotation matrix (eq. 22), via pinocchio's log3."""
+    """The rotation vector ``theta u`` of a rotation matrix (Krupa & Chaumette eq. 22; pinocchio's log3).
+
+    Parameters
+    ----------
+    rot : array_like (3, 3)
+        A rotation matrix; for the secondary task ``^{s*}R_s = ^0R_{s*}^T ^0R_s`` (desired to current).
+
+    Returns
+    -------
+    ndarray (3,)
+        ``theta u`` (rad), ``|theta| <= pi``.
+
+    Example
+    -------
+    >>> import numpy as np, pinocchio as pin, usvs
+    >>> np.round(usvs.theta_u(pin.exp3(np.array([0.0, 0.0, 0.3]))), 6)
+    array([0. , 0. , 0.3])
+    """
     r = np.asarray(rot, dtype=np.float64)
     if r.shape != (3, 3) or not np.all(np.isfinite(r)):
         raise ValueError("theta_u: expected a finite 3x3 rotation matrix")
@@ -52,7 +69,36 @@ class LawResult:
 
 def redundancy_law(L: np.ndarray, e1: np.ndarray, gain: float, theta_u_err: np.ndarray | None = None,
                    rank: int | None = None) -> LawResult:
-    """Eq. (20): ``v = -gain (L^+ e1 + (I - L^+ L) g)``, ``g = (0, theta_u_err)`` or 0 when None."""
+    """The redundancy law of Krupa & Chaumette eq. (20): ``v = -gain (L^+ e1 + (I - L^+ L) g)``.
+
+    Parameters
+    ----------
+    L : array_like (m, 6)
+        The (estimated) interaction matrix of the features (eq. 17).
+    e1 : array_like (m,)
+        The visual error ``s - s*`` (eq. 18), in the units of ``L``'s rows (m).
+    gain : float
+        ``lambda`` (1/s).
+    theta_u_err : array_like (3,), optional
+        The secondary task's ``theta u`` (rad, eqs. 22-24): ``g = (0, 0, 0, theta u)``; None: no
+        secondary task (``g = 0``).
+    rank : int, optional
+        Keep at most this many singular values of ``L`` (3 once the two points join, section 4).
+
+    Returns
+    -------
+    LawResult
+        ``v`` the probe screw (6,) in ``F_s`` (m/s, rad/s), with ``L^+``, the rank used and the
+        projector ``I - L^+ L``.
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> L = usvs.stacked_interaction([[0.01, 0.02], [-0.01, 0.0]], [[0, 0.6, 0.8], [0.6, 0, 0.8]])
+    >>> res = usvs.redundancy_law(L, np.array([0.001, 0.0, 0.0, 0.001]), gain=0.8)
+    >>> res.rank, np.round(res.v[:3] * 1e3, 3)  # mm/s
+    (4, array([0.799, 0.799, 1.065]))
+    """
     L = np.asarray(L, dtype=np.float64)
     e1 = np.asarray(e1, dtype=np.float64)
     if L.ndim != 2 or L.shape[1] != 6 or e1.shape != (L.shape[0],):

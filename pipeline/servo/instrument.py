@@ -88,6 +88,16 @@ class InstrumentServo:
     image_geometry : tuple, optional
         ``(center_px, pixel_size_m)`` of the images the jaws are tracked in: the prediction of the
         image motion is then given in px.
+
+    Example
+    -------
+    >>> import usvs
+    >>> servo = usvs.InstrumentServo(usvs.load_instrument_scenario("rotate180"))
+    >>> wMi, pose = servo.instrument_pose()
+    >>> M, _ = usvs.instrument_crossings(pose)
+    >>> record = servo.step(usvs.Measurement(0, None, (), points_m=M))
+    >>> record.stopped is None, round(float(record.u[3]), 3)  # w_z turns the image
+    (True, 6.283)
     """
 
     def __init__(self, sc: InstrumentScenario, features_set: str | None = None, gain_adaptation: bool | None = None,
@@ -220,6 +230,13 @@ class InstrumentLoop:
         Overrides of the scenario's (see :class:`InstrumentServo`).
     source : str, optional
         ``ideal`` (exact crossings) or ``images`` (rendered, tracked); default the scenario's.
+
+    Example
+    -------
+    >>> import usvs
+    >>> loop = usvs.InstrumentLoop(usvs.load_instrument_scenario("rotate180"))
+    >>> [loop.step().k for _ in range(3)]
+    [0, 1, 2]
     """
 
     def __init__(self, sc: InstrumentScenario, features_set: str | None = None, gain_adaptation: bool | None = None,
@@ -251,10 +268,32 @@ class InstrumentLoop:
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
                          source: str | None = None, steps: int | None = None, recorder=None, progress=None):
-    """Run the simulated loop ``steps`` iterations (default: the scenario's).
+    """Run the instrument loop in simulation (:class:`InstrumentLoop`) and summarise it.
 
-    ``recorder``: a sink with ``log_instrument_step(record)``; ``progress``: anything with
-    ``update(1)``.  Returns (summary dict, step records).
+    Parameters
+    ----------
+    sc : InstrumentScenario
+    features_set, gain_adaptation, fulcrum, source : optional
+        Overrides of the scenario's (see :class:`InstrumentLoop`).
+    steps : int, optional
+        Iterations (default: the scenario's).
+    recorder : optional
+        A sink with ``log_instrument_step(record)`` (:class:`usvs.pipeline.io.recording.Recorder`).
+    progress : optional
+        Anything with ``update(1)``.
+
+    Returns
+    -------
+    summary : dict
+        What ``usvs servo instrument --json`` prints.
+    records : list of InstrumentStep
+
+    Example
+    -------
+    >>> import usvs
+    >>> summary, records = usvs.run_instrument_servo(usvs.load_instrument_scenario("rotate180"))
+    >>> summary["converged"], summary["points_merged"]
+    (True, False)
     """
     loop = InstrumentLoop(sc, features_set, gain_adaptation, fulcrum, source)
     recs, busy = run_loop(loop.step, int(steps or sc.steps), recorder.log_instrument_step if recorder else None,

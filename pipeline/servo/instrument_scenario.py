@@ -89,8 +89,30 @@ def _angles(v, where) -> tuple:
 
 
 def load_instrument_scenario(name_or_path: str) -> InstrumentScenario:
-    """An instrument-servo scenario: built-in name (``rotate180``, ``large-displacement``,
-    ``fulcrum``, ``heartbeat``) or a TOML file."""
+    """An instrument-servo scenario: a built-in name (``rotate180``, ``large-displacement``,
+    ``fulcrum``, ``heartbeat``) or a TOML file.
+
+    Parameters
+    ----------
+    name_or_path : str
+        A built-in name (``usvs scenes`` lists them) or the path of a TOML file of the same fields.
+
+    Returns
+    -------
+    InstrumentScenario
+
+    Raises
+    ------
+    ValueError
+        One line naming the file and the field that is wrong.
+
+    Example
+    -------
+    >>> import usvs
+    >>> sc = usvs.load_instrument_scenario("heartbeat")
+    >>> sc.features, sc.source, sc.motion["kind"]
+    ('s2', 'images', 'periodic')
+    """
     return load_toml_scenario(name_or_path, INSTRUMENT_SCENARIO_DIR, "instrument scenario", _build)
 
 

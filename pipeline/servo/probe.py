@@ -96,6 +96,20 @@ class ProbeServo:
     soft_start : bool
         Ramp the gain up over the scenario's ``soft_start_steps`` (image features: the line
         directions settle before the image moves fast).
+
+    Example
+    -------
+    One step on the exact crossings of the start pose (a lab passes its tracked points instead):
+
+    >>> import numpy as np, usvs
+    >>> sc = usvs.load_probe_scenario("paper-1")
+    >>> scene = usvs.load_scene(sc.render)
+    >>> servo = usvs.ProbeServo(sc, scene.probe, n_lines=2)
+    >>> frame = usvs.Renderer(scene.probe, scene.scene).render(sc.start, 0)
+    >>> s_px = np.array([[t.x_px, t.y_px] for t in frame.truth])
+    >>> record = servo.step(usvs.Measurement(0, s_px, ("confirmed", "confirmed")))
+    >>> record.stopped is None, record.v.shape, round(record.error_px)
+    (True, (6,), 418)
     """
 
     def __init__(self, sc: ProbeServoScenario, probe, n_lines: int, robot: str = "none", soft_start: bool = False):
@@ -238,6 +252,14 @@ class ProbeLoop:
     merge_model : bool
         The tracker is predicted by the estimated lines (identities through a held join); off,
         by the commanded image motion only (:class:`~usvs.pipeline.servo.probe_sensing.ImageSensor`).
+
+    Example
+    -------
+    >>> import usvs
+    >>> loop = usvs.ProbeLoop(usvs.load_probe_scenario("paper-1"), features="ideal")
+    >>> records = [loop.step() for _ in range(3)]
+    >>> [r.k for r in records], records[0].states
+    ([0, 1, 2], ['ideal', 'ideal'])
     """
 
     def __init__(self, sc: ProbeServoScenario, features: str = "images", robot: str = "none",
@@ -277,11 +299,36 @@ class ProbeLoop:
 
 def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int | None = None, recorder=None,
                     progress=None, keep_frames: bool = False, robot: str = "none") -> tuple[dict, list]:
-    """Run the simulated loop ``steps`` iterations (default: the scenario's).
+    """Run the probe loop in simulation (:class:`ProbeLoop`) and summarise it.
 
-    ``recorder``: a sink with ``log_probe_step(record)`` (:class:`usvs.pipeline.io.recording.Recorder`);
-    ``progress``: anything with ``update(1)``; ``keep_frames``: keep each record's image.
-    Returns (summary dict, step records).
+    Parameters
+    ----------
+    sc : ProbeServoScenario
+    features : str
+        ``images`` (rendered, tracked) or ``ideal`` (exact crossings).
+    steps : int, optional
+        Iterations (default: the scenario's).
+    recorder : optional
+        A sink with ``log_probe_step(record)`` (:class:`usvs.pipeline.io.recording.Recorder`).
+    progress : optional
+        Anything with ``update(1)`` (a tqdm bar).
+    keep_frames : bool
+        Keep each record's image (memory: one frame per step).
+    robot : str
+        ``none`` or ``ur5``.
+
+    Returns
+    -------
+    summary : dict
+        What ``usvs servo probe --json`` prints (``converged``, ``final_error_px``, ...).
+    records : list of StepRecord
+
+    Example
+    -------
+    >>> import usvs
+    >>> summary, records = usvs.run_probe_servo(usvs.load_probe_scenario("paper-1"), features="ideal")
+    >>> summary["converged"], len(records), summary["final_error_px"] < 1e-3
+    (True, 800, True)
     """
     loop = ProbeLoop(sc, features, robot)
 

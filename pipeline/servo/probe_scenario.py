@@ -31,6 +31,12 @@ def _pose(t, rxyz, where) -> pin.SE3:
 
 @dataclass(frozen=True)
 class ProbeServoScenario:
+    """A probe-guidance task (poses ``^0T_s``, ``^nT_s`` in m and rad; pixels column, row).
+
+    ``nMs_true`` / ``pixel_true_m`` render the world, ``nMs_assumed`` / ``pixel_assumed_m`` are what
+    the controller uses; ``references`` are ``(from_step, ^0R_s*)`` of the theta-u task.
+    """
+
     name: str
     render: str
     start: pin.SE3  # true ^0T_s at k = 0
@@ -68,7 +74,29 @@ class ProbeServoScenario:
 
 
 def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
-    """A probe-servo scenario: built-in name (``paper-1``, ``paper-2``) or a TOML file."""
+    """A probe-servo scenario: a built-in name (``paper-1``, ``paper-2``) or a TOML file.
+
+    Parameters
+    ----------
+    name_or_path : str
+        A built-in name (``usvs scenes`` lists them) or the path of a TOML file of the same fields.
+
+    Returns
+    -------
+    ProbeServoScenario
+
+    Raises
+    ------
+    ValueError
+        One line naming the file and the field that is wrong.
+
+    Example
+    -------
+    >>> import usvs
+    >>> sc = usvs.load_probe_scenario("paper-2")
+    >>> sc.gain, sc.period_s, sc.target_px.tolist()
+    (0.8, 0.04, [[360.0, 288.0], [360.0, 288.0]])
+    """
     return load_toml_scenario(name_or_path, SCENARIO_DIR, "servo scenario", _build)
 
 
