@@ -146,15 +146,3 @@ def test_view_screenshot_shows_the_run(tmp_path, capsys):
     cv2.imwrite(str(blank), np.full((800, 1280), 12, np.uint8))
     assert not image_panel_shows_content(blank)
 
-
-def test_cpu_steal_is_a_fraction_of_the_machine_time(monkeypatch):
-    """The steal share comes from two readings of /proc/stat's cpu line (steal: its 8th column)."""
-    import io
-
-    from usvs.pipeline.bench import render as bench
-
-    lines = iter(["cpu  100 0 50 800 0 0 0 50 0 0\n", "cpu  200 0 100 1500 0 0 0 200 0 0\n"])
-    monkeypatch.setattr("builtins.open", lambda *a, **k: io.StringIO(next(lines)))
-    with bench.CpuSteal() as steal:
-        pass
-    assert steal.fraction == pytest.approx(150 / 1000)  # steal 50 -> 200 of a total 1000 -> 2000

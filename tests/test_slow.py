@@ -1,7 +1,7 @@
 """Long runs (``pytest -m slow``): not part of the default suite."""
 import pytest
 
-from usvs.pipeline.bench.render import _rss_mb
+from usvs.pipeline.bench.machine import rss_mb as _rss_mb
 from usvs.pipeline.io.sequence import SequenceWriter, iter_sequence_frames
 from usvs.render import Renderer, load_scenario
 

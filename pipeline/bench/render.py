@@ -1,48 +1,19 @@
-"""Benchmarks behind ``usvs bench``: figures and ratios to targets, never pass/fail unit tests."""
+"""``usvs bench render``: renderer speed, speckle statistics and memory on one scenario."""
 from __future__ import annotations
 
-import resource
 import time
 
 import numba
 import numpy as np
 
-__all__ = ["bench_render", "RENDER_TARGET_FPS", "CpuSteal"]
+from usvs.pipeline.bench.machine import CpuSteal, rss_mb
+
+__all__ = ["bench_render", "RENDER_TARGET_FPS"]
 
 RENDER_TARGET_FPS = 200.0
-
-
-class CpuSteal:
-    """Context manager: the share of this (virtual) machine's CPU time taken by the hypervisor for
-    other guests while the block ran (the ``steal`` column of ``/proc/stat``), ``fraction`` in
-    [0, 1], or None where the kernel does not report it.  Frames per second on a shared host move
-    with it: a benchmark quotes it beside its figures."""
-
-    @staticmethod
-    def _times():
-        try:
-            with open("/proc/stat") as fh:
-                vals = [int(v) for v in fh.readline().split()[1:]]
-        except (OSError, ValueError):
-            return None
-        return (vals[7], sum(vals[:8])) if len(vals) >= 8 else None
-
-    def __enter__(self):
-        self._t0 = self._times()
-        self.fraction = None
-        return self
-
-    def __exit__(self, *exc):
-        t1 = self._times()
-        if self._t0 is not None and t1 is not None and t1[1] > self._t0[1]:
-            self.fraction = (t1[0] - self._t0[0]) / (t1[1] - self._t0[1])
-        return False
-
-
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as fh:
-        pages = int(fh.read().split()[1])
-    return pages * resource.getpagesize() / 2**20
+#: in-plane probe motion (px, column/row) under which the speckle shift is measured
+PROBE_MOVE_PX = (7.0, 5.0)
+_WARMUP_FRAMES = 3  # rendered before the timing: caches and allocations settle
 
 
 def speckle_snr(envelope: np.ndarray, truth, exclude_px: int = 25) -> float:
@@ -58,7 +29,7 @@ def speckle_snr(envelope: np.ndarray, truth, exclude_px: int = 25) -> float:
     return float(vals.mean() / vals.std())
 
 
-def speckle_shift_px(renderer, wMs, shift_px=(7.0, 5.0)) -> np.ndarray:
+def speckle_shift_px(renderer, wMs, shift_px=PROBE_MOVE_PX) -> np.ndarray:
     """The speckle's measured shift (px, column/row) when the probe moves in its plane by
     ``shift_px``: sub-pixel phase correlation (scikit-image) of the two frames' envelopes over the
     image's central half.  World-fixed speckle moves with the tissue: the answer is ``-shift_px``."""
@@ -84,9 +55,9 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
     t_init = time.perf_counter()
     renderer = Renderer(sc.probe, sc.scene)
     init_s = time.perf_counter() - t_init
-    for i in range(3):
+    for i in range(_WARMUP_FRAMES):
         renderer.render(sc.motion.pose(i), i)
-    rss0 = _rss_mb()
+    rss0 = rss_mb()
     times = np.empty(frames)
     n_path = max(sc.motion.n_frames_hint(), 1)
     renderer.reset_stage_times()
@@ -96,11 +67,10 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
             t0 = time.perf_counter()
             renderer.render(pose, i)
             times[i] = time.perf_counter() - t0
-    rss1 = _rss_mb()
+    rss1 = rss_mb()
     stage_ms = {k: 1e3 * v / frames for k, v in renderer.stage_seconds.items()}
     frame = renderer.render(sc.motion.pose(0), 0, with_envelope=True)
-    probe_move_px = (7.0, 5.0)
-    shift = speckle_shift_px(renderer, sc.motion.pose(0), probe_move_px)
+    shift = speckle_shift_px(renderer, sc.motion.pose(0), PROBE_MOVE_PX)
     med = float(np.median(times))
     return {
         "bench": "render",
@@ -122,7 +92,7 @@ def bench_render(scene: str = "strings", frames: int = 200, progress: bool = Tru
         "speckle_snr": speckle_snr(frame.envelope, frame.truth),
         # the speckle under an in-plane probe motion: it moves with the tissue, by minus the motion
         "speckle_shift_px": shift.tolist(),
-        "speckle_shift_error_px": float(np.hypot(*(shift + np.array(probe_move_px)))),
+        "speckle_shift_error_px": float(np.hypot(*(shift + np.array(PROBE_MOVE_PX)))),
         "init_seconds": init_s,
         "memory_growth_mb": rss1 - rss0,
         "beam_grid": list(renderer.grid_shape),

@@ -21,15 +21,22 @@ import pinocchio as pin
 from usvs.render import Line, Probe, Renderer, Scene, tissue
 from usvs.render.scene import Reflector
 
-from usvs.pipeline.bench.render import CpuSteal
+from usvs.pipeline.bench.machine import CpuSteal
 from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
 from usvs.pipeline.io.jsonout import json_text
 from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
-__all__ = ["Condition", "CONDITIONS", "bench_track", "MATCH_PX"]
+__all__ = ["Condition", "CONDITIONS", "bench_track", "select_conditions", "table", "MATCH_PX", "TRACK_TARGETS", "TRACKERS"]
 
 MATCH_PX = 3.0  # a reported point within this distance of its truth is a hit
+#: targets of the usvs tracker on the default condition (identity switches: over the whole matrix)
+TRACK_TARGETS = {"rmse_px": 0.3, "p95_px": 0.7, "detection_rate": 0.995, "id_switches": 0, "fps": 500,
+                 "baseline_ratio": 2.0}
+TRACKERS = ("usvs", "usvs-raw", "simpleblob")  # the tracker under test, it unsmoothed, the baseline
 _CHUNK = 30  # frames rendered ahead of the trackers
+_SIMPLEBLOB_GATE_PX = 15.0  # the baseline keeps a point's nearest blob within this distance
+_DROPOUT_DIMMING = 8  # a dropout frame: the image divided by this (probe contact lost, shadowed)
+_TRAJECTORY_MARGIN_PX = 40  # the trajectory plot shows the truth's extent and this much around it
 _SPECKLE_MEAN_OVER_RMS_DB = 20 * np.log10(np.sqrt(np.pi) / 2)  # Rayleigh mean / rms = 0.886
 
 
@@ -143,7 +150,7 @@ class _SimpleBlob:
                 for j in used:
                     d[j] = np.inf
                 j = int(np.argmin(d))
-                if d[j] < 15.0:
+                if d[j] < _SIMPLEBLOB_GATE_PX:
                     used.add(j)
                     self.pos[i] = pts[j]
                     out.append(("confirmed", pts[j][0], pts[j][1]))
@@ -182,44 +189,62 @@ def _renderer_key(cond: Condition) -> tuple:
 
 
 def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
+    """Render ``frames`` frames of ``cond`` and run every tracker on them; scores per tracker."""
     key = _renderer_key(cond)
     if key not in renderer_cache:
         renderer_cache[key] = _calibrated_renderer(cond)
     renderer = renderer_cache[key]
-    scores = {name: _Score() for name in ("usvs", "usvs-raw", "simpleblob")}
     first = renderer.render(_pose(cond, 0), 0)
     seeds = [(t.echo_x_px, t.echo_y_px) for t in first.truth]
-    trackers = {"usvs": Tracker(TrackerConfig(2, kalman=True), seeds),
-                "usvs-raw": Tracker(TrackerConfig(2, kalman=False), seeds),
-                "simpleblob": _SimpleBlob(2, seeds)}
+    runs = {"usvs": _TrackerRun(Tracker(TrackerConfig(2, kalman=True), seeds)),
+            "usvs-raw": _TrackerRun(Tracker(TrackerConfig(2, kalman=False), seeds)),
+            "simpleblob": _TrackerRun(_SimpleBlob(2, seeds))}
     grain = estimate_grain_px(first.image)
     det_cfg = DetectorConfig(metal_echoes=cond.metal)  # as a user tracking instrument jaws would set it
-    lost_since = {name: {} for name in trackers}
-    prev_state = {name: {} for name in trackers}
-    owner = {name: {} for name in trackers}
     # frames are rendered a chunk ahead, then each tracker runs through the chunk on its own: the
     # latency is the tracker's alone, not that of the renderer or another tracker evicting its caches
     for k0 in range(0, frames, _CHUNK):
-        chunk = []
-        for k in range(k0, min(k0 + _CHUNK, frames)):
-            frame = first if k == 0 else renderer.render(_pose(cond, k), k)
-            image = frame.image
-            dropped = cond.dropout_every and k > 0 and k % cond.dropout_every < cond.dropout_len
-            if dropped:  # probe contact lost: a blank (shadowed) frame
-                image = (image // 8).astype(np.uint8)
-            chunk.append((k, image, [(t.echo_x_px, t.echo_y_px, t.visible and not dropped) for t in frame.truth]))
-        for name, tr in trackers.items():
-            sc = scores[name]
-            for k, image, truth in chunk:
-                t0 = time.perf_counter()
-                if name == "simpleblob":
-                    est = tr.update(image)
-                else:
-                    dets = detect_blobs(image, det_cfg, grain, tr.search_regions())
-                    est = [(e.state, e.x, e.y) for e in tr.update(dets)]
-                sc.latency.append(time.perf_counter() - t0)
-                _score_frame(sc, k, est, truth, lost_since[name], prev_state[name], owner[name])
-    return {name: _summary(sc) | {"_score": sc} for name, sc in scores.items()}
+        chunk = _render_chunk(cond, renderer, first, range(k0, min(k0 + _CHUNK, frames)))
+        for run in runs.values():
+            run.track(chunk, det_cfg, grain)
+    return {name: _summary(run.score) | {"_score": run.score} for name, run in runs.items()}
+
+
+def _render_chunk(cond: Condition, renderer: Renderer, first, ks) -> list:
+    """Frames ``ks`` as (index, image, [(echo x, echo y, visible)]), dropout frames blanked."""
+    chunk = []
+    for k in ks:
+        frame = first if k == 0 else renderer.render(_pose(cond, k), k)
+        image = frame.image
+        dropped = cond.dropout_every and k > 0 and k % cond.dropout_every < cond.dropout_len
+        if dropped:  # probe contact lost: a blank (shadowed) frame
+            image = (image // _DROPOUT_DIMMING).astype(np.uint8)
+        chunk.append((k, image, [(t.echo_x_px, t.echo_y_px, t.visible and not dropped) for t in frame.truth]))
+    return chunk
+
+
+class _TrackerRun:
+    """One tracker through one condition: its score and the state the scoring carries over frames."""
+
+    def __init__(self, tracker):
+        self.tracker = tracker
+        self.score = _Score()
+        self.lost_since: dict = {}
+        self.prev_state: dict = {}
+        self.owner: dict = {}
+
+    def track(self, chunk: list, det_cfg: DetectorConfig, grain):
+        """Run the tracker through ``chunk`` (see :func:`_render_chunk`), timing each update."""
+        tr = self.tracker
+        for k, image, truth in chunk:
+            t0 = time.perf_counter()
+            if isinstance(tr, _SimpleBlob):
+                est = tr.update(image)
+            else:
+                dets = detect_blobs(image, det_cfg, grain, tr.search_regions())
+                est = [(e.state, e.x, e.y) for e in tr.update(dets)]
+            self.score.latency.append(time.perf_counter() - t0)
+            _score_frame(self.score, k, est, truth, self.lost_since, self.prev_state, self.owner)
 
 
 def _score_frame(sc: _Score, k, est, truth, lost_since, prev_state, owner):
@@ -298,11 +323,7 @@ def bench_track(frames: int = 120, conditions=None, report: str | Path | None = 
     """Run the matrix; returns the JSON-able result (and writes ``report`` when given)."""
     from tqdm import tqdm
 
-    conds = [c for c in CONDITIONS if conditions is None or c.name in conditions]
-    unknown = set(conditions or ()) - {c.name for c in CONDITIONS}
-    if unknown:
-        raise ValueError(f"bench track: unknown condition(s) {', '.join(sorted(unknown))}; "
-                         f"known: {', '.join(c.name for c in CONDITIONS)}")
+    conds = select_conditions(conditions)
     cache: dict = {}
     rows = []
     raw = {}
@@ -312,23 +333,35 @@ def bench_track(frames: int = 120, conditions=None, report: str | Path | None = 
             raw[cond.name] = res
             for name, r in res.items():
                 rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
+    out = _headline(rows, conds, frames) | {"cpu_steal_fraction": steal.fraction, "targets": dict(TRACK_TARGETS),
+                                            "conditions": rows}
+    if report is not None:
+        _write_report(Path(report), out, raw, cache)
+    return out
+
+
+def select_conditions(names) -> list[Condition]:
+    """The conditions named (all when ``names`` is None); an unknown name is a ValueError."""
+    unknown = set(names or ()) - {c.name for c in CONDITIONS}
+    if unknown:
+        raise ValueError(f"bench track: unknown condition(s) {', '.join(sorted(unknown))}; "
+                         f"known: {', '.join(c.name for c in CONDITIONS)}")
+    return [c for c in CONDITIONS if names is None or c.name in names]
+
+
+def _headline(rows: list[dict], conds: list[Condition], frames: int) -> dict:
+    """The figures quoted against the targets: the usvs tracker on the default condition (the first
+    condition run when the default is not), identity switches summed over the matrix."""
     by = {(r["condition"], r["tracker"]): r for r in rows}
     default = "default" if ("default", "usvs") in by else conds[0].name
     ours = by[(default, "usvs")]
-    out = {
+    return {
         "bench": "track", "frames_per_condition": frames, "image_size": [_PROBE.width_px, _PROBE.height_px],
         "rmse_px": ours["rmse_px"], "p95_px": ours["p95_px"], "detection_rate": ours["detection_rate"],
         "id_switches": int(sum(r["id_switches"] for r in rows if r["tracker"] == "usvs")),
         "fps": ours["fps"], "baseline_rmse_px": by[(default, "simpleblob")]["rmse_px"],
         "raw_rmse_px": by[(default, "usvs-raw")]["rmse_px"],
-        "cpu_steal_fraction": steal.fraction,
-        "targets": {"rmse_px": 0.3, "p95_px": 0.7, "detection_rate": 0.995, "id_switches": 0, "fps": 500,
-                    "baseline_ratio": 2.0},
-        "conditions": rows,
     }
-    if report is not None:
-        _write_report(Path(report), out, raw, cache)
-    return out
 
 
 def table(result: dict) -> str:
@@ -346,6 +379,7 @@ def table(result: dict) -> str:
 
 
 def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
+    """The table (Markdown, JSON) and three PNG plots into ``folder``."""
     try:
         import matplotlib
 
@@ -356,14 +390,24 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "track_bench.md").write_text(table(out) + "\n")
     (folder / "track_bench.json").write_text(json_text(out, indent=1))
+    _plot_error_cdf(plt, folder / "error_cdf.png", raw)
+    cname = "heartbeat" if "heartbeat" in raw else next(iter(raw))
+    _plot_trajectories(plt, folder / "trajectories.png", raw, cache, cname)
+    _plot_error_over_time(plt, folder / "error_over_time.png", raw["default" if "default" in raw else cname])
+
+
+def _plot_error_cdf(plt, path: Path, raw: dict):
+    """The usvs tracker's error CDF (px), one curve per condition."""
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for cname, res in raw.items():
         e = np.sort(res["usvs"]["_score"].errors)
         if e.size:
             ax.plot(e, np.arange(1, e.size + 1) / e.size, label=cname)
-    _finish(plt, fig, ax, folder / "error_cdf.png", "usvs tracker: error CDF per condition", "error (px)",
-            "fraction of tracked points")
-    cname = "heartbeat" if "heartbeat" in raw else next(iter(raw))
+    _finish(plt, fig, ax, path, "usvs tracker: error CDF per condition", "error (px)", "fraction of tracked points")
+
+
+def _plot_trajectories(plt, path: Path, raw: dict, cache: dict, cname: str):
+    """True and tracked trajectories (px) of condition ``cname`` over its first frame."""
     cond = next(c for c in CONDITIONS if c.name == cname)
     frame = cache[_renderer_key(cond)].render(_pose(cond, 0), 0)
     fig, ax = plt.subplots(figsize=(8, 6.4))
@@ -380,16 +424,20 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
                 sel = tr[tr[:, 1] == i]
                 ax.plot(sel[:, 2], sel[:, 3], ".", ms=2, color=color, label=f"{name} p{i}")
     if truths.size:
-        ax.set_xlim(truths[:, 2].min() - 40, truths[:, 2].max() + 40)
-        ax.set_ylim(truths[:, 3].max() + 40, truths[:, 3].min() - 40)
-    _finish(plt, fig, ax, folder / "trajectories.png",
-            f"true and tracked trajectories, condition '{cname}' (first frame behind)", grid=False)
+        margin = _TRAJECTORY_MARGIN_PX
+        ax.set_xlim(truths[:, 2].min() - margin, truths[:, 2].max() + margin)
+        ax.set_ylim(truths[:, 3].max() + margin, truths[:, 3].min() - margin)
+    _finish(plt, fig, ax, path, f"true and tracked trajectories, condition '{cname}' (first frame behind)", grid=False)
+
+
+def _plot_error_over_time(plt, path: Path, res: dict):
+    """Each tracker's error (px) over the frames of one condition (the default)."""
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    for name in ("usvs", "usvs-raw", "simpleblob"):
-        s = np.array(raw["default" if "default" in raw else cname][name]["_score"].series)
+    for name in TRACKERS:
+        s = np.array(res[name]["_score"].series)
         if s.size:
             ax.plot(s[:, 0], s[:, 2], ".", ms=2, label=name)
-    _finish(plt, fig, ax, folder / "error_over_time.png", "error over time, default condition", "frame", "error (px)")
+    _finish(plt, fig, ax, path, "error over time, default condition", "frame", "error (px)")
 
 
 def _finish(plt, fig, ax, path: Path, title: str, xlabel: str | None = None, ylabel: str | None = None,

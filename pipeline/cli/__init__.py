@@ -771,7 +771,7 @@ def _bench_servo(args) -> int:
     from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
     from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
-    from usvs.pipeline.bench.render import CpuSteal
+    from usvs.pipeline.bench.machine import CpuSteal
 
     target = 100.0
     with _progress(3 * args.steps, "servo bench", not args.no_progress) as bar, CpuSteal() as steal:
