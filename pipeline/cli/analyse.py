@@ -1,0 +1,66 @@
+"""``usvs analyse p1``: property P1 of Vitrani et al. 2007 over a grid of configurations."""
+from __future__ import annotations
+
+import numpy as np
+
+from usvs.pipeline.cli.common import add_output_options, print_result, show_help
+
+__all__ = ["add_parser", "run"]
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("analyse", help="analyses of the control laws",
+                              description="Analyses of the control laws over configuration grids.")
+    p.set_defaults(command_parser=p)
+    analyses = p.add_subparsers(dest="analysis", metavar="WHAT")
+    q = analyses.add_parser("p1", help="property P1 of Vitrani et al.: where A = J_s J_s_hat^-1 is regular with "
+                                       "positive eigenvalues",
+                            description="Property P1 (Vitrani et al. 2007, section III-B and appendix): det A != 0 "
+                                        "and all eigenvalues of A = J_s (R_i J_i(pi,0))^-1 positive, A computed with "
+                                        "the exact image Jacobian, over a grid of (alpha, beta), depths and image "
+                                        "orientations, for s1 and s2.")
+    q.add_argument("--alpha-deg", default="100:260:5", metavar="LO:HI:STEP", help="alpha grid (default 100:260:5)")
+    q.add_argument("--beta-deg", default="-60:60:5", metavar="LO:HI:STEP", help="beta grid (default -60:60:5)")
+    q.add_argument("--depth-mm", default="20,30,40", help="depths d (default 20,30,40)")
+    q.add_argument("--trocar-height-mm", type=float, default=40.0, help="T above the image plane (default 40)")
+    q.add_argument("--phi-deg", type=float, default=15.0, help="jaw half opening (default 15)")
+    q.add_argument("--plot", default=None, metavar="PNG", help="write the (alpha, beta) map of P1 as PNG")
+    add_output_options(q, progress=False)
+
+
+def run(args) -> int:
+    if args.analysis != "p1":
+        show_help(args.command_parser)
+    from usvs.control.instrument import p1_grid
+
+    res = p1_grid(_grid(args.alpha_deg, "--alpha-deg"), _grid(args.beta_deg, "--beta-deg"),
+                  _grid(args.depth_mm, "--depth-mm") * 1e-3, args.trocar_height_mm * 1e-3, np.radians(args.phi_deg))
+    if args.plot:
+        from usvs.pipeline.io.plots import write_p1_map
+
+        res["plot"] = str(write_p1_map(args.plot, res))
+    return print_result(res, args.json, _summary)
+
+
+def _grid(text: str, name: str) -> np.ndarray:
+    """``LO:HI:STEP`` (HI included) or a comma list of numbers, as an array."""
+    try:
+        if ":" in text:
+            lo, hi, step = (float(v) for v in text.split(":"))
+            if not step > 0 or hi < lo:
+                raise ValueError
+            return np.arange(lo, hi + 0.5 * step, step)
+        return np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise ValueError(f"{name}: expected LO:HI:STEP or a comma list of numbers, got {text!r}") from None
+
+
+def _summary(res: dict) -> str:
+    lines = []
+    for fs in ("s1", "s2"):
+        r = res[fs]
+        lines.append(f"P1 with {fs}: holds at {r['holds']} of {r['configurations']} configurations where both jaws "
+                     f"cross the plane ({r['not_imaged']} more do not image both); fails at {len(r['fails'])}"
+                     + (f", e.g. alpha, beta = {r['fails'][0][:2]} deg" if r["fails"] else "")
+                     + f"; eigenvalues real at {r['real']}")
+    return "\n".join(lines)

@@ -1,0 +1,118 @@
+"""``usvs bench render|track|servo``: benchmarks that print figures and their ratios to targets."""
+from __future__ import annotations
+
+from usvs.pipeline.cli.common import add_output_options, positive_int, print_result, show_help
+
+__all__ = ["add_parser", "run"]
+
+RENDER_FRAMES = 200  # default timed frames of bench render
+TRACK_FRAMES = 120  # default frames per condition of bench track
+
+
+def add_parser(subparsers):
+    from usvs.pipeline.bench.servo import SERVO_BENCH_STEPS
+
+    p = subparsers.add_parser("bench", help="benchmarks that print figures and ratios to their targets",
+                              description="Benchmarks. Each prints a summary, or one JSON object with --json.")
+    p.set_defaults(command_parser=p)
+    benches = p.add_subparsers(dest="bench", metavar="BENCH")
+    b = benches.add_parser("render", help="renderer speed, speckle statistics and memory",
+                           description="Render the default 720x576 string scene with a tissue speckle background "
+                                       "and report frames per second (median over frames, single process), "
+                                       "ms per frame, speckle SNR, the speckle's measured shift under a (7, 5) px "
+                                       "in-plane probe motion (phase correlation), and memory growth. "
+                                       "Target: 200 frames/s.")
+    b.add_argument("--frames", type=positive_int, default=RENDER_FRAMES, help=f"timed frames (default: {RENDER_FRAMES})")
+    b.add_argument("--scene", default="strings", metavar="NAME|PATH", help="scenario (default: strings)")
+    add_output_options(b)
+    b = benches.add_parser("track", help="tracker accuracy over a matrix of rendered conditions, with baselines",
+                           description="Render seeded sequences with ground truth over a matrix of conditions "
+                                       "(contrast 5/10/20 dB over the speckle mean, separation down to merging, "
+                                       "static/slow/ramp/heartbeat motion, speckle decorrelation, reverberation, "
+                                       "dropout frames) and score the usvs tracker with and without Kalman smoothing "
+                                       "and a cv2.SimpleBlobDetector baseline on the same frames.")
+    b.add_argument("--frames", type=positive_int, default=TRACK_FRAMES,
+                   help=f"frames per condition (default: {TRACK_FRAMES})")
+    b.add_argument("--conditions", nargs="+", default=None, metavar="NAME",
+                   help="run only these conditions (default: all)")
+    b.add_argument("--report", default=None, metavar="DIR",
+                   help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
+    add_output_options(b)
+    b = benches.add_parser("servo", help="closed-loop rates on rendered and tracked images, against 100 iterations/s",
+                           description="Run the closed loops on rendered and tracked images (the probe on paper-1 "
+                                       "and on paper-2, whose assumed calibration is ~10 % off, the instrument on "
+                                       "heartbeat) and print their rates: the whole loop (rendering "
+                                       "the frame included) and the controller alone (tracking, control, robot: what "
+                                       "runs against a real scanner), with their ratios to 100 iterations/s.")
+    b.add_argument("--steps", type=positive_int, default=SERVO_BENCH_STEPS,
+                   help=f"iterations per loop (default: {SERVO_BENCH_STEPS})")
+    add_output_options(b)
+
+
+def run(args) -> int:
+    handler = {"render": _run_render, "track": _run_track, "servo": _run_servo}.get(args.bench)
+    if handler is None:
+        show_help(args.command_parser)
+    return handler(args)
+
+
+def _run_render(args) -> int:
+    from usvs.pipeline.bench.render import bench_render
+
+    res = bench_render(args.scene, args.frames, progress=not args.no_progress)
+    return print_result(res, args.json, _render_summary)
+
+
+def _render_summary(res: dict) -> str:
+    return (f"render bench ({res['image_size'][0]}x{res['image_size'][1]}, {res['scene']}, "
+            f"{res['threads']} threads): {res['fps']:.1f} frames/s median "
+            f"({res['ms_per_frame']:.2f} ms/frame, fastest {res['ms_per_frame_min']:.2f}, p95 "
+            f"{res['ms_per_frame_p95']:.2f} ms), "
+            f"target {res['target_fps']} -> ratio {res['ratio_to_target']:.2f}; speckle SNR "
+            f"{res['speckle_snr']:.3f} (Rayleigh 1.913); speckle shift under a (7, 5) px probe motion "
+            f"({res['speckle_shift_px'][0]:.2f}, {res['speckle_shift_px'][1]:.2f}) px (tissue: (-7, -5)); "
+            f"memory growth {res['memory_growth_mb']:.1f} MB over {res['frames']} frames{_steal_note(res)}\n"
+            "  per stage, mean ms/frame: " + ", ".join(f"{k} {v:.2f}" for k, v in res["stage_ms_per_frame"].items()))
+
+
+def _run_track(args) -> int:
+    from usvs.pipeline.bench.track import bench_track, select_conditions
+
+    select_conditions(args.conditions)  # an unknown name: the error, before anything runs
+    res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress)
+    return print_result(res, args.json, _track_summary)
+
+
+def _track_summary(res: dict) -> str:
+    from usvs.pipeline.bench.track import table
+
+    t = res["targets"]
+    return (table(res) + "\n"
+            f"default condition: RMSE {res['rmse_px']:.3f} px (target {t['rmse_px']:g}), p95 {res['p95_px']:.3f} px "
+            f"({t['p95_px']:g}), detection rate {res['detection_rate']:.3f} ({t['detection_rate']:g}), identity "
+            f"switches over the matrix {res['id_switches']} ({t['id_switches']:g}), {res['fps']:.0f} frames/s "
+            f"({t['fps']:g}); SimpleBlobDetector RMSE {res['baseline_rmse_px']:.3f} px (ratio "
+            f"{res['baseline_rmse_px'] / res['rmse_px']:.2f}, target {t['baseline_ratio']:g}){_steal_note(res)}")
+
+
+def _run_servo(args) -> int:
+    from usvs.pipeline.bench.servo import bench_servo
+
+    res = bench_servo(args.steps, progress=not args.no_progress)
+    return print_result(res, args.json, _servo_summary)
+
+
+def _servo_summary(res: dict) -> str:
+    r = res["ratios_to_target"]
+    return (f"servo bench ({res['steps']} iterations each, images rendered and tracked): probe paper-1 "
+            f"{res['probe_paper1_loop_hz']:.0f} it/s (ratio {r['probe_loop']:.2f}), paper-2 "
+            f"{res['probe_paper2_loop_hz']:.0f} it/s (ratio {r['probe_paper2_loop']:.2f}); instrument heartbeat "
+            f"{res['instrument_heartbeat_loop_hz']:.0f} it/s (ratio {r['instrument_loop']:.2f}), controller alone "
+            f"{res['instrument_heartbeat_controller_hz']:.0f} it/s (ratio {r['instrument_controller']:.2f}); target "
+            f"{res['target_hz']:.0f} it/s{_steal_note(res)}")
+
+
+def _steal_note(res: dict) -> str:
+    """The CPU steal during a benchmark, for its summary (rates on a shared host move with it)."""
+    f = res.get("cpu_steal_fraction")
+    return "" if f is None else f"; CPU steal during the run {100 * f:.0f} % (time the host gave other guests)"

@@ -1,0 +1,206 @@
+"""``usvs servo probe`` and ``usvs servo instrument``: the closed visual-servoing loops."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from usvs.pipeline.cli.common import (add_output_options, nonnegative_int,
+                                      positive_int, print_result, progress, show_help)
+
+__all__ = ["add_parser", "run", "run_servo_probe", "servo_line"]
+
+RENDER_SEED_HELP = ("seed of the rendered scatterer field and electronic noise (default: the render scenario's): "
+                    "another seed, another speckle realisation")
+#: what a servo recording keeps: every iteration's tracks and series, every 2nd frame image (JPEG 70)
+RECORDING_OPTIONS = {"jpeg_quality": 70, "image_every": 2}
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("servo", help="closed visual-servoing loops", description="Closed visual-servoing loops.")
+    p.set_defaults(command_parser=p)
+    loops = p.add_subparsers(dest="servo", metavar="LOOP")
+    _add_probe_parser(loops)
+    _add_instrument_parser(loops)
+
+
+def _add_probe_parser(loops):
+    q = loops.add_parser("probe", help="probe guidance on a crossed-string phantom (Krupa & Chaumette 2006)",
+                         description="A 6-DOF robot moves the probe so that the two string crossings reach their "
+                                     "image targets while a theta-u secondary task orients the probe (redundancy "
+                                     "formalism), the line directions estimated on line by recursive least squares.")
+    q.add_argument("--scenario", default="paper-1", metavar="paper-1|paper-2|PATH",
+                   help="servo scenario (default: paper-1; paper-2 has the spatial parameters ~10 %% off)")
+    q.add_argument("--features", choices=("ideal", "images"), default="images",
+                   help="exact geometric crossings (the paper's simulation) or rendered B-mode frames tracked "
+                        "by the blob tracker (default)")
+    q.add_argument("--robot", choices=("none", "ur5"), default="none",
+                   help="none: integrate the end-effector screw over SE3 (the paper's simulator); ur5: drive a UR5 "
+                        "arm in joint velocity (damped least squares, joint limits; base placement from the scenario)")
+    q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
+    q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run")
+    q.add_argument("--spawn", action="store_true", help="also stream the run live to a newly spawned Rerun viewer")
+    q.add_argument("--connect", default=None, metavar="URL",
+                   help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
+    q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
+    add_output_options(q)
+
+
+def _add_instrument_parser(loops):
+    q = loops.add_parser("instrument", help="instrument guidance through a trocar (Vitrani et al. 2007) with a UR5",
+                         description="A UR5 moves a two-jaw instrument through a trocar so that the two jaw/plane "
+                                     "crossings reach their image target: features s1 or s2, the simplified "
+                                     "Jacobians J_i(pi,0) (eqs. 7-9), gain adaptation on delta (eqs. 12-16), the "
+                                     "6-DOF mapping through the trocar (eqs. 17-18) with or without the fulcrum "
+                                     "correction (eqs. 19-21).")
+    q.add_argument("--scenario", default="rotate180", metavar="NAME|PATH",
+                   help="rotate180, large-displacement, fulcrum, heartbeat, or a scenario TOML file (default: rotate180)")
+    q.add_argument("--features", choices=("s1", "s2"), default=None, help="feature set (default: the scenario's)")
+    q.add_argument("--gain-adaptation", choices=("on", "off"), default=None,
+                   help="gain adaptation on delta, eqs. 12-16 (default: the scenario's)")
+    q.add_argument("--fulcrum", choices=("closed", "open"), default=None,
+                   help="fulcrum correction u_T = lambda eps_T (closed, eq. 19) or u_T = 0 (open)")
+    q.add_argument("--source", choices=("ideal", "images"), default=None,
+                   help="ideal: the exact jaw/plane crossings; images: B-mode frames rendered (the scenario's render "
+                        "scene: tissue, blood pool, metal jaws) and the two jaw echoes tracked (default: the "
+                        "scenario's; heartbeat: images)")
+    q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
+    q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
+    q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
+    q.add_argument("--seed", type=nonnegative_int, default=None, help="--source images: " + RENDER_SEED_HELP)
+    add_output_options(q)
+
+
+def run(args) -> int:
+    if args.servo == "instrument":
+        return _run_instrument(args)
+    if args.servo != "probe":
+        show_help(args.command_parser)
+    res = run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
+                          args.robot, args.spawn, args.connect, args.seed)
+    return print_result(res, args.json, servo_line)
+
+
+def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots, show_progress: bool,
+                    robot: str = "none", spawn: bool = False, connect: str | None = None,
+                    seed: int | None = None) -> dict:
+    """Run the probe loop (recording, live viewer and plots as asked); returns its summary dict."""
+    from usvs.pipeline.io.plots import write_probe_plots
+    from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
+
+    sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
+    recorder = (Recorder(rrd, spawn=spawn, connect=connect, **RECORDING_OPTIONS)
+                if (rrd or spawn or connect) else None)
+    if recorder:
+        rs = sc.render_scenario()
+        recorder.log_scene(rs.probe, rs.scene)
+    try:
+        with progress(int(steps or sc.steps), f"servo {sc.name}", show_progress) as bar:
+            summary, recs = run_probe_servo(sc, features, steps, recorder, bar, robot=robot)
+    finally:
+        if recorder:
+            recorder.close()
+    if plots:
+        lines = [r.line for r in sc.render_scenario().scene.reflectors]
+        summary["plots"] = [str(p) for p in write_probe_plots(plots, recs, sc, lines)]
+    summary["rrd"] = str(rrd) if rrd else None
+    return summary
+
+
+def servo_line(res: dict) -> str:
+    """The one-line summary of a probe run."""
+    d = res["line_direction_error_deg"]
+    line = (f"{res['scenario']} ({res['features']}): {'converged' if res['converged'] else 'NOT converged'} after "
+            f"{res['steps']} iterations, final error {res['final_error_px']:.3f} px (true crossings: "
+            f"{res['final_true_error_px']:.3f} px; 5 px at iteration "
+            f"{res['iterations_to_5px']}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
+            f"{', '.join(f'{v:.2f}' for v in d['after_10'] or [])} deg after 10 iterations, {res['loop_hz']:.0f} "
+            f"iterations/s, {res['lost_frames']} lost frames, {res['id_switches']} identity switches")
+    fits = res.get("pair_fits") or {}
+    if fits.get("tried"):
+        line += f", the pair near its join fitted in {fits['taken']} of {fits['tried']} frames"
+    if res.get("stopped_reason"):
+        line += f"; held still {res['stopped_steps']} times (last: {res['stopped_reason']})"
+    if res.get("rrd"):
+        line += f"; recording {res['rrd']}"
+    return line
+
+
+def _run_instrument(args) -> int:
+    from usvs.pipeline.io.plots import write_instrument_plots
+    from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
+
+    sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
+    ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
+    recorder = _instrument_recorder(args.rrd, sc) if args.rrd else None
+    try:
+        with progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress, unit="it") as bar:
+            res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps, recorder, bar)
+    finally:
+        if recorder:
+            recorder.close()
+    if args.plots:
+        res["plots"] = [str(p) for p in write_instrument_plots(args.plots, recs, res)]
+    res["rrd"] = args.rrd
+    return print_result(res, args.json, _instrument_line)
+
+
+def _instrument_recorder(rrd: str, sc):
+    """A recording of the instrument loop, its scene logged: the UR5 from its URDF, the trocar."""
+    from usvs.control import Robot
+
+    from usvs.pipeline.io.recording import Recorder, instrument_blueprint
+
+    recorder = Recorder(rrd, blueprint=instrument_blueprint(), **RECORDING_OPTIONS)
+    recorder.log_instrument_scene(sc, Robot(wMb=sc.robot_base))
+    return recorder
+
+
+def _instrument_line(res: dict) -> str:
+    """The one-line summary of an instrument run."""
+    images = res["source"] == "images"
+    line = f"{_instrument_setup(res)}: {_instrument_outcome(res)}"
+    if images:
+        line += f" ({res['controller_hz']:.0f} without rendering)" + _instrument_band(res)
+    if tr := res["tracking"]:
+        line += (f", tracked jaws off the true echoes by {tr['bias_mm']:.3f} mm / {tr['bias_rad']:.4f} rad "
+                 f"(jitter {tr['jitter_mm']:.3f} mm / {tr['jitter_rad']:.4f} rad)")
+    if images:
+        line += f", {res['lost_frames']} lost frames, {res['id_switches']} identity switches"
+    if res["stopped_reason"]:
+        line += f"; held still: {res['stopped_reason']}"
+    if res["rrd"]:
+        line += f"; recording {res['rrd']}"
+    return line
+
+
+def _instrument_setup(res: dict) -> str:
+    """Scenario, features, source, gain adaptation, fulcrum (and the joint integration rate)."""
+    text = (f"{res['scenario']} ({res['features']} on {res['source']} features, gain adaptation "
+            f"{'on' if res['gain_adaptation'] else 'off'}, fulcrum {res['fulcrum']}")
+    if res["robot_integration_hz"]:
+        text += f", joints integrated at {res['robot_integration_hz']:g} Hz"
+    return text + ")"
+
+
+def _instrument_outcome(res: dict) -> str:
+    """Convergence, final error, delta, fulcrum error and the loop rate."""
+    fe = res["final_error"]
+    text = f"{'converged' if res['converged'] else 'NOT converged'} after {res['steps']} iterations, "
+    text += (f"final error {fe['mm']:.4f} mm / {fe['rad']:.5f} rad, " if np.isfinite(fe["mm"])
+             else "final error not measured, ")
+    text += (f"delta {res['delta_start_mm']:.2f} mm at start, {res['min_delta_mm']:.2f} mm at least"
+             if res["delta_start_mm"] is not None else "delta never measured")
+    if res["points_merged"]:
+        text += " (the blobs merged)"
+    return text + (f", fulcrum error at most {res['fulcrum_error_max_mm']:.4f} mm, "
+                   f"{res['loop_hz']:.0f} iterations/s")
+
+
+def _instrument_band(res: dict) -> str:
+    """The error band over the last iterations against the one allowed (a loop on images)."""
+    band, allowed = res["band"], res["band_allowed"]
+    return (f", error band {band['mm']:.3f} mm / {band['rad']:.4f} rad over the last {band['over_last_steps']} "
+            f"iterations (allowed {allowed['mm']:.3f} mm / {allowed['rad']:.4f} rad)")

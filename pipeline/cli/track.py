@@ -1,0 +1,137 @@
+"""``usvs track``: detect and track bright blobs through an image sequence into a CSV (and Rerun)."""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from usvs.pipeline.cli.common import (add_output_options, positive_float,
+                                      positive_int, print_result, progress)
+
+__all__ = ["add_parser", "run"]
+
+DEFAULT_POINTS = 2
+#: the skipped frames' errors the result lists at most
+MAX_SKIPPED_LISTED = 20
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("track", help="track bright blobs through an image sequence (CSV, optional Rerun)",
+                              description="Detect and track a known number of bright points (string crossings, jaw "
+                                          "echoes) through an image sequence: a folder of PNG/JPEG/TIFF frames "
+                                          "(natural sort), a multi-page TIFF, a video (mp4/avi/mov/mkv), a DICOM "
+                                          "cine loop, or a folder written by `usvs render` (then the truth is in the "
+                                          "CSV and the summary scores the tracker). Rows are written as frames are "
+                                          "processed.")
+    p.add_argument("input", metavar="INPUT", help="folder, TIFF, video or DICOM file")
+    p.add_argument("--out", required=True, metavar="CSV", help="tracks CSV to write (one row per frame and point)")
+    p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    p.add_argument("--points", type=positive_int, default=DEFAULT_POINTS,
+                   help=f"number of points to track (default: {DEFAULT_POINTS})")
+    p.add_argument("--pixel-size", type=float, nargs="+", default=None, metavar="MM",
+                   help="pixel size in mm (one value, or x and y), adds x_mm, y_mm columns; default: from the "
+                        "input when it has one (usvs sequence, DICOM ultrasound region)")
+    p.add_argument("--seed", action="append", default=None, metavar="X,Y",
+                   help="initial position of a point in pixels (column,row); give it once per point, in "
+                        "identity order (default: automatic initialisation, points numbered by column)")
+    p.add_argument("--on-error", choices=("stop", "skip"), default="stop",
+                   help="an unreadable or mismatched frame stops the run (default) or becomes rows with state "
+                        "'missing'")
+    p.add_argument("--no-kalman", action="store_true", help="report the raw associated detections (no smoothing)")
+    p.add_argument("--grain", type=positive_float, nargs=2, default=None, metavar=("SX", "SY"),
+                   help="speckle grain sigma in pixels (default: estimated from the first frame)")
+    p.add_argument("--accel", type=positive_float, default=None, metavar="PX",
+                   help="process noise of the constant-velocity Kalman filter: white acceleration in px per "
+                        "frame^2 (default 1.0); raise it for fast motion such as a beating heart at a high zoom")
+    p.add_argument("--metal", action=argparse.BooleanOptionalAction, default=None,
+                   help="the points are metal echoes (instrument jaws): a reverberation tail's first echo is "
+                        "located by its leading edge, which the tail does not pull down the beam (default: on "
+                        "for a usvs sequence whose reflectors are metal, off for any other input)")
+    add_output_options(p)
+
+
+def run(args) -> int:
+    from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.io.sources import open_source
+    from usvs.pipeline.io.tracks import TrackWriter, run_tracking
+    from usvs.pipeline.vision.detect import DetectorConfig
+    from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
+
+    src = open_source(args.input)
+    pixel = _pixel_size(args.pixel_size, src.pixel_size_mm)
+    motion = {} if args.accel is None else {"accel_std_px": args.accel}
+    tracker = Tracker(TrackerConfig(n_points=args.points, kalman=not args.no_kalman, **motion),
+                      seeds=_parse_seeds(args.seed, args.points))
+    metal = _metal_echoes(args.metal, src)
+    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal)
+    writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence")
+    recorder = Recorder(args.rrd) if args.rrd else None
+    try:
+        with progress(src.count or 0, "track", not args.no_progress) as bar:
+            res = run_tracking(src, tracker, detector, writer, args.on_error, recorder, bar)
+    finally:
+        writer.close()
+        if recorder:
+            recorder.close()
+    out = _result(args, src, metal, res)
+    return print_result(out, args.json, lambda o: _summary(o, res))
+
+
+def _pixel_size(given: list[float] | None, from_input):
+    """``--pixel-size`` (mm, one value or x and y) as (x, y), else the input's own."""
+    if not given:
+        return from_input
+    if len(given) > 2 or any(not v > 0 for v in given):
+        raise ValueError(f"--pixel-size: one or two positive numbers (mm), got {given}")
+    return given[0], given[-1]
+
+
+def _parse_seeds(seeds: list[str] | None, n_points: int) -> list[tuple[float, float]] | None:
+    """``--seed X,Y`` (px), one per point, as (x, y) tuples; None when not given."""
+    if not seeds:
+        return None
+    pts = []
+    for s in seeds:
+        try:
+            x, y = (float(v) for v in s.split(","))
+        except ValueError:
+            raise ValueError(f"--seed {s!r}: expected X,Y in pixels, e.g. --seed 612.5,175") from None
+        pts.append((x, y))
+    if len(pts) != n_points:
+        raise ValueError(f"--seed: got {len(pts)} seeds for --points {n_points}; give one per point")
+    return pts
+
+
+def _metal_echoes(flag: bool | None, src) -> bool:
+    """``--metal`` / ``--no-metal`` as given; unset: whether a usvs sequence's reflectors are metal
+    (its render parameters say so), else off."""
+    if flag is not None:
+        return flag
+    header = src.header or {}
+    return any(r.get("metal") for r in header.get("parameters", {}).get("reflectors", []))
+
+
+def _result(args, src, metal: bool, res) -> dict:
+    """The JSON-able result of a run; against the truth of a usvs sequence, the scores (px)."""
+    errs = np.array(res.errors_px)
+    out = {"input": str(args.input), "kind": src.kind, "frames": res.frames, "missing_frames": res.missing,
+           "points": args.points, "states": {f"p{k}": v for k, v in sorted(res.states.items())},
+           "fps": round(res.frames / res.track_seconds, 1) if res.track_seconds > 0 else None,
+           "metal_echoes": metal, "out": str(args.out), "rrd": args.rrd, "skipped": res.errors[:MAX_SKIPPED_LISTED]}
+    if src.kind == "usvs-sequence":
+        out |= {"rmse_px": float(np.sqrt(np.mean(errs**2))) if errs.size else None,
+                "p95_px": float(np.percentile(errs, 95)) if errs.size else None,
+                "scored_estimates": int(errs.size), "id_switches": res.id_switches}
+    return out
+
+
+def _summary(out: dict, res) -> str:
+    conf = ", ".join(f"p{k}: {v.get('confirmed', 0)}/{res.frames} confirmed" for k, v in sorted(res.states.items()))
+    line = (f"tracked {res.frames} frames ({out['kind']}{', metal echoes' if out['metal_echoes'] else ''}) at "
+            f"{out['fps']} frames/s: {conf}; rows in {out['out']}")
+    if res.missing:
+        line += f"; {res.missing} frames skipped (first: {res.errors[0]})"
+    if out.get("rmse_px") is not None:
+        line += (f"; vs truth: RMSE {out['rmse_px']:.3f} px, p95 {out['p95_px']:.3f} px, "
+                 f"{res.id_switches} identity switches")
+    return line
