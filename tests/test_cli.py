@@ -146,3 +146,91 @@ def test_view_screenshot_shows_the_run(tmp_path, capsys):
     cv2.imwrite(str(blank), np.full((800, 1280), 12, np.uint8))
     assert not image_panel_shows_content(blank)
 
+
+class _Noticed(Exception):
+    """Raised in place of the compilation notice: the command stops before its work."""
+
+
+def _tiny_sequence(folder: Path) -> Path:
+    folder.mkdir()
+    for k in range(2):
+        img = np.zeros((64, 80), np.uint8)
+        img[30:33, 20 + k: 23 + k] = img[30:33, 50: 53] = 220
+        cv2.imwrite(str(folder / f"f{k}.png"), img)
+    return folder
+
+
+IMAGES = ("render", "vision")
+
+
+@pytest.mark.parametrize("argv, parts", [
+    (["render", "--out", "seq"], ("render",)),
+    (["servo", "probe"], IMAGES),
+    (["servo", "instrument", "--source", "images"], IMAGES),
+    (["servo", "instrument", "--scenario", "heartbeat"], IMAGES),  # its source: images
+    (["track", "frames", "--out", "t.csv"], ("vision",)),
+    (["calibrate"], IMAGES),
+    (["bench", "render"], ("render",)),
+    (["bench", "track"], IMAGES),
+    (["bench", "servo"], IMAGES),
+])
+def test_a_long_command_says_first_when_the_kernels_are_not_compiled_yet(argv, parts, monkeypatch, tmp_path):
+    from usvs.pipeline.cli import common
+
+    monkeypatch.chdir(tmp_path)
+    _tiny_sequence(tmp_path / "frames")
+    asked = []
+    monkeypatch.setattr(common, "kernels_cached", lambda p: asked.append(tuple(p)) or False)
+
+    def stop(message):
+        raise _Noticed(message)
+
+    monkeypatch.setattr(common, "_print_to_stderr", stop)
+    with pytest.raises(_Noticed, match="compiling the kernels"):
+        main(argv + ["--no-progress"])
+    assert asked == [parts]
+
+
+def test_the_compilation_notice_is_one_line_on_stderr_and_only_when_not_cached(monkeypatch, tmp_path, capsys):
+    from usvs.pipeline.cli import common
+
+    monkeypatch.setattr(common, "kernels_cached", lambda parts: False)
+    assert main(["render", "--frames", "1", "--out", str(tmp_path / "a"), "--json", "--no-progress"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out)["frames"] == 1  # stdout: the JSON object alone
+    assert err == common.COMPILING_MESSAGE + "\n"
+    monkeypatch.setattr(common, "kernels_cached", lambda parts: True)
+    assert main(["render", "--frames", "1", "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
+    # exact crossings compile no kernel worth a notice: the cache is not even looked at
+    monkeypatch.setattr(common, "kernels_cached", lambda parts: pytest.fail("looked at the cache"))
+    assert main(["servo", "probe", "--features", "ideal", "--steps", "1", "--json", "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_the_cache_check_reads_numbas_own_index(tmp_path, monkeypatch):
+    """A kernel module counts as cached once numba has written machine code for one of its kernels."""
+    import importlib
+
+    from usvs.pipeline.cli import common
+
+    (tmp_path / "usvs_cache_probe.py").write_text(
+        "import numba\n\n\n@numba.njit(cache=True)\ndef add_one(x):\n    return x + 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    module = importlib.import_module("usvs_cache_probe")
+    assert not common._module_cached(module)
+    assert module.add_one(1) == 2
+    assert common._module_cached(importlib.reload(module))
+
+
+def test_every_kernel_module_named_holds_cached_kernels():
+    import importlib
+
+    from numba.core.caching import FunctionCache
+    from numba.core.dispatcher import Dispatcher
+
+    from usvs.pipeline.cli.common import KERNEL_MODULES
+
+    for name in (n for names in KERNEL_MODULES.values() for n in names):
+        module = importlib.import_module(name)
+        assert any(isinstance(v, Dispatcher) and isinstance(v._cache, FunctionCache) for v in vars(module).values()), name

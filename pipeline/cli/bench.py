@@ -1,7 +1,7 @@
 """``usvs bench render|track|servo``: benchmarks that print figures and their ratios to targets."""
 from __future__ import annotations
 
-from usvs.pipeline.cli.common import add_output_options, positive_int, print_result, show_help
+from usvs.pipeline.cli.common import add_output_options, announce_kernel_compilation, positive_int, print_result, show_help
 
 __all__ = ["add_parser", "run"]
 
@@ -59,6 +59,7 @@ def run(args) -> int:
 def _run_render(args) -> int:
     from usvs.pipeline.bench.render import bench_render
 
+    announce_kernel_compilation(("render",))
     res = bench_render(args.scene, args.frames, progress=not args.no_progress)
     return print_result(res, args.json, _render_summary)
 
@@ -79,6 +80,7 @@ def _run_track(args) -> int:
     from usvs.pipeline.bench.track import bench_track, select_conditions
 
     select_conditions(args.conditions)  # an unknown name: the error, before anything runs
+    announce_kernel_compilation(("render", "vision"))
     res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress)
     return print_result(res, args.json, _track_summary)
 
@@ -98,6 +100,7 @@ def _track_summary(res: dict) -> str:
 def _run_servo(args) -> int:
     from usvs.pipeline.bench.servo import bench_servo
 
+    announce_kernel_compilation(("render", "vision"))
     res = bench_servo(args.steps, progress=not args.no_progress)
     return print_result(res, args.json, _servo_summary)
 

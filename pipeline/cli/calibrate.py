@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress, warn)
 from usvs.pipeline.io.jsonout import json_text
 
@@ -89,9 +89,15 @@ def _parse_pose_noise(text: str) -> tuple[float, float]:
     return mm, deg
 
 
+def _parts(features: str) -> tuple[str, ...]:
+    """The parts of usvs whose kernels the calibration compiles (see ``announce_kernel_compilation``)."""
+    return ("render", "vision") if features == "images" else ()
+
+
 def _run_trials(args, sc, kw: dict) -> dict:
     from usvs.pipeline.servo.calibration import run_trials
 
+    announce_kernel_compilation(_parts(args.features))
     with progress(args.trials, "calibration trials", not args.no_progress, unit="trial") as bar:
         return run_trials(sc, args.trials, args.seed, bar, **kw)
 
@@ -106,6 +112,7 @@ def _run_single(args, sc, kw: dict) -> dict:
         recorder = Recorder(args.rrd, **RECORDING_OPTIONS)
         rs = dataclasses.replace(sc, render_seed=args.seed).render_scenario()
         recorder.log_scene(rs.probe, rs.scene)
+    announce_kernel_compilation(_parts(args.features))
     try:
         with progress(args.poses, f"calibration {sc.name}", not args.no_progress, unit="pose") as bar:
             res = run_calibration(sc, seed=args.seed, progress=bar, recorder=recorder, **kw)

@@ -1,7 +1,9 @@
-"""What the commands share: the progress bar, argparse types and option groups, printing a result."""
+"""What the commands share: the progress bar, argparse types and option groups, printing a result,
+and the notice that numba is about to compile the kernels."""
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 
 import numpy as np
@@ -9,7 +11,8 @@ import numpy as np
 from usvs.pipeline.io.jsonout import json_text
 
 __all__ = ["progress", "whole_number_at_least", "positive_int", "nonnegative_int", "positive_float",
-           "add_output_options", "print_result", "warn", "show_help"]
+           "add_output_options", "print_result", "warn", "show_help", "KERNEL_MODULES", "COMPILING_MESSAGE",
+           "kernels_cached", "announce_kernel_compilation"]
 
 
 def progress(total: int, desc: str, enabled: bool, unit: str = "frame"):
@@ -69,3 +72,56 @@ def show_help(parser: argparse.ArgumentParser):
     """Print a command's help on stdout and exit 0 (a command group given without its subcommand)."""
     parser.print_help()
     parser.exit()
+
+
+#: the modules of numba kernels (``cache=True``) that a part of usvs compiles on its first call, by
+#: part; ``usvs.pipeline.vision.pairfit`` is left out: only a pair of merging points calls it, and
+#: its kernels compile in seconds
+KERNEL_MODULES = {
+    "render": ("usvs.render.imaging", "usvs.render.speckle", "usvs.render.geometry"),
+    "vision": ("usvs.pipeline.vision.refine",),
+}
+COMPILING_MESSAGE = "usvs: compiling the kernels (first run only, up to a minute)..."
+
+
+def kernels_cached(parts) -> bool:
+    """True when numba's cache holds machine code for every kernel module of ``parts`` (keys of
+    :data:`KERNEL_MODULES`), compiled from the current source by this numba."""
+    return all(_module_cached(importlib.import_module(name)) for part in parts for name in KERNEL_MODULES[part])
+
+
+def _module_cached(module) -> bool:
+    """Whether at least one of ``module``'s cached kernels has an entry in numba's cache index.
+
+    The index is where numba itself looks (the ``__pycache__`` folder beside the source, or the
+    user-wide cache folder when that one is read-only, or ``NUMBA_CACHE_DIR``); an index written
+    for another version of the source file or of numba counts as empty.  When numba's cache
+    internals cannot be read, the module counts as cached: the notice is left out, the work goes on.
+    """
+    from numba.core.caching import FunctionCache
+    from numba.core.dispatcher import Dispatcher
+
+    caches = [obj._cache for obj in vars(module).values()
+              if isinstance(obj, Dispatcher) and obj.py_func.__module__ == module.__name__
+              and isinstance(obj._cache, FunctionCache)]
+    try:
+        return not caches or any(cache._cache_file._load_index() for cache in caches)
+    except (AttributeError, OSError):
+        return True
+
+
+def announce_kernel_compilation(parts, notify=None) -> bool:
+    """Before a long command starts its work: when the kernels of ``parts`` are not cached yet, say
+    on stderr (or through ``notify(message)``) that their first call compiles them.
+
+    Returns whether the notice was given.  The compilation itself happens on the kernels' first
+    call; numba then caches it for the next runs.
+    """
+    if not parts or kernels_cached(parts):
+        return False
+    (notify or _print_to_stderr)(COMPILING_MESSAGE)
+    return True
+
+
+def _print_to_stderr(message: str):
+    print(message, file=sys.stderr, flush=True)

@@ -5,7 +5,7 @@ import argparse
 import time
 from pathlib import Path
 
-from usvs.pipeline.cli.common import (add_output_options, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress)
 
 __all__ = ["add_parser", "run", "add_scene_options"]
@@ -58,6 +58,7 @@ def _render_sequence(args) -> dict:
     from usvs.pipeline.io.sequence import SequenceWriter
 
     sc = load_scenario(args.scene, medium=args.medium, seed=args.seed, motion=args.motion, geometry=args.geometry)
+    announce_kernel_compilation(("render",))
     renderer = Renderer(sc.probe, sc.scene)
     n = args.frames or sc.motion.n_frames_hint()
     params = renderer.parameters() | {"scenario": sc.name, "scenario_file": sc.source, "motion": sc.motion.kind,

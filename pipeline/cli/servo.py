@@ -5,13 +5,15 @@ import dataclasses
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress, show_help)
 
 __all__ = ["add_parser", "run", "run_servo_probe", "servo_line"]
 
 RENDER_SEED_HELP = ("seed of the rendered scatterer field and electronic noise (default: the render scenario's): "
                     "another seed, another speckle realisation")
+#: the parts of usvs whose kernels a loop on rendered and tracked images compiles
+IMAGE_PARTS = ("render", "vision")
 #: what a servo recording keeps: every iteration's tracks and series, every 2nd frame image (JPEG 70)
 RECORDING_OPTIONS = {"jpeg_quality": 70, "image_every": 2}
 
@@ -96,6 +98,7 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots,
     if recorder:
         rs = sc.render_scenario()
         recorder.log_scene(rs.probe, rs.scene)
+    announce_kernel_compilation(IMAGE_PARTS if features == "images" else ())
     try:
         with progress(int(steps or sc.steps), f"servo {sc.name}", show_progress) as bar:
             summary, recs = run_probe_servo(sc, features, steps, recorder, bar, robot=robot)
@@ -135,6 +138,7 @@ def _run_instrument(args) -> int:
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
     recorder = _instrument_recorder(args.rrd, sc) if args.rrd else None
+    announce_kernel_compilation(IMAGE_PARTS if (args.source or sc.source) == "images" else ())
     try:
         with progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress, unit="it") as bar:
             res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps, recorder, bar)

@@ -5,7 +5,7 @@ import argparse
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, positive_float,
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_float,
                                       positive_int, print_result, progress)
 
 __all__ = ["add_parser", "run"]
@@ -66,6 +66,7 @@ def run(args) -> int:
     detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal)
     writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence")
     recorder = Recorder(args.rrd) if args.rrd else None
+    announce_kernel_compilation(("vision",))
     try:
         with progress(src.count or 0, "track", not args.no_progress) as bar:
             res = run_tracking(src, tracker, detector, writer, args.on_error, recorder, bar)
