@@ -233,4 +233,5 @@ def test_every_kernel_module_named_holds_cached_kernels():
 
     for name in (n for names in KERNEL_MODULES.values() for n in names):
         module = importlib.import_module(name)
-        assert any(isinstance(v, Dispatcher) and isinstance(v._cache, FunctionCache) for v in vars(module).values()), name
+        kernels = [v for v in vars(module).values() if isinstance(v, Dispatcher)]
+        assert any(isinstance(k._cache, FunctionCache) for k in kernels), name

@@ -1,7 +1,8 @@
 """``usvs bench render|track|servo``: benchmarks that print figures and their ratios to targets."""
 from __future__ import annotations
 
-from usvs.pipeline.cli.common import add_output_options, announce_kernel_compilation, positive_int, print_result, show_help
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_int, print_result,
+                                      show_help)
 
 __all__ = ["add_parser", "run"]
 
@@ -22,7 +23,8 @@ def add_parser(subparsers):
                                        "ms per frame, speckle SNR, the speckle's measured shift under a (7, 5) px "
                                        "in-plane probe motion (phase correlation), and memory growth. "
                                        "Target: 200 frames/s.")
-    b.add_argument("--frames", type=positive_int, default=RENDER_FRAMES, help=f"timed frames (default: {RENDER_FRAMES})")
+    b.add_argument("--frames", type=positive_int, default=RENDER_FRAMES,
+                   help=f"timed frames (default: {RENDER_FRAMES})")
     b.add_argument("--scene", default="strings", metavar="NAME|PATH", help="scenario (default: strings)")
     add_output_options(b)
     b = benches.add_parser("track", help="tracker accuracy over a matrix of rendered conditions, with baselines",

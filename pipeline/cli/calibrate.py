@@ -42,7 +42,8 @@ def add_parser(subparsers):
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of the plan, scatterers and noise (default 0)")
     p.add_argument("--trials", type=positive_int, default=1,
                    help="Monte-Carlo: this many runs over seeds seed, seed+1, ...; reports mean and 95th percentile")
-    p.add_argument("--max-steps", type=positive_int, default=600, help="iterations allowed per plan entry (default 600)")
+    p.add_argument("--max-steps", type=positive_int, default=600,
+                   help="iterations allowed per plan entry (default 600)")
     p.add_argument("--robot", choices=("none", "ur5"), default="none",
                    help="none: the end-effector pose integrated exactly (the paper's simulator); ur5: a UR5 arm in "
                         "joint velocity, ^0T_n from its forward kinematics")
@@ -137,6 +138,6 @@ def _summary(res: dict) -> str:
             f"{res['poses_failed']} failed; condition number {res['condition_number']:.1f}{warn_poor}; "
             f"rms residual {res['rms_residual_mm']:.3f} mm; errors: translation {res['translation_error_mm']:.3f} mm, "
             f"rotation {res['rotation_error_deg']:.3f} deg, scale {res['scale_error_pct']:.3f} %, reconstruction "
-            f"{res['reconstruction_error_mm']:.3f} mm (assumed parameters: {res['reconstruction_error_assumed_mm']:.2f} "
-            f"mm, {res['reconstruction_improvement']:.3g}x better); tracked crossings up to "
-            f"{res['tracked_vs_true_px_max']:.2f} px from the true ones; written to {out_path}")
+            f"{res['reconstruction_error_mm']:.3f} mm (assumed parameters: "
+            f"{res['reconstruction_error_assumed_mm']:.2f} mm, {res['reconstruction_improvement']:.3g}x better); "
+            f"tracked crossings up to {res['tracked_vs_true_px_max']:.2f} px from the true ones; written to {out_path}")

@@ -22,7 +22,8 @@ def add_scene_options(p: argparse.ArgumentParser, default_scene: str = "strings"
     p.add_argument("--motion", choices=("static", "path", "periodic"), default=None,
                    help="override the probe motion: static pose, the scenario's scripted path, or periodic "
                         "beating-heart-like motion")
-    p.add_argument("--seed", type=nonnegative_int, default=None, help="seed of the scatterer field and noise (default: scenario's)")
+    p.add_argument("--seed", type=nonnegative_int, default=None,
+                   help="seed of the scatterer field and noise (default: scenario's)")
 
 
 def add_parser(subparsers):

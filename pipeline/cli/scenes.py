@@ -22,8 +22,8 @@ def run(args) -> int:
 
     groups = {"render": SCENE_DIR, "servo probe": SCENARIO_DIR, "servo instrument": INSTRUMENT_SCENARIO_DIR}
     # each file's first line (a comment) describes it
-    listing = {kind: {path.stem: path.read_text().splitlines()[0].lstrip("# ") for path in sorted(folder.glob("*.toml"))}
-               for kind, folder in groups.items()}
+    listing = {kind: {path.stem: path.read_text().splitlines()[0].lstrip("# ")
+                      for path in sorted(folder.glob("*.toml"))} for kind, folder in groups.items()}
     if args.json:
         print(json_text({kind: {"folder": str(groups[kind]), "scenarios": sorted(v)} for kind, v in listing.items()}))
         return 0

@@ -57,7 +57,8 @@ def _add_instrument_parser(loops):
                                      "6-DOF mapping through the trocar (eqs. 17-18) with or without the fulcrum "
                                      "correction (eqs. 19-21).")
     q.add_argument("--scenario", default="rotate180", metavar="NAME|PATH",
-                   help="rotate180, large-displacement, fulcrum, heartbeat, or a scenario TOML file (default: rotate180)")
+                   help="rotate180, large-displacement, fulcrum, heartbeat, or a scenario TOML file "
+                        "(default: rotate180)")
     q.add_argument("--features", choices=("s1", "s2"), default=None, help="feature set (default: the scenario's)")
     q.add_argument("--gain-adaptation", choices=("on", "off"), default=None,
                    help="gain adaptation on delta, eqs. 12-16 (default: the scenario's)")
@@ -141,7 +142,8 @@ def _run_instrument(args) -> int:
     announce_kernel_compilation(IMAGE_PARTS if (args.source or sc.source) == "images" else ())
     try:
         with progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress, unit="it") as bar:
-            res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps, recorder, bar)
+            res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps, recorder,
+                                             bar)
     finally:
         if recorder:
             recorder.close()
