@@ -152,6 +152,7 @@ class _Noticed(Exception):
 
 
 def _tiny_sequence(folder: Path) -> Path:
+    """Two 80 x 64 PNG frames with two bright blobs, one of them moving."""
     folder.mkdir()
     for k in range(2):
         img = np.zeros((64, 80), np.uint8)
@@ -221,6 +222,20 @@ def test_the_cache_check_reads_numbas_own_index(tmp_path, monkeypatch):
     assert not common._module_cached(module)
     assert module.add_one(1) == 2
     assert common._module_cached(importlib.reload(module))
+
+
+def test_unreadable_cache_internals_give_no_notice(monkeypatch):
+    """Where numba's cache index cannot be read (its internals moved), the work goes on unannounced."""
+    from numba.core.caching import IndexDataCacheFile
+
+    import usvs.render.imaging
+    from usvs.pipeline.cli import common
+
+    def moved(self):
+        raise AttributeError("moved")
+
+    monkeypatch.setattr(IndexDataCacheFile, "_load_index", moved)
+    assert common._module_cached(usvs.render.imaging)
 
 
 def test_every_kernel_module_named_holds_cached_kernels():

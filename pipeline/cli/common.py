@@ -98,15 +98,15 @@ def _module_cached(module) -> bool:
     for another version of the source file or of numba counts as empty.  When numba's cache
     internals cannot be read, the module counts as cached: the notice is left out, the work goes on.
     """
-    from numba.core.caching import FunctionCache
-    from numba.core.dispatcher import Dispatcher
-
-    caches = [obj._cache for obj in vars(module).values()
-              if isinstance(obj, Dispatcher) and obj.py_func.__module__ == module.__name__
-              and isinstance(obj._cache, FunctionCache)]
     try:
+        from numba.core.caching import FunctionCache
+        from numba.core.dispatcher import Dispatcher
+
+        caches = [obj._cache for obj in vars(module).values()
+                  if isinstance(obj, Dispatcher) and obj.py_func.__module__ == module.__name__
+                  and isinstance(obj._cache, FunctionCache)]
         return not caches or any(cache._cache_file._load_index() for cache in caches)
-    except (AttributeError, OSError):
+    except (ImportError, AttributeError, OSError):
         return True
 
 
