@@ -7,7 +7,7 @@ import pinocchio as pin
 import pytest
 
 from usvs.control.calibration import image_point_in_world, plan_conditioning, solve_calibration
-from usvs.pipeline.servo.calibration import make_plan, run_calibration
+from usvs.pipeline.servo.calibration import CalibrationSettings, make_plan, run_calibration
 from usvs.pipeline.cli import main
 from usvs.pipeline.servo.probe import load_probe_scenario
 
@@ -92,7 +92,7 @@ def test_plan_keeps_strings_steep_and_spreads_targets():
 
 def test_servo_calibration_ideal_recovers_the_truth():
     sc = load_probe_scenario("paper-2")
-    out = run_calibration(sc, n_poses=8, features="ideal", seed=0)
+    out = run_calibration(sc, CalibrationSettings(n_poses=8, features="ideal", seed=0))
     assert out["poses_used"] == 8 and out["poses_failed"] == 0
     # exact crossings and exact robot poses: the sweep finds the crossing exactly, so does the solve
     assert out["translation_error_mm"] < 1e-6 and out["rotation_error_deg"] < 1e-6 and out["scale_error_pct"] < 1e-6
@@ -104,7 +104,7 @@ def test_servo_calibration_on_rendered_and_tracked_images():
     """The issue's acceptance: from the paper-2 assumed parameters (~10 % off), images rendered and
     tracked in the loop: <= 0.5 mm, 0.5 deg, 0.5 %, reconstruction >= 5x better than assumed."""
     sc = load_probe_scenario("paper-2")
-    out = run_calibration(sc, n_poses=6, features="images", seed=0)
+    out = run_calibration(sc, CalibrationSettings(n_poses=6, features="images", seed=0))
     assert out["poses_used"] == 6 and out["poses_failed"] == 0
     assert out["translation_error_mm"] <= 0.5 and out["rotation_error_deg"] <= 0.5 and out["scale_error_pct"] <= 0.5
     assert out["reconstruction_improvement"] >= 5
@@ -154,6 +154,6 @@ def test_cli_calibrate_warns_on_a_poor_plan_and_records(tmp_path, capsys):
 def test_calibration_through_the_ur5():
     """The plan driven through the arm's joints (damped least squares): ^0T_n read from its forward
     kinematics at the sweep's meeting offset; exact crossings recover the calibration."""
-    out = run_calibration(load_probe_scenario("paper-2"), n_poses=6, features="ideal", robot="ur5")
+    out = run_calibration(load_probe_scenario("paper-2"), CalibrationSettings(n_poses=6, features="ideal", robot="ur5"))
     assert out["poses_used"] == 6
     assert out["translation_error_mm"] < 1e-3 and out["rotation_error_deg"] < 1e-3 and out["scale_error_pct"] < 1e-3

@@ -69,11 +69,13 @@ def run(args) -> int:
     if not (0 <= args.spread <= MAX_SPREAD and 0 <= args.tilt_deg <= MAX_TILT_DEG):
         raise ValueError(f"--spread must be in [0, {MAX_SPREAD}] and --tilt-deg in [0, {MAX_TILT_DEG:g}], "
                          f"got {args.spread}, {args.tilt_deg}")
-    kw = {"n_poses": args.poses, "features": args.features, "pose_noise": _parse_pose_noise(args.pose_noise),
-          "max_steps": args.max_steps, "tilt_deg": args.tilt_deg, "spread": args.spread, "robot": args.robot,
-          "warn": warn}
+    from usvs.pipeline.servo.calibration import CalibrationSettings
+
+    settings = CalibrationSettings(n_poses=args.poses, features=args.features, seed=args.seed,
+                                   pose_noise=_parse_pose_noise(args.pose_noise), max_steps=args.max_steps,
+                                   tilt_deg=args.tilt_deg, spread=args.spread, robot=args.robot)
     out_path = Path(args.out or DEFAULT_OUT)
-    res = _run_trials(args, sc, kw) if args.trials > 1 else _run_single(args, sc, kw)
+    res = _run_trials(args, sc, settings) if args.trials > 1 else _run_single(args, sc, settings)
     out_path.write_text(json_text(res, indent=1))
     res["out"] = str(out_path)
     return print_result(res, args.json, _summary)
@@ -95,15 +97,15 @@ def _parts(features: str) -> tuple[str, ...]:
     return ("render", "vision") if features == "images" else ()
 
 
-def _run_trials(args, sc, kw: dict) -> dict:
+def _run_trials(args, sc, settings) -> dict:
     from usvs.pipeline.servo.calibration import run_trials
 
     announce_kernel_compilation(_parts(args.features))
     with progress(args.trials, "calibration trials", not args.no_progress, unit="trial") as bar:
-        return run_trials(sc, args.trials, args.seed, bar, **kw)
+        return run_trials(sc, args.trials, settings, bar, warn=warn)
 
 
-def _run_single(args, sc, kw: dict) -> dict:
+def _run_single(args, sc, settings) -> dict:
     from usvs.pipeline.servo.calibration import run_calibration
 
     recorder = None
@@ -116,7 +118,7 @@ def _run_single(args, sc, kw: dict) -> dict:
     announce_kernel_compilation(_parts(args.features))
     try:
         with progress(args.poses, f"calibration {sc.name}", not args.no_progress, unit="pose") as bar:
-            res = run_calibration(sc, seed=args.seed, progress=bar, recorder=recorder, **kw)
+            res = run_calibration(sc, settings, progress=bar, recorder=recorder, warn=warn)
     finally:
         if recorder:
             recorder.close()

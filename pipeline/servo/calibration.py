@@ -36,7 +36,7 @@ from usvs.control.calibration import POOR_CONDITION, image_point_in_world, plan_
 
 from usvs.pipeline.servo.probe import MODEL_AFTER, ProbeLoop, ProbeServo, ProbeServoScenario
 
-__all__ = ["PlanEntry", "make_plan", "run_calibration", "run_trials", "calibration_errors"]
+__all__ = ["PlanEntry", "CalibrationSettings", "make_plan", "run_calibration", "run_trials", "calibration_errors"]
 
 #: the crossing rates need line estimates fed this many points
 RATES_AFTER = 3
@@ -247,14 +247,45 @@ def _sweep(loop: ProbeLoop, recorder, travel_m: float, frames: int, min_sep_px: 
 
 
 @dataclass(frozen=True)
-class _Settling:
-    """When an entry's servo counts as settled (see :func:`run_calibration`)."""
+class CalibrationSettings:
+    """How a calibration runs (see :func:`run_calibration`).
 
-    max_steps: int
-    settle_steps: int
-    converge_px: float
-    converge_deg: float
-    sweep_sep_px: float
+    Attributes
+    ----------
+    n_poses : int
+        Plan entries (orientations and image targets).
+    features : str
+        ``images`` (rendered and tracked) or ``ideal`` (exact crossings, plus the scenario's
+        ``feature_noise_px``).
+    seed : int
+        Seeds the plan, the rendered speckle and noise, and the pose noise.
+    pose_noise : tuple of float
+        (mm, deg) Gaussian noise on each recorded ``^0T_n`` (the robot's or tracker's pose error).
+    max_steps, settle_steps : int
+        An entry counts as reached after ``settle_steps`` steps within ``converge_px`` and
+        ``converge_deg`` (or theta-u stalled), within ``max_steps``.
+    converge_px, converge_deg : float
+    sweep_sep_px : float
+        The crossings' separation at the sweep's start (px).
+    tilt_deg, spread : float
+        The plan's rotation range and target spread (:func:`make_plan`).
+    robot : str
+        ``none`` (the end-effector pose integrated exactly, the paper's simulator) or ``ur5`` (the
+        arm driven in joint velocity; ``^0T_n`` read from its forward kinematics).
+    """
+
+    n_poses: int = 12
+    features: str = "images"
+    seed: int = 0
+    pose_noise: tuple = (0.0, 0.0)
+    max_steps: int = 600
+    settle_steps: int = 5
+    converge_px: float = 1.0
+    converge_deg: float = 0.3
+    sweep_sep_px: float = 60.0
+    tilt_deg: float = 20.0
+    spread: float = 0.3
+    robot: str = "none"
 
 
 def _apart_offset(servo: ProbeServo, entry: PlanEntry, sweep_sep_px: float, rec) -> float | None:
@@ -271,7 +302,7 @@ def _apart_offset(servo: ProbeServo, entry: PlanEntry, sweep_sep_px: float, rec)
     return offset
 
 
-def _servo_to_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: _Settling, recorder, rec):
+def _servo_to_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: CalibrationSettings, recorder, rec):
     """Step 1 of an entry: the probe to the entry's orientation with its plane offset from the
     crossing (the two crossings apart around the target: tracked as two blobs, never through a
     merge).  Returns (settled, steps, reason it held or None, theta-u history deg, last record)."""
@@ -305,7 +336,7 @@ def _servo_to_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: _Settling
     return settled >= st.settle_steps, steps, reason, tu_hist, rec
 
 
-def _calibrate_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: _Settling, recorder, rec, truth):
+def _calibrate_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: CalibrationSettings, recorder, rec, truth):
     """One plan entry: servo to it, then the sweep through the crossing.  Returns (the entry's
     row, its failure row or None, (pose ^0T_n, pixel) or None, the last record); ``truth(wMn)``
     gives the simulator's true pixel of the crossing and plane-to-crossing distance (mm) there."""
@@ -349,31 +380,38 @@ def _plan_condition(plan, sc, center, warn) -> dict:
     return cond
 
 
-def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "images", seed: int = 0,
-                    pose_noise=(0.0, 0.0), max_steps: int = 600, settle_steps: int = 5, converge_px: float = 1.0,
-                    converge_deg: float = 0.3, sweep_sep_px: float = 60.0, tilt_deg: float = 20.0,
-                    spread: float = 0.3, robot: str = "none", progress=None, recorder=None, warn=None) -> dict:
-    """The whole calibration on one scenario; returns a JSON-ready dict (see the module docstring).
+def run_calibration(sc: ProbeServoScenario, settings: CalibrationSettings = CalibrationSettings(), progress=None,
+                    recorder=None, warn=None) -> dict:
+    """The whole calibration on one scenario: the plan, the servo and sweep at every entry, the solve.
 
-    ``recorder``: a ``usvs.pipeline.io.recording.Recorder`` that gets every iteration (as the servo's);
-    ``warn``: called with a one-line message when the plan is poorly conditioned.  ``tilt_deg``,
-    ``spread``: the plan's rotation range and target spread (:func:`make_plan`).  ``robot``: ``none``
-    (the end-effector pose integrated exactly, the paper's simulator) or ``ur5`` (the arm driven in
-    joint velocity; ``^0T_n`` read from its forward kinematics).  An entry counts as reached after
-    ``settle_steps`` steps within ``converge_px`` and ``converge_deg`` (or theta-u stalled), within
-    ``max_steps``; ``sweep_sep_px`` is the crossings' separation at the sweep's start.
-    ``pose_noise``: (mm, deg) Gaussian noise on each recorded ``^0T_n`` (the robot's or tracker's
-    pose error).  ``features``: ``images`` (rendered and tracked) or ``ideal`` (exact crossings,
-    plus the scenario's ``feature_noise_px``).
+    Parameters
+    ----------
+    sc : ProbeServoScenario
+        The probe task and its assumed calibration (the solve's start).
+    settings : CalibrationSettings
+    progress : optional
+        Anything with ``update(1)``, once per plan entry.
+    recorder : optional
+        A sink with ``log_probe_step(record)`` that gets every iteration (as the servo's).
+    warn : callable, optional
+        Called with a one-line message when the plan is poorly conditioned.
+
+    Returns
+    -------
+    dict
+        JSON-ready: the plan and its entries, the solution with its uncertainties, and the errors
+        against the simulator's truth (see the module docstring); ``error`` when too few poses converged.
     """
+    st = settings
+    seed, features = st.seed, st.features
     rng = np.random.default_rng(seed)
-    loop = ProbeLoop(dataclasses.replace(sc, noise_seed=seed, render_seed=seed), features, robot=robot, merge_model=False)
+    loop = ProbeLoop(dataclasses.replace(sc, noise_seed=seed, render_seed=seed), features, robot=st.robot,
+                     merge_model=False)
     probe = loop.world.probe
     size, center = (probe.width_px, probe.height_px), probe.center_px
-    plan = make_plan(n_poses, [ln.direction for ln in loop.world.lines], size, center, seed, tilt_deg=tilt_deg,
-                     spread=spread)
+    plan = make_plan(st.n_poses, [ln.direction for ln in loop.world.lines], size, center, seed,
+                     tilt_deg=st.tilt_deg, spread=st.spread)
     cond_plan = _plan_condition(plan, sc, center, warn)
-    settling = _Settling(max_steps, settle_steps, converge_px, converge_deg, sweep_sep_px)
 
     def truth(wMn):  # the simulator's truth at the measured pose
         wMs_true = wMn * sc.nMs_true
@@ -384,12 +422,12 @@ def run_calibration(sc: ProbeServoScenario, n_poses: int = 12, features: str = "
     poses, pixels, failed, entries = [], [], [], []
     rec = None
     for k, entry in enumerate(plan):
-        row, failure, measured, rec = _calibrate_entry(loop, k, entry, sc, settling, recorder, rec, truth)
+        row, failure, measured, rec = _calibrate_entry(loop, k, entry, sc, st, recorder, rec, truth)
         if measured is not None:
             wMn, px = measured
-            if pose_noise[0] > 0 or pose_noise[1] > 0:
-                wMn = wMn * pin.SE3(pin.exp3(np.radians(rng.normal(0, pose_noise[1], 3))),
-                                    rng.normal(0, pose_noise[0] * 1e-3, 3))
+            if st.pose_noise[0] > 0 or st.pose_noise[1] > 0:
+                wMn = wMn * pin.SE3(pin.exp3(np.radians(rng.normal(0, st.pose_noise[1], 3))),
+                                    rng.normal(0, st.pose_noise[0] * 1e-3, 3))
             poses.append(wMn)
             pixels.append(px)
         if failure is not None:
@@ -430,12 +468,14 @@ def _solve(out: dict, poses, pixels, sc, size, center) -> dict:
     return out
 
 
-def run_trials(sc: ProbeServoScenario, trials: int, seed: int = 0, progress=None, **kw) -> dict:
-    """Monte-Carlo over seeds ``seed .. seed + trials - 1`` (scatterers, noise, plan): mean and
-    95th percentile of each error, plus every trial's figures."""
+def run_trials(sc: ProbeServoScenario, trials: int, settings: CalibrationSettings = CalibrationSettings(),
+               progress=None, warn=None) -> dict:
+    """Monte-Carlo over seeds ``settings.seed .. settings.seed + trials - 1`` (scatterers, noise,
+    plan): mean and 95th percentile of each error, plus every trial's figures."""
+    seed = settings.seed
     runs = []
     for t in range(trials):
-        runs.append(run_calibration(dataclasses.replace(sc), seed=seed + t, **kw))
+        runs.append(run_calibration(dataclasses.replace(sc), dataclasses.replace(settings, seed=seed + t), warn=warn))
         if progress is not None:
             progress.update(1)
     keys = ("translation_error_mm", "rotation_error_deg", "scale_error_pct", "reconstruction_error_mm",
