@@ -10,9 +10,9 @@ import pinocchio as pin
 import usvs
 
 frames = int(sys.argv[1]) if len(sys.argv) > 1 else 20
-scene = usvs.load_scene("strings")  # probe, phantom, start pose ^0T_s
-renderer = usvs.Renderer(scene.probe, scene.scene)
-first = renderer.render(scene.start, 0)
+setup = usvs.load_scene("strings")  # probe, phantom, start pose ^0T_s
+renderer = usvs.Renderer(setup.probe, setup.scene)
+first = renderer.render(setup.start, 0)
 seeds = np.array([[t.echo_x_px, t.echo_y_px] for t in first.truth])  # a user's click on each crossing (px)
 tracker = usvs.Tracker(usvs.TrackerConfig(n_points=2), seeds=seeds)
 grain = usvs.estimate_grain_px(first.image)  # speckle grain (px): sizes the detector's matched filter
@@ -20,7 +20,7 @@ config = usvs.DetectorConfig()
 errors = []
 for k in range(frames):
     # the probe slides 0.1 mm a frame along its image x axis (F_s)
-    wMs = scene.start * pin.SE3(np.eye(3), np.array([1e-4 * k, 0.0, 0.0]))
+    wMs = setup.start * pin.SE3(np.eye(3), np.array([1e-4 * k, 0.0, 0.0]))
     frame = renderer.render(wMs, k)
     detections = usvs.detect_blobs(frame.image, config, grain, tracker.search_regions())
     for est, truth in zip(tracker.update(detections), frame.truth):

@@ -89,6 +89,9 @@ def _imports(folder: Path) -> set[str]:
     ("render", ("usvs.control", "usvs.pipeline")),
     ("pipeline/vision", ("usvs.render", "usvs.control", "usvs.pipeline.servo", "usvs.pipeline.io",
                          "usvs.pipeline.bench", "usvs.pipeline.cli")),
+    ("pipeline/servo", ("usvs.pipeline.io", "usvs.pipeline.bench", "usvs.pipeline.cli")),
+    ("pipeline/io", ("usvs.pipeline.servo", "usvs.pipeline.bench", "usvs.pipeline.cli")),
+    ("pipeline/bench", ("usvs.pipeline.cli",)),
 ])
 def test_layers_import_only_downwards(folder, forbidden):
     bad = sorted(m for m in _imports(REPO / folder) if m.startswith(forbidden))

@@ -13,8 +13,8 @@ The objects a script needs, from the three layers:
   (eqs. 25-33); :class:`InstrumentPose`, :func:`instrument_crossings`, :func:`instrument_features`,
   :func:`instrument_control_law` (Vitrani et al. eqs. 1-2, 9);
 - the loops (``usvs.pipeline.servo``): :class:`ProbeServo` and :class:`InstrumentServo` take one
-  :class:`Measurement` per image and return a step record (the seam for a lab's own scanner and
-  tracker); :class:`ProbeLoop`, :class:`InstrumentLoop`, :func:`run_probe_servo` and
+  :class:`Measurement` per image and return a step record (:class:`StepRecord`,
+  :class:`InstrumentStep`: the seam for a lab's own scanner and tracker); :class:`ProbeLoop`, :class:`InstrumentLoop`, :func:`run_probe_servo` and
   :func:`run_instrument_servo` close them in simulation; :func:`load_probe_scenario`,
   :func:`load_instrument_scenario`.
 
@@ -60,6 +60,8 @@ _API = {
     "instrument_features": ("usvs.control.instrument", "features"),
     "instrument_control_law": ("usvs.control.instrument", "control_law"),
     "Measurement": ("usvs.pipeline.servo.loop", "Measurement"),
+    "StepRecord": ("usvs.pipeline.servo.probe", "StepRecord"),
+    "InstrumentStep": ("usvs.pipeline.servo.instrument", "InstrumentStep"),
     "Prediction": ("usvs.pipeline.servo.loop", "Prediction"),
     "load_probe_scenario": ("usvs.pipeline.servo.probe", "load_probe_scenario"),
     "ProbeServo": ("usvs.pipeline.servo.probe", "ProbeServo"),
@@ -72,10 +74,14 @@ _API = {
 }
 
 __all__ = ["__version__", *_API]
+#: the three layers, importable as attributes too (``usvs.render`` after ``import usvs``)
+_LAYERS = ("render", "control", "pipeline")
 
 
 def __getattr__(name: str):
     """Load a public name on first use (PEP 562)."""
+    if name in _LAYERS:
+        return importlib.import_module(f"usvs.{name}")
     try:
         module, attr = _API[name]
     except KeyError:
@@ -97,7 +103,9 @@ if TYPE_CHECKING:  # the same names for type checkers and IDEs
     from usvs.control.instrument import features as instrument_features
     from usvs.pipeline.servo.instrument import (InstrumentLoop, InstrumentServo, load_instrument_scenario,
                                                 run_instrument_servo)
+    from usvs.pipeline.servo.instrument import InstrumentStep
     from usvs.pipeline.servo.loop import Measurement, Prediction
+    from usvs.pipeline.servo.probe import StepRecord
     from usvs.pipeline.servo.probe import ProbeLoop, ProbeServo, load_probe_scenario, run_probe_servo
     from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
     from usvs.pipeline.vision.tracker import Tracker, TrackerConfig

@@ -17,6 +17,8 @@ __all__ = ["Recorder", "default_blueprint", "instrument_blueprint"]
 _COLORS = [(255, 80, 80), (80, 160, 255), (80, 220, 120), (250, 200, 60)]
 #: track states as numbers for the time series: 0 confirmed, 1 merged, 2 coasting, 3 tentative, 4 lost, 5 fitted
 _STATE_CODES = {"confirmed": 0, "merged": 1, "coasting": 2, "tentative": 3, "lost": 4, "fitted": 5, "ideal": 0}
+#: the frame is drawn on the 3-D image plane every this many logged images
+TEXTURE_EVERY = 10
 #: length of each jaw as drawn in the 3-D view (m)
 JAW_DRAWN_M = 0.02
 
@@ -180,10 +182,11 @@ class Recorder:
         screw and the estimated line directions."""
         self.rec.set_time("iteration", sequence=int(rec.k))
         self.rec.set_time("time", duration=float(rec.t_s))
-        self.rec.log("world/probe", rr.Transform3D(translation=rec.wMs.translation, mat3x3=rec.wMs.rotation))
+        wMs = rec.wMs if rec.wMs is not None else rec.wMs_hat  # the true pose where known, else the estimate
+        self.rec.log("world/probe", rr.Transform3D(translation=wMs.translation, mat3x3=wMs.rotation))
         if rec.frame is not None and rec.k % self.image_every == 0:
             self._log_image(rec.k, rec.frame.image)
-        if rec.frame is not None and rec.k % (10 * self.image_every) == 0 and self._probe is not None:
+        if rec.frame is not None and rec.k % (TEXTURE_EVERY * self.image_every) == 0 and self._probe is not None:
             self._log_plane_texture(rec.frame.image, self._probe)
         good = [i for i in range(len(rec.s_px)) if np.all(np.isfinite(rec.s_px[i]))]
         if good:

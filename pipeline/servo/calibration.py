@@ -34,12 +34,14 @@ from usvs.control import pixel_from_metric
 from usvs.render import intersect_line_plane
 from usvs.control.calibration import POOR_CONDITION, image_point_in_world, plan_conditioning, solve_calibration
 
-from usvs.pipeline.servo.probe import MODEL_AFTER, ProbeLoop, ProbeServo, ProbeServoScenario
+from usvs.pipeline.servo.probe import ProbeLoop, ProbeServo, ProbeServoScenario
 
 __all__ = ["PlanEntry", "CalibrationSettings", "make_plan", "run_calibration", "run_trials", "calibration_errors"]
 
-#: the crossing rates need line estimates fed this many points
-RATES_AFTER = 3
+#: the crossing rates need line estimates fed this many points; the entry's offset is chosen after this many
+RATES_AFTER, OFFSET_AFTER = 3, 10
+#: the sweep's frames count where both points are measured alone and at least SWEEP_SEP_PX apart
+SWEEP_STATES, SWEEP_SEP_PX = ("confirmed", "ideal"), 10.0
 #: a line steeper than this (|u_z|) to the plane gives a usable crossing rate
 MIN_RATE_UZ = 0.1
 #: the servo's targets are re-aimed every this many steps
@@ -55,8 +57,16 @@ SWEEP_REACH = 2.4
 MIN_SWEEP_STEPS, SWEEP_STEP_M = 40, 0.15e-3
 #: the sweep's fit needs this many frames with both crossings apart, and must fit within (px)
 MIN_SWEEP_FRAMES, MAX_SWEEP_FIT_PX = 8, 1.0
-#: the solve needs this many poses
+#: the solve needs this many poses (11 unknowns, 3 equations a pose)
 MIN_SOLVE_POSES = 4
+#: the plan's base normal leans this far towards -z (down into the tank), before normalising
+BASE_DOWN_LEAN = 0.4
+#: orientations drawn per planned pose before the plan gives up
+PLAN_TRIES_PER_POSE = 200
+#: the spin about the normal ranges over this many times the tilt
+SPIN_PER_TILT = 1.5
+#: held-out image points of the reconstruction error: a GRID x GRID grid over this fraction of the image
+RECON_GRID, RECON_MARGIN = 5, 0.1
 
 
 @dataclass(frozen=True)
@@ -69,7 +79,7 @@ def _base_rotation(line_dirs) -> np.ndarray:
     """A probe orientation whose plane normal is equally inclined to the phantom's lines and whose
     lateral axis points down (as the paper's start pose)."""
     z = -np.sum([d / np.linalg.norm(d) for d in line_dirs], axis=0)
-    z = z / np.linalg.norm(z) + np.array([0.0, 0.0, -0.4])
+    z = z / np.linalg.norm(z) + np.array([0.0, 0.0, -BASE_DOWN_LEAN])
     z /= np.linalg.norm(z)
     x = np.array([0.0, 0.0, -1.0]) - z * z[2] * -1.0
     x /= np.linalg.norm(x)
@@ -82,8 +92,8 @@ def make_plan(n_poses: int, line_dirs, image_size_px, center_px, seed: int = 0, 
     spun up to 1.5 ``tilt_deg`` about the normal from a base orientation, keeping ``|u_z| >= min_uz``
     for every line; targets uniform over the central ``spread`` fraction of the image, the first
     at the centre."""
-    if n_poses < 4:
-        raise ValueError(f"calibration plan: 11 unknowns need at least 4 poses, got {n_poses}")
+    if n_poses < MIN_SOLVE_POSES:
+        raise ValueError(f"calibration plan: 11 unknowns need at least {MIN_SOLVE_POSES} poses, got {n_poses}")
     rng = np.random.default_rng(seed)
     base = _base_rotation(line_dirs)
     w, h = image_size_px
@@ -91,12 +101,12 @@ def make_plan(n_poses: int, line_dirs, image_size_px, center_px, seed: int = 0, 
     tries = 0
     while len(out) < n_poses:
         tries += 1
-        if tries > 200 * n_poses:
+        if tries > PLAN_TRIES_PER_POSE * n_poses:
             raise ValueError(f"calibration plan: cannot find {n_poses} orientations with |u_z| >= {min_uz}")
         if not out:
             R, t = base, np.asarray(center_px, dtype=np.float64)
         else:
-            a = np.radians(np.r_[rng.uniform(-tilt_deg, tilt_deg, 2), rng.uniform(-1.5 * tilt_deg, 1.5 * tilt_deg)])
+            a = np.radians(np.r_[rng.uniform(-tilt_deg, tilt_deg, 2), rng.uniform(-SPIN_PER_TILT * tilt_deg, SPIN_PER_TILT * tilt_deg)])
             R = base @ pin.exp3(a)
             t = np.asarray(center_px) + rng.uniform(-0.5, 0.5, 2) * spread * np.array([w, h])
         uz = [abs(R[:, 2] @ (d / np.linalg.norm(d))) for d in line_dirs]
@@ -118,7 +128,8 @@ def _crossing(lines) -> np.ndarray:
 
 def _reconstruction_error_mm(poses, nMs_a, s_a, nMs_b, s_b, image_size_px, center_px) -> dict:
     w, h = image_size_px
-    gx, gy = np.meshgrid(np.linspace(0.1 * w, 0.9 * w, 5), np.linspace(0.1 * h, 0.9 * h, 5))
+    lo, hi = RECON_MARGIN, 1.0 - RECON_MARGIN
+    gx, gy = np.meshgrid(np.linspace(lo * w, hi * w, RECON_GRID), np.linspace(lo * h, hi * h, RECON_GRID))
     grid = np.column_stack([gx.ravel(), gy.ravel()])
     d = np.concatenate([np.linalg.norm(image_point_in_world(p, nMs_a, s_a, grid, center_px)
                                        - image_point_in_world(p, nMs_b, s_b, grid, center_px), axis=1) for p in poses])
@@ -165,26 +176,24 @@ def apart_targets(servo: ProbeServo, rotation: np.ndarray, target_px, offset_m: 
     return None if rates is None else np.asarray(target_px) + offset_m * rates
 
 
-def _sweep_frames(loop: ProbeLoop, recorder, travel_m: float, frames: int, min_sep_px: float):
+def _sweep_frames(loop: ProbeLoop, sc, recorder, travel_m: float, frames: int, min_sep_px: float):
     """The sweep's frames: the probe moved along its normal (as the controller knows it) by
     ``travel_m`` in ``frames`` steps; (rows of (offset m, both pixels (2, 2), pose ^0T_n) where both
     points are tracked apart, the last record, a reason it stopped or None)."""
-    sc = loop.servo.sc
     d_n = sc.nMs_assumed.rotation[:, 2]  # the plane normal in F_n, as the controller knows it
-    wMn0 = loop.servo.wMn.copy()
-    rows, rec = [], None
+    rows, rec, wMn0 = [], None, None
     for dv in [travel_m / frames] * frames:
-        pose_before = loop.servo.wMn.copy()  # the frame of this step is measured at this pose
-        lam = float((wMn0.inverse() * pose_before).translation @ d_n)
         v = np.zeros(6)
         v[2] = dv / sc.period_s  # probe-frame z velocity: this frame's step of the sweep
         rec = loop.step(commanded=v)
+        wMn0 = rec.wMn if wMn0 is None else wMn0
+        lam = float((wMn0.inverse() * rec.wMn).translation @ d_n)  # the offset the frame was measured at
         if recorder is not None:
             recorder.log_probe_step(rec)
         if rec.stopped:
             return rows, rec, f"sweep: {rec.stopped}"
-        if all(st in ("confirmed", "ideal") for st in rec.states) and np.hypot(*(rec.s_px[0] - rec.s_px[1])) >= min_sep_px:
-            rows.append((lam, rec.s_px.copy(), pose_before))
+        if all(st in SWEEP_STATES for st in rec.states) and np.hypot(*(rec.s_px[0] - rec.s_px[1])) >= min_sep_px:
+            rows.append((lam, rec.s_px.copy(), rec.wMn.copy()))
     return rows, rec, None
 
 
@@ -207,7 +216,7 @@ def _meeting_point(rows):
     return best
 
 
-def _sweep(loop: ProbeLoop, recorder, travel_m: float, frames: int, min_sep_px: float = 10.0):
+def _sweep(loop: ProbeLoop, sc, recorder, travel_m: float, frames: int, min_sep_px: float = SWEEP_SEP_PX):
     """Measure where the image plane passes through the string crossing by a sweep of the probe
     along its normal (as the controller knows it) by ``travel_m`` in ``frames`` frames, from a plane
     offset where the two crossings are seen apart, through the crossing, to where they are apart
@@ -218,7 +227,7 @@ def _sweep(loop: ProbeLoop, recorder, travel_m: float, frames: int, min_sep_px: 
     ``min_sep_px``) enter, so a merged blob is never taken for the crossing.  Returns (pose ^0T_n at
     the meeting offset, its pixel, diagnostics, the last step's record) or (None, None,
     diagnostics with the reason, the last record)."""
-    rows, rec, reason = _sweep_frames(loop, recorder, travel_m, frames, min_sep_px)
+    rows, rec, reason = _sweep_frames(loop, sc, recorder, travel_m, frames, min_sep_px)
     if reason is not None:
         return None, None, {"reason": reason}, rec
     if len(rows) < MIN_SWEEP_FRAMES:
@@ -312,7 +321,7 @@ def _servo_to_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: Calibrati
     offset = None
     while steps < st.max_steps:
         if steps % RETARGET_EVERY == 0:
-            if offset is None and all(n >= MODEL_AFTER for n in servo.line_directions_world()[0]):
+            if offset is None and all(n >= OFFSET_AFTER for n in servo.line_directions_world()[0]):
                 offset = _apart_offset(servo, entry, st.sweep_sep_px, rec)
             if offset is not None:
                 t = apart_targets(servo, entry.rotation, entry.target_px, offset)
@@ -353,7 +362,7 @@ def _calibrate_entry(loop: ProbeLoop, k: int, entry: PlanEntry, sc, st: Calibrat
             {"entry": k, "steps": steps, "reason": "a line is nearly parallel to the image plane"}, None, rec
     d_now, rate = rec.s_px[0] - rec.s_px[1], e_now[0] - e_now[1]  # px, px per m along the normal
     travel = SWEEP_REACH * (-float(d_now @ rate) / float(rate @ rate))
-    wMn, px, diag, rec = _sweep(loop, recorder, travel, max(MIN_SWEEP_STEPS, int(abs(travel) / SWEEP_STEP_M)))
+    wMn, px, diag, rec = _sweep(loop, sc, recorder, travel, max(MIN_SWEEP_STEPS, int(abs(travel) / SWEEP_STEP_M)))
     diag["theta_u_deg"] = float(tu_hist[-1])
     if wMn is None:
         return {"entry": k, "converged": False, "steps": steps, **diag}, \

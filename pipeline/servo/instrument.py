@@ -30,11 +30,12 @@ import pinocchio as pin
 
 from usvs.control import Robot
 from usvs.control.instrument import (InstrumentPose, control_law, feature_error, features, fulcrum_error,
-                                     gain_adaptation, jacobian_simplified, rotation_R, rotation_zxy, trocar_twist)
+                                     gain_adaptation, jacobian_simplified, rotation_R, trocar_twist)
 from usvs.pipeline.servo.instrument_scenario import (INSTRUMENT_SCENARIO_DIR, InstrumentScenario,
                                                      load_instrument_scenario, targets_from)
 from usvs.pipeline.servo.instrument_sensing import IdealJawSensor, InstrumentWorld, JawImageSensor
-from usvs.pipeline.servo.loop import COAST_FRAMES, Measurement, Prediction, count_id_switches, hold_reason, run_loop
+from usvs.pipeline.servo.loop import (COAST_FRAMES, Measurement, Prediction, count_id_switches, hold_reason,
+                                      robot_hold, robot_points_w, run_loop)
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "InstrumentStep", "InstrumentLoop",
            "run_instrument_servo", "summarize_instrument_run", "INSTRUMENT_SCENARIO_DIR"]
@@ -105,30 +106,25 @@ class InstrumentServo:
         self.sc = replace(sc, **{k: v for k, v in (("features", features_set), ("gain_adaptation", gain_adaptation),
                                                     ("fulcrum", fulcrum)) if v is not None})
         if self.sc.features not in ("s1", "s2"):
-            raise ValueError(f"--features: must be s1 or s2, got {self.sc.features!r}")
+            raise ValueError(f"features: must be s1 or s2, got {self.sc.features!r}")
         if self.sc.fulcrum not in ("closed", "open"):
-            raise ValueError(f"--fulcrum: must be closed or open, got {self.sc.fulcrum!r}")
+            raise ValueError(f"fulcrum: must be closed or open, got {self.sc.fulcrum!r}")
         self.image_geometry = image_geometry
         # the instrument: a tool frame on the flange, its apex I tool_length_m along the flange's z axis
         self.nMi = pin.SE3(np.eye(3), np.array([0.0, 0.0, sc.tool_length_m]))
         self.robot = Robot(wMb=sc.robot_base, tool=("instrument", self.nMi), integration_hz=sc.robot_integration_hz)
-        self.robot.q = self.robot.inverse_kinematics(sc.wMp * self.start_pose_p(), np.array(sc.robot_q0))
+        start = sc.start_pose()
+        self.robot.q = self.robot.inverse_kinematics(sc.wMp * pin.SE3(start.R, start.apex), np.array(sc.robot_q0))
         self.k = 0
         self.held = None  # a latched stop (merge, robot, geometry): the loop holds still from then on
         self.coasting = [0, 0]
         self._motion_px = None
 
-    def start_pose_p(self) -> pin.SE3:
-        """The instrument's start pose in ``F_P`` (its apex and ZXY orientation at the start depth)."""
-        start = InstrumentPose(self.sc.trocar_p, rotation_zxy(*self.sc.start_zxy), self.sc.start_depth_m, self.sc.phi)
-        return pin.SE3(start.R, start.apex)
-
     def anchor_targets(self, M0: np.ndarray) -> None:
         """The image targets were clicked on the image whose crossings are ``M0`` (2, 3) in F_P:
         re-anchor them there (:func:`~usvs.pipeline.servo.instrument_scenario.targets_from`)."""
         sc = self.sc
-        start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
-        self.sc = replace(sc, targets=targets_from(sc.target_specs, start, sc.phi, M0=M0))
+        self.sc = replace(sc, targets=targets_from(sc.target_specs, sc.start_pose(), sc.phi, M0=M0))
 
     def instrument_pose(self, wMp: pin.SE3 | None = None) -> tuple[pin.SE3, InstrumentPose]:
         """The instrument in F_0 and in the probe frame ``wMp`` (its shaft point nearest T as 'T')."""
@@ -143,22 +139,37 @@ class InstrumentServo:
         return Prediction(self._motion_px)
 
     def step(self, m: Measurement) -> InstrumentStep:
-        """One iteration on the measurement ``m`` of frame ``self.k``.
+        """One iteration: the measurement of frame ``self.k`` in, the instrument moved one period.
 
-        ``m.points_m``: the two crossings (2, 3) in F_P (m), None when not measured;
-        ``m.probe_pose``: this frame's probe pose (default: the scenario's); a hold said by an
-        image sensor (``m.s_px`` given) is a tracking loss and holds this frame only, a hold of
-        exact features (a jaw left the plane) holds from then on.
+        Parameters
+        ----------
+        m : Measurement
+            Frame ``self.k``'s two crossings ``m.points_m`` (2, 3) in F_P (m; None when not
+            measured), with, from a tracker, the jaw echoes ``m.s_px`` (2, 2) px and their states;
+            ``m.probe_pose`` this frame's probe pose ``^0T_P`` (default: the scenario's).  A hold
+            (``m.hold``, or a tracked jaw lost) holds this frame only; with ``m.hold_persistent``
+            (a jaw left the plane), a merge of the two blobs or a robot stop, from then on.
+
+        Returns
+        -------
+        InstrumentStep
+            The features, errors, command ``u``, fulcrum correction and the reason the loop held
+            still (or None).
+
+        Raises
+        ------
+        ValueError
+            A measurement of another frame, of the wrong shape or with an unknown state.
         """
         sc, k = self.sc, self.k
+        m = m.checked(k, 2)
         wMp = m.probe_pose if m.probe_pose is not None else sc.wMp
         wMi, pose = self.instrument_pose(wMp)
         s_d = sc.target(k)[sc.features]
         eps_T = fulcrum_error(sc.trocar_p, pose.apex, pose.R)
-        why = None  # a tracking loss: holds this frame only
-        if m.s_px is not None:
-            why = m.hold or hold_reason(m.states, self.coasting, COAST_FRAMES, merged_ok=False, name="jaw")
-        stopped = self.held or why or (m.hold if m.s_px is None else None)
+        tracking = hold_reason(m.states, self.coasting, COAST_FRAMES, merged_ok=False, name="jaw") if m.states else None
+        why = (None if m.hold_persistent else m.hold) or tracking  # holds this frame only
+        stopped = self.held or why or (m.hold if m.hold_persistent else None)
         M, s, delta = m.points_m, np.full(4, np.nan), float("nan")
         if M is not None:
             s = features(M, sc.features)
@@ -177,7 +188,7 @@ class InstrumentServo:
         self._motion_px = self._image_motion_px(M, delta, pose.d, u) if stopped is None else None
         self.k += 1
         return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi,
-                              self._joints_w(wMi), wMp, m.s_px, m.true_px, tuple(m.states), m.frame,
+                              robot_points_w(self.robot, wMi.translation), wMp, m.s_px, m.true_px, tuple(m.states), m.frame,
                               sc.target(k)["s1"], why is not None, m.true_points_m, sc.features, k * sc.period_s,
                               self.robot.q.copy(), self._target_px(sc.target(k)["s1"]), m.prediction)
 
@@ -194,8 +205,7 @@ class InstrumentServo:
         # the twist at T (F_I axes) -> the instrument frame the robot controls (F_I at the apex)
         wMt = pin.SE3(wMi.rotation, wMp.act(sc.trocar_p))
         twist_n = (wMi.inverse() * wMt).act(trocar_twist(u, u_T)).vector
-        rs = self.robot.step(twist_n, sc.period_s)
-        return u, u_T, rho, (f"robot: {rs.stopped}; holding still" if rs.stopped else None)
+        return u, u_T, rho, robot_hold(self.robot.step(twist_n, sc.period_s).stopped)
 
     def _image_motion_px(self, M, delta: float, depth_m: float, u: np.ndarray):
         """The image motion (2, 2) px the command ``u`` should cause by the next frame:
@@ -213,11 +223,6 @@ class InstrumentServo:
         center, pixel = self.image_geometry
         tgt_m = np.array([[target_s1[0], target_s1[2]], [target_s1[1], target_s1[3]]])
         return tgt_m / np.asarray(pixel) + np.asarray(center)
-
-    def _joints_w(self, wMi: pin.SE3) -> np.ndarray:
-        """The robot's joint origins and the instrument apex in F_0 (nj + 1, 3)."""
-        return np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
-                         for j in range(self.robot.model.njoints)] + [wMi.translation])
 
 
 class InstrumentLoop:
@@ -243,26 +248,38 @@ class InstrumentLoop:
                  fulcrum: str | None = None, source: str | None = None):
         source = sc.source if source is None else source
         if source not in ("ideal", "images"):
-            raise ValueError(f"--source: must be ideal or images, got {source!r}")
+            raise ValueError(f"source: must be ideal or images, got {source!r}")
         self.source = source
         self.world = InstrumentWorld(sc, images=source == "images")
         geometry = (self.world.probe.center_px, self.world.probe.pixel_size_m) if source == "images" else None
         self.servo = InstrumentServo(sc, features_set, gain_adaptation, fulcrum, image_geometry=geometry)
         self.sensor = JawImageSensor(self.world.in_plane) if source == "images" else IdealJawSensor()
+        self._first = None
+        if source == "images":  # the first frame: the tracker is seeded and the image targets anchored on it
+            self._first = self._measure_image(0)
+            if self._first.hold is None:
+                self.servo.anchor_targets(self._first.points_m)
+            self.world.render_s = 0.0  # the rendering time of the steps only, as their busy time
+    def _measure_image(self, k: int) -> Measurement:
+        """Render frame ``k`` where the robot holds the instrument and measure the jaws in it."""
+        servo = self.servo
+        wMp = self.world.probe_pose(k)
+        wMi, pose = servo.instrument_pose(wMp)
+        frame, truth = self.world.render(k, wMp, wMi, pose.d)
+        if not self.sensor.seeded:
+            self.sensor.seed(frame.image, truth)  # the user's click on each jaw, once both are seen
+        m = self.sensor.measure(k, frame.image, servo.prediction())
+        return replace(m, frame=frame, true_px=truth, true_points_m=self.world.in_plane(truth), probe_pose=wMp)
 
     def step(self) -> InstrumentStep:
         """One iteration: this frame's probe pose, the measurement of the jaws, the servo's step."""
         servo = self.servo
         k = servo.k
-        wMp = self.world.probe_pose(k)
-        wMi, pose = servo.instrument_pose(wMp)
         if self.source == "ideal":
-            return servo.step(self.sensor.measure(k, pose, wMp))
-        frame, truth = self.world.render(k, wMp, wMi, pose.d)
-        m = self.sensor.measure(k, frame.image, servo.prediction(), seeds_px=truth)
-        m = replace(m, frame=frame, true_px=truth, true_points_m=self.world.in_plane(truth), probe_pose=wMp)
-        if k == 0 and m.hold is None:  # the targets were clicked on this image: anchor them on its echoes
-            servo.anchor_targets(m.points_m)
+            wMp = self.world.probe_pose(k)
+            return servo.step(self.sensor.measure(k, servo.instrument_pose(wMp)[1], wMp))
+        m = self._first if self._first is not None else self._measure_image(k)
+        self._first = None
         return servo.step(m)
 
 

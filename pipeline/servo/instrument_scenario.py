@@ -67,6 +67,10 @@ class InstrumentScenario:
     robot_integration_hz: float | None = None  # None: exact joint steps; a rate: Fig. 6's first-order integration
     render_seed: int | None = None  # --source images: seed of the scatterer field and noise (None: the render scenario's)
 
+    def start_pose(self) -> InstrumentPose:
+        """The instrument's start configuration in ``F_P`` (ZXY angles, depth)."""
+        return InstrumentPose(self.trocar_p, rotation_zxy(*self.start_zxy), self.start_depth_m, self.phi)
+
     def render_scenario(self):
         """The render scenario of ``--source images`` (``render``, its seed replaced by ``render_seed``)."""
         return load_scenario(self.render, seed=self.render_seed)

@@ -19,7 +19,7 @@ import numpy as np
 import pinocchio as pin
 
 from usvs.control import metric_from_pixel
-from usvs.control.instrument import InstrumentPose, crossings, rotation_zxy
+from usvs.control.instrument import InstrumentPose, crossings
 from usvs.pipeline.servo.loop import Measurement, Prediction
 from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
 from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
@@ -58,7 +58,7 @@ class InstrumentWorld:
             self.medium = replace(med, regions=tuple(replace(r, center_m=tuple(sc.wMp.act(np.asarray(r.center_m))))
                                                      for r in med.regions))
             self.instrument_spec = rs.scene.instrument
-            start = InstrumentPose(sc.trocar_p, rotation_zxy(*sc.start_zxy), sc.start_depth_m, sc.phi)
+            start = sc.start_pose()
             self.renderer = Renderer(self.probe, self._scene(sc.wMp * pin.SE3(start.R, start.apex), sc.start_depth_m))
 
     def probe_pose(self, k: int) -> pin.SE3:
@@ -99,7 +99,7 @@ class IdealJawSensor:
         try:
             M, _ = crossings(pose)
         except ValueError as exc:
-            return Measurement(k, None, (), f"{exc}: holding still", probe_pose=wMp)
+            return Measurement(k, None, (), f"{exc}: holding still", probe_pose=wMp, hold_persistent=True)
         return Measurement(k, None, (), None, points_m=M, probe_pose=wMp)
 
 
@@ -114,15 +114,25 @@ class JawImageSensor:
         self.tracker = None
         self.grain = None
 
-    def measure(self, k: int, image: np.ndarray, prediction: Prediction | None = None, seeds_px=None) -> Measurement:
-        """Detect and track the jaws in frame ``k``.  Until the tracker is seeded, ``seeds_px``
-        (2, 2) px (the user's click on each jaw; NaN where a jaw is not in the image) seeds it."""
+    @property
+    def seeded(self) -> bool:
+        """The tracker has its seeds."""
+        return self.tracker is not None
+
+    def seed(self, image: np.ndarray, seeds_px) -> bool:
+        """Seed the tracker on ``image`` with each jaw's echo ``seeds_px`` (2, 2) px (the user's
+        click); refused (False) while a jaw is not in the image (NaN)."""
+        if seeds_px is None or not np.all(np.isfinite(seeds_px)):
+            return False
+        self.tracker = Tracker(TrackerConfig(2), seeds=np.asarray(seeds_px, dtype=np.float64))
+        self.grain = estimate_grain_px(image)
+        return True
+
+    def measure(self, k: int, image: np.ndarray, prediction: Prediction | None = None) -> Measurement:
+        """Detect and track the jaws in frame ``k`` (a hold until the tracker is seeded)."""
         if self.tracker is None:
-            if seeds_px is None or not np.all(np.isfinite(seeds_px)):
-                return Measurement(k, np.full((2, 2), np.nan), (),
-                                   "a jaw is not in the first image: nothing to seed the tracker", prediction=prediction)
-            self.tracker = Tracker(TrackerConfig(2), seeds=np.asarray(seeds_px, dtype=np.float64))
-            self.grain = estimate_grain_px(image)
+            return Measurement(k, np.full((2, 2), np.nan), (),
+                               "a jaw is not in the first image: nothing to seed the tracker", prediction=prediction)
         dets = detect_blobs(image, JAW_DETECTOR, self.grain, self.tracker.search_regions())
         est = self.tracker.update(dets, prediction.motion_px if prediction is not None else None)
         s_px = np.array([[e.x, e.y] for e in est])

@@ -11,13 +11,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["COAST_FRAMES", "SERVO_STATES", "hold_reason", "count_id_switches", "ID_SWITCH_MARGIN_PX",
+from usvs.pipeline.vision.tracker import STATES as TRACKER_STATES
+
+__all__ = ["COAST_FRAMES", "SERVO_STATES", "POINT_STATES", "robot_hold", "robot_points_w", "hold_reason", "count_id_switches", "ID_SWITCH_MARGIN_PX",
            "ID_UNDEFINED_BELOW_PX", "Prediction", "Measurement", "run_loop"]
 
 #: consecutive frames a point may coast (prediction only) before the loop holds still
 COAST_FRAMES = 3
 #: track states that are a measurement of the point this frame
 SERVO_STATES = ("confirmed", "fitted", "ideal")
+#: every state a measured point may have: the tracker's (:data:`usvs.pipeline.vision.tracker.STATES`) and
+#: ``ideal`` (exact features)
+POINT_STATES = (*TRACKER_STATES, "ideal")
 #: a tracked point is counted as another's when nearer that one's truth by more than this (px)
 ID_SWITCH_MARGIN_PX = 3.0
 #: true points closer than this (px, about two blob radii) have no identity to switch
@@ -52,6 +57,18 @@ def hold_reason(states, coasting: list, max_coast: int = COAST_FRAMES, merged_ok
         why = f" for {coasting[i]} frames" if st == "coasting" else ""
         return f"{name} {i + 1} is {st}{why}: tracking lost, holding still"
     return None
+
+
+def robot_hold(robot_stopped: str | None) -> str | None:
+    """The loop's reason to hold still when the robot refused a step (a joint limit, a
+    singularity; :class:`usvs.control.Robot`), or None."""
+    return f"robot: {robot_stopped}; holding still" if robot_stopped else None
+
+
+def robot_points_w(robot, tip_w: np.ndarray) -> np.ndarray:
+    """The robot's joint origins in F_0 and its tool point ``tip_w`` (nj + 1, 3), for drawing."""
+    return np.array([(robot.wMb * robot.data.oMi[j]).translation for j in range(robot.model.njoints)]
+                    + [np.asarray(tip_w, dtype=np.float64)])
 
 
 def count_id_switches(steps) -> int:
@@ -110,11 +127,18 @@ class Measurement:
         Measured points (px: column, row; NaN where not measured); None where the features are
         not pixels (the instrument task's exact crossings).
     states : tuple of str
-        Each point's track state (``confirmed``, ``fitted``, ``merged``, ``coasting``,
-        ``tentative``, ``lost``; ``ideal`` for exact features).
+        Each point's state, one of :data:`POINT_STATES`: ``confirmed`` (measured alone this frame:
+        a lab's own tracker gives this for a good point), ``fitted`` (measured by the pair fit),
+        ``merged`` (two points in one blob), ``coasting`` (predicted only; servoed on for at most
+        ``COAST_FRAMES`` frames), ``tentative``, ``lost``, ``missing`` (the loop holds still) and
+        ``ideal`` (exact features).  Only ``confirmed`` and ``ideal`` points feed the probe task's
+        line estimates.  Empty for exact instrument crossings (``points_m``).
     hold : str or None
         Why this measurement may not be servoed on, said by the sensor (a line that does not cross
-        the image, a jaw not in the first image); None when it may.
+        the image, a jaw not in the first image); None when it may.  It holds the loop this frame
+        only, unless ``hold_persistent``.
+    hold_persistent : bool
+        The hold lasts from this frame on (the geometry forbids going on: a jaw left the plane).
     points_m : ndarray (n, 3) or None
         The points in the probe frame (m, image plane z = 0) where the sensor knows the pixel size
         (the instrument task); None where the controller converts ``s_px`` itself.
@@ -131,6 +155,8 @@ class Measurement:
     probe_pose : pinocchio.SE3 or None
         The probe pose ``^0T_P`` of the frame where it is known apart from the robot (a probe moving
         with the heart, a tracked probe); None: the task's fixed probe.
+    true_pose : pinocchio.SE3 or None
+        The true probe pose ``^0T_s`` where known (simulation), for scoring only.
     """
 
     k: int
@@ -144,6 +170,25 @@ class Measurement:
     true_points_m: np.ndarray | None = None
     detections: tuple = ()
     probe_pose: object = None
+    true_pose: object = None
+    hold_persistent: bool = False
+
+    def checked(self, k: int, n_points: int) -> "Measurement":
+        """This measurement, after checking it is frame ``k`` of ``n_points`` points with known
+        states; ValueError naming what is wrong (one measurement per servo period)."""
+        if self.k != k:
+            raise ValueError(f"measurement of frame {self.k} given at iteration {k}: one measurement per period")
+        if self.s_px is not None and np.shape(self.s_px) != (n_points, 2):
+            raise ValueError(f"measurement {k}: s_px must be ({n_points}, 2) px, got shape {np.shape(self.s_px)}")
+        if self.points_m is not None and np.shape(self.points_m) != (n_points, 3):
+            raise ValueError(f"measurement {k}: points_m must be ({n_points}, 3) m, got shape {np.shape(self.points_m)}")
+        if self.states and len(self.states) != n_points:
+            raise ValueError(f"measurement {k}: {len(self.states)} states for {n_points} points")
+        unknown = sorted(set(self.states) - set(POINT_STATES))
+        if unknown:
+            raise ValueError(f"measurement {k}: unknown point state(s) {', '.join(map(repr, unknown))}; "
+                             f"one of {', '.join(POINT_STATES)}")
+        return self
 
 
 def run_loop(iterate, n_steps: int, on_step=None, progress=None, keep=None) -> tuple[list, float]:

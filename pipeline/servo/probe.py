@@ -29,8 +29,8 @@ import pinocchio as pin
 
 from usvs.control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, redundancy_law,
                           stacked_interaction, theta_u)
-from usvs.pipeline.servo.loop import (COAST_FRAMES, Measurement, Prediction, count_id_switches,
-                                      hold_reason, run_loop)
+from usvs.pipeline.servo.loop import (COAST_FRAMES, Measurement, Prediction, count_id_switches, hold_reason,
+                                      robot_hold, robot_points_w, run_loop)
 from usvs.pipeline.servo.probe_scenario import SCENARIO_DIR, ProbeServoScenario, load_probe_scenario
 from usvs.pipeline.servo.probe_sensing import MODEL_AFTER, IdealSensor, ImageSensor, LineModel, ProbeWorld
 
@@ -69,7 +69,7 @@ class StepRecord:
     states: list
     stopped: str | None
     frame: object = None  # the image (images mode)
-    wMs: pin.SE3 | None = None  # the true probe pose (simulation)
+    wMs: pin.SE3 | None = None  # the true probe pose ^0T_s (simulation; None on real data)
     detections: list = field(default_factory=list)  # raw detections of the frame (px)
     joints_w: np.ndarray | None = None  # robot joint origins in F_0 (robot runs), (nj + 1, 3)
     target_px: np.ndarray | None = None  # (n, 2) the image targets of this step
@@ -78,6 +78,7 @@ class StepRecord:
     wMn_next: pin.SE3 | None = None
     line_counts: tuple = ()  # points each line estimate has been fed, after this step
     prediction: Prediction | None = None  # what the image was tracked with
+    wMs_hat: pin.SE3 | None = None  # the probe pose ^0T_s as the controller knows it (assumed calibration)
 
 
 class ProbeServo:
@@ -114,7 +115,7 @@ class ProbeServo:
 
     def __init__(self, sc: ProbeServoScenario, probe, n_lines: int, robot: str = "none", soft_start: bool = False):
         if robot not in ("none", "ur5"):
-            raise ValueError(f"--robot: must be none or ur5, got {robot!r}")
+            raise ValueError(f"robot: must be none or ur5, got {robot!r}")
         if sc.target_px.shape[0] != n_lines:
             raise ValueError(f"task.target_px: {sc.target_px.shape[0]} targets for {n_lines} lines of '{sc.render}'")
         self.sc, self.probe, self.n, self.soft_start = sc, probe, n_lines, soft_start
@@ -153,34 +154,58 @@ class ProbeServo:
         return Prediction(self._motion_px, model)
 
     def step(self, m: Measurement, commanded: np.ndarray | None = None) -> StepRecord:
-        """One iteration on the measurement ``m`` of frame ``self.k``.
+        """One iteration: the measurement of frame ``self.k`` in, the end effector moved one period.
 
-        ``commanded``: a probe screw ``[v; w]`` (6, m/s and rad/s, in ``F_s`` as the controller
-        knows it) applied instead of the law (a scripted motion such as the calibration's sweep);
-        the frame is measured and the lines estimated as usual.
+        Parameters
+        ----------
+        m : Measurement
+            Frame ``self.k``'s crossings ``m.s_px`` (n, 2) px (column, row) with their states (see
+            :class:`~usvs.pipeline.servo.loop.Measurement`); ``m.true_pose`` (simulation) scores it.
+        commanded : array_like (6,), optional
+            A probe screw ``[v; w]`` (m/s, rad/s, in ``F_s`` as the controller knows it) applied
+            instead of the law (a scripted motion such as the calibration's sweep); the frame is
+            measured and the lines estimated as usual.
+
+        Returns
+        -------
+        StepRecord
+            The features, errors, estimated lines, screw and the reason the servo held still (or
+            None); ``wMn`` the pose the frame was taken at, ``wMn_next`` the pose commanded.
+
+        Raises
+        ------
+        ValueError
+            A measurement of another frame, of the wrong shape or with an unknown state.
         """
         sc, k = self.sc, self.k
+        m = m.checked(k, self.n)
+        if m.s_px is None or len(m.states) != self.n:
+            raise ValueError(f"measurement {k}: the probe task needs s_px (n, 2) px and one state per point")
         s_px, states = np.asarray(m.s_px, dtype=np.float64), list(m.states)
-        stopped = m.hold or hold_reason(states, self._coasting, COAST_FRAMES, merged_ok=True)
+        tracking = hold_reason(states, self._coasting, COAST_FRAMES, merged_ok=True)
+        stopped = m.hold or tracking
         if commanded is not None and all(np.all(np.isfinite(p)) for p in s_px):
             stopped = None  # a scripted motion does not depend on the features: it goes on (states tell)
         wMs_hat = self.estimated_pose()
         u0_hat, u_s_hat = np.zeros((self.n, 3)), np.zeros((self.n, 3))
         v, rank, secondary = np.zeros(6), 0, False
+        motion = None
         if stopped is None:
             u0_hat, u_s_hat = self._estimate_lines(s_px, states, wMs_hat)
-            v, rank, secondary, stopped = self._command(s_px, u_s_hat, wMs_hat, commanded)
-        if stopped is not None:
-            self._motion_px = np.zeros((self.n, 2))
+            v, rank, secondary, motion, stopped = self._command(s_px, u_s_hat, wMs_hat, commanded)
+        self._motion_px = motion if stopped is None else np.zeros((self.n, 2))
         wMn = self.wMn
         stopped = self._move(ee_screw_from_probe_screw(v, sc.nMs_assumed), stopped)
         self.k += 1
         tu_seen = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs_hat.rotation)))
+        tu_true = (np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ m.true_pose.rotation)))
+                   if m.true_pose is not None else np.nan)
+        joints = robot_points_w(self.robot, self.wMn.translation) if self.robot is not None else None
         return StepRecord(k, s_px, m.true_px if m.true_px is not None else np.full_like(s_px, np.nan),
-                          float(np.linalg.norm(s_px - sc.target_px)), float(tu_seen), float("nan"), v, u0_hat,
-                          u_s_hat, rank, bool(secondary), states, stopped, m.frame, None, list(m.detections),
-                          self._joints_w(), sc.target_px.copy(), k * sc.period_s, wMn, self.wMn,
-                          tuple(r.n for r in self.rls), m.prediction)
+                          float(np.linalg.norm(s_px - sc.target_px)), float(tu_seen), float(tu_true), v, u0_hat,
+                          u_s_hat, rank, bool(secondary), states, stopped, m.frame, m.true_pose, list(m.detections),
+                          joints, sc.target_px.copy(), k * sc.period_s, wMn, self.wMn,
+                          tuple(r.n for r in self.rls), m.prediction, wMs_hat)
 
     def _estimate_lines(self, s_px, states, wMs_hat: pin.SE3):
         """Feed each measured point to its line's RLS (eqs. 25-31); the estimated directions in
@@ -197,7 +222,8 @@ class ProbeServo:
 
     def _command(self, s_px, u_s_hat, wMs_hat: pin.SE3, commanded):
         """The probe screw: the redundancy law (eqs. 19-24) or ``commanded``; (v, rank, secondary,
-        reason to hold still or None).  Sets the image motion the command should cause (eq. 14)."""
+        the image motion (n, 2) px the command should cause by the next frame (eq. 14), reason to
+        hold still or None)."""
         sc, k = self.sc, self.k
         center = self.probe.center_px
         p_m = metric_from_pixel(s_px, center, sc.pixel_assumed_m)
@@ -208,7 +234,7 @@ class ProbeServo:
         try:
             L = stacked_interaction(p_m, u_s_hat)
         except ValueError as exc:
-            return np.zeros(6), 0, secondary, f"estimated line direction unusable ({exc}): holding still"
+            return np.zeros(6), 0, secondary, None, f"estimated line direction unusable ({exc}): holding still"
         gain = sc.gain
         if self.soft_start and sc.soft_start_steps > 0:
             gain *= min(1.0, (k + 1) / sc.soft_start_steps)  # the line directions settle before the image moves fast
@@ -219,8 +245,7 @@ class ProbeServo:
         else:
             v = np.asarray(commanded, dtype=np.float64).reshape(6)
         # image motion this command should cause by the next frame: L v dt (eq. 14), in px
-        self._motion_px = (L @ v).reshape(self.n, 2) * sc.period_s / np.asarray(sc.pixel_assumed_m)
-        return v, rank, secondary, None
+        return v, rank, secondary, (L @ v).reshape(self.n, 2) * sc.period_s / np.asarray(sc.pixel_assumed_m), None
 
     def _move(self, v_n: np.ndarray, stopped: str | None) -> str | None:
         """The end effector follows the screw ``v_n`` (F_n) for one period; the reason to hold."""
@@ -229,14 +254,7 @@ class ProbeServo:
             return stopped
         rs = self.robot.step(v_n, self.sc.period_s)
         self.wMn = self.robot.placement()
-        return f"robot: {rs.stopped}; holding still" if rs.stopped and stopped is None else stopped
-
-    def _joints_w(self) -> np.ndarray | None:
-        """The robot's joint origins and flange in F_0 (nj + 1, 3), or None without a robot."""
-        if self.robot is None:
-            return None
-        return np.array([(self.robot.wMb * self.robot.data.oMi[j]).translation
-                         for j in range(self.robot.model.njoints)] + [self.wMn.translation])
+        return stopped or robot_hold(rs.stopped)
 
 
 class ProbeLoop:
@@ -265,7 +283,7 @@ class ProbeLoop:
     def __init__(self, sc: ProbeServoScenario, features: str = "images", robot: str = "none",
                  merge_model: bool = True):
         if features not in ("ideal", "images"):
-            raise ValueError(f"--features: must be ideal or images, got {features!r}")
+            raise ValueError(f"features: must be ideal or images, got {features!r}")
         self.features = features
         self.world = ProbeWorld(sc, images=features == "images")
         self.servo = ProbeServo(sc, self.world.probe, len(self.world.lines), robot, soft_start=features == "images")
@@ -284,13 +302,11 @@ class ProbeLoop:
         frame, truth = self._first if self._first is not None else self.world.acquire(wMs, servo.k)
         self._first = None
         if frame is None:
-            m = self.sensor.measure(servo.k, truth, servo.prediction())
+            m = replace(self.sensor.measure(servo.k, truth, servo.prediction()), true_pose=wMs)
         else:
-            m = replace(self.sensor.measure(servo.k, frame.image, servo.prediction()), frame=frame, true_px=truth)
-        rec = servo.step(m, commanded)
-        rec.wMs = wMs
-        rec.theta_u_true_deg = float(np.degrees(np.linalg.norm(theta_u(servo.sc.reference(rec.k).T @ wMs.rotation))))
-        return rec
+            m = replace(self.sensor.measure(servo.k, frame.image, servo.prediction()), frame=frame, true_px=truth,
+                        true_pose=wMs)
+        return servo.step(m, commanded)
 
     def pair_fits(self) -> dict:
         """Frames the pair near the join was fitted (images): tried, taken."""
