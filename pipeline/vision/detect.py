@@ -16,15 +16,53 @@ Pixel coordinates: ``x`` column, ``y`` row, pixel centres at integers (as the re
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
-from usvs.pipeline.vision.refine import refine_blob
+from usvs.pipeline.vision.refine import HWHM_PER_SIGMA, MIN_GRAIN_PX, BlobParams, refine_blob
 
 __all__ = ["Detection", "DetectorConfig", "detect_blobs", "estimate_grain_px"]
 
+#: a normal distribution's standard deviation over its median absolute deviation, 1 / Phi^-1(3/4)
+#: (to the 4 decimals the detector was tuned with)
+MAD_TO_SIGMA = 1.4826
+#: log compression narrows the autocovariance of fully developed speckle by about 20 % (measured
+#: on rendered speckle)
 _LOG_NARROWING = 0.8
+#: the grain estimate: high-pass by the image minus its box mean over this many px ...
+_GRAIN_BOX_PX = 31
+#: ... on the pixels whose local mean is mid-grey (speckle neither black nor saturated) ...
+_GRAIN_MID_GREY = (40, 215)
+#: ... unless fewer than this many pixels are: then on all of them ...
+_GRAIN_MIN_PIXELS = 2000
+#: ... clipped at this many robust standard deviations (bright echoes do not count) ...
+_GRAIN_CLIP_SIGMA = 2.5
+#: ... the autocovariance taken to this lag (px); grain sigmas clipped to [MIN_GRAIN_PX, this]
+_GRAIN_MAX_LAG = 30
+MAX_GRAIN_PX = 6.0
+_GRAIN_FLAT_PX = 1.0  # the grain of an image with no speckle variance at all
+_MIN_SPREAD_GREY = 1e-3  # floor of the grain estimate's robust spread (grey levels)
+#: a solid black region (outside a sector scan) is black over this opening (px), not scattered zeros
+_BLACK_OPENING_PX = 7
+#: the speckle spread is at least one grey level (an 8-bit image quantises it)
+_MIN_SPREAD_SD_GREY = 1.0
+#: the strongest maxima of a crop that are a candidate's rivals: this many per candidate (and at
+#: least this many candidates' worth)
+_RIVALS_PER_CANDIDATE = 4
+#: candidates refined: this many times the candidates kept (refinement rejects some)
+_REFINED_PER_KEPT = 2
+#: two maxima are two blobs when the filtered image dips by this between them (dB)
+_DIP_DB = 1.0
+#: the axial valley that cuts a long blob, and a comet tail's decay (dB)
+_AXIAL_STEP_DB = 3.0
+#: rivals count within this many blob windows of a candidate
+_RIVAL_REACH_WINDOWS = 2
+#: a search window's crop: a background window and a blob window around it, plus this (px)
+_CROP_SLACK_PX = 2
+#: local medians over windows this wide (px) or wider are taken on the image decimated by 2
+_DECIMATED_MEDIAN_PX = 15
 
 
 @dataclass(frozen=True)
@@ -80,39 +118,41 @@ def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
     The image is high-passed (minus its 31 px box mean: organs, pools and shadows do not count)
     and clipped at 2.5 robust standard deviations (nor do bright echoes); only pixels whose local
     mean is mid-gray (speckle neither black nor saturated) enter, through a masked
-    autocovariance.  The half-width at half maximum along each axis is divided by 1.1774 (a
-    Gaussian's HWHM / sigma) and by 0.8, because log compression narrows the autocovariance of
-    fully developed speckle by about 20 % (measured on rendered speckle); clipped to [0.5, 6] px.
+    autocovariance.  The half-width at half maximum along each axis is divided by
+    ``HWHM_PER_SIGMA`` (a Gaussian's HWHM / sigma) and by ``_LOG_NARROWING`` (0.8), because log
+    compression narrows the autocovariance of fully developed speckle by about 20 % (measured on
+    rendered speckle); clipped to [0.5, 6] px.
     """
     img = np.asarray(image, dtype=np.float32)
-    local = cv2.boxFilter(img, -1, (31, 31), borderType=cv2.BORDER_REFLECT)
+    local = cv2.boxFilter(img, -1, (_GRAIN_BOX_PX, _GRAIN_BOX_PX), borderType=cv2.BORDER_REFLECT)
     hp = img - local
-    mask = ((local > 40) & (local < 215)).astype(np.float32)
-    if mask.sum() < 2000:
+    mask = ((local > _GRAIN_MID_GREY[0]) & (local < _GRAIN_MID_GREY[1])).astype(np.float32)
+    if mask.sum() < _GRAIN_MIN_PIXELS:
         mask[:] = 1.0
-    spread = max(1.4826 * float(np.median(np.abs(hp[mask > 0]))), 1e-3)
-    hp = np.clip(hp, -2.5 * spread, 2.5 * spread) * mask
+    spread = max(MAD_TO_SIGMA * float(np.median(np.abs(hp[mask > 0]))), _MIN_SPREAD_GREY)
+    hp = np.clip(hp, -_GRAIN_CLIP_SIGMA * spread, _GRAIN_CLIP_SIGMA * spread) * mask
     hp -= mask * (hp.sum() / mask.sum())
-    out = []
-    for axis in (1, 0):
-        n = hp.shape[axis]
-        f = np.fft.rfft(hp, n=2 * n, axis=axis)
-        fm = np.fft.rfft(mask, n=2 * n, axis=axis)
-        num = np.fft.irfft(np.abs(f) ** 2, axis=axis).sum(axis=1 - axis)[:30]
-        den = np.fft.irfft(np.abs(fm) ** 2, axis=axis).sum(axis=1 - axis)[:30]
-        ac = num / np.maximum(den, 1.0)
-        if not ac[0] > 0:
-            out.append(1.0)
-            continue
-        ac = ac / ac[0]
-        below = np.nonzero(ac < 0.5)[0]
-        if below.size == 0:
-            out.append(6.0)
-            continue
-        k = int(below[0])
-        hwhm = k - 1 + (ac[k - 1] - 0.5) / max(ac[k - 1] - ac[k], 1e-9)
-        out.append(float(np.clip(hwhm / 1.1774 / _LOG_NARROWING, 0.5, 6.0)))
-    return out[0], out[1]
+    return _grain_along(hp, mask, 1), _grain_along(hp, mask, 0)
+
+
+def _grain_along(hp: np.ndarray, mask: np.ndarray, axis: int) -> float:
+    """Grain sigma (px) along ``axis`` of the masked high-passed image ``hp``: the half width at
+    half maximum of its masked autocovariance (see :func:`estimate_grain_px`)."""
+    n = hp.shape[axis]
+    f = np.fft.rfft(hp, n=2 * n, axis=axis)
+    fm = np.fft.rfft(mask, n=2 * n, axis=axis)
+    num = np.fft.irfft(np.abs(f) ** 2, axis=axis).sum(axis=1 - axis)[:_GRAIN_MAX_LAG]
+    den = np.fft.irfft(np.abs(fm) ** 2, axis=axis).sum(axis=1 - axis)[:_GRAIN_MAX_LAG]
+    ac = num / np.maximum(den, 1.0)
+    if not ac[0] > 0:
+        return _GRAIN_FLAT_PX
+    ac = ac / ac[0]
+    below = np.nonzero(ac < 0.5)[0]
+    if below.size == 0:
+        return MAX_GRAIN_PX
+    k = int(below[0])
+    hwhm = k - 1 + (ac[k - 1] - 0.5) / max(ac[k - 1] - ac[k], 1e-9)
+    return float(np.clip(hwhm / HWHM_PER_SIGMA / _LOG_NARROWING, MIN_GRAIN_PX, MAX_GRAIN_PX))
 
 
 def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
@@ -132,7 +172,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
     if regions is None:
         return _detect(img, config, grain, config.min_sigma, config.min_contrast_db, config.max_candidates)
     h, w = img.shape
-    margin = config.gate_background_px // 2 + config.window_px + 2
+    margin = config.gate_background_px // 2 + config.window_px + _CROP_SLACK_PX
     wins = []  # the windows, clipped to the frame, and their crops with the background margin
     for x0, y0, x1, y1 in regions:
         x0, y0 = max(int(np.floor(x0)), 0), max(int(np.floor(y0)), 0)
@@ -169,6 +209,17 @@ def _overlapping(wins):
     return groups
 
 
+class _Planes(NamedTuple):
+    """The planes of a frame (or crop) the candidates are refined on, (rows, cols) float32: ``f``
+    the frame, ``s`` it Gaussian-filtered at the grain, ``mu`` the local background (median of
+    ``s``), ``dev = s - mu``."""
+
+    f: np.ndarray
+    s: np.ndarray
+    mu: np.ndarray
+    dev: np.ndarray
+
+
 def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float], min_sigma: float,
             min_contrast_db: float, max_candidates: int, windows=None, background_px=None):
     """Candidates of ``img``: a list of detections; with ``windows`` (pairs of a search window and
@@ -176,15 +227,16 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     it (``max_candidates`` per window), the speckle spread taken over the window's own crop."""
     gx, gy = grain
     f = img.astype(np.float32)
-    s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, 0.5), sigmaY=max(gy, 0.5), borderType=cv2.BORDER_REFLECT)
+    s = cv2.GaussianBlur(f, (0, 0), sigmaX=max(gx, MIN_GRAIN_PX), sigmaY=max(gy, MIN_GRAIN_PX),
+                         borderType=cv2.BORDER_REFLECT)
     # robust background: local median (blobs, pools and shadows do not inflate it) and one robust
-    # spread of the filtered speckle around it (1.4826 MAD over the frame or the crop)
+    # spread of the filtered speckle around it (MAD_TO_SIGMA MAD over the frame or the crop)
     ksize = min(background_px or config.background_px, (min(img.shape) - 1) | 1)
     # a solid black region (outside a sector scan, an acoustic shadow in a blood pool; not the
     # scattered zeros of a noise floor) holds no background: it is left out of every window
-    outside = cv2.erode((img == 0).astype(np.uint8), np.ones((7, 7), np.uint8))
+    outside = cv2.erode((img == 0).astype(np.uint8), np.ones((_BLACK_OPENING_PX, _BLACK_OPENING_PX), np.uint8))
     mu = _local_median(np.clip(s + 0.5, 0, 255).astype(np.uint8), max(ksize, 3), outside if outside.any() else None)
-    dev = s - mu
+    planes = _Planes(f, s, mu, s - mu)
     r = max(1, int(round(config.min_distance_px)))
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     maxima = s >= cv2.dilate(s, kernel)
@@ -192,12 +244,10 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
     h, w = img.shape
     out = []
     for inner, crop in windows or [(None, (0, 0, w, h))]:
+        sd = _speckle_spread(planes.dev, outside, crop)
         x0, y0, x1, y1 = crop
-        spread = np.abs(dev[y0:y1:2, x0:x1:2])
-        if outside.any():
-            spread = spread[outside[y0:y1:2, x0:x1:2] == 0]
-        sd = max(1.4826 * _median(spread.ravel()), 1.0) if spread.size else 1.0
         sub = (slice(y0, y1), slice(x0, x1))
+        dev = planes.dev
         ays, axs = np.nonzero(maxima[sub] & (dev[sub] > min_sigma * sd) & (dev[sub] > min_contrast_db * per_db))
         ays, axs = ays + y0, axs + x0  # the maxima of the crop (row-major order)
         if inner is not None:
@@ -205,32 +255,38 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
             ys, xs = ays[keep], axs[keep]
         else:
             ys, xs = ays, axs
-        top = np.argsort(-dev[ays, axs])[: 4 * max(max_candidates, 4)]  # the strongest: a candidate's rivals
-        out.append(_refine_candidates(xs, ys, inner, f, s, mu, dev, sd, axs[top].astype(np.int64),
-                                      ays[top].astype(np.int64), config, grain, max_candidates, per_db)
-                   if len(xs) else [])
+        # the strongest: a candidate's rivals
+        top = np.argsort(-dev[ays, axs])[: _RIVALS_PER_CANDIDATE * max(max_candidates, _RIVALS_PER_CANDIDATE)]
+        out.append(_refine_candidates(planes, sd, (xs, ys), (axs[top].astype(np.int64), ays[top].astype(np.int64)),
+                                      inner, config, grain, max_candidates) if len(xs) else [])
     return out[0] if windows is None else out
 
 
-def _refine_candidates(xs, ys, inner, f, s, mu, dev, sd, axs, ays, config, grain, max_candidates, per_db):
-    """Refined blobs at the strongest ``max_candidates`` of the maxima ``xs, ys`` (and, inside a
-    search window ``inner``, at the maximum nearest its centre); ``axs, ays``: the strongest
-    maxima of the whole crop, the rivals of a candidate's blob."""
+def _speckle_spread(dev: np.ndarray, outside: np.ndarray, crop) -> float:
+    """Robust standard deviation (grey levels, >= ``_MIN_SPREAD_SD_GREY``) of the filtered speckle
+    around its background, ``dev``, over the ``crop`` (x0, y0, x1, y1) on every other pixel, solid
+    black regions (``outside`` non-zero) left out."""
+    x0, y0, x1, y1 = crop
+    spread = np.abs(dev[y0:y1:2, x0:x1:2])
+    if outside.any():
+        spread = spread[outside[y0:y1:2, x0:x1:2] == 0]
+    return max(MAD_TO_SIGMA * _median(spread.ravel()), _MIN_SPREAD_SD_GREY) if spread.size else _MIN_SPREAD_SD_GREY
+
+
+def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, config: DetectorConfig, grain,
+                       max_candidates: int) -> list[Detection]:
+    """Refined blobs at the strongest ``max_candidates`` of the maxima ``candidates = (xs, ys)``
+    (and, inside a search window ``inner``, at the maximum nearest its centre); ``rivals = (axs,
+    ays)``: the strongest maxima of the whole crop, the rivals of a candidate's blob; ``sd``: the
+    speckle spread (grey levels)."""
     gx, gy = grain
-    score = dev[ys, xs]
-    order = np.argsort(-score)[: 2 * max_candidates]
-    nearest = -1  # inside a search window, the maximum nearest its centre (the prediction) is
-    if inner is not None and len(xs):  # always a candidate, however many brighter ones surround it
-        cx, cy = 0.5 * (inner[0] + inner[2] - 1), 0.5 * (inner[1] + inner[3] - 1)
-        j = int(np.argmin((xs - cx) ** 2 + (ys - cy) ** 2))
-        hit = np.nonzero(order == j)[0]
-        if hit.size:
-            nearest = int(hit[0])
-        else:
-            order, nearest = np.append(order, j), len(order)
+    xs, ys = candidates
+    order, nearest = _candidate_order(planes.dev[ys, xs], xs, ys, inner, max_candidates)
     ys, xs = ys[order], xs[order]
-    dip = 1.0 * per_db  # two maxima are two blobs when the filtered image dips >= 1 dB between them
-    reach = 2 * config.window_px
+    per_db = 255.0 / config.dynamic_range_db
+    params = BlobParams(_RIVAL_REACH_WINDOWS * config.window_px, config.window_px, config.region_db * per_db,
+                        float(gx), float(gy), _AXIAL_STEP_DB * per_db, config.dynamic_range_db, _DIP_DB * per_db,
+                        config.metal_echoes)
     out: list[Detection] = []
     n_strongest = 0
     for i in range(len(xs)):
@@ -238,20 +294,35 @@ def _refine_candidates(xs, ys, inner, f, s, mu, dev, sd, axs, ays, config, grain
             continue
         xi, yi = int(xs[i]), int(ys[i])
         ok, x, y, vxx, vxy, vyy, area, saturated, contrast_db = refine_blob(
-            f, s, mu, xi, yi, axs, ays, reach, config.window_px, config.region_db * per_db, float(gx), float(gy),
-            3.0 * per_db, config.dynamic_range_db, dip, config.metal_echoes)
+            planes.f, planes.s, planes.mu, xi, yi, rivals[0], rivals[1], params)
         if not ok:
             continue
         # the speckle under the echo pulls its centroid by about a grain times the speckle-to-echo
         # ratio: measured on rendered echoes, sigma ~ grain 10^((6 dB - contrast) / 10) per axis
         k = 10.0 ** ((config.interference_db - contrast_db) / 10.0)
         det = Detection(x, y, np.array([[vxx + (k * gx) ** 2, vxy], [vxy, vyy + (k * gy) ** 2]]), contrast_db, area,
-                        saturated, bool(dev[yi, xi] > config.min_sigma * sd))
+                        saturated, bool(planes.dev[yi, xi] > config.min_sigma * sd))
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
         out.append(det)
         n_strongest += i != nearest
     return out
+
+
+def _candidate_order(score: np.ndarray, xs: np.ndarray, ys: np.ndarray, inner, max_candidates: int):
+    """Indices of the candidates to refine, strongest ``score`` first (``_REFINED_PER_KEPT`` times
+    ``max_candidates`` of them), and the position in it of the maximum nearest the centre of the
+    search window ``inner`` (the prediction: always a candidate, however many brighter ones
+    surround it; appended when not among the strongest), or -1 without a window."""
+    order = np.argsort(-score)[: _REFINED_PER_KEPT * max_candidates]
+    if inner is None or not len(xs):
+        return order, -1
+    cx, cy = 0.5 * (inner[0] + inner[2] - 1), 0.5 * (inner[1] + inner[3] - 1)
+    j = int(np.argmin((xs - cx) ** 2 + (ys - cy) ** 2))
+    hit = np.nonzero(order == j)[0]
+    if hit.size:
+        return order, int(hit[0])
+    return np.append(order, j), len(order)
 
 
 def _median(v: np.ndarray) -> float:
@@ -270,7 +341,7 @@ def _local_median(u8: np.ndarray, ksize: int, outside: np.ndarray | None = None)
     wide median is the detector's most expensive step (4x less work).  ``outside`` (non-zero):
     pixels left out of every window, replaced by a checkerboard of 0 and 255 (as many below as
     above every other value: the median of the rest is unchanged, to within one pixel's rank)."""
-    decimate = not (ksize < 15 or min(u8.shape) < 2 * ksize)
+    decimate = not (ksize < _DECIMATED_MEDIAN_PX or min(u8.shape) < 2 * ksize)
     src = np.ascontiguousarray(u8[::2, ::2]) if decimate else u8
     if outside is not None:
         mask = outside[::2, ::2] if decimate else outside

@@ -7,10 +7,54 @@ scanner's log compression: ``dynamic_range_db / 255`` dB per gray level.
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba as nb
 import numpy as np
 
-__all__ = ["refine_blob"]
+__all__ = ["BlobParams", "refine_blob", "HWHM_PER_SIGMA", "MIN_GRAIN_PX"]
+
+#: a Gaussian's half width at half maximum over its sigma, sqrt(2 ln 2) (to the 4 decimals the
+#: detector was tuned with)
+HWHM_PER_SIGMA = 1.1774
+#: floor of the speckle grain sigma (px): a grain is never taken finer than this
+MIN_GRAIN_PX = 0.5
+#: a blob longer along the beam than this many grains may be echoes stacked along it (or a tail)
+LONG_BLOB_GRAINS = 6.0
+#: an echo's half width at half maximum along the beam is taken at least this (px)
+MIN_HALF_WIDTH_PX = 1.0
+#: a rival behind a dip under this many times ``dip_grey``, as bright as the blob, is another
+#: maximum of the same echo
+AMBIGUOUS_DIP_FACTOR = 2.0
+#: the variance of a uniform distribution of width d is d^2 / 12 (pixel quantisation, an extent
+#: known only to lie within d)
+UNIFORM_VARIANCE_DIVISOR = 12.0
+#: an axial valley from noise along a bright echo: 5 sigma of its dB wander (8.7 eps dB, eps the
+#: background's amplitude over the echo's) ...
+VALLEY_NOISE_DB = 43.4
+#: ... taken up to this (a contrast of 17 dB); fainter blobs' valleys are the background's own
+VALLEY_MAX_DB = 6.0
+#: a comet tail's first echo rises within this many half widths (tails measured <= 3.5, a string
+#: lying along the beam >= 4): below it the leading edge places the echo, fully at one half width less
+TAIL_RISE_HALF_WIDTHS = 4.0
+#: a blob whose brightest raw pixel reaches this grey level is saturated
+SATURATED_GREY = 254.5
+#: guard against a division by zero
+_TINY = 1e-30
+
+
+class BlobParams(NamedTuple):
+    """Parameters of :func:`refine_blob` (pixels and grey levels; see its docstring)."""
+
+    reach: int  # rival maxima within this many px in x and y count
+    win: int  # half size of the blob's window (px)
+    region_grey: float  # a blob's pixels are within this of its peak
+    gx: float  # speckle grain sigma (x, y), px
+    gy: float
+    step_grey: float  # the axial valley that cuts a long blob, and a tail's decay
+    dynamic_range_db: float  # the scanner's log compression over 255 grey levels
+    dip_grey: float  # a dip this deep between two maxima makes them two blobs
+    metal: bool  # the features are metal echoes (comet tails: the first echo by its leading edge)
 
 
 @nb.njit(cache=True)
@@ -64,61 +108,51 @@ def _tail_edge(f, x, y_first, bg, per_neper, reach):
     for y in range(y_first - 1, max(y_first - reach, 0) - 1, -1):
         a = np.exp(f[y, x] * per_neper) - bg
         if a < half:
-            return y + 1 - (a_hi - half) / max(a_hi - a, 1e-30)
+            return y + 1 - (a_hi - half) / max(a_hi - a, _TINY)
         a_hi = a
     return -1.0
 
 
 @nb.njit(cache=True)
-def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, gx, gy, step_grey,
-                dynamic_range_db, dip_grey, metal):
-    """Weighted centroid of the blob at the maximum (xc, yc) of ``s``.
-
-    Its pixels: within ``region_grey`` of the peak in the window ``xc +- win``, ``yc +- win``,
-    8-connected to it; pixels nearer (in grain units ``gx, gy``) to a rival maximum
-    (``rivals_x, rivals_y``: the strongest maxima around; those within ``reach`` in x and y count)
-    that ``s`` separates from this one by a dip of ``dip_grey`` (but under ``2 dip_grey`` when the
-    rival is as bright as the blob: see below) belong to the rival's blob.  A blob longer along the
-    beam than 6 grains is cut at an axial valley (another echo stacked under it) of ``step_grey``
-    below its peak, or deeper on a bright echo (below), and a comet tail (brightest in its top
-    third, ``step_grey`` dimmer in its bottom third) is cut to its first echo.  ``metal``: the
-    features are metal echoes (instrument jaws), whose reverberation pulls a centroid down the
-    beam: a long blob brightest in its top third (rounded up; a tail may decay by less than
-    ``step_grey`` within the blob) is a tail whose first echo's row is its leading edge at half
-    maximum plus a half width (see :func:`_tail_edge`), unless it rises too slowly for an echo (a
-    string lying along the beam).  Weights: the linearised amplitude minus the background.
-    Returns ``ok, x, y, var_x, cov_xy, var_y, area_px, saturated, contrast_db``.
-    """
-    h, w = f.shape
-    x0, x1 = max(xc - win, 0), min(xc + win + 1, w)
-    y0, y1 = max(yc - win, 0), min(yc + win + 1, h)
-    ph, pw = y1 - y0, x1 - x0
+def _separating_rivals(s, xc, yc, rivals_x, rivals_y, p):
+    """The rival maxima (``rx, ry``) that ``s`` separates from the blob at (xc, yc) by a dip of
+    ``p.dip_grey`` (and, when as bright as the blob's region, of ``AMBIGUOUS_DIP_FACTOR`` times
+    that), and the covariance ``(xx, xy, yy)`` that the rivals behind a shallower dip add: another
+    maximum of the same echo (noise bumps along a long echo, or two echoes touching), whose pixels
+    stay in the blob and whose extent towards it is uncertain: ``(d^2 / 12) u u^T``, d the distance
+    to it along u."""
     peak = s[yc, xc]
-    gxx, gyy = max(gx, 0.5), max(gy, 0.5)
     rx = np.empty(rivals_x.shape[0], np.int64)
     ry = np.empty(rivals_x.shape[0], np.int64)
     n_riv = 0
-    # a rival behind a shallow dip (under 2 dip) and as bright as this blob's region is another
-    # maximum of the same echo (noise bumps along a long echo, or two echoes touching): its pixels
-    # stay in the blob, whose extent towards it is uncertain: the centroid's covariance grows by
-    # (d^2 / 12) u u^T, d the distance to it along u
     ambig_xx = ambig_xy = ambig_yy = 0.0
     for k in range(rivals_x.shape[0]):
         dx_k, dy_k = rivals_x[k] - xc, rivals_y[k] - yc
-        if abs(dx_k) > reach or abs(dy_k) > reach or (dx_k == 0 and dy_k == 0):
+        if abs(dx_k) > p.reach or abs(dy_k) > p.reach or (dx_k == 0 and dy_k == 0):
             continue  # too far to matter, or this maximum itself
         depth = _dip_depth(s, xc, yc, rivals_x[k], rivals_y[k])
-        if depth < dip_grey:
+        if depth < p.dip_grey:
             continue
-        if depth < 2.0 * dip_grey and s[rivals_y[k], rivals_x[k]] >= peak - region_grey:
+        if depth < AMBIGUOUS_DIP_FACTOR * p.dip_grey and s[rivals_y[k], rivals_x[k]] >= peak - p.region_grey:
             ux, uy = float(rivals_x[k] - xc), float(rivals_y[k] - yc)
-            ambig_xx += ux * ux / 12.0
-            ambig_xy += ux * uy / 12.0
-            ambig_yy += uy * uy / 12.0
+            ambig_xx += ux * ux / UNIFORM_VARIANCE_DIVISOR
+            ambig_xy += ux * uy / UNIFORM_VARIANCE_DIVISOR
+            ambig_yy += uy * uy / UNIFORM_VARIANCE_DIVISOR
             continue
         rx[n_riv] = rivals_x[k]
         ry[n_riv] = rivals_y[k]
         n_riv += 1
+    return rx[:n_riv], ry[:n_riv], (ambig_xx, ambig_xy, ambig_yy)
+
+
+@nb.njit(cache=True)
+def _blob_mask(s, xc, yc, box, region_grey, grain, rx, ry):
+    """Pixels of the window ``box = (x0, y0, rows, cols)`` within ``region_grey`` of the peak
+    (xc, yc) of ``s`` and nearer to it, in grain units ``grain = (gx, gy)``, than to any rival
+    ``rx, ry``."""
+    x0, y0, ph, pw = box
+    gxx, gyy = grain
+    peak = s[yc, xc]
     mask = np.zeros((ph, pw), np.bool_)
     for r in range(ph):
         for c in range(pw):
@@ -126,20 +160,22 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
                 continue
             own = ((x0 + c - xc) / gxx) ** 2 + ((y0 + r - yc) / gyy) ** 2
             ok = True
-            for k in range(n_riv):
+            for k in range(rx.shape[0]):
                 if own > ((x0 + c - rx[k]) / gxx) ** 2 + ((y0 + r - ry[k]) / gyy) ** 2:
                     ok = False
                     break
             mask[r, c] = ok
-    # the 8-connected component of the peak
+    return mask
+
+
+@nb.njit(cache=True)
+def _connected_component(mask, r_start, c_start):
+    """The 8-connected component of ``mask`` holding (r_start, c_start) (a pixel of it)."""
+    ph, pw = mask.shape
     region = np.zeros((ph, pw), np.bool_)
     stack = np.empty(ph * pw, np.int64)
-    top = 0
-    start = (yc - y0) * pw + (xc - x0)
-    if not mask[yc - y0, xc - x0]:
-        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, 0.0
-    region[yc - y0, xc - x0] = True
-    stack[0] = start
+    region[r_start, c_start] = True
+    stack[0] = r_start * pw + c_start
     top = 1
     while top > 0:
         top -= 1
@@ -152,6 +188,13 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
                     region[r, c] = True
                     stack[top] = r * pw + c
                     top += 1
+    return region
+
+
+@nb.njit(cache=True)
+def _row_span(region):
+    """First and last row of ``region`` holding a pixel of it."""
+    ph, pw = region.shape
     row_lo, row_hi = ph, -1
     for r in range(ph):
         for c in range(pw):
@@ -159,69 +202,116 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
                 row_lo = min(row_lo, r)
                 row_hi = max(row_hi, r)
                 break
-    long_len = 6.0 * max(gy, 0.5)
-    hw = max(1.1774 * gy, 1.0)  # an echo's half width at half maximum along the beam (>= 1 px)
-    per_neper = dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
-    grey_per_db = 255.0 / dynamic_range_db
-    edge_y = -1.0  # a comet tail's first echo: its leading edge (row), once found, and its weight
-    edge_w = 0.0
-    if row_hi - row_lo > long_len:
-        # axial profile: the brightest raw pixel of the region in each row
-        n = row_hi - row_lo + 1
-        prof = np.full(n, -np.inf)
-        for r in range(row_lo, row_hi + 1):
-            for c in range(pw):
-                if region[r, c] and f[y0 + r, x0 + c] > prof[r - row_lo]:
-                    prof[r - row_lo] = f[y0 + r, x0 + c]
-        # along a bright echo, a valley deeper than its background (noise, speckle) makes: 5 sigma
-        # of 8.7 eps dB, eps the background's amplitude over the echo's, up to 6 dB (a contrast of
-        # 17 dB); a fainter blob (eps larger) is cut at step_grey again by 12 dB - that: its valleys
-        # are the background's own, and a long faint blob is an echo merged with speckle grains
-        wander = 43.4 * np.exp(-(peak - mu[yc, xc]) * per_neper)
-        valley = max(step_grey, (wander if wander <= 6.0 else 12.0 - wander) * grey_per_db)
-        seg_lo, seg_hi = _axial_segment(prof, yc - y0 - row_lo, valley)
-        if seg_lo > 0 or seg_hi < n:  # another echo below (or above): keep this maximum's part
-            for r in range(ph):
-                if r < row_lo + seg_lo or r >= row_lo + seg_hi:
-                    region[r, :] = False
-            prof = prof[seg_lo:seg_hi]
-            row_lo, row_hi = row_lo + seg_lo, row_lo + seg_hi - 1
-        n = prof.shape[0]
-        if row_hi - row_lo > long_len:
-            third = max(n // 3, 1)
-            n_top = (n + 2) // 3 if metal else third  # metal: the top third rounded up
-            decays = metal or np.mean(prof[:third]) - np.mean(prof[n - third:]) >= step_grey
-            if np.argmax(prof) < n_top and decays:  # a comet tail
-                best = 0  # its first echo
-                for i in range(1, n):
-                    if prof[i] > prof[best]:
-                        best = i
-                    elif prof[i] < prof[best] - step_grey:
-                        break
-                first = row_lo + best
-                cut = not metal
-                if metal:
-                    xb = xc  # the first echo's brightest column
-                    for c in range(pw):
-                        if region[first, c] and f[y0 + first, x0 + c] > f[y0 + first, xb]:
-                            xb = x0 + c
-                    edge = _tail_edge(f, xb, y0 + first, np.exp(mu[yc, xc] * per_neper), per_neper, win)
-                    # an echo rises to its peak within a few half widths (the first of a tail too);
-                    # a string lying along the beam rises as slowly as it falls: no tail, left
-                    # whole.  Measured: tails' first echoes <= 3.5 hw, strings along the beam
-                    # >= 4 hw; in between the two estimates are blended (no jump between frames)
-                    rise = y0 + first - edge
-                    if edge >= 0.0 and rise < 4.0 * hw:
-                        edge_y = edge
-                        edge_w = min((4.0 * hw - rise) / hw, 1.0)
-                        cut = True
-                if cut:  # half-maximum wide around the first echo
-                    keep_lo = max(int(np.floor(first - hw)), 0)
-                    keep_hi = int(np.ceil(first + hw)) + 1
-                    for r in range(ph):
-                        if r < keep_lo or r >= keep_hi:
-                            region[r, :] = False
-    bg = np.exp(mu[yc, xc] * per_neper)
+    return row_lo, row_hi
+
+
+@nb.njit(cache=True)
+def _keep_rows(region, lo, hi):
+    """Clear the rows of ``region`` outside ``[lo, hi)``."""
+    for r in range(region.shape[0]):
+        if r < lo or r >= hi:
+            region[r, :] = False
+
+
+@nb.njit(cache=True)
+def _axial_profile(f, region, x0, y0, row_lo, row_hi):
+    """The brightest raw pixel of ``region`` (window at column ``x0``, row ``y0`` of ``f``) in each
+    of its rows ``row_lo .. row_hi``."""
+    pw = region.shape[1]
+    prof = np.full(row_hi - row_lo + 1, -np.inf)
+    for r in range(row_lo, row_hi + 1):
+        for c in range(pw):
+            if region[r, c] and f[y0 + r, x0 + c] > prof[r - row_lo]:
+                prof[r - row_lo] = f[y0 + r, x0 + c]
+    return prof
+
+
+@nb.njit(cache=True)
+def _valley_grey(contrast_grey, per_neper, grey_per_db, step_grey):
+    """The axial valley (grey levels) that cuts a long blob ``contrast_grey`` over its background: along a
+    bright echo, a valley deeper than its background (noise, speckle) makes (``VALLEY_NOISE_DB``
+    eps, eps the background's amplitude over the echo's, up to ``VALLEY_MAX_DB``); a fainter blob
+    (eps larger) is cut at ``step_grey`` again by ``2 VALLEY_MAX_DB`` - that: its valleys are the
+    background's own, and a long faint blob is an echo merged with speckle grains."""
+    wander = VALLEY_NOISE_DB * np.exp(-contrast_grey * per_neper)
+    return max(step_grey, (wander if wander <= VALLEY_MAX_DB else 2.0 * VALLEY_MAX_DB - wander) * grey_per_db)
+
+
+@nb.njit(cache=True)
+def _first_echo(prof, step_grey):
+    """Index in an axial profile of a comet tail's first echo: its maximum before the profile first
+    falls ``step_grey`` below it."""
+    best = 0
+    for i in range(1, prof.shape[0]):
+        if prof[i] > prof[best]:
+            best = i
+        elif prof[i] < prof[best] - step_grey:
+            break
+    return best
+
+
+@nb.njit(cache=True)
+def _metal_edge(f, mu, region, xc, yc, x0, y0, first, hw, per_neper, win):
+    """A metal comet tail's first echo (row ``first`` of the window) by its leading edge: the edge
+    row and its weight (0 to 1), or (-1, 0) when it rises too slowly for an echo (a string lying
+    along the beam: left whole).  An echo rises to its peak within a few half widths ``hw``;
+    between ``TAIL_RISE_HALF_WIDTHS - 1`` and ``TAIL_RISE_HALF_WIDTHS`` of them the centroid and
+    the edge are blended (no jump between frames)."""
+    xb = xc  # the first echo's brightest column
+    for c in range(region.shape[1]):
+        if region[first, c] and f[y0 + first, x0 + c] > f[y0 + first, xb]:
+            xb = x0 + c
+    edge = _tail_edge(f, xb, y0 + first, np.exp(mu[yc, xc] * per_neper), per_neper, win)
+    rise = y0 + first - edge
+    if edge >= 0.0 and rise < TAIL_RISE_HALF_WIDTHS * hw:
+        return edge, min((TAIL_RISE_HALF_WIDTHS * hw - rise) / hw, 1.0)
+    return -1.0, 0.0
+
+
+@nb.njit(cache=True)
+def _cut_long_blob(f, s, mu, region, xc, yc, x0, y0, p):
+    """Cut a blob longer along the beam than ``LONG_BLOB_GRAINS`` grains (``region``, in place) at
+    an axial valley (another echo stacked under it) and, a comet tail, to its first echo; returns
+    a metal tail's leading edge (row) and its weight, or (-1, 0) (see :func:`refine_blob`)."""
+    row_lo, row_hi = _row_span(region)
+    long_len = LONG_BLOB_GRAINS * max(p.gy, MIN_GRAIN_PX)
+    hw = max(HWHM_PER_SIGMA * p.gy, MIN_HALF_WIDTH_PX)  # an echo's half width at half maximum along the beam
+    per_neper = p.dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
+    grey_per_db = 255.0 / p.dynamic_range_db
+    edge_y, edge_w = -1.0, 0.0
+    if not row_hi - row_lo > long_len:
+        return edge_y, edge_w
+    prof = _axial_profile(f, region, x0, y0, row_lo, row_hi)
+    n = prof.shape[0]
+    valley = _valley_grey(s[yc, xc] - mu[yc, xc], per_neper, grey_per_db, p.step_grey)
+    seg_lo, seg_hi = _axial_segment(prof, yc - y0 - row_lo, valley)
+    if seg_lo > 0 or seg_hi < n:  # another echo below (or above): keep this maximum's part
+        _keep_rows(region, row_lo + seg_lo, row_lo + seg_hi)
+        prof = prof[seg_lo:seg_hi]
+        row_lo, row_hi = row_lo + seg_lo, row_lo + seg_hi - 1
+    n = prof.shape[0]
+    if not row_hi - row_lo > long_len:
+        return edge_y, edge_w
+    third = max(n // 3, 1)
+    n_top = (n + 2) // 3 if p.metal else third  # metal: the top third rounded up
+    decays = p.metal or np.mean(prof[:third]) - np.mean(prof[n - third:]) >= p.step_grey
+    if np.argmax(prof) < n_top and decays:  # a comet tail
+        first = row_lo + _first_echo(prof, p.step_grey)
+        cut = not p.metal
+        if p.metal:
+            edge_y, edge_w = _metal_edge(f, mu, region, xc, yc, x0, y0, first, hw, per_neper, p.win)
+            cut = edge_y >= 0.0
+        if cut:  # half-maximum wide around the first echo
+            _keep_rows(region, max(int(np.floor(first - hw)), 0), int(np.ceil(first + hw)) + 1)
+    return edge_y, edge_w
+
+
+@nb.njit(cache=True)
+def _weighted_moments(f, region, x0, y0, bg, per_neper):
+    """Weighted centroid of ``region`` (weights: the linearised amplitude minus the background
+    ``bg``, >= 0): total weight, centroid (x, y) (0 when the total is 0), the weights' sum of
+    squares, the area (px) and the brightest raw pixel."""
+    ph, pw = region.shape
     tot = sx = sy = sw2 = 0.0
     area = 0
     raw_max = -1.0
@@ -238,10 +328,15 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
             sy += wgt * (y0 + r)
             sw2 += wgt * wgt
     if not tot > 0:
-        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, 0.0
-    mx, my = sx / tot, sy / tot
-    if edge_y >= 0.0:  # a comet tail's first echo
-        my = edge_w * (edge_y + 1.1774 * max(gy, 0.5)) + (1.0 - edge_w) * my
+        return tot, 0.0, 0.0, sw2, area, raw_max
+    return tot, sx / tot, sy / tot, sw2, area, raw_max
+
+
+@nb.njit(cache=True)
+def _second_moments(f, region, x0, y0, bg, per_neper, mx, my):
+    """Weighted second moments ``(xx, xy, yy)`` (px^2, not normalised) of ``region`` about (mx, my),
+    with the weights of :func:`_weighted_moments`."""
+    ph, pw = region.shape
     cxx = cxy = cyy = 0.0
     for r in range(ph):
         for c in range(pw):
@@ -251,8 +346,49 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, reach, win, region_grey, g
                 cxx += wgt * dx * dx
                 cxy += wgt * dx * dy
                 cyy += wgt * dy * dy
-    n_eff = tot * tot / max(sw2, 1e-30)
-    q = 1.0 / 12.0 / n_eff  # pixel quantisation
-    contrast_db = (peak - mu[yc, xc]) * dynamic_range_db / 255.0
+    return cxx, cxy, cyy
+
+
+@nb.njit(cache=True)
+def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, p):
+    """Weighted centroid of the blob at the maximum (xc, yc) of ``s``; ``p``: :class:`BlobParams`.
+
+    Its pixels: within ``region_grey`` of the peak in the window ``xc +- win``, ``yc +- win``,
+    8-connected to it; pixels nearer (in grain units ``gx, gy``) to a rival maximum
+    (``rivals_x, rivals_y``: the strongest maxima around; those within ``reach`` in x and y count)
+    that ``s`` separates from this one by a dip of ``dip_grey`` (but under ``2 dip_grey`` when the
+    rival is as bright as the blob: see :func:`_separating_rivals`) belong to the rival's blob.  A
+    blob longer along the beam than 6 grains is cut at an axial valley (another echo stacked under
+    it) of ``step_grey`` below its peak, or deeper on a bright echo (:func:`_valley_grey`), and a
+    comet tail (brightest in its top third, ``step_grey`` dimmer in its bottom third) is cut to its
+    first echo.  ``metal``: the features are metal echoes (instrument jaws), whose reverberation
+    pulls a centroid down the beam: a long blob brightest in its top third (rounded up; a tail may
+    decay by less than ``step_grey`` within the blob) is a tail whose first echo's row is its
+    leading edge at half maximum plus a half width (see :func:`_tail_edge`), unless it rises too
+    slowly for an echo (a string lying along the beam, :func:`_metal_edge`).  Weights: the
+    linearised amplitude minus the background.
+    Returns ``ok, x, y, var_x, cov_xy, var_y, area_px, saturated, contrast_db``.
+    """
+    h, w = f.shape
+    x0, x1 = max(xc - p.win, 0), min(xc + p.win + 1, w)
+    y0, y1 = max(yc - p.win, 0), min(yc + p.win + 1, h)
+    rx, ry, (ambig_xx, ambig_xy, ambig_yy) = _separating_rivals(s, xc, yc, rivals_x, rivals_y, p)
+    mask = _blob_mask(s, xc, yc, (x0, y0, y1 - y0, x1 - x0), p.region_grey,
+                      (max(p.gx, MIN_GRAIN_PX), max(p.gy, MIN_GRAIN_PX)), rx, ry)
+    if not mask[yc - y0, xc - x0]:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, 0.0
+    region = _connected_component(mask, yc - y0, xc - x0)
+    edge_y, edge_w = _cut_long_blob(f, s, mu, region, xc, yc, x0, y0, p)
+    per_neper = p.dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
+    bg = np.exp(mu[yc, xc] * per_neper)
+    tot, mx, my, sw2, area, raw_max = _weighted_moments(f, region, x0, y0, bg, per_neper)
+    if not tot > 0:
+        return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, 0.0
+    if edge_y >= 0.0:  # a comet tail's first echo
+        my = edge_w * (edge_y + HWHM_PER_SIGMA * max(p.gy, MIN_GRAIN_PX)) + (1.0 - edge_w) * my
+    cxx, cxy, cyy = _second_moments(f, region, x0, y0, bg, per_neper, mx, my)
+    n_eff = tot * tot / max(sw2, _TINY)
+    q = 1.0 / UNIFORM_VARIANCE_DIVISOR / n_eff  # pixel quantisation
+    contrast_db = (s[yc, xc] - mu[yc, xc]) * p.dynamic_range_db / 255.0
     return (True, mx, my, cxx / tot / n_eff + q + ambig_xx, cxy / tot / n_eff + ambig_xy,
-            cyy / tot / n_eff + q + ambig_yy, area, raw_max >= 254.5, contrast_db)
+            cyy / tot / n_eff + q + ambig_yy, area, raw_max >= SATURATED_GREY, contrast_db)

@@ -43,7 +43,19 @@ from usvs.pipeline.vision.detect import Detection
 __all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES"]
 
 STATES = ("tentative", "confirmed", "coasting", "merged", "fitted", "lost", "missing")
-_BIG = 1e12
+_BIG = 1e12  # the assignment cost of a pair outside the gate
+#: a point's velocity variance ((px / frame)^2) where its motion is given (a commanded motion, a
+#: scene model's position): the velocity is known to be zero
+_FIXED_VELOCITY_VAR = 1e-6
+#: a point's blob contrast is a running mean: this of the last mean plus _CONTRAST_GAIN of the new
+#: blob's (written out: 1 - 0.2 in floating point is not 0.8)
+_CONTRAST_KEEP = 0.8
+_CONTRAST_GAIN = 0.2
+#: a point re-acquired after this many frames unseen restarts its velocity (stale: its jump is no speed)
+_RESTART_AFTER_UNSEEN = 2
+#: search windows span this many predicted sigmas around a point's prediction, plus _SEARCH_SLACK_PX
+_SEARCH_SIGMAS = 4.0
+_SEARCH_SLACK_PX = 4.0
 
 
 @dataclass(frozen=True)
@@ -216,7 +228,8 @@ class Tracker:
         for t in self.tracks:
             x = t.kf.F @ t.kf.x
             p = t.kf.F @ t.kf.P @ t.kf.F.T + self._q(t)
-            half = np.clip(4.0 * np.sqrt(np.maximum(np.diag(p)[:2], 0.0)) + 4.0, min_half_px, max_half_px)
+            half = np.clip(_SEARCH_SIGMAS * np.sqrt(np.maximum(np.diag(p)[:2], 0.0)) + _SEARCH_SLACK_PX,
+                           min_half_px, max_half_px)
             out.append((x[0] - half[0], x[1] - half[1], x[0] + half[0] + 1, x[1] + half[1] + 1))
         return out
 
@@ -239,29 +252,71 @@ class Tracker:
                         for i in range(cfg.n_points)]
             return [self._estimate(t, "confirmed" if t.confirmed else "tentative", t.last_det) for t in self.tracks]
         if motion_px is not None:
-            motion = np.asarray(motion_px, dtype=np.float64).reshape(len(self.tracks), 2)
-            for t, m in zip(self.tracks, motion):
-                m = np.where(np.isfinite(m), m, 0.0)
-                t.kf.x[2:] = 0.0  # the commanded motion, not a velocity, moves the point
-                t.kf.P[2:, :] = 0.0
-                t.kf.P[:, 2:] = 0.0
-                t.kf.P[2:, 2:] = np.eye(2) * 1e-6
-                t.kf.predict()
-                t.kf.x[:2] += m
-                sig = cfg.motion_noise * float(np.hypot(*m)) + cfg.motion_noise_px
-                t.kf.P[:2, :2] += np.eye(2) * sig * sig
+            self._predict_by_motion(motion_px)
         else:
-            for t in self.tracks:
-                if t.unseen > 0:  # its velocity is stale: bounded motion (a heart's) turns back
-                    t.kf.x[2:] *= cfg.coast_velocity_decay
-                t.kf.predict(Q=self._q(t))
+            self._predict_constant_velocity()
         if predicted_px is not None:
-            pred = np.asarray(predicted_px, dtype=np.float64).reshape(len(self.tracks), 2)
-            for t, q in zip(self.tracks, pred):
-                if np.all(np.isfinite(q)):
-                    t.kf.x[:2] = q
-                    t.kf.x[2:] = 0.0
-                    t.kf.P = np.diag([predicted_sigma_px**2, predicted_sigma_px**2, 1e-6, 1e-6])
+            self._place_predictions(predicted_px, predicted_sigma_px)
+        cost, in_gate, m2_all = self._gate(dets)
+        self._rule_out_clutter(cost, in_gate, m2_all)
+        assigned = {}
+        if len(dets):
+            rows, cols = linear_sum_assignment(cost)
+            assigned = {i: j for i, j in zip(rows, cols) if cost[i, j] < _BIG}
+        merged = self._merged(in_gate, assigned)
+        if merged:
+            merged = self._move_merged(merged, in_gate, dets, bound_gates=motion_px is None and predicted_px is None)
+        out = []
+        for i, t in enumerate(self.tracks):
+            if i in merged:
+                out.append(self._hold_merged(t))
+            elif i in assigned:
+                out.append(self._take(t, dets[assigned[i]]))
+            else:
+                out.append(self._coast(t))
+        return out
+
+    # --- the steps of a frame -------------------------------------------------------------------
+    def _predict_by_motion(self, motion_px) -> None:
+        """Predict every point by the caller's commanded image motion ``motion_px`` ((n_points, 2)
+        px; non-finite: 0) instead of its velocity (the control input of the Kalman filter), with a
+        prediction noise of ``motion_noise * |motion| + motion_noise_px`` per axis."""
+        cfg = self.cfg
+        motion = np.asarray(motion_px, dtype=np.float64).reshape(len(self.tracks), 2)
+        for t, m in zip(self.tracks, motion):
+            m = np.where(np.isfinite(m), m, 0.0)
+            t.kf.x[2:] = 0.0  # the commanded motion, not a velocity, moves the point
+            t.kf.P[2:, :] = 0.0
+            t.kf.P[:, 2:] = 0.0
+            t.kf.P[2:, 2:] = np.eye(2) * _FIXED_VELOCITY_VAR
+            t.kf.predict()
+            t.kf.x[:2] += m
+            sig = cfg.motion_noise * float(np.hypot(*m)) + cfg.motion_noise_px
+            t.kf.P[:2, :2] += np.eye(2) * sig * sig
+
+    def _predict_constant_velocity(self) -> None:
+        """Predict every point by its velocity; an unseen point's velocity decays (stale: bounded
+        motion, a heart's, turns back) and its process noise grows (:meth:`_q`)."""
+        for t in self.tracks:
+            if t.unseen > 0:  # its velocity is stale: bounded motion (a heart's) turns back
+                t.kf.x[2:] *= self.cfg.coast_velocity_decay
+            t.kf.predict(Q=self._q(t))
+
+    def _place_predictions(self, predicted_px, sigma_px: float) -> None:
+        """Replace the prediction by the scene model's ``predicted_px`` ((n_points, 2) px) where
+        finite, standard deviation ``sigma_px``, velocity zero."""
+        pred = np.asarray(predicted_px, dtype=np.float64).reshape(len(self.tracks), 2)
+        for t, q in zip(self.tracks, pred):
+            if np.all(np.isfinite(q)):
+                t.kf.x[:2] = q
+                t.kf.x[2:] = 0.0
+                t.kf.P = np.diag([sigma_px**2, sigma_px**2, _FIXED_VELOCITY_VAR, _FIXED_VELOCITY_VAR])
+
+    def _gate(self, dets: list[Detection]):
+        """Gating of every (point, detection) pair: the assignment cost (``_BIG`` outside the
+        gate), the gate (bool, (n_points, n_dets)) and each point's Mahalanobis distances to the
+        blobs in its gate (one dict per point, detection index -> d^2)."""
+        cfg = self.cfg
         n_t, n_d = len(self.tracks), len(dets)
         cost = np.full((n_t, n_d), _BIG)  # assignment cost; gated pairs stay _BIG
         in_gate = np.zeros((n_t, n_d), bool)
@@ -291,8 +346,15 @@ class Tracker:
                 if ok:
                     cost[i, j] = c
                     in_gate[i, j] = True
-        # the blobs the points seen last frame take (assigned among themselves) are explained: they
-        # are not clutter to a coasting or lost point
+        return cost, in_gate, m2_all
+
+    def _rule_out_clutter(self, cost: np.ndarray, in_gate: np.ndarray, m2_all: list) -> None:
+        """Take out of the gates (in place) what a point unseen should not take: a lost point's
+        gate holding more than one unexplained blob (ambiguous), and a coasting point's blobs that
+        are likelier clutter than the point.  The blobs the points seen last frame take (assigned
+        among themselves) are explained: they are not clutter to a coasting or lost point."""
+        cfg = self.cfg
+        n_t, n_d = cost.shape
         seen = [k for k, t in enumerate(self.tracks) if t.unseen == 0 and not t.lost]
         explained = np.zeros(n_d, bool)
         if seen and n_d and len(seen) < n_t:
@@ -311,22 +373,19 @@ class Tracker:
                 for j, m2 in m2_all[i].items():
                     if in_gate[i, j] and m2 > limit:
                         cost[i, j], in_gate[i, j] = _BIG, False
-        assigned = {}
-        if n_d:
-            rows, cols = linear_sum_assignment(cost)
-            for i, j in zip(rows, cols):
-                if cost[i, j] < _BIG:
-                    assigned[i] = j
-        # merged blobs: two points predicted closer than a blob (``merge_px``), or a point whose
-        # gate holds only a detection taken by another
-        # point that sees nothing else either: update neither (never report the midpoint as both)
+
+    def _merged(self, in_gate: np.ndarray, assigned: dict) -> set:
+        """The points that share one blob: two points predicted closer than a blob (``merge_px``),
+        or a point whose gate holds only a detection taken by another point that sees nothing else
+        either (update neither: never report the midpoint as both)."""
+        n_t = len(self.tracks)
         merged = set()
         for i in range(n_t):
             for k in range(i + 1, n_t):
                 ti, tk = self.tracks[i], self.tracks[k]
                 if ti.lost or tk.lost:
                     continue
-                if np.hypot(*(ti.kf.x[:2] - tk.kf.x[:2])) < cfg.merge_px:
+                if np.hypot(*(ti.kf.x[:2] - tk.kf.x[:2])) < self.cfg.merge_px:
                     merged.update((i, k))  # closer than a blob: they cannot be told apart
         for i in range(n_t):
             if i in assigned or self.tracks[i].lost:
@@ -335,59 +394,67 @@ class Tracker:
             for k, j in assigned.items():
                 if len(gate) and set(gate) <= {j} and set(np.nonzero(in_gate[k])[0]) <= {j}:
                     merged.update((i, k))
-        # a merged pair keeps its relative motion from before the merge; the one blob it makes
-        # moves the pair's midpoint (so both come out of a crossing on their own side)
-        blobs = [j for j in range(n_d) if any(in_gate[i, j] for i in merged)]
-        if merged and not blobs:
-            merged = set()  # no blob where the pair is: both coast (never a merge on a prediction alone)
-        if merged and blobs:
-            d = max((dets[j] for j in blobs), key=lambda d: d.contrast_db)
-            mid = np.mean([self.tracks[i].kf.x[:2] for i in merged], axis=0)
-            shift = np.array([d.x, d.y]) - mid
+        return merged
+
+    def _move_merged(self, merged: set, in_gate: np.ndarray, dets: list[Detection], bound_gates: bool) -> set:
+        """A merged pair keeps its relative motion from before the merge; the one blob it makes
+        (the brightest in its gates) moves the pair's midpoint, so both come out of a crossing on
+        their own side.  ``bound_gates`` (constant-velocity mode: nothing else bounds the pair's
+        gates through the merge): the blob measures the pair's midpoint, so each point is known to
+        the blob's accuracy plus half a blob (its unseen place inside the merged echo); a caller's
+        commanded motion or scene model moves each point on its own instead.  Returns the merged
+        points: none when no blob is where the pair is (both coast: never a merge on a prediction
+        alone)."""
+        blobs = [j for j in range(len(dets)) if any(in_gate[i, j] for i in merged)]
+        if not blobs:
+            return set()
+        d = max((dets[j] for j in blobs), key=lambda d: d.contrast_db)
+        mid = np.mean([self.tracks[i].kf.x[:2] for i in merged], axis=0)
+        shift = np.array([d.x, d.y]) - mid
+        for i in merged:
+            self.tracks[i].kf.x[:2] += shift
+        if bound_gates:
+            r_pair = self._r(d) + np.eye(2) * (0.5 * self.cfg.merge_px) ** 2
             for i in merged:
-                self.tracks[i].kf.x[:2] += shift
-            if motion_px is None and predicted_px is None:
-                # constant-velocity mode: nothing else bounds the pair's gates through the merge; the
-                # blob measures the pair's midpoint, so each point is known to the blob's accuracy
-                # plus half a blob (its unseen place inside the merged echo).  A caller's commanded
-                # motion or scene model moves each point on its own instead.
-                r_pair = self._r(d) + np.eye(2) * (0.5 * cfg.merge_px) ** 2
-                for i in merged:
-                    kf = self.tracks[i].kf
-                    kf.update(kf.x[:2].copy(), R=r_pair)
-        out = []
-        for i, t in enumerate(self.tracks):
-            if i in merged:
-                t.misses = min(t.misses + 1, cfg.max_coast)  # a merged point is not lost: it is seen
-                t.unseen = 0
-                t.hits = 0
-                out.append(self._estimate(t, "merged", None))
-                continue
-            if i in assigned:
-                d = dets[assigned[i]]
-                t.kf.update(np.array([d.x, d.y]), R=self._r(d))
-                if t.lost or t.unseen >= 2:  # re-acquired after frames unseen: restart the velocity
-                    t.kf.x[2:] = 0.0          # (a coasting point's is stale, its jump no speed)
-                    t.kf.P[2:, 2:] = np.eye(2) * cfg.init_speed_px**2
-                t.lost = False
-                t.misses = 0
-                t.unseen = 0
-                t.hits += 1
-                t.last_det = d
-                t.raw_xy = np.array([d.x, d.y])
-                t.contrast_db = d.contrast_db if t.contrast_db is None else 0.8 * t.contrast_db + 0.2 * d.contrast_db
-                if t.hits >= cfg.confirm_hits:
-                    t.confirmed = True
-                out.append(self._estimate(t, "confirmed" if t.confirmed else "tentative", d))
-            else:
-                t.misses += 1
-                t.unseen += 1
-                t.hits = 0
-                if t.misses > cfg.max_coast:
-                    t.lost = True
-                    t.kf.x[2:] = 0.0  # hold the last estimate rather than drifting away
-                out.append(self._estimate(t, "lost" if t.lost else "coasting", None))
-        return out
+                kf = self.tracks[i].kf
+                kf.update(kf.x[:2].copy(), R=r_pair)
+        return merged
+
+    def _hold_merged(self, t: _Track) -> PointEstimate:
+        """A merged point this frame: not updated, and not lost (it is seen)."""
+        t.misses = min(t.misses + 1, self.cfg.max_coast)
+        t.unseen = 0
+        t.hits = 0
+        return self._estimate(t, "merged", None)
+
+    def _take(self, t: _Track, d: Detection) -> PointEstimate:
+        """Update point ``t`` with its assigned detection ``d``."""
+        cfg = self.cfg
+        t.kf.update(np.array([d.x, d.y]), R=self._r(d))
+        if t.lost or t.unseen >= _RESTART_AFTER_UNSEEN:  # re-acquired after frames unseen: restart the
+            t.kf.x[2:] = 0.0  # velocity (a coasting point's is stale, its jump no speed)
+            t.kf.P[2:, 2:] = np.eye(2) * cfg.init_speed_px**2
+        t.lost = False
+        t.misses = 0
+        t.unseen = 0
+        t.hits += 1
+        t.last_det = d
+        t.raw_xy = np.array([d.x, d.y])
+        t.contrast_db = (d.contrast_db if t.contrast_db is None
+                         else _CONTRAST_KEEP * t.contrast_db + _CONTRAST_GAIN * d.contrast_db)
+        if t.hits >= cfg.confirm_hits:
+            t.confirmed = True
+        return self._estimate(t, "confirmed" if t.confirmed else "tentative", d)
+
+    def _coast(self, t: _Track) -> PointEstimate:
+        """Point ``t`` without a detection this frame: coasting, lost after ``max_coast`` frames."""
+        t.misses += 1
+        t.unseen += 1
+        t.hits = 0
+        if t.misses > self.cfg.max_coast:
+            t.lost = True
+            t.kf.x[2:] = 0.0  # hold the last estimate rather than drifting away
+        return self._estimate(t, "lost" if t.lost else "coasting", None)
 
     def _estimate(self, t: _Track, state: str, det: Detection | None) -> PointEstimate:
         if self.cfg.kalman:
