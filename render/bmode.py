@@ -27,9 +27,10 @@ import pinocchio as pin
 from usvs.render.geometry import intersect_lines_plane, pixel_from_metric
 from usvs.render.probe import FWHM_PER_SIGMA, Probe
 from usvs.render.scene import Reflector, Scene
-from usvs.render.imaging import (add_point_echoes, beam_direction, echo_box, echo_windows, form_bmode, form_bmode_linear,
-                      line_echo_points, log_table, mean_range_phase, psf_filter)
-from usvs.render.speckle import slab_cells, splat_scatterers
+from usvs.render.imaging import (BModeOutput, EchoPoints, EchoTails, EchoView, PixelGains, PixelMaps, ReflectorLines,
+                                add_point_echoes, beam_direction, echo_box, echo_windows, form_bmode, form_bmode_linear,
+                                line_echo_points, log_table, mean_range_phase, psf_filter)
+from usvs.render.speckle import BeamGrid, ScattererField, SlabCells, slab_cells, splat_scatterers
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
@@ -41,6 +42,35 @@ _REFLECTOR_MARGIN_M = 0.005  # reflectors are followed this far beyond the image
 #: the stages of a frame that :meth:`Renderer.render` times (``Renderer.stage_seconds``)
 STAGES = ("splat", "psf_filter", "ground_truth", "reflectors", "per_pixel")
 _NOISE_BANK_FACTOR = 4  # the noise bank holds 4 frames' worth of samples per channel
+#: speckle slab |z_s| < this many sigma_el: beyond it lies 0.5 % of the elevation energy (1 - erf 2)
+_SPECKLE_SLAB_SIGMA = 2.0
+#: reflectors are followed further, to this many sigma_el, as they fade out of the slab
+_REFLECTOR_SLAB_SIGMA = 3.0
+#: the beam grid reaches this many PSF sigmas beyond the image (the PSF's tails)
+_GRID_MARGIN_SIGMA = 3
+#: a grid kernel's sigma is at least this many grid steps (after narrowing for bilinear splatting
+#: and resampling)
+_MIN_KERNEL_STEPS = 0.3
+#: a flat interface (tank floor) is sampled at cuts at this many elevations across the reflector slab
+_PLANE_CUTS = 7
+#: ... along its line at this many lateral PSF sigmas (a continuous line: under one suffices) ...
+_PLANE_STEP_SIGMA = 0.8
+#: ... at most this far apart (m)
+_PLANE_MAX_STEP_M = 2e-3
+#: a flat interface's echo per sample: its level times the sample's elevation and lateral extent
+#: over the axial PSF sigma, over this (the floor's brightness, as set when it was introduced)
+_PLANE_ECHO_DIVISOR = 2.5
+#: a smooth floor echoes where it faces the beam: |cos(incidence)| to this power
+_SPECULAR_POWER = 4
+#: an acoustic shadow spans this many half widths (half the reflector plus half the lateral FWHM)
+#: either side of the crossing, its edges a super-Gaussian of this power
+_SHADOW_HALF_WIDTHS = 3
+_SHADOW_EDGE_POWER = 4
+#: the speckle calibration's reference poses: rotation vector (a, 0.7 a, 0.2 - a) rad and
+#: translation (0.37 a, -0.21 a, 0.05 a) m, for each a here; measured inside the beam grid less
+#: 1 / _CALIBRATION_BORDER of it on each side
+_CALIBRATION_POSES = (0.3, 1.1, 2.0, 2.7)
+_CALIBRATION_BORDER = 8
 
 
 @dataclass(frozen=True)
@@ -117,38 +147,9 @@ class Renderer:
         self.two_k = 4.0 * np.pi / probe.wavelength_m
         self.sigma_ax = probe.axial_fwhm_m / FWHM_PER_SIGMA
         self.sigma_el = probe.sigma_elevation_m
-        # speckle slab |z_s| < 2 sigma_el: beyond it lies 0.5 % of the elevation energy (1 - erf 2);
-        # reflectors are followed further, to 3 sigma_el, as they fade out of the slab.
-        self.half_thickness = 2.0 * self.sigma_el
-        self.reflector_half_thickness = 3.0 * self.sigma_el
-        g = probe.grid_step_sigma
-        x0, x1, y0, y1 = probe.extent_m
-        if probe.geometry == "linear":
-            sig_lat = probe.lateral_fwhm_m / FWHM_PER_SIGMA
-            step = np.array([g * sig_lat, g * self.sigma_ax])
-            lo = np.array([x0 - 3 * sig_lat, y0 - 3 * self.sigma_ax])
-            hi = np.array([x1 + 3 * sig_lat, y1 + 3 * self.sigma_ax])
-            self.sigma_grid = np.array([sig_lat, self.sigma_ax])
-        else:
-            sig_th = probe.angular_fwhm_rad / FWHM_PER_SIGMA
-            half = np.deg2rad(probe.sector_deg) / 2.0
-            corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
-            r_max = np.max(np.hypot(corners[:, 0], corners[:, 1] - probe.apex_y_m))
-            step = np.array([g * sig_th, g * self.sigma_ax])
-            lo = np.array([-half - 3 * sig_th, probe.convex_radius_m - 3 * self.sigma_ax])
-            hi = np.array([half + 3 * sig_th, r_max + 3 * self.sigma_ax])
-            self.sigma_grid = np.array([sig_th, self.sigma_ax])
-        self.grid_step = step
-        self.grid_origin = lo
-        self.grid_shape = (int(np.ceil((hi[1] - lo[1]) / step[1])) + 2, int(np.ceil((hi[0] - lo[0]) / step[0])) + 2)
-        # Gaussian kernels, narrowed by the variance step^2/6 that bilinear splatting adds and the
-        # ~step^2/6 that bilinear resampling to the output pixels adds.
-        sig_k = np.sqrt(np.maximum(self.sigma_grid**2 - step**2 / 3.0, (0.3 * step) ** 2)) / step
-        self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
-        k_lat, k_ax = _gaussian_kernel(sig_k[0]), _gaussian_kernel(sig_k[1])
-        # psf_filter's taps: float32 tuples (the echo's kernels, then their squares for the energy)
-        self._psf_taps = tuple(tuple(np.float32(v) for v in k) for k in
-                               (k_lat, k_ax, k_lat**2, k_ax**2))
+        self.half_thickness = _SPECKLE_SLAB_SIGMA * self.sigma_el
+        self.reflector_half_thickness = _REFLECTOR_SLAB_SIGMA * self.sigma_el
+        self._build_beam_grid()
         # Scatterer density: `scatterers_per_cell` per resolution cell (FWHM box).
         res_cell = probe.axial_fwhm_m * probe.lateral_fwhm_m * probe.elevation_fwhm_m
         self.cell_m = float((res_cell / medium.scatterers_per_cell) ** (1.0 / 3.0))
@@ -156,6 +157,62 @@ class Renderer:
             [list(r.center_m) + list(r.semi_axes_m) + [10 ** (r.level_db / 20.0), 0.0] for r in medium.regions],
             dtype=np.float64,
         ).reshape(-1, 8)
+        self._allocate_buffers()
+        self._sigma_ip = min(self.sigma_ax, probe.lateral_fwhm_m / FWHM_PER_SIGMA)  # line samples' in-plane scale
+        self._build_output_maps()
+        self._build_row_gains()
+        if probe.geometry == "linear":  # separable maps and gains: one value per pixel row or column
+            self._form_args = (form_bmode_linear,
+                               PixelMaps(self._row0[:, 0].copy(), self._col0[0].copy(), self._frac_row[:, 0].copy(),
+                                         self._frac_col[0].copy()),
+                               (self.echo_gain[:, 0].copy(), self.noise_gain[:, 0].copy()))
+        else:
+            self._form_args = (form_bmode, PixelMaps(self._row0, self._col0, self._frac_row, self._frac_col),
+                               (self.echo_gain, self.noise_gain))
+        self._calibrate()
+        self.reset_stage_times()
+
+    # --- set-up ---------------------------------------------------------------------------------
+    def _build_beam_grid(self):
+        """The beam grid (rows: range, columns: beam lines, or beam angles for a convex probe)
+        covering the image and ``_GRID_MARGIN_SIGMA`` PSF sigmas around it: ``grid_step``,
+        ``grid_origin`` (m or rad, m), ``grid_shape``, ``sigma_grid`` (the PSF's sigmas along
+        its axes) and the PSF kernels ``_psf_taps``, ``_cross_uv``."""
+        probe = self.probe
+        g = probe.grid_step_sigma
+        x0, x1, y0, y1 = probe.extent_m
+        m = _GRID_MARGIN_SIGMA
+        if probe.geometry == "linear":
+            sig_lat = probe.lateral_fwhm_m / FWHM_PER_SIGMA
+            step = np.array([g * sig_lat, g * self.sigma_ax])
+            lo = np.array([x0 - m * sig_lat, y0 - m * self.sigma_ax])
+            hi = np.array([x1 + m * sig_lat, y1 + m * self.sigma_ax])
+            self.sigma_grid = np.array([sig_lat, self.sigma_ax])
+        else:
+            sig_th = probe.angular_fwhm_rad / FWHM_PER_SIGMA
+            half = np.deg2rad(probe.sector_deg) / 2.0
+            corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
+            r_max = np.max(np.hypot(corners[:, 0], corners[:, 1] - probe.apex_y_m))
+            step = np.array([g * sig_th, g * self.sigma_ax])
+            lo = np.array([-half - m * sig_th, probe.convex_radius_m - m * self.sigma_ax])
+            hi = np.array([half + m * sig_th, r_max + m * self.sigma_ax])
+            self.sigma_grid = np.array([sig_th, self.sigma_ax])
+        self.grid_step = step
+        self.grid_origin = lo
+        self.grid_shape = (int(np.ceil((hi[1] - lo[1]) / step[1])) + 2, int(np.ceil((hi[0] - lo[0]) / step[0])) + 2)
+        # Gaussian kernels, narrowed by the variance step^2/6 that bilinear splatting adds and the
+        # ~step^2/6 that bilinear resampling to the output pixels adds.
+        sig_k = np.sqrt(np.maximum(self.sigma_grid**2 - step**2 / 3.0, (_MIN_KERNEL_STEPS * step) ** 2)) / step
+        self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
+        k_lat, k_ax = _gaussian_kernel(sig_k[0]), _gaussian_kernel(sig_k[1])
+        # psf_filter's taps: float32 tuples (the echo's kernels, then their squares for the energy)
+        self._psf_taps = tuple(tuple(np.float32(v) for v in k) for k in
+                               (k_lat, k_ax, k_lat**2, k_ax**2))
+
+    def _allocate_buffers(self):
+        """The beam grid's strips (two per thread) and their probe-frame boxes, the grids' and the
+        output's buffers."""
+        probe = self.probe
         rows, cols = self.grid_shape
         n_strips = 2 * self.n_threads
         self._strip_rows = np.linspace(0, rows - 1, n_strips + 1).round().astype(np.int64)
@@ -171,17 +228,11 @@ class Renderer:
         self._speckle_gain = np.ones((h, w), np.float32)
         self._shadow = np.ones((h, w), np.float32)  # speckle gain x acoustic shadows of this frame
         self._boxes = self._strip_boxes()  # pose-independent (probe frame)
-        self._sigma_ip = min(self.sigma_ax, probe.lateral_fwhm_m / FWHM_PER_SIGMA)  # line samples' in-plane scale
-        self._build_output_maps()
-        self._build_row_gains()
-        if probe.geometry == "linear":  # separable maps and gains: one value per pixel row or column
-            self._form_args = (form_bmode_linear,
-                               (self._row0[:, 0].copy(), self._col0[0].copy(), self._frac_row[:, 0].copy(),
-                                self._frac_col[0].copy()),
-                               (self.echo_gain[:, 0].copy(), self.noise_gain[:, 0].copy()))
-        else:
-            self._form_args = (form_bmode, (self._row0, self._col0, self._frac_row, self._frac_col),
-                               (self.echo_gain, self.noise_gain))
+
+    def _calibrate(self):
+        """The speckle's calibration (``energy_mean``, ``tissue_rms``), then the noise bank and the
+        log-compression table, which depend on it."""
+        probe = self.probe
         self._noise_bank = None
         self.energy_mean = 1.0
         self.tissue_rms = 1.0
@@ -191,14 +242,12 @@ class Renderer:
         ref = self.tissue_rms * 10 ** ((20.0 - probe.gain_db) / 20.0)
         scale = 255.0 / probe.dynamic_range_db * _DB_PER_NEPER
         self._log_table = log_table(scale, 255.0 - scale * np.log(ref))
-        self.reset_stage_times()
 
     def reset_stage_times(self):
         """Zero ``stage_seconds``: wall time spent in each of :data:`STAGES` (s, summed over the
         frames rendered since), for a benchmark's breakdown of where a frame's time goes."""
         self.stage_seconds = dict.fromkeys(STAGES, 0.0)
 
-    # --- set-up ---------------------------------------------------------------------------------
     def _build_output_maps(self):
         p = self.probe
         sx, sy = p.pixel_size_m
@@ -240,11 +289,12 @@ class Renderer:
         saved_regions = self.regions
         self.regions = np.zeros((0, 8))
         poses = []
-        for a in (0.3, 1.1, 2.0, 2.7):
+        for a in _CALIBRATION_POSES:
             sMw = pin.SE3(pin.exp3(np.array([a, 0.7 * a, 0.2 - a])), np.array([0.37 * a, -0.21 * a, 0.05 * a])).inverse()
             poses.append((np.ascontiguousarray(sMw.rotation), np.ascontiguousarray(sMw.translation)))
         rows, cols = self.grid_shape
-        inner = (slice(rows // 8, rows - rows // 8), slice(cols // 8, cols - cols // 8))
+        b_r, b_c = rows // _CALIBRATION_BORDER, cols // _CALIBRATION_BORDER
+        inner = (slice(b_r, rows - b_r), slice(b_c, cols - b_c))
         energy, rho = [], []
         for pose in poses:
             self._speckle(*pose, normalise=False)
@@ -302,19 +352,20 @@ class Renderer:
         self._scene = scene
         self._line_params = self._reflector_line_params()
 
-    def _reflector_line_params(self) -> tuple:
+    def _reflector_line_params(self) -> ReflectorLines:
         """The scene's lines as arrays for :func:`~usvs.render.imaging.line_echo_points` (the echo
         amplitude factor ``10^(dB/20)`` without the tissue level, calibrated later)."""
         refls = self.scene.reflectors
-        return (np.array([r.line.point for r in refls], dtype=np.float64).reshape(-1, 3),
-                np.array([r.line.direction for r in refls], dtype=np.float64).reshape(-1, 3),
-                np.array([np.nan if r.line.length_m is None else r.line.length_m for r in refls], dtype=np.float64),
-                np.array([10 ** (r.echo_db / 20.0) for r in refls], dtype=np.float64),
-                np.array([self._echo_offset_m(r) for r in refls], dtype=np.float64),
-                np.array([r.metal for r in refls], dtype=np.bool_),
-                np.array([r.reverb_count for r in refls], dtype=np.int64),
-                np.array([r.reverb_spacing_m for r in refls], dtype=np.float64),
-                np.array([10 ** (-r.reverb_decay_db / 20.0) for r in refls], dtype=np.float64))
+        return ReflectorLines(np.array([r.line.point for r in refls], dtype=np.float64).reshape(-1, 3),
+                              np.array([r.line.direction for r in refls], dtype=np.float64).reshape(-1, 3),
+                              np.array([np.nan if r.line.length_m is None else r.line.length_m for r in refls],
+                                       dtype=np.float64),
+                              np.array([10 ** (r.echo_db / 20.0) for r in refls], dtype=np.float64),
+                              np.array([self._echo_offset_m(r) for r in refls], dtype=np.float64),
+                              np.array([r.metal for r in refls], dtype=np.bool_),
+                              np.array([r.reverb_count for r in refls], dtype=np.int64),
+                              np.array([r.reverb_spacing_m for r in refls], dtype=np.float64),
+                              np.array([10 ** (-r.reverb_decay_db / 20.0) for r in refls], dtype=np.float64))
 
     def _strip_boxes(self) -> np.ndarray:
         """Probe-frame boxes (S, 3, 2) bounding each strip of beam-grid rows and the slab."""
@@ -346,13 +397,11 @@ class Renderer:
         t0 = clock()
         boxes = self._boxes
         axes, lo, hi, corners = slab_cells(R, t, self.cell_m, boxes)
-        splat_scatterers(
-            *self._g, self._strip_rows, R, t,
-            self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
-            1.0 / (2.0 * self.sigma_el**2), 0 if self.probe.geometry == "linear" else 1,
-            self.grid_origin, 1.0 / self.grid_step, self.probe.apex_y_m, self.two_k, self._cross_uv,
-            boxes, axes, lo, hi, self.regions, corners,
-        )
+        field = ScattererField(self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
+                               1.0 / (2.0 * self.sigma_el**2), self.regions)
+        grid = BeamGrid(0 if self.probe.geometry == "linear" else 1, self.grid_origin, 1.0 / self.grid_step,
+                        self.probe.apex_y_m, self.two_k, self._cross_uv)
+        splat_scatterers(*self._g, self._strip_rows, R, t, field, grid, SlabCells(boxes, axes, lo, hi, corners))
         t1 = clock()
         rows = self.grid_shape[0]
         psf_filter(self._g[0][:rows].view(np.float32), self._g[1][:rows], *self._psf_taps, self.energy_mean, normalise,
@@ -369,8 +418,8 @@ class Renderer:
         if calibrating:
             echo_gain = np.ones_like(echo_gain)
         img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
-        kernel(self._f[0].view(np.float32), *maps, speckle_level, self._shadow, self._refl, self._refl_box, echo_gain,
-               nz[0], nz[1], noise_gain, self._log_table, self._fov_u8, img, self._e2)
+        kernel(self._f[0].view(np.float32), maps, speckle_level, PixelGains(self._shadow, echo_gain, noise_gain),
+               (nz[0], nz[1]), self._refl, self._refl_box, BModeOutput(self._log_table, self._fov_u8, img, self._e2))
         self._refl_box[:] = 0
         return img
 
@@ -443,11 +492,12 @@ class Renderer:
         xs, ys, amps, phases, tails = [], [], [], [], []
         if self.scene.reflectors:
             p = self.probe
-            pts, dirs, lengths, factor, *rest = self._line_params
+            lines = self._line_params
             level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)  # per metre of line
-            got = line_echo_points(R, t, pts, dirs, lengths, level * factor, *rest, self.reflector_half_thickness,
-                                   np.asarray(p.extent_m, dtype=np.float64), _REFLECTOR_MARGIN_M, self._sigma_ip,
-                                   self.sigma_el, p.geometry == "linear", p.apex_y_m, self.two_k)
+            view = EchoView(self.reflector_half_thickness, np.asarray(p.extent_m, dtype=np.float64),
+                            _REFLECTOR_MARGIN_M, self._sigma_ip, self.sigma_el, p.geometry == "linear", p.apex_y_m,
+                            self.two_k)
+            got = line_echo_points(R, t, lines._replace(amp=level * lines.amp), view)
             if len(got[0]):
                 for lst, arr in zip((xs, ys, amps, phases, tails), got):
                     lst.append(arr)
@@ -488,9 +538,9 @@ class Renderer:
                             np.asarray(p.pixel_size_m, dtype=np.float64))
         inv = self.grid_step / self.sigma_grid
         px_x, px_y = px[:, 0].copy(), px[:, 1].copy()
-        add_point_echoes(self._refl, self.map_u, self.map_v, px_x, px_y, pu, pv, amp.astype(np.float64), phase,
-                         inv[0], inv[1], half, linear, tail_n, tail_px, tail_v, tail[:, 2].copy(),
-                         -self.two_k * tail[:, 1])
+        add_point_echoes(self._refl, self.map_u, self.map_v, (inv[0], inv[1]),
+                         EchoPoints(px_x, px_y, pu, pv, amp.astype(np.float64), phase, half),
+                         EchoTails(tail_n, tail_px, tail_v, tail[:, 2].copy(), -self.two_k * tail[:, 1]), linear)
         echo_box(px_x, px_y, half, tail_n, tail_px, p.height_px, p.width_px, self._refl_box)
 
     def _plane_samples(self, plane, R, t):
@@ -504,11 +554,11 @@ class Renderer:
             return None
         x0, x1, y0, y1 = self.probe.extent_m
         margin = _REFLECTOR_MARGIN_M
-        zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, 7)
+        zs = np.linspace(-self.reflector_half_thickness, self.reflector_half_thickness, _PLANE_CUTS)
         dz = zs[1] - zs[0]
         direction = np.array([-n[1], n[0]]) / inplane
         lateral = self.sigma_grid[0] if self.probe.geometry == "linear" else self.sigma_ax * 4
-        step = 0.8 * min(lateral, 2e-3)  # a continuous line: a step under the lateral PSF sigma suffices
+        step = _PLANE_STEP_SIGMA * min(lateral, _PLANE_MAX_STEP_M)
         level = self.tissue_rms * 10 ** (plane.echo_db / 20.0) / (np.sqrt(2 * np.pi) * self.sigma_el)
         out_x, out_y, out_a = [], [], []
         for z in zs:
@@ -525,9 +575,10 @@ class Renderer:
             s = np.arange(s_lo, s_hi, step)
             pts = foot[None, :] + s[:, None] * direction[None, :]
             bx, by = self._beam_direction(pts[:, 0], pts[:, 1])
-            specular = np.abs(n[0] * bx + n[1] * by) ** 4  # a smooth floor echoes where it faces the beam
+            specular = np.abs(n[0] * bx + n[1] * by) ** _SPECULAR_POWER  # a smooth floor echoes where it faces the beam
             out_x.append(pts[:, 0]), out_y.append(pts[:, 1])
-            out_a.append(level * specular * np.exp(-z * z / (2 * self.sigma_el**2)) * dz * step / self.sigma_ax / 2.5)
+            out_a.append(level * specular * np.exp(-z * z / (2 * self.sigma_el**2)) * dz * step / self.sigma_ax
+                         / _PLANE_ECHO_DIVISOR)
         if not out_x:
             return None
         return np.concatenate(out_x), np.concatenate(out_y), np.concatenate(out_a)
@@ -542,14 +593,14 @@ class Renderer:
             if not (refl.metal and tp.visible):
                 continue
             half_w = 0.5 * refl.diameter_m + 0.5 * p.lateral_fwhm_m
-            c_lo = max(int(np.floor(tp.x_px - 3 * half_w / sx)), 0)
-            c_hi = min(int(np.ceil(tp.x_px + 3 * half_w / sx)) + 1, p.width_px)
+            c_lo = max(int(np.floor(tp.x_px - _SHADOW_HALF_WIDTHS * half_w / sx)), 0)
+            c_hi = min(int(np.ceil(tp.x_px + _SHADOW_HALF_WIDTHS * half_w / sx)) + 1, p.width_px)
             r_lo = max(int(np.ceil(tp.y_px + (refl.diameter_m + p.axial_fwhm_m) / sy)), 0)
             if c_lo >= c_hi or r_lo >= p.height_px:
                 continue
             cols = (np.arange(c_lo, c_hi) - tp.x_px) * sx
             depth = 10 ** (refl.shadow_db / 20.0)
-            profile = 1.0 - (1.0 - depth) * np.exp(-0.5 * (cols / max(half_w, 1e-6)) ** 4)
+            profile = 1.0 - (1.0 - depth) * np.exp(-0.5 * (cols / max(half_w, 1e-6)) ** _SHADOW_EDGE_POWER)
             window = (slice(r_lo, None), slice(c_lo, c_hi))
             self._shadow[window] *= profile[None, :].astype(np.float32)
             touched.append(window)

@@ -2,10 +2,13 @@
 gain / noise / envelope / log-compression pass."""
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba as nb
 import numpy as np
 
-__all__ = ["add_point_echoes", "beam_direction", "echo_box", "echo_windows", "form_bmode", "form_bmode_linear",
+__all__ = ["BModeOutput", "EchoPoints", "EchoTails", "EchoView", "PixelGains", "PixelMaps", "ReflectorLines",
+           "add_point_echoes", "beam_direction", "echo_box", "echo_windows", "form_bmode", "form_bmode_linear",
            "line_echo_points", "log_table", "mean_range_phase", "psf_filter"]
 
 
@@ -22,80 +25,125 @@ def _gaussian_run(out, k0, k1, d0, step, scale):
         ak *= q
 
 
-@nb.njit(cache=True)
-def add_point_echoes(iq, map_u, map_v, px, py, pu, pv, amp, phase, inv_su, inv_sv, half_win_px, separable,
-                     tail_n, tail_px, tail_v, tail_ratio, tail_phase):
-    """Add point echoes, imaged through the Gaussian PSF, to the complex echo image ``iq``
-    ((H, 2W) float32: I and Q interleaved).
+class EchoPoints(NamedTuple):
+    """Point echoes for :func:`add_point_echoes`, one entry per point: ``px, py`` its pixel
+    position; ``pu, pv`` its beam-grid coordinates; ``amp`` its real amplitude and ``phase`` its
+    carrier phase (rad; ``-2 k r``, as the speckle's, so that an echo keeps its interference with
+    the world-fixed speckle around it as the probe moves); ``half_win_px`` (n, 2) its half window
+    in pixels (cols, rows)."""
 
-    ``px, py``: pixel position of each point; ``pu, pv``: its beam-grid coordinates; ``amp``: real
-    amplitude and ``phase`` its carrier phase (rad; ``-2 k r``, as the speckle's, so that an echo
-    keeps its interference with the world-fixed speckle around it as the probe moves);
-    ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_su, inv_sv``: 1 / PSF
-    sigma in beam-grid samples; ``half_win_px``: (n, 2) each point's half window in pixels (cols,
-    rows).
-    ``separable``: the maps are separable (linear array: u depends on the column only, v on the
-    row only), so the PSF factors into one row and one column of exponentials per point; each
-    point then also has a comet tail down the beam (the rows) of ``tail_n`` echoes spaced by
-    ``tail_px`` pixels (``tail_v`` grid samples), each ``tail_ratio`` of the one above and
-    ``tail_phase`` (rad) further in phase: one lateral profile for the whole tail.  (Not
-    separable: tails come as points, ``tail_n`` 0.)
+    px: np.ndarray
+    py: np.ndarray
+    pu: np.ndarray
+    pv: np.ndarray
+    amp: np.ndarray
+    phase: np.ndarray
+    half_win_px: np.ndarray
+
+
+class EchoTails(NamedTuple):
+    """Each point echo's comet tail down the beam (the rows, linear array): ``n`` echoes spaced by
+    ``px`` pixels (``v`` beam-grid samples), each ``ratio`` of the one above and ``phase`` (rad)
+    further in phase."""
+
+    n: np.ndarray
+    px: np.ndarray
+    v: np.ndarray
+    ratio: np.ndarray
+    phase: np.ndarray
+
+
+#: a point echo's PSF is evaluated out to exp(-q / 2) for q under this (6 sigma: below any dynamic range)
+_PSF_EXTENT_SIGMA2 = 18.0
+
+
+@nb.njit(cache=True)
+def _add_separable_echo(iq, map_u, map_v, inv_sigma, points, tails, i, window, buffers):
+    """:func:`add_point_echoes` of point ``i`` and its tail on separable maps, over ``window =
+    (r0, r1, c0, c1)``: one row of exponentials ``fu`` across the columns, one column ``fv`` down
+    the rows summing the echo and its tail (``buffers = (fu, fv_re, fv_im, run)``, scratch)."""
+    inv_su, inv_sv = inv_sigma
+    fu, fv_re, fv_im, run = buffers
+    r0, r1, c0, c1 = window
+    n_t = tails.n[i]
+    hw_r = points.half_win_px[i, 1]
+    du = (map_u[r0, c0] - points.pu[i]) * inv_su
+    _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
+    dv_step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
+    for r in range(r0, r1):
+        fv_re[r] = 0.0
+        fv_im[r] = 0.0
+    s_re = points.amp[i] * np.cos(points.phase[i])
+    s_im = points.amp[i] * np.sin(points.phase[i])
+    t_re = tails.ratio[i] * np.cos(tails.phase[i])
+    t_im = tails.ratio[i] * np.sin(tails.phase[i])
+    for j in range(n_t + 1):  # the echo, then its tail
+        yj = points.py[i] + j * tails.px[i]
+        rj0 = max(int(yj - hw_r), r0)
+        rj1 = min(int(yj + hw_r) + 1, r1)
+        if rj0 < rj1:
+            dv = (map_v[rj0, c0] - points.pv[i] - j * tails.v[i]) * inv_sv
+            _gaussian_run(run, rj0, rj1, dv, dv_step, 1.0)
+            for r in range(rj0, rj1):
+                fv_re[r] += s_re * run[r]
+                fv_im[r] += s_im * run[r]
+        s_re, s_im = s_re * t_re - s_im * t_im, s_re * t_im + s_im * t_re
+    for r in range(r0, r1):
+        g_re = fv_re[r]
+        g_im = fv_im[r]
+        for c in range(c0, c1):
+            iq[r, 2 * c] += g_re * fu[c]
+            iq[r, 2 * c + 1] += g_im * fu[c]
+
+
+@nb.njit(cache=True)
+def _add_echo(iq, map_u, map_v, inv_sigma, points, i, window):
+    """:func:`add_point_echoes` of point ``i`` on maps that are not separable (a convex array),
+    over ``window = (r0, r1, c0, c1)``: the PSF evaluated at every pixel."""
+    inv_su, inv_sv = inv_sigma
+    r0, r1, c0, c1 = window
+    a_re = points.amp[i] * np.cos(points.phase[i])
+    a_im = points.amp[i] * np.sin(points.phase[i])
+    for r in range(r0, r1):
+        for c in range(c0, c1):
+            du = (map_u[r, c] - points.pu[i]) * inv_su
+            dv = (map_v[r, c] - points.pv[i]) * inv_sv
+            q = du * du + dv * dv
+            if q < _PSF_EXTENT_SIGMA2:
+                e = np.exp(-0.5 * q)
+                iq[r, 2 * c] += a_re * e
+                iq[r, 2 * c + 1] += a_im * e
+
+
+@nb.njit(cache=True)
+def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
+    """Add point echoes ``points`` (:class:`EchoPoints`), imaged through the Gaussian PSF, to the
+    complex echo image ``iq`` ((H, 2W) float32: I and Q interleaved).
+
+    ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_sigma = (inv_su,
+    inv_sv)``: 1 / PSF sigma in beam-grid samples.  ``separable``: the maps are separable (linear
+    array: u depends on the column only, v on the row only), so the PSF factors into one row and
+    one column of exponentials per point (:func:`_add_separable_echo`); each point then also has
+    its comet tail ``tails`` (:class:`EchoTails`) down the beam (the rows): one lateral profile
+    for the whole tail.  (Not separable, :func:`_add_echo`: tails come as points, ``tails.n`` 0.)
     """
     h = iq.shape[0]
     w = iq.shape[1] // 2
-    fu = np.empty(w)
-    fv_re = np.empty(h)
-    fv_im = np.empty(h)
-    run = np.empty(h)
-    for i in range(px.shape[0]):
-        n_t = tail_n[i] if separable else 0
-        hw_c = half_win_px[i, 0]
-        hw_r = half_win_px[i, 1]
-        c0 = max(int(px[i] - hw_c), 0)
-        c1 = min(int(px[i] + hw_c) + 1, w)
-        r0 = max(int(py[i] - hw_r), 0)
-        r1 = min(int(py[i] + n_t * tail_px[i] + hw_r) + 1, h)
+    buffers = (np.empty(w), np.empty(h), np.empty(h), np.empty(h))
+    for i in range(points.px.shape[0]):
+        n_t = tails.n[i] if separable else 0
+        hw_c = points.half_win_px[i, 0]
+        hw_r = points.half_win_px[i, 1]
+        c0 = max(int(points.px[i] - hw_c), 0)
+        c1 = min(int(points.px[i] + hw_c) + 1, w)
+        r0 = max(int(points.py[i] - hw_r), 0)
+        r1 = min(int(points.py[i] + n_t * tails.px[i] + hw_r) + 1, h)
         if c0 >= c1 or r0 >= r1:
             continue
-        a_re = amp[i] * np.cos(phase[i])
-        a_im = amp[i] * np.sin(phase[i])
         if separable:
-            du = (map_u[r0, c0] - pu[i]) * inv_su
-            _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
-            dv_step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
-            for r in range(r0, r1):
-                fv_re[r] = 0.0
-                fv_im[r] = 0.0
-            s_re, s_im = a_re, a_im
-            t_re = tail_ratio[i] * np.cos(tail_phase[i])
-            t_im = tail_ratio[i] * np.sin(tail_phase[i])
-            for j in range(n_t + 1):  # the echo, then its tail
-                yj = py[i] + j * tail_px[i]
-                rj0 = max(int(yj - hw_r), r0)
-                rj1 = min(int(yj + hw_r) + 1, r1)
-                if rj0 < rj1:
-                    dv = (map_v[rj0, c0] - pv[i] - j * tail_v[i]) * inv_sv
-                    _gaussian_run(run, rj0, rj1, dv, dv_step, 1.0)
-                    for r in range(rj0, rj1):
-                        fv_re[r] += s_re * run[r]
-                        fv_im[r] += s_im * run[r]
-                s_re, s_im = s_re * t_re - s_im * t_im, s_re * t_im + s_im * t_re
-            for r in range(r0, r1):
-                g_re = fv_re[r]
-                g_im = fv_im[r]
-                for c in range(c0, c1):
-                    iq[r, 2 * c] += g_re * fu[c]
-                    iq[r, 2 * c + 1] += g_im * fu[c]
+            _add_separable_echo(iq, map_u, map_v, inv_sigma, points, tails, i, (r0, r1, c0, c1), buffers)
         else:
-            for r in range(r0, r1):
-                for c in range(c0, c1):
-                    du = (map_u[r, c] - pu[i]) * inv_su
-                    dv = (map_v[r, c] - pv[i]) * inv_sv
-                    q = du * du + dv * dv
-                    if q < 18.0:
-                        e = np.exp(-0.5 * q)
-                        iq[r, 2 * c] += a_re * e
-                        iq[r, 2 * c + 1] += a_im * e
+            _add_echo(iq, map_u, map_v, inv_sigma, points, i, (r0, r1, c0, c1))
     return iq
 
 
@@ -181,65 +229,142 @@ def beam_direction(xs, ys, linear, apex_y_m):
 #: and 35 % cheaper, but moves the linear probe's string echoes by up to 1e-4 of their amplitude,
 #: which was enough for `usvs calibrate --robot ur5` to lose its pose 11 to a merged sweep)
 _LINE_STEP_SIGMA = 0.8
+#: at most this many samples per line
+_MAX_LINE_SAMPLES = 20000.0
+#: psf_filter: the energy a sample's speckle is normalised by is at least this of the mean
+_ENERGY_FLOOR = 1e-3
+#: psf_filter's rows are split into this many chunks (threads take chunks)
+_PSF_CHUNKS = 32
+
+
+class ReflectorLines(NamedTuple):
+    """Straight reflectors (strings, jaws) as arrays, one entry per line (world frame F_0, m).
+
+    Line ``i``: through ``points[i]`` along the unit ``dirs[i]``, a segment of ``lengths[i]`` (NaN:
+    infinite), echo amplitude factor ``amp[i]`` (per metre of line at the beam's centre), echo
+    offset ``offsets[i]`` up the beam (a thick cylinder's proximal surface), ``metal[i]`` with
+    ``reverb_count[i]`` comet-tail echoes ``reverb_spacing[i]`` (m) apart, each ``reverb_ratio[i]``
+    of the one above."""
+
+    points: np.ndarray  # (n, 3)
+    dirs: np.ndarray  # (n, 3)
+    lengths: np.ndarray  # (n,)
+    amp: np.ndarray  # (n,)
+    offsets: np.ndarray  # (n,)
+    metal: np.ndarray  # (n,) bool
+    reverb_count: np.ndarray  # (n,) int64
+    reverb_spacing: np.ndarray  # (n,)
+    reverb_ratio: np.ndarray  # (n,)
+
+
+class EchoView(NamedTuple):
+    """What of a line :func:`line_echo_points` samples, and how: the slab ``|z_s| <
+    half_thickness``, the image ``extent`` (x0, x1, y0, y1) plus ``margin`` (m), the in-plane and
+    elevation PSF scales ``sigma_ip, sigma_el`` (m), the array (``linear``, else convex with its
+    apex at ``(0, apex_y_m)``) and the two-way wavenumber ``two_k`` (rad / m)."""
+
+    half_thickness: float
+    extent: np.ndarray
+    margin: float
+    sigma_ip: float
+    sigma_el: float
+    linear: bool
+    apex_y_m: float
+    two_k: float
 
 
 @nb.njit(cache=True)
-def line_echo_points(rot, trans, points, dirs, lengths, amp0, offsets, metal, reverb_count, reverb_spacing,
-                     reverb_ratio, half_thickness, extent, margin, sigma_ip, sigma_el, linear, apex_y_m, two_k):
-    """Echo points of straight reflectors (strings, jaws) seen from ``p_s = rot p_0 + trans``.
+def _line_in_probe(rot, trans, lines, i):
+    """Line ``i``'s point and unit direction in the probe frame (``p_s = rot p_0 + trans``)."""
+    m = np.empty(3)
+    u = np.empty(3)
+    for a in range(3):
+        m[a] = rot[a, 0] * lines.points[i, 0] + rot[a, 1] * lines.points[i, 1] + rot[a, 2] * lines.points[i, 2] + trans[a]
+        u[a] = rot[a, 0] * lines.dirs[i, 0] + rot[a, 1] * lines.dirs[i, 1] + rot[a, 2] * lines.dirs[i, 2]
+    return m, u
 
-    Line ``i``: through ``points[i]`` along the unit ``dirs[i]`` (world, m), a segment of
-    ``lengths[i]`` (NaN: infinite), echo amplitude factor ``amp0[i]`` (per metre of line at the
-    beam's centre), echo offset ``offsets[i]`` up the beam (a thick cylinder's proximal surface),
-    ``metal[i]`` with ``reverb_count[i]`` comet-tail echoes ``reverb_spacing[i]`` (m) apart, each
-    ``reverb_ratio[i]`` of the one above.  Each line is sampled inside the slab
-    ``|z_s| < half_thickness`` and the image ``extent`` (x0, x1, y0, y1) plus ``margin`` (m), at
-    steps whose images are <= 0.8 ``sigma_ip`` apart in the plane and whose elevations are <= 0.8
-    ``sigma_el`` apart (a sum of Gaussians spaced by 0.8 sigma is flat to ~1e-13, Poisson
-    summation); each sample weighs its length, the elevation profile and the directivity of a thin
-    cylinder (the part of the beam normal to its axis).  Each line's echo carries one carrier
-    phase, that of its mean range (:func:`mean_range_phase`).  Returns probe-frame ``x, y`` (m),
-    amplitudes, phases (rad) and per point its tail (count, spacing (m), ratio): left to
-    :func:`add_point_echoes` for a linear array, expanded into points (count 0) for a convex one.
+
+@nb.njit(cache=True)
+def _line_span(m, u, length, view):
+    """The run ``[lo, hi]`` (m along the line from ``m``, direction ``u``, probe frame) inside the
+    slab and the image area plus the margin, and the segment ``[0, length]`` (NaN: infinite);
+    ``hi <= lo``: none."""
+    lo, hi = -np.inf, np.inf
+    if abs(u[2]) > 1e-12:
+        s1 = (-view.half_thickness - m[2]) / u[2]
+        s2 = (view.half_thickness - m[2]) / u[2]
+        lo, hi = min(s1, s2), max(s1, s2)
+    elif abs(m[2]) > view.half_thickness:
+        return 1.0, 0.0
+    for a in range(2):  # clip to the image area plus a margin (a line lying in the slab is seen where it lies)
+        b_lo = view.extent[2 * a] - view.margin
+        b_hi = view.extent[2 * a + 1] + view.margin
+        if abs(u[a]) > 1e-12:
+            a1 = (b_lo - m[a]) / u[a]
+            a2 = (b_hi - m[a]) / u[a]
+            lo, hi = max(lo, min(a1, a2)), min(hi, max(a1, a2))
+        elif not b_lo <= m[a] <= b_hi:
+            return 1.0, 0.0
+    if not np.isnan(length):
+        lo, hi = max(lo, 0.0), min(hi, length)
+    return lo, hi
+
+
+@nb.njit(cache=True)
+def _sample_line(m, u, run, amp, offset, view, xs, ys, amps):
+    """Samples ``k = 0 .. n - 1`` of a line's run ``run = (lo, hi, n)`` (m along the line from
+    ``m``, direction ``u``: :func:`_line_in_probe`)
+    into ``xs, ys, amps`` (probe-frame m; amplitude ``amp`` per metre times the sample's length,
+    the elevation profile and the directivity), each moved ``offset`` up the beam; returns the
+    beam directions at the samples."""
+    lo, hi, n = run
+    span = hi - lo
+    ds = span / n
+    bx = np.empty(n)
+    by = np.empty(n)
+    for j in range(n):
+        s = lo + ((j + 0.5) * span) / n
+        x = m[0] + s * u[0]
+        y = m[1] + s * u[1]
+        z = m[2] + s * u[2]
+        bx[j], by[j] = _beam_dir(x, y, view.linear, view.apex_y_m)
+        directivity = np.sqrt(max(1.0 - (u[0] * bx[j] + u[1] * by[j]) ** 2, 0.0))
+        amps[j] = amp * ds * np.exp(-z**2 / (2 * view.sigma_el**2)) * directivity
+        xs[j] = x - offset * bx[j]
+        ys[j] = y - offset * by[j]
+    return bx, by
+
+
+@nb.njit(cache=True)
+def line_echo_points(rot, trans, lines, view):
+    """Echo points of straight reflectors ``lines`` (:class:`ReflectorLines`) seen from
+    ``p_s = rot p_0 + trans``; ``view``: :class:`EchoView`.
+
+    Each line is sampled inside the slab ``|z_s| < half_thickness`` and the image ``extent`` plus
+    ``margin`` (:func:`_line_span`), at steps whose images are <= 0.8 ``sigma_ip`` apart in the
+    plane and whose elevations are <= 0.8 ``sigma_el`` apart (a sum of Gaussians spaced by 0.8
+    sigma is flat to ~1e-13, Poisson summation); each sample weighs its length, the elevation
+    profile and the directivity of a thin cylinder (the part of the beam normal to its axis).  Each
+    line's echo carries one carrier phase, that of its mean range (:func:`mean_range_phase`).
+    Returns probe-frame ``x, y`` (m), amplitudes, phases (rad) and per point its tail (count,
+    spacing (m), ratio): left to :func:`add_point_echoes` for a linear array, expanded into points
+    (count 0) for a convex one.
     """
-    n_l = points.shape[0]
+    n_l = lines.points.shape[0]
     s_lo = np.empty(n_l)
     s_hi = np.empty(n_l)
     n_s = np.zeros(n_l, np.int64)
     total = 0
     for i in range(n_l):
-        m = np.empty(3)
-        u = np.empty(3)
-        for a in range(3):
-            m[a] = rot[a, 0] * points[i, 0] + rot[a, 1] * points[i, 1] + rot[a, 2] * points[i, 2] + trans[a]
-            u[a] = rot[a, 0] * dirs[i, 0] + rot[a, 1] * dirs[i, 1] + rot[a, 2] * dirs[i, 2]
-        lo, hi = -np.inf, np.inf
-        if abs(u[2]) > 1e-12:
-            s1 = (-half_thickness - m[2]) / u[2]
-            s2 = (half_thickness - m[2]) / u[2]
-            lo, hi = min(s1, s2), max(s1, s2)
-        elif abs(m[2]) > half_thickness:
-            continue
-        seen = True
-        for a in range(2):  # clip to the image area plus a margin (a line lying in the slab is seen where it lies)
-            b_lo = extent[2 * a] - margin
-            b_hi = extent[2 * a + 1] + margin
-            if abs(u[a]) > 1e-12:
-                a1 = (b_lo - m[a]) / u[a]
-                a2 = (b_hi - m[a]) / u[a]
-                lo, hi = max(lo, min(a1, a2)), min(hi, max(a1, a2))
-            elif not b_lo <= m[a] <= b_hi:
-                seen = False
-        if not seen:
-            continue
-        if not np.isnan(lengths[i]):
-            lo, hi = max(lo, 0.0), min(hi, lengths[i])
+        m, u = _line_in_probe(rot, trans, lines, i)
+        lo, hi = _line_span(m, u, lines.lengths[i], view)
         if not hi > lo:
             continue
-        step = _LINE_STEP_SIGMA * min(sigma_ip / max(np.hypot(u[0], u[1]), 1e-9), sigma_el / max(abs(u[2]), 1e-9))
-        n = int(min(max(np.ceil((hi - lo) / step), 1.0), 20000.0))
+        step = _LINE_STEP_SIGMA * min(view.sigma_ip / max(np.hypot(u[0], u[1]), 1e-9),
+                                      view.sigma_el / max(abs(u[2]), 1e-9))
+        n = int(min(max(np.ceil((hi - lo) / step), 1.0), _MAX_LINE_SAMPLES))
         s_lo[i], s_hi[i], n_s[i] = lo, hi, n
-        total += n * (1 + (reverb_count[i] if metal[i] and not linear else 0))
+        total += n * (1 + (lines.reverb_count[i] if lines.metal[i] and not view.linear else 0))
     xs = np.empty(total)
     ys = np.empty(total)
     amps = np.empty(total)
@@ -250,41 +375,25 @@ def line_echo_points(rot, trans, points, dirs, lengths, amp0, offsets, metal, re
         n = n_s[i]
         if n == 0:
             continue
-        m = np.empty(3)
-        u = np.empty(3)
-        for a in range(3):
-            m[a] = rot[a, 0] * points[i, 0] + rot[a, 1] * points[i, 1] + rot[a, 2] * points[i, 2] + trans[a]
-            u[a] = rot[a, 0] * dirs[i, 0] + rot[a, 1] * dirs[i, 1] + rot[a, 2] * dirs[i, 2]
-        span = s_hi[i] - s_lo[i]
-        ds = span / n
-        bx = np.empty(n)
-        by = np.empty(n)
-        for j in range(n):
-            s = s_lo[i] + ((j + 0.5) * span) / n
-            x = m[0] + s * u[0]
-            y = m[1] + s * u[1]
-            z = m[2] + s * u[2]
-            bx[j], by[j] = _beam_dir(x, y, linear, apex_y_m)
-            directivity = np.sqrt(max(1.0 - (u[0] * bx[j] + u[1] * by[j]) ** 2, 0.0))
-            amps[k + j] = amp0[i] * ds * np.exp(-z**2 / (2 * sigma_el**2)) * directivity
-            xs[k + j] = x - offsets[i] * bx[j]
-            ys[k + j] = y - offsets[i] * by[j]
-        phase = mean_range_phase(xs[k:k + n], ys[k:k + n], amps[k:k + n], linear, apex_y_m, two_k)
+        m, u = _line_in_probe(rot, trans, lines, i)
+        bx, by = _sample_line(m, u, (s_lo[i], s_hi[i], n), lines.amp[i], lines.offsets[i], view,
+                              xs[k:k + n], ys[k:k + n], amps[k:k + n])
+        phase = mean_range_phase(xs[k:k + n], ys[k:k + n], amps[k:k + n], view.linear, view.apex_y_m, view.two_k)
         phases[k:k + n] = phase
-        if metal[i] and linear:
-            tails[k:k + n, 0] = reverb_count[i]
-            tails[k:k + n, 1] = reverb_spacing[i]
-            tails[k:k + n, 2] = reverb_ratio[i]
+        if lines.metal[i] and view.linear:
+            tails[k:k + n, 0] = lines.reverb_count[i]
+            tails[k:k + n, 1] = lines.reverb_spacing[i]
+            tails[k:k + n, 2] = lines.reverb_ratio[i]
         base = k
         k += n
-        if metal[i] and not linear:  # reverberation: a comet tail of echoes along the beam, below it
-            for e in range(1, reverb_count[i] + 1):
-                d = e * reverb_spacing[i]
+        if lines.metal[i] and not view.linear:  # reverberation: a comet tail of echoes along the beam, below it
+            for e in range(1, lines.reverb_count[i] + 1):
+                d = e * lines.reverb_spacing[i]
                 for j in range(n):
                     xs[k + j] = xs[base + j] + d * bx[j]
                     ys[k + j] = ys[base + j] + d * by[j]
-                    amps[k + j] = amps[base + j] * reverb_ratio[i] ** e
-                    phases[k + j] = phase - two_k * d
+                    amps[k + j] = amps[base + j] * lines.reverb_ratio[i] ** e
+                    phases[k + j] = phase - view.two_k * d
                 k += n
     return xs, ys, amps, phases, tails
 
@@ -353,8 +462,8 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
     hl = len(k_lat) // 2
     ha = len(k_ax) // 2
     sm = np.float32(np.sqrt(energy_mean))
-    floor = np.float32(1e-3 * energy_mean)
-    n_chunks = min(rows, 32)
+    floor = np.float32(_ENERGY_FLOOR * energy_mean)
+    n_chunks = min(rows, _PSF_CHUNKS)
     for ch in nb.prange(n_chunks):
         v_iq = np.zeros(2 * (cols + 2 * hl), np.float32)  # one row after the axial pass, zero-padded
         v_en = np.zeros(cols + 2 * hl, np.float32)
@@ -390,10 +499,44 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
     return f_iq
 
 
+class PixelMaps(NamedTuple):
+    """Where each output pixel reads the beam grid: the upper left grid sample ``row0, col0`` and
+    the fractional offsets ``frac_row, frac_col`` (all (H, W) for :func:`form_bmode`; for
+    :func:`form_bmode_linear` the rows' (H,) and the columns' (W,))."""
+
+    row0: np.ndarray
+    col0: np.ndarray
+    frac_row: np.ndarray
+    frac_col: np.ndarray
+
+
+class PixelGains(NamedTuple):
+    """Per-pixel gains of :func:`form_bmode` (float32, (H, W); ``echo, noise`` (H,) for
+    :func:`form_bmode_linear`): ``speckle`` the interpolation gain x acoustic shadows, ``echo``
+    attenuation and TGC, ``noise`` TGC on the electronic noise."""
+
+    speckle: np.ndarray
+    echo: np.ndarray
+    noise: np.ndarray
+
+
+class BModeOutput(NamedTuple):
+    """What :func:`form_bmode` writes, and how: ``img`` (H, W) uint8 ``= table[bits(e2) >> 16]``
+    (see :func:`log_table`) inside ``fov`` (uint8 0 / 1), ``e2`` (H, W) float32 the intensity."""
+
+    table: np.ndarray
+    fov: np.ndarray
+    img: np.ndarray
+    e2: np.ndarray
+
+
 @nb.njit(inline="always")
 def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re, noise_im,
                 noise_gain, refl_re, refl_im):
-    """The echo (I, Q) of output pixel (r, c) for :func:`form_bmode`, ``refl_*`` its reflector echo."""
+    """The echo (I, Q) of output pixel (r, c) for :func:`form_bmode`, ``refl_*`` its reflector echo.
+
+    Its arguments stay flat (the fields of :func:`form_bmode`'s tuples): passed as tuples into the
+    parallel loop, they changed the instructions LLVM chose and a few pixels' last bits."""
     one = np.float32(1.0)
     i = row0[r, c]
     q = 2 * col0[r, c]
@@ -408,22 +551,24 @@ def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain,
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
-               noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
+def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out):
     """Scan conversion, gains, noise, envelope and log compression in one pass over the output pixels.
 
     Per output pixel (r, c) (all maps (H, W), C-contiguous): the speckle ``f_iq`` (beam grid,
-    normalised; interleaved I, Q float32 (rows, 2 cols)) is read bilinearly at grid rows ``row0 + {0, 1}``, columns ``col0 + {0, 1}``,
-    fractional offsets ``frac_row, frac_col``;
-    ``echo = (speckle level speckle_gain + refl) echo_gain + noise noise_gain`` with ``level`` the
-    medium's scatterer level (linear), ``speckle_gain`` the interpolation gain x acoustic shadows,
-    ``refl`` the complex reflector echoes ((H, 2W) float32, I and Q interleaved; non-zero only
-    inside ``refl_box`` = (r0, r1, c0, c1), reset to 0 as read), ``echo_gain`` attenuation and
-    TGC, ``noise_gain`` TGC on the electronic noise;
-    ``out_e2 = |echo|^2``, ``out_img = table[bits(out_e2) >> 16]`` (see :func:`log_table`), 0
-    outside ``fov``.  :func:`form_bmode_linear` is the same for a linear array, whose maps and
-    gains are separable.
+    normalised; interleaved I, Q float32 (rows, 2 cols)) is read bilinearly where ``maps``
+    (:class:`PixelMaps`) say; ``echo = (speckle level gains.speckle + refl) gains.echo + noise
+    gains.noise`` (:class:`PixelGains`) with ``level`` the medium's scatterer level (linear),
+    ``noise = (re, im)`` the electronic noise, ``refl`` the complex reflector echoes ((H, 2W)
+    float32, I and Q interleaved; non-zero only inside ``refl_box`` = (r0, r1, c0, c1), reset to
+    0 as read); ``out.e2 = |echo|^2`` and ``out.img`` its log compression (:class:`BModeOutput`),
+    0 outside the field of view.  :func:`form_bmode_linear` is the same for a linear array, whose
+    maps and gains are separable.  The tuples are unpacked before the parallel loop (see
+    :func:`_pixel_echo`).
     """
+    row0, col0, frac_row, frac_col = maps
+    speckle_gain, echo_gain, noise_gain = gains
+    noise_re, noise_im = noise
+    table, fov, out_img, out_e2 = out
     h, w = out_img.shape
     bits = out_e2.view(np.uint32)
     level = np.float32(level)
@@ -447,46 +592,46 @@ def form_bmode(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, 
 
 
 @nb.njit(inline="always")
-def _linear_pixel_e2(l_iq, r, c, col0, frac_col, level_gain, speckle_gain, noise_re, noise_im, noise_gain, refl_re,
-                     refl_im):
+def _linear_pixel_e2(l_iq, r, c, maps, level_gain, speckle_gain, noise, noise_gain, refl_re, refl_im):
     """``|echo|^2`` of output pixel (r, c) for :func:`form_bmode_linear`: ``l_iq`` its row of the
     grid (I, Q interleaved), ``level_gain`` the medium level x the row's echo gain, ``refl_*`` the
     reflector echo there (with its echo gain)."""
-    q = 2 * col0[c]
-    a = frac_col[c]
+    q = 2 * maps.col0[c]
+    a = maps.frac_col[c]
     g = level_gain * speckle_gain[r, c]
-    x = ((np.float32(1.0) - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl_re + noise_re[r, c] * noise_gain
-    y = ((np.float32(1.0) - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl_im + noise_im[r, c] * noise_gain
+    x = ((np.float32(1.0) - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl_re + noise[0][r, c] * noise_gain
+    y = ((np.float32(1.0) - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl_im + noise[1][r, c] * noise_gain
     return x * x + y * y
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def form_bmode_linear(f_iq, row0, col0, frac_row, frac_col, level, speckle_gain, refl, refl_box, echo_gain,
-                      noise_re, noise_im, noise_gain, table, fov, out_img, out_e2):
+def form_bmode_linear(f_iq, maps, level, gains, noise, refl, refl_box, out):
     """:func:`form_bmode` for a linear array: the grid row and the gains depend on the pixel row
-    only (``row0, frac_row, echo_gain, noise_gain``: (H,)), the grid column on the pixel column
-    only (``col0, frac_col``: (W,)); each output row first interpolates its two grid rows."""
+    only (``maps.row0, maps.frac_row, gains.echo, gains.noise``: (H,)), the grid column on the
+    pixel column only (``maps.col0, maps.frac_col``: (W,)); each output row first interpolates its
+    two grid rows."""
+    out_img, out_e2, table, fov = out.img, out.e2, out.table, out.fov
     h, w = out_img.shape
     n_iq = f_iq.shape[1]
     bits = out_e2.view(np.uint32)
     level = np.float32(level)
     zero = np.float32(0.0)
+    speckle_gain = gains.speckle
     for r in nb.prange(h):
-        i = row0[r]
-        b = frac_row[r]
-        eg = echo_gain[r]
-        ng = noise_gain[r]
+        i = maps.row0[r]
+        b = maps.frac_row[r]
+        eg = gains.echo[r]
+        ng = gains.noise[r]
         l_iq = np.empty(n_iq, np.float32)  # the two grid rows interpolated to this pixel row
         for q in range(n_iq):
             l_iq[q] = (np.float32(1.0) - b) * f_iq[i, q] + b * f_iq[i + 1, q]
         for c in range(w):
-            out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re, noise_im,
-                                            ng, zero, zero)
+            out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, maps, level * eg, speckle_gain, noise, ng, zero, zero)
         if refl_box[0] <= r < refl_box[1]:  # recompute the pixels under reflector echoes with them added
             for c in range(refl_box[2], refl_box[3]):
                 if refl[r, 2 * c] != 0.0 or refl[r, 2 * c + 1] != 0.0:  # (the box is mostly empty)
-                    out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re,
-                                                    noise_im, ng, refl[r, 2 * c] * eg, refl[r, 2 * c + 1] * eg)
+                    out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, maps, level * eg, speckle_gain, noise, ng,
+                                                    refl[r, 2 * c] * eg, refl[r, 2 * c + 1] * eg)
                     refl[r, 2 * c] = 0.0
                     refl[r, 2 * c + 1] = 0.0
         for c in range(w):

@@ -16,10 +16,64 @@ used to normalise the local scatterer-density fluctuations so that the speckle i
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import numba as nb
 
-__all__ = ["splat_scatterers", "slab_cells"]
+__all__ = ["BeamGrid", "ScattererField", "SlabCells", "splat_scatterers", "slab_cells"]
+
+
+class ScattererField(NamedTuple):
+    """The world-fixed scatterer field and the slab of it a frame sees: cubic cells of side
+    ``cell_m`` (m), hashed with ``seed``; the slab ``|z_s| < half_thickness_m``, the elevation
+    weight ``exp(-z_s^2 inv_two_sigma_el2)``; ``region_params`` (n, 8): ellipsoids in F_0 of
+    other echogenicity, centre (3), semi-axes (3), amplitude factor, 0."""
+
+    cell_m: float
+    seed: int
+    half_thickness_m: float
+    inv_two_sigma_el2: float
+    region_params: np.ndarray
+
+
+class BeamGrid(NamedTuple):
+    """The beam grid the scatterers splat onto: ``grid_kind`` 0 linear (u = x, v = y), 1 sector
+    (u = beam angle about (0, apex_y_m), v = range); sample ``(u, v) = grid_origin + (col, row) /
+    grid_inv_step``; ``two_k`` the two-way wavenumber (rad / m); ``cross_uv`` the kernels' cross
+    factors C (see :func:`splat_scatterers`)."""
+
+    grid_kind: int
+    grid_origin: np.ndarray
+    grid_inv_step: np.ndarray
+    apex_y_m: float
+    two_k: float
+    cross_uv: np.ndarray
+
+
+class SlabCells(NamedTuple):
+    """The cells to visit, per strip of the beam grid: its probe-frame box ``boxes`` (S, 3, 2) and
+    :func:`slab_cells`'s ``axes, lo, hi, corners`` for it."""
+
+    boxes: np.ndarray
+    axes: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    corners: np.ndarray
+
+
+class _Batch(NamedTuple):
+    """A strip's batch of cells and what :func:`_generate` makes of them (see there), for :func:`_scatter`."""
+
+    cells: np.ndarray  # (3, _BATCH + _LANES) int32
+    tmp: np.ndarray  # (7, _BATCH) float32 scratch
+    k0: np.ndarray
+    k1: np.ndarray
+    dc: np.ndarray
+    dr: np.ndarray
+    re: np.ndarray
+    im: np.ndarray
+    w2: np.ndarray
 
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -203,26 +257,14 @@ _SKIP = np.uint32(0xFFFFFFFF)
 _IH_SCALE = 1.0 / (147.80167 * np.sqrt(2.0))
 
 
-@nb.njit(fastmath=True, cache=True)
-def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
-              grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params, r_begin, r_end, n_cols, ov_row,
-              tmp, k0, k1, dc, dr, re, im, w2):
-    """Scatterers of ``n`` cells (``cells[:, :n]`` = x, y, z indices): where they splat, their
-    complex echo ``w a exp(-2j k r)`` and energy ``w^2``.
-
-    Splat position on the flattened beam grid (``n_cols`` columns): ``k0`` the index of the upper
-    left of the four grid samples (:data:`_SKIP` for a scatterer outside the slab or off the rows
-    ``r_begin .. r_end - 1`` and columns of this strip), ``k1`` that of the lower left (the next
-    row, or row ``ov_row`` when the next row is the following strip's), ``dc, dr`` the fractional
-    offsets (columns, rows).  Computed here, in a vectorised pass, so that :func:`_scatter` is left
-    with the scattered writes.
-
-    Written as branch-free float32 passes so that they vectorise: ``exp`` and ``sincos`` are short
-    polynomials (relative error < 1e-5 on the ranges used), the amplitude a sum of hashed bytes.
-    Positions are taken relative to the first cell of the batch (float32 keeps < 0.1 um there).
-    ``tmp`` (7, batch) float32 scratch: position, probe-frame x and y, real amplitude.
-    """
+@nb.njit(inline="always")
+def _hash_pass(cells, n, seed, rot, trans, field, tmp, w2):
+    """Pass 1 of :func:`_generate`: each cell's scatterer (hashed position and amplitude) and its
+    elevation weight: ``tmp[0:3]`` its position relative to the batch origin (the first cell),
+    ``tmp[3:5]`` probe-frame x and y, ``tmp[5:7]`` the weighted real and imaginary amplitude,
+    ``w2`` the weight squared; returns the batch origin (world, m)."""
     f32 = np.float32
+    cell_m = field.cell_m
     # batch origin: world position o of cell cells[:, 0]; p_s = rot (o + d) + trans
     ox = cells[0, 0] * cell_m
     oy = cells[1, 0] * cell_m
@@ -236,12 +278,12 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
     c0x, c0y, c0z = cells[0, 0], cells[1, 0], cells[2, 0]
     c = f32(cell_m)
     inv16 = f32(_INV16)
-    T2 = f32(half_thickness_m * half_thickness_m)
-    q_scale = f32(inv_two_sigma_el2 * 0.25)
+    T2 = f32(field.half_thickness_m * field.half_thickness_m)
+    q_scale = f32(field.inv_two_sigma_el2 * 0.25)
     ih = f32(_IH_SCALE)
     one = f32(1.0)
     zero = f32(0.0)
-    for i in range(n):  # 1. position, elevation weight, amplitude
+    for i in range(n):
         cx = cells[0, i]
         cy = cells[1, i]
         cz = cells[2, i]
@@ -269,7 +311,16 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
         tmp[5, i] = w * ga
         tmp[6, i] = w * gb
         w2[i] = w * w
-    for r in range(region_params.shape[0]):  # 2. echogenicity of ellipsoid regions
+    return ox, oy, oz
+
+
+@nb.njit(inline="always")
+def _region_pass(n, region_params, ox, oy, oz, tmp):
+    """Pass 2 of :func:`_generate`: the amplitudes ``tmp[5:7]`` of the scatterers inside each
+    ellipsoid region times its echogenicity (``tmp[0:3]``: positions relative to ``(ox, oy, oz)``)."""
+    f32 = np.float32
+    one = f32(1.0)
+    for r in range(region_params.shape[0]):
         cxr = f32(region_params[r, 0] - ox)
         cyr = f32(region_params[r, 1] - oy)
         czr = f32(region_params[r, 2] - oz)
@@ -282,25 +333,44 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
             inside = ex * ex + ey * ey + ez * ez <= one
             tmp[5, i] = tmp[5, i] * level if inside else tmp[5, i]
             tmp[6, i] = tmp[6, i] * level if inside else tmp[6, i]
+
+
+@nb.njit(inline="always")
+def _sector_pass(n, apex_y_m, tmp):
+    """Pass 3 of :func:`_generate` for a sector grid: probe-frame ``tmp[3], tmp[4]`` := the beam
+    angle and the range from the apex (plus ``apex_y_m``)."""
+    apex = np.float32(apex_y_m)
+    for i in range(n):
+        ddy = tmp[4, i] - apex
+        xs = tmp[3, i]
+        tmp[3, i] = np.arctan2(xs, ddy)
+        tmp[4, i] = np.sqrt(xs * xs + ddy * ddy) + apex
+
+
+@nb.njit(inline="always")
+def _grid_pass(n, grid, strip, batch):
+    """Pass 4 of :func:`_generate`: grid position (``batch.k0, k1, dc, dr``) and the echo
+    ``batch.re, im`` rotated by its carrier phase -2 k r, in turns reduced to [-1/4, 1/4]."""
+    f32 = np.float32
+    r_begin, r_end, n_cols, ov_row = strip
+    tmp, w2 = batch.tmp, batch.w2
+    k0, k1, dc, dr, re, im = batch.k0, batch.k1, batch.dc, batch.dr, batch.re, batch.im
+    apex_y_m = grid.apex_y_m
     apex = f32(apex_y_m)
-    if grid_kind == 1:  # 3a. sector grid: beam angle and range from the apex (tmp[3], tmp[4] := u, v)
-        for i in range(n):
-            ddy = tmp[4, i] - apex
-            xs = tmp[3, i]
-            tmp[3, i] = np.arctan2(xs, ddy)
-            tmp[4, i] = np.sqrt(xs * xs + ddy * ddy) + apex
-    u0 = f32(grid_origin[0])
-    v0 = f32(grid_origin[1] + apex_y_m if grid_kind == 1 else grid_origin[1])
-    iu = f32(grid_inv_step[0])
-    iv = f32(grid_inv_step[1])
-    tpm = f32(turns_per_m)
+    u0 = f32(grid.grid_origin[0])
+    v0 = f32(grid.grid_origin[1] + apex_y_m if grid.grid_kind == 1 else grid.grid_origin[1])
+    iu = f32(grid.grid_inv_step[0])
+    iv = f32(grid.grid_inv_step[1])
+    tpm = f32(grid.two_k / (2.0 * np.pi))  # turns per metre
     two_pi = f32(2.0 * np.pi)
+    one = f32(1.0)
+    zero = f32(0.0)
     half = f32(0.5)
     quarter = f32(0.25)
     c_max = f32(n_cols - 1)
     rb = f32(r_begin)
     rend = f32(r_end)
-    for i in range(n):  # 3. grid position and carrier phase -2 k r, in turns reduced to [-1/4, 1/4]
+    for i in range(n):
         gu = tmp[3, i]
         gv = tmp[4, i]
         t = (gv - apex) * tpm
@@ -332,13 +402,40 @@ def _generate(cells, n, seed, rot, trans, cell_m, half_thickness_m, inv_two_sigm
 
 
 @nb.njit(fastmath=True, cache=True)
-def _scatter(n, k0, k1, dc, dr, re, im, w2, cross_u, cross_v, g, energy):
-    """Bilinear splat of generated scatterers (:func:`_generate`: ``k0, k1, dc, dr``) onto the
-    flattened grid planes ``g`` (complex64) and ``energy`` (float32).
+def _generate(batch, n, rot, trans, field, grid, strip):
+    """Scatterers of the ``n`` cells of ``batch`` (:class:`_Batch`; ``cells[:, :n]`` = x, y, z
+    indices) of ``field`` (:class:`ScattererField`): where they splat on ``grid``
+    (:class:`BeamGrid`), their complex echo ``w a exp(-2j k r)`` and energy ``w^2``.
+
+    Splat position on the flattened beam grid (``strip = (r_begin, r_end, n_cols, ov_row)``,
+    ``n_cols`` columns): ``k0`` the index of the upper left of the four grid samples
+    (:data:`_SKIP` for a scatterer outside the slab or off the rows ``r_begin .. r_end - 1`` and
+    columns of this strip), ``k1`` that of the lower left (the next row, or row ``ov_row`` when the
+    next row is the following strip's), ``dc, dr`` the fractional offsets (columns, rows).
+    Computed here, in vectorised passes (:func:`_hash_pass`, :func:`_region_pass`,
+    :func:`_sector_pass`, :func:`_grid_pass`, inlined), so that :func:`_scatter` is left with the
+    scattered writes.
+
+    Written as branch-free float32 passes so that they vectorise: ``exp`` and ``sincos`` are short
+    polynomials (relative error < 1e-5 on the ranges used), the amplitude a sum of hashed bytes.
+    Positions are taken relative to the first cell of the batch (float32 keeps < 0.1 um there).
+    """
+    ox, oy, oz = _hash_pass(batch.cells, n, np.uint64(field.seed), rot, trans, field, batch.tmp, batch.w2)
+    _region_pass(n, field.region_params, ox, oy, oz, batch.tmp)
+    if grid.grid_kind == 1:
+        _sector_pass(n, grid.apex_y_m, batch.tmp)
+    _grid_pass(n, grid, strip, batch)
+
+
+@nb.njit(fastmath=True, cache=True)
+def _scatter(batch, n, cross_u, cross_v, g, energy):
+    """Bilinear splat of the ``n`` generated scatterers of ``batch`` (:func:`_generate`: ``k0, k1,
+    dc, dr``) onto the flattened grid planes ``g`` (complex64) and ``energy`` (float32).
 
     Float32 arithmetic with flat unsigned indices, the echo one complex store per corner: mixing in
     float64, 2-D indexing or separate real and imaginary planes made this loop 2-3x slower; the
     grid positions computed in the vectorised generation pass instead of here: 1.4x faster."""
+    k0, k1, dc, dr, re, im, w2 = batch.k0, batch.k1, batch.dc, batch.dr, batch.re, batch.im, batch.w2
     one = np.float32(1.0)
     xu_f = one - cross_u
     xv_f = one - cross_v
@@ -371,68 +468,96 @@ def _scatter(n, k0, k1, dc, dr, re, im, w2, cross_u, cross_v, g, energy):
         energy[kb + u1] += eu1 * ev1
 
 
+@nb.njit(inline="always")
+def _zero_strip(g, energy, r_begin, r_end, ov_row):
+    """Zero a strip's rows ``r_begin .. r_end - 1`` of the grid and its overflow row ``ov_row``."""
+    n_cols = g.shape[1]
+    for r in range(r_begin, r_end):
+        for c in range(n_cols):
+            g[r, c] = 0.0
+            energy[r, c] = 0.0
+    for c in range(n_cols):
+        g[ov_row, c] = 0.0
+        energy[ov_row, c] = 0.0
+
+
+@nb.njit(inline="always")
+def _new_batch():
+    """Buffers of one batch of cells (:class:`_Batch`); the cells int32: the generation runs 8
+    float lanes wide, not 4."""
+    return _Batch(np.empty((3, _BATCH + _LANES), np.int32), np.empty((7, _BATCH), np.float32),
+                  np.empty(_BATCH, np.uint32), np.empty(_BATCH, np.uint32), np.empty(_BATCH, np.float32),
+                  np.empty(_BATCH, np.float32), np.empty(_BATCH, np.float32), np.empty(_BATCH, np.float32),
+                  np.empty(_BATCH, np.float32))
+
+
+@nb.njit(cache=True)
+def _add_overflow(g, energy, strip_rows):
+    """Add each strip's overflow row (the splats onto the next strip's first row) to that row."""
+    n_strips = strip_rows.shape[0] - 1
+    n_rows = g.shape[0] - n_strips
+    n_cols = g.shape[1]
+    for s in range(n_strips):
+        r = strip_rows[s + 1]
+        if r >= n_rows:
+            continue
+        ov_row = n_rows + s
+        if s == n_strips - 1:  # the last grid row is owned by no strip: it holds only overflow
+            for c in range(n_cols):
+                g[r, c] = g[ov_row, c]
+                energy[r, c] = energy[ov_row, c]
+        else:
+            for c in range(n_cols):
+                g[r, c] += g[ov_row, c]
+                energy[r, c] += energy[ov_row, c]
+
+
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def splat_scatterers(g, energy, strip_rows, rot, trans, cell_m, seed,
-                     half_thickness_m, inv_two_sigma_el2, grid_kind, grid_origin, grid_inv_step,
-                     apex_y_m, two_k, cross_uv, boxes, axes, lo, hi, region_params, corners):
+def splat_scatterers(g, energy, strip_rows, rot, trans, field, grid, slab):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
     Grid: the echo ``g`` complex64 and ``energy`` float32, (rows + strips, cols): the beam grid's
-    rows (range samples), then one overflow row per strip.  Each scatterer adds
-    ``w a exp(-2j k r)`` to ``g`` (w: elevation weight, a: complex amplitude, r: range) with
-    bilinear weights b, and ``w^2`` to ``energy`` with the weights ``b - d (1 - d) (1 - C)`` per
-    axis (d: fractional offset, ``C = cross_uv``): filtered by |kernel|^2, ``energy`` is then the
-    conditional variance of the filtered echo, because for a Gaussian kernel
-    ``k(m) k(m-1) = C k(m - 1/2)^2`` and the bilinear cross term ``2 d (1-d) k0 k1`` splits evenly
-    onto the two corners.  The speckle normalisation needs it.
+    rows (range samples), then one overflow row per strip.  Each scatterer of ``field``
+    (:class:`ScattererField`) adds ``w a exp(-2j k r)`` to ``g`` (w: elevation weight, a: complex
+    amplitude, r: range) with bilinear weights b, and ``w^2`` to ``energy`` with the weights
+    ``b - d (1 - d) (1 - C)`` per axis (d: fractional offset, ``C = grid.cross_uv``): filtered by
+    |kernel|^2, ``energy`` is then the conditional variance of the filtered echo, because for a
+    Gaussian kernel ``k(m) k(m-1) = C k(m - 1/2)^2`` and the bilinear cross term
+    ``2 d (1-d) k0 k1`` splits evenly onto the two corners.  The speckle normalisation needs it.
 
     Strip ``s`` owns rows ``strip_rows[s] .. strip_rows[s+1]-1`` and is filled by one thread from
-    its own cells (box ``boxes[s]``, its world corners ``corners[s]``, lattice bounds ``lo[s], hi[s]``,
-    see :func:`slab_cells`; whole columns of cells at a time), in batches: a vectorised
-    generation pass, then the scattered writes; a splat onto the first row of the next strip goes
-    to the strip's overflow row and is added after the parallel loop, so the result does not
-    depend on thread scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``);
-    ``grid_kind`` 0 linear (u = x, v = y), 1 sector (u = beam angle about (0, apex_y_m), v = range).
-    ``region_params``: (n, 8) ellipsoids in F_0: centre (3), semi-axes (3), amplitude factor, 0.
+    its own cells (``slab``, :class:`SlabCells`: its box ``boxes[s]``, its world corners
+    ``corners[s]``, lattice bounds ``lo[s], hi[s]``, see :func:`slab_cells`; whole columns of cells
+    at a time), in batches: a vectorised generation pass, then the scattered writes; a splat onto
+    the first row of the next strip goes to the strip's overflow row and is added after the
+    parallel loop, so the result does not depend on thread scheduling.  Frames:
+    ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid``: :class:`BeamGrid`.
     """
     n_strips = strip_rows.shape[0] - 1
     n_rows = g.shape[0] - n_strips
     n_cols = g.shape[1]
     gf = g.reshape(-1)
     gf_en = energy.reshape(-1)
-    cross_u = np.float32(cross_uv[0])
-    cross_v = np.float32(cross_uv[1])
-    turns_per_m = two_k / (2.0 * np.pi)
-    useed = np.uint64(seed)
+    cross_u = np.float32(grid.cross_uv[0])
+    cross_v = np.float32(grid.cross_uv[1])
+    cell_m = field.cell_m
+    axes, lo, hi = slab.axes, slab.lo, slab.hi
     for s in nb.prange(n_strips):
         r_begin = strip_rows[s]
         r_end = strip_rows[s + 1]
         ov_row = n_rows + s
-        for r in range(r_begin, r_end):
-            for c in range(n_cols):
-                g[r, c] = 0.0
-                energy[r, c] = 0.0
-        for c in range(n_cols):
-            g[ov_row, c] = 0.0
-            energy[ov_row, c] = 0.0
-        cells = np.empty((3, _BATCH + _LANES), np.int32)  # int32: the generation runs 8 float lanes wide, not 4
-        tmp = np.empty((7, _BATCH), np.float32)
-        k0s = np.empty(_BATCH, np.uint32)
-        k1s = np.empty(_BATCH, np.uint32)
-        dc = np.empty(_BATCH, np.float32)
-        dr = np.empty(_BATCH, np.float32)
-        re = np.empty(_BATCH, np.float32)
-        im = np.empty(_BATCH, np.float32)
-        w2 = np.empty(_BATCH, np.float32)
+        strip = (r_begin, r_end, n_cols, ov_row)
+        _zero_strip(g, energy, r_begin, r_end, ov_row)
+        batch = _new_batch()
         n = 0
         ka = axes[0]
         aa = axes[1]
         ab = axes[2]
-        row_k = cells[ka]
-        row_a = cells[aa]
-        row_b = cells[ab]
-        coef = _column_coefficients(rot, trans, cell_m, boxes[s], axes)
-        seg, ends = _hull_segments(corners[s], aa, ab)
+        row_k = batch.cells[ka]
+        row_a = batch.cells[aa]
+        row_b = batch.cells[ab]
+        coef = _column_coefficients(rot, trans, cell_m, slab.boxes[s], axes)
+        seg, ends = _hull_segments(slab.corners[s], aa, ab)
         col_k0 = np.empty(max(hi[s, ab] - lo[s, ab] + 1, 1), np.int64)  # one row of columns
         col_k1 = np.empty_like(col_k0)
         for ca in range(lo[s, aa], hi[s, aa] + 1):
@@ -456,27 +581,11 @@ def splat_scatterers(g, energy, strip_rows, rot, trans, cell_m, seed,
                     n += m
                     k0 += m
                     if n > _BATCH - _LANES:
-                        _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2,
-                                  grid_kind, grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
-                                  r_begin, r_end, n_cols, ov_row, tmp, k0s, k1s, dc, dr, re, im, w2)
-                        _scatter(n, k0s, k1s, dc, dr, re, im, w2, cross_u, cross_v, gf, gf_en)
+                        _generate(batch, n, rot, trans, field, grid, strip)
+                        _scatter(batch, n, cross_u, cross_v, gf, gf_en)
                         n = 0
         if n > 0:
-            _generate(cells, n, useed, rot, trans, cell_m, half_thickness_m, inv_two_sigma_el2, grid_kind,
-                      grid_origin, grid_inv_step, apex_y_m, turns_per_m, region_params,
-                      r_begin, r_end, n_cols, ov_row, tmp, k0s, k1s, dc, dr, re, im, w2)
-            _scatter(n, k0s, k1s, dc, dr, re, im, w2, cross_u, cross_v, gf, gf_en)
-    for s in range(n_strips):
-        r = strip_rows[s + 1]
-        if r >= n_rows:
-            continue
-        ov_row = n_rows + s
-        if s == n_strips - 1:  # the last grid row is owned by no strip: it holds only overflow
-            for c in range(n_cols):
-                g[r, c] = g[ov_row, c]
-                energy[r, c] = energy[ov_row, c]
-        else:
-            for c in range(n_cols):
-                g[r, c] += g[ov_row, c]
-                energy[r, c] += energy[ov_row, c]
+            _generate(batch, n, rot, trans, field, grid, strip)
+            _scatter(batch, n, cross_u, cross_v, gf, gf_en)
+    _add_overflow(g, energy, strip_rows)
     return g

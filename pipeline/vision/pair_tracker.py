@@ -30,6 +30,16 @@ from usvs.pipeline.vision.pairfit import fit_pair
 
 __all__ = ["PairConfig", "PairTracker"]
 
+#: the fit window's half size (px): half the pair's separation plus this (both echoes and their
+#: tails), clipped to [_MIN_WINDOW_HALF_PX, _MAX_WINDOW_HALF_PX]
+_WINDOW_MARGIN_PX = 12.0
+_MIN_WINDOW_HALF_PX = 16
+_MAX_WINDOW_HALF_PX = 28
+#: a fit is taken this many sigmas of the prediction's random walk beyond max_jump_px
+_JUMP_SIGMAS = 3.0
+#: a plausible echo shape's least variance (px^2)
+_MIN_SHAPE_VAR_PX2 = 0.05
+
 
 @dataclass(frozen=True)
 class PairConfig:
@@ -90,7 +100,7 @@ class PairTracker:
             self.active = False
             return None
         overlap = sep < cfg.overlap_px
-        half = int(np.clip(0.5 * sep + 12.0, 16, 28))  # both echoes and their tails in the window
+        half = int(np.clip(0.5 * sep + _WINDOW_MARGIN_PX, _MIN_WINDOW_HALF_PX, _MAX_WINDOW_HALF_PX))
         prior = cfg.shape_prior_overlap if overlap else cfg.shape_prior_apart
         fit = fit_pair(image, pred[0], pred[1], *shapes, self.grey_per_neper, half_px=half, shape_prior=prior)
         if not fit.ok and overlap:  # the shapes may have gone stale in a long overlap: learn them again
@@ -98,7 +108,7 @@ class PairTracker:
                            shape_prior=cfg.shape_prior_apart)
         self.fits += 1
         # unmeasured, the prediction walks by predicted_sigma_px a frame: a fit that far off 3 sigma is taken
-        jump = cfg.max_jump_px + 3.0 * cfg.predicted_sigma_px * np.sqrt(self.misses)
+        jump = cfg.max_jump_px + _JUMP_SIGMAS * cfg.predicted_sigma_px * np.sqrt(self.misses)
         taken = fit.ok and max(np.hypot(*(fit.p1 - pred[0])), np.hypot(*(fit.p2 - pred[1]))) <= jump
         if taken:
             self.fits_taken += 1
@@ -123,4 +133,4 @@ class PairTracker:
 
 def _positive(cov: np.ndarray, fallback: np.ndarray) -> np.ndarray:
     """``cov`` if a plausible echo shape (positive definite, >= 0.05 px^2), else ``fallback``."""
-    return cov if np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > 0.05) else fallback
+    return cov if np.all(np.linalg.eigvalsh(0.5 * (cov + cov.T)) > _MIN_SHAPE_VAR_PX2) else fallback

@@ -38,6 +38,23 @@ RHO_TOLERANCE = 1.25
 CROSS_FLOOR = 0.02
 #: each echo's peak intensity at least this many times the fitted floor (6 dB)
 MIN_CONTRAST = 4.0
+#: Levenberg-Marquardt: the damping starts at this, grows by _LM_DAMPING_UP on a rejected step
+#: (at most _LM_TRIES a iteration) and shrinks by _LM_DAMPING_DOWN on an accepted one (not under
+#: _LM_DAMPING_MIN); converged when the cost falls by under _CONVERGED_REL of itself or the points
+#: move by under _CONVERGED_PX (a thousandth of a pixel)
+_LM_DAMPING_START = 1e-3
+_LM_DAMPING_UP = 4.0
+_LM_DAMPING_DOWN = 3.0
+_LM_DAMPING_MIN = 1e-9
+_LM_TRIES = 10
+_CONVERGED_REL = 1e-10
+_CONVERGED_PX = 1e-3
+#: pixels within this many sigmas of either start carry the echoes' shapes and positions; of the
+#: rest, which only tell the floor, every _FAR_STRIDE-th is fitted
+_NEAR_SIGMA = 4.0
+_FAR_STRIDE = 4
+#: a fit needs at least this many unsaturated pixels
+_MIN_PIXELS = 30
 
 
 def echo_covariance_px(u_s, lateral_sigma_m: float, axial_sigma_m: float, elevation_sigma_m: float,
@@ -204,13 +221,13 @@ def _levenberg_marquardt(xs, ys, obs, q0, prior, prior_w, iterations):
     theta[10:] = np.linalg.solve(btb, bto)
     r = _residual(xs, ys, obs, theta, prior, prior_w)
     cost = np.dot(r, r)
-    lam = 1e-3
+    lam = _LM_DAMPING_START
     jac = np.empty((n + 6, 14))
     for _ in range(iterations):
         _jacobian(xs, ys, theta, prior_w, jac)
         jtj, jtr = _normal(jac, r)
         improved = False
-        for _ in range(10):
+        for _ in range(_LM_TRIES):
             a = jtj.copy()
             for k in range(14):
                 a[k, k] += lam * (jtj[k, k] + 1e-12)
@@ -218,18 +235,18 @@ def _levenberg_marquardt(xs, ys, obs, q0, prior, prior_w, iterations):
             trial = theta + step
             if trial[4] <= 0 or trial[6] <= 0 or trial[7] <= 0 or trial[9] <= 0 \
                     or trial[4] * trial[6] <= trial[5] ** 2 or trial[7] * trial[9] <= trial[8] ** 2:
-                lam *= 4.0  # a precision must stay positive definite
+                lam *= _LM_DAMPING_UP  # a precision must stay positive definite
                 continue
             r_new = _residual(xs, ys, obs, trial, prior, prior_w)
             c_new = np.dot(r_new, r_new)
             if c_new < cost:
                 moved = np.max(np.abs(step[:4]))
-                theta, r, lam = trial, r_new, max(lam / 3.0, 1e-9)
+                theta, r, lam = trial, r_new, max(lam / _LM_DAMPING_DOWN, _LM_DAMPING_MIN)
                 # converged: the points moved by under a thousandth of a pixel
-                improved = cost - c_new > 1e-10 * cost and moved > 1e-3
+                improved = cost - c_new > _CONVERGED_REL * cost and moved > _CONVERGED_PX
                 cost = c_new
                 break
-            lam *= 4.0
+            lam *= _LM_DAMPING_UP
         if not improved:
             break
     _jacobian(xs, ys, theta, prior_w, jac)
@@ -267,15 +284,15 @@ def fit_pair(image: np.ndarray, p1, p2, cov1: np.ndarray, cov2: np.ndarray, grey
         return PairFit(False, p1, p2, nan, nan, np.nan, np.nan, np.nan, np.nan, "window outside the image")
     xs, ys, obs = _window(image, x0, y0, x1, y1, float(grey_per_neper))
     prec = [np.linalg.inv(np.asarray(c, dtype=np.float64)) for c in (cov1, cov2)]
-    # the pixels the echoes cover (within 4 sigma of either start) carry their shapes and
-    # positions; of the rest, which only tell the floor, every 4th is enough
+    # the pixels the echoes cover (within _NEAR_SIGMA sigmas of either start) carry their shapes
+    # and positions; of the rest, which only tell the floor, every _FAR_STRIDE-th is enough
     near = np.zeros(xs.shape[0], bool)
     for P, q in zip(prec, (p1, p2)):
         dx, dy = xs - q[0], ys - q[1]
-        near |= P[0, 0] * dx * dx + 2.0 * P[0, 1] * dx * dy + P[1, 1] * dy * dy < 16.0
-    sel = near | (np.arange(xs.shape[0]) % 4 == 0)
+        near |= P[0, 0] * dx * dx + 2.0 * P[0, 1] * dx * dy + P[1, 1] * dy * dy < _NEAR_SIGMA**2
+    sel = near | (np.arange(xs.shape[0]) % _FAR_STRIDE == 0)
     xs, ys, obs = xs[sel], ys[sel], obs[sel]
-    if obs.size < 30:
+    if obs.size < _MIN_PIXELS:
         return PairFit(False, p1, p2, nan, nan, np.nan, np.nan, np.nan, np.nan, "window saturated")
     peak = float(obs.max())
     prior = np.array([prec[0][0, 0], prec[0][0, 1], prec[0][1, 1], prec[1][0, 0], prec[1][0, 1], prec[1][1, 1]])

@@ -251,12 +251,15 @@ def _first_echo(prof, step_grey):
 
 
 @nb.njit(cache=True)
-def _metal_edge(f, mu, region, xc, yc, x0, y0, first, hw, per_neper, win):
-    """A metal comet tail's first echo (row ``first`` of the window) by its leading edge: the edge
-    row and its weight (0 to 1), or (-1, 0) when it rises too slowly for an echo (a string lying
-    along the beam: left whole).  An echo rises to its peak within a few half widths ``hw``;
-    between ``TAIL_RISE_HALF_WIDTHS - 1`` and ``TAIL_RISE_HALF_WIDTHS`` of them the centroid and
-    the edge are blended (no jump between frames)."""
+def _metal_edge(f, mu, region, centre, origin, first, hw, per_neper, win):
+    """A metal comet tail's first echo (row ``first`` of the window at ``origin = (x0, y0)``, the
+    blob's maximum at ``centre = (xc, yc)``) by its leading edge: the edge row and its weight (0 to
+    1), or (-1, 0) when it rises too slowly for an echo (a string lying along the beam: left
+    whole).  An echo rises to its peak within a few half widths ``hw`` (tails' first echoes
+    measured <= 3.5 hw, strings along the beam >= 4 hw); between ``TAIL_RISE_HALF_WIDTHS - 1``
+    and ``TAIL_RISE_HALF_WIDTHS`` of them the two estimates are blended (no jump between frames)."""
+    xc, yc = centre
+    x0, y0 = origin
     xb = xc  # the first echo's brightest column
     for c in range(region.shape[1]):
         if region[first, c] and f[y0 + first, x0 + c] > f[y0 + first, xb]:
@@ -299,7 +302,7 @@ def _cut_long_blob(f, s, mu, region, xc, yc, x0, y0, p):
         first = row_lo + _first_echo(prof, p.step_grey)
         cut = not p.metal
         if p.metal:
-            edge_y, edge_w = _metal_edge(f, mu, region, xc, yc, x0, y0, first, hw, per_neper, p.win)
+            edge_y, edge_w = _metal_edge(f, mu, region, (xc, yc), (x0, y0), first, hw, per_neper, p.win)
             cut = edge_y >= 0.0
         if cut:  # half-maximum wide around the first echo
             _keep_rows(region, max(int(np.floor(first - hw)), 0), int(np.ceil(first + hw)) + 1)
