@@ -57,32 +57,34 @@ class EchoTails(NamedTuple):
 _PSF_EXTENT_SIGMA2 = 18.0
 
 
-@nb.njit(cache=True)
-def _add_separable_echo(iq, map_u, map_v, inv_sigma, points, tails, i, window, buffers):
-    """:func:`add_point_echoes` of point ``i`` and its tail on separable maps, over ``window =
-    (r0, r1, c0, c1)``: one row of exponentials ``fu`` across the columns, one column ``fv`` down
-    the rows summing the echo and its tail (``buffers = (fu, fv_re, fv_im, run)``, scratch)."""
+@nb.njit(inline="always")
+def _add_separable_echo(iq, map_u, map_v, inv_sigma, window, echo, tail, buffers):
+    """:func:`add_point_echoes` of one point and its tail on separable maps, over ``window = (r0,
+    r1, c0, c1)``: one row of exponentials ``fu`` across the columns, one column ``fv`` down the
+    rows summing the echo and its tail (``buffers = (fu, fv_re, fv_im, run)``, scratch).  ``echo =
+    (py, pu, pv, amp, phase, half_rows)``, ``tail = (n, px, v, ratio, phase)``: the point's entries
+    of :class:`EchoPoints` and :class:`EchoTails`."""
     inv_su, inv_sv = inv_sigma
     fu, fv_re, fv_im, run = buffers
     r0, r1, c0, c1 = window
-    n_t = tails.n[i]
-    hw_r = points.half_win_px[i, 1]
-    du = (map_u[r0, c0] - points.pu[i]) * inv_su
+    py, pu, pv, amp, phase, hw_r = echo
+    n_t, tail_px, tail_v, tail_ratio, tail_phase = tail
+    du = (map_u[r0, c0] - pu) * inv_su
     _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
     dv_step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
     for r in range(r0, r1):
         fv_re[r] = 0.0
         fv_im[r] = 0.0
-    s_re = points.amp[i] * np.cos(points.phase[i])
-    s_im = points.amp[i] * np.sin(points.phase[i])
-    t_re = tails.ratio[i] * np.cos(tails.phase[i])
-    t_im = tails.ratio[i] * np.sin(tails.phase[i])
+    s_re = amp * np.cos(phase)
+    s_im = amp * np.sin(phase)
+    t_re = tail_ratio * np.cos(tail_phase)
+    t_im = tail_ratio * np.sin(tail_phase)
     for j in range(n_t + 1):  # the echo, then its tail
-        yj = points.py[i] + j * tails.px[i]
+        yj = py + j * tail_px
         rj0 = max(int(yj - hw_r), r0)
         rj1 = min(int(yj + hw_r) + 1, r1)
         if rj0 < rj1:
-            dv = (map_v[rj0, c0] - points.pv[i] - j * tails.v[i]) * inv_sv
+            dv = (map_v[rj0, c0] - pv - j * tail_v) * inv_sv
             _gaussian_run(run, rj0, rj1, dv, dv_step, 1.0)
             for r in range(rj0, rj1):
                 fv_re[r] += s_re * run[r]
@@ -96,18 +98,20 @@ def _add_separable_echo(iq, map_u, map_v, inv_sigma, points, tails, i, window, b
             iq[r, 2 * c + 1] += g_im * fu[c]
 
 
-@nb.njit(cache=True)
-def _add_echo(iq, map_u, map_v, inv_sigma, points, i, window):
-    """:func:`add_point_echoes` of point ``i`` on maps that are not separable (a convex array),
-    over ``window = (r0, r1, c0, c1)``: the PSF evaluated at every pixel."""
+@nb.njit(inline="always")
+def _add_echo(iq, map_u, map_v, inv_sigma, window, echo):
+    """:func:`add_point_echoes` of one point on maps that are not separable (a convex array), over
+    ``window = (r0, r1, c0, c1)``: the PSF evaluated at every pixel; ``echo = (pu, pv, amp,
+    phase)``, the point's entries of :class:`EchoPoints`."""
     inv_su, inv_sv = inv_sigma
     r0, r1, c0, c1 = window
-    a_re = points.amp[i] * np.cos(points.phase[i])
-    a_im = points.amp[i] * np.sin(points.phase[i])
+    pu, pv, amp, phase = echo
+    a_re = amp * np.cos(phase)
+    a_im = amp * np.sin(phase)
     for r in range(r0, r1):
         for c in range(c0, c1):
-            du = (map_u[r, c] - points.pu[i]) * inv_su
-            dv = (map_v[r, c] - points.pv[i]) * inv_sv
+            du = (map_u[r, c] - pu) * inv_su
+            dv = (map_v[r, c] - pv) * inv_sv
             q = du * du + dv * dv
             if q < _PSF_EXTENT_SIGMA2:
                 e = np.exp(-0.5 * q)
@@ -126,24 +130,30 @@ def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
     one column of exponentials per point (:func:`_add_separable_echo`); each point then also has
     its comet tail ``tails`` (:class:`EchoTails`) down the beam (the rows): one lateral profile
     for the whole tail.  (Not separable, :func:`_add_echo`: tails come as points, ``tails.n`` 0.)
+    The tuples are unpacked once, here (an array read out of a tuple in the loop over the points
+    costs a reference count each time), and the helpers inlined.
     """
+    px, py, pu, pv, amp, phase, half_win_px = points
+    tail_n, tail_px, tail_v, tail_ratio, tail_phase = tails
     h = iq.shape[0]
     w = iq.shape[1] // 2
     buffers = (np.empty(w), np.empty(h), np.empty(h), np.empty(h))
-    for i in range(points.px.shape[0]):
-        n_t = tails.n[i] if separable else 0
-        hw_c = points.half_win_px[i, 0]
-        hw_r = points.half_win_px[i, 1]
-        c0 = max(int(points.px[i] - hw_c), 0)
-        c1 = min(int(points.px[i] + hw_c) + 1, w)
-        r0 = max(int(points.py[i] - hw_r), 0)
-        r1 = min(int(points.py[i] + n_t * tails.px[i] + hw_r) + 1, h)
+    for i in range(px.shape[0]):
+        n_t = tail_n[i] if separable else 0
+        hw_c = half_win_px[i, 0]
+        hw_r = half_win_px[i, 1]
+        c0 = max(int(px[i] - hw_c), 0)
+        c1 = min(int(px[i] + hw_c) + 1, w)
+        r0 = max(int(py[i] - hw_r), 0)
+        r1 = min(int(py[i] + n_t * tail_px[i] + hw_r) + 1, h)
         if c0 >= c1 or r0 >= r1:
             continue
         if separable:
-            _add_separable_echo(iq, map_u, map_v, inv_sigma, points, tails, i, (r0, r1, c0, c1), buffers)
+            _add_separable_echo(iq, map_u, map_v, inv_sigma, (r0, r1, c0, c1),
+                                (py[i], pu[i], pv[i], amp[i], phase[i], hw_r),
+                                (n_t, tail_px[i], tail_v[i], tail_ratio[i], tail_phase[i]), buffers)
         else:
-            _add_echo(iq, map_u, map_v, inv_sigma, points, i, (r0, r1, c0, c1))
+            _add_echo(iq, map_u, map_v, inv_sigma, (r0, r1, c0, c1), (pu[i], pv[i], amp[i], phase[i]))
     return iq
 
 
@@ -274,13 +284,13 @@ class EchoView(NamedTuple):
 
 
 @nb.njit(cache=True)
-def _line_in_probe(rot, trans, lines, i):
-    """Line ``i``'s point and unit direction in the probe frame (``p_s = rot p_0 + trans``)."""
+def _line_in_probe(rot, trans, point, direction):
+    """A line's ``point`` and unit ``direction`` (world) in the probe frame (``p_s = rot p_0 + trans``)."""
     m = np.empty(3)
     u = np.empty(3)
     for a in range(3):
-        m[a] = rot[a, 0] * lines.points[i, 0] + rot[a, 1] * lines.points[i, 1] + rot[a, 2] * lines.points[i, 2] + trans[a]
-        u[a] = rot[a, 0] * lines.dirs[i, 0] + rot[a, 1] * lines.dirs[i, 1] + rot[a, 2] * lines.dirs[i, 2]
+        m[a] = rot[a, 0] * point[0] + rot[a, 1] * point[1] + rot[a, 2] * point[2] + trans[a]
+        u[a] = rot[a, 0] * direction[0] + rot[a, 1] * direction[1] + rot[a, 2] * direction[2]
     return m, u
 
 
@@ -350,21 +360,23 @@ def line_echo_points(rot, trans, lines, view):
     spacing (m), ratio): left to :func:`add_point_echoes` for a linear array, expanded into points
     (count 0) for a convex one.
     """
-    n_l = lines.points.shape[0]
+    # the tuple's arrays read out once (see add_point_echoes)
+    points, dirs, lengths, amp, offsets, metal, reverb_count, reverb_spacing, reverb_ratio = lines
+    n_l = points.shape[0]
     s_lo = np.empty(n_l)
     s_hi = np.empty(n_l)
     n_s = np.zeros(n_l, np.int64)
     total = 0
     for i in range(n_l):
-        m, u = _line_in_probe(rot, trans, lines, i)
-        lo, hi = _line_span(m, u, lines.lengths[i], view)
+        m, u = _line_in_probe(rot, trans, points[i], dirs[i])
+        lo, hi = _line_span(m, u, lengths[i], view)
         if not hi > lo:
             continue
         step = _LINE_STEP_SIGMA * min(view.sigma_ip / max(np.hypot(u[0], u[1]), 1e-9),
                                       view.sigma_el / max(abs(u[2]), 1e-9))
         n = int(min(max(np.ceil((hi - lo) / step), 1.0), _MAX_LINE_SAMPLES))
         s_lo[i], s_hi[i], n_s[i] = lo, hi, n
-        total += n * (1 + (lines.reverb_count[i] if lines.metal[i] and not view.linear else 0))
+        total += n * (1 + (reverb_count[i] if metal[i] and not view.linear else 0))
     xs = np.empty(total)
     ys = np.empty(total)
     amps = np.empty(total)
@@ -375,24 +387,24 @@ def line_echo_points(rot, trans, lines, view):
         n = n_s[i]
         if n == 0:
             continue
-        m, u = _line_in_probe(rot, trans, lines, i)
-        bx, by = _sample_line(m, u, (s_lo[i], s_hi[i], n), lines.amp[i], lines.offsets[i], view,
+        m, u = _line_in_probe(rot, trans, points[i], dirs[i])
+        bx, by = _sample_line(m, u, (s_lo[i], s_hi[i], n), amp[i], offsets[i], view,
                               xs[k:k + n], ys[k:k + n], amps[k:k + n])
         phase = mean_range_phase(xs[k:k + n], ys[k:k + n], amps[k:k + n], view.linear, view.apex_y_m, view.two_k)
         phases[k:k + n] = phase
-        if lines.metal[i] and view.linear:
-            tails[k:k + n, 0] = lines.reverb_count[i]
-            tails[k:k + n, 1] = lines.reverb_spacing[i]
-            tails[k:k + n, 2] = lines.reverb_ratio[i]
+        if metal[i] and view.linear:
+            tails[k:k + n, 0] = reverb_count[i]
+            tails[k:k + n, 1] = reverb_spacing[i]
+            tails[k:k + n, 2] = reverb_ratio[i]
         base = k
         k += n
-        if lines.metal[i] and not view.linear:  # reverberation: a comet tail of echoes along the beam, below it
-            for e in range(1, lines.reverb_count[i] + 1):
-                d = e * lines.reverb_spacing[i]
+        if metal[i] and not view.linear:  # reverberation: a comet tail of echoes along the beam, below it
+            for e in range(1, reverb_count[i] + 1):
+                d = e * reverb_spacing[i]
                 for j in range(n):
                     xs[k + j] = xs[base + j] + d * bx[j]
                     ys[k + j] = ys[base + j] + d * by[j]
-                    amps[k + j] = amps[base + j] * lines.reverb_ratio[i] ** e
+                    amps[k + j] = amps[base + j] * reverb_ratio[i] ** e
                     phases[k + j] = phase - view.two_k * d
                 k += n
     return xs, ys, amps, phases, tails
@@ -592,15 +604,16 @@ def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out):
 
 
 @nb.njit(inline="always")
-def _linear_pixel_e2(l_iq, r, c, maps, level_gain, speckle_gain, noise, noise_gain, refl_re, refl_im):
+def _linear_pixel_e2(l_iq, r, c, col0, frac_col, level_gain, speckle_gain, noise_re, noise_im, noise_gain, refl_re,
+                     refl_im):
     """``|echo|^2`` of output pixel (r, c) for :func:`form_bmode_linear`: ``l_iq`` its row of the
     grid (I, Q interleaved), ``level_gain`` the medium level x the row's echo gain, ``refl_*`` the
-    reflector echo there (with its echo gain)."""
-    q = 2 * maps.col0[c]
-    a = maps.frac_col[c]
+    reflector echo there (with its echo gain).  Flat arguments, as :func:`_pixel_echo`'s."""
+    q = 2 * col0[c]
+    a = frac_col[c]
     g = level_gain * speckle_gain[r, c]
-    x = ((np.float32(1.0) - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl_re + noise[0][r, c] * noise_gain
-    y = ((np.float32(1.0) - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl_im + noise[1][r, c] * noise_gain
+    x = ((np.float32(1.0) - a) * l_iq[q] + a * l_iq[q + 2]) * g + refl_re + noise_re[r, c] * noise_gain
+    y = ((np.float32(1.0) - a) * l_iq[q + 1] + a * l_iq[q + 3]) * g + refl_im + noise_im[r, c] * noise_gain
     return x * x + y * y
 
 
@@ -609,29 +622,33 @@ def form_bmode_linear(f_iq, maps, level, gains, noise, refl, refl_box, out):
     """:func:`form_bmode` for a linear array: the grid row and the gains depend on the pixel row
     only (``maps.row0, maps.frac_row, gains.echo, gains.noise``: (H,)), the grid column on the
     pixel column only (``maps.col0, maps.frac_col``: (W,)); each output row first interpolates its
-    two grid rows."""
-    out_img, out_e2, table, fov = out.img, out.e2, out.table, out.fov
+    two grid rows.  The tuples are unpacked before the parallel loop (read inside it, they made the
+    kernel 1.3x slower)."""
+    row0, col0, frac_row, frac_col = maps
+    speckle_gain, echo_gain, noise_gain = gains
+    noise_re, noise_im = noise
+    table, fov, out_img, out_e2 = out
     h, w = out_img.shape
     n_iq = f_iq.shape[1]
     bits = out_e2.view(np.uint32)
     level = np.float32(level)
     zero = np.float32(0.0)
-    speckle_gain = gains.speckle
     for r in nb.prange(h):
-        i = maps.row0[r]
-        b = maps.frac_row[r]
-        eg = gains.echo[r]
-        ng = gains.noise[r]
+        i = row0[r]
+        b = frac_row[r]
+        eg = echo_gain[r]
+        ng = noise_gain[r]
         l_iq = np.empty(n_iq, np.float32)  # the two grid rows interpolated to this pixel row
         for q in range(n_iq):
             l_iq[q] = (np.float32(1.0) - b) * f_iq[i, q] + b * f_iq[i + 1, q]
         for c in range(w):
-            out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, maps, level * eg, speckle_gain, noise, ng, zero, zero)
+            out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re, noise_im,
+                                            ng, zero, zero)
         if refl_box[0] <= r < refl_box[1]:  # recompute the pixels under reflector echoes with them added
             for c in range(refl_box[2], refl_box[3]):
                 if refl[r, 2 * c] != 0.0 or refl[r, 2 * c + 1] != 0.0:  # (the box is mostly empty)
-                    out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, maps, level * eg, speckle_gain, noise, ng,
-                                                    refl[r, 2 * c] * eg, refl[r, 2 * c + 1] * eg)
+                    out_e2[r, c] = _linear_pixel_e2(l_iq, r, c, col0, frac_col, level * eg, speckle_gain, noise_re,
+                                                    noise_im, ng, refl[r, 2 * c] * eg, refl[r, 2 * c + 1] * eg)
                     refl[r, 2 * c] = 0.0
                     refl[r, 2 * c + 1] = 0.0
         for c in range(w):
