@@ -159,15 +159,20 @@ class Renderer:
         ).reshape(-1, 8)
         self._allocate_buffers()
         self._sigma_ip = min(self.sigma_ax, probe.lateral_fwhm_m / FWHM_PER_SIGMA)  # line samples' in-plane scale
+        # the kernels' grouped arguments go as plain tuples of the named tuples' fields: numba
+        # dispatches a plain tuple 3x faster (a microsecond or two per call)
+        self._echo_view = tuple(EchoView(self.reflector_half_thickness, np.asarray(probe.extent_m, dtype=np.float64),
+                                         _REFLECTOR_MARGIN_M, self._sigma_ip, self.sigma_el,
+                                         probe.geometry == "linear", probe.apex_y_m, self.two_k))
         self._build_output_maps()
         self._build_row_gains()
         if probe.geometry == "linear":  # separable maps and gains: one value per pixel row or column
             self._form_args = (form_bmode_linear,
-                               PixelMaps(self._row0[:, 0].copy(), self._col0[0].copy(), self._frac_row[:, 0].copy(),
-                                         self._frac_col[0].copy()),
+                               tuple(PixelMaps(self._row0[:, 0].copy(), self._col0[0].copy(),
+                                               self._frac_row[:, 0].copy(), self._frac_col[0].copy())),
                                (self.echo_gain[:, 0].copy(), self.noise_gain[:, 0].copy()))
         else:
-            self._form_args = (form_bmode, PixelMaps(self._row0, self._col0, self._frac_row, self._frac_col),
+            self._form_args = (form_bmode, tuple(PixelMaps(self._row0, self._col0, self._frac_row, self._frac_col)),
                                (self.echo_gain, self.noise_gain))
         self._calibrate()
         self.reset_stage_times()
@@ -397,11 +402,11 @@ class Renderer:
         t0 = clock()
         boxes = self._boxes
         axes, lo, hi, corners = slab_cells(R, t, self.cell_m, boxes)
-        field = ScattererField(self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
-                               1.0 / (2.0 * self.sigma_el**2), self.regions)
-        grid = BeamGrid(0 if self.probe.geometry == "linear" else 1, self.grid_origin, 1.0 / self.grid_step,
-                        self.probe.apex_y_m, self.two_k, self._cross_uv)
-        splat_scatterers(*self._g, self._strip_rows, R, t, field, grid, SlabCells(boxes, axes, lo, hi, corners))
+        field = tuple(ScattererField(self.cell_m, np.int64(self.scene.medium.seed * 7919 + 17), self.half_thickness,
+                               1.0 / (2.0 * self.sigma_el**2), self.regions))
+        grid = tuple(BeamGrid(0 if self.probe.geometry == "linear" else 1, self.grid_origin, 1.0 / self.grid_step,
+                        self.probe.apex_y_m, self.two_k, self._cross_uv))
+        splat_scatterers(*self._g, self._strip_rows, R, t, field, grid, tuple(SlabCells(boxes, axes, lo, hi, corners)))
         t1 = clock()
         rows = self.grid_shape[0]
         psf_filter(self._g[0][:rows].view(np.float32), self._g[1][:rows], *self._psf_taps, self.energy_mean, normalise,
@@ -418,8 +423,9 @@ class Renderer:
         if calibrating:
             echo_gain = np.ones_like(echo_gain)
         img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
-        kernel(self._f[0].view(np.float32), maps, speckle_level, PixelGains(self._shadow, echo_gain, noise_gain),
-               (nz[0], nz[1]), self._refl, self._refl_box, BModeOutput(self._log_table, self._fov_u8, img, self._e2))
+        gains = tuple(PixelGains(self._shadow, echo_gain, noise_gain))
+        out = tuple(BModeOutput(self._log_table, self._fov_u8, img, self._e2))
+        kernel(self._f[0].view(np.float32), maps, speckle_level, gains, (nz[0], nz[1]), self._refl, self._refl_box, out)
         self._refl_box[:] = 0
         return img
 
@@ -491,13 +497,8 @@ class Renderer:
         are summed as an envelope (the beam's elevation wavefront is not modelled)."""
         xs, ys, amps, phases, tails = [], [], [], [], []
         if self.scene.reflectors:
-            p = self.probe
-            lines = self._line_params
             level = self.tissue_rms / (np.sqrt(2.0 * np.pi) * self.sigma_el)  # per metre of line
-            view = EchoView(self.reflector_half_thickness, np.asarray(p.extent_m, dtype=np.float64),
-                            _REFLECTOR_MARGIN_M, self._sigma_ip, self.sigma_el, p.geometry == "linear", p.apex_y_m,
-                            self.two_k)
-            got = line_echo_points(R, t, lines._replace(amp=level * lines.amp), view)
+            got = line_echo_points(R, t, tuple(self._line_params), level, self._echo_view)
             if len(got[0]):
                 for lst, arr in zip((xs, ys, amps, phases, tails), got):
                     lst.append(arr)
@@ -539,8 +540,8 @@ class Renderer:
         inv = self.grid_step / self.sigma_grid
         px_x, px_y = px[:, 0].copy(), px[:, 1].copy()
         add_point_echoes(self._refl, self.map_u, self.map_v, (inv[0], inv[1]),
-                         EchoPoints(px_x, px_y, pu, pv, amp.astype(np.float64), phase, half),
-                         EchoTails(tail_n, tail_px, tail_v, tail[:, 2].copy(), -self.two_k * tail[:, 1]), linear)
+                         tuple(EchoPoints(px_x, px_y, pu, pv, amp.astype(np.float64), phase, half)),
+                         tuple(EchoTails(tail_n, tail_px, tail_v, tail[:, 2].copy(), -self.two_k * tail[:, 1])), linear)
         echo_box(px_x, px_y, half, tail_n, tail_px, p.height_px, p.width_px, self._refl_box)
 
     def _plane_samples(self, plane, R, t):

@@ -57,68 +57,6 @@ class EchoTails(NamedTuple):
 _PSF_EXTENT_SIGMA2 = 18.0
 
 
-@nb.njit(inline="always")
-def _add_separable_echo(iq, map_u, map_v, inv_sigma, window, echo, tail, buffers):
-    """:func:`add_point_echoes` of one point and its tail on separable maps, over ``window = (r0,
-    r1, c0, c1)``: one row of exponentials ``fu`` across the columns, one column ``fv`` down the
-    rows summing the echo and its tail (``buffers = (fu, fv_re, fv_im, run)``, scratch).  ``echo =
-    (py, pu, pv, amp, phase, half_rows)``, ``tail = (n, px, v, ratio, phase)``: the point's entries
-    of :class:`EchoPoints` and :class:`EchoTails`."""
-    inv_su, inv_sv = inv_sigma
-    fu, fv_re, fv_im, run = buffers
-    r0, r1, c0, c1 = window
-    py, pu, pv, amp, phase, hw_r = echo
-    n_t, tail_px, tail_v, tail_ratio, tail_phase = tail
-    du = (map_u[r0, c0] - pu) * inv_su
-    _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
-    dv_step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
-    for r in range(r0, r1):
-        fv_re[r] = 0.0
-        fv_im[r] = 0.0
-    s_re = amp * np.cos(phase)
-    s_im = amp * np.sin(phase)
-    t_re = tail_ratio * np.cos(tail_phase)
-    t_im = tail_ratio * np.sin(tail_phase)
-    for j in range(n_t + 1):  # the echo, then its tail
-        yj = py + j * tail_px
-        rj0 = max(int(yj - hw_r), r0)
-        rj1 = min(int(yj + hw_r) + 1, r1)
-        if rj0 < rj1:
-            dv = (map_v[rj0, c0] - pv - j * tail_v) * inv_sv
-            _gaussian_run(run, rj0, rj1, dv, dv_step, 1.0)
-            for r in range(rj0, rj1):
-                fv_re[r] += s_re * run[r]
-                fv_im[r] += s_im * run[r]
-        s_re, s_im = s_re * t_re - s_im * t_im, s_re * t_im + s_im * t_re
-    for r in range(r0, r1):
-        g_re = fv_re[r]
-        g_im = fv_im[r]
-        for c in range(c0, c1):
-            iq[r, 2 * c] += g_re * fu[c]
-            iq[r, 2 * c + 1] += g_im * fu[c]
-
-
-@nb.njit(inline="always")
-def _add_echo(iq, map_u, map_v, inv_sigma, window, echo):
-    """:func:`add_point_echoes` of one point on maps that are not separable (a convex array), over
-    ``window = (r0, r1, c0, c1)``: the PSF evaluated at every pixel; ``echo = (pu, pv, amp,
-    phase)``, the point's entries of :class:`EchoPoints`."""
-    inv_su, inv_sv = inv_sigma
-    r0, r1, c0, c1 = window
-    pu, pv, amp, phase = echo
-    a_re = amp * np.cos(phase)
-    a_im = amp * np.sin(phase)
-    for r in range(r0, r1):
-        for c in range(c0, c1):
-            du = (map_u[r, c] - pu) * inv_su
-            dv = (map_v[r, c] - pv) * inv_sv
-            q = du * du + dv * dv
-            if q < _PSF_EXTENT_SIGMA2:
-                e = np.exp(-0.5 * q)
-                iq[r, 2 * c] += a_re * e
-                iq[r, 2 * c + 1] += a_im * e
-
-
 @nb.njit(cache=True)
 def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
     """Add point echoes ``points`` (:class:`EchoPoints`), imaged through the Gaussian PSF, to the
@@ -127,17 +65,22 @@ def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
     ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_sigma = (inv_su,
     inv_sv)``: 1 / PSF sigma in beam-grid samples.  ``separable``: the maps are separable (linear
     array: u depends on the column only, v on the row only), so the PSF factors into one row and
-    one column of exponentials per point (:func:`_add_separable_echo`); each point then also has
-    its comet tail ``tails`` (:class:`EchoTails`) down the beam (the rows): one lateral profile
-    for the whole tail.  (Not separable, :func:`_add_echo`: tails come as points, ``tails.n`` 0.)
-    The tuples are unpacked once, here (an array read out of a tuple in the loop over the points
-    costs a reference count each time), and the helpers inlined.
+    one column of exponentials per point; each point then also has its comet tail ``tails``
+    (:class:`EchoTails`) down the beam (the rows): one lateral profile for the whole tail.  (Not
+    separable: tails come as points, ``tails.n`` 0.)  The tuples may be plain (numba dispatches one
+    3x faster than a named tuple).  One loop over the points: split into a
+    helper per point (inlined, its arguments in tuples), it ran 10-20 % slower; the tuples are
+    unpacked once, here (an array read out of a tuple in the loop costs a reference count).
     """
     px, py, pu, pv, amp, phase, half_win_px = points
     tail_n, tail_px, tail_v, tail_ratio, tail_phase = tails
+    inv_su, inv_sv = inv_sigma
     h = iq.shape[0]
     w = iq.shape[1] // 2
-    buffers = (np.empty(w), np.empty(h), np.empty(h), np.empty(h))
+    fu = np.empty(w)
+    fv_re = np.empty(h)
+    fv_im = np.empty(h)
+    run = np.empty(h)
     for i in range(px.shape[0]):
         n_t = tail_n[i] if separable else 0
         hw_c = half_win_px[i, 0]
@@ -148,12 +91,45 @@ def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
         r1 = min(int(py[i] + n_t * tail_px[i] + hw_r) + 1, h)
         if c0 >= c1 or r0 >= r1:
             continue
+        a_re = amp[i] * np.cos(phase[i])
+        a_im = amp[i] * np.sin(phase[i])
         if separable:
-            _add_separable_echo(iq, map_u, map_v, inv_sigma, (r0, r1, c0, c1),
-                                (py[i], pu[i], pv[i], amp[i], phase[i], hw_r),
-                                (n_t, tail_px[i], tail_v[i], tail_ratio[i], tail_phase[i]), buffers)
+            du = (map_u[r0, c0] - pu[i]) * inv_su
+            _gaussian_run(fu, c0, c1, du, (map_u[r0, c0 + 1] - map_u[r0, c0]) * inv_su if c1 > c0 + 1 else 0.0, 1.0)
+            dv_step = (map_v[r0 + 1, c0] - map_v[r0, c0]) * inv_sv if r1 > r0 + 1 else 0.0
+            for r in range(r0, r1):
+                fv_re[r] = 0.0
+                fv_im[r] = 0.0
+            s_re, s_im = a_re, a_im
+            t_re = tail_ratio[i] * np.cos(tail_phase[i])
+            t_im = tail_ratio[i] * np.sin(tail_phase[i])
+            for j in range(n_t + 1):  # the echo, then its tail
+                yj = py[i] + j * tail_px[i]
+                rj0 = max(int(yj - hw_r), r0)
+                rj1 = min(int(yj + hw_r) + 1, r1)
+                if rj0 < rj1:
+                    dv = (map_v[rj0, c0] - pv[i] - j * tail_v[i]) * inv_sv
+                    _gaussian_run(run, rj0, rj1, dv, dv_step, 1.0)
+                    for r in range(rj0, rj1):
+                        fv_re[r] += s_re * run[r]
+                        fv_im[r] += s_im * run[r]
+                s_re, s_im = s_re * t_re - s_im * t_im, s_re * t_im + s_im * t_re
+            for r in range(r0, r1):
+                g_re = fv_re[r]
+                g_im = fv_im[r]
+                for c in range(c0, c1):
+                    iq[r, 2 * c] += g_re * fu[c]
+                    iq[r, 2 * c + 1] += g_im * fu[c]
         else:
-            _add_echo(iq, map_u, map_v, inv_sigma, (r0, r1, c0, c1), (pu[i], pv[i], amp[i], phase[i]))
+            for r in range(r0, r1):
+                for c in range(c0, c1):
+                    du = (map_u[r, c] - pu[i]) * inv_su
+                    dv = (map_v[r, c] - pv[i]) * inv_sv
+                    q = du * du + dv * dv
+                    if q < _PSF_EXTENT_SIGMA2:
+                        e = np.exp(-0.5 * q)
+                        iq[r, 2 * c] += a_re * e
+                        iq[r, 2 * c + 1] += a_im * e
     return iq
 
 
@@ -346,9 +322,10 @@ def _sample_line(m, u, run, amp, offset, view, xs, ys, amps):
 
 
 @nb.njit(cache=True)
-def line_echo_points(rot, trans, lines, view):
-    """Echo points of straight reflectors ``lines`` (:class:`ReflectorLines`) seen from
-    ``p_s = rot p_0 + trans``; ``view``: :class:`EchoView`.
+def line_echo_points(rot, trans, lines, amp_scale, view):
+    """Echo points of straight reflectors ``lines`` (:class:`ReflectorLines`, their amplitudes
+    times ``amp_scale``) seen from ``p_s = rot p_0 + trans``; ``view``: :class:`EchoView`.  Both
+    may be plain tuples of their fields (numba dispatches one 3x faster than a named tuple).
 
     Each line is sampled inside the slab ``|z_s| < half_thickness`` and the image ``extent`` plus
     ``margin`` (:func:`_line_span`), at steps whose images are <= 0.8 ``sigma_ip`` apart in the
@@ -362,6 +339,7 @@ def line_echo_points(rot, trans, lines, view):
     """
     # the tuple's arrays read out once (see add_point_echoes)
     points, dirs, lengths, amp, offsets, metal, reverb_count, reverb_spacing, reverb_ratio = lines
+    view = EchoView(*view)
     n_l = points.shape[0]
     s_lo = np.empty(n_l)
     s_hi = np.empty(n_l)
@@ -388,7 +366,7 @@ def line_echo_points(rot, trans, lines, view):
         if n == 0:
             continue
         m, u = _line_in_probe(rot, trans, points[i], dirs[i])
-        bx, by = _sample_line(m, u, (s_lo[i], s_hi[i], n), amp[i], offsets[i], view,
+        bx, by = _sample_line(m, u, (s_lo[i], s_hi[i], n), amp_scale * amp[i], offsets[i], view,
                               xs[k:k + n], ys[k:k + n], amps[k:k + n])
         phase = mean_range_phase(xs[k:k + n], ys[k:k + n], amps[k:k + n], view.linear, view.apex_y_m, view.two_k)
         phases[k:k + n] = phase
@@ -574,8 +552,8 @@ def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out):
     float32, I and Q interleaved; non-zero only inside ``refl_box`` = (r0, r1, c0, c1), reset to
     0 as read); ``out.e2 = |echo|^2`` and ``out.img`` its log compression (:class:`BModeOutput`),
     0 outside the field of view.  :func:`form_bmode_linear` is the same for a linear array, whose
-    maps and gains are separable.  The tuples are unpacked before the parallel loop (see
-    :func:`_pixel_echo`).
+    maps and gains are separable.  The tuples (plain or named) are unpacked before the parallel
+    loop (see :func:`_pixel_echo`).
     """
     row0, col0, frac_row, frac_col = maps
     speckle_gain, echo_gain, noise_gain = gains

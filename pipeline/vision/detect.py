@@ -284,9 +284,9 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
     order, nearest = _candidate_order(planes.dev[ys, xs], xs, ys, inner, max_candidates)
     ys, xs = ys[order], xs[order]
     per_db = 255.0 / config.dynamic_range_db
-    params = BlobParams(_RIVAL_REACH_WINDOWS * config.window_px, config.window_px, config.region_db * per_db,
+    params = tuple(BlobParams(_RIVAL_REACH_WINDOWS * config.window_px, config.window_px, config.region_db * per_db,
                         float(gx), float(gy), _AXIAL_STEP_DB * per_db, config.dynamic_range_db, _DIP_DB * per_db,
-                        config.metal_echoes)
+                        config.metal_echoes))  # plain: see refine_blob
     out: list[Detection] = []
     n_strongest = 0
     for i in range(len(xs)):
