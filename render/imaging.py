@@ -68,9 +68,9 @@ def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
     one column of exponentials per point; each point then also has its comet tail ``tails``
     (:class:`EchoTails`) down the beam (the rows): one lateral profile for the whole tail.  (Not
     separable: tails come as points, ``tails.n`` 0.)  The tuples may be plain (numba dispatches one
-    3x faster than a named tuple).  One loop over the points: split into a
-    helper per point (inlined, its arguments in tuples), it ran 10-20 % slower; the tuples are
-    unpacked once, here (an array read out of a tuple in the loop costs a reference count).
+    3x faster than a named tuple); they are unpacked once, here (an array read out of a tuple in
+    the loop over the points costs a reference count each time).  One loop: split into a helper
+    per point (inlined, its arguments in tuples) it ran up to a tenth slower.
     """
     px, py, pu, pv, amp, phase, half_win_px = points
     tail_n, tail_px, tail_v, tail_ratio, tail_phase = tails
@@ -601,7 +601,7 @@ def form_bmode_linear(f_iq, maps, level, gains, noise, refl, refl_box, out):
     only (``maps.row0, maps.frac_row, gains.echo, gains.noise``: (H,)), the grid column on the
     pixel column only (``maps.col0, maps.frac_col``: (W,)); each output row first interpolates its
     two grid rows.  The tuples are unpacked before the parallel loop (read inside it, they made the
-    kernel 1.3x slower)."""
+    kernel about 1.3x slower in an A/B run)."""
     row0, col0, frac_row, frac_col = maps
     speckle_gain, echo_gain, noise_gain = gains
     noise_re, noise_im = noise

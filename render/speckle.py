@@ -531,9 +531,8 @@ def splat_scatterers(g, energy, strip_rows, rot, trans, field, grid, slab):
     at a time), in batches: a vectorised generation pass, then the scattered writes; a splat onto
     the first row of the next strip goes to the strip's overflow row and is added after the
     parallel loop, so the result does not depend on thread scheduling.  Frames:
-    ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid``: :class:`BeamGrid`.  ``field,
-    grid, slab`` may be plain tuples of their fields (numba dispatches one 3x faster than a named
-    tuple).
+    ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid``: :class:`BeamGrid`; the three
+    tuples may be plain (numba dispatches one 3x faster than a named tuple).
     """
     field = ScattererField(*field)
     grid = BeamGrid(*grid)
