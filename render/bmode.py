@@ -133,9 +133,25 @@ def _gaussian_kernel(sigma_samples: float) -> np.ndarray:
 class Renderer:
     """Speckle-based B-mode renderer of a :class:`~usvs.render.scene.Scene` seen by a :class:`~usvs.render.probe.Probe`.
 
-    ``n_threads``: threads of the scatterer kernel (default: numba's thread count).
     The same ``(wMs, frame_index)`` always gives the same frame; ``frame_index`` only seeds the
     electronic noise, so that noise changes from frame to frame while the speckle does not.
+
+    Parameters
+    ----------
+    probe : Probe
+        The probe, scanner settings and image format.
+    scene : Scene
+        The phantom or instrument and the medium, in the world frame ``F_0`` (m).
+    n_threads : int, optional
+        Threads of the scatterer kernel (default: numba's thread count).
+
+    Example
+    -------
+    >>> import usvs
+    >>> setup = usvs.load_scene("strings")
+    >>> frame = usvs.Renderer(setup.probe, setup.scene).render(setup.start, 0)  # at ^0T_s, frame 0
+    >>> frame.image.shape, frame.image.dtype, [(round(t.x_px), round(t.y_px)) for t in frame.truth]
+    ((576, 720), dtype('uint8'), [(613, 175), (541, 543)])
     """
 
     def __init__(self, probe: Probe, scene: Scene, n_threads: int | None = None):
@@ -430,7 +446,12 @@ class Renderer:
         return img
 
     def render(self, wMs: pin.SE3, frame_index: int = 0, with_envelope: bool = False) -> Frame:
-        """Render the B-mode frame seen by the probe at pose ``wMs`` (probe frame F_s to world F_0)."""
+        """Render the B-mode frame seen by the probe at pose ``wMs`` (``^0T_s``: probe frame F_s in F_0).
+
+        Returns a :class:`Frame`: the 8-bit image (rows, cols), its ground truth (each string or
+        jaw crossing in px and m, visible or why not), the pose and the frame index; with
+        ``with_envelope`` also the linear envelope before log compression.
+        """
         sMw = wMs.inverse()
         R = np.ascontiguousarray(sMw.rotation)
         t = np.ascontiguousarray(sMw.translation)

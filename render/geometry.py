@@ -73,7 +73,28 @@ def rxyz_deg_from_rotation(rot: np.ndarray) -> np.ndarray:
 
 
 def pose_from_rxyz_deg(translation_m, angles_deg) -> pin.SE3:
-    """``SE3`` from a translation (m) and Rxyz angles (deg)."""
+    """A rigid pose from a translation and ViSP's Rxyz angles ``R = Rx(a) Ry(b) Rz(c)``.
+
+    Parameters
+    ----------
+    translation_m : array_like (3,)
+        The translation (m).
+    angles_deg : array_like (3,)
+        ``(a, b, c)`` (deg).
+
+    Returns
+    -------
+    pinocchio.SE3
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> M = usvs.pose_from_rxyz_deg([0.0, 0.0, 0.1], [0, 0, 90])
+    >>> np.round(M.rotation, 3) + 0.0, M.translation
+    (array([[ 0., -1.,  0.],
+           [ 1.,  0.,  0.],
+           [ 0.,  0.,  1.]]), array([0. , 0. , 0.1]))
+    """
     return pin.SE3(rotation_from_rxyz_deg(angles_deg), check_vector(translation_m, 3, "translation (m)"))
 
 

@@ -91,8 +91,38 @@ def take_fields(table: dict, allowed: set[str], where: str) -> dict:
 
 def load_scenario(name_or_path: str, medium: str | None = None, seed: int | None = None,
                   motion: str | None = None, geometry: str | None = None) -> Scenario:
-    """Load a built-in scenario by name or a TOML file; optional overrides of medium, seed, motion kind
-    and probe geometry (``linear`` / ``convex``)."""
+    """Load a render scene: a built-in one by name (``strings``, ``instrument``) or a TOML file.
+
+    Parameters
+    ----------
+    name_or_path : str
+        A built-in name or the path of a TOML file (README: scenario TOML fields).
+    medium : str, optional
+        ``water`` or ``tissue`` instead of the file's (with the operator's settings for it).
+    seed : int, optional
+        The scatterer field's and the noise's seed instead of the file's.
+    motion : str, optional
+        ``static``, ``path`` or ``periodic`` instead of the file's.
+    geometry : str, optional
+        ``linear`` or ``convex`` probe instead of the file's.
+
+    Returns
+    -------
+    Scenario
+        ``probe``, ``scene``, ``start`` (the pose ``^0T_s``) and ``motion``.
+
+    Raises
+    ------
+    ValueError
+        One line naming the file and the field that is wrong.
+
+    Example
+    -------
+    >>> import usvs
+    >>> setup = usvs.load_scene("strings", medium="tissue")
+    >>> setup.probe.width_px, setup.probe.height_px, [r.name for r in setup.scene.reflectors]
+    (720, 576, ['string1', 'string2'])
+    """
     return load_toml_scenario(name_or_path, SCENE_DIR, "scenario",
                               lambda cfg, path: _build(cfg, path, medium, seed, motion, geometry))
 

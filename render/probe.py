@@ -28,6 +28,19 @@ class Probe:
     The image frame F_s has its origin at ``center_px`` (default the image centre, Krupa & Chaumette
     2006 eq. 6); the transducer face is the top row of the image (linear) or an arc of radius
     ``convex_radius_m`` above it whose apex lies on the image's vertical centre line (convex).
+
+    Attributes
+    ----------
+    geometry : str
+        ``linear`` or ``convex``.
+    width_px, height_px : int
+        The image (columns, rows).
+    pixel_size_m : tuple of float
+        ``(S_x, S_y)`` (m per pixel).
+    center_px : tuple of float or None
+        The image point of F_s's origin (px; None: the image centre).
+    center_frequency_hz, f_number, elevation_fwhm_m, gain_db, ...
+        The scanner and beam: every field below, with its unit in its name.
     """
 
     geometry: str = "linear"  # "linear" or "convex"

@@ -45,8 +45,28 @@ __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", 
 class InstrumentStep:
     """One instrument-servo iteration, as the sinks (Rerun, plots, JSON) read it.
 
-    Features and errors in m and rad (``s1``: x_M1, x_M2, y_M1, y_M2; ``s2``: x_Mbar, delta,
-    y_Mbar, theta); the command ``u = (w_y, d_dot, w_x, w_z)`` (rad/s, m/s); poses in ``F_0``.
+    Attributes
+    ----------
+    k, t_s : int, float
+        Iteration and the frame's time since the start (s).
+    s, s_d, error : ndarray (4,)
+        Features, target and ``s - s_d`` (m, rad; ``s1``: x_M1, x_M2, y_M1, y_M2; ``s2``: x_Mbar,
+        delta, y_Mbar, theta), of the set ``features``.
+    M, M_true : ndarray (2, 3) or None
+        Measured and true crossings in ``F_P`` (m).
+    delta, rho, fulcrum_error_m : float
+        ``|M1 M2|`` (m), the gain adaptation's blend (eq. 16), ``|eps_T|`` (m).
+    u, u_T : ndarray (4,), (2,)
+        The command ``(w_y, d_dot, w_x, w_z)`` (rad/s, m/s) and the fulcrum correction (m/s).
+    stopped, lost : str or None, bool
+        Why the loop held still; whether this frame's tracked jaws could not be servoed on.
+    wMi, wMp : pinocchio.SE3
+        The instrument and the probe in ``F_0``.
+    s_px, true_px, target_px : ndarray (2, 2) or None
+        Tracked, true and target jaw echoes (px; image features).
+    states, frame, q, joints_w, target_s1, prediction
+        The jaws' states, the image, the robot's joint angles (rad) and joint origins in ``F_0``
+        (m), the target as ``s1``, the prediction the image was tracked with.
     """
 
     k: int

@@ -50,9 +50,33 @@ REACHED_PX = 5.0
 class StepRecord:
     """One probe-servo iteration, as the sinks (Rerun, plots, calibration, JSON) read it.
 
-    Pixels are (column, row); directions unit vectors; the screw ``[v; w]`` in ``F_s`` (m/s,
-    rad/s).  ``wMn`` is the end-effector pose the frame was measured at, ``wMn_next`` the pose the
-    command moved it to (``F_0``).
+    Attributes
+    ----------
+    k, t_s : int, float
+        Iteration and the frame's time since the start (s).
+    s_px, true_px, target_px : ndarray (n, 2)
+        Measured, true (NaN where unknown) and target crossings (px, column and row).
+    error_px : float
+        ``|s - s*|`` (px).
+    theta_u_deg, theta_u_true_deg : float
+        The orientation error to the reference as the controller sees it (estimated pose) and
+        truly (NaN where the true pose is unknown), deg.
+    v : ndarray (6,)
+        The probe screw ``[v; w]`` in ``F_s`` (m/s, rad/s).
+    u0_hat, u_s_hat : ndarray (n, 3)
+        The estimated line directions in ``F_0`` and ``F_s`` (unit; zero while held).
+    rank, secondary : int, bool
+        The rank of ``L_s`` used; whether the theta-u task was on.
+    states, stopped : list of str, str or None
+        The points' states; why the servo held still (None: it moved).
+    wMn, wMn_next, wMs, wMs_hat : pinocchio.SE3
+        The end-effector pose the frame was taken at and the one commanded, the true probe pose
+        (None on real data) and the estimated one (``F_0``).
+    line_counts : tuple of int
+        Points each line estimate has been fed after this step.
+    frame, detections, joints_w, prediction
+        The image (images mode), raw detections (px), the robot's joint origins in ``F_0`` (m),
+        the prediction the image was tracked with.
     """
 
     k: int

@@ -67,7 +67,18 @@ _DECIMATED_MEDIAN_PX = 15
 
 @dataclass(frozen=True)
 class DetectorConfig:
-    """Detector parameters (pixels and dB; ``dynamic_range_db`` is the scanner's log compression)."""
+    """Detector parameters (pixels and dB; ``dynamic_range_db`` is the scanner's log compression).
+
+    Attributes
+    ----------
+    grain_px : tuple of float or None
+        The speckle grain sigma (x, y) px; None: estimated from the image.
+    min_sigma, min_contrast_db : float
+        A whole-frame blob stands this many robust standard deviations and dB over its background
+        (``gate_*``: the lower thresholds inside the tracker's search windows).
+    metal_echoes : bool
+        Blobs are metal echoes with comet tails: cut at the first echo's leading edge.
+    """
 
     grain_px: tuple[float, float] | None = None  # speckle grain sigma (x, y); None = estimate
     background_px: int = 41
@@ -115,6 +126,26 @@ class Detection:
 def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
     """Speckle grain sigma (x, y) in pixels from the image's autocorrelation.
 
+    Parameters
+    ----------
+    image : ndarray (rows, cols) uint8
+        A B-mode frame with speckle.
+
+    Returns
+    -------
+    tuple of float
+        The grain's Gaussian sigma along x (columns) and y (rows), px.
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> setup = usvs.load_scene("strings")
+    >>> frame = usvs.Renderer(setup.probe, setup.scene).render(setup.start, 0)
+    >>> [round(float(g), 2) for g in usvs.estimate_grain_px(frame.image)]
+    [0.53, 0.53]
+
+    Notes
+    -----
     The image is high-passed (minus its 31 px box mean: organs, pools and shadows do not count)
     and clipped at 2.5 robust standard deviations (nor do bright echoes); only pixels whose local
     mean is mid-gray (speckle neither black nor saturated) enter, through a masked
@@ -157,11 +188,33 @@ def _grain_along(hp: np.ndarray, mask: np.ndarray, axis: int) -> float:
 
 def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
                  grain_px: tuple[float, float] | None = None, regions=None) -> list[Detection]:
-    """Detect bright blobs in an 8-bit B-mode ``image`` (rows, cols); strongest first.
+    """Detect bright blobs in an 8-bit B-mode image, with sub-pixel centroids; strongest first.
 
-    ``regions``: optional list of search windows ``(x0, y0, x1, y1)`` (px, inclusive-exclusive);
-    each is processed with a margin for the background statistics and only blobs centred inside
-    it are kept (the tracker's gates once its points are confirmed).
+    Parameters
+    ----------
+    image : ndarray (rows, cols) uint8
+        A B-mode frame (any scanner's).
+    config : DetectorConfig
+    grain_px : tuple of float, optional
+        The speckle grain sigma (x, y) px (:func:`estimate_grain_px`; default: estimated here).
+    regions : list of tuple, optional
+        Search windows ``(x0, y0, x1, y1)`` (px, inclusive-exclusive; :meth:`Tracker.search_regions`);
+        each is processed with a margin for the background statistics and only blobs centred
+        inside it are kept.
+
+    Returns
+    -------
+    list of Detection
+        ``x``, ``y`` (px, column and row), ``cov`` (2, 2) px^2, ``contrast_db``, ``area_px``, ...
+
+    Example
+    -------
+    >>> import usvs
+    >>> setup = usvs.load_scene("strings")
+    >>> frame = usvs.Renderer(setup.probe, setup.scene).render(setup.start, 0)
+    >>> blobs = usvs.detect_blobs(frame.image)
+    >>> sorted((round(b.x), round(b.y)) for b in blobs[:2])  # the two string echoes (px)
+    [(541, 543), (613, 176)]
     """
     img = np.asarray(image)
     if img.ndim != 2:

@@ -60,6 +60,29 @@ _SEARCH_SLACK_PX = 4.0
 
 @dataclass(frozen=True)
 class TrackerConfig:
+    """Tracker settings (px and frames; a frame is one call of :meth:`Tracker.update`).
+
+    Attributes
+    ----------
+    n_points : int
+        Points tracked (strings, jaws).
+    kalman : bool
+        Smooth with the constant-velocity Kalman filter (False: the associated raw detections).
+    accel_std_px, coast_accel_factor, coast_velocity_decay : float
+        Process noise (px / frame^2), its factor while a point is unseen, and the decay of an unseen
+        point's velocity per frame.
+    gate_chi2, contrast_drop_db, merge_px : float
+        The association gate (chi-square, 2 dof), how much fainter than its own a blob may be,
+        and below which predicted distance two points may share one blob (px).
+    confirm_hits, max_coast : int
+        Hits to confirm a new track; frames a point may coast before it is lost.
+    reacquire_px, init_search_px, init_speed_px, min_r_px2 : float
+        Re-acquisition radius, seed capture radius (px), a new track's speed prior (px / frame),
+        the measurement variance's floor (px^2).
+    motion_noise, motion_noise_px : float
+        The relative and absolute error of a commanded image motion (``update(motion_px=...)``).
+    """
+
     n_points: int = 2
     kalman: bool = True  # False: report the associated raw detections (no smoothing)
     accel_std_px: float = 1.0  # process noise: white acceleration, px / frame^2 (heart motion ~1)
@@ -129,11 +152,25 @@ class _Track:
 
 
 class Tracker:
-    """Track ``config.n_points`` points through a sequence of detection lists.
+    """Track ``config.n_points`` points through a sequence of detection lists (one Kalman filter each).
 
-    ``seeds``: optional (n_points, 2) initial positions (px, column/row), e.g. clicked or given on
-    the command line; without them the tracker initialises itself on the first frame where it
-    finds ``n_points`` detections.
+    Parameters
+    ----------
+    config : TrackerConfig
+    seeds : array_like (n_points, 2), optional
+        Initial positions (px, column and row), e.g. clicked or given on the command line; without
+        them the tracker initialises itself on the first frame where it finds ``n_points`` detections.
+
+    Example
+    -------
+    >>> import usvs
+    >>> setup = usvs.load_scene("strings")
+    >>> frame = usvs.Renderer(setup.probe, setup.scene).render(setup.start, 0)
+    >>> tracker = usvs.Tracker(usvs.TrackerConfig(n_points=2), seeds=[[613, 176], [541, 543]])
+    >>> grain = usvs.estimate_grain_px(frame.image)
+    >>> points = tracker.update(usvs.detect_blobs(frame.image, usvs.DetectorConfig(), grain, tracker.search_regions()))
+    >>> [(p.state, round(p.x), round(p.y)) for p in points]  # px
+    [('confirmed', 613, 176), ('confirmed', 541, 543)]
     """
 
     def __init__(self, config: TrackerConfig = TrackerConfig(), seeds=None):
