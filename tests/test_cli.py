@@ -250,3 +250,17 @@ def test_every_kernel_module_named_holds_cached_kernels():
         module = importlib.import_module(name)
         kernels = [v for v in vars(module).values() if isinstance(v, Dispatcher)]
         assert any(isinstance(k._cache, FunctionCache) for k in kernels), name
+
+
+def test_the_kernels_are_compiled_after_the_notice_before_the_work(monkeypatch):
+    """No progress bar's first tick holds the compilation: the notice compiles them right away."""
+    from usvs.pipeline.cli import common
+
+    events = []
+    monkeypatch.setattr(common, "kernels_cached", lambda parts: False)
+    assert common.announce_kernel_compilation(("render", "vision"), notify=events.append,
+                                              warm=lambda parts: events.append(("warm", tuple(parts))))
+    assert events == [common.COMPILING_MESSAGE, ("warm", ("render", "vision"))]
+    monkeypatch.setattr(common, "kernels_cached", lambda parts: True)
+    assert not common.announce_kernel_compilation(("render",), notify=events.append, warm=pytest.fail)
+    common.warm_kernels(("render", "vision"))  # runs: a small render and detection

@@ -105,3 +105,19 @@ def test_no_relative_import_leaves_its_package():
             for node in ast.walk(ast.parse(f.read_text(), str(f))):
                 if isinstance(node, ast.ImportFrom) and node.level > 1:
                     pytest.fail(f"{f.relative_to(REPO)}: relative import of level {node.level}")
+
+
+#: a function fits on a screen
+MAX_FUNCTION_LINES = 80
+
+
+def test_functions_fit_on_a_screen():
+    long = []
+    for folder in ("usvs", "render", "control", "pipeline"):
+        for f in (REPO / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(f.read_text(), str(f))):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = node.end_lineno - node.lineno + 1
+                    if n > MAX_FUNCTION_LINES:
+                        long.append(f"{f.relative_to(REPO)}:{node.lineno} {node.name} ({n} lines)")
+    assert not long, long

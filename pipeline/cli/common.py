@@ -12,7 +12,7 @@ from usvs.pipeline.io.jsonout import json_text
 
 __all__ = ["progress", "whole_number_at_least", "positive_int", "nonnegative_int", "positive_float",
            "add_output_options", "print_result", "warn", "show_help", "KERNEL_MODULES", "COMPILING_MESSAGE",
-           "kernels_cached", "announce_kernel_compilation"]
+           "kernels_cached", "announce_kernel_compilation", "warm_kernels"]
 
 
 def progress(total: int, desc: str, enabled: bool, unit: str = "frame"):
@@ -110,17 +110,34 @@ def _module_cached(module) -> bool:
         return True
 
 
-def announce_kernel_compilation(parts, notify=None) -> bool:
+def announce_kernel_compilation(parts, notify=None, warm=None) -> bool:
     """Before a long command starts its work: when the kernels of ``parts`` are not cached yet, say
-    on stderr (or through ``notify(message)``) that their first call compiles them.
+    on stderr (or through ``notify(message)``) that they are compiled, and compile them then, by
+    one small render and detection (``warm``: what does it, default :func:`warm_kernels`), so that
+    no progress bar shows the compilation as its first tick.
 
-    Returns whether the notice was given.  The compilation itself happens on the kernels' first
-    call; numba then caches it for the next runs.
+    Returns whether the notice was given.  numba caches the kernels for the next runs.
     """
     if not parts or kernels_cached(parts):
         return False
     (notify or _print_to_stderr)(COMPILING_MESSAGE)
+    (warm or warm_kernels)(parts)
     return True
+
+
+def warm_kernels(parts) -> None:
+    """Compile the kernels of ``parts`` by calling them once: render the built-in string scene's
+    first frame (``render``) and detect its blobs, whole frame and in a window (``vision``)."""
+    from usvs.render import Renderer, load_scenario
+
+    setup = load_scenario("strings")
+    frame = Renderer(setup.probe, setup.scene).render(setup.start, 0)
+    if "vision" in parts:
+        from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs
+
+        for config in (DetectorConfig(), DetectorConfig(metal_echoes=True)):
+            detect_blobs(frame.image, config)
+            detect_blobs(frame.image, config, regions=[(500, 430, 580, 650)])
 
 
 def _print_to_stderr(message: str):
