@@ -178,7 +178,26 @@ def features(M: np.ndarray, feature_set: str) -> np.ndarray:
 
 
 def feature_error(s: np.ndarray, s_d: np.ndarray, feature_set: str) -> np.ndarray:
-    """``s - s_d`` with the angle of ``s2`` wrapped to (-pi, pi]."""
+    """The feature error ``s - s_d`` (Vitrani et al. eq. 9's), the angle of ``s2`` wrapped to [-pi, pi).
+
+    Parameters
+    ----------
+    s, s_d : array_like (4,)
+        Features and target of the set ``feature_set`` (:func:`features`; m, rad).
+    feature_set : str
+        ``s1`` or ``s2``.
+
+    Returns
+    -------
+    ndarray (4,)
+
+    Example
+    -------
+    >>> import numpy as np, usvs
+    >>> e = usvs.instrument_feature_error([0.0, 0.005, 0.0, 0.1], [0.0, 0.005, 0.0, np.pi], "s2")
+    >>> round(float(e[3]), 4)  # the short way round
+    -3.0416
+    """
     e = np.asarray(s, dtype=np.float64) - np.asarray(s_d, dtype=np.float64)
     if feature_set == "s2":
         e[3] = (e[3] + np.pi) % (2 * np.pi) - np.pi

@@ -16,8 +16,7 @@ wMi, pose = servo.instrument_pose()  # the instrument in F_0 and in the probe fr
 M, _ = usvs.instrument_crossings(pose)  # (2, 3) jaw/plane crossings in F_P (m)
 s = usvs.instrument_features(M, "s2")  # (x_Mbar, delta, y_Mbar, theta)
 s_d = sc.target(0)["s2"]
-error = s - s_d
-error[3] = np.arctan2(np.sin(error[3]), np.cos(error[3]))  # theta wraps
+error = usvs.instrument_feature_error(s, s_d, "s2")  # s - s_d, theta the short way round
 u = usvs.instrument_control_law("s2", error, s[3], s[1], pose.d, pose.phi, sc.gain)
 print(f"delta {s[1] * 1e3:.2f} mm, theta {np.degrees(s[3]):.1f} deg -> target {np.degrees(s_d[3]):.1f} deg")
 print("law (eq. 9): u = " + ", ".join(f"{n} {v:+.4f}" for n, v in zip(("w_y", "d_dot", "w_x", "w_z"), u)))

@@ -11,7 +11,7 @@ The objects a script needs, from the three layers:
 - the brain (``usvs.control``): :func:`point_interaction`, :func:`stacked_interaction` (Krupa &
   Chaumette eqs. 15, 17), :func:`redundancy_law` (eqs. 19-24), :func:`theta_u`, :class:`LineRLS`
   (eqs. 25-33); :class:`InstrumentPose`, :func:`instrument_crossings`, :func:`instrument_features`,
-  :func:`instrument_control_law` (Vitrani et al. eqs. 1-2, 9);
+  :func:`instrument_feature_error`, :func:`instrument_control_law` (Vitrani et al. eqs. 1-2, 9);
 - the loops (``usvs.pipeline.servo``): :class:`ProbeServo` and :class:`InstrumentServo` take one
   :class:`Measurement` per image and return a step record (:class:`StepRecord`,
   :class:`InstrumentStep`: the seam for a lab's own scanner and tracker); :class:`ProbeLoop`, :class:`InstrumentLoop`, :func:`run_probe_servo` and
@@ -58,6 +58,7 @@ _API = {
     "InstrumentPose": ("usvs.control.instrument", "InstrumentPose"),
     "instrument_crossings": ("usvs.control.instrument", "crossings"),
     "instrument_features": ("usvs.control.instrument", "features"),
+    "instrument_feature_error": ("usvs.control.instrument", "feature_error"),
     "instrument_control_law": ("usvs.control.instrument", "control_law"),
     "Measurement": ("usvs.pipeline.servo.loop", "Measurement"),
     "StepRecord": ("usvs.pipeline.servo.probe", "StepRecord"),
@@ -100,6 +101,7 @@ if TYPE_CHECKING:  # the same names for type checkers and IDEs
     from usvs.control.instrument import InstrumentPose
     from usvs.control.instrument import control_law as instrument_control_law
     from usvs.control.instrument import crossings as instrument_crossings
+    from usvs.control.instrument import feature_error as instrument_feature_error
     from usvs.control.instrument import features as instrument_features
     from usvs.pipeline.servo.instrument import (InstrumentLoop, InstrumentServo, load_instrument_scenario,
                                                 run_instrument_servo)

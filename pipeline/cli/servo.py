@@ -97,8 +97,8 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots,
     recorder = (Recorder(rrd, spawn=spawn, connect=connect, **RECORDING_OPTIONS)
                 if (rrd or spawn or connect) else None)
     if recorder:
-        rs = sc.render_scenario()
-        recorder.log_scene(rs.probe, rs.scene)
+        rs = sc.render_scenario()  # the probe as the world renders it: the scenario's true pixel size
+        recorder.log_scene(dataclasses.replace(rs.probe, pixel_size_m=tuple(sc.pixel_true_m)), rs.scene)
     announce_kernel_compilation(IMAGE_PARTS if features == "images" else ())
     try:
         with progress(int(steps or sc.steps), f"servo {sc.name}", show_progress) as bar:

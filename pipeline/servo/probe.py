@@ -332,6 +332,7 @@ class ProbeLoop:
                         true_pose=wMs)
         return servo.step(m, commanded)
 
+    @property
     def pair_fits(self) -> dict:
         """Frames the pair near the join was fitted (images): tried, taken."""
         return self.sensor.pair_fits if isinstance(self.sensor, ImageSensor) else {"tried": 0, "taken": 0}
@@ -382,7 +383,7 @@ def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int
     true_dirs = np.array([ln.direction for ln in loop.world.lines])
     return summarize_probe_run(recs, sc, features, robot if loop.servo.robot else "none",
                                loop.world.scene.medium.seed if features == "images" else None, true_dirs,
-                               loop.pair_fits(), busy), recs
+                               loop.pair_fits, busy), recs
 
 
 def summarize_probe_run(recs: list, sc: ProbeServoScenario, features: str, robot: str, render_seed, true_dirs,
