@@ -98,3 +98,11 @@ def test_instrument_holds_for_a_frame_or_for_good():
         M, _ = usvs.instrument_crossings(servo.instrument_pose()[1])
         after = servo.step(usvs.Measurement(1, None, (), points_m=M))
         assert (after.stopped is not None) == held_after and bool(np.any(after.u)) != held_after
+
+
+def test_the_package_docstring_example_runs():
+    tests = doctest.DocTestFinder(recurse=False).find(usvs, "usvs", globs={})
+    runner = doctest.DocTestRunner(optionflags=doctest.NORMALIZE_WHITESPACE)
+    for t in tests:
+        runner.run(t)
+    assert runner.tries > 0 and runner.failures == 0
