@@ -34,8 +34,8 @@ from usvs.control.instrument import (InstrumentPose, control_law, feature_error,
 from usvs.pipeline.servo.instrument_scenario import (INSTRUMENT_SCENARIO_DIR, InstrumentScenario,
                                                      load_instrument_scenario, targets_from)
 from usvs.pipeline.servo.instrument_sensing import IdealJawSensor, InstrumentWorld, JawImageSensor
-from usvs.pipeline.servo.loop import (COAST_FRAMES, Measurement, Prediction, count_id_switches, hold_reason,
-                                      robot_hold, robot_points_w, run_loop)
+from usvs.pipeline.servo.loop import (COAST_FRAMES, ClosedLoop, Measurement, Prediction, count_id_switches,
+                                      hold_reason, robot_hold, robot_points_w)
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "InstrumentStep", "InstrumentLoop",
            "run_instrument_servo", "summarize_instrument_run", "INSTRUMENT_SCENARIO_DIR"]
@@ -245,7 +245,7 @@ class InstrumentServo:
         return tgt_m / np.asarray(pixel) + np.asarray(center)
 
 
-class InstrumentLoop:
+class InstrumentLoop(ClosedLoop):
     """The instrument loop closed in simulation: world (probe motion, frame) -> sensor -> servo.
 
     Parameters
@@ -274,33 +274,25 @@ class InstrumentLoop:
         geometry = (self.world.probe.center_px, self.world.probe.pixel_size_m) if source == "images" else None
         self.servo = InstrumentServo(sc, features_set, gain_adaptation, fulcrum, image_geometry=geometry)
         self.sensor = JawImageSensor(self.world.in_plane) if source == "images" else IdealJawSensor()
-        self._first = None
-        if source == "images":  # the first frame: the tracker is seeded and the image targets anchored on it
-            self._first = self._measure_image(0)
-            if self._first.hold is None:
-                self.servo.anchor_targets(self._first.points_m)
+        first = self.start()  # the first frame: the tracker is seeded and the image targets anchored on it
+        if source == "images":
+            if first.hold is None:
+                self.servo.anchor_targets(first.points_m)
             self.world.render_s = 0.0  # the rendering time of the steps only, as their busy time
-    def _measure_image(self, k: int) -> Measurement:
-        """Render frame ``k`` where the robot holds the instrument and measure the jaws in it."""
+
+    def measure(self, k: int) -> Measurement:
+        """Frame ``k``: the probe pose, the instrument where the robot holds it, the jaws measured
+        (exact crossings, or rendered and tracked)."""
         servo = self.servo
         wMp = self.world.probe_pose(k)
         wMi, pose = servo.instrument_pose(wMp)
+        if self.source == "ideal":
+            return self.sensor.measure(k, pose, wMp)
         frame, truth = self.world.render(k, wMp, wMi, pose.d)
         if not self.sensor.seeded:
             self.sensor.seed(frame.image, truth)  # the user's click on each jaw, once both are seen
         m = self.sensor.measure(k, frame.image, servo.prediction())
         return replace(m, frame=frame, true_px=truth, true_points_m=self.world.in_plane(truth), probe_pose=wMp)
-
-    def step(self) -> InstrumentStep:
-        """One iteration: this frame's probe pose, the measurement of the jaws, the servo's step."""
-        servo = self.servo
-        k = servo.k
-        if self.source == "ideal":
-            wMp = self.world.probe_pose(k)
-            return servo.step(self.sensor.measure(k, servo.instrument_pose(wMp)[1], wMp))
-        m = self._first if self._first is not None else self._measure_image(k)
-        self._first = None
-        return servo.step(m)
 
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
@@ -333,8 +325,7 @@ def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptat
     (True, False)
     """
     loop = InstrumentLoop(sc, features_set, gain_adaptation, fulcrum, source)
-    recs, busy = run_loop(loop.step, int(steps or sc.steps), recorder.log_instrument_step if recorder else None,
-                          progress)
+    recs, busy = loop.run(int(steps or sc.steps), recorder.log_instrument_step if recorder else None, progress)
     seed = loop.world.medium.seed if loop.source == "images" else None
     return summarize_instrument_run(recs, loop.servo.sc, loop.source, seed, busy, loop.world.render_s), recs
 

@@ -1,8 +1,10 @@
-"""What both servo loops share: when to hold still, how long a point may coast, identity scoring.
+"""What both servo loops share: the measurement, the hold rules, identity scoring, the skeleton.
 
 A loop iteration is measure -> features -> law -> robot -> record (:mod:`usvs.pipeline.servo.probe`,
-:mod:`usvs.pipeline.servo.instrument`); the rules here decide, from the tracker's states, whether
-the measurement may be servoed on, and score a finished run's identities against the truth.
+:mod:`usvs.pipeline.servo.instrument`): a :class:`Measurement` goes into a servo's ``step``, which
+returns the record the sinks read.  The rules here decide, from the tracker's states, whether the
+measurement may be servoed on; :func:`count_id_switches` scores a finished run's identities
+against the truth; :class:`ClosedLoop` is the simulated loops' skeleton and :func:`run_loop` runs it.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import numpy as np
 from usvs.pipeline.vision.tracker import STATES as TRACKER_STATES
 
 __all__ = ["COAST_FRAMES", "SERVO_STATES", "POINT_STATES", "robot_hold", "robot_points_w", "hold_reason", "count_id_switches", "ID_SWITCH_MARGIN_PX",
-           "ID_UNDEFINED_BELOW_PX", "Prediction", "Measurement", "run_loop"]
+           "ID_UNDEFINED_BELOW_PX", "Prediction", "Measurement", "run_loop", "ClosedLoop"]
 
 #: consecutive frames a point may coast (prediction only) before the loop holds still
 COAST_FRAMES = 3
@@ -226,3 +228,34 @@ def run_loop(iterate, n_steps: int, on_step=None, progress=None, keep=None) -> t
         if progress is not None:
             progress.update(1)
     return records, busy
+
+
+class ClosedLoop:
+    """The skeleton both simulated loops share: measure -> features -> law -> robot -> record.
+
+    A subclass sets ``self.servo`` (a controller with ``k`` and ``step(measurement, ...)``) and
+    gives :meth:`measure`; its constructor measures the first frame (:meth:`start`: where the
+    tracker is seeded and image targets are clicked), which the first :meth:`step` uses.
+    """
+
+    servo = None
+    _next: Measurement | None = None
+
+    def measure(self, k: int) -> Measurement:
+        """Frame ``k``'s measurement: the world's image at the robot's pose now, as the sensor sees it."""
+        raise NotImplementedError
+
+    def start(self, first: Measurement | None = None) -> Measurement:
+        """Measure the first frame now (or take ``first``); the first step uses it."""
+        self._next = first if first is not None else self.measure(self.servo.k)
+        return self._next
+
+    def step(self, **servo_options):
+        """One iteration: this frame's measurement into the servo's step; returns its record."""
+        m = self._next if self._next is not None else self.measure(self.servo.k)
+        self._next = None
+        return self.servo.step(m, **servo_options)
+
+    def run(self, n_steps: int, on_step=None, progress=None, keep=None) -> tuple[list, float]:
+        """:func:`run_loop` on :meth:`step`: (records, busy seconds)."""
+        return run_loop(self.step, n_steps, on_step, progress, keep)

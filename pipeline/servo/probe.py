@@ -29,8 +29,8 @@ import pinocchio as pin
 
 from usvs.control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, redundancy_law,
                           stacked_interaction, theta_u)
-from usvs.pipeline.servo.loop import (COAST_FRAMES, Measurement, Prediction, count_id_switches, hold_reason,
-                                      robot_hold, robot_points_w, run_loop)
+from usvs.pipeline.servo.loop import (COAST_FRAMES, ClosedLoop, Measurement, Prediction, count_id_switches,
+                                      hold_reason, robot_hold, robot_points_w)
 from usvs.pipeline.servo.probe_scenario import SCENARIO_DIR, ProbeServoScenario, load_probe_scenario
 from usvs.pipeline.servo.probe_sensing import MODEL_AFTER, IdealSensor, ImageSensor, LineModel, ProbeWorld
 
@@ -281,7 +281,7 @@ class ProbeServo:
         return stopped or robot_hold(rs.stopped)
 
 
-class ProbeLoop:
+class ProbeLoop(ClosedLoop):
     """The probe loop closed in simulation: world (true pose, frame) -> sensor -> servo.
 
     Parameters
@@ -312,25 +312,28 @@ class ProbeLoop:
         self.world = ProbeWorld(sc, images=features == "images")
         self.servo = ProbeServo(sc, self.world.probe, len(self.world.lines), robot, soft_start=features == "images")
         wMs = self.world.true_pose(self.servo.wMn)
-        self._first = self.world.acquire(wMs, 0)  # the first frame: the tracker is seeded on it
+        frame, truth = self.world.acquire(wMs, 0)  # the first frame: the tracker is seeded on it
         if features == "images":
-            frame, truth = self._first
             self.sensor = ImageSensor(frame.image, truth, use_model=merge_model)  # the user's click on each crossing
         else:
             self.sensor = IdealSensor(self.world.probe, sc.feature_noise_px, sc.noise_seed)
+        self.start(self._measured(0, wMs, frame, truth))
+
+    def measure(self, k: int) -> Measurement:
+        """Frame ``k`` at the true pose (``^0T_n`` of the robot now, the true calibration), measured."""
+        wMs = self.world.true_pose(self.servo.wMn)
+        return self._measured(k, wMs, *self.world.acquire(wMs, k))
+
+    def _measured(self, k: int, wMs: pin.SE3, frame, truth: np.ndarray) -> Measurement:
+        """The sensor's measurement of an acquired frame, with the simulator's truth."""
+        prediction = self.servo.prediction()
+        if frame is None:
+            return replace(self.sensor.measure(k, truth, prediction), true_pose=wMs)
+        return replace(self.sensor.measure(k, frame.image, prediction), frame=frame, true_px=truth, true_pose=wMs)
 
     def step(self, commanded: np.ndarray | None = None) -> StepRecord:
-        """One iteration: the frame at the true pose, its measurement, the servo's step."""
-        servo = self.servo
-        wMs = self.world.true_pose(servo.wMn)
-        frame, truth = self._first if self._first is not None else self.world.acquire(wMs, servo.k)
-        self._first = None
-        if frame is None:
-            m = replace(self.sensor.measure(servo.k, truth, servo.prediction()), true_pose=wMs)
-        else:
-            m = replace(self.sensor.measure(servo.k, frame.image, servo.prediction()), frame=frame, true_px=truth,
-                        true_pose=wMs)
-        return servo.step(m, commanded)
+        """One iteration (see :meth:`ProbeServo.step` for ``commanded``)."""
+        return super().step(commanded=commanded)
 
     @property
     def pair_fits(self) -> dict:
@@ -378,8 +381,7 @@ def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int
             rec.frame = None
         return rec
 
-    recs, busy = run_loop(loop.step, int(steps or sc.steps), recorder.log_probe_step if recorder else None,
-                          progress, drop_frame)
+    recs, busy = loop.run(int(steps or sc.steps), recorder.log_probe_step if recorder else None, progress, drop_frame)
     true_dirs = np.array([ln.direction for ln in loop.world.lines])
     return summarize_probe_run(recs, sc, features, robot if loop.servo.robot else "none",
                                loop.world.scene.medium.seed if features == "images" else None, true_dirs,
