@@ -5,6 +5,7 @@ its robot's pose; the servo's input is one ``usvs.Measurement`` per image.
 
     python examples/probe_loop.py [STEPS]
 """
+import dataclasses
 import sys
 
 import numpy as np
@@ -14,8 +15,9 @@ import usvs
 steps = int(sys.argv[1]) if len(sys.argv) > 1 else 400
 sc = usvs.load_probe_scenario("paper-1")  # start pose, calibration, targets, gain, period
 setup = usvs.load_scene(sc.render)
-renderer = usvs.Renderer(setup.probe, setup.scene)
-servo = usvs.ProbeServo(sc, setup.probe, n_lines=2, soft_start=True)  # the gain ramps up: lines settle first
+probe = dataclasses.replace(setup.probe, pixel_size_m=sc.pixel_true_m)  # the world's true pixel size
+renderer = usvs.Renderer(probe, setup.scene)
+servo = usvs.ProbeServo(sc, probe, n_lines=2, soft_start=True)  # the gain ramps up: lines settle first
 # two targets apart (px), so that the echoes stay apart (the paper joins them: usvs.ProbeLoop
 # tracks the pair through the join)
 servo.set_task(target_px=[[330.0, 288.0], [390.0, 288.0]])
