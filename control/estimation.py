@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LineRLS"]
+__all__ = ["LineRLS", "direction_from_theta"]
 
 
 class LineRLS:
@@ -67,5 +67,10 @@ class LineRLS:
 
     def direction_f(self) -> np.ndarray:
         """``^fu = (a, b, 1) / |(a, b, 1)|`` (eq. 32)."""
-        u = np.array([self.theta[0], self.theta[1], 1.0])
-        return u / np.linalg.norm(u)
+        return direction_from_theta(self.theta)
+
+
+def direction_from_theta(theta) -> np.ndarray:
+    """The unit direction ``^fu = (a, b, 1) / |(a, b, 1)|`` of line parameters ``(a, b, c, d)`` (eq. 32)."""
+    u = np.array([theta[0], theta[1], 1.0])
+    return u / np.linalg.norm(u)

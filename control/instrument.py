@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["rotation_zxy", "zxy_angles", "InstrumentPose", "crossings", "features", "jacobian",
+__all__ = ["rotation_zxy", "zxy_angles", "InstrumentPose", "crossings", "features", "image_angle", "jacobian",
            "jacobian_simplified", "rotation_R", "control_law", "p1_property", "gain_adaptation",
            "fulcrum_error", "trocar_twist", "p1_grid", "FEATURE_SETS"]
 
@@ -263,7 +263,8 @@ def jacobian_simplified(feature_set: str, delta: float, d: float, phi: float) ->
     raise ValueError(f"feature set: must be s1 or s2, got {feature_set!r}")
 
 
-def _theta_img(M) -> float:
+def image_angle(M) -> float:
+    """The image angle of ``M1 M2`` from ``i_P`` (rad), eq. (2)'s ``theta``."""
     v = np.asarray(M)[1, :2] - np.asarray(M)[0, :2]
     return float(np.arctan2(v[1], v[0]))
 
@@ -318,7 +319,7 @@ def p1_property(pose: InstrumentPose, feature_set: str) -> dict:
     M, _ = crossings(pose)
     delta = float(np.hypot(*(M[1, :2] - M[0, :2])))
     J = jacobian(pose, feature_set)
-    J_hat = rotation_R(feature_set, _theta_img(M)) @ jacobian_simplified(feature_set, delta, pose.d, pose.phi)
+    J_hat = rotation_R(feature_set, image_angle(M)) @ jacobian_simplified(feature_set, delta, pose.d, pose.phi)
     A = J @ np.linalg.inv(J_hat)
     ev = np.linalg.eigvals(A)
     det = float(np.linalg.det(A))

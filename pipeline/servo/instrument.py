@@ -30,7 +30,7 @@ import pinocchio as pin
 
 from usvs.control import Robot
 from usvs.control.instrument import (InstrumentPose, control_law, feature_error, features, fulcrum_error,
-                                     gain_adaptation, jacobian_simplified, rotation_R, trocar_twist)
+                                     gain_adaptation, image_angle, jacobian_simplified, rotation_R, trocar_twist)
 from usvs.pipeline.servo.instrument_scenario import (INSTRUMENT_SCENARIO_DIR, InstrumentScenario,
                                                      load_instrument_scenario, targets_from)
 from usvs.pipeline.servo.instrument_sensing import IdealJawSensor, InstrumentWorld, JawImageSensor
@@ -216,7 +216,7 @@ class InstrumentServo:
         """The law (eq. 9, gain adaptation eqs. 13-16), the fulcrum correction (eq. 19) and the
         robot's step on the twist at T (eqs. 17-18): (u, u_T, rho, reason to hold or None)."""
         sc = self.sc
-        theta_img = float(np.arctan2(*(M[1, :2] - M[0, :2])[::-1]))
+        theta_img = image_angle(M)
         u = control_law(sc.features, err, theta_img, delta, pose.d, sc.phi, sc.gain)
         rho = 1.0
         if sc.gain_adaptation and sc.features == "s2":
@@ -232,8 +232,7 @@ class InstrumentServo:
         ``R_1 J_1(pi,0) u dt`` (eqs. 7, 9); None without image geometry or crossings."""
         if self.image_geometry is None or M is None or not delta > 0:
             return None
-        th = float(np.arctan2(*(M[1, :2] - M[0, :2])[::-1]))
-        ds = rotation_R("s1", th) @ jacobian_simplified("s1", delta, depth_m, self.sc.phi) @ u * self.sc.period_s
+        ds = rotation_R("s1", image_angle(M)) @ jacobian_simplified("s1", delta, depth_m, self.sc.phi) @ u * self.sc.period_s
         return np.array([[ds[0], ds[2]], [ds[1], ds[3]]]) / np.asarray(self.image_geometry[1])
 
     def _target_px(self, target_s1: np.ndarray):

@@ -215,8 +215,9 @@ class ProbeServo:
         v, rank, secondary = np.zeros(6), 0, False
         motion = None
         if stopped is None:
-            u0_hat, u_s_hat = self._estimate_lines(s_px, states, wMs_hat)
-            v, rank, secondary, motion, stopped = self._command(s_px, u_s_hat, wMs_hat, commanded)
+            p_m = metric_from_pixel(s_px, self.probe.center_px, sc.pixel_assumed_m)  # eq. (6), assumed S_x, S_y
+            u0_hat, u_s_hat = self._estimate_lines(p_m, states, wMs_hat)
+            v, rank, secondary, motion, stopped = self._command(s_px, p_m, u_s_hat, wMs_hat, commanded)
         self._motion_px = motion if stopped is None else np.zeros((self.n, 2))
         wMn = self.wMn
         stopped = self._move(ee_screw_from_probe_screw(v, sc.nMs_assumed), stopped)
@@ -231,10 +232,9 @@ class ProbeServo:
                           joints, sc.target_px.copy(), k * sc.period_s, wMn, self.wMn,
                           tuple(r.n for r in self.rls), m.prediction, wMs_hat)
 
-    def _estimate_lines(self, s_px, states, wMs_hat: pin.SE3):
-        """Feed each measured point to its line's RLS (eqs. 25-31); the estimated directions in
-        ``F_0`` and ``F_s`` (eqs. 32-33), (n, 3) each."""
-        p_m = metric_from_pixel(s_px, self.probe.center_px, self.sc.pixel_assumed_m)
+    def _estimate_lines(self, p_m, states, wMs_hat: pin.SE3):
+        """Feed each measured point ``p_m`` (n, 2) m in the image plane to its line's RLS (eqs.
+        25-31); the estimated directions in ``F_0`` and ``F_s`` (eqs. 32-33), (n, 3) each."""
         fMs = self.wMf.inverse() * wMs_hat
         u0_hat, u_s_hat = np.zeros((self.n, 3)), np.zeros((self.n, 3))
         for i in range(self.n):
@@ -244,14 +244,12 @@ class ProbeServo:
             u_s_hat[i] = wMs_hat.rotation.T @ u0_hat[i]  # eq. (33)
         return u0_hat, u_s_hat
 
-    def _command(self, s_px, u_s_hat, wMs_hat: pin.SE3, commanded):
+    def _command(self, s_px, p_m, u_s_hat, wMs_hat: pin.SE3, commanded):
         """The probe screw: the redundancy law (eqs. 19-24) or ``commanded``; (v, rank, secondary,
         the image motion (n, 2) px the command should cause by the next frame (eq. 14), reason to
         hold still or None)."""
         sc, k = self.sc, self.k
-        center = self.probe.center_px
-        p_m = metric_from_pixel(s_px, center, sc.pixel_assumed_m)
-        e1 = (p_m - metric_from_pixel(sc.target_px, center, sc.pixel_assumed_m)).ravel()
+        e1 = (p_m - metric_from_pixel(sc.target_px, self.probe.center_px, sc.pixel_assumed_m)).ravel()
         joined = self.n == 2 and np.linalg.norm(s_px[0] - s_px[1]) < sc.join_below_px
         secondary = np.linalg.norm(s_px - sc.target_px) < sc.secondary_below_px
         tu = theta_u(sc.reference(k).T @ wMs_hat.rotation) if secondary else None

@@ -20,6 +20,7 @@ import numpy as np
 import pinocchio as pin
 
 from usvs.control import metric_from_pixel, pixel_from_metric
+from usvs.control.estimation import direction_from_theta
 from usvs.pipeline.servo.loop import Measurement, Prediction
 from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
 from usvs.pipeline.vision.pair_tracker import PairTracker
@@ -71,7 +72,7 @@ class LineModel:
 
     def directions_f(self) -> list:
         """Each line's unit direction ``^fu = (a, b, 1) / |(a, b, 1)|`` (eq. 32)."""
-        return [np.array([t[0], t[1], 1.0]) / np.linalg.norm([t[0], t[1], 1.0]) for t in self.thetas]
+        return [direction_from_theta(t) for t in self.thetas]
 
     def crossings_px(self, wMs_hat: pin.SE3 | None = None) -> np.ndarray:
         """Where each line fed ``MODEL_AFTER`` points cuts the image plane at ``wMs_hat`` (default:
