@@ -23,10 +23,13 @@ import pinocchio as pin
 from scipy.optimize import least_squares
 
 __all__ = ["CalibrationSolution", "image_point_in_world", "solve_calibration", "plan_conditioning",
-           "POOR_CONDITION"]
+           "POOR_CONDITION", "ImageToProbeSolution", "linear_image_to_probe", "solve_image_to_probe",
+           "image_to_probe_matrix", "reprojection_errors_mm", "trimmed_error_stats", "PLUS_ERROR_CONFIDENCE"]
 
 #: condition number (unit-norm columns) above which a plan is reported as poor
 POOR_CONDITION = 1e3
+#: median absolute deviation to standard deviation (Gaussian)
+MAD_SCALE = 1.4826
 
 
 def image_point_in_world(wMn: pin.SE3, nMs: pin.SE3, pixel_size_m, px, center_px) -> np.ndarray:
@@ -151,3 +154,141 @@ def solve_calibration(wMn_list, px, center_px, nMs0: pin.SE3, pixel_size0_m, P0=
     return CalibrationSolution(nMs, s, np.asarray(P), sig[0:3], sig[3:6], sig[6:8], sig[8:11], rr,
                                float(np.sqrt(np.mean(np.sum(rr**2, axis=1)))), sv, cond, dead,
                                bool(res.success), str(res.message))
+
+
+# ---------------------------------------------------------------------------------------------
+# ImageToProbe from points known in both the image (px) and the probe frame (mm): the N-wire solve.
+#
+#     p_probe = R [S_x u, S_y v, 0]^T + t         (u, v: column and row of the pixel, PLUS's Image frame)
+#
+# PLUS fCal (PlusLib vtkPlusProbeCalibrationAlgo) solves the 3x3 affine part of this by linear least
+# squares, row by row, and completes the z column with the cross product of the x and y columns
+# scaled to their mean length; the same completion gives the 4x4 here.
+
+#: PLUS reports its reprojection-error mean and std over the smallest 95 % of the errors
+PLUS_ERROR_CONFIDENCE = 0.95
+#: residuals of a frame larger than this many robust standard deviations reject the frame
+OUTLIER_SIGMAS = 5.0
+#: ... but never below this (mm)
+OUTLIER_FLOOR_MM = 1.0
+#: outlier rejection passes at most
+OUTLIER_PASSES = 6
+
+
+def image_to_probe_matrix(R: np.ndarray, t_mm: np.ndarray, scale_mm: tuple[float, float]) -> np.ndarray:
+    """PLUS's ImageToProbe 4x4 (mm per px in the first two columns, z column of their mean length)."""
+    M = np.eye(4)
+    M[:3, 0] = R[:, 0] * scale_mm[0]
+    M[:3, 1] = R[:, 1] * scale_mm[1]
+    M[:3, 2] = R[:, 2] * 0.5 * (scale_mm[0] + scale_mm[1])
+    M[:3, 3] = t_mm
+    return M
+
+
+def linear_image_to_probe(px: np.ndarray, probe_mm: np.ndarray) -> np.ndarray:
+    """fCal's linear solve: the affine ImageToProbe (4x4) by least squares, z column completed."""
+    A = np.column_stack([px[:, 0], px[:, 1], np.ones(len(px))])
+    X, *_ = np.linalg.lstsq(A, probe_mm, rcond=None)  # rows: u, v, 1 -> columns of the map
+    M = np.eye(4)
+    M[:3, 0], M[:3, 1], M[:3, 3] = X[0], X[1], X[2]
+    z = np.cross(X[0], X[1])
+    M[:3, 2] = z / np.linalg.norm(z) * 0.5 * (np.linalg.norm(X[0]) + np.linalg.norm(X[1]))
+    return M
+
+
+def reprojection_errors_mm(M: np.ndarray, px: np.ndarray, probe_mm: np.ndarray) -> np.ndarray:
+    """3-D reprojection errors (mm): ``|M [u, v, 0, 1] - p_probe|`` per point (PLUS's PRE3D)."""
+    mapped = px @ M[:3, :2].T + M[:3, 3]
+    return np.linalg.norm(mapped - probe_mm, axis=1)
+
+
+def trimmed_error_stats(errors, keep: float = PLUS_ERROR_CONFIDENCE) -> dict:
+    """Mean, std (population) and max of the smallest ``keep`` of ``errors`` (igsioMath::ComputePercentile)."""
+    e = np.sort(np.asarray(errors, dtype=np.float64))
+    n = int(np.floor(len(e) * keep + 0.5))
+    e = e[:max(n, 1)]
+    return {"mean": float(e.mean()), "std": float(e.std()), "max": float(e[-1]), "n": int(len(e))}
+
+
+@dataclass(frozen=True)
+class ImageToProbeSolution:
+    """The rigid-plus-scales ImageToProbe: ``R``, ``t_mm`` (Image origin, pixel (0, 0), in the probe
+    frame), ``scale_mm`` (S_x, S_y mm/px), 1-sigma ``sigma_t_mm``, ``sigma_rotation_rad``
+    (rotation vector), ``sigma_scale_mm``, ``matrix`` (PLUS's 4x4), ``inliers`` (frame mask),
+    ``rejected`` {frame: reason}, residual norms ``errors_mm`` of the inlier points."""
+
+    R: np.ndarray
+    t_mm: np.ndarray
+    scale_mm: tuple[float, float]
+    sigma_t_mm: np.ndarray
+    sigma_rotation_rad: np.ndarray
+    sigma_scale_mm: np.ndarray
+    matrix: np.ndarray
+    inliers: np.ndarray
+    rejected: dict
+    errors_mm: np.ndarray
+
+
+def _rigid_residuals(theta, R0, px, probe_mm):
+    R = R0 @ pin.exp3(theta[3:6])
+    ps = np.column_stack([theta[6] * px[:, 0], theta[7] * px[:, 1], np.zeros(len(px))])
+    return (ps @ R.T + theta[0:3] - probe_mm).ravel()
+
+
+def _rigid_start(px, probe_mm):
+    """R0, theta0 from the linear solve (its x, y columns orthonormalised by SVD)."""
+    M = linear_image_to_probe(px, probe_mm)
+    sx, sy = np.linalg.norm(M[:3, 0]), np.linalg.norm(M[:3, 1])
+    U, _, Vt = np.linalg.svd(np.column_stack([M[:3, 0] / sx, M[:3, 1] / sy, M[:3, 2] / np.linalg.norm(M[:3, 2])]))
+    R0 = U @ Vt
+    return R0, np.r_[M[:3, 3], np.zeros(3), sx, sy]
+
+
+def _rigid_fit(px, probe_mm, loss: str, f_scale_mm: float):
+    R0, theta0 = _rigid_start(px, probe_mm)
+    res = least_squares(_rigid_residuals, theta0, args=(R0, px, probe_mm), loss=loss, f_scale=f_scale_mm,
+                        x_scale=np.r_[np.ones(3), np.full(3, 1e-2), theta0[6:8] * 1e-2], xtol=1e-12, ftol=1e-12)
+    th = res.x
+    r = _rigid_residuals(th, R0, px, probe_mm)
+    J = res.jac
+    dof = max(r.size - th.size, 1)
+    try:
+        sig = np.sqrt(np.maximum(np.diag(np.linalg.inv(J.T @ J)) * float(r @ r) / dof, 0.0))
+    except np.linalg.LinAlgError:
+        sig = np.full(th.size, np.inf)
+    return R0 @ pin.exp3(th[3:6]), th, sig, np.linalg.norm(r.reshape(-1, 3), axis=1)
+
+
+def solve_image_to_probe(px, probe_mm, frame_of_point, loss: str = "soft_l1", f_scale_mm: float = 1.0,
+                         min_frames: int = 10) -> ImageToProbeSolution:
+    """ImageToProbe (rotation, translation, S_x, S_y) from image points ``px`` (n, 2) and their
+    probe-frame positions ``probe_mm`` (n, 3), robust: fits with ``loss`` (soft-L1, scale
+    ``f_scale_mm``) reject whole frames (``frame_of_point`` (n,) ids) whose largest residual exceeds
+    ``OUTLIER_SIGMAS`` robust sigmas (``OUTLIER_FLOOR_MM`` at least) until none is left; the result
+    is the plain least-squares fit on the inlier frames (on the fCal 2.0 data the robust loss's
+    own minimum fits the calibration frames closer but validates worse).  Raises ValueError below
+    ``min_frames`` inlier frames."""
+    px, probe_mm = np.asarray(px, float), np.asarray(probe_mm, float)
+    frames = np.asarray(frame_of_point)
+    ids = np.unique(frames)
+    keep = np.ones(len(ids), dtype=bool)
+    rejected: dict = {}
+    for _ in range(OUTLIER_PASSES):
+        if keep.sum() < min_frames:
+            raise ValueError(f"calibration: {keep.sum()} frames left after outlier rejection, {min_frames} needed")
+        sel = np.isin(frames, ids[keep])
+        R, th, sig, err = _rigid_fit(px[sel], probe_mm[sel], loss, f_scale_mm)
+        all_err = np.linalg.norm(px @ np.diag(th[6:8]) @ R[:, :2].T + th[0:3] - probe_mm, axis=1)
+        med = float(np.median(err))
+        limit = max(med + OUTLIER_SIGMAS * MAD_SCALE * float(np.median(np.abs(err - med))), OUTLIER_FLOOR_MM)
+        worst = np.array([all_err[frames == f].max() for f in ids])
+        new = keep & (worst <= limit)
+        if np.array_equal(new, keep):
+            break
+        for f in ids[keep & ~new]:
+            rejected[int(f)] = f"outlier: reprojection error {worst[ids == f][0]:.2f} mm > {limit:.2f} mm"
+        keep = new
+    sel = np.isin(frames, ids[keep])  # the final fit: plain least squares on the inlier frames
+    R, th, sig, err = _rigid_fit(px[sel], probe_mm[sel], "linear", f_scale_mm)
+    return ImageToProbeSolution(R, th[0:3], (float(th[6]), float(th[7])), sig[0:3], sig[3:6], sig[6:8],
+                                image_to_probe_matrix(R, th[0:3], (th[6], th[7])), keep, rejected, err)

@@ -15,6 +15,8 @@ __all__ = ["add_parser", "run"]
 DEFAULT_OUT = "calib.json"
 MAX_SPREAD = 0.9  # --spread: fraction of the image the targets may cover
 MAX_TILT_DEG = 60.0  # --tilt-deg: tilt of the plan's orientations about the image axes
+#: ``--phantom`` value of Krupa & Chaumette's crossed-string phantom
+CROSSED_STRINGS = "crossed-strings"
 #: recording of a calibration run: every 4th frame image (JPEG 70)
 RECORDING_OPTIONS = {"jpeg_quality": 70, "image_every": 4}
 
@@ -55,10 +57,30 @@ def add_parser(subparsers):
     p.add_argument("--out", default=None, metavar="FILE", help=f"write the result as JSON (default: {DEFAULT_OUT}; "
                                                              "with --trials, the statistics)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
+    _add_recording_options(p)
     add_output_options(p)
 
 
+def _add_recording_options(p):
+    """Calibration from a tracked recording (``--from``) and its exports."""
+    g = p.add_argument_group("calibration from a recording (PLUS sequence)")
+    g.add_argument("--from", dest="from_rec", default=None, metavar="REC",
+                   help="calibrate from this tracked recording (.igs.mha / .seq.nrrd ...) instead of running the "
+                        "simulator: needs --phantom")
+    g.add_argument("--validation", default=None, metavar="REC2",
+                   help="a second recording of the same set-up: the 3-D reprojection error on it")
+    g.add_argument("--phantom", default=None, metavar="FILE.xml|crossed-strings",
+                   help="a PLUS device-set XML with an N-wire PhantomDefinition and its Phantom-to-Reference "
+                        "transform (fCal phantoms), or crossed-strings (Krupa & Chaumette's phantom)")
+    g.add_argument("--plus-xml", default=None, metavar="FILE.xml",
+                   help="write ImageToProbe and the errors as PLUS fCal's results XML")
+    g.add_argument("--itk", default=None, metavar="FILE.tfm",
+                   help="write ImageToProbe as an ITK transform file (.tfm or .txt) that 3D Slicer loads")
+
+
 def run(args) -> int:
+    if args.from_rec or args.phantom or args.validation:
+        return _run_recording(args)
     from usvs.pipeline.servo.probe import load_probe_scenario
 
     sc = load_probe_scenario(args.scenario)
@@ -143,3 +165,60 @@ def _summary(res: dict) -> str:
             f"{res['reconstruction_error_mm']:.3f} mm (assumed parameters: "
             f"{res['reconstruction_error_assumed_mm']:.2f} mm, {res['reconstruction_improvement']:.3g}x better); "
             f"tracked crossings up to {res['tracked_vs_true_px_max']:.2f} px from the true ones; written to {out_path}")
+
+
+def _run_recording(args) -> int:
+    """``usvs calibrate --from REC --phantom P``: calibration from a tracked recording."""
+    if not args.from_rec or not args.phantom:
+        raise ValueError("--from REC and --phantom PHANTOM go together (calibration from a recording)")
+    for opt in ("plus_xml", "itk"):
+        if getattr(args, opt) and Path(getattr(args, opt)).suffix.lower() not in _EXPORT_SUFFIXES[opt]:
+            raise ValueError(f"--{opt.replace('_', '-')} {getattr(args, opt)}: the file name must end in "
+                             f"{' or '.join(_EXPORT_SUFFIXES[opt])}")
+    res = _crossed_result(args) if args.phantom == CROSSED_STRINGS else _nwire_result(args)
+    out_path = Path(args.out or DEFAULT_OUT)
+    _write_exports(res, args)
+    out_path.write_text(json_text(res, indent=1))
+    res["out"] = str(out_path)
+    return print_result(res, args.json, _recording_summary)
+
+
+def _nwire_result(args) -> dict:
+    """The N-wire calibration of ``--from`` (and ``--validation``) on the ``--phantom`` file."""
+    from usvs.pipeline.calib.phantom import load_phantom
+    from usvs.pipeline.calib.report import nwire_result
+    from usvs.pipeline.io.plus import read_plus_sequence
+
+    phantom = load_phantom(args.phantom)
+    cal = read_plus_sequence(args.from_rec)
+    val = read_plus_sequence(args.validation) if args.validation else None
+    total = len(cal) + (len(val) if val is not None else 0)
+    announce_kernel_compilation(("vision",))
+    with progress(total, "N-wire dots", not args.no_progress) as bar:
+        return nwire_result(cal, phantom, val, bar)
+
+
+_EXPORT_SUFFIXES = {"plus_xml": (".xml",), "itk": (".tfm", ".txt")}
+
+
+def _write_exports(res: dict, args):
+    """The PLUS XML and the ITK transform, when asked for."""
+    from usvs.pipeline.calib.export import write_itk_transform, write_plus_xml
+
+    M = np.asarray(res["image_to_probe"])
+    if args.plus_xml:
+        write_plus_xml(args.plus_xml, M, res["calibration_errors"], res["validation_errors"])
+        res["plus_xml"] = args.plus_xml
+    if args.itk:
+        write_itk_transform(args.itk, M)
+        res["itk"] = args.itk
+
+
+def _recording_summary(res: dict) -> str:
+    val = res["validation_pre3d_mean_mm"]
+    sx, sy = res["pixel_size_mm"]
+    return (f"calibration of {res['recording']} ({res['phantom']}): {res['frames_used']} frames used, "
+            f"{res['frames_rejected']} rejected; pixel size {sx:.5f} x {sy:.5f} mm; 3-D reprojection error "
+            f"{res['calibration_pre3d_mean_mm']:.3f} +- {res['calibration_pre3d_std_mm']:.3f} mm"
+            + (f", validation {val:.3f} +- {res['validation_pre3d_std_mm']:.3f} mm" if val is not None else "")
+            + f"; written to {res['out']}")
