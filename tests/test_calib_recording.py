@@ -324,3 +324,72 @@ def test_fcal_2_0_side_by_side(phantom):
     assert np.max(np.linalg.norm((corners @ (M - M_fcal).T)[:, :3], axis=1)) < 1.5
     assert res["validation_pre3d_mean_mm"] <= stats["ValidationMeanMm"]
     assert res["validation_errors"]["frames"] >= 100 and res["frames_used"] >= 180
+
+
+#: the simulated scanner: a 7.5 MHz linear probe, 300 x 220 px of 0.17 x 0.15 mm (51 x 33 mm)
+SIM_PROBE = dict(width_px=300, height_px=220, pixel_size_m=(1.7e-4, 1.5e-4), center_frequency_hz=7.5e6,
+                 f_number=2.0, elevation_fwhm_m=1.0e-3, tgc_db_cm_mhz=0.0, noise_db=-15.0, gain_db=-20.0)
+SIM_FRAMES = 24
+
+
+def _render_nwire_recording(phantom, path, rng):
+    """Render a freehand sweep over the fCal 2.0 phantom (its wires as 0.3 mm strings in water,
+    the world = PLUS's Reference frame) with usvs's renderer and write it with the PLUS writer:
+    ``ProbeToTracker`` = the flange pose ^0T_n, ``ReferenceToTracker`` = identity and the true
+    calibration as ``ImageToProbe``.  Returns the true ImageToProbe (mm), ^nR_s and (S_x, S_y) mm."""
+    from usvs.pipeline.io.plus_write import write_plus_sequence
+    from usvs.render import Probe, Renderer
+    from usvs.render.geometry import Line
+    from usvs.render.scene import string_phantom
+
+    P2R = phantom.phantom_to_reference
+    lines = []
+    for nw in phantom.nwires:
+        for w in nw.wires:
+            a, b = (P2R @ np.r_[w.front_mm, 1])[:3] / 1000, (P2R @ np.r_[w.back_mm, 1])[:3] / 1000
+            lines.append(Line(a, b - a, w.name, float(np.linalg.norm(b - a))))
+    probe = Probe(**SIM_PROBE)
+    renderer = Renderer(probe, string_phantom(tuple(lines), tank_floor_z_m=None))
+    R, t, _ = _true_calibration()
+    s_mm = tuple(v * 1000 for v in probe.pixel_size_m)
+    nMs = pin.SE3(R, t / 1000)  # ^nT_s: the image centre's frame in the flange frame
+    images, flange = [], []
+    for k in range(SIM_FRAMES):
+        tilt = pin.rpy.rpyToMatrix(*np.radians(rng.uniform(-12, 12, 3)))
+        centre_phantom = np.array([45 + rng.uniform(-2, 2), rng.uniform(12, 28), 10 + rng.uniform(-1.5, 1.5)])
+        wMs = pin.SE3(P2R[:3, :3] @ tilt @ IMAGE_AXES_IN_PHANTOM, (P2R @ np.r_[centre_phantom, 1])[:3] / 1000)
+        images.append(renderer.render(wMs, k).image)
+        T = np.array((wMs * nMs.inverse()).homogeneous)  # ^0T_n, the tracker's probe pose
+        T[:3, 3] *= 1000
+        flange.append(T)
+    center = np.asarray(probe.center_px)
+    M = image_to_probe_matrix(R, t - R[:, :2] @ (np.asarray(s_mm) * center), s_mm)
+    write_plus_sequence(path, images, {"ProbeToTracker": flange, "ReferenceToTracker": [np.eye(4)] * SIM_FRAMES,
+                                       "ImageToProbe": M}, np.arange(SIM_FRAMES) * 0.05, s_mm)
+    return M, R, s_mm
+
+
+def test_rendered_recording_recovers_true_calibration(tmp_path, phantom):
+    """usvs's renderer images the fCal 2.0 wires over a simulated freehand sweep, the PLUS writer
+    writes it with the true calibration beside it; ``usvs calibrate --from`` gets it back within
+    0.5 mm (the image corners), 0.5 deg and 0.5 %.  (Measured: 0.15 mm, the strings' radius: their
+    echo comes from the surface facing the probe, in the renderer as in a real phantom.)"""
+    import json
+
+    from usvs.pipeline.cli import main
+    from usvs.pipeline.io.plus import read_plus_sequence
+
+    rec = tmp_path / "sweep.igs.mha"
+    M_true, R, s_mm = _render_nwire_recording(phantom, rec, np.random.default_rng(5))
+    with read_plus_sequence(rec) as seq:
+        assert np.allclose(seq.transform("ImageToProbe", 0), M_true, atol=1e-6)  # what a user would compare
+    out = tmp_path / "c.json"
+    assert main(["calibrate", "--from", str(rec), "--phantom", str(DEVICE_SET), "--out", str(out), "--no-progress"]) == 0
+    res = json.loads(out.read_text())
+    M = np.asarray(res["image_to_probe"])
+    w, h = SIM_PROBE["width_px"], SIM_PROBE["height_px"]
+    corners = np.array([[0, 0, 0, 1], [w, 0, 0, 1], [0, h, 0, 1], [w, h, 0, 1]], float)
+    assert np.max(np.linalg.norm((corners @ (M - M_true).T)[:, :3], axis=1)) < 0.5
+    assert _rotation_error_deg(np.asarray(res["usvs"]["nTs"])[:3, :3], R) < 0.5
+    assert np.max(np.abs(np.array(res["pixel_size_mm"]) / np.array(s_mm) - 1)) < 0.005
+    assert res["frames_used"] >= SIM_FRAMES - 2

@@ -25,7 +25,7 @@ __all__ = ["PatternConfig", "find_dots", "find_lines", "middle_alpha", "pattern_
 
 #: the detector on a clean phantom image: small dots, no speckle to estimate a grain from
 DOT_DETECTOR = DetectorConfig(grain_px=(2.0, 2.0), max_candidates=30)
-#: blobs closer than this (px) are one wire's echo (an fCal N's closest dots are ~60 px apart)
+#: blobs closer than this (px, at fCal 2.0's 0.078 mm/px) are one wire's echo (its closest dots are ~60 px apart)
 MERGE_PX = 15.0
 #: ... and side by side when their rows differ by at most this (px)
 SPLIT_ROWS_PX = 4.0
@@ -165,14 +165,18 @@ def middle_alpha(line: np.ndarray) -> float:
     return float(np.linalg.norm(line[1] - line[0]) / np.linalg.norm(line[2] - line[0]))
 
 
+#: a middle dot lies this close to its outer dots' line (mm; PLUS's CollinearPointsMaxDistanceFromLineMm)
+COLLINEAR_MM = 0.6
 #: the middle dot may lie this far (fraction of the span) outside its wires' end points
 ALPHA_MARGIN = 0.05
 
 
 def pattern_config_for(phantom, pixel_size_mm: float = PatternConfig.pixel_size_mm) -> PatternConfig:
-    """A :class:`PatternConfig` for ``phantom`` (:class:`~usvs.pipeline.calib.phantom.NWirePhantom`):
-    the middle dots' range from its middle wires' end points (either end first), ``ALPHA_MARGIN`` wider."""
+    """A :class:`PatternConfig` for ``phantom`` (:class:`~usvs.pipeline.calib.phantom.NWirePhantom`)
+    and frames of about ``pixel_size_mm``: the middle dots' range from its middle wires' end points
+    (either end first), ``ALPHA_MARGIN`` wider; the collinearity tolerance ``COLLINEAR_MM``."""
     ranges = [nw.alpha_range for nw in phantom.nwires]
     lo = min(min(a, 1 - b) for a, b in ranges) - ALPHA_MARGIN
     hi = max(max(b, 1 - a) for a, b in ranges) + ALPHA_MARGIN
-    return PatternConfig(alpha_range=(max(lo, 0.0), min(hi, 1.0)), pixel_size_mm=pixel_size_mm)
+    return PatternConfig(collinear_px=COLLINEAR_MM / pixel_size_mm, alpha_range=(max(lo, 0.0), min(hi, 1.0)),
+                         pixel_size_mm=pixel_size_mm)

@@ -63,12 +63,14 @@ class NWire:
 
 @dataclass(frozen=True)
 class NWirePhantom:
-    """The N-wires of a phantom and its ``PhantomToReference`` (4x4, mm)."""
+    """The N-wires of a phantom, its ``PhantomToReference`` (4x4, mm) and the device set's
+    ``Segmentation/ApproximateSpacingMmPerPixel`` (mm/px, None when absent)."""
 
     name: str
     nwires: tuple[NWire, ...]
     phantom_to_reference: np.ndarray
     source: str
+    approximate_spacing_mm: float | None = None
 
 
 def _floats(text: str | None, n: int, where: str) -> np.ndarray:
@@ -147,4 +149,16 @@ def load_phantom(path) -> NWirePhantom:
     nwires = tuple(_nwire(p, k, str(path)) for k, p in enumerate(patterns))
     desc = definition.find("Description")
     name = desc.get("Name", path.stem) if desc is not None else path.stem
-    return NWirePhantom(name, nwires, read_transform(root, "Phantom", "Reference", str(path)), str(path))
+    return NWirePhantom(name, nwires, read_transform(root, "Phantom", "Reference", str(path)), str(path),
+                        _approximate_spacing(root, str(path)))
+
+
+def _approximate_spacing(root: ET.Element, where: str) -> float | None:
+    seg = root.find(".//Segmentation")
+    text = None if seg is None else seg.get("ApproximateSpacingMmPerPixel")
+    if text is None:
+        return None
+    v = _floats(text, 1, f"{where}: Segmentation ApproximateSpacingMmPerPixel")[0]
+    if not v > 0:
+        raise ValueError(f"{where}: Segmentation ApproximateSpacingMmPerPixel must be > 0, got {text}")
+    return float(v)

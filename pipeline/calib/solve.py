@@ -21,9 +21,9 @@ import numpy as np
 
 from usvs.control.calibration import (linear_image_to_probe, reprojection_errors_mm, solve_image_to_probe,
                                       trimmed_error_stats)
-from usvs.pipeline.calib.nwire import find_dots, find_lines, middle_alpha, pattern_config_for
+from usvs.pipeline.calib.nwire import MERGE_PX, PatternConfig, find_dots, find_lines, middle_alpha, pattern_config_for
 
-__all__ = ["FrameLines", "segment_recording", "calibrate_nwire", "MIN_FRAMES", "TRANSFORMS"]
+__all__ = ["FrameLines", "segment_recording", "approximate_pixel_size_mm", "calibrate_nwire", "MIN_FRAMES", "TRANSFORMS"]
 
 #: fewer usable frames than this do not calibrate (PlusLib: MIN_NUMBER_OF_VALID_CALIBRATION_FRAMES)
 MIN_FRAMES = 10
@@ -52,7 +52,17 @@ def _phantom_to_probe(seq, k: int, phantom_to_reference: np.ndarray):
     return np.linalg.inv(mats["ProbeToTracker"]) @ mats["ReferenceToTracker"] @ phantom_to_reference, ""
 
 
-def segment_recording(seq, phantom, pixel_size_mm: float = 0.078, progress=None) -> list[FrameLines]:
+def approximate_pixel_size_mm(seq, phantom) -> float:
+    """The frames' pixel size for the pattern step's tolerances (mm): the recording's
+    ``ElementSpacing`` when it is not PLUS's placeholder ``1 1``, else the device set's
+    ``ApproximateSpacingMmPerPixel``, else fCal 2.0's."""
+    sx, sy = seq.spacing_mm
+    if (sx, sy) != (1.0, 1.0) and sx > 0 and sy > 0:
+        return float(np.sqrt(sx * sy))
+    return phantom.approximate_spacing_mm or PatternConfig.pixel_size_mm
+
+
+def segment_recording(seq, phantom, progress=None) -> list[FrameLines]:
     """:class:`FrameLines` for every frame of ``seq`` (a :class:`usvs.pipeline.io.plus.PlusSequence`)."""
     names = seq.transform_names
     missing = [n for n in TRANSFORMS if n not in names]
@@ -60,7 +70,9 @@ def segment_recording(seq, phantom, pixel_size_mm: float = 0.078, progress=None)
         raise ValueError(f"{seq.path}: no {', '.join(m + 'Transform' for m in missing)} field (has "
                          f"{', '.join(n + 'Transform' for n in names) or 'no transforms'}); an N-wire calibration "
                          "needs the probe's and the reference's poses per frame")
-    cfg = pattern_config_for(phantom, pixel_size_mm)
+    pixel_mm = approximate_pixel_size_mm(seq, phantom)
+    cfg = pattern_config_for(phantom, pixel_mm)
+    merge_px = MERGE_PX * PatternConfig.pixel_size_mm / pixel_mm
     seps = [nw.outer_separation_mm for nw in phantom.nwires]
     out = []
     for k in range(len(seq)):
@@ -73,9 +85,17 @@ def segment_recording(seq, phantom, pixel_size_mm: float = 0.078, progress=None)
         if T is None:
             out.append(FrameLines(k, None, why, None))
             continue
-        lines, why = find_lines(find_dots(seq.image(k)), seps, cfg)
+        lines, why = find_lines(find_dots(_as_uint8(seq.image(k)), merge_px=merge_px), seps, cfg)
         out.append(FrameLines(k, lines, why, T))
     return out
+
+
+def _as_uint8(image: np.ndarray) -> np.ndarray:
+    """An 8-bit frame as is; a 16-bit (or signed) one scaled by its maximum to 0-255."""
+    if image.dtype == np.uint8:
+        return image
+    top = float(image.max())
+    return (np.clip(image, 0, None) * (255.0 / top if top > 0 else 0.0)).astype(np.uint8)
 
 
 def _labellings(n: int):
