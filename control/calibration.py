@@ -24,7 +24,7 @@ from scipy.optimize import least_squares
 
 __all__ = ["CalibrationSolution", "image_point_in_world", "solve_calibration", "plan_conditioning",
            "POOR_CONDITION", "ImageToProbeSolution", "linear_image_to_probe", "solve_image_to_probe",
-           "image_to_probe_matrix", "reprojection_errors_mm", "trimmed_error_stats", "PLUS_ERROR_CONFIDENCE"]
+           "image_to_probe_matrix", "image_to_probe_from_nts", "reprojection_errors_mm", "trimmed_error_stats", "PLUS_ERROR_CONFIDENCE"]
 
 #: condition number (unit-norm columns) above which a plan is reported as poor
 POOR_CONDITION = 1e3
@@ -183,6 +183,14 @@ def image_to_probe_matrix(R: np.ndarray, t_mm: np.ndarray, scale_mm: tuple[float
     M[:3, 2] = R[:, 2] * 0.5 * (scale_mm[0] + scale_mm[1])
     M[:3, 3] = t_mm
     return M
+
+
+def image_to_probe_from_nts(nMs: pin.SE3, pixel_size_m, center_px) -> np.ndarray:
+    """PLUS's ImageToProbe (mm, pixel (0, 0) the origin) of usvs's ``^nT_s`` (m, F_s at ``center_px``)
+    and pixel size ``S_x, S_y`` (m/px): ``M [u, v, 0, 1] = ^nT_s [S_x (u - x_c), S_y (v - y_c), 0, 1]``."""
+    s_mm = np.asarray(pixel_size_m, dtype=np.float64) * 1e3
+    R = nMs.rotation
+    return image_to_probe_matrix(R, nMs.translation * 1e3 - R[:, :2] @ (s_mm * np.asarray(center_px, float)), s_mm)
 
 
 def linear_image_to_probe(px: np.ndarray, probe_mm: np.ndarray) -> np.ndarray:

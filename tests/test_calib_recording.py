@@ -8,8 +8,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from usvs.control.calibration import (image_to_probe_matrix, linear_image_to_probe, reprojection_errors_mm,
-                                      solve_image_to_probe, trimmed_error_stats)
+from usvs.control.calibration import (image_to_probe_from_nts, image_to_probe_matrix, linear_image_to_probe,
+                                      reprojection_errors_mm, solve_image_to_probe, trimmed_error_stats)
 from usvs.pipeline.calib.export import RAS_TO_LPS, write_itk_transform, write_plus_xml
 from usvs.pipeline.calib.nwire import find_lines, middle_alpha, pattern_config_for
 from usvs.pipeline.calib.phantom import load_phantom, read_transform
@@ -393,3 +393,109 @@ def test_rendered_recording_recovers_true_calibration(tmp_path, phantom):
     assert _rotation_error_deg(np.asarray(res["usvs"]["nTs"])[:3, :3], R) < 0.5
     assert np.max(np.abs(np.array(res["pixel_size_mm"]) / np.array(s_mm) - 1)) < 0.005
     assert res["frames_used"] >= SIM_FRAMES - 2
+
+
+@pytest.mark.slow
+def test_crossed_strings_recording_equals_live(tmp_path, capsys):
+    """``usvs calibrate --record`` writes the live run as a PLUS sequence; ``--from REC --phantom
+    crossed-strings`` finds its sweeps in the flange poses and gets the live solve's ^nT_s and
+    S_x, S_y back, well within the live solve's 1-sigma uncertainty."""
+    import json
+
+    from usvs.pipeline.cli import main
+    from usvs.pipeline.io.plus import read_plus_sequence
+
+    rec, live, off = tmp_path / "run.igs.mha", tmp_path / "live.json", tmp_path / "off.json"
+    assert main(["calibrate", "--features", "ideal", "--noise", "0.3", "--poses", "5", "--record", str(rec),
+                 "--out", str(live), "--no-progress"]) == 0
+    with read_plus_sequence(rec) as seq:
+        assert "ProbeToTracker" in seq.transform_names and "ImageToProbe" in seq.transform_names
+    assert main(["calibrate", "--from", str(rec), "--phantom", "crossed-strings", "--out", str(off),
+                 "--no-progress", "--json"]) == 0
+    a, b = json.loads(live.read_text()), json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert b["sweeps_used"] == a["poses_used"] == 5 and b["rejected"] == []
+    sigma_t = np.array(a["sigma"]["translation_mm"]) / 1000
+    assert np.all(np.abs(np.subtract(b["usvs"]["nts_m"], a["nts_m"])) < 0.1 * sigma_t)
+    sigma_s = np.array(a["sigma"]["pixel_size_pct"]) / 100 * np.array(a["pixel_size_m"])
+    assert np.all(np.abs(np.subtract(b["usvs"]["pixel_size_m"], a["pixel_size_m"])) < 0.1 * sigma_s)
+    R_live, R_off = np.asarray(a["nTs"])[:3, :3], np.asarray(b["usvs"]["nTs"])[:3, :3]
+    assert _rotation_error_deg(R_live, R_off) < 0.1 * max(a["sigma"]["rotation_deg"])
+
+
+def test_crossed_strings_too_few_sweeps(tmp_path):
+    from usvs.pipeline.calib.crossed import crossed_result
+    from usvs.pipeline.io.plus import read_plus_sequence
+
+    with read_plus_sequence(FIRST12) as seq, pytest.raises(ValueError, match="0 sweeps found in the ProbeToTracker poses"):
+        crossed_result(seq)
+
+
+def _dots_image(px, rng, shape=(576, 720), sigma_px=2.0):
+    """A frame of two bright Gaussian echoes at ``px`` (2, 2) on a dark noisy background."""
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    img = rng.normal(10, 3, shape)
+    for x, y in px:
+        img += 200 * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma_px**2))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _crossed_sweep_recording(path, rng, n_sweeps=6, noise_px=0.2, images=False):
+    """A crossed-string run without the servo: sweeps of the probe along its plane normal through
+    the crossing of two strings (along x and y through the origin) at several orientations, the
+    tracked pixels the exact crossings plus noise, turns between sweeps; written as usvs's
+    ``--record`` does, or (``images``) as frames of the two echoes without the tracked points, as
+    another program's recording.  Returns the true ^nT_s and S_x, S_y (m/px)."""
+    from usvs.control import pixel_from_metric
+    from usvs.pipeline.calib.crossed import ASSUMED_FIELD, CENTER_FIELD, POINTS_FIELD, STATES_FIELD, _mm
+    from usvs.pipeline.io.plus_write import PlusSequenceWriter
+    from usvs.render import intersect_line_plane
+    from usvs.render.geometry import Line
+
+    lines = (Line((0, 0, 0), (1, 0, 0), "string1"), Line((0, 0, 0), (0, 1, 0), "string2"))
+    nMs, pixel, center = pin.SE3(pin.rpy.rpyToMatrix(0.1, -0.05, 0.2), np.array([0.01, -0.02, 0.15])), (5e-4, 4.8e-4), (360.0, 288.0)
+    assumed = image_to_probe_from_nts(pin.SE3(pin.rpy.rpyToMatrix(0.12, -0.03, 0.18), np.array([0.012, -0.018, 0.14])),
+                                      (5.2e-4, 4.6e-4), center)
+    base = pin.rpy.rpyToMatrix(np.radians(-120), 0.0, np.radians(45))  # normal inclined to both strings
+    with PlusSequenceWriter(path, (0.5, 0.48), fields={ASSUMED_FIELD: " ".join(map(str, assumed.ravel())),
+                                                      CENTER_FIELD: f"{center[0]} {center[1]}"}) as w:
+        k = 0
+        for _ in range(n_sweeps):
+            R = base @ pin.exp3(np.radians(rng.uniform(-20, 20, 3)))
+            target = np.array(center) + rng.uniform(-80, 80, 2)
+            p_s = np.r_[(target - center) * pixel, 0.0]
+            for step in range(-25, 30):  # 5 turning frames, then the sweep (0.15 mm a frame)
+                lam = 0.15e-3 * max(step, -20)
+                turn = pin.exp3(np.radians([0.2 * min(step + 20, 0), 0, 0]))
+                wMs = pin.SE3(R @ turn, -(R @ turn) @ p_s + lam * (R @ turn)[:, 2])
+                px = [pixel_from_metric(intersect_line_plane(ln, wMs).p_s[:2], center, pixel) for ln in lines]
+                px = np.array(px) + rng.normal(0, noise_px, (2, 2))
+                pose = {"ProbeToTracker": _mm(wMs * nMs.inverse())}
+                if images:
+                    w.append(_dots_image(px, rng), pose, 0.05 * k)
+                else:
+                    w.append(np.zeros((16, 16), np.uint8), pose, 0.05 * k, image_ok=False,
+                             fields={POINTS_FIELD: " ".join(f"{v:.6f}" for v in px.ravel()),
+                                     STATES_FIELD: "confirmed confirmed"})
+                k += 1
+    return nMs, pixel
+
+
+@pytest.mark.parametrize("images", [False, pytest.param(True, marks=pytest.mark.slow)])
+def test_crossed_strings_sweeps_from_poses(tmp_path, images):
+    """Sweeps found from the flange poses alone, where the plane contains the crossing measured as
+    live, and the solve recovers the true ^nT_s, S_x, S_y within 0.5 mm / 0.5 deg / 0.5 % (and within
+    3 sigma of its uncertainty from usvs's tracked points); from usvs's tracked points or (slow) from
+    the frames' two echoes, as another program's recording."""
+    from usvs.pipeline.calib.crossed import crossed_result
+    from usvs.pipeline.io.plus import read_plus_sequence
+
+    nMs, pixel = _crossed_sweep_recording(tmp_path / "run.igs.mha", np.random.default_rng(4), images=images)
+    with read_plus_sequence(tmp_path / "run.igs.mha") as seq:
+        res = crossed_result(seq)
+    assert res["sweeps_used"] == 6 and res["rejected"] == []
+    t = np.asarray(res["usvs"]["nts_m"])
+    if not images:  # the tracked points' noise is what the solve's uncertainty assumes
+        assert np.all(np.abs(t - nMs.translation) * 1000 < 3 * np.asarray(res["sigma"]["translation_mm"]) + 1e-6)
+    assert np.max(np.abs(t - nMs.translation)) < 0.5e-3  # measured: 0.07 mm from the frames' echoes
+    assert _rotation_error_deg(np.asarray(res["usvs"]["nTs"])[:3, :3], nMs.rotation) < 0.5
+    assert np.max(np.abs(np.asarray(res["usvs"]["pixel_size_m"]) / pixel - 1)) < 0.005

@@ -74,6 +74,9 @@ def _add_recording_options(p):
                         "transform (fCal phantoms), or crossed-strings (Krupa & Chaumette's phantom)")
     g.add_argument("--plus-xml", default=None, metavar="FILE.xml",
                    help="write ImageToProbe and the errors as PLUS fCal's results XML")
+    g.add_argument("--record", default=None, metavar="FILE.igs.mha",
+                   help="(simulated run) also write the run's frames, flange poses ^0T_n, tracked crossings and the "
+                        "assumed and true calibrations as a PLUS sequence, for --from ... --phantom crossed-strings")
     g.add_argument("--itk", default=None, metavar="FILE.tfm",
                    help="write ImageToProbe as an ITK transform file (.tfm or .txt) that 3D Slicer loads")
 
@@ -93,6 +96,8 @@ def run(args) -> int:
                          f"got {args.spread}, {args.tilt_deg}")
     from usvs.pipeline.servo.calibration import CalibrationSettings
 
+    if args.record and args.trials > 1:
+        raise ValueError("--record: records one run, not --trials")
     settings = CalibrationSettings(n_poses=args.poses, features=args.features, seed=args.seed,
                                    pose_noise=_parse_pose_noise(args.pose_noise), max_steps=args.max_steps,
                                    tilt_deg=args.tilt_deg, spread=args.spread, robot=args.robot)
@@ -137,6 +142,7 @@ def _run_single(args, sc, settings) -> dict:
         recorder = Recorder(args.rrd, **RECORDING_OPTIONS)
         rs = dataclasses.replace(sc, render_seed=args.seed).render_scenario()
         recorder.log_scene(rs.probe, rs.scene)
+    recorder = _with_plus_record(args, sc, recorder)
     announce_kernel_compilation(_parts(args.features))
     try:
         with progress(args.poses, f"calibration {sc.name}", not args.no_progress, unit="pose") as bar:
@@ -145,7 +151,34 @@ def _run_single(args, sc, settings) -> dict:
         if recorder:
             recorder.close()
     res["rrd"] = args.rrd
+    res["record"] = args.record
     return res
+
+
+class _Sinks:
+    """Several step sinks as one (``log_probe_step``, ``close``)."""
+
+    def __init__(self, *sinks):
+        self.sinks = [s for s in sinks if s is not None]
+
+    def log_probe_step(self, rec):
+        for s in self.sinks:
+            s.log_probe_step(rec)
+
+    def close(self):
+        for s in self.sinks:
+            s.close()
+
+
+def _with_plus_record(args, sc, recorder):
+    """``--record FILE``: the run also written as a PLUS sequence (with ``recorder``, if any)."""
+    if not args.record:
+        return recorder
+    from usvs.pipeline.calib.crossed import CrossedRunRecorder
+
+    probe = dataclasses.replace(sc, render_seed=args.seed).render_scenario().probe
+    plus = CrossedRunRecorder(args.record, probe, sc.nMs_true, sc.pixel_true_m, sc.nMs_assumed, sc.pixel_assumed_m)
+    return _Sinks(recorder, plus)
 
 
 def _summary(res: dict) -> str:
@@ -181,6 +214,20 @@ def _run_recording(args) -> int:
     out_path.write_text(json_text(res, indent=1))
     res["out"] = str(out_path)
     return print_result(res, args.json, _recording_summary)
+
+
+def _crossed_result(args) -> dict:
+    """The crossed-string calibration of ``--from`` (a recording of ``usvs calibrate --record`` or
+    of a robot run)."""
+    from usvs.pipeline.calib.crossed import crossed_result
+    from usvs.pipeline.io.plus import read_plus_sequence
+
+    if args.validation:
+        raise ValueError("--validation: only with an N-wire --phantom file (the crossed-string solve has no "
+                         "independent points to validate on)")
+    seq = read_plus_sequence(args.from_rec)
+    with progress(len(seq), "crossed-string sweeps", not args.no_progress) as bar:
+        return crossed_result(seq, bar)
 
 
 def _nwire_result(args) -> dict:

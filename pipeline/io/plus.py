@@ -234,8 +234,9 @@ def _check_transforms(seq: PlusSequence):
     A transform from ``Image`` (``ImageToProbe``...) carries the pixel size (mm/px) in its
     columns, so only its finiteness and last row are checked.
     """
+    names = seq.transform_names  # a scan of every frame's fields: once, not once a frame
     for k in range(len(seq)):
-        for name in seq.transform_names:
+        for name in names:
             m = seq.transform(name, k)
             if m is not None:
                 check_transform(m, seq, k, f"{name}Transform", rigid=not name.lower().startswith("image"))

@@ -36,7 +36,8 @@ from usvs.control.calibration import POOR_CONDITION, image_point_in_world, plan_
 
 from usvs.pipeline.servo.probe import ProbeLoop, ProbeServo, ProbeServoScenario
 
-__all__ = ["PlanEntry", "CalibrationSettings", "make_plan", "run_calibration", "run_trials", "calibration_errors"]
+__all__ = ["PlanEntry", "CalibrationSettings", "make_plan", "run_calibration", "run_trials", "calibration_errors",
+           "meet_sweep"]
 
 #: the crossing rates need line estimates fed this many points; the entry's offset is chosen after this many
 RATES_AFTER, OFFSET_AFTER = 3, 10
@@ -230,21 +231,31 @@ def _sweep(loop: ProbeLoop, sc, recorder, travel_m: float, frames: int, min_sep_
     rows, rec, reason = _sweep_frames(loop, sc, recorder, travel_m, frames, min_sep_px)
     if reason is not None:
         return None, None, {"reason": reason}, rec
+    wMn, px, diag = meet_sweep(rows)
+    if "sweep_frames_used" in diag:
+        diag["sweep_travel_mm"] = travel_m * 1e3
+    return wMn, px, diag, rec
+
+
+def meet_sweep(rows):
+    """Where a sweep's plane contains the crossing (see :func:`_sweep`), from its frames' rows
+    ``(offset m, both crossings' pixels (2, 2), pose ^0T_n)``: (pose ^0T_n at the meeting offset,
+    its pixel, diagnostics) or (None, None, diagnostics with the reason)."""
     if len(rows) < MIN_SWEEP_FRAMES:
-        return None, None, {"reason": f"sweep: only {len(rows)} frames with both crossings apart"}, rec
+        return None, None, {"reason": f"sweep: only {len(rows)} frames with both crossings apart"}
     lams = np.array([r[0] for r in rows])
     rms, (c1, c2) = _meeting_point(rows)
     da, db = c1[0] - c2[0], c1[1] - c2[1]
     lam_star = float(-(da @ db) / (db @ db))
     p1, p2 = c1[0] + lam_star * c1[1], c2[0] + lam_star * c2[1]
     miss = float(np.hypot(*(p1 - p2)))
-    diag = {"sweep_travel_mm": travel_m * 1e3, "sweep_frames_used": len(rows), "sweep_fit_rms_px": rms,
-            "lines_miss_px": miss, "plane_offset_mm": lam_star * 1e3}
+    diag = {"sweep_frames_used": len(rows), "sweep_fit_rms_px": rms, "lines_miss_px": miss,
+            "plane_offset_mm": lam_star * 1e3}
     if not (lams.min() < lam_star < lams.max()):
-        return None, None, dict(diag, reason="sweep: the crossing is outside the swept range"), rec
+        return None, None, dict(diag, reason="sweep: the crossing is outside the swept range")
     if rms > MAX_SWEEP_FIT_PX or miss > MAX_SWEEP_FIT_PX:
         return None, None, dict(diag, reason=f"sweep: the crossings' lines do not meet (rms {rms:.2f} px, "
-                                             f"miss {miss:.2f} px)"), rec
+                                             f"miss {miss:.2f} px)")
     # the pose at the meeting offset: the recorded poses interpolated there (a pure translation along
     # d_n without a robot; with an arm, what its joints achieved)
     poses = [r[2] for r in rows]
@@ -252,7 +263,7 @@ def _sweep(loop: ProbeLoop, sc, recorder, travel_m: float, frames: int, min_sep_
     j = min(max(j, 1), len(rows) - 1)
     a, b = poses[j - 1], poses[j]
     w = (lam_star - lams[j - 1]) / (lams[j] - lams[j - 1]) if lams[j] != lams[j - 1] else 0.0
-    return a * pin.exp6(w * pin.log6(a.inverse() * b)), 0.5 * (p1 + p2), diag, rec
+    return a * pin.exp6(w * pin.log6(a.inverse() * b)), 0.5 * (p1 + p2), diag
 
 
 @dataclass(frozen=True)
