@@ -268,3 +268,159 @@ def test_not_a_sequence(tmp_path):
     path = tmp_path / "x.mha"
     path.write_text("hello\n")
     assert "not a MetaImage" in _error(path)
+
+
+# --- usvs runs as PLUS recordings, PLUS recordings as frame sources ------------------------------
+
+def _line_distance_mm(p_mm, line) -> float:
+    d = p_mm / 1e3 - line.point
+    return float(np.linalg.norm(d - np.dot(d, line.direction) * line.direction) * 1e3)
+
+
+def test_rendered_run_carries_poses_and_true_calibration(tmp_path):
+    """The true crossing pixel, carried by ImageToProbe and ProbeToTracker, lands on the string in
+    the world (mm): the recording's transforms are the renderer's geometry (eq. 6)."""
+    from usvs.pipeline.io.plus_record import RenderedRunWriter
+    from usvs.render import Renderer, load_scenario
+
+    sc = load_scenario("strings")
+    renderer = Renderer(sc.probe, sc.scene)
+    w = RenderedRunWriter(tmp_path / "run.igs.mha", sc.probe, sc.motion.frame_rate_hz)
+    frames = [renderer.render(sc.motion.pose(i), i) for i in (0, 5)]
+    for f in frames:
+        w.add(f)
+    w.close()
+    seq = read_plus_sequence(tmp_path / "run.igs.mha")
+    assert len(seq) == 2 and seq.spacing_mm == tuple(v * 1e3 for v in sc.probe.pixel_size_m)
+    lines = {r.name: r.line for r in sc.scene.reflectors}
+    for k, f in enumerate(frames):
+        np.testing.assert_array_equal(seq.image(k), f.image)
+        assert seq.timestamp(k) == pytest.approx(f.index / sc.motion.frame_rate_hz, abs=1e-6)
+        chain = seq.transform("ProbeToTracker", k) @ seq.transform("ImageToProbe", k)
+        for t in f.truth:
+            p = (chain @ [t.x_px, t.y_px, 0, 1])[:3]
+            np.testing.assert_allclose(p, f.wMs.act(np.array([t.x_m, t.y_m, 0.0])) * 1e3, atol=1e-6)
+            assert _line_distance_mm(p, lines[t.name]) < 1e-5
+
+
+def test_probe_record_sink_flange_pose_and_calibration(tmp_path):
+    """A probe-servo record: ProbeToTracker is the flange ^0T_n, ImageToProbe = ^nT_s S (mm)."""
+    import pinocchio as pin
+    from types import SimpleNamespace
+
+    from usvs.pipeline.io.plus_record import PlusRecordSink
+
+    nMs = pin.SE3(pin.utils.rpyToMatrix(0.1, -0.2, 0.3), np.array([0.05, 0.01, -0.02]))
+    sink = PlusRecordSink(tmp_path / "loop.igs.mha", (0.0005, 0.0004), (100.0, 0.0), nMs)
+    wMn = [pin.SE3(pin.utils.rpyToMatrix(0.0, 0.1 * k, 0.0), np.array([0.1 * k, 0.2, 0.3])) for k in range(3)]
+    for k in range(3):
+        img = np.full((20, 30), 10 * k, np.uint8)
+        sink.log_probe_step(SimpleNamespace(k=k, t_s=0.04 * k, wMn=wMn[k], wMs=wMn[k] * nMs,
+                                            frame=SimpleNamespace(image=img)))
+    sink.log_probe_step(SimpleNamespace(k=3, t_s=0.12, wMn=wMn[0], wMs=None, frame=None))
+    sink.close()
+    seq = read_plus_sequence(tmp_path / "loop.igs.mha")
+    assert len(seq) == 3 and sink.skipped == 1 and seq.spacing_mm == (0.5, 0.4)
+    x_px, y_px = 130.0, 50.0  # (30 S_x, 50 S_y) = (15, 20) mm from F_s's origin
+    for k in range(3):
+        p = seq.transform("ProbeToTracker", k) @ seq.transform("ImageToProbe", k) @ [x_px, y_px, 0, 1]
+        np.testing.assert_allclose(p[:3], (wMn[k] * nMs).act(np.array([0.015, 0.020, 0.0])) * 1e3, atol=1e-6)
+        assert seq.image(k)[0, 0] == 10 * k and seq.timestamp(k) == pytest.approx(0.04 * k)
+
+
+def test_render_to_plus_then_track_in_mm(tmp_path, capsys):
+    import csv
+    import json
+
+    from usvs.pipeline.cli import main
+
+    rec = tmp_path / "r.seq.nrrd"
+    assert main(["render", "--frames", "3", "--out", str(rec), "--json", "--no-progress"]) == 0
+    assert json.loads(capsys.readouterr().out)["format"] == "plus"
+    out = tmp_path / "t.csv"
+    assert main(["track", str(rec), "--out", str(out), "--mm", "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["kind"] == "plus" and res["frames"] == 3
+    rows = list(csv.DictReader(open(out)))
+    seq = read_plus_sequence(rec)
+    row = next(r for r in rows if r["frame"] == "2" and r["x_px"])
+    assert float(row["timestamp_s"]) == pytest.approx(seq.timestamp(2), abs=1e-6)
+    assert float(row["x_mm"]) == pytest.approx(float(row["x_px"]) * 0.5, abs=1e-3)
+    chain = seq.transform("ProbeToTracker", 2) @ seq.transform("ImageToProbe", 2)
+    p = chain @ [float(row["x_px"]), float(row["y_px"]), 0, 1]
+    assert [float(row[f"tracker_{a}_mm"]) for a in "xyz"] == pytest.approx(p[:3].tolist(), abs=1e-3)
+    mot = tmp_path / "t.mot.txt"
+    assert main(["track", str(rec), "--out", str(mot), "--format", "mot", "--mm", "--no-progress"]) == 0
+    first = next(csv.reader(open(mot)))
+    assert first[:2] == ["1", "1"] and len(first) == 10 and float(first[4]) == 10.0
+
+
+def test_track_skips_invalid_frames_with_a_warning(tmp_path, capsys):
+    import csv
+
+    from usvs.pipeline.cli import main
+
+    path = tmp_path / "rec.igs.mha"
+    rng = np.random.default_rng(1)
+    with PlusSequenceWriter(path, (0.2, 0.2)) as w:
+        for k in range(4):
+            w.append(rng.integers(0, 60, (60, 80)).astype(np.uint8), {"ProbeToTracker": np.eye(4)}, 0.1 * k,
+                     image_ok=k != 1)
+    assert main(["track", str(path), "--out", str(tmp_path / "t.csv"), "--no-progress"]) == 0
+    assert f"{path}: frame 1: image status INVALID, not used" in capsys.readouterr().err
+    assert sorted({r["frame"] for r in csv.DictReader(open(tmp_path / "t.csv"))}) == ["0", "2", "3"]
+
+
+@pytest.mark.parametrize("case", ["nan", "truncated"])
+def test_track_bad_plus_file_exits_2(tmp_path, capsys, case):
+    from usvs.pipeline.cli import main
+
+    path = _small(tmp_path)
+    if case == "nan":
+        _set_first_number(path, "Seq_Frame0003_ProbeToTrackerTransform", "nan")
+    else:
+        path.write_bytes(path.read_bytes()[:-5])
+    assert main(["track", str(path), "--out", str(tmp_path / "t.csv"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"usvs: error: {path}: ")
+    assert ("frame 3, ProbeToTrackerTransform: not finite" if case == "nan" else "truncated data block") in err[0]
+
+
+def test_servo_record_needs_images(tmp_path, capsys):
+    from usvs.pipeline.cli import main
+
+    rec = tmp_path / "loop.igs.mha"
+    assert main(["servo", "probe", "--features", "ideal", "--steps", "2", "--record", str(rec)]) == 2
+    assert "--record" in capsys.readouterr().err and not rec.exists()
+
+
+def test_orientation_flipped_into_mf(tmp_path):
+    path = _small(tmp_path)
+    _edit(path, "UltrasoundImageOrientation = MF", "UltrasoundImageOrientation = UN")
+    frames, _, _ = _recording(np.uint8, n=4, shape=(8, 10))
+    seq = read_plus_sequence(path)
+    np.testing.assert_array_equal(seq.image(1, oriented=False), frames[1])
+    np.testing.assert_array_equal(seq.image(1), frames[1][::-1, ::-1])
+
+
+def test_plus_style_nrrd(tmp_path):
+    """A NRRD laid out as PlusLib's vtkPlusNrrdSequenceIO writes it (2 space dimensions, ``:=``
+    per-frame fields, the image status as ``Status``), gzip-encoded."""
+    import gzip
+
+    frames = [np.arange(12, dtype=np.uint16).reshape(3, 4) * (k + 1) for k in range(3)]
+    lines = ["NRRD0004", "# Complete NRRD file format specification at:", "# http://teem.sourceforge.net/nrrd/format.html",
+             "dimension: 3", "encoding: gz", "endian: little", "kinds: domain domain list", "sizes: 4 3 3",
+             "space dimension: 2", "space directions: (0.25,0) (0,0.5) none", "space origin: (0,0)",
+             "type: unsigned short", "ultrasound image orientation:=MF", "ultrasound image type:=BRIGHTNESS"]
+    for k in range(3):
+        lines += [f"Seq_Frame{k:04d}_ProbeToTrackerTransform:=1 0 0 {k} 0 1 0 0 0 0 1 0 0 0 0 1",
+                  f"Seq_Frame{k:04d}_ProbeToTrackerTransformStatus:=OK", f"Seq_Frame{k:04d}_Timestamp:={k * 0.5}",
+                  f"Seq_Frame{k:04d}_Status:={'INVALID' if k == 1 else 'OK'}"]
+    path = tmp_path / "plus.igs.nrrd"
+    path.write_bytes(("\n".join(lines) + "\n\n").encode() + gzip.compress(b"".join(f.tobytes() for f in frames)))
+    seq = read_plus_sequence(path)
+    assert len(seq) == 3 and seq.pixel_type == np.uint16 and seq.spacing_mm == (0.25, 0.5)
+    assert [seq.image_ok(k) for k in range(3)] == [True, False, True]
+    np.testing.assert_array_equal(seq.image(2), frames[2])
+    assert seq.transform("ProbeToTracker", 2)[0, 3] == 2.0 and seq.timestamp(2) == 1.0

@@ -1,4 +1,5 @@
-"""``usvs render``: a B-mode sequence to PNG frames plus ground truth (and a Rerun recording)."""
+"""``usvs render``: a B-mode sequence to PNG frames plus ground truth, or to a PLUS tracked recording
+(and a Rerun recording)."""
 from __future__ import annotations
 
 import argparse
@@ -30,11 +31,15 @@ def add_parser(subparsers):
     p = subparsers.add_parser("render", help="render a B-mode sequence to PNG frames plus ground truth",
                               description="Render a sequence of B-mode frames. Writes DIR/frame_NNNNNN.png and "
                                           "DIR/sequence.jsonl (render parameters, then one line per frame with the "
-                                          "probe pose and the true sub-pixel crossings).")
+                                          "probe pose and the true sub-pixel crossings); with --out REC.igs.mha "
+                                          "(.seq.mha, .mhd, .seq.nrrd, .igs.nrrd) a PLUS / 3D Slicer tracked "
+                                          "recording instead: the frames, ProbeToTracker (the probe pose, mm), the "
+                                          "true ImageToProbe calibration and the timestamps.")
     add_scene_options(p)
     p.add_argument("--frames", type=positive_int, default=None,
                    help="number of frames (default: the scenario motion's natural length)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--out", required=True, metavar="DIR|FILE",
+                   help="output folder, or a PLUS sequence file (.mha, .mhd, .nrrd)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
     add_output_options(p)
 
@@ -46,7 +51,8 @@ def run(args) -> int:
 def _summary(res: dict) -> str:
     vis = ", ".join(f"{k} visible in {v}" for k, v in res["visible_frames"].items())
     return (f"rendered {res['frames']} frames of '{res['scenario']}' ({res['medium']}, {res['geometry']}, "
-            f"{res['motion']}) at {res['frames_per_second']} frames/s into {res['out']}/ ({vis})"
+            f"{res['motion']}) at {res['frames_per_second']} frames/s into {res['out']}"
+            f"{'' if res['format'] == 'plus' else '/'} ({vis})"
             + (f"; recording {res['rrd']}" if res["rrd"] else ""))
 
 
@@ -55,6 +61,8 @@ def _render_sequence(args) -> dict:
     ``args.rrd``); returns the summary dict (seconds of wall time)."""
     from usvs.render import Renderer, load_scenario
 
+    from usvs.pipeline.io.plus import is_plus_sequence
+    from usvs.pipeline.io.plus_record import RenderedRunWriter
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.io.sequence import SequenceWriter
 
@@ -65,7 +73,9 @@ def _render_sequence(args) -> dict:
     params = renderer.parameters() | {"scenario": sc.name, "scenario_file": sc.source, "motion": sc.motion.kind,
                                       "frame_rate_hz": sc.motion.frame_rate_hz, "frames": n}
     out_dir = Path(args.out)
-    writer = SequenceWriter(out_dir, params)
+    plus = is_plus_sequence(out_dir)
+    writer = (RenderedRunWriter(out_dir, sc.probe, sc.motion.frame_rate_hz) if plus
+              else SequenceWriter(out_dir, params))
     recorder = Recorder(args.rrd) if args.rrd is not None else None
     if recorder:
         recorder.log_scene(sc.probe, sc.scene)
@@ -82,7 +92,7 @@ def _render_sequence(args) -> dict:
             "geometry": sc.probe.geometry, "motion": sc.motion.kind, "frames": done,
             "image_size": [sc.probe.width_px, sc.probe.height_px], "seconds": round(elapsed, 3),
             "frames_per_second": round(done / elapsed, 2) if elapsed > 0 else None,
-            "visible_frames": visible, "out": str(out_dir), "rrd": str(args.rrd) if args.rrd else None}
+            "visible_frames": visible, "out": str(out_dir), "format": "plus" if plus else "usvs-sequence", "rrd": str(args.rrd) if args.rrd else None}
 
 
 def _render_frames(renderer, sc, n: int, writer, recorder, bar) -> tuple[int, dict]:

@@ -12,6 +12,8 @@ __all__ = ["add_parser", "run", "run_servo_probe", "servo_line"]
 
 RENDER_SEED_HELP = ("seed of the rendered scatterer field and electronic noise (default: the render scenario's): "
                     "another seed, another speckle realisation")
+RECORD_HELP = ("write the loop's frames and poses as a PLUS / 3D Slicer tracked recording (.igs.mha, .seq.mha, .mhd, "
+               ".seq.nrrd): ProbeToTracker, the true ImageToProbe calibration, timestamps; needs image frames")
 #: the parts of usvs whose kernels a loop on rendered and tracked images compiles
 IMAGE_PARTS = ("render", "vision")
 #: what a servo recording keeps: every iteration's tracks and series, every 2nd frame image (JPEG 70)
@@ -45,6 +47,7 @@ def _add_probe_parser(loops):
     q.add_argument("--connect", default=None, metavar="URL",
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
+    q.add_argument("--record", default=None, metavar="FILE", help=RECORD_HELP)
     q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
     add_output_options(q)
 
@@ -71,6 +74,7 @@ def _add_instrument_parser(loops):
     q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
+    q.add_argument("--record", default=None, metavar="FILE", help=RECORD_HELP + " (--source images)")
     q.add_argument("--seed", type=nonnegative_int, default=None, help="--source images: " + RENDER_SEED_HELP)
     add_output_options(q)
 
@@ -81,14 +85,15 @@ def run(args) -> int:
     if args.servo != "probe":
         show_help(args.command_parser)
     res = run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
-                          args.robot, args.spawn, args.connect, args.seed)
+                          args.robot, args.spawn, args.connect, args.seed, args.record)
     return print_result(res, args.json, servo_line)
 
 
 def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots, show_progress: bool,
                     robot: str = "none", spawn: bool = False, connect: str | None = None,
-                    seed: int | None = None) -> dict:
-    """Run the probe loop (recording, live viewer and plots as asked); returns its summary dict."""
+                    seed: int | None = None, record: str | None = None) -> dict:
+    """Run the probe loop (recording, live viewer, plots and PLUS ``record`` as asked); returns its
+    summary dict."""
     from usvs.pipeline.io.plots import write_probe_plots
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
@@ -99,18 +104,46 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots,
     if recorder:
         rs = sc.render_scenario()  # the probe as the world renders it: the scenario's true pixel size
         recorder.log_scene(dataclasses.replace(rs.probe, pixel_size_m=tuple(sc.pixel_true_m)), rs.scene)
+    sink = _plus_sink(record, features == "images", "--features images", sc.render_scenario().probe,
+                      sc.pixel_true_m, sc.nMs_true)
     announce_kernel_compilation(IMAGE_PARTS if features == "images" else ())
     try:
         with progress(int(steps or sc.steps), f"servo {sc.name}", show_progress) as bar:
-            summary, recs = run_probe_servo(sc, features, steps, recorder, bar, robot=robot)
+            summary, recs = run_probe_servo(sc, features, steps, _tee(recorder, sink), bar, robot=robot)
     finally:
-        if recorder:
-            recorder.close()
+        _close(recorder, sink)
     if plots:
         lines = [r.line for r in sc.render_scenario().scene.reflectors]
         summary["plots"] = [str(p) for p in write_probe_plots(plots, recs, sc, lines)]
     summary["rrd"] = str(rrd) if rrd else None
+    summary["record"] = str(record) if record else None
     return summary
+
+
+def _plus_sink(record: str | None, has_images: bool, needs: str, probe, pixel_size_m, nMs):
+    """The PLUS recording sink of ``--record`` (None without it); needs a loop on images."""
+    if not record:
+        return None
+    if not has_images:
+        raise ValueError(f"--record {record}: a tracked recording needs image frames; run with {needs}")
+    from usvs.pipeline.io.plus_record import PlusRecordSink
+
+    return PlusRecordSink(record, pixel_size_m, probe.center_px, nMs)
+
+
+def _tee(recorder, sink):
+    """The loop's sink: the Rerun recorder, the PLUS record, both or neither."""
+    if sink is None:
+        return recorder
+    from usvs.pipeline.io.plus_record import Tee
+
+    return Tee(recorder, sink)
+
+
+def _close(*sinks):
+    for s in sinks:
+        if s is not None:
+            s.close()
 
 
 def servo_line(res: dict) -> str:
@@ -129,6 +162,8 @@ def servo_line(res: dict) -> str:
         line += f"; held still {res['stopped_steps']} times (last: {res['stopped_reason']})"
     if res.get("rrd"):
         line += f"; recording {res['rrd']}"
+    if res.get("record"):
+        line += f"; tracked recording {res['record']}"
     return line
 
 
@@ -138,18 +173,20 @@ def _run_instrument(args) -> int:
 
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
+    images = (args.source or sc.source) == "images"
     recorder = _instrument_recorder(args.rrd, sc) if args.rrd else None
-    announce_kernel_compilation(IMAGE_PARTS if (args.source or sc.source) == "images" else ())
+    probe = sc.render_scenario().probe if args.record and images else None
+    sink = _plus_sink(args.record, images, "--source images", probe, probe and probe.pixel_size_m, None)
+    announce_kernel_compilation(IMAGE_PARTS if images else ())
     try:
         with progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress, unit="it") as bar:
-            res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps, recorder,
-                                             bar)
+            res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps,
+                                             _tee(recorder, sink), bar)
     finally:
-        if recorder:
-            recorder.close()
+        _close(recorder, sink)
     if args.plots:
         res["plots"] = [str(p) for p in write_instrument_plots(args.plots, recs, res)]
-    res["rrd"] = args.rrd
+    res["rrd"], res["record"] = args.rrd, args.record
     return print_result(res, args.json, _instrument_line)
 
 
@@ -179,6 +216,8 @@ def _instrument_line(res: dict) -> str:
         line += f"; held still: {res['stopped_reason']}"
     if res["rrd"]:
         line += f"; recording {res['rrd']}"
+    if res.get("record"):
+        line += f"; tracked recording {res['record']}"
     return line
 
 

@@ -6,7 +6,7 @@ import argparse
 import numpy as np
 
 from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_float,
-                                      positive_int, print_result, progress)
+                                      positive_int, print_result, progress, warn)
 
 __all__ = ["add_parser", "run"]
 
@@ -20,17 +20,26 @@ def add_parser(subparsers):
                               description="Detect and track a known number of bright points (string crossings, jaw "
                                           "echoes) through an image sequence: a folder of PNG/JPEG/TIFF frames "
                                           "(natural sort), a multi-page TIFF, a video (mp4/avi/mov/mkv), a DICOM "
-                                          "cine loop, or a folder written by `usvs render` (then the truth is in the "
-                                          "CSV and the summary scores the tracker). Rows are written as frames are "
-                                          "processed.")
-    p.add_argument("input", metavar="INPUT", help="folder, TIFF, video or DICOM file")
+                                          "cine loop, a PLUS / 3D Slicer tracked recording (.igs.mha, .seq.mha, .mhd, "
+                                          ".seq.nrrd; timestamps and probe poses per frame), or a folder written by "
+                                          "`usvs render` (then the truth is in the CSV and the summary scores the "
+                                          "tracker). Rows are written as frames are processed.")
+    p.add_argument("input", metavar="INPUT", help="folder, TIFF, video, DICOM or PLUS sequence file")
     p.add_argument("--out", required=True, metavar="CSV", help="tracks CSV to write (one row per frame and point)")
+    p.add_argument("--format", choices=("csv", "mot"), default="csv",
+                   help="csv: usvs's columns (default); mot: MOTChallenge-style rows (frame, id, bb_left, bb_top, "
+                        "bb_width, bb_height, conf, x, y, z; 1-based, no header)")
+    p.add_argument("--mm", action="store_true",
+                   help="also give each point in mm: x_mm, y_mm in the image (needs a pixel size: the input's or "
+                        "--pixel-size) and, for a tracked recording with ImageToProbe and ProbeToTracker, "
+                        "tracker_x_mm, tracker_y_mm, tracker_z_mm in the tracker frame (MOT: x, y, z)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
     p.add_argument("--points", type=positive_int, default=DEFAULT_POINTS,
                    help=f"number of points to track (default: {DEFAULT_POINTS})")
     p.add_argument("--pixel-size", type=float, nargs="+", default=None, metavar="MM",
                    help="pixel size in mm (one value, or x and y), adds x_mm, y_mm columns; default: from the "
-                        "input when it has one (usvs sequence, DICOM ultrasound region)")
+                        "input when it has one (usvs sequence, DICOM ultrasound region, PLUS ImageToProbe or "
+                        "element spacing)")
     p.add_argument("--seed", action="append", default=None, metavar="X,Y",
                    help="initial position of a point in pixels (column,row); give it once per point, in "
                         "identity order (default: automatic initialisation, points numbered by column)")
@@ -59,12 +68,19 @@ def run(args) -> int:
 
     src = open_source(args.input)
     pixel = _pixel_size(args.pixel_size, src.pixel_size_mm)
+    if args.mm and pixel is None:
+        raise ValueError(f"--mm: {args.input} has no pixel size (no DICOM ultrasound region, not a usvs or PLUS "
+                         "sequence); give it with --pixel-size MM [MM]")
     motion = {} if args.accel is None else {"accel_std_px": args.accel}
     tracker = Tracker(TrackerConfig(n_points=args.points, kalman=not args.no_kalman, **motion),
                       seeds=_parse_seeds(args.seed, args.points))
     metal = _metal_echoes(args.metal, src)
     detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal)
-    writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence")
+    if args.mm and not args.pixel_size and src.kind == "plus" and tuple(pixel) == (1.0, 1.0):
+        warn(f"{args.input}: ElementSpacing is 1 1 (PLUS's default) and there is no ImageToProbe: x_mm, y_mm "
+             "are pixels unless you give --pixel-size")
+    writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence", fmt=args.format,
+                         tracker_mm=args.mm and src.kind == "plus")
     recorder = Recorder(args.rrd) if args.rrd else None
     announce_kernel_compilation(("vision",))
     try:
@@ -118,7 +134,7 @@ def _result(args, src, metal: bool, res) -> dict:
     out = {"input": str(args.input), "kind": src.kind, "frames": res.frames, "missing_frames": res.missing,
            "points": args.points, "states": {f"p{k}": v for k, v in sorted(res.states.items())},
            "fps": round(res.frames / res.track_seconds, 1) if res.track_seconds > 0 else None,
-           "metal_echoes": metal, "out": str(args.out), "rrd": args.rrd, "skipped": res.errors[:MAX_SKIPPED_LISTED]}
+           "metal_echoes": metal, "out": str(args.out), "format": args.format, "rrd": args.rrd, "skipped": res.errors[:MAX_SKIPPED_LISTED]}
     if src.kind == "usvs-sequence":
         out |= {"rmse_px": float(np.sqrt(np.mean(errs**2))) if errs.size else None,
                 "p95_px": float(np.percentile(errs, 95)) if errs.size else None,

@@ -1,6 +1,8 @@
-"""Frame sources for ``usvs track``: image folders, multi-page TIFF, video, DICOM cine, usvs sequences.
+"""Frame sources for ``usvs track``: image folders, multi-page TIFF, video, DICOM cine, usvs sequences,
+PLUS tracked recordings (``.igs.mha``, ``.seq.mha``, ``.mhd``, ``.seq.nrrd``...).
 
-Every source yields :class:`SourceFrame` items in order.  A frame that cannot be used carries an
+Every source yields :class:`SourceFrame` items in order; a PLUS recording's frames carry their
+timestamp and tracked poses (mm), a DICOM cine's its frame time.  A frame that cannot be used carries an
 ``error`` (one sentence naming the file or frame and the reason) instead of an image, so that the
 caller decides between stopping and skipping; nothing before it is lost.
 """
@@ -14,6 +16,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from usvs.pipeline.io.plus import is_plus_sequence, read_plus_sequence
 from usvs.pipeline.io.sequence import SEQUENCE_FILE, iter_sequence_frames, read_sequence_header
 
 __all__ = ["SourceFrame", "open_source", "IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS"]
@@ -24,11 +27,31 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".wmv")
 
 @dataclass
 class SourceFrame:
+    """One input frame.
+
+    Attributes
+    ----------
+    index : frame number in the input (0-based)
+    name : a short label (file name, ``file[k]``)
+    image : 8-bit grey (rows, cols), None when unusable (then ``error`` says why)
+    truth : ground truth records when the source is a usvs sequence
+    timestamp : acquisition time, s (PLUS ``Timestamp``, DICOM frame time), None when unknown
+    transforms : the frame's tracked transforms whose status is OK, name (``ProbeToTracker``,
+        ``ImageToProbe``...) -> 4x4 in mm (PLUS recordings), else None
+    """
+
     index: int
     name: str
-    image: np.ndarray | None  # 8-bit grayscale (rows, cols)
+    image: np.ndarray | None
     error: str | None = None
-    truth: list | None = None  # ground truth records when the source is a usvs sequence
+    truth: list | None = None
+    timestamp: float | None = None
+    transforms: dict | None = None
+
+    @property
+    def pose(self) -> np.ndarray | None:
+        """``ProbeToTracker`` (4x4, mm) of a tracked frame, None when untracked or not OK."""
+        return (self.transforms or {}).get("ProbeToTracker")
 
 
 @dataclass
@@ -66,7 +89,7 @@ def _checked(frames: Iterator[SourceFrame]) -> Iterator[SourceFrame]:
             elif fr.image.shape != shape:
                 fr = SourceFrame(fr.index, fr.name, None,
                                  f"frame {fr.index} ({fr.name}): size {fr.image.shape[1]}x{fr.image.shape[0]}, "
-                                 f"the sequence is {shape[1]}x{shape[0]}", fr.truth)
+                                 f"the sequence is {shape[1]}x{shape[0]}", fr.truth, fr.timestamp, fr.transforms)
         yield fr
 
 
@@ -130,38 +153,55 @@ def _video(path: Path) -> Source:
 
 
 def _dicom(path: Path) -> Source:
-    try:
-        import pydicom
-    except ImportError:
-        raise ValueError(f"{path}: reading DICOM needs pydicom: pip install 'usvs[dicom]'") from None
-    try:
-        ds = pydicom.dcmread(str(path))
-        arr = ds.pixel_array
-    except Exception as exc:  # pydicom raises many types for corrupt files
-        raise ValueError(f"{path}: not a readable DICOM image ({exc})") from None
-    spacing = None
-    regions = getattr(ds, "SequenceOfUltrasoundRegions", None)
-    if regions:
-        reg = regions[0]
-        dx, dy = getattr(reg, "PhysicalDeltaX", None), getattr(reg, "PhysicalDeltaY", None)
-        if dx and dy:  # centimetres per pixel in the ultrasound region calibration
-            spacing = (abs(float(dx)) * 10.0, abs(float(dy)) * 10.0)
-    rgb = int(getattr(ds, "SamplesPerPixel", 1)) == 3
-    if arr.ndim == 2 or (arr.ndim == 3 and rgb):
-        frames = arr[None]  # one frame
-    else:
-        frames = arr  # a cine loop: (frames, rows, cols[, 3])
+    """A DICOM image or cine (:mod:`usvs.pipeline.io.dicom`: region pixel size, frame times, lazy)."""
+    from usvs.pipeline.io.dicom import dicom_source
 
-    def gen():
-        for i, img in enumerate(frames):
-            img = np.asarray(img)
-            if img.dtype != np.uint8:
-                img = cv2.normalize(img.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-            if img.ndim == 3:
-                img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-            yield SourceFrame(i, f"{path.name}[{i}]", img)
+    return dicom_source(path)
 
-    return Source("dicom", _checked(gen()), len(frames), spacing)
+
+def _plus_pixel_size(seq) -> tuple[float, float]:
+    """mm per pixel: the columns of a constant ``ImageToProbe`` when the recording has one (PLUS
+    files often keep ``ElementSpacing = 1 1 1`` and the scale in the calibration), else the
+    element spacing."""
+    for k in range(len(seq)):
+        m = seq.transform("ImageToProbe", k)
+        if m is not None:
+            return float(np.linalg.norm(m[:3, 0])), float(np.linalg.norm(m[:3, 1]))
+    return seq.spacing_mm
+
+
+def _plus_frames(seq, scale: float | None) -> Iterator[SourceFrame]:
+    """The OK frames of a PLUS recording with their timestamps and transforms; a frame whose image
+    status is not OK is reported on stderr and left out."""
+    import sys
+
+    names = seq.transform_names
+    try:
+        for k in range(len(seq)):
+            label = f"{seq.path.name}[{k}]"
+            if not seq.image_ok(k):
+                print(f"usvs: warning: {seq.path}: frame {k}: image status "
+                      f"{seq.fields(k).get('ImageStatus', seq.fields(k).get('Status'))}, not used", file=sys.stderr)
+                continue
+            img = seq.image(k)
+            if scale is not None:
+                img = np.clip(img.astype(np.float32) * scale, 0, 255).astype(np.uint8)
+            poses = {n: m for n in names if (m := seq.transform(n, k)) is not None}
+            yield SourceFrame(k, label, img, None, None, seq.timestamp(k), poses)
+    finally:
+        seq.close()
+
+
+def _plus(path: Path) -> Source:
+    """A PLUS tracked recording, read lazily.  16-bit frames are mapped to 8 bits by one scale for
+    the whole recording (the first OK frame's maximum to 255), so brightness stays comparable."""
+    seq = read_plus_sequence(path)
+    ok = [k for k in range(len(seq)) if seq.image_ok(k)]
+    scale = None
+    if seq.pixel_type != np.uint8 and ok:
+        scale = 255.0 / max(float(seq.image(ok[0]).max()), 1.0)
+    return Source("plus", _checked(_plus_frames(seq, scale)), len(ok), _plus_pixel_size(seq),
+                  {"plus": {"file": str(path), "frames": len(seq), "transforms": seq.transform_names}})
 
 
 def open_source(path: str | Path) -> Source:
@@ -177,6 +217,8 @@ def open_source(path: str | Path) -> Source:
             raise ValueError(f"input folder {p}: no PNG, JPEG, TIFF or BMP frames in it")
         return Source("folder", _checked(_folder_frames(files)), len(files))
     suffix = p.suffix.lower()
+    if is_plus_sequence(p):
+        return _plus(p)
     if suffix in (".tif", ".tiff"):
         return _multipage_tiff(p)
     if suffix in VIDEO_EXTENSIONS:
@@ -187,4 +229,5 @@ def open_source(path: str | Path) -> Source:
         return _dicom(p)
     if suffix in IMAGE_EXTENSIONS:
         return Source("image", _checked(_folder_frames([p])), 1)
-    raise ValueError(f"input {p}: not a folder of frames, a TIFF, a video (mp4/avi/mov/mkv) or a DICOM file")
+    raise ValueError(f"input {p}: not a folder of frames, a TIFF, a video (mp4/avi/mov/mkv), a DICOM file or a "
+                     "PLUS recording (.mha/.mhd/.nrrd)")

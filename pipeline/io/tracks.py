@@ -1,9 +1,16 @@
 """``usvs track``: frames -> blob detection -> Kalman tracking -> CSV rows (+ Rerun), frame by frame.
 
 The CSV has one row per frame and point, written and flushed as each frame is processed:
-``frame, point, state, x_px, y_px, var_x_px2, var_y_px2, cov_xy_px2, det_x_px, det_y_px,
-det_contrast_db`` (+ ``x_mm, y_mm`` when the pixel size is known; + ``true_x_px, true_y_px`` when
-the input is a usvs sequence with ground truth).  Unusable frames are rows with state ``missing``
+``frame, timestamp_s, point, state, x_px, y_px, var_x_px2, var_y_px2, cov_xy_px2, det_x_px, det_y_px,
+det_contrast_db`` (``timestamp_s`` empty when the input has no time; + ``x_mm, y_mm`` when the pixel
+size is known; + ``tracker_x_mm, tracker_y_mm, tracker_z_mm``, the point carried by the frame's
+``ImageToProbe`` and ``ProbeToTracker`` into the tracker frame, when asked for and the recording has
+both; + ``true_x_px, true_y_px`` when the input is a usvs sequence with ground truth).
+
+``fmt="mot"`` writes MOTChallenge-style rows instead (no header): ``frame, id, bb_left, bb_top,
+bb_width, bb_height, conf, x, y, z`` with 1-based frame and id, a :data:`MOT_BOX_PX` box centred
+on each tracked point, ``conf`` from the point's state and ``x, y, z`` the tracker-frame point (mm)
+where known, else -1.  Unusable frames are rows with state ``missing``
 (``--on-error skip``) or stop the run with one line naming the frame (``--on-error stop``).
 """
 from __future__ import annotations
@@ -20,49 +27,99 @@ from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_g
 from usvs.pipeline.io.sources import Source
 from usvs.pipeline.vision.tracker import PointEstimate, Tracker
 
-__all__ = ["TrackWriter", "TrackRunResult", "run_tracking", "CSV_COLUMNS"]
+__all__ = ["TrackWriter", "TrackRunResult", "run_tracking", "CSV_COLUMNS", "MOT_BOX_PX", "MOT_CONFIDENCE",
+           "point_in_tracker_mm"]
 
-CSV_COLUMNS = ["frame", "point", "state", "x_px", "y_px", "var_x_px2", "var_y_px2", "cov_xy_px2",
+CSV_COLUMNS = ["frame", "timestamp_s", "point", "state", "x_px", "y_px", "var_x_px2", "var_y_px2", "cov_xy_px2",
                "det_x_px", "det_y_px", "det_contrast_db"]
+TRACKER_COLUMNS = ["tracker_x_mm", "tracker_y_mm", "tracker_z_mm"]
+#: side of the box a MOTChallenge row gives around a tracked point (px)
+MOT_BOX_PX = 10.0
+#: MOTChallenge ``conf`` of a point by its state; other states (lost, missing) give no row
+MOT_CONFIDENCE = {"confirmed": 1.0, "coasting": 0.5, "tentative": 0.25}
 
 
 def _fmt(v) -> str:
     return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4f}"
 
 
-class TrackWriter:
-    """CSV of tracked points, one row per frame and point, flushed per frame."""
+def point_in_tracker_mm(x_px: float, y_px: float, transforms: dict | None):
+    """The image point (column, row; px) in the tracker frame (mm) through the frame's
+    ``ImageToProbe`` and ``ProbeToTracker`` (PLUS's chain); None when either is missing."""
+    if not transforms or "ImageToProbe" not in transforms or "ProbeToTracker" not in transforms:
+        return None
+    if not (math.isfinite(x_px) and math.isfinite(y_px)):
+        return None
+    p = transforms["ProbeToTracker"] @ transforms["ImageToProbe"] @ np.array([x_px, y_px, 0.0, 1.0])
+    return p[:3]
 
-    def __init__(self, path: str | Path, pixel_size_mm=None, with_truth: bool = False):
+
+class TrackWriter:
+    """Tracked points, flushed per frame: a CSV with one row per frame and point (``fmt="csv"``) or
+    MOTChallenge-style rows (``fmt="mot"``).
+
+    Parameters
+    ----------
+    path : the file to write
+    pixel_size_mm : (sx, sy) mm per pixel, adds ``x_mm, y_mm``; None: unknown
+    with_truth : add the usvs sequence's true points
+    fmt : ``csv`` or ``mot``
+    tracker_mm : add the point in the tracker frame (mm) where the frame's transforms allow it
+    """
+
+    def __init__(self, path: str | Path, pixel_size_mm=None, with_truth: bool = False, fmt: str = "csv",
+                 tracker_mm: bool = False):
         self.path = Path(path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = open(self.path, "w", newline="", encoding="utf-8")
         except OSError as exc:
             raise ValueError(f"output {self.path}: cannot write ({exc.strerror})") from None
-        self.pixel_size_mm = pixel_size_mm
-        self.with_truth = with_truth
-        cols = list(CSV_COLUMNS)
-        if pixel_size_mm is not None:
-            cols += ["x_mm", "y_mm"]
-        if with_truth:
-            cols += ["true_x_px", "true_y_px", "true_visible"]
+        self.pixel_size_mm, self.with_truth, self.fmt, self.tracker_mm = pixel_size_mm, with_truth, fmt, tracker_mm
         self._w = csv.writer(self._fh)
-        self._w.writerow(cols)
+        if fmt == "csv":
+            cols = list(CSV_COLUMNS)
+            if pixel_size_mm is not None:
+                cols += ["x_mm", "y_mm"]
+            if tracker_mm:
+                cols += TRACKER_COLUMNS
+            if with_truth:
+                cols += ["true_x_px", "true_y_px", "true_visible"]
+            self._w.writerow(cols)
 
-    def write(self, frame: int, estimates: list[PointEstimate], truth_xy=None):
+    def write(self, frame: int, estimates: list[PointEstimate], truth_xy=None, timestamp: float | None = None,
+              transforms: dict | None = None):
+        """The rows of one frame (``timestamp`` s; ``transforms`` name -> 4x4 mm, a tracked frame's)."""
         for e in estimates:
-            d = e.det
-            row = [frame, e.point, e.state, _fmt(e.x), _fmt(e.y), _fmt(float(e.cov[0, 0])), _fmt(float(e.cov[1, 1])),
-                   _fmt(float(e.cov[0, 1])), _fmt(d.x if d else None), _fmt(d.y if d else None),
-                   _fmt(d.contrast_db if d else None)]
-            if self.pixel_size_mm is not None:
-                row += [_fmt(e.x * self.pixel_size_mm[0]), _fmt(e.y * self.pixel_size_mm[1])]
-            if self.with_truth:
-                t = truth_xy[e.point] if truth_xy is not None and e.point < len(truth_xy) else None
-                row += [_fmt(t[0]) if t else "", _fmt(t[1]) if t else "", int(bool(t and t[2]))]
-            self._w.writerow(row)
+            world = point_in_tracker_mm(e.x, e.y, transforms) if self.tracker_mm else None
+            if self.fmt == "mot":
+                self._mot_row(frame, e, world)
+            else:
+                self._w.writerow(self._csv_row(frame, e, truth_xy, timestamp, world))
         self._fh.flush()
+
+    def _csv_row(self, frame: int, e: PointEstimate, truth_xy, timestamp, world) -> list:
+        d = e.det
+        row = [frame, "" if timestamp is None else f"{timestamp:.6f}", e.point, e.state, _fmt(e.x), _fmt(e.y),
+               _fmt(float(e.cov[0, 0])), _fmt(float(e.cov[1, 1])), _fmt(float(e.cov[0, 1])),
+               _fmt(d.x if d else None), _fmt(d.y if d else None), _fmt(d.contrast_db if d else None)]
+        if self.pixel_size_mm is not None:
+            row += [_fmt(e.x * self.pixel_size_mm[0]), _fmt(e.y * self.pixel_size_mm[1])]
+        if self.tracker_mm:
+            row += [_fmt(float(v)) for v in world] if world is not None else ["", "", ""]
+        if self.with_truth:
+            t = truth_xy[e.point] if truth_xy is not None and e.point < len(truth_xy) else None
+            row += [_fmt(t[0]) if t else "", _fmt(t[1]) if t else "", int(bool(t and t[2]))]
+        return row
+
+    def _mot_row(self, frame: int, e: PointEstimate, world):
+        conf = MOT_CONFIDENCE.get(e.state)
+        if conf is None or not (math.isfinite(e.x) and math.isfinite(e.y)):
+            return
+        half = MOT_BOX_PX / 2
+        xyz = [_fmt(float(v)) for v in world] if world is not None else ["-1", "-1", "-1"]
+        self._w.writerow([frame + 1, e.point + 1, _fmt(e.x - half), _fmt(e.y - half), _fmt(MOT_BOX_PX),
+                          _fmt(MOT_BOX_PX), f"{conf:g}", *xyz])
 
     def close(self):
         if not self._fh.closed:
@@ -123,7 +180,7 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             matched = _score(est, truth_xy, matched, res)
             if matched is not None:  # truth in the points' identity order
                 truth_xy = [truth_xy[matched[i]] for i in range(len(est))]
-        writer.write(fr.index, est, truth_xy)
+        writer.write(fr.index, est, truth_xy, fr.timestamp, fr.transforms)
         if recorder is not None and fr.image is not None:
             recorder.log_tracking(fr.index, fr.image, est, truth_xy)
         for e in est:
