@@ -424,3 +424,24 @@ def test_plus_style_nrrd(tmp_path):
     assert [seq.image_ok(k) for k in range(3)] == [True, False, True]
     np.testing.assert_array_equal(seq.image(2), frames[2])
     assert seq.transform("ProbeToTracker", 2)[0, 3] == 2.0 and seq.timestamp(2) == 1.0
+
+
+def test_probe_servo_record_end_to_end(tmp_path):
+    """``--record`` on the probe loop: each frame's true crossings, carried by the file's
+    ImageToProbe and ProbeToTracker (the flange pose), land on the phantom's strings."""
+    from usvs.pipeline.cli.servo import _plus_sink
+    from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
+
+    sc = load_probe_scenario("paper-1")
+    rs = sc.render_scenario()
+    sink = _plus_sink(str(tmp_path / "loop.igs.mha"), True, "", rs.probe, sc.pixel_true_m, sc.nMs_true)
+    _, recs = run_probe_servo(sc, "images", 3, sink)
+    sink.close()
+    seq = read_plus_sequence(tmp_path / "loop.igs.mha")
+    lines = [r.line for r in rs.scene.reflectors]
+    assert len(seq) == 3
+    for k, rec in enumerate(recs):
+        np.testing.assert_allclose(seq.transform("ProbeToTracker", k)[:3, 3], rec.wMn.translation * 1e3, atol=1e-6)
+        chain = seq.transform("ProbeToTracker", k) @ seq.transform("ImageToProbe", k)
+        for (x, y), line in zip(rec.true_px, lines):
+            assert _line_distance_mm((chain @ [x, y, 0, 1])[:3], line) < 1e-4
