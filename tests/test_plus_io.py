@@ -340,7 +340,7 @@ def test_render_to_plus_then_track_in_mm(tmp_path, capsys):
     out = tmp_path / "t.csv"
     assert main(["track", str(rec), "--out", str(out), "--mm", "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["kind"] == "plus" and res["frames"] == 3
+    assert res["kind"] == "plus" and res["frames"] == 3 and res["pixel_size_mm"] == [0.5, 0.5]
     rows = list(csv.DictReader(open(out)))
     seq = read_plus_sequence(rec)
     row = next(r for r in rows if r["frame"] == "2" and r["x_px"])

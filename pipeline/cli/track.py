@@ -90,7 +90,7 @@ def run(args) -> int:
         writer.close()
         if recorder:
             recorder.close()
-    out = _result(args, src, metal, res)
+    out = _result(args, src, metal, res, pixel)
     return print_result(out, args.json, lambda o: _summary(o, res))
 
 
@@ -128,13 +128,14 @@ def _metal_echoes(flag: bool | None, src) -> bool:
     return any(r.get("metal") for r in header.get("parameters", {}).get("reflectors", []))
 
 
-def _result(args, src, metal: bool, res) -> dict:
+def _result(args, src, metal: bool, res, pixel) -> dict:
     """The JSON-able result of a run; against the truth of a usvs sequence, the scores (px)."""
     errs = np.array(res.errors_px)
     out = {"input": str(args.input), "kind": src.kind, "frames": res.frames, "missing_frames": res.missing,
            "points": args.points, "states": {f"p{k}": v for k, v in sorted(res.states.items())},
            "fps": round(res.frames / res.track_seconds, 1) if res.track_seconds > 0 else None,
-           "metal_echoes": metal, "out": str(args.out), "format": args.format, "rrd": args.rrd, "skipped": res.errors[:MAX_SKIPPED_LISTED]}
+           "metal_echoes": metal, "out": str(args.out), "format": args.format,
+           "pixel_size_mm": list(pixel) if pixel else None, "rrd": args.rrd, "skipped": res.errors[:MAX_SKIPPED_LISTED]}
     if src.kind == "usvs-sequence":
         out |= {"rmse_px": float(np.sqrt(np.mean(errs**2))) if errs.size else None,
                 "p95_px": float(np.percentile(errs, 95)) if errs.size else None,

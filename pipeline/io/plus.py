@@ -19,6 +19,7 @@ from __future__ import annotations
 import re
 import zlib
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -85,7 +86,7 @@ class PlusSequence:
     def compressed(self) -> bool:
         return self._wbits is not None
 
-    @property
+    @cached_property
     def transform_names(self) -> list[str]:
         """Names of the transforms in the file (``ProbeToTracker``...), in the order first met."""
         names: dict[str, None] = {}
@@ -234,8 +235,9 @@ def _check_transforms(seq: PlusSequence):
     A transform from ``Image`` (``ImageToProbe``...) carries the pixel size (mm/px) in its
     columns, so only its finiteness and last row are checked.
     """
+    names = seq.transform_names
     for k in range(len(seq)):
-        for name in seq.transform_names:
+        for name in names:
             m = seq.transform(name, k)
             if m is not None:
                 check_transform(m, seq, k, f"{name}Transform", rigid=not name.lower().startswith("image"))
