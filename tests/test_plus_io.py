@@ -445,3 +445,18 @@ def test_probe_servo_record_end_to_end(tmp_path):
         chain = seq.transform("ProbeToTracker", k) @ seq.transform("ImageToProbe", k)
         for (x, y), line in zip(rec.true_px, lines):
             assert _line_distance_mm((chain @ [x, y, 0, 1])[:3], line) < 1e-4
+
+
+def test_big_endian_16_bit_and_its_8_bit_source(tmp_path):
+    from usvs.pipeline.io.sources import open_source
+
+    frames = [np.full((6, 8), v, np.uint16) for v in (1000, 500, 250)]
+    path = write_plus_sequence(tmp_path / "be.igs.mha", frames, {}, [0, 1, 2], (1, 1), compress=False)
+    raw = path.read_bytes()
+    end = raw.index(b"\n", raw.index(b"ElementDataFile")) + 1
+    swapped = b"".join(f.astype(">u2").tobytes() for f in frames)
+    path.write_bytes(raw[:end].replace(b"BinaryDataByteOrderMSB = False", b"BinaryDataByteOrderMSB = True") + swapped)
+    seq = read_plus_sequence(path)
+    assert seq.image(1)[0, 0] == 500 and seq.image(1).dtype == np.uint16
+    # usvs tracks 8-bit frames: one scale for the whole recording, the first frame's maximum to 255
+    assert [int(f.image[0, 0]) for f in open_source(path).frames] == [255, 127, 63]

@@ -206,6 +206,9 @@ def _nrrd(path: Path, lines: list, offset: int) -> PlusHeader:
     ntype = (_get(fields, "type") or "").lower()
     if ntype not in NRRD_TYPES:
         _fail(path, f"type {ntype or '(missing)'}: usvs reads {', '.join(sorted(set(NRRD_TYPES)))}")
+    for skip in ("line skip", "byte skip"):
+        if (_get(fields, skip) or "0").strip() != "0":
+            _fail(path, f"{skip}: {_get(fields, skip)}: usvs reads NRRD data that starts right after the header")
     encoding = (_get(fields, "encoding") or "").lower()
     if encoding not in ("raw", "gz", "gzip"):
         _fail(path, f"encoding {encoding or '(missing)'}: usvs reads raw and gzip NRRD data")
