@@ -446,7 +446,8 @@ def _crossed_sweep_recording(path, rng, n_sweeps=6, noise_px=0.2, images=False):
     ``--record`` does, or (``images``) as frames of the two echoes without the tracked points, as
     another program's recording.  Returns the true ^nT_s and S_x, S_y (m/px)."""
     from usvs.control import pixel_from_metric
-    from usvs.pipeline.calib.crossed import ASSUMED_FIELD, CENTER_FIELD, POINTS_FIELD, STATES_FIELD, _mm
+    from usvs.pipeline.calib.crossed import ASSUMED_FIELD, CENTER_FIELD, POINTS_FIELD, STATES_FIELD
+    from usvs.pipeline.io.plus_record import pose_mm
     from usvs.pipeline.io.plus_write import PlusSequenceWriter
     from usvs.render import intersect_line_plane
     from usvs.render.geometry import Line
@@ -469,7 +470,7 @@ def _crossed_sweep_recording(path, rng, n_sweeps=6, noise_px=0.2, images=False):
                 wMs = pin.SE3(R @ turn, -(R @ turn) @ p_s + lam * (R @ turn)[:, 2])
                 px = [pixel_from_metric(intersect_line_plane(ln, wMs).p_s[:2], center, pixel) for ln in lines]
                 px = np.array(px) + rng.normal(0, noise_px, (2, 2))
-                pose = {"ProbeToTracker": _mm(wMs * nMs.inverse())}
+                pose = {"ProbeToTracker": pose_mm(wMs * nMs.inverse())}
                 if images:
                     w.append(_dots_image(px, rng), pose, 0.05 * k)
                 else:

@@ -18,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from usvs.control.calibration import image_to_probe_from_nts, solve_calibration
+from usvs.pipeline.io.plus_record import pose_mm
 from usvs.pipeline.servo.calibration import MIN_SOLVE_POSES, SWEEP_SEP_PX, SWEEP_STATES, meet_sweep
 
 __all__ = ["CrossedRunRecorder", "find_sweeps", "crossed_result", "POINTS_FIELD", "STATES_FIELD", "ASSUMED_FIELD"]
@@ -32,12 +33,6 @@ SWEEP_MAX_BEND_RAD = np.radians(5.0)
 #: a sweep has at least this many frames
 MIN_SWEEP_RUN = 10
 MM_PER_M = 1000.0
-
-
-def _mm(wMn: pin.SE3) -> np.ndarray:
-    T = np.array(wMn.homogeneous)
-    T[:3, 3] *= MM_PER_M
-    return T
 
 
 class CrossedRunRecorder:
@@ -60,7 +55,7 @@ class CrossedRunRecorder:
     def log_probe_step(self, rec):
         pts = " ".join(f"{v:.6f}" for v in np.asarray(rec.s_px, dtype=np.float64).ravel())
         image = rec.frame.image if rec.frame is not None else self._blank
-        self._writer.append(image, {"ProbeToTracker": _mm(rec.wMn), "ImageToProbe": self._true}, float(rec.t_s),
+        self._writer.append(image, {"ProbeToTracker": pose_mm(rec.wMn), "ImageToProbe": self._true}, float(rec.t_s),
                             fields={POINTS_FIELD: pts, STATES_FIELD: " ".join(rec.states)},
                             image_ok=rec.frame is not None)
 

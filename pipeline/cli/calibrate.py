@@ -133,6 +133,7 @@ def _run_trials(args, sc, settings) -> dict:
 
 
 def _run_single(args, sc, settings) -> dict:
+    from usvs.pipeline.io.plus_record import Tee
     from usvs.pipeline.servo.calibration import run_calibration
 
     recorder = None
@@ -142,43 +143,29 @@ def _run_single(args, sc, settings) -> dict:
         recorder = Recorder(args.rrd, **RECORDING_OPTIONS)
         rs = dataclasses.replace(sc, render_seed=args.seed).render_scenario()
         recorder.log_scene(rs.probe, rs.scene)
-    recorder = _with_plus_record(args, sc, recorder)
+    plus = _plus_record(args, sc)
     announce_kernel_compilation(_parts(args.features))
     try:
         with progress(args.poses, f"calibration {sc.name}", not args.no_progress, unit="pose") as bar:
-            res = run_calibration(sc, settings, progress=bar, recorder=recorder, warn=warn)
+            res = run_calibration(sc, settings, progress=bar, recorder=Tee(recorder, plus) if plus else recorder,
+                                  warn=warn)
     finally:
-        if recorder:
-            recorder.close()
+        for sink in (recorder, plus):
+            if sink:
+                sink.close()
     res["rrd"] = args.rrd
     res["record"] = args.record
     return res
 
 
-class _Sinks:
-    """Several step sinks as one (``log_probe_step``, ``close``)."""
-
-    def __init__(self, *sinks):
-        self.sinks = [s for s in sinks if s is not None]
-
-    def log_probe_step(self, rec):
-        for s in self.sinks:
-            s.log_probe_step(rec)
-
-    def close(self):
-        for s in self.sinks:
-            s.close()
-
-
-def _with_plus_record(args, sc, recorder):
-    """``--record FILE``: the run also written as a PLUS sequence (with ``recorder``, if any)."""
+def _plus_record(args, sc):
+    """``--record FILE``: the sink that writes the run as a PLUS sequence (None without it)."""
     if not args.record:
-        return recorder
+        return None
     from usvs.pipeline.calib.crossed import CrossedRunRecorder
 
     probe = dataclasses.replace(sc, render_seed=args.seed).render_scenario().probe
-    plus = CrossedRunRecorder(args.record, probe, sc.nMs_true, sc.pixel_true_m, sc.nMs_assumed, sc.pixel_assumed_m)
-    return _Sinks(recorder, plus)
+    return CrossedRunRecorder(args.record, probe, sc.nMs_true, sc.pixel_true_m, sc.nMs_assumed, sc.pixel_assumed_m)
 
 
 def _summary(res: dict) -> str:
