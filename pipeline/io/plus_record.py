@@ -12,7 +12,9 @@ Krupa & Chaumette 2006 eq. 6: ``(x_p, y_p) -> (S_x (x_p - x_c), S_y (y_p - y_c),
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 
+from usvs.control.calibration import image_to_probe_from_nts
 from usvs.pipeline.io.plus_write import PlusSequenceWriter
 
 __all__ = ["pose_mm", "image_to_probe_mm", "PlusRecordSink", "RenderedRunWriter", "Tee", "MM_PER_M"]
@@ -28,7 +30,8 @@ def pose_mm(pose) -> np.ndarray:
 
 
 def image_to_probe_mm(nMs, pixel_size_m, center_px) -> np.ndarray:
-    """PLUS's ``ImageToProbe`` (4x4, mm): pixel (column, row, 0, 1) -> probe frame ``F_n`` (mm).
+    """PLUS's ``ImageToProbe`` (4x4, mm): pixel (column, row, 0, 1) -> probe frame ``F_n`` (mm), as
+    fCal writes it (:func:`usvs.control.calibration.image_to_probe_from_nts`).
 
     Parameters
     ----------
@@ -37,10 +40,11 @@ def image_to_probe_mm(nMs, pixel_size_m, center_px) -> np.ndarray:
     pixel_size_m : (S_x, S_y), m per pixel
     center_px : (x_c, y_c), the pixel of ``F_s``'s origin
     """
-    sx, sy = (float(v) * MM_PER_M for v in pixel_size_m)
-    xc, yc = (float(v) for v in center_px)
-    scale = np.array([[sx, 0, 0, -sx * xc], [0, sy, 0, -sy * yc], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-    return (np.eye(4) if nMs is None else pose_mm(nMs)) @ scale
+    if nMs is None:
+        nMs = pin.SE3.Identity()
+    elif not isinstance(nMs, pin.SE3):
+        nMs = pin.SE3(np.asarray(nMs, dtype=np.float64))
+    return image_to_probe_from_nts(nMs, pixel_size_m, center_px)
 
 
 class _PlusRun:
