@@ -78,18 +78,3 @@ class Motion:
         if self.kind == "periodic":
             return int(np.ceil(2.0 * self.frame_rate_hz / self.cardiac_hz))
         return 1
-
-    @staticmethod
-    def from_config(cfg: dict, start: pin.SE3, where: str = "motion") -> "Motion":
-        """Build from a TOML table; waypoints are ``{translation_m = [...], rxyz_deg = [...]}``."""
-        cfg = dict(cfg)
-        kind = cfg.pop("kind", "static")
-        wps = tuple(
-            pose_from_rxyz_deg(w.get("translation_m", start.translation), w.get("rxyz_deg", [0, 0, 0]))
-            for w in cfg.pop("waypoints", [])
-        )
-        allowed = {f for f in Motion.__dataclass_fields__} - {"kind", "start", "waypoints"}
-        unknown = sorted(set(cfg) - allowed)
-        if unknown:
-            raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
-        return Motion(kind, start, waypoints=wps, **cfg)

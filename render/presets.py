@@ -2,23 +2,26 @@
 
 Built-in scenarios live in ``render/scenes/*.toml`` (``strings``, ``instrument``); any other path
 to a TOML file of the same form works.  A malformed file raises ``ValueError`` with one line
-naming the file and the field.
+naming the file, the field, its value and the allowed range (``usvs.render.scene_file``: the schema).
 """
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import pinocchio as pin
+from pydantic import BaseModel
 
 from usvs.render.geometry import Line, pose_from_rxyz_deg, rotation_from_zxy_deg
 from usvs.render.motion import Motion
 from usvs.render.probe import Probe
 from usvs.render.scene import Instrument, Medium, Region, Scene, instrument_scene, string_phantom
+from usvs.render.scene_file import MediumTable, SceneFile
+from usvs.render.schema import read_regular_file, validate
 
-__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "take_fields", "SCENE_DIR", "load_toml_scenario",
-           "resolve_scenario_path"]
+__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "SCENE_DIR", "load_toml_scenario",
+           "resolve_scenario_path", "read_toml"]
 
 SCENE_DIR = Path(__file__).parent / "scenes"
 _SCANNER_FOR_MEDIUM = {"water": dict(tgc_db_cm_mhz=0.0, noise_db=-15.0, gain_db=-20.0),
@@ -46,8 +49,8 @@ def builtin_scenarios() -> list[str]:
 def resolve_scenario_path(name_or_path: str, directory: Path, what: str) -> Path:
     """A TOML file given by path, or the built-in ``directory/NAME.toml``; ValueError naming it if neither."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
+    if p.suffix == ".toml" or p.exists() or p.is_symlink():
+        if not p.exists():
             raise ValueError(f"{what} file {p}: not found")
         return p
     cand = directory / f"{name_or_path}.toml"
@@ -57,40 +60,59 @@ def resolve_scenario_path(name_or_path: str, directory: Path, what: str) -> Path
     return cand
 
 
-def load_toml_scenario(name_or_path: str, directory: Path, what: str, build):
-    """The one scenario loader (render scenes and servo scenarios): ``build(cfg, path)`` on a
-    built-in scenario (``directory/NAME.toml``) or a TOML file.
+def load_toml_scenario(name_or_path: str, directory: Path, what: str, build, model: type[BaseModel],
+                       context: dict | None = None, edit=None):
+    """The one scenario loader (render scenes and servo scenarios): ``build(table, path)`` on a
+    built-in scenario (``directory/NAME.toml``) or a TOML file, validated as ``model``.
 
-    Every error is one ValueError naming the file and, from ``build``, the field: an unreadable or
-    invalid file, an unknown, missing or badly typed field.
+    Parameters
+    ----------
+    name_or_path : str
+        A built-in name or a path (a regular file of at most ``schema.MAX_SCENARIO_BYTES``).
+    directory : Path
+        Where the built-in ones are.
+    what : str
+        The file kind, for error lines (``"render scene"``).
+    build : callable
+        ``build(table, path)``: ``table`` the validated ``model`` instance.
+    model : type of pydantic.BaseModel
+        The file's schema (any pydantic v2 model; ``usvs.render.schema.FileModel`` forbids
+        unknown fields and coercion from strings).
+    context : dict, optional
+        Passed to the model's validators.
+    edit : callable, optional
+        ``edit(data)`` changes the parsed TOML before validation (command-line overrides).
+
+    Raises
+    ------
+    ValueError
+        One line naming the file, the field, its value and the allowed range.
     """
     path = resolve_scenario_path(name_or_path, directory, what)
+    data = read_toml(path, what)
+    if not data:
+        raise ValueError(f"{what} file {path}: empty (no tables or fields)")
+    if edit is not None:
+        edit(data)
+    table = validate(model, data, f"{what} file {path}", context)
     try:
-        cfg = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{what} file {path}: cannot read ({exc})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{what} file {path}: not valid TOML ({exc})") from None
-    try:
-        return build(cfg, path)
+        return build(table, path)
     except ValueError as exc:
         raise ValueError(f"{what} file {path}: {exc}") from None
-    except KeyError as exc:
-        raise ValueError(f"{what} file {path}: missing field {exc}") from None
-    except TypeError as exc:  # wrong value type deep in a constructor
-        raise ValueError(f"{what} file {path}: bad value ({exc})") from None
 
 
-def take_fields(table: dict, allowed: set[str], where: str) -> dict:
-    """``table`` if all its keys are in ``allowed``, else ValueError naming ``where`` and the keys."""
-    unknown = sorted(set(table) - allowed)
-    if unknown:
-        raise ValueError(f"{where}: unknown field(s) {', '.join(unknown)}")
-    return dict(table)
+def read_toml(path: Path, what: str) -> dict:
+    """The parsed TOML of a regular file under the size limit (one-line ValueError otherwise)."""
+    text = read_regular_file(path, what)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{what} file {path}: not valid TOML ({exc})") from None
 
 
 def load_scenario(name_or_path: str, medium: str | None = None, seed: int | None = None,
-                  motion: str | None = None, geometry: str | None = None) -> Scenario:
+                  motion: str | None = None, geometry: str | None = None,
+                  max_frame_pixels: int | None = None) -> Scenario:
     """Load a render scene: a built-in one by name (``strings``, ``instrument``) or a TOML file.
 
     Parameters
@@ -105,6 +127,8 @@ def load_scenario(name_or_path: str, medium: str | None = None, seed: int | None
         ``static``, ``path`` or ``periodic`` instead of the file's.
     geometry : str, optional
         ``linear`` or ``convex`` probe instead of the file's.
+    max_frame_pixels : int, optional
+        The frame-size limit instead of ``scene_file.MAX_FRAME_PIXELS``.
 
     Returns
     -------
@@ -123,61 +147,54 @@ def load_scenario(name_or_path: str, medium: str | None = None, seed: int | None
     >>> setup.probe.width_px, setup.probe.height_px, [r.name for r in setup.scene.reflectors]
     (720, 576, ['string1', 'string2'])
     """
-    return load_toml_scenario(name_or_path, SCENE_DIR, "scenario",
-                              lambda cfg, path: _build(cfg, path, medium, seed, motion, geometry))
+    def overrides(data: dict):
+        probe_cfg = data.setdefault("probe", {}) if isinstance(data.get("probe", {}), dict) else {}
+        if geometry is not None:
+            probe_cfg["geometry"] = geometry
+        if medium in _SCANNER_FOR_MEDIUM:  # the operator's settings follow the medium
+            probe_cfg.update(_SCANNER_FOR_MEDIUM[medium])
+            if isinstance(data.get("medium", {}), dict):
+                data.setdefault("medium", {})["kind"] = medium
+        if seed is not None and isinstance(data.get("medium", {}), dict):
+            data.setdefault("medium", {})["seed"] = seed
+        if motion is not None and isinstance(data.get("motion", {}), dict):
+            data.setdefault("motion", {})["kind"] = motion
+
+    return load_toml_scenario(name_or_path, SCENE_DIR, "render scene",
+                              lambda table, path: _build(table, path, medium is not None), SceneFile,
+                              context=None if max_frame_pixels is None else {"max_frame_pixels": max_frame_pixels},
+                              edit=overrides)
 
 
-def _build(cfg, path, medium_override, seed, motion_kind, geometry) -> Scenario:
-    take_fields(cfg, {"probe", "medium", "strings", "instrument", "pose", "motion"}, "top level")
-    probe_cfg = take_fields(cfg.get("probe", {}), {f.name for f in fields(Probe)}, "probe")
-    if geometry is not None:
-        probe_cfg["geometry"] = geometry
-    if medium_override is not None:  # the operator's settings follow the medium
-        probe_cfg.update(_SCANNER_FOR_MEDIUM[medium_override] if medium_override in _SCANNER_FOR_MEDIUM else {})
-    for key in ("pixel_size_m", "center_px"):
-        if key in probe_cfg:
-            probe_cfg[key] = tuple(probe_cfg[key])
-    probe = Probe(**probe_cfg)
-
-    med_cfg = take_fields(cfg.get("medium", {}), {"kind", "regions", "seed", "scatterers_per_cell",
-                                             "background_db", "attenuation_db_cm_mhz"}, "medium")
-    kind = medium_override or med_cfg.get("kind", "tissue")
-    if kind not in _MEDIA:
-        raise ValueError(f"medium.kind: must be water or tissue, got {kind!r}")
-    regions = tuple(Region(**take_fields(r, {"name", "center_m", "semi_axes_m", "level_db"}, f"medium.regions[{i}]"))
-                    for i, r in enumerate(med_cfg.get("regions", [])))
-    base = dict(_MEDIA[kind])
+def _medium(table: MediumTable, overridden: bool) -> Medium:
+    """The medium of the scene: the file's levels, or the medium's own when ``--medium`` overrides."""
+    given = table.model_dump(exclude_unset=True)
+    base = dict(_MEDIA[table.kind])
     for key in ("background_db", "attenuation_db_cm_mhz"):
-        if key in med_cfg and medium_override is None:
-            base[key] = med_cfg[key]
-    medium = Medium(kind, regions=regions if kind == "tissue" else (),
-                    scatterers_per_cell=float(med_cfg.get("scatterers_per_cell", 1.0)),
-                    seed=int(seed if seed is not None else med_cfg.get("seed", 0)), **base)
+        if key in given and not overridden:
+            base[key] = given[key]
+    regions = tuple(Region(tuple(r.center_m), tuple(r.semi_axes_m), r.level_db, r.name) for r in table.regions)
+    return Medium(table.kind, regions=regions if table.kind == "tissue" else (),
+                  scatterers_per_cell=table.scatterers_per_cell, seed=table.seed, **base)
 
-    if "strings" in cfg and "instrument" in cfg:
-        raise ValueError("give either [strings] or [instrument], not both")
-    if "strings" in cfg:
-        s = take_fields(cfg["strings"], {"diameter_m", "echo_db", "tank_floor_z_m", "lines"}, "strings")
-        lines = []
-        for i, ln in enumerate(s.get("lines", [])):
-            ln = take_fields(ln, {"name", "point_m", "direction"}, f"strings.lines[{i}]")
-            lines.append(Line(ln.get("point_m", (0.0, 0.0, 0.0)), ln.get("direction", (0.0, 0.0, 1.0)),
-                              ln.get("name", f"string{i + 1}")))
-        scene = string_phantom(lines or None, medium, s.get("diameter_m", 3e-4), s.get("echo_db", 30.0),
-                               s.get("tank_floor_z_m") if kind == "water" else None)
-    elif "instrument" in cfg:
-        i = take_fields(cfg["instrument"], {"trocar_m", "euler_zxy_deg", "depth_m", "half_opening_deg", "jaw_length_m",
-                                      "jaw_diameter_m", "shaft_diameter_m", "echo_db"}, "instrument")
-        wRi = rotation_from_zxy_deg(i.pop("euler_zxy_deg", (0.0, 180.0, 0.0)))
-        inst = Instrument(tuple(i.pop("trocar_m", (0.0, -0.02, 0.05))), wRi, **i)
-        scene = instrument_scene(inst, medium)
-    else:
-        raise ValueError("needs a [strings] or an [instrument] table")
 
-    pose_cfg = take_fields(cfg.get("pose", {}), {"translation_m", "rxyz_deg"}, "pose")
-    start = pose_from_rxyz_deg(pose_cfg.get("translation_m", (0.0, 0.0, 0.0)), pose_cfg.get("rxyz_deg", (0.0, 0.0, 0.0)))
-    mot_cfg = dict(cfg.get("motion", {"kind": "static"}))
-    if motion_kind is not None:
-        mot_cfg["kind"] = motion_kind
-    motion = Motion.from_config(mot_cfg, start)
-    return Scenario(path.stem, probe, scene, start, motion, str(path))
+def _scene(table: SceneFile, medium: Medium) -> Scene:
+    if table.strings is not None:
+        s = table.strings
+        lines = [Line(ln.point_m, ln.direction, ln.name or f"string{i + 1}") for i, ln in enumerate(s.lines)]
+        return string_phantom(lines or None, medium, s.diameter_m, s.echo_db,
+                              s.tank_floor_z_m if medium.name == "water" else None)
+    i = table.instrument.model_dump()
+    wRi = rotation_from_zxy_deg(i.pop("euler_zxy_deg"))
+    return instrument_scene(Instrument(tuple(i.pop("trocar_m")), wRi, **i), medium)
+
+
+def _build(table: SceneFile, path: Path, medium_overridden: bool) -> Scenario:
+    probe = Probe(**table.probe.model_dump(exclude_unset=True))
+    medium = _medium(table.medium, medium_overridden)
+    start = pose_from_rxyz_deg(table.pose.translation_m or (0.0, 0.0, 0.0), table.pose.rxyz_deg)
+    m = table.motion.model_dump(exclude={"waypoints"})
+    waypoints = tuple(pose_from_rxyz_deg(w.translation_m if w.translation_m is not None else start.translation,
+                                         w.rxyz_deg) for w in table.motion.waypoints)
+    motion = Motion(start=start, waypoints=waypoints, **m)
+    return Scenario(path.stem, probe, _scene(table, medium), start, motion, str(path))

@@ -297,7 +297,7 @@ def test_instrument_scenario_errors_name_the_file_and_field(tmp_path):
     for old, new, what in (("integration_hz = 25.0", 'integration_hz = "fast"', "robot.integration_hz"),
                            ("integration_hz = 25.0", "integration_hz = 0.0", "robot.integration_hz"),
                            ("gain = 2.0 ", "gain = -2.0 ", "task.gain"),
-                           ("\n[robot]\n", "\n[robot]\nspeed = 1\n", "robot: unknown field")):
+                           ("\n[robot]\n", "\n[robot]\nspeed = 1\n", "robot.speed: unknown field")):
         assert old in good
         bad.write_text(good.replace(old, new, 1))
         with pytest.raises(ValueError, match=f"bad.toml: {what}"):

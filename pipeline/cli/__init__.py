@@ -8,10 +8,13 @@ module of this package with ``add_parser(subparsers)`` and ``run(args) -> int``.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+from contextlib import contextmanager
 
 import usvs
 from usvs.pipeline.cli import analyse, bench, calibrate, demo, render, scenes, servo, track, view
+from usvs.pipeline.cli.common import end_progress_line
 from usvs.pipeline.cli.view import image_panel_shows_content
 
 __all__ = ["main", "build_parser", "image_panel_shows_content", "COMMANDS"]
@@ -21,6 +24,30 @@ COMMANDS = {"demo": demo, "render": render, "servo": servo, "analyse": analyse, 
             "track": track, "view": view, "scenes": scenes, "bench": bench}
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
+INTERRUPTED_MESSAGE = "usvs: interrupted; everything written so far is kept"
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, handled as Ctrl-C: the same clean stop (files closed, the recording's footer written)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+@contextmanager
+def _sigterm_as_interrupt():
+    """While a command runs, SIGTERM raises :class:`Terminated` (in the main thread only)."""
+    try:
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:  # not the main thread: leave the signal alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,13 +70,22 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return EXIT_BAD_INPUT
     try:
-        return COMMANDS[args.command].run(args)
+        with _sigterm_as_interrupt():
+            return COMMANDS[args.command].run(args)
     except (ValueError, OSError) as exc:
-        print(f"usvs: error: {exc}", file=sys.stderr)
+        end_progress_line()
+        print(f"usvs: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("usvs: interrupted; everything written so far is kept", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:
+        end_progress_line()
+        print(INTERRUPTED_MESSAGE, file=sys.stderr)
+        return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
+
+
+def _one_line(exc: BaseException) -> str:
+    """The error's text on one line (an OSError without a message: its type)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text
 
 
 if __name__ == "__main__":

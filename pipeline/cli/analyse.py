@@ -33,8 +33,14 @@ def run(args) -> int:
         show_help(args.command_parser)
     from usvs.control.instrument import p1_grid
 
-    res = p1_grid(_grid(args.alpha_deg, "--alpha-deg"), _grid(args.beta_deg, "--beta-deg"),
-                  _grid(args.depth_mm, "--depth-mm") * 1e-3, args.trocar_height_mm * 1e-3, np.radians(args.phi_deg))
+    from usvs.pipeline.io.paths import check_outputs
+
+    check_outputs(files={"--plot": args.plot})
+    grids = _grid(args.alpha_deg, "--alpha-deg"), _grid(args.beta_deg, "--beta-deg"), _grid(args.depth_mm, "--depth-mm")
+    if np.prod([g.size for g in grids]) > MAX_CONFIGURATIONS:
+        raise ValueError(f"--alpha-deg x --beta-deg x --depth-mm: {' x '.join(str(g.size) for g in grids)} "
+                         f"configurations, more than {MAX_CONFIGURATIONS}")
+    res = p1_grid(grids[0], grids[1], grids[2] * 1e-3, args.trocar_height_mm * 1e-3, np.radians(args.phi_deg))
     if args.plot:
         from usvs.pipeline.io.plots import write_p1_map
 
@@ -42,16 +48,29 @@ def run(args) -> int:
     return print_result(res, args.json, _summary)
 
 
+#: values one grid axis may have (the default grids have < 100)
+MAX_GRID_VALUES = 10_000
+#: configurations of the whole grid (the default one has ~5000)
+MAX_CONFIGURATIONS = 1_000_000
+
+
 def _grid(text: str, name: str) -> np.ndarray:
     """``LO:HI:STEP`` (HI included) or a comma list of numbers, as an array."""
     try:
         if ":" in text:
             lo, hi, step = (float(v) for v in text.split(":"))
-            if not step > 0 or hi < lo:
+            if not (step > 0 and hi >= lo and np.isfinite(lo + hi + step)):
                 raise ValueError
+            if (hi - lo) / step + 1 > MAX_GRID_VALUES:
+                raise ValueError(f"{name} {text}: {int((hi - lo) / step) + 1} values, more than {MAX_GRID_VALUES}")
             return np.arange(lo, hi + 0.5 * step, step)
-        return np.array([float(v) for v in text.split(",")])
-    except ValueError:
+        values = np.array([float(v) for v in text.split(",")])
+        if not np.all(np.isfinite(values)) or values.size > MAX_GRID_VALUES:
+            raise ValueError
+        return values
+    except ValueError as exc:
+        if str(exc).startswith(name):
+            raise
         raise ValueError(f"{name}: expected LO:HI:STEP or a comma list of numbers, got {text!r}") from None
 
 

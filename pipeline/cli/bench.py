@@ -80,8 +80,10 @@ def _render_summary(res: dict) -> str:
 
 def _run_track(args) -> int:
     from usvs.pipeline.bench.track import bench_track, select_conditions
+    from usvs.pipeline.io.paths import check_outputs
 
     select_conditions(args.conditions)  # an unknown name: the error, before anything runs
+    check_outputs(folders={"--report": args.report})
     announce_kernel_compilation(("render", "vision"))
     res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress)
     return print_result(res, args.json, _track_summary)

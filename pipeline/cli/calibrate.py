@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
+from usvs.pipeline.cli.common import (EXIT_FAILED, add_output_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress, warn)
 from usvs.pipeline.io.jsonout import json_text
+from usvs.pipeline.io.paths import check_outputs
 
 __all__ = ["add_parser", "run"]
 
-DEFAULT_OUT = "calib.json"
 MAX_SPREAD = 0.9  # --spread: fraction of the image the targets may cover
 MAX_TILT_DEG = 60.0  # --tilt-deg: tilt of the plan's orientations about the image axes
 #: recording of a calibration run: every 4th frame image (JPEG 70)
@@ -52,8 +52,8 @@ def add_parser(subparsers):
     p.add_argument("--spread", type=float, default=0.3,
                    help="plan: targets spread over this fraction of the image (0: all at the centre, which leaves "
                         "S_x, S_y unobservable; default 0.3)")
-    p.add_argument("--out", default=None, metavar="FILE", help=f"write the result as JSON (default: {DEFAULT_OUT}; "
-                                                             "with --trials, the statistics)")
+    p.add_argument("--out", default=None, metavar="FILE", help="write the result as JSON, e.g. calib.json (default: "
+                                                             "no file; with --trials, the statistics)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
     add_output_options(p)
 
@@ -74,11 +74,13 @@ def run(args) -> int:
     settings = CalibrationSettings(n_poses=args.poses, features=args.features, seed=args.seed,
                                    pose_noise=_parse_pose_noise(args.pose_noise), max_steps=args.max_steps,
                                    tilt_deg=args.tilt_deg, spread=args.spread, robot=args.robot)
-    out_path = Path(args.out or DEFAULT_OUT)
+    check_outputs([args.scenario], files={"--out": args.out, "--rrd": args.rrd})
     res = _run_trials(args, sc, settings) if args.trials > 1 else _run_single(args, sc, settings)
-    out_path.write_text(json_text(res, indent=1))
-    res["out"] = str(out_path)
-    return print_result(res, args.json, _summary)
+    if args.out:
+        Path(args.out).write_text(json_text(res, indent=1))
+    res["out"] = args.out
+    print_result(res, args.json, _summary)
+    return EXIT_FAILED if "error" in res else 0
 
 
 def _parse_pose_noise(text: str) -> tuple[float, float]:
@@ -127,14 +129,14 @@ def _run_single(args, sc, settings) -> dict:
 
 
 def _summary(res: dict) -> str:
-    out_path = res["out"]
+    written = f"; written to {res['out']}" if res["out"] else "; no file written (--out FILE keeps it)"
     if "stats" in res:
         return (f"calibration {res['scenario']}, {res['trials']} trials: "
                 + ", ".join(f"{k} mean {v['mean']:.3g} / p95 {v['p95']:.3g}" for k, v in res["stats"].items())
-                + f"; written to {out_path}")
+                + f"{written}")
     if "error" in res:
         return (f"calibration {res['scenario']}: FAILED: {res['error']} ({res['poses_failed']} entries did not "
-                f"converge: {[f['reason'] for f in res['failed']]}); written to {out_path}")
+                f"converge: {[f['reason'] for f in res['failed']]}){written}")
     warn_poor = " (POOR PLAN: ill-conditioned)" if res["plan_poor"] else ""
     return (f"calibration {res['scenario']} ({res['features']}): {res['poses_used']} poses used, "
             f"{res['poses_failed']} failed; condition number {res['condition_number']:.1f}{warn_poor}; "
@@ -142,4 +144,4 @@ def _summary(res: dict) -> str:
             f"rotation {res['rotation_error_deg']:.3f} deg, scale {res['scale_error_pct']:.3f} %, reconstruction "
             f"{res['reconstruction_error_mm']:.3f} mm (assumed parameters: "
             f"{res['reconstruction_error_assumed_mm']:.2f} mm, {res['reconstruction_improvement']:.3g}x better); "
-            f"tracked crossings up to {res['tracked_vs_true_px_max']:.2f} px from the true ones; written to {out_path}")
+            f"tracked crossings up to {res['tracked_vs_true_px_max']:.2f} px from the true ones{written}")

@@ -10,16 +10,41 @@ import numpy as np
 
 from usvs.pipeline.io.jsonout import json_text
 
-__all__ = ["progress", "whole_number_at_least", "positive_int", "nonnegative_int", "positive_float",
+__all__ = ["EXIT_FAILED", "progress", "end_progress_line", "connect_url", "whole_number_at_least", "positive_int", "nonnegative_int", "positive_float",
            "add_output_options", "print_result", "warn", "show_help", "KERNEL_MODULES", "COMPILING_MESSAGE",
            "kernels_cached", "announce_kernel_compilation", "warm_kernels"]
+
+
+#: the exit status of a run that did its work and failed (a calibration not solved; its result is printed)
+EXIT_FAILED = 1
+
+
+#: whether a progress bar has drawn on stderr since the last :func:`end_progress_line`
+_bar_drawn = [False]
 
 
 def progress(total: int, desc: str, enabled: bool, unit: str = "frame"):
     """A tqdm progress bar on stderr (cleared when done), or a silent one when not ``enabled``."""
     from tqdm import tqdm
 
+    _bar_drawn[0] = _bar_drawn[0] or enabled
     return tqdm(total=total, desc=desc, unit=unit, disable=not enabled, file=sys.stderr, leave=False)
+
+
+def end_progress_line():
+    """Before a final message on stderr: end the line a progress bar left (a terminal clears it;
+    a file keeps its text), so that ``usvs: error: ...`` starts a line of its own."""
+    if _bar_drawn[0] and not sys.stderr.isatty():
+        sys.stderr.write("\n")
+    _bar_drawn[0] = False
+
+
+def connect_url(text: str) -> str:
+    """An argparse type: a Rerun viewer's gRPC url (``rerun+http://HOST:PORT/proxy``)."""
+    scheme, sep, rest = text.partition("://")
+    if not sep or scheme not in ("rerun", "rerun+http", "rerun+https") or not rest.split("/")[0]:
+        raise argparse.ArgumentTypeError(f"not a Rerun url (rerun+http://HOST:PORT/proxy): {text!r}")
+    return text
 
 
 def whole_number_at_least(minimum: int):

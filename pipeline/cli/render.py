@@ -36,6 +36,10 @@ def add_parser(subparsers):
                    help="number of frames (default: the scenario motion's natural length)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the sequence in a non-empty --out folder (default: refuse it)")
+    p.add_argument("--max-frame-pixels", type=positive_int, default=None, metavar="N",
+                   help="raise the frame-size limit (default 2048 x 2048 pixels)")
     add_output_options(p)
 
 
@@ -58,14 +62,18 @@ def _render_sequence(args) -> dict:
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.io.sequence import SequenceWriter
 
-    sc = load_scenario(args.scene, medium=args.medium, seed=args.seed, motion=args.motion, geometry=args.geometry)
+    from usvs.pipeline.io.paths import check_outputs
+
+    sc = load_scenario(args.scene, medium=args.medium, seed=args.seed, motion=args.motion, geometry=args.geometry,
+                       max_frame_pixels=args.max_frame_pixels)
+    check_outputs([sc.source], files={"--rrd": args.rrd}, folders={"--out": args.out})
     announce_kernel_compilation(("render",))
     renderer = Renderer(sc.probe, sc.scene)
     n = args.frames or sc.motion.n_frames_hint()
     params = renderer.parameters() | {"scenario": sc.name, "scenario_file": sc.source, "motion": sc.motion.kind,
                                       "frame_rate_hz": sc.motion.frame_rate_hz, "frames": n}
     out_dir = Path(args.out)
-    writer = SequenceWriter(out_dir, params)
+    writer = SequenceWriter(out_dir, params, overwrite=args.overwrite)
     recorder = Recorder(args.rrd) if args.rrd is not None else None
     if recorder:
         recorder.log_scene(sc.probe, sc.scene)

@@ -5,8 +5,9 @@ import dataclasses
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, connect_url, nonnegative_int,
                                       positive_int, print_result, progress, show_help)
+from usvs.pipeline.io.paths import check_outputs
 
 __all__ = ["add_parser", "run", "run_servo_probe", "servo_line"]
 
@@ -42,7 +43,7 @@ def _add_probe_parser(loops):
     q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run")
     q.add_argument("--spawn", action="store_true", help="also stream the run live to a newly spawned Rerun viewer")
-    q.add_argument("--connect", default=None, metavar="URL",
+    q.add_argument("--connect", default=None, metavar="URL", type=connect_url,
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
@@ -94,6 +95,7 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots,
     from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
+    check_outputs([scenario], files={"--rrd": rrd}, folders={"--plots": plots})
     recorder = (Recorder(rrd, spawn=spawn, connect=connect, **RECORDING_OPTIONS)
                 if (rrd or spawn or connect) else None)
     if recorder:
@@ -137,6 +139,7 @@ def _run_instrument(args) -> int:
     from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
 
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
+    check_outputs([args.scenario], files={"--rrd": args.rrd}, folders={"--plots": args.plots})
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
     recorder = _instrument_recorder(args.rrd, sc) if args.rrd else None
     announce_kernel_compilation(IMAGE_PARTS if (args.source or sc.source) == "images" else ())

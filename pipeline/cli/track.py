@@ -51,12 +51,14 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
+    from usvs.pipeline.io.paths import check_outputs
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.io.sources import open_source
     from usvs.pipeline.io.tracks import TrackWriter, run_tracking
     from usvs.pipeline.vision.detect import DetectorConfig
     from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
+    check_outputs([args.input], files={"--out": args.out, "--rrd": args.rrd})
     src = open_source(args.input)
     pixel = _pixel_size(args.pixel_size, src.pixel_size_mm)
     motion = {} if args.accel is None else {"accel_std_px": args.accel}
@@ -82,8 +84,8 @@ def _pixel_size(given: list[float] | None, from_input):
     """``--pixel-size`` (mm, one value or x and y) as (x, y), else the input's own."""
     if not given:
         return from_input
-    if len(given) > 2 or any(not v > 0 for v in given):
-        raise ValueError(f"--pixel-size: one or two positive numbers (mm), got {given}")
+    if len(given) > 2 or any(not (v > 0 and np.isfinite(v)) for v in given):
+        raise ValueError(f"--pixel-size: one or two finite positive numbers (mm), got {given}")
     return given[0], given[-1]
 
 

@@ -36,11 +36,14 @@ def add_parser(subparsers):
 
 
 def run(args) -> int:
-    rrd = Path(args.recording)
-    if not rrd.is_file():
-        raise ValueError(f"recording {rrd}: no such file")
+    from usvs.pipeline.io.paths import check_recording
+
+    rrd = check_recording(Path(args.recording))
     exe = _rerun_exe()
     if args.screenshot:
+        from usvs.pipeline.io.paths import check_outputs
+
+        check_outputs([rrd], files={"--screenshot": args.screenshot})
         return _screenshot(exe, rrd, Path(args.screenshot), args.window_size)
     if args.web:
         print(f"serving the web viewer for {rrd} on 127.0.0.1 (Ctrl-C to stop)", file=sys.stderr)

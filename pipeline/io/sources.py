@@ -14,6 +14,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
+from usvs.pipeline.io.native_stderr import captured
 from usvs.pipeline.io.sequence import SEQUENCE_FILE, iter_sequence_frames, read_sequence_header
 
 __all__ = ["SourceFrame", "open_source", "IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS"]
@@ -73,10 +74,11 @@ def _checked(frames: Iterator[SourceFrame]) -> Iterator[SourceFrame]:
 def _folder_frames(files: list[Path], truth: list | None = None) -> Iterator[SourceFrame]:
     for i, path in enumerate(files):
         where = f"frame {i} ({path.name})"
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        with captured() as said:
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         t = truth[i] if truth is not None else None
         if img is None:
-            yield SourceFrame(i, path.name, None, f"{where}: unreadable or not an image", t)
+            yield SourceFrame(i, path.name, None, f"{where}: unreadable or not an image{said.suffix()}", t)
             continue
         try:
             yield SourceFrame(i, path.name, _to_gray8(img, where), None, t)
@@ -94,37 +96,48 @@ def _sequence(folder: Path) -> Source:
 
 
 def _multipage_tiff(path: Path) -> Source:
-    ok, pages = cv2.imreadmulti(str(path), flags=cv2.IMREAD_UNCHANGED)
-    if not ok or not pages:
-        raise ValueError(f"{path}: unreadable TIFF")
+    with captured() as said:
+        count = cv2.imcount(str(path), cv2.IMREAD_UNCHANGED)
+    if count < 1:
+        raise ValueError(f"{path}: unreadable TIFF{said.suffix()}")
 
-    def gen():
-        for i, img in enumerate(pages):
+    def gen():  # one page at a time: the pages are decoded as they are used
+        for i in range(count):
+            with captured() as said:
+                ok, page = cv2.imreadmulti(str(path), start=i, count=1, flags=cv2.IMREAD_UNCHANGED)
+            if not ok or not page:
+                yield SourceFrame(i, f"{path.name}[{i}]", None, f"frame {i} of {path.name}: unreadable{said.suffix()}")
+                continue
             try:
-                yield SourceFrame(i, f"{path.name}[{i}]", _to_gray8(img, f"frame {i} of {path.name}"))
+                yield SourceFrame(i, f"{path.name}[{i}]", _to_gray8(page[0], f"frame {i} of {path.name}"))
             except ValueError as exc:
                 yield SourceFrame(i, f"{path.name}[{i}]", None, str(exc))
 
-    return Source("tiff", _checked(gen()), len(pages))
+    return Source("tiff", _checked(gen()), count)
 
 
 def _video(path: Path) -> Source:
-    cap = cv2.VideoCapture(str(path))
+    with captured() as said:
+        cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
-        raise ValueError(f"{path}: cannot open as a video")
+        raise ValueError(f"{path}: cannot open as a video{said.suffix()}")
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
 
-    def gen():
+    def gen():  # decoded one frame at a time
         i = 0
         try:
             while True:
-                ok, img = cap.read()
+                with captured() as said:
+                    ok, img = cap.read()
                 if not ok:
                     break
                 yield SourceFrame(i, f"{path.name}#{i}", _to_gray8(img, f"frame {i} of {path.name}"))
                 i += 1
         finally:
             cap.release()
+        if count is not None and i < count:  # the header promised more: a truncated or damaged file
+            yield SourceFrame(i, f"{path.name}#{i}", None, f"{path}: the header says {count} frames, only {i} could "
+                              f"be decoded (truncated or damaged){said.suffix()}")
 
     return Source("video", _checked(gen()), count)
 

@@ -82,12 +82,13 @@ class TrackRunResult:
     owner: dict = field(default_factory=dict)  # point -> truth index it was last nearest to
 
 
-def _truth_points(truth, n_points):
-    """(x, y, visible) per truth entry (echo centre), ordered as given; None without truth."""
+def _truth_points(truth):
+    """(x, y, visible) per truth entry (echo centre), ordered as given (every reflector: the
+    points are matched to them by position); None without truth."""
     if truth is None:
         return None
     out = []
-    for t in truth[:n_points]:
+    for t in truth:
         x = t.get("echo_x_px", t.get("x_px"))
         y = t.get("echo_y_px", t.get("y_px"))
         out.append((x if x is not None else float("nan"), y if y is not None else float("nan"), bool(t.get("visible"))))
@@ -103,7 +104,7 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
     t0 = time.perf_counter()
     n = tracker.cfg.n_points
     for fr in source.frames:
-        truth_xy = _truth_points(fr.truth, n) if fr.truth is not None else None
+        truth_xy = _truth_points(fr.truth) if fr.truth is not None else None
         if fr.image is None:
             if on_error == "stop":
                 raise ValueError(fr.error)
@@ -121,8 +122,8 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             res.track_seconds += time.perf_counter() - t1
         if truth_xy is not None:
             matched = _score(est, truth_xy, matched, res)
-            if matched is not None:  # truth in the points' identity order
-                truth_xy = [truth_xy[matched[i]] for i in range(len(est))]
+            # truth in the points' identity order, once matched by position (none before)
+            truth_xy = None if matched is None else [truth_xy[matched[i]] for i in range(len(est))]
         writer.write(fr.index, est, truth_xy)
         if recorder is not None and fr.image is not None:
             recorder.log_tracking(fr.index, fr.image, est, truth_xy)

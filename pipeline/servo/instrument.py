@@ -324,7 +324,10 @@ def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptat
     (True, False)
     """
     loop = InstrumentLoop(sc, features_set, gain_adaptation, fulcrum, source)
-    recs, busy = loop.run(int(steps or sc.steps), recorder.log_instrument_step if recorder else None, progress)
+    # the recorder gets each whole record as it is made; the kept ones drop their image (the
+    # summary and the plots need the run's numbers only): memory grows by ~1 kB a step, not a frame
+    recs, busy = loop.run(int(steps or sc.steps), recorder.log_instrument_step if recorder else None, progress,
+                          lambda rec: replace(rec, frame=None))
     seed = loop.world.medium.seed if loop.source == "images" else None
     return summarize_instrument_run(recs, loop.servo.sc, loop.source, seed, busy, loop.world.render_s), recs
 

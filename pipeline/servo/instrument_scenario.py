@@ -11,16 +11,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pinocchio as pin
+from pydantic import Field, model_validator
 
-from usvs.control import integration_rate
 from usvs.control.instrument import InstrumentPose, crossings, features, rotation_zxy
+from usvs.pipeline.servo.probe_scenario import MAX_STEPS, RobotTable, check_render_scene
 from usvs.render import load_scenario, pose_from_rxyz_deg
-from usvs.render.presets import load_toml_scenario, take_fields
+from usvs.render.presets import load_toml_scenario
+from usvs.render.scene_file import Angles3, PeriodicMotionTable, Vec3
+from usvs.render.schema import FileModel, flag, integer, number, vector
 
-__all__ = ["InstrumentScenario", "load_instrument_scenario", "targets_from", "INSTRUMENT_SCENARIO_DIR"]
+__all__ = ["InstrumentScenario", "load_instrument_scenario", "targets_from", "INSTRUMENT_SCENARIO_DIR",
+           "InstrumentScenarioFile"]
 
 INSTRUMENT_SCENARIO_DIR = Path(__file__).parent / "scenarios" / "instrument"
 
@@ -117,7 +122,8 @@ def load_instrument_scenario(name_or_path: str) -> InstrumentScenario:
     >>> sc.features, sc.source, sc.motion["kind"]
     ('s2', 'images', 'periodic')
     """
-    return load_toml_scenario(name_or_path, INSTRUMENT_SCENARIO_DIR, "instrument scenario", _build)
+    return load_toml_scenario(name_or_path, INSTRUMENT_SCENARIO_DIR, "instrument scenario", _build,
+                              InstrumentScenarioFile)
 
 
 def targets_from(cfg_targets, start_pose: InstrumentPose, phi, M0=None) -> tuple:
@@ -131,8 +137,6 @@ def targets_from(cfg_targets, start_pose: InstrumentPose, phi, M0=None) -> tuple
         M0, _ = crossings(start_pose)
     out = []
     for i, t in enumerate(cfg_targets):
-        take_fields(t, {"from_step", "rotate180", "zxy_deg", "depth_m", "image_shift_mm", "image_rotation_deg"},
-                    f"targets[{i}]")
         if t.get("rotate180"):
             M = M0[::-1]
         elif "image_shift_mm" in t or "image_rotation_deg" in t:
@@ -152,58 +156,118 @@ def targets_from(cfg_targets, start_pose: InstrumentPose, phi, M0=None) -> tuple
     return tuple(sorted(out, key=lambda x: x[0]))
 
 
-def _build(cfg: dict, path: Path) -> InstrumentScenario:
-    take_fields(cfg, {"render", "probe", "instrument", "start", "targets", "task", "robot", "motion"}, "top level")
-    motion = take_fields(cfg.get("motion", {}), {"kind", "cardiac_hz", "cardiac_amplitude_m", "cardiac_rotation_deg",
-                                                 "respiration_hz", "respiration_amplitude_m"}, "motion")
-    if motion.get("kind", "static") not in ("static", "periodic"):
-        raise ValueError(f"motion.kind: must be static or periodic, got {motion.get('kind')!r}")
-    pr = take_fields(cfg.get("probe", {}), {"translation_m", "rxyz_deg"}, "probe")
-    ins = take_fields(cfg.get("instrument", {}), {"trocar_m", "half_opening_deg", "tool_length_m"}, "instrument")
-    st = take_fields(cfg.get("start", {}), {"zxy_deg", "depth_m"}, "start")
-    task = take_fields(cfg.get("task", {}), {"features", "gain", "period_s", "steps", "gain_adaptation", "eps0_mm",
-                                             "eps_delta_max_mm", "fulcrum", "fulcrum_gain", "merge_below_mm",
-                                             "converge_mm", "converge_rad", "alternate_every_steps", "band_steps",
-                                             "source"},
-                     "task")
-    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad", "integration_hz"}, "robot")
-    phi = np.radians(float(ins.get("half_opening_deg", 15.0)))
-    trocar = np.asarray(ins.get("trocar_m", (0.0, 0.0, 0.04)), dtype=np.float64)
-    start_zxy = _angles(st.get("zxy_deg", (0.0, 180.0, 0.0)), "start.zxy_deg")
-    depth = float(st.get("depth_m", 0.03))
-    start_pose = InstrumentPose(trocar, rotation_zxy(*start_zxy), depth, phi)
-    crossings(start_pose)  # the start must image both jaws
-    fs = str(task.get("features", "s2"))
-    if fs not in ("s1", "s2"):
-        raise ValueError(f"task.features: must be s1 or s2, got {fs!r}")
-    source = str(task.get("source", "ideal"))
-    if source not in ("ideal", "images"):
-        raise ValueError(f"task.source: must be ideal or images, got {source!r}")
-    fulcrum = str(task.get("fulcrum", "closed"))
-    if fulcrum not in ("closed", "open"):
-        raise ValueError(f"task.fulcrum: must be closed or open, got {fulcrum!r}")
-    vals = {k: float(task.get(k, dflt)) for k, dflt in (("gain", 1.0), ("period_s", 0.01), ("eps0_mm", 0.5),
-                                                          ("eps_delta_max_mm", 1.5), ("fulcrum_gain", 1.0),
-                                                          ("merge_below_mm", 1.0), ("converge_mm", 0.05),
-                                                          ("converge_rad", 0.005))}
-    for k, v in vals.items():
-        if not v > 0:
-            raise ValueError(f"task.{k}: must be > 0, got {v}")
-    steps = int(task.get("steps", 1000))
-    if steps < 1:
-        raise ValueError(f"task.steps: must be >= 1, got {steps}")
+class InstrumentRobotTable(RobotTable):
+    """``[robot]``: the UR5's base in ``F_0``, its first IK guess and joint integration."""
+
+    base_m: Vec3 = [0.0, 0.0, 0.0]
+    q0_rad: vector(6, -2 * np.pi, 2 * np.pi) = [0.0, -1.57, 1.57, -1.57, -1.57, 0.0]
+
+
+class ProbePoseTable(FileModel):
+    """``[probe]``: ``^0T_P``, the image plane ``z_P = 0``."""
+
+    translation_m: Vec3 = [0.45, 0.0, 0.1]
+    rxyz_deg: Angles3 = [0.0, 0.0, 0.0]
+
+
+class InstrumentPartTable(FileModel):
+    """``[instrument]``: the trocar ``T`` in ``F_P``, the jaws' half opening ``phi``, the tool length."""
+
+    trocar_m: vector(3, -1.0, 1.0) = [0.0, 0.0, 0.04]
+    half_opening_deg: float = number(gt=0.0, lt=90.0, default=15.0)
+    tool_length_m: float = number(gt=0.0, hi=2.0, default=0.2)
+
+
+class InstrumentStartTable(FileModel):
+    """``[start]``: the start configuration, ZXY angles ``(theta, alpha, beta)`` and depth ``d``."""
+
+    zxy_deg: Angles3 = [0.0, 180.0, 0.0]
+    depth_m: float = number(gt=0.0, hi=1.0, default=0.03)
+
+
+class TargetTable(FileModel):
+    """``[[targets]]``: from a step on, one of ``rotate180``, ``image_shift_mm`` / ``image_rotation_deg``
+    (a clicked target), or ``zxy_deg`` + ``depth_m`` (a configuration's image)."""
+
+    from_step: int = integer(0, MAX_STEPS, default=0)
+    rotate180: bool = flag(default=False)
+    zxy_deg: Angles3 | None = None
+    depth_m: float | None = number(gt=0.0, hi=1.0, default=None)
+    image_shift_mm: vector(2, -1e3, 1e3) | None = None
+    image_rotation_deg: float | None = number(-720.0, 720.0, default=None)
+
+    @model_validator(mode="after")
+    def _one_kind(self):
+        image = self.image_shift_mm is not None or self.image_rotation_deg is not None
+        config = self.zxy_deg is not None or self.depth_m is not None
+        if self.rotate180 + image + config != 1:
+            raise ValueError("give one of rotate180 = true, image_shift_mm / image_rotation_deg, or zxy_deg "
+                             "(+ depth_m)")
+        return self
+
+
+class InstrumentTaskTable(FileModel):
+    """``[task]``: features, law (Vitrani et al. 2007, eq. 9), gain adaptation (eqs. 12-16), fulcrum
+    correction (eqs. 17-19) and the convergence band."""
+
+    features: Literal["s1", "s2"] = "s2"
+    source: Literal["ideal", "images"] = "ideal"
+    gain: float = number(gt=0.0, hi=100.0, doc="lambda (1/s)", default=1.0)
+    period_s: float = number(gt=0.0, hi=10.0, default=0.01)
+    steps: int = integer(1, MAX_STEPS, default=1000)
+    gain_adaptation: bool = flag(default=True)
+    eps0_mm: float = number(gt=0.0, hi=100.0, default=0.5)
+    eps_delta_max_mm: float = number(gt=0.0, hi=100.0, default=1.5)
+    fulcrum: Literal["closed", "open"] = "closed"
+    fulcrum_gain: float = number(gt=0.0, hi=1000.0, default=1.0)
+    merge_below_mm: float = number(gt=0.0, hi=100.0, default=1.0)
+    converge_mm: float = number(gt=0.0, hi=1000.0, default=0.05)
+    converge_rad: float = number(gt=0.0, hi=np.pi, default=0.005)
+    alternate_every_steps: int = integer(0, MAX_STEPS, default=0)
+    band_steps: int = integer(0, MAX_STEPS, default=0)
+
+
+class InstrumentMotionTable(PeriodicMotionTable):
+    """``[motion]``: the probe's (and the trocar's) physiological motion (``usvs.render.Motion``)."""
+
+    kind: Literal["static", "periodic"] = "static"
+
+
+class InstrumentScenarioFile(FileModel):
+    """An instrument-servo scenario file (``pipeline/servo/scenarios/instrument/*.toml``)."""
+
+    render: str = Field("instrument", description="the render scene of --source images (an instrument scene)")
+    probe: ProbePoseTable = ProbePoseTable()
+    instrument: InstrumentPartTable = InstrumentPartTable()
+    start: InstrumentStartTable = InstrumentStartTable()
+    targets: list[TargetTable] = Field(min_length=1)
+    task: InstrumentTaskTable = InstrumentTaskTable()
+    robot: InstrumentRobotTable = InstrumentRobotTable()
+    motion: InstrumentMotionTable = InstrumentMotionTable()
+
+
+def _build(cfg: InstrumentScenarioFile, path: Path) -> InstrumentScenario:
+    check_render_scene(cfg.render, "instrument")
+    task, rob = cfg.task, cfg.robot
+    phi = np.radians(cfg.instrument.half_opening_deg)
+    trocar = np.asarray(cfg.instrument.trocar_m, dtype=np.float64)
+    start_zxy = tuple(np.radians(cfg.start.zxy_deg))
+    start_pose = InstrumentPose(trocar, rotation_zxy(*start_zxy), cfg.start.depth_m, phi)
+    try:
+        crossings(start_pose)  # the start must image both jaws
+    except ValueError as exc:
+        raise ValueError(f"start (zxy_deg {cfg.start.zxy_deg}, depth_m {cfg.start.depth_m}): {exc}") from None
+    specs = tuple(t.model_dump(exclude_none=True, exclude_defaults=True) | {"from_step": t.from_step}
+                  for t in cfg.targets)
     return InstrumentScenario(
-        name=path.stem,
-        wMp=pose_from_rxyz_deg(pr.get("translation_m", (0.45, 0.0, 0.1)), pr.get("rxyz_deg", (0, 0, 0))),
-        trocar_p=trocar, phi=phi, tool_length_m=float(ins.get("tool_length_m", 0.2)), start_zxy=start_zxy,
-        start_depth_m=depth, targets=targets_from(cfg.get("targets", []), start_pose, phi), features=fs,
-        gain=vals["gain"], period_s=vals["period_s"], steps=steps, gain_adaptation=bool(task.get("gain_adaptation", True)),
-        eps0_m=vals["eps0_mm"] * 1e-3, eps_max_m=vals["eps_delta_max_mm"] * 1e-3, fulcrum=fulcrum,
-        fulcrum_gain=vals["fulcrum_gain"], merge_below_m=vals["merge_below_mm"] * 1e-3,
-        converge_m=vals["converge_mm"] * 1e-3, converge_rad=vals["converge_rad"],
-        robot_base=pose_from_rxyz_deg(rob.get("base_m", (0.0, 0.0, 0.0)), rob.get("base_rxyz_deg", (0, 0, 0))),
-        robot_q0=tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.57, 1.57, -1.57, -1.57, 0.0))),
-        alternate_every_steps=int(task.get("alternate_every_steps", 0)),
-        target_specs=tuple(dict(t) for t in cfg.get("targets", [])), band_steps=int(task.get("band_steps", 0)),
-        render=str(cfg.get("render", "instrument")), source=source, motion=dict(motion),
-        robot_integration_hz=integration_rate(rob.get("integration_hz")))
+        name=path.stem, wMp=pose_from_rxyz_deg(cfg.probe.translation_m, cfg.probe.rxyz_deg),
+        trocar_p=trocar, phi=phi, tool_length_m=cfg.instrument.tool_length_m, start_zxy=start_zxy,
+        start_depth_m=cfg.start.depth_m, targets=targets_from(specs, start_pose, phi), features=task.features,
+        gain=task.gain, period_s=task.period_s, steps=task.steps, gain_adaptation=task.gain_adaptation,
+        eps0_m=task.eps0_mm * 1e-3, eps_max_m=task.eps_delta_max_mm * 1e-3, fulcrum=task.fulcrum,
+        fulcrum_gain=task.fulcrum_gain, merge_below_m=task.merge_below_mm * 1e-3,
+        converge_m=task.converge_mm * 1e-3, converge_rad=task.converge_rad,
+        robot_base=pose_from_rxyz_deg(rob.base_m, rob.base_rxyz_deg), robot_q0=tuple(rob.q0_rad),
+        alternate_every_steps=task.alternate_every_steps, target_specs=specs, band_steps=task.band_steps,
+        render=cfg.render, source=task.source, motion=cfg.motion.model_dump(exclude_unset=True),
+        robot_integration_hz=rob.integration_hz)

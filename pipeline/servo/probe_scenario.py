@@ -13,20 +13,20 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from usvs.control import integration_rate
-from usvs.render import load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
-from usvs.render.presets import load_toml_scenario, take_fields
+from pydantic import Field
 
-__all__ = ["ProbeServoScenario", "load_probe_scenario", "SCENARIO_DIR"]
+from usvs.render import load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
+from usvs.render.presets import load_toml_scenario
+from usvs.render.scene_file import Angles3, Vec3
+from usvs.render.schema import FileModel, integer, number, vector
+
+__all__ = ["ProbeServoScenario", "load_probe_scenario", "SCENARIO_DIR", "ProbeScenarioFile", "RobotTable",
+           "MAX_STEPS", "check_render_scene"]
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
-
-
-def _pose(t, rxyz, where) -> pin.SE3:
-    try:
-        return pose_from_rxyz_deg(t, rxyz)
-    except ValueError as exc:
-        raise ValueError(f"{where}: {exc}") from None
+#: the longest run a scenario may ask for (steps): the summary keeps every step's numbers (~1 kB,
+#: no image), so 200,000 steps (~17 min at 200 it/s) stay within a few hundred MB
+MAX_STEPS = 200_000
 
 
 @dataclass(frozen=True)
@@ -97,48 +97,100 @@ def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
     >>> sc.gain, sc.period_s, sc.target_px.tolist()
     (0.8, 0.04, [[360.0, 288.0], [360.0, 288.0]])
     """
-    return load_toml_scenario(name_or_path, SCENARIO_DIR, "servo scenario", _build)
+    return load_toml_scenario(name_or_path, SCENARIO_DIR, "probe scenario", _build, ProbeScenarioFile)
 
 
-def _build(cfg: dict, path: Path) -> ProbeServoScenario:
-    take_fields(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator", "robot"}, "top level")
-    rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad", "integration_hz"}, "robot")
-    start = take_fields(cfg.get("start", {}), {"translation_m", "rxyz_deg"}, "start")
-    cal = {}
-    for key in ("true_calibration", "assumed_calibration"):
-        c = take_fields(cfg.get(key, {}), {"nts_m", "nRs_rxyz_deg", "pixel_size_m"}, key)
-        sx, sy = (float(v) for v in c.get("pixel_size_m", (0.0005, 0.0005)))
-        if not (sx > 0 and sy > 0):
-            raise ValueError(f"{key}.pixel_size_m: must be positive, got {[sx, sy]}")
-        cal[key] = (_pose(c.get("nts_m", (0.05, 0, 0)), c.get("nRs_rxyz_deg", (0, 0, 0)), key), (sx, sy))
-    task = take_fields(cfg.get("task", {}), {"target_px", "gain", "period_s", "steps", "secondary_below_px",
-                                       "join_below_px", "references", "soft_start_steps", "feature_noise_px",
-                                       "noise_seed"}, "task")
-    target = np.asarray(task.get("target_px", [[360.0, 288.0], [360.0, 288.0]]), dtype=np.float64)
-    if target.ndim != 2 or target.shape[1] != 2 or not np.all(np.isfinite(target)):
-        raise ValueError(f"task.target_px: expected a list of [x, y] pixel pairs, got {task.get('target_px')}")
-    refs = []
-    for i, r in enumerate(task.get("references", [{"from_step": 0, "rxyz_deg": start.get("rxyz_deg", (0, 0, 0))}])):
-        take_fields(r, {"from_step", "rxyz_deg"}, f"task.references[{i}]")
-        refs.append((int(r.get("from_step", 0)), rotation_from_rxyz_deg(r["rxyz_deg"])))
-    refs.sort(key=lambda x: x[0])
-    est = take_fields(cfg.get("estimator", {}), {"theta0", "f0"}, "estimator")
-    gain, period, steps = float(task.get("gain", 0.8)), float(task.get("period_s", 0.04)), int(task.get("steps", 800))
-    for name, v in (("task.gain", gain), ("task.period_s", period), ("task.steps", steps)):
-        if not v > 0:
-            raise ValueError(f"{name}: must be > 0, got {v}")
-    true_pose, true_pixel = cal["true_calibration"]
-    assumed_pose, assumed_pixel = cal["assumed_calibration"]
+Pixel2 = vector(2, -1e5, 1e5)
+
+
+class RobotTable(FileModel):
+    """``[robot]``: where the arm stands in ``F_0`` and how its joints follow (``--robot ur5``)."""
+
+    base_m: Vec3 = [-0.45, -0.1, -0.1]
+    base_rxyz_deg: Angles3 = [0.0, 0.0, 0.0]
+    q0_rad: vector(6, -2 * np.pi, 2 * np.pi) = [0.0, -1.2, 1.5, -1.9, -1.57, 0.0]
+    integration_hz: float | None = number(gt=0.0, hi=1e5, doc="absent: exact joint steps", default=None)
+
+
+class StartTable(FileModel):
+    """``[start]``: the probe's start pose ``^0T_s``."""
+
+    translation_m: Vec3 = [0.0, 0.0, 0.0]
+    rxyz_deg: Angles3 = [0.0, 0.0, 0.0]
+
+
+class CalibrationTable(FileModel):
+    """``[true_calibration]`` / ``[assumed_calibration]``: ``^nT_s`` and the pixel size."""
+
+    nts_m: vector(3, -1.0, 1.0) = [0.05, 0.0, 0.0]
+    nRs_rxyz_deg: Angles3 = [0.0, 0.0, 0.0]
+    pixel_size_m: vector(2, 1e-6, 1e-2) = [0.0005, 0.0005]
+
+
+class ReferenceTable(FileModel):
+    """``[[task.references]]``: a desired orientation ``^0R_s*`` from a step on."""
+
+    from_step: int = integer(0, MAX_STEPS, default=0)
+    rxyz_deg: Angles3
+
+
+class ProbeTaskTable(FileModel):
+    """``[task]``: targets, law and schedule (Krupa & Chaumette 2006, eqs. 19-20)."""
+
+    target_px: list[Pixel2] = Field([[360.0, 288.0], [360.0, 288.0]], min_length=1, max_length=8)
+    gain: float = number(gt=0.0, hi=100.0, doc="lambda", default=0.8)
+    period_s: float = number(gt=0.0, hi=10.0, default=0.04)
+    steps: int = integer(1, MAX_STEPS, default=800)
+    secondary_below_px: float = number(0.0, 1e5, default=5.0)
+    join_below_px: float = number(0.0, 1e5, default=5.0)
+    soft_start_steps: int = integer(0, MAX_STEPS, default=0)
+    feature_noise_px: float = number(0.0, 100.0, default=0.0)
+    noise_seed: int = integer(0, 2**31 - 1, default=0)
+    references: list[ReferenceTable] | None = None
+
+
+class EstimatorTable(FileModel):
+    """``[estimator]``: the RLS of the line directions (eqs. 25-33)."""
+
+    theta0: vector(4, -1e6, 1e6) = [1.0, 1.0, 1.0, 1.0]
+    f0: float = number(gt=0.0, hi=1e15, default=1e8)
+
+
+class ProbeScenarioFile(FileModel):
+    """A probe-servo scenario file (``pipeline/servo/scenarios/*.toml``)."""
+
+    render: str = Field("strings", description="the render scene (a strings scene: name or path)")
+    start: StartTable = StartTable()
+    true_calibration: CalibrationTable = CalibrationTable()
+    assumed_calibration: CalibrationTable = CalibrationTable()
+    task: ProbeTaskTable = ProbeTaskTable()
+    estimator: EstimatorTable = EstimatorTable()
+    robot: RobotTable = RobotTable()
+
+
+def check_render_scene(name: str, kind: str):
+    """ValueError naming ``render`` when the render scene cannot be loaded or is not a ``kind`` scene."""
+    try:
+        scene = load_scenario(name).scene
+    except ValueError as exc:
+        raise ValueError(f"render = {name!r}: {exc}") from None
+    if scene.kind != kind:
+        raise ValueError(f"render = {name!r}: a {scene.kind} scene, this scenario needs a {kind} scene")
+
+
+def _build(cfg: ProbeScenarioFile, path: Path) -> ProbeServoScenario:
+    check_render_scene(cfg.render, "strings")
+    task, est, rob, start = cfg.task, cfg.estimator, cfg.robot, cfg.start
+    refs = task.references or [ReferenceTable(from_step=0, rxyz_deg=start.rxyz_deg)]
+    refs = sorted(((r.from_step, rotation_from_rxyz_deg(r.rxyz_deg)) for r in refs), key=lambda x: x[0])
+    cal = {key: (pose_from_rxyz_deg(c.nts_m, c.nRs_rxyz_deg), tuple(c.pixel_size_m))
+           for key, c in (("true", cfg.true_calibration), ("assumed", cfg.assumed_calibration))}
     return ProbeServoScenario(
-        name=path.stem, render=str(cfg.get("render", "strings")),
-        start=_pose(start.get("translation_m", (0, 0, 0)), start.get("rxyz_deg", (0, 0, 0)), "start"),
-        nMs_true=true_pose, nMs_assumed=assumed_pose, pixel_true_m=true_pixel, pixel_assumed_m=assumed_pixel,
-        target_px=target, gain=gain, period_s=period, steps=steps,
-        secondary_below_px=float(task.get("secondary_below_px", 5.0)),
-        join_below_px=float(task.get("join_below_px", 5.0)), references=tuple(refs),
-        theta0=tuple(est.get("theta0", (1.0, 1.0, 1.0, 1.0))), f0=float(est.get("f0", 1e8)),
-        soft_start_steps=int(task.get("soft_start_steps", 0)),
-        feature_noise_px=float(task.get("feature_noise_px", 0.0)), noise_seed=int(task.get("noise_seed", 0)),
-        robot_base=_pose(rob.get("base_m", (-0.45, -0.1, -0.1)), rob.get("base_rxyz_deg", (0, 0, 0)), "robot"),
-        robot_q0=tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.2, 1.5, -1.9, -1.57, 0.0))),
-        robot_integration_hz=integration_rate(rob.get("integration_hz")))
+        name=path.stem, render=cfg.render, start=pose_from_rxyz_deg(start.translation_m, start.rxyz_deg),
+        nMs_true=cal["true"][0], nMs_assumed=cal["assumed"][0], pixel_true_m=cal["true"][1],
+        pixel_assumed_m=cal["assumed"][1], target_px=np.asarray(task.target_px, dtype=np.float64),
+        gain=task.gain, period_s=task.period_s, steps=task.steps, secondary_below_px=task.secondary_below_px,
+        join_below_px=task.join_below_px, references=tuple(refs), theta0=tuple(est.theta0), f0=est.f0,
+        soft_start_steps=task.soft_start_steps, feature_noise_px=task.feature_noise_px, noise_seed=task.noise_seed,
+        robot_base=pose_from_rxyz_deg(rob.base_m, rob.base_rxyz_deg), robot_q0=tuple(rob.q0_rad),
+        robot_integration_hz=rob.integration_hz)
