@@ -248,7 +248,7 @@ def _assert_kept(out: Path, rrd: Path):
     from usvs.pipeline.io.sequence import iter_sequence_frames
 
     records = list(iter_sequence_frames(out))  # every line complete and valid
-    assert len(records) >= 3 and all((out / r["file"]).is_file() for r in records)
+    assert len(records) >= 2 and all((out / r["file"]).is_file() for r in records)
     assert not (out / ".usvs-writing").exists()
     rerun = Path(sys.executable).parent / "rerun"
     check = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)

@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         with _sigterm_as_interrupt():
-            return COMMANDS[args.command].run(args)
+            return _run_command(args)
     except (ValueError, OSError) as exc:
         end_progress_line()
         print(f"usvs: error: {_one_line(exc)}", file=sys.stderr)
@@ -80,6 +80,17 @@ def main(argv: list[str] | None = None) -> int:
         end_progress_line()
         print(INTERRUPTED_MESSAGE, file=sys.stderr)
         return EXIT_TERMINATED if isinstance(exc, Terminated) else EXIT_INTERRUPTED
+
+
+def _run_command(args) -> int:
+    """The command of ``args``; a signal that arrived while a numba kernel returned (CPython then
+    reports a SystemError whose cause is the KeyboardInterrupt) re-raised as that interrupt."""
+    try:
+        return COMMANDS[args.command].run(args)
+    except SystemError as exc:
+        if isinstance(exc.__cause__, KeyboardInterrupt):
+            raise exc.__cause__ from None
+        raise
 
 
 def _one_line(exc: BaseException) -> str:
