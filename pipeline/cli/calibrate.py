@@ -6,13 +6,13 @@ from pathlib import Path
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
+from usvs.pipeline.cli.common import (EXIT_FAILED, add_output_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress, warn)
 from usvs.pipeline.io.jsonout import json_text
+from usvs.pipeline.io.paths import check_outputs
 
 __all__ = ["add_parser", "run"]
 
-DEFAULT_OUT = "calib.json"
 MAX_SPREAD = 0.9  # --spread: fraction of the image the targets may cover
 MAX_TILT_DEG = 60.0  # --tilt-deg: tilt of the plan's orientations about the image axes
 #: ``--phantom`` value of Krupa & Chaumette's crossed-string phantom
@@ -54,8 +54,8 @@ def add_parser(subparsers):
     p.add_argument("--spread", type=float, default=0.3,
                    help="plan: targets spread over this fraction of the image (0: all at the centre, which leaves "
                         "S_x, S_y unobservable; default 0.3)")
-    p.add_argument("--out", default=None, metavar="FILE", help=f"write the result as JSON (default: {DEFAULT_OUT}; "
-                                                             "with --trials, the statistics)")
+    p.add_argument("--out", default=None, metavar="FILE", help="write the result as JSON, e.g. calib.json (default: "
+                                                             "no file; with --trials, the statistics)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
     _add_recording_options(p)
     add_output_options(p)
@@ -101,11 +101,13 @@ def run(args) -> int:
     settings = CalibrationSettings(n_poses=args.poses, features=args.features, seed=args.seed,
                                    pose_noise=_parse_pose_noise(args.pose_noise), max_steps=args.max_steps,
                                    tilt_deg=args.tilt_deg, spread=args.spread, robot=args.robot)
-    out_path = Path(args.out or DEFAULT_OUT)
+    check_outputs([args.scenario], files={"--out": args.out, "--rrd": args.rrd})
     res = _run_trials(args, sc, settings) if args.trials > 1 else _run_single(args, sc, settings)
-    out_path.write_text(json_text(res, indent=1))
-    res["out"] = str(out_path)
-    return print_result(res, args.json, _summary)
+    if args.out:
+        Path(args.out).write_text(json_text(res, indent=1))
+    res["out"] = args.out
+    print_result(res, args.json, _summary)
+    return EXIT_FAILED if "error" in res else 0
 
 
 def _parse_pose_noise(text: str) -> tuple[float, float]:
@@ -168,15 +170,20 @@ def _plus_record(args, sc):
     return CrossedRunRecorder(args.record, probe, sc.nMs_true, sc.pixel_true_m, sc.nMs_assumed, sc.pixel_assumed_m)
 
 
+def _written(res: dict) -> str:
+    """Where the result went, for the summary line."""
+    return f"; written to {res['out']}" if res["out"] else "; no file written (--out FILE keeps it)"
+
+
 def _summary(res: dict) -> str:
-    out_path = res["out"]
+    written = _written(res)
     if "stats" in res:
         return (f"calibration {res['scenario']}, {res['trials']} trials: "
                 + ", ".join(f"{k} mean {v['mean']:.3g} / p95 {v['p95']:.3g}" for k, v in res["stats"].items())
-                + f"; written to {out_path}")
+                + f"{written}")
     if "error" in res:
         return (f"calibration {res['scenario']}: FAILED: {res['error']} ({res['poses_failed']} entries did not "
-                f"converge: {[f['reason'] for f in res['failed']]}); written to {out_path}")
+                f"converge: {[f['reason'] for f in res['failed']]}){written}")
     warn_poor = " (POOR PLAN: ill-conditioned)" if res["plan_poor"] else ""
     return (f"calibration {res['scenario']} ({res['features']}): {res['poses_used']} poses used, "
             f"{res['poses_failed']} failed; condition number {res['condition_number']:.1f}{warn_poor}; "
@@ -184,7 +191,7 @@ def _summary(res: dict) -> str:
             f"rotation {res['rotation_error_deg']:.3f} deg, scale {res['scale_error_pct']:.3f} %, reconstruction "
             f"{res['reconstruction_error_mm']:.3f} mm (assumed parameters: "
             f"{res['reconstruction_error_assumed_mm']:.2f} mm, {res['reconstruction_improvement']:.3g}x better); "
-            f"tracked crossings up to {res['tracked_vs_true_px_max']:.2f} px from the true ones; written to {out_path}")
+            f"tracked crossings up to {res['tracked_vs_true_px_max']:.2f} px from the true ones{written}")
 
 
 def _run_recording(args) -> int:
@@ -195,11 +202,13 @@ def _run_recording(args) -> int:
         if getattr(args, opt) and Path(getattr(args, opt)).suffix.lower() not in _EXPORT_SUFFIXES[opt]:
             raise ValueError(f"--{opt.replace('_', '-')} {getattr(args, opt)}: the file name must end in "
                              f"{' or '.join(_EXPORT_SUFFIXES[opt])}")
+    inputs = [args.from_rec, args.validation, None if args.phantom == CROSSED_STRINGS else args.phantom]
+    check_outputs(inputs, files={"--out": args.out, "--plus-xml": args.plus_xml, "--itk": args.itk})
     res = _crossed_result(args) if args.phantom == CROSSED_STRINGS else _nwire_result(args)
-    out_path = Path(args.out or DEFAULT_OUT)
     _write_exports(res, args)
-    out_path.write_text(json_text(res, indent=1))
-    res["out"] = str(out_path)
+    if args.out:
+        Path(args.out).write_text(json_text(res, indent=1))
+    res["out"] = args.out
     return print_result(res, args.json, _recording_summary)
 
 
@@ -255,4 +264,4 @@ def _recording_summary(res: dict) -> str:
             f"{res['frames_rejected']} rejected; pixel size {sx:.5f} x {sy:.5f} mm; 3-D reprojection error "
             f"{res['calibration_pre3d_mean_mm']:.3f} +- {res['calibration_pre3d_std_mm']:.3f} mm"
             + (f", validation {val:.3f} +- {res['validation_pre3d_std_mm']:.3f} mm" if val is not None else "")
-            + f"; written to {res['out']}")
+            + _written(res))

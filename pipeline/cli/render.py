@@ -41,6 +41,10 @@ def add_parser(subparsers):
     p.add_argument("--out", required=True, metavar="DIR|FILE",
                    help="output folder, or a PLUS sequence file (.mha, .mhd, .nrrd)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the sequence in a non-empty --out folder (default: refuse it)")
+    p.add_argument("--max-frame-pixels", type=positive_int, default=None, metavar="N",
+                   help="raise the frame-size limit (default 2048 x 2048 pixels)")
     add_output_options(p)
 
 
@@ -66,7 +70,11 @@ def _render_sequence(args) -> dict:
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.io.sequence import SequenceWriter
 
-    sc = load_scenario(args.scene, medium=args.medium, seed=args.seed, motion=args.motion, geometry=args.geometry)
+    from usvs.pipeline.io.paths import check_outputs
+
+    sc = load_scenario(args.scene, medium=args.medium, seed=args.seed, motion=args.motion, geometry=args.geometry,
+                       max_frame_pixels=args.max_frame_pixels)
+    check_outputs([sc.source], files={"--rrd": args.rrd}, folders={"--out": args.out})
     announce_kernel_compilation(("render",))
     renderer = Renderer(sc.probe, sc.scene)
     n = args.frames or sc.motion.n_frames_hint()
@@ -75,7 +83,7 @@ def _render_sequence(args) -> dict:
     out_dir = Path(args.out)
     plus = is_plus_sequence(out_dir)
     writer = (RenderedRunWriter(out_dir, sc.probe, sc.motion.frame_rate_hz) if plus
-              else SequenceWriter(out_dir, params))
+              else SequenceWriter(out_dir, params, overwrite=args.overwrite))
     recorder = Recorder(args.rrd) if args.rrd is not None else None
     if recorder:
         recorder.log_scene(sc.probe, sc.scene)
