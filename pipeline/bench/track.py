@@ -26,7 +26,7 @@ from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_g
 from usvs.pipeline.io.jsonout import json_text
 from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
-__all__ = ["Condition", "CONDITIONS", "bench_track", "select_conditions", "table", "MATCH_PX", "TRACK_TARGETS",
+__all__ = ["Condition", "CONDITIONS", "bench_track", "run_condition", "select_conditions", "table", "MATCH_PX", "TRACK_TARGETS",
            "TRACKERS"]
 
 MATCH_PX = 3.0  # a reported point within this distance of its truth is a hit
@@ -189,12 +189,27 @@ def _renderer_key(cond: Condition) -> tuple:
     return cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing"
 
 
-def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
-    """Render ``frames`` frames of ``cond`` and run every tracker on them; scores per tracker."""
+#: this process's renderers, by :func:`_renderer_key` (a worker running several conditions of one
+#: scene calibrates its renderer once)
+_RENDERERS: dict = {}
+
+
+def _renderer(cond: Condition, renderer_cache: dict) -> Renderer:
+    """The calibrated renderer of ``cond`` from ``renderer_cache`` (made and kept there if absent)."""
     key = _renderer_key(cond)
     if key not in renderer_cache:
         renderer_cache[key] = _calibrated_renderer(cond)
-    renderer = renderer_cache[key]
+    return renderer_cache[key]
+
+
+def run_condition(cond: Condition, frames: int) -> dict:
+    """Every tracker's scores on ``frames`` frames of ``cond`` (and each one's ``_score``)."""
+    return _run_condition(cond, frames, _RENDERERS)
+
+
+def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
+    """Render ``frames`` frames of ``cond`` and run every tracker on them; scores per tracker."""
+    renderer = _renderer(cond, renderer_cache)
     first = renderer.render(_pose(cond, 0), 0)
     seeds = [(t.echo_x_px, t.echo_y_px) for t in first.truth]
     runs = {"usvs": _TrackerRun(Tracker(TrackerConfig(2, kalman=True), seeds)),
@@ -320,24 +335,30 @@ def _scores(sc: _Score) -> dict:
     }
 
 
-def bench_track(frames: int = 120, conditions=None, report: str | Path | None = None, progress: bool = True) -> dict:
-    """Run the matrix; returns the JSON-able result (and writes ``report`` when given)."""
+def bench_track(frames: int = 120, conditions=None, report: str | Path | None = None, progress: bool = True,
+                client=None) -> dict:
+    """Run the matrix; returns the JSON-able result (and writes ``report`` when given).  ``client``:
+    a ``distributed.Client`` whose workers run the conditions (:mod:`usvs.pipeline.sweep.engine`;
+    default: one after another in this process); each tracker's latency is then measured beside
+    the other conditions' runs."""
     from tqdm import tqdm
 
+    from usvs.pipeline.sweep.engine import run_many
+
     conds = select_conditions(conditions)
-    cache: dict = {}
     rows = []
     raw = {}
-    with CpuSteal() as steal:
-        for cond in tqdm(conds, desc="bench track", unit="condition", disable=not progress, leave=False):
-            res = _run_condition(cond, frames, cache)
-            raw[cond.name] = res
-            for name, r in res.items():
-                rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
+    with CpuSteal() as steal, tqdm(total=len(conds), desc="bench track", unit="condition", disable=not progress,
+                                   leave=False) as bar:
+        results = run_many(run_condition, [(cond, frames) for cond in conds], client, bar)
+    for cond, res in zip(conds, results):
+        raw[cond.name] = res
+        for name, r in res.items():
+            rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
     out = _headline(rows, conds, frames) | {"cpu_steal_fraction": steal.fraction, "targets": dict(TRACK_TARGETS),
                                             "conditions": rows}
     if report is not None:
-        _write_report(Path(report), out, raw, cache)
+        _write_report(Path(report), out, raw, _RENDERERS)
     return out
 
 
@@ -410,7 +431,7 @@ def _plot_error_cdf(plt, path: Path, raw: dict):
 def _plot_trajectories(plt, path: Path, raw: dict, cache: dict, cname: str):
     """True and tracked trajectories (px) of condition ``cname`` over its first frame."""
     cond = next(c for c in CONDITIONS if c.name == cname)
-    frame = cache[_renderer_key(cond)].render(_pose(cond, 0), 0)
+    frame = _renderer(cond, cache).render(_pose(cond, 0), 0)
     fig, ax = plt.subplots(figsize=(8, 6.4))
     ax.imshow(frame.image, cmap="gray")
     truths = np.array(raw[cname]["usvs"]["_score"].truths)

@@ -39,6 +39,7 @@ def add_parser(subparsers):
                    help="run only these conditions (default: all)")
     b.add_argument("--report", default=None, metavar="DIR",
                    help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
+    _add_workers_options(b)
     add_output_options(b)
     b = benches.add_parser("servo", help="closed-loop rates on rendered and tracked images, against 100 iterations/s",
                            description="Run the closed loops on rendered and tracked images (the probe on paper-1 "
@@ -82,9 +83,20 @@ def _run_track(args) -> int:
     from usvs.pipeline.bench.track import bench_track, select_conditions
 
     select_conditions(args.conditions)  # an unknown name: the error, before anything runs
+    from usvs.pipeline.cli.sweep import engine_client
+
     announce_kernel_compilation(("render", "vision"))
-    res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress)
+    with engine_client(args) as client:
+        res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress, client=client)
     return print_result(res, args.json, _track_summary)
+
+
+def _add_workers_options(b):
+    """``--workers`` / ``--scheduler``: the conditions on Dask workers (``usvs sweep``'s engine; each
+    tracker's latency then measured beside the other conditions' runs)."""
+    from usvs.pipeline.cli.sweep import add_workers_options
+
+    add_workers_options(b)
 
 
 def _track_summary(res: dict) -> str:

@@ -55,7 +55,15 @@ def add_parser(subparsers):
     p.add_argument("--out", default=None, metavar="FILE", help=f"write the result as JSON (default: {DEFAULT_OUT}; "
                                                              "with --trials, the statistics)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
+    _add_workers_options(p)
     add_output_options(p)
+
+
+def _add_workers_options(p):
+    """``--workers`` / ``--scheduler``: the trials on Dask workers (``usvs sweep``'s engine)."""
+    from usvs.pipeline.cli.sweep import add_workers_options
+
+    add_workers_options(p)
 
 
 def run(args) -> int:
@@ -100,9 +108,12 @@ def _parts(features: str) -> tuple[str, ...]:
 def _run_trials(args, sc, settings) -> dict:
     from usvs.pipeline.servo.calibration import run_trials
 
+    from usvs.pipeline.cli.sweep import engine_client
+
     announce_kernel_compilation(_parts(args.features))
-    with progress(args.trials, "calibration trials", not args.no_progress, unit="trial") as bar:
-        return run_trials(sc, args.trials, settings, bar, warn=warn)
+    with engine_client(args) as client, \
+            progress(args.trials, "calibration trials", not args.no_progress, unit="trial") as bar:
+        return run_trials(sc, args.trials, settings, bar, warn=warn, client=client)
 
 
 def _run_single(args, sc, settings) -> dict:

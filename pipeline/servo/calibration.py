@@ -478,15 +478,16 @@ def _solve(out: dict, poses, pixels, sc, size, center) -> dict:
 
 
 def run_trials(sc: ProbeServoScenario, trials: int, settings: CalibrationSettings = CalibrationSettings(),
-               progress=None, warn=None) -> dict:
+               progress=None, warn=None, client=None) -> dict:
     """Monte-Carlo over seeds ``settings.seed .. settings.seed + trials - 1`` (scatterers, noise,
-    plan): mean and 95th percentile of each error, plus every trial's figures."""
+    plan): mean and 95th percentile of each error, plus every trial's figures.  ``client``: a
+    ``distributed.Client`` whose workers run the trials (:mod:`usvs.pipeline.sweep.engine`; default:
+    one after another in this process, where ``warn`` is called)."""
+    from usvs.pipeline.sweep.engine import run_many
+
     seed = settings.seed
-    runs = []
-    for t in range(trials):
-        runs.append(run_calibration(dataclasses.replace(sc), dataclasses.replace(settings, seed=seed + t), warn=warn))
-        if progress is not None:
-            progress.update(1)
+    runs = run_many(run_calibration, [(sc, dataclasses.replace(settings, seed=seed + t), None, None,
+                                       warn if client is None else None) for t in range(trials)], client, progress)
     keys = ("translation_error_mm", "rotation_error_deg", "scale_error_pct", "reconstruction_error_mm",
             "rms_residual_mm", "condition_number", "poses_used", "poses_failed")
     stats = {}

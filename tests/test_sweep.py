@@ -1,0 +1,164 @@
+"""usvs sweep: the spec schema, the results table, the Dask engine (a 2-worker LocalCluster),
+resume, error rows, a killed worker, reproducing a row, the report."""
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from usvs.pipeline.cli import main
+from usvs.pipeline.sweep.engine import open_client, rerun, run_sweep
+from usvs.pipeline.sweep.spec import SweepSpec, builtin_specs, expand, load_spec
+from usvs.pipeline.sweep.table import ResultTable, read_rows
+from usvs.pipeline.sweep.tasks import differing_figures, execute
+
+#: a small sweep: probe guidance on exact crossings, few steps, from perturbed starts, two gains,
+#: and one run that cannot start (its scenario's gain is negative)
+SMALL = {
+    "name": "small", "seed": 4,
+    "study": [
+        {"name": "probe", "task": "probe", "set": {"features": "ideal", "steps": 40},
+         "grid": {"task.gain": [0.8, 1.6]},
+         "random": {"samples": 3, "perturb.translation_mm": {"uniform": [0.0, 20.0]},
+                    "perturb.rotation_deg": {"uniform": [0.0, 10.0]}}},
+        {"name": "bad-start", "task": "probe", "set": {"features": "ideal", "task.gain": -1.0}},
+    ],
+}
+
+
+def _spec(d: dict) -> SweepSpec:
+    return SweepSpec.model_validate(d)
+
+
+def test_spec_schema_names_the_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\n[[study]]\ntask = "probe"\nrepetitions = 0\n')
+    with pytest.raises(ValueError, match=r"bad.toml: study\.0\.repetitions: .*greater than or equal to 1"):
+        load_spec(str(bad))
+    bad.write_text('name = "x"\ncolour = 1\n[[study]]\ntask = "probe"\n')
+    with pytest.raises(ValueError, match=r"colour: Extra inputs are not permitted"):
+        load_spec(str(bad))
+    with pytest.raises(ValueError, match="lo <= hi"):
+        _spec({"name": "x", "study": [{"task": "probe", "random": {"samples": 2, "a.b": {"uniform": [3, 1]}}}]})
+    with pytest.raises(ValueError, match="more than one of set, grid, random"):
+        _spec({"name": "x", "study": [{"task": "probe", "set": {"steps": 5}, "grid": {"steps": [1, 2]}}]})
+
+
+def test_expansion_is_reproducible_and_extends():
+    runs = expand(_spec(SMALL))
+    assert [r.run_id for r in runs] == [r.run_id for r in expand(_spec(SMALL))]
+    assert len(runs) == 2 * 3 + 1 and len({r.run_id for r in runs}) == len(runs)
+    more = dict(SMALL, study=[dict(SMALL["study"][0], random=dict(SMALL["study"][0]["random"], samples=5))])
+    grown = {r.run_id for r in expand(_spec(more))}
+    assert {r.run_id for r in runs if r.study == "probe"} < grown  # more samples keep the runs there are
+    for name in ("convergence-paper-1", "calibration-errors", "seeds"):
+        assert name in builtin_specs() and expand(load_spec(name))
+
+
+def test_table_keeps_a_killed_sweeps_rows(tmp_path):
+    for suffix in (".parquet", ".csv"):
+        path = tmp_path / f"t{suffix}"
+        t = ResultTable(path)
+        t.append({"run_id": "a", "outcome": "converged", "x": 1.5, "n": 3, "ok": True, "s": None})
+        t.append({"run_id": "b", "outcome": "error", "x": float("inf"), "n": 4, "ok": False, "s": "why"})
+        # no close(): a sweep killed outright; its journal holds the rows
+        assert {r["run_id"] for r in ResultTable(path).rows} == {"a", "b"}
+        t.close()
+        assert not path.with_name(path.name + ".journal.jsonl").exists()
+        rows = {r["run_id"]: r for r in read_rows(path)}
+        assert rows["b"]["x"] == float("inf") and rows["a"]["n"] == 3 and rows["b"]["ok"] is False
+        assert rows["a"]["s"] is None and rows["b"]["s"] == "why"
+
+
+def test_a_failing_run_is_an_error_row():
+    row = execute("probe", {"features": "ideal", "task.gain": -1.0}, seed=1)
+    assert row["outcome"] == "error" and "task.gain: must be > 0" in row["error"]
+    row = execute("probe", {"features": "sideways"}, seed=1)
+    assert row["outcome"] == "error" and "features" in row["error"]
+
+
+def test_cli_bad_spec_is_one_line(tmp_path, capsys):
+    assert main(["sweep", str(tmp_path / "none.toml")]) == 2
+    assert capsys.readouterr().err.startswith("usvs: error: sweep spec")
+    spec = tmp_path / "s.toml"
+    spec.write_text('name = "s"\n[[study]]\ntask = "probe"\nset = { "task.colour" = 1 }\n')
+    assert main(["sweep", str(spec), "--no-progress"]) == 2
+    assert "unknown field(s) colour" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def client():
+    with open_client(workers=2) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def small_table(client, tmp_path_factory):
+    """The small sweep, interrupted after 2 rows, then resumed: (table path, both runs' stats)."""
+    path = tmp_path_factory.mktemp("sweep") / "small.parquet"
+    runs = expand(_spec(SMALL))
+
+    def interrupt(row, seen=[]):
+        seen.append(row)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt), ResultTable(path) as table:
+        run_sweep(runs, table, client, on_row=interrupt)
+    first = {r["run_id"] for r in read_rows(path)}
+    with ResultTable(path) as table:
+        stats = run_sweep(runs, table, client)
+    return path, runs, first, stats
+
+
+def test_small_sweep_resumes_without_loss_or_repeat(small_table):
+    path, runs, first, stats = small_table
+    rows = read_rows(path)
+    assert len(first) == 2 and stats["skipped"] == 2 and stats["ran"] == len(runs) - 2
+    assert sorted(r["run_id"] for r in rows) == sorted(r.run_id for r in runs)  # each run once
+    by_study = {s: [r for r in rows if r["study"] == s] for s in ("probe", "bad-start")}
+    assert all(r["outcome"] in ("converged", "not_converged") for r in by_study["probe"])
+    assert [r["outcome"] for r in by_study["bad-start"]] == ["error"]
+    assert "task.gain: must be > 0" in by_study["bad-start"][0]["error"]
+
+
+def test_a_random_row_reruns_serially_to_the_same_figures(small_table):
+    path, *_ = small_table
+    rows = [r for r in read_rows(path) if r["outcome"] != "error"]
+    row = rows[np.random.default_rng().integers(len(rows))]
+    again = rerun(row)
+    assert again["outcome"] == row["outcome"] and again["run_id"] == row["run_id"]
+    assert differing_figures(row, again) == []
+    nudged = dict(again, **{"result.final_error_px": again["result.final_error_px"] + 1e-9})
+    assert differing_figures(row, nudged) == ["result.final_error_px"]  # the check can fail
+
+
+def test_report_draws_the_domain(small_table, tmp_path):
+    path, *_ = small_table
+    assert main(["sweep", "report", str(path), "--out", str(tmp_path / "rep"), "--json"]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "success rate over |perturb.translation_mm|" in md and "bad-start" in md
+    assert (tmp_path / "rep" / "convergence_domain.png").stat().st_size > 10_000
+    assert (tmp_path / "rep" / "error_distributions.png").exists()
+
+
+def test_a_killed_worker_loses_no_run(client, tmp_path):
+    spec = _spec({"name": "kill", "seed": 9, "study": [
+        {"task": "probe", "set": {"features": "ideal", "steps": 300}, "repetitions": 6}]})
+    runs = expand(spec)
+    pids = client.run(os.getpid)
+
+    def kill_the_other(row, done=[]):
+        if not done:
+            mine = int(row["worker"].rsplit(":", 1)[1])
+            victim = next(p for p in pids.values() if p != mine)
+            os.kill(victim, signal.SIGKILL)
+            done.append(victim)
+
+    with ResultTable(tmp_path / "kill.csv") as table:
+        stats = run_sweep(runs, table, client, on_row=kill_the_other)
+    rows = read_rows(tmp_path / "kill.csv")
+    assert stats["errors"] == 0 and sorted(r["run_id"] for r in rows) == sorted(r.run_id for r in runs)
+    assert all(r["outcome"] in ("converged", "not_converged") for r in rows)
