@@ -162,3 +162,29 @@ def test_a_killed_worker_loses_no_run(client, tmp_path):
     rows = read_rows(tmp_path / "kill.csv")
     assert stats["errors"] == 0 and sorted(r["run_id"] for r in rows) == sorted(r.run_id for r in runs)
     assert all(r["outcome"] in ("converged", "not_converged") for r in rows)
+
+
+def test_parameters_reach_the_scenario():
+    from usvs.pipeline.sweep.tasks import CalibrationParams, ProbeParams, _instrument_scenario, InstrumentParams
+    from usvs.pipeline.sweep.tasks import _probe_scenario
+
+    p = ProbeParams.model_validate({"scenario": "paper-1", "task.gain": 0.5, "calibration_error.pixel_size_pct": 10.0,
+                                    "calibration_error.translation_mm": 4.0})
+    sc = _probe_scenario(p, seed=3)
+    assert sc.gain == 0.5 and np.allclose(sc.pixel_assumed_m, np.multiply(sc.pixel_true_m, 1.1))
+    off = (sc.nMs_true.inverse() * sc.nMs_assumed)
+    assert np.isclose(np.linalg.norm(off.translation), 4e-3) and np.allclose(off.rotation, np.eye(3))
+    assert _probe_scenario(CalibrationParams.model_validate({"scenario": "paper-2"}), 3).nMs_assumed != sc.nMs_true
+    q = InstrumentParams.model_validate({"scenario": "large-displacement", "perturb.rotation_deg": 4.0,
+                                         "perturb.translation_mm": 2.0})
+    base, moved = _instrument_scenario(q, 5, perturb=False), _instrument_scenario(q, 5)
+    assert np.isclose(np.degrees(np.linalg.norm(np.subtract(moved.start_zxy, base.start_zxy))), 4.0)
+    assert np.isclose(abs(moved.start_depth_m - base.start_depth_m), 2e-3)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        ProbeParams.model_validate({"perturb.colour": 1.0})
+
+
+def test_instrument_task_row():
+    row = execute("instrument", {"steps": 30, "perturb.rotation_deg": 2.0}, seed=2)
+    assert row["outcome"] in ("converged", "not_converged", "held") and row["error"] is None
+    assert row["result.steps"] == 30 and np.isfinite(row["result.band.mm"])

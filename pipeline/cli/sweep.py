@@ -132,7 +132,8 @@ def bench_scaling(runs: list, show_progress: bool = True) -> dict:
     from usvs.pipeline.sweep.engine import open_client, run_sweep
     from usvs.pipeline.sweep.table import ResultTable
 
-    res = {"bench": "sweep-scaling", "runs": len(runs), "cpu_count": os.cpu_count()}
+    res = {"bench": "sweep-scaling", "runs": len(runs), "cpu_count": os.cpu_count(),
+           "load_average_before": os.getloadavg()[0]}  # other processes on the machine: read the figures with it
     with CpuSteal() as steal:
         for n in (1, 2):
             with tempfile.TemporaryDirectory() as tmp, open_client(n) as client, \
@@ -147,6 +148,7 @@ def bench_scaling(runs: list, show_progress: bool = True) -> dict:
     res["speedup"] = res["runs_per_s_2"] / res["runs_per_s_1"]
     res["dispatch_overhead_pct_of_1s_run"] = 100.0 * res["dispatch_overhead_s_1"]
     res["cpu_steal_fraction"] = steal.fraction
+    res["load_average_after"] = os.getloadavg()[0]
     return res
 
 
@@ -168,7 +170,8 @@ def _scaling_line(res: dict) -> str:
             f"{res['runs_per_s_2']:.3f} runs/s, speedup {res['speedup']:.2f}x; dispatch overhead "
             f"{res['dispatch_overhead_s_1'] * 1e3:.1f} ms per run ({res['dispatch_overhead_pct_of_1s_run']:.2f} % "
             f"of a 1 s run; mean run {res['mean_run_s_1']:.2f} s)"
-            + _steal_note(res) + "; other load on the machine moves these figures")
+            + _steal_note(res) + f"; load average {res['load_average_before']:.1f} before, "
+            f"{res['load_average_after']:.1f} after (on {res['cpu_count']} cores: other processes move these figures)")
 
 
 def _run_report(args) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import signal
 import time
 
 __all__ = ["THREAD_ENV", "open_client", "run_many", "run_sweep", "rerun", "error_row", "RETRIES", "ROW_COLUMNS"]
@@ -41,7 +42,14 @@ def open_client(workers: int | None = None, scheduler: str | None = None):
         return
     with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=dict(THREAD_ENV),
                       dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        client.run(_leave_ctrl_c_to_the_sweep)
         yield client
+
+
+def _leave_ctrl_c_to_the_sweep():
+    """In a local worker: ignore SIGINT (a Ctrl-C reaches the whole process group), which the
+    sweep handles by closing the cluster and keeping its table, instead of a traceback per worker."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def run_many(fn, arglist: list[tuple], client=None, progress=None) -> list:
