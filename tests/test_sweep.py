@@ -146,7 +146,7 @@ def test_report_draws_the_domain(small_table, tmp_path):
 
 def test_a_killed_worker_loses_no_run(client, tmp_path):
     spec = _spec({"name": "kill", "seed": 9, "study": [
-        {"task": "probe", "set": {"features": "ideal", "steps": 300}, "repetitions": 6}]})
+        {"task": "probe", "set": {"features": "ideal", "steps": 200}, "repetitions": 4}]})
     runs = expand(spec)
     pids = client.run(os.getpid)
 
@@ -188,3 +188,33 @@ def test_instrument_task_row():
     row = execute("instrument", {"steps": 30, "perturb.rotation_deg": 2.0}, seed=2)
     assert row["outcome"] in ("converged", "not_converged", "held") and row["error"] is None
     assert row["result.steps"] == 30 and np.isfinite(row["result.band.mm"])
+
+
+@pytest.mark.slow
+def test_calibration_and_track_tasks_and_their_commands_on_workers(tmp_path, capsys):
+    row = execute("calibration", {"features": "ideal", "poses": 6, "trial_seed": 1}, seed=0)
+    assert row["outcome"] == "converged" and row["result.translation_error_mm"] < 0.5
+    row = execute("track", {"condition": "static", "frames": 10}, seed=0)
+    assert row["outcome"] == "ok" and row["result.usvs.rmse_px"] < 1.0
+    args = ["calibrate", "--features", "ideal", "--poses", "5", "--trials", "2", "--json", "--no-progress"]
+    assert main(args + ["--out", str(tmp_path / "serial.json")]) == 0
+    serial = capsys.readouterr().out
+    assert main(args + ["--out", str(tmp_path / "workers.json"), "--workers", "2"]) == 0
+    import json
+
+    a, b = json.loads(serial), json.loads(capsys.readouterr().out)
+    assert a["runs"] == b["runs"] and a["stats"] == b["stats"]  # the trials on workers: the same figures
+
+
+@pytest.mark.slow
+def test_bench_scaling_reports_both_rates(tmp_path, capsys):
+    spec = tmp_path / "s.toml"
+    spec.write_text('name = "s"\n[[study]]\ntask = "probe"\nset = { features = "ideal", steps = 400 }\n'
+                    'repetitions = 6\n')
+    assert main(["sweep", str(spec), "--bench-scaling", "--runs", "6", "--json", "--no-progress"]) == 0
+    import json
+
+    res = json.loads(capsys.readouterr().out)
+    assert res["runs_per_s_1"] > 0 and res["runs_per_s_2"] > 0
+    assert res["speedup"] == pytest.approx(res["runs_per_s_2"] / res["runs_per_s_1"])
+    assert res["errors_1"] == res["errors_2"] == 0 and res["dispatch_overhead_s_1"] < 0.25

@@ -100,11 +100,12 @@ def _run_spec(args, spec, runs) -> dict:
 
     out = Path(args.out or f"sweep-{spec.name}.parquet")
     table = ResultTable(out)
-    try:
-        with open_client(args.workers, args.scheduler) as client, \
+    done = sum(r.run_id in table.done for r in runs)
+    try:  # a sweep whose runs are all in the table starts no cluster
+        with (open_client(args.workers, args.scheduler) if done < len(runs) else contextlib.nullcontext()) as client, \
                 progress(len(runs), f"sweep {spec.name}", not args.no_progress, unit="run") as bar:
-            bar.update(sum(r.run_id in table.done for r in runs))
-            workers = len(client.scheduler_info().get("workers", {}))
+            bar.update(done)
+            workers = len(client.scheduler_info().get("workers", {})) if client else 0
             stats = run_sweep(runs, table, client, bar)
     finally:
         table.close()
@@ -139,8 +140,8 @@ def bench_scaling(runs: list, show_progress: bool = True) -> dict:
             with tempfile.TemporaryDirectory() as tmp, open_client(n) as client, \
                     progress(len(runs), f"{n} worker(s)", show_progress, unit="run") as bar:
                 _warm(client, runs[0])
-                table = ResultTable(Path(tmp) / "bench.parquet")
-                stats = run_sweep(runs, table, client, bar)
+                with ResultTable(Path(tmp) / "bench.parquet") as table:
+                    stats = run_sweep(runs, table, client, bar)
             res[f"runs_per_s_{n}"] = len(runs) / stats["wall_s"]
             res[f"mean_run_s_{n}"] = stats["busy_s"] / len(runs)
             res[f"dispatch_overhead_s_{n}"] = (stats["wall_s"] * n - stats["busy_s"]) / len(runs)

@@ -99,7 +99,7 @@ def rerun(row: dict) -> dict:
 
 
 def run_sweep(runs: list, table, client, progress=None, on_row=None) -> dict:
-    """Run the ``runs`` not in ``table`` yet on ``client``'s workers; every row goes to
+    """Run the ``runs`` not in ``table`` yet on ``client``'s workers (None when there are none); every row goes to
     ``table.append`` as its run finishes (``on_row(row)`` after).
 
     Returns ``{"runs", "skipped", "ran", "errors", "wall_s", "busy_s"}``: the runs of the spec, those
@@ -111,6 +111,8 @@ def run_sweep(runs: list, table, client, progress=None, on_row=None) -> dict:
 
     todo = [r for r in runs if r.run_id not in table.done]
     t0 = time.perf_counter()
+    if not todo:
+        return {"runs": len(runs), "skipped": len(runs), "ran": 0, "errors": 0, "wall_s": 0.0, "busy_s": 0.0}
     futures = [client.submit(execute, r.task, r.params, r.seed, key=f"usvs-run-{r.run_id}", pure=False,
                              retries=RETRIES) for r in todo]
     by_key = {f.key: r for f, r in zip(futures, todo)}

@@ -59,14 +59,16 @@ def _numeric_axes(rows: list[dict]) -> list[str]:
 def _bins(rows: list[dict], axis: str, edges: np.ndarray) -> list[dict]:
     """Runs and success rate per bin of ``|axis|`` (the last bin closed)."""
     mags = np.array([abs(r[axis]) if r.get(axis) is not None else np.nan for r in rows], dtype=np.float64)
-    ok = np.array([r["outcome"] == "converged" for r in rows])
+    outcome = np.array([r["outcome"] for r in rows])
     out = []
     for i in range(len(edges) - 1):
         last = i == len(edges) - 2
         sel = (mags >= edges[i]) & ((mags <= edges[i + 1]) if last else (mags < edges[i + 1]))
         n = int(sel.sum())
+        kinds, counts = np.unique(outcome[sel], return_counts=True)
         out.append({"from": float(edges[i]), "to": float(edges[i + 1]), "runs": n,
-                    "success_rate": float(ok[sel].mean()) if n else None})
+                    "success_rate": float(np.mean(outcome[sel] == "converged")) if n else None,
+                    "outcomes": {str(k): int(c) for k, c in zip(kinds, counts)}})
     return out
 
 
@@ -140,7 +142,7 @@ def _plot_domain(plt, path: Path, res: dict) -> Path:
                 ax.annotate(str(b["runs"]), (xi, yi), textcoords="offset points", xytext=(0, 5), fontsize=7,
                             ha="center", color=line.get_color())
         ax.set_ylim(-0.05, 1.12)
-        _label(ax, f"|{name}|", "success rate (converged / runs; numbers: runs per bin)")
+        _label(ax, f"|{name}|", "converged / runs (numbers: runs per bin)")
     return _save(plt, fig, "convergence domain", path)
 
 
@@ -197,7 +199,8 @@ def markdown(res: dict) -> str:
                      f"{_num(g['mean_run_s'], '.2f')} |")
     for label, g in res["groups"].items():
         for axis, bins in g["domain"].items():
-            lines += ["", f"## {label}: success rate over |{axis}|", "", "| bin | runs | success rate |", "|---|---|---|"]
-            lines += [f"| {b['from']:.3g} - {b['to']:.3g} | {b['runs']} | {_num(b['success_rate'], '.2f')} |"
-                      for b in bins]
+            lines += ["", f"## {label}: success rate over |{axis}|", "", "| bin | runs | success rate | outcomes |",
+                      "|---|---|---|---|"]
+            lines += [f"| {b['from']:.3g} - {b['to']:.3g} | {b['runs']} | {_num(b['success_rate'], '.2f')} | "
+                      + ", ".join(f"{k} {v}" for k, v in b["outcomes"].items()) + " |" for b in bins]
     return "\n".join(lines) + "\n"
