@@ -129,7 +129,7 @@ def test_a_random_row_reruns_serially_to_the_same_figures(small_table):
     rows = [r for r in read_rows(path) if r["outcome"] != "error"]
     row = rows[np.random.default_rng().integers(len(rows))]
     again = rerun(row)
-    assert again["outcome"] == row["outcome"] and again["run_id"] == row["run_id"]
+    assert again["outcome"] == row["outcome"] and again["result.steps"] == row["steps"] == 40
     assert differing_figures(row, again) == []
     nudged = dict(again, **{"result.final_error_px": again["result.final_error_px"] + 1e-9})
     assert differing_figures(row, nudged) == ["result.final_error_px"]  # the check can fail

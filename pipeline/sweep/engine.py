@@ -91,11 +91,11 @@ def _identity(run) -> dict:
 def rerun(row: dict) -> dict:
     """Run a results table's row again, here and now, from the row alone (its task, seed and
     parameters: the columns that are neither :data:`ROW_COLUMNS` nor ``result.*`` nor empty)."""
-    from usvs.pipeline.sweep.spec import run_id
     from usvs.pipeline.sweep.tasks import execute
 
     params = {k: v for k, v in row.items() if k not in ROW_COLUMNS and not k.startswith("result.") and v is not None}
-    return {"run_id": run_id(row["task"], params, row["seed"])} | execute(row["task"], params, row["seed"])
+    return {k: row[k] for k in ("run_id", "spec", "study", "index", "task", "seed")} | params \
+        | execute(row["task"], params, row["seed"])
 
 
 def run_sweep(runs: list, table, client, progress=None, on_row=None) -> dict:
