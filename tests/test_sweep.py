@@ -144,6 +144,17 @@ def test_report_draws_the_domain(small_table, tmp_path):
     assert (tmp_path / "rep" / "error_distributions.png").exists()
 
 
+def test_an_existing_scheduler_by_address_runs_the_same_way(client, tmp_path, capsys):
+    spec = tmp_path / "two.toml"
+    spec.write_text('name = "two"\n[[study]]\ntask = "probe"\nset = { features = "ideal", steps = 20 }\n'
+                    'grid = { "task.gain" = [0.5, 1.0] }\n')
+    out = tmp_path / "two.csv"
+    args = ["sweep", str(spec), "--scheduler", client.scheduler.address, "--out", str(out), "--json", "--no-progress"]
+    assert main(args) == 0
+    assert '"ran": 2' in capsys.readouterr().out and len(read_rows(out)) == 2
+    assert main(args) == 0 and '"skipped": 2' in capsys.readouterr().out  # resumed: nothing to run
+
+
 def test_a_killed_worker_loses_no_run(client, tmp_path):
     spec = _spec({"name": "kill", "seed": 9, "study": [
         {"task": "probe", "set": {"features": "ideal", "steps": 200}, "repetitions": 4}]})
