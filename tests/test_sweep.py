@@ -64,12 +64,16 @@ def test_table_keeps_a_killed_sweeps_rows(tmp_path):
         t.append({"run_id": "a", "outcome": "converged", "x": 1.5, "n": 3, "ok": True, "s": None})
         t.append({"run_id": "b", "outcome": "error", "x": float("inf"), "n": 4, "ok": False, "s": "why"})
         # no close(): a sweep killed outright; its journal holds the rows
-        assert {r["run_id"] for r in ResultTable(path).rows} == {"a", "b"}
+        assert {r["run_id"] for r in read_rows(path)} == {"a", "b"}
         t.close()
         assert not path.with_name(path.name + ".journal.jsonl").exists()
         rows = {r["run_id"]: r for r in read_rows(path)}
         assert rows["b"]["x"] == float("inf") and rows["a"]["n"] == 3 and rows["b"]["ok"] is False
         assert rows["a"]["s"] is None and rows["b"]["s"] == "why"
+    with pytest.raises(ValueError, match="cannot write the results table here"):
+        ResultTable("/proc/no/such/t.parquet")
+    with pytest.raises(ValueError, match="must end in .parquet or .csv"):
+        ResultTable(tmp_path / "t.json")
 
 
 def test_a_failing_run_is_an_error_row():

@@ -119,14 +119,15 @@ class ResultTable:
         self.kind = _format(self.path)
         self.rows = read_rows(self.path)
         self.done = {r["run_id"] for r in self.rows}
-        self._journal = None
+        try:  # opened now: an unwritable place is an error before any run, not after the first
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._journal = open(_journal(self.path), "a")
+        except OSError as exc:
+            raise ValueError(f"{self.path}: cannot write the results table here ({exc.strerror})") from None
         self._last_snapshot = time.monotonic()
 
     def append(self, row: dict):
         """Add one run's row: to the journal now, to the table at the next snapshot."""
-        if self._journal is None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._journal = open(_journal(self.path), "a")
         self._journal.write(json.dumps(row, default=str) + "\n")
         self._journal.flush()
         os.fsync(self._journal.fileno())
@@ -179,7 +180,7 @@ class ResultTable:
             self._journal.close()
             self._journal = None
         journal = _journal(self.path)
-        if journal.exists() and self.path.exists():
+        if journal.exists() and (self.path.exists() or not self.rows):
             journal.unlink()
 
     def __enter__(self):
