@@ -26,8 +26,8 @@ from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_g
 from usvs.pipeline.io.jsonout import json_text
 from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
-__all__ = ["Condition", "CONDITIONS", "bench_track", "run_condition", "select_conditions", "table", "MATCH_PX", "TRACK_TARGETS",
-           "TRACKERS"]
+__all__ = ["Condition", "CONDITIONS", "bench_track", "run_condition", "select_conditions", "table", "MATCH_PX",
+           "TRACK_TARGETS", "TRACKERS"]
 
 MATCH_PX = 3.0  # a reported point within this distance of its truth is a hit
 #: targets of the usvs tracker on the default condition (identity switches: over the whole matrix)

@@ -191,4 +191,5 @@ def _run_report(args) -> int:
 def _report_line(res: dict) -> str:
     parts = [f"{label}: {g['runs']} runs" + (f", success rate {g['success_rate']:.2f}" if g["success_rate"] is not None
                                               else "") for label, g in res["groups"].items()]
-    return f"sweep report of {res['table']} ({res['runs']} runs): " + "; ".join(parts) + f"; wrote {', '.join(res['files'])}"
+    return (f"sweep report of {res['table']} ({res['runs']} runs): " + "; ".join(parts)
+            + f"; wrote {', '.join(res['files'])}")

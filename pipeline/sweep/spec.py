@@ -55,7 +55,8 @@ class Distribution(_Strict):
         if len(given) != 1:
             raise ValueError(f"give exactly one of uniform, integers, choice (got {given or 'none'})")
         bounds = self.uniform or self.integers
-        if bounds is not None and not (math.isfinite(bounds[0]) and math.isfinite(bounds[1]) and bounds[0] <= bounds[1]):
+        if bounds is not None and not (math.isfinite(bounds[0]) and math.isfinite(bounds[1])
+                                       and bounds[0] <= bounds[1]):
             raise ValueError(f"bounds must be finite with lo <= hi, got {list(bounds)}")
         return self
 
