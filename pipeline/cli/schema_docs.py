@@ -17,6 +17,7 @@ from pydantic import BaseModel
 from usvs.pipeline.io.sequence import FrameRecord, SequenceHeader
 from usvs.pipeline.servo.instrument_scenario import InstrumentScenarioFile
 from usvs.pipeline.servo.probe_scenario import ProbeScenarioFile
+from usvs.pipeline.sweep.spec import SweepSpec
 from usvs.render.scene_file import MAX_CELLS_PER_FRAME, MAX_FRAME_PIXELS, MAX_GRID_SAMPLES, SceneFile
 from usvs.render.schema import MAX_SCENARIO_BYTES, _unwrap, describe_field
 
@@ -31,6 +32,7 @@ FILE_SCHEMAS = [
      "`usvs servo instrument --scenario FILE`", InstrumentScenarioFile),
     ("Sequence header", "line 1 of `sequence.jsonl` (`usvs render --out`)", SequenceHeader),
     ("Sequence frame record", "each further line of `sequence.jsonl`", FrameRecord),
+    ("Sweep spec", "`pipeline/sweep/specs/*.toml`, `usvs sweep SPEC`", SweepSpec),
 ]
 
 _INTRO = f"""# File formats

@@ -97,7 +97,7 @@ def _angles(v, where) -> tuple:
     return tuple(a)
 
 
-def load_instrument_scenario(name_or_path: str) -> InstrumentScenario:
+def load_instrument_scenario(name_or_path: str, edit=None) -> InstrumentScenario:
     """An instrument-servo scenario: a built-in name (``rotate180``, ``large-displacement``,
     ``fulcrum``, ``heartbeat``) or a TOML file.
 
@@ -105,6 +105,8 @@ def load_instrument_scenario(name_or_path: str) -> InstrumentScenario:
     ----------
     name_or_path : str
         A built-in name (``usvs scenes`` lists them) or the path of a TOML file of the same fields.
+    edit : callable, optional
+        ``edit(data)`` changes the parsed TOML tables before validation (a sweep's overrides).
 
     Returns
     -------
@@ -123,7 +125,7 @@ def load_instrument_scenario(name_or_path: str) -> InstrumentScenario:
     ('s2', 'images', 'periodic')
     """
     return load_toml_scenario(name_or_path, INSTRUMENT_SCENARIO_DIR, "instrument scenario", _build,
-                              InstrumentScenarioFile)
+                              InstrumentScenarioFile, edit=edit)
 
 
 def targets_from(cfg_targets, start_pose: InstrumentPose, phi, M0=None) -> tuple:

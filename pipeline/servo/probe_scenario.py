@@ -73,13 +73,15 @@ class ProbeServoScenario:
         return rot
 
 
-def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
+def load_probe_scenario(name_or_path: str, edit=None) -> ProbeServoScenario:
     """A probe-servo scenario: a built-in name (``paper-1``, ``paper-2``) or a TOML file.
 
     Parameters
     ----------
     name_or_path : str
         A built-in name (``usvs scenes`` lists them) or the path of a TOML file of the same fields.
+    edit : callable, optional
+        ``edit(data)`` changes the parsed TOML tables before validation (a sweep's overrides).
 
     Returns
     -------
@@ -97,7 +99,7 @@ def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
     >>> sc.gain, sc.period_s, sc.target_px.tolist()
     (0.8, 0.04, [[360.0, 288.0], [360.0, 288.0]])
     """
-    return load_toml_scenario(name_or_path, SCENARIO_DIR, "probe scenario", _build, ProbeScenarioFile)
+    return load_toml_scenario(name_or_path, SCENARIO_DIR, "probe scenario", _build, ProbeScenarioFile, edit=edit)
 
 
 Pixel2 = vector(2, -1e5, 1e5)
