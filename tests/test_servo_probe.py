@@ -56,7 +56,7 @@ def test_closed_loop_on_rendered_and_tracked_images(scenario, tmp_path):
         rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
     assert rows["/world/probe"] == 800 and rows["/image/tracks"] == 800 and rows["/image/bmode"] == 400
     assert rows["/image/detections"] == 800 and rows["/plots/track_state/P1"] == 800
-    assert rows["/world/probe/plane/image"] == 40  # the frame on the image plane, every 20th iteration
+    assert rows["/world/probe/plane/image"] == 16  # the frame on the image plane (full resolution), every 50th iteration
 
 
 def test_servo_scenario_errors_name_the_field(tmp_path):

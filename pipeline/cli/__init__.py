@@ -12,9 +12,8 @@ import sys
 
 import usvs
 from usvs.pipeline.cli import analyse, bench, calibrate, demo, render, scenes, servo, track, view
-from usvs.pipeline.cli.view import image_panel_shows_content
 
-__all__ = ["main", "build_parser", "image_panel_shows_content", "COMMANDS"]
+__all__ = ["main", "build_parser", "COMMANDS"]
 
 #: the commands, in the order ``usvs --help`` lists them
 COMMANDS = {"demo": demo, "render": render, "servo": servo, "analyse": analyse, "calibrate": calibrate,

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, add_recording_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress, warn)
 from usvs.pipeline.io.jsonout import json_text
 
@@ -54,7 +54,7 @@ def add_parser(subparsers):
                         "S_x, S_y unobservable; default 0.3)")
     p.add_argument("--out", default=None, metavar="FILE", help=f"write the result as JSON (default: {DEFAULT_OUT}; "
                                                              "with --trials, the statistics)")
-    p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
+    add_recording_options(p, "the run (single trial)")
     add_output_options(p)
 
 
@@ -108,13 +108,12 @@ def _run_trials(args, sc, settings) -> dict:
 def _run_single(args, sc, settings) -> dict:
     from usvs.pipeline.servo.calibration import run_calibration
 
-    recorder = None
-    if args.rrd:
-        from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.io.recording import Recorder
 
-        recorder = Recorder(args.rrd, **RECORDING_OPTIONS)
+    recorder = Recorder.from_args(args, "probe", **RECORDING_OPTIONS)
+    if recorder:
         rs = dataclasses.replace(sc, render_seed=args.seed).render_scenario()
-        recorder.log_scene(rs.probe, rs.scene)
+        recorder.log_scene(rs.probe, rs.scene, sc.start)
     announce_kernel_compilation(_parts(args.features))
     try:
         with progress(args.poses, f"calibration {sc.name}", not args.no_progress, unit="pose") as bar:

@@ -11,7 +11,7 @@ import numpy as np
 from usvs.pipeline.io.jsonout import json_text
 
 __all__ = ["progress", "whole_number_at_least", "positive_int", "nonnegative_int", "positive_float",
-           "add_output_options", "print_result", "warn", "show_help", "KERNEL_MODULES", "COMPILING_MESSAGE",
+           "add_output_options", "add_recording_options", "print_result", "warn", "show_help", "KERNEL_MODULES", "COMPILING_MESSAGE",
            "kernels_cached", "announce_kernel_compilation", "warm_kernels"]
 
 
@@ -55,6 +55,24 @@ def add_output_options(p: argparse.ArgumentParser, progress: bool = True):
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the summary")
     if progress:
         p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def add_recording_options(p: argparse.ArgumentParser, what: str = "the run"):
+    """The Rerun options of a command that records (Rerun's standard flags, ``rr.script_add_args``):
+    ``--save FILE`` (alias ``--rrd FILE``, the same option), ``--spawn``, ``--connect [URL]``,
+    ``--serve``.  The file's path is ``args.rrd``; :meth:`usvs.pipeline.io.recording.Recorder.from_args`
+    opens what was asked."""
+    from usvs.pipeline.io.live import DEFAULT_URL
+
+    g = p.add_argument_group("Rerun recording and live viewing")
+    g.add_argument("--save", "--rrd", dest="rrd", default=None, metavar="FILE",
+                   help=f"write a Rerun recording of {what} to FILE (.rrd; --rrd is the same option)")
+    g.add_argument("--spawn", action="store_true", help="watch the run live in a newly started Rerun viewer")
+    g.add_argument("--connect", nargs="?", const=DEFAULT_URL, default=None, metavar="URL",
+                   help=f"stream the run live to a running Rerun viewer (default URL: {DEFAULT_URL})")
+    g.add_argument("--serve", action="store_true",
+                   help="serve the run live on 127.0.0.1 (gRPC port 9876, web viewer on port 9090); keeps serving "
+                        "after the run until Ctrl-C")
 
 
 def print_result(res: dict, as_json: bool, summary) -> int:

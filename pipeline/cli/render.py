@@ -5,7 +5,7 @@ import argparse
 import time
 from pathlib import Path
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, add_recording_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress)
 
 __all__ = ["add_parser", "run", "add_scene_options"]
@@ -35,7 +35,7 @@ def add_parser(subparsers):
     p.add_argument("--frames", type=positive_int, default=None,
                    help="number of frames (default: the scenario motion's natural length)")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    add_recording_options(p, "the frames")
     add_output_options(p)
 
 
@@ -66,9 +66,9 @@ def _render_sequence(args) -> dict:
                                       "frame_rate_hz": sc.motion.frame_rate_hz, "frames": n}
     out_dir = Path(args.out)
     writer = SequenceWriter(out_dir, params)
-    recorder = Recorder(args.rrd) if args.rrd is not None else None
+    recorder = Recorder.from_args(args, "render")
     if recorder:
-        recorder.log_scene(sc.probe, sc.scene)
+        recorder.log_scene(sc.probe, sc.scene, sc.start)
     t0 = time.perf_counter()
     try:
         with progress(n, "render", not args.no_progress) as bar:

@@ -5,7 +5,7 @@ import argparse
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_float,
+from usvs.pipeline.cli.common import (add_output_options, add_recording_options, announce_kernel_compilation, positive_float,
                                       positive_int, print_result, progress)
 
 __all__ = ["add_parser", "run"]
@@ -25,7 +25,7 @@ def add_parser(subparsers):
                                           "processed.")
     p.add_argument("input", metavar="INPUT", help="folder, TIFF, video or DICOM file")
     p.add_argument("--out", required=True, metavar="CSV", help="tracks CSV to write (one row per frame and point)")
-    p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    add_recording_options(p, "the tracking")
     p.add_argument("--points", type=positive_int, default=DEFAULT_POINTS,
                    help=f"number of points to track (default: {DEFAULT_POINTS})")
     p.add_argument("--pixel-size", type=float, nargs="+", default=None, metavar="MM",
@@ -65,7 +65,7 @@ def run(args) -> int:
     metal = _metal_echoes(args.metal, src)
     detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal)
     writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence")
-    recorder = Recorder(args.rrd) if args.rrd else None
+    recorder = Recorder.from_args(args, "track")
     announce_kernel_compilation(("vision",))
     try:
         with progress(src.count or 0, "track", not args.no_progress) as bar:

@@ -1,0 +1,89 @@
+"""What a usvs recording opens on: the Rerun blueprints (``rerun.blueprint``) of each kind of run,
+the 3-D view framed on the probe's image plane and what it images, and the names and units of
+every time series.
+
+Points are named ``P1``, ``P2``, ... in every command (the tracker's point 0 is ``P1``; for the
+instrument, P1 and P2 are Vitrani et al.'s jaw crossings M1 and M2).
+"""
+from __future__ import annotations
+
+import numpy as np
+import rerun.blueprint as rrb
+
+__all__ = ["LAYOUTS", "SERIES_VIEWS", "blueprint", "point_name", "eye_for", "STATE_COLORS", "TARGET_COLOR",
+           "TRUTH_COLOR", "DETECTION_COLOR", "state_color"]
+
+#: the kinds of recording and their sequence timeline (what the time panel shows)
+LAYOUTS = {"probe": "iteration", "instrument": "iteration", "track": "frame", "render": "frame"}
+
+#: per layout, the time-series views: (entity origin, view name with its one unit)
+SERIES_VIEWS = {
+    "probe": (("plots/features", "image coordinates (px)"), ("plots/error_px", "feature error (px)"),
+              ("plots/theta_u_deg", "theta-u (deg)"), ("plots/v", "probe velocity (m/s)"),
+              ("plots/w", "probe angular velocity (rad/s)"), ("plots/u0_hat", "line directions ^0u (unit vector)"),
+              ("plots/track_state", "track states (code)")),
+    "instrument": (("plots/features_mm", "features (mm)"), ("plots/features_rad", "feature theta (rad)"),
+                   ("plots/errors_mm", "feature errors (mm)"), ("plots/errors_rad", "feature errors (rad)"), ("plots/delta_mm", "jaw distance delta (mm)"),
+                   ("plots/fulcrum_error_mm", "fulcrum error (mm)"), ("plots/w", "command w (rad/s)"),
+                   ("plots/d_dot", "command d_dot (m/s)"), ("plots/rho", "gain blend rho (1)"),
+                   ("plots/track_state", "track states (code)")),
+    "track": (("plots/track", "tracked points (px)"), ("plots/truth", "true points (px)")),
+    "render": (("plots/truth", "true points (px)"),),
+}
+
+#: track states drawn as colours in the image panel (the time series' code is the key's order)
+STATE_COLORS = {"confirmed": (80, 160, 255), "ideal": (80, 160, 255), "fitted": (0, 220, 220),
+                "tentative": (255, 255, 255), "coasting": (255, 150, 0), "merged": (200, 90, 255),
+                "lost": (255, 40, 40), "missing": (128, 128, 128)}
+STATE_CODES = {"confirmed": 0, "ideal": 0, "fitted": 1, "tentative": 2, "coasting": 3, "merged": 4, "lost": 5,
+               "missing": 6}
+TARGET_COLOR = (0, 255, 0)  # the target's cross
+TRUTH_COLOR = (255, 230, 0)  # the true points
+DETECTION_COLOR = (255, 255, 255)
+#: the 3-D eye: this many bounding radii away from the framed points
+EYE_DISTANCE = 2.6
+MIN_FRAMED_RADIUS_M = 0.03
+
+
+def point_name(index: int) -> str:
+    """The name of the point of index ``index`` (0-based): ``P1``, ``P2``, ..."""
+    return f"P{int(index) + 1}"
+
+
+def state_color(state: str):
+    """The colour of a track state (an unknown state: grey)."""
+    return STATE_COLORS.get(state, STATE_COLORS["missing"])
+
+
+def eye_for(points_w, plane_normal_w) -> tuple[list, list]:
+    """A 3-D eye framing ``points_w`` (m, F_0: the image plane's corners, what it images): looking at
+    their centre from the plane's normal side, raised towards F_0's z; returns (position, target)."""
+    pts = np.asarray(points_w, dtype=np.float64).reshape(-1, 3)
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    radius = max(float(np.linalg.norm(pts - centre, axis=1).max()), MIN_FRAMED_RADIUS_M)
+    n = np.asarray(plane_normal_w, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    direction = n + 0.6 * np.array([0.0, 0.0, 1.0]) + 0.4 * np.cross([0.0, 0.0, 1.0], n)
+    direction /= np.linalg.norm(direction)
+    return (centre + EYE_DISTANCE * radius * direction).tolist(), centre.tolist()
+
+
+def blueprint(layout: str, eye=None) -> rrb.Blueprint:
+    """The blueprint of a recording of kind ``layout`` (a key of :data:`LAYOUTS`): the image panel
+    on the left; on the right the 3-D view (framed by ``eye`` = (position, target) in F_0, m) over
+    tabs of time series, one unit each; the time panel on the layout's timeline, following the
+    newest data (so a finished recording opens at its last time point)."""
+    image = rrb.Spatial2DView(origin="image", name="image (px)")
+    series = rrb.Tabs(*(rrb.TimeSeriesView(origin=o, name=n, plot_legend=rrb.PlotLegend(corner="LeftTop"))
+                        for o, n in SERIES_VIEWS[layout]))
+    right = [series]
+    if layout != "track":
+        controls = None
+        if eye is not None:
+            controls = rrb.EyeControls3D(kind="Orbital", position=eye[0], look_target=eye[1], eye_up=[0.0, 0.0, 1.0])
+        right.insert(0, rrb.Spatial3DView(origin="world", name="scene (F_0, m)", eye_controls=controls))
+    return rrb.Blueprint(
+        rrb.Horizontal(image, rrb.Vertical(*right) if len(right) > 1 else right[0], column_shares=[3, 2]),
+        rrb.TimePanel(timeline=LAYOUTS[layout], play_state="following", state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+    )
