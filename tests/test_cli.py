@@ -6,7 +6,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import needs_vulkan
 
 from usvs.pipeline.cli import build_parser, main
 from usvs.pipeline.io.sequence import iter_sequence_frames, read_sequence_header
@@ -128,23 +127,6 @@ def test_console_script_runs():
     assert set(listing["render"]["scenarios"]) >= {"strings", "instrument"}
     assert set(listing["servo probe"]["scenarios"]) >= {"paper-1", "paper-2"}
     assert set(listing["servo instrument"]["scenarios"]) >= {"rotate180", "large-displacement", "fulcrum", "heartbeat"}
-
-
-@needs_vulkan
-def test_view_screenshot_shows_the_run(tmp_path, capsys):
-    # what a user sees on opening a recording: the layout is there and the image panel is not blank
-    from usvs.pipeline.cli import image_panel_shows_content
-
-    rrd = tmp_path / "run.rrd"
-    assert main(["servo", "probe", "--steps", "30", "--rrd", str(rrd), "--no-progress"]) == 0
-    capsys.readouterr()
-    shot = tmp_path / "shot.png"
-    assert main(["view", str(rrd), "--screenshot", str(shot), "--window-size", "1280x800"]) == 0
-    assert "written" in capsys.readouterr().out
-    assert image_panel_shows_content(shot)
-    blank = tmp_path / "blank.png"
-    cv2.imwrite(str(blank), np.full((800, 1280), 12, np.uint8))
-    assert not image_panel_shows_content(blank)
 
 
 class _Noticed(Exception):

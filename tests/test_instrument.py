@@ -172,7 +172,7 @@ def test_cli_servo_instrument_and_analyse(tmp_path, capsys):
     for key in ("converged", "final_error", "min_delta_mm", "points_merged", "fulcrum_error_max_mm", "loop_hz",
                 "lost_frames", "id_switches", "stopped_reason"):
         assert key in res
-    assert len(res["plots"]) == 2 and all((tmp_path / "figs" / p.split("/")[-1]).stat().st_size > 10000 for p in res["plots"])
+    assert len(res["plots"]) == 3 and res["plots"][-1].endswith("index.png") and all((tmp_path / "figs" / p.split("/")[-1]).stat().st_size > 10000 for p in res["plots"])
     from rerun.chunk import RrdReader
 
     rows = {}

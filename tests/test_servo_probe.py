@@ -120,7 +120,7 @@ def test_plots_write_the_papers_figures(tmp_path, capsys):
 
     res = json.loads(capsys.readouterr().out)
     names = sorted(p.rsplit("/", 1)[-1] for p in res["plots"])
-    assert names == ["coordinates_theta_u.png", "line_directions.png", "trajectories.png"]
+    assert names == ["coordinates_theta_u.png", "index.png", "line_directions.png", "trajectories.png"]  # index: the sheet
     for n in names:
         img = cv2.imread(str(tmp_path / n))
         assert img is not None and img.shape[0] > 300 and img.std() > 5  # a figure, not a blank page

@@ -31,6 +31,8 @@ SERIES_VIEWS = {
     "render": (("plots/truth", "true points (px)"),),
 }
 
+#: the image view's name and unit where it is not px
+IMAGE_VIEW_NAMES = {"instrument": "image (px on images, mm in F_P on ideal features)"}
 #: track states drawn as colours in the image panel (the time series' code is the key's order)
 STATE_COLORS = {"confirmed": (80, 160, 255), "ideal": (80, 160, 255), "fitted": (0, 220, 220),
                 "tentative": (255, 255, 255), "coasting": (255, 150, 0), "merged": (200, 90, 255),
@@ -43,6 +45,9 @@ DETECTION_COLOR = (255, 255, 255)
 #: the 3-D eye: this many bounding radii away from the framed points
 EYE_DISTANCE = 2.6
 MIN_FRAMED_RADIUS_M = 0.03
+EYE_ELEVATION = 0.7  # the eye's rise per unit of horizontal distance (about 35 deg)
+LEVEL_PLANE = 0.3  # a plane whose normal's horizontal part is below this is viewed along its x axis
+WORLD_FRAME = "tf#/world"  # F_0: the frame of the entity ``world``
 
 
 def point_name(index: int) -> str:
@@ -55,15 +60,19 @@ def state_color(state: str):
     return STATE_COLORS.get(state, STATE_COLORS["missing"])
 
 
-def eye_for(points_w, plane_normal_w) -> tuple[list, list]:
+def eye_for(points_w, plane_rotation) -> tuple[list, list]:
     """A 3-D eye framing ``points_w`` (m, F_0: the image plane's corners, what it images): looking at
-    their centre from the plane's normal side, raised towards F_0's z; returns (position, target)."""
+    their centre from the side the plane's normal points to (or, for a level plane, from along its
+    x axis), raised by :data:`EYE_ELEVATION` towards F_0's z; returns (position, target)."""
     pts = np.asarray(points_w, dtype=np.float64).reshape(-1, 3)
     centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
     radius = max(float(np.linalg.norm(pts - centre, axis=1).max()), MIN_FRAMED_RADIUS_M)
-    n = np.asarray(plane_normal_w, dtype=np.float64)
-    n = n / np.linalg.norm(n)
-    direction = n + 0.6 * np.array([0.0, 0.0, 1.0]) + 0.4 * np.cross([0.0, 0.0, 1.0], n)
+    up = np.array([0.0, 0.0, 1.0])
+    rot = np.asarray(plane_rotation, dtype=np.float64)
+    side = rot[:, 2] - (rot[:, 2] @ up) * up
+    if np.linalg.norm(side) < LEVEL_PLANE:
+        side = rot[:, 0] - (rot[:, 0] @ up) * up
+    direction = side / np.linalg.norm(side) + EYE_ELEVATION * up
     direction /= np.linalg.norm(direction)
     return (centre + EYE_DISTANCE * radius * direction).tolist(), centre.tolist()
 
@@ -73,7 +82,7 @@ def blueprint(layout: str, eye=None) -> rrb.Blueprint:
     on the left; on the right the 3-D view (framed by ``eye`` = (position, target) in F_0, m) over
     tabs of time series, one unit each; the time panel on the layout's timeline, following the
     newest data (so a finished recording opens at its last time point)."""
-    image = rrb.Spatial2DView(origin="image", name="image (px)")
+    image = rrb.Spatial2DView(origin="image", name=IMAGE_VIEW_NAMES.get(layout, "image (px)"))
     series = rrb.Tabs(*(rrb.TimeSeriesView(origin=o, name=n, plot_legend=rrb.PlotLegend(corner="LeftTop"))
                         for o, n in SERIES_VIEWS[layout]))
     right = [series]
@@ -81,7 +90,9 @@ def blueprint(layout: str, eye=None) -> rrb.Blueprint:
         controls = None
         if eye is not None:
             controls = rrb.EyeControls3D(kind="Orbital", position=eye[0], look_target=eye[1], eye_up=[0.0, 0.0, 1.0])
-        right.insert(0, rrb.Spatial3DView(origin="world", name="scene (F_0, m)", eye_controls=controls))
+        # the entity frame of ``world``: a URDF's root link is also called "world" (a named frame)
+        right.insert(0, rrb.Spatial3DView(origin="world", name="scene (F_0, m)", eye_controls=controls,
+                                          spatial_information=rrb.SpatialInformation(target_frame=WORLD_FRAME)))
     return rrb.Blueprint(
         rrb.Horizontal(image, rrb.Vertical(*right) if len(right) > 1 else right[0], column_shares=[3, 2]),
         rrb.TimePanel(timeline=LAYOUTS[layout], play_state="following", state="collapsed"),

@@ -1,12 +1,25 @@
 """The papers' figures as PNG: a probe-servo run (Krupa & Chaumette 2006, Figs. 3-8), an
-instrument-servo run (Vitrani et al. 2007, Figs. 4, 5, 7) and the P1 map."""
+instrument-servo run (Vitrani et al. 2007, Figs. 4, 5, 7), the P1 map, and a contact sheet
+(``index.png``) of a run's figures.  Points are named P1, P2 (for the instrument: Vitrani et
+al.'s M1, M2)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_probe_plots", "write_instrument_plots", "write_p1_map"]
+from usvs.control import theta_u
+
+__all__ = ["write_probe_plots", "write_instrument_plots", "write_p1_map", "write_contact_sheet", "probe_theta_u_deg",
+           "FULCRUM_BOUND_MM"]
+
+DPI = 110
+#: Vitrani et al.'s Fig. 7: the fulcrum error bound (mm) a run with integrated joints keeps to
+FULCRUM_BOUND_MM = 0.25
+CONTACT_COLUMNS = 2
+#: the delta panel spans at least this (mm), so that a constant delta looks constant
+MIN_DELTA_SPAN_MM = 1.0
+_TRUE_STYLE = {"ls": ":", "lw": 1.2}
 
 
 def _pyplot():
@@ -20,111 +33,203 @@ def _pyplot():
     return plt
 
 
-def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
-    """Image trajectories of M1, M2 with the targets (Figs. 4, 5 style; on images the true echoes
-    dotted beside the tracked points), the feature errors and delta over time, and the fulcrum
-    error over time (Fig. 7 style)."""
+def _save(fig, path: Path, plt) -> Path:
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def write_contact_sheet(folder: str | Path, figures, name: str = "index.png") -> Path:
+    """All ``figures`` (PNG paths) of a run on one page, ``folder/name``, each under its file name."""
     plt = _pyplot()
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    name = f"{summary['scenario']}_{summary['features']}"
+    figures = [Path(f) for f in figures]
+    rows = max(1, int(np.ceil(len(figures) / CONTACT_COLUMNS)))
+    fig, axes = plt.subplots(rows, CONTACT_COLUMNS, figsize=(7 * CONTACT_COLUMNS, 5 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, f in zip(axes.ravel(), figures):
+        ax.imshow(plt.imread(str(f)))
+        ax.set_title(f.name, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, Path(folder) / name, plt)
+
+
+# -- instrument ------------------------------------------------------------------------------------
+
+def _instrument_title(summary) -> str:
+    """Scenario and features; gain adaptation only for s2 (it acts on delta, eqs. 12-16); the fulcrum."""
+    parts = [summary["features"]]
+    if summary["features"] == "s2":
+        parts.append(f"gain adaptation {'on' if summary['gain_adaptation'] else 'off'}")
+    parts.append(f"fulcrum {summary['fulcrum']}")
+    if summary.get("robot_integration_hz"):
+        parts.append(f"joints integrated at {summary['robot_integration_hz']:g} Hz")
+    return f"{summary['scenario']} ({', '.join(parts)})"
+
+
+def _instrument_trajectories(folder: Path, name: str, records, summary, plt) -> Path:
+    """Image trajectories of P1, P2 with the targets (Figs. 4, 5); on images the true echoes dotted."""
     M = np.array([r.M[:, :2] * 1e3 if r.M is not None else np.full((2, 2), np.nan) for r in records])
-    tgt = np.array([[[r.target_s1[0], r.target_s1[2]], [r.target_s1[1], r.target_s1[3]]] for r in records]) * 1e3
-    t = np.array([r.k for r in records])
-    out = []
-    fig, ax = plt.subplots(figsize=(6, 6))
     true = np.array([r.M_true[:, :2] * 1e3 if r.M_true is not None else np.full((2, 2), np.nan) for r in records])
+    tgt = np.array([[[r.target_s1[0], r.target_s1[2]], [r.target_s1[1], r.target_s1[3]]] for r in records]) * 1e3
     tracked = summary["source"] == "images"
+    fig, ax = plt.subplots(figsize=(6.4, 6))
     for i, c in enumerate(("tab:red", "tab:blue")):
-        ax.plot(M[:, i, 0], M[:, i, 1], color=c, label=f"M{i + 1}" + (" tracked" if tracked else ""))
+        ax.plot(M[:, i, 0], M[:, i, 1], color=c, label=f"P{i + 1} (M{i + 1})" + (" tracked" if tracked else ""))
         ax.plot(M[0, i, 0], M[0, i, 1], "o", color=c)
         ax.plot(M[-1, i, 0], M[-1, i, 1], "x", color=c, ms=10)
-        if np.isfinite(true[:, i]).any():  # on images: where the jaws' echoes really were
-            ax.plot(true[:, i, 0], true[:, i, 1], color=c, ls=":", lw=1.0, label=f"M{i + 1} true echo")
+        if np.isfinite(true[:, i]).any():
+            ax.plot(true[:, i, 0], true[:, i, 1], color=c, label=f"P{i + 1} true echo", **_TRUE_STYLE)
     for j, (x, y) in enumerate(np.unique(np.round(tgt.reshape(-1, 2), 6), axis=0)):
         ax.plot(x, y, "g+", ms=14, mew=2, label="targets" if j == 0 else None)
     ax.set_xlabel("x (mm, F_P)")
     ax.set_ylabel("y (mm, F_P)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
-    ax.legend()
-    ax.set_title(f"{summary['scenario']} with {summary['features']}: image trajectories (o start, x end)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{_instrument_title(summary)}\nimage trajectories (o start, x end)", fontsize=10)
     fig.tight_layout()
-    out.append(folder / f"{name}_trajectories.png")
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
-    fig, (a1, a2, a3) = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    return _save(fig, folder / f"{name}_trajectories.png", plt)
+
+
+def _at_least_span(ax, values, span: float):
+    """Widen ``ax``'s y range to at least ``span`` around the finite ``values``."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size and v.max() - v.min() < span:
+        mid = 0.5 * (v.max() + v.min())
+        ax.set_ylim(mid - span / 2, mid + span / 2)
+
+
+def _instrument_errors(folder: Path, name: str, records, summary, plt) -> Path:
+    """The feature errors (mm; theta in rad on its own axis), delta (mm) and the fulcrum error (mm)."""
+    t = np.array([r.k for r in records])
     err = np.array([r.error for r in records])
-    labels = ("x_M1", "x_M2", "y_M1", "y_M2") if summary["features"] == "s1" else ("x_Mbar", "delta", "y_Mbar", "theta (rad)")
+    s2 = summary["features"] == "s2"
+    labels = ("x_Pbar", "delta", "y_Pbar") if s2 else ("x_P1", "x_P2", "y_P1", "y_P2")
+    panels = 4 if s2 else 3
+    fig, axes = plt.subplots(panels, 1, figsize=(8, 2.4 * panels + 1), sharex=True)
     for i, lab in enumerate(labels):
-        a1.plot(t, err[:, i] * (1.0 if "rad" in lab else 1e3), label=lab)
-    a1.set_ylabel("error s - s* (mm, rad)")
-    a1.legend(fontsize=8, ncol=4)
-    a1.grid(alpha=0.3)
-    a2.plot(t, [r.delta * 1e3 for r in records])
-    a2.set_ylabel("delta (mm)")
-    a2.grid(alpha=0.3)
-    a3.plot(t, [r.fulcrum_error_m * 1e3 for r in records])
-    a3.axhline(0.25, color="gray", ls="--", lw=0.8)
-    a3.set_ylabel("fulcrum error (mm)")
-    a3.set_xlabel("iteration")
-    a3.grid(alpha=0.3)
-    fig.suptitle(f"{summary['scenario']} ({summary['features']}, gain adaptation "
-                 f"{'on' if summary['gain_adaptation'] else 'off'}, fulcrum {summary['fulcrum']})")
+        axes[0].plot(t, err[:, i] * 1e3, label=f"{lab} - {lab}*")
+    axes[0].set_ylabel("error (mm)")
+    axes[0].legend(fontsize=8, ncol=4)
+    rest = list(axes[1:])
+    if s2:
+        ax = rest.pop(0)
+        ax.plot(t, err[:, 3], color="tab:purple", label="theta - theta*")
+        ax.set_ylabel("error (rad)")
+        ax.legend(fontsize=8)
+    delta = np.array([r.delta * 1e3 for r in records])
+    rest[0].plot(t, delta)
+    rest[0].set_ylabel("delta (mm)")
+    _at_least_span(rest[0], delta, MIN_DELTA_SPAN_MM)
+    rest[1].plot(t, [r.fulcrum_error_m * 1e3 for r in records], label="|eps_T|")
+    if summary.get("robot_integration_hz"):  # Fig. 7: a drift off T is possible only with integrated joints
+        rest[1].axhline(FULCRUM_BOUND_MM, color="gray", ls="--", lw=0.8, label=f"{FULCRUM_BOUND_MM} mm (Fig. 7)")
+    rest[1].legend(fontsize=8)
+    rest[1].set_ylabel("fulcrum error (mm)")
+    axes[-1].set_xlabel("iteration")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.ticklabel_format(axis="y", useOffset=False)
+    fig.suptitle(_instrument_title(summary), fontsize=11)
     fig.tight_layout()
-    out.append(folder / f"{name}_errors.png")
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, folder / f"{name}_errors.png", plt)
 
 
-def write_p1_map(path: str | Path, res) -> Path:
-    """The (alpha, beta) maps of the fraction of configurations where P1 holds, s1 and s2."""
-    plt = _pyplot()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
-    for ax, fs in zip(axes, ("s1", "s2")):
-        m = np.array([[np.nan if v is None else v for v in row] for row in res[fs]["map"]], dtype=np.float64)
-        a, b = res["alpha_deg"], res["beta_deg"]
-        im = ax.imshow(m.T, origin="lower", aspect="auto", vmin=0, vmax=1, cmap="RdYlGn",
-                       extent=[a[0], a[-1], b[0], b[-1]])
-        ax.set_xlabel("alpha (deg)")
-        ax.set_ylabel("beta (deg)")
-        ax.set_title(f"P1 with {fs}: {res[fs]['holds']}/{res[fs]['configurations']} hold (white: jaws not imaged)")
-    fig.colorbar(im, ax=axes, label="fraction of (d, theta) where P1 holds")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def write_probe_plots(folder: str | Path, records, sc, lines) -> list[Path]:
-    """Figs 3/6 (image coordinates and theta u over iterations), 4/7 (image trajectories of P1,
-    P2), 5/8 (estimated ^su and ^0u over iterations)."""
+def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
+    """Image trajectories of P1, P2 with the targets (Figs. 4, 5 style; on images the true echoes
+    dotted beside the tracked points), the feature errors, delta and the fulcrum error over time
+    (Fig. 7 style), and their contact sheet ``index.png``."""
     plt = _pyplot()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    name = f"{summary['scenario']}_{summary['features']}"
+    out = [_instrument_trajectories(folder, name, records, summary, plt),
+           _instrument_errors(folder, name, records, summary, plt)]
+    return out + [write_contact_sheet(folder, out)]
+
+
+# -- P1 map ----------------------------------------------------------------------------------------
+
+def write_p1_map(path: str | Path, res) -> Path:
+    """The (alpha, beta) maps of P1 for s1 and s2: green where it holds at every imaged (d, theta),
+    red shades where it fails at some (the fraction that holds), grey where no configuration images
+    both jaws; the failing configurations marked."""
+    plt = _pyplot()
+    from matplotlib.colors import LinearSegmentedColormap
+    from matplotlib.patches import Patch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cmap = LinearSegmentedColormap.from_list("p1", ["#b2182b", "#f4a582", "#1a9850"]).with_extremes(bad="#bdbdbd")
+    a, b = res["alpha_deg"], res["beta_deg"]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True)
+    for ax, fs in zip(axes, ("s1", "s2")):
+        r = res[fs]
+        m = np.array([[np.nan if v is None else v for v in row] for row in r["map"]], dtype=np.float64)
+        ax.imshow(np.ma.masked_invalid(m.T), origin="lower", aspect="auto", vmin=0, vmax=1, cmap=cmap,
+                  extent=[a[0], a[-1], b[0], b[-1]], interpolation="nearest")
+        if r["fails"]:
+            f = np.array(r["fails"])
+            ax.plot(f[:, 0], f[:, 1], "kx", ms=4, label="fails at some d")
+        verdict = "holds everywhere imaged" if r["holds"] == r["configurations"] else \
+            f"fails at {r['configurations'] - r['holds']}"
+        ax.set_title(f"{fs}: {r['holds']}/{r['configurations']} hold ({verdict})", fontsize=10)
+        ax.set_xlabel("alpha (deg)")
+        ax.set_ylabel("beta (deg)")
+        patches = [Patch(color="#1a9850", label="holds at every imaged (d, theta)")]
+        if np.nanmin(m, initial=1.0) < 1.0:
+            patches.append(Patch(color="#b2182b", label="fails at some (shade: fraction holding)"))
+        if np.isnan(m).any():
+            patches.append(Patch(color="#bdbdbd", label="no (d, theta) images both jaws"))
+        ax.legend(handles=patches, fontsize=8, loc="lower right")
+    fig.suptitle(f"Property P1 (Vitrani et al. 2007): d {res['depth_mm'][0]:g}-{res['depth_mm'][-1]:g} mm, "
+                 f"T {res['trocar_height_mm']:g} mm above the plane, phi {res['phi_deg']:g} deg", fontsize=11)
+    return _save(fig, path, plt)
+
+
+# -- probe -----------------------------------------------------------------------------------------
+
+def probe_theta_u_deg(records, sc) -> tuple[np.ndarray, np.ndarray]:
+    """theta-u (deg, 3 components, ``^{s*}R_s``) per record: the controller's estimate (from its
+    estimated pose, the assumed calibration) and the true one (NaN where the true pose is unknown)."""
+    est = np.array([np.degrees(theta_u(sc.reference(r.k).T @ r.wMs_hat.rotation)) for r in records])
+    true = np.array([np.degrees(theta_u(sc.reference(r.k).T @ r.wMs.rotation)) if r.wMs is not None
+                     else np.full(3, np.nan) for r in records])
+    return est, true
+
+
+def _probe_coordinates(folder: Path, records, sc, plt) -> Path:
+    """Figs. 3/6: the image coordinates of P1, P2 (px) and theta-u's components (deg), the
+    controller's estimate solid and the true one dotted."""
     k = np.array([r.k for r in records])
-    s = np.array([r.s_px for r in records])  # (K, n, 2)
-    tu = np.array([r.theta_u_deg for r in records])
-    out = []
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    s = np.array([r.s_px for r in records])
+    est, true = probe_theta_u_deg(records, sc)
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.4))
     for i in range(s.shape[1]):
-        a1.plot(k, s[:, i, 0], label=f"x{i + 1}")
-        a1.plot(k, s[:, i, 1], label=f"y{i + 1}")
-    a1.set_xlabel("iteration")
+        a1.plot(k, s[:, i, 0], label=f"P{i + 1} x")
+        a1.plot(k, s[:, i, 1], label=f"P{i + 1} y")
     a1.set_ylabel("image coordinates (px)")
-    a1.legend(fontsize=8)
-    a1.grid(alpha=0.3)
-    a2.plot(k, tu)
-    a2.set_xlabel("iteration")
-    a2.set_ylabel("|theta u| (deg)")
-    a2.grid(alpha=0.3)
-    fig.suptitle(f"{sc.name}: image coordinates of P1, P2 and theta-u error (paper Figs. 3/6)")
+    for j, c in enumerate("xyz"):
+        a2.plot(k, est[:, j], color=f"C{j}", label=f"(theta u)_{c} estimated")
+        if np.isfinite(true[:, j]).any():
+            a2.plot(k, true[:, j], color=f"C{j}", label=f"(theta u)_{c} true", **_TRUE_STYLE)
+    a2.set_ylabel("theta u (deg)")
+    a2.set_title(f"final |theta u|: estimated {np.linalg.norm(est[-1]):.2f} deg (assumed calibration), "
+                 f"true {np.linalg.norm(true[-1]):.2f} deg", fontsize=9)
+    for ax in (a1, a2):
+        ax.set_xlabel("iteration")
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{sc.name}: image coordinates of P1, P2 and theta-u (paper Figs. 3/6)")
     fig.tight_layout()
-    out.append(folder / "coordinates_theta_u.png")
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
+    return _save(fig, folder / "coordinates_theta_u.png", plt)
+
+
+def _probe_trajectories(folder: Path, records, sc, plt) -> Path:
+    """Figs. 4/7: the image trajectories of P1, P2 to the target."""
+    s = np.array([r.s_px for r in records])
     fig, ax = plt.subplots(figsize=(6.4, 5.2))
     for i in range(s.shape[1]):
         ax.plot(s[:, i, 0], s[:, i, 1], label=f"P{i + 1}")
@@ -134,29 +239,45 @@ def write_probe_plots(folder: str | Path, records, sc, lines) -> list[Path]:
     ax.set_ylim(576, 0)
     ax.set_xlabel("x (px)")
     ax.set_ylabel("y (px)")
-    ax.set_title(f"{sc.name}: image trajectories (paper Figs. 4/7)")
+    ax.set_title(f"{sc.name}: image trajectories (paper Figs. 4/7; o start)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    out.append(folder / "trajectories.png")
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
-    fig, axes = plt.subplots(2, len(lines), figsize=(5 * len(lines), 6), squeeze=False)
+    return _save(fig, folder / "trajectories.png", plt)
+
+
+def _probe_directions(folder: Path, records, sc, lines, plt) -> Path:
+    """Figs. 5/8: the estimated directions ^su and ^0u; the true ^0u dotted, with the estimate's
+    sign (a line's direction has no sign)."""
+    k = np.array([r.k for r in records])
     us = np.array([r.u_s_hat for r in records])
     u0 = np.array([r.u0_hat for r in records])
+    fig, axes = plt.subplots(2, len(lines), figsize=(5 * len(lines), 6.5), squeeze=False)
     for i in range(len(lines)):
+        truth = np.asarray(lines[i].direction, dtype=np.float64)
+        truth = truth * (1.0 if truth @ u0[-1, i] >= 0 else -1.0)
         for j, c in enumerate("xyz"):
             axes[0, i].plot(k, us[:, i, j], label=f"^su{i + 1} {c}")
-            axes[1, i].plot(k, u0[:, i, j], label=f"^0u{i + 1} {c}")
-            axes[1, i].axhline(lines[i].direction[j], color=f"C{j}", ls=":", lw=0.8)
-        axes[0, i].set_title(f"line {i + 1}: estimated ^su (probe frame)")
-        axes[1, i].set_title(f"line {i + 1}: estimated ^0u (base frame; dotted: truth)")
+            axes[1, i].plot(k, u0[:, i, j], color=f"C{j}", label=f"^0u{i + 1} {c}")
+            axes[1, i].axhline(truth[j], color=f"C{j}", **_TRUE_STYLE)
+        axes[0, i].set_title(f"string {i + 1}: estimated ^su (probe frame)", fontsize=10)
+        axes[1, i].set_title(f"string {i + 1}: estimated ^0u (base frame; dotted: truth)", fontsize=10)
         for a in axes[:, i]:
+            a.set_ylabel("direction (unit vector)")
             a.legend(fontsize=7)
             a.grid(alpha=0.3)
             a.set_xlabel("iteration")
     fig.suptitle(f"{sc.name}: estimated line directions (paper Figs. 5/8)")
     fig.tight_layout()
-    out.append(folder / "line_directions.png")
-    fig.savefig(out[-1], dpi=110)
-    plt.close(fig)
-    return out
+    return _save(fig, folder / "line_directions.png", plt)
+
+
+def write_probe_plots(folder: str | Path, records, sc, lines) -> list[Path]:
+    """Figs. 3/6 (image coordinates and theta-u, estimated and true, over iterations), 4/7 (image
+    trajectories of P1, P2), 5/8 (estimated ^su and ^0u over iterations), and their contact sheet
+    ``index.png``."""
+    plt = _pyplot()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out = [_probe_coordinates(folder, records, sc, plt), _probe_trajectories(folder, records, sc, plt),
+           _probe_directions(folder, records, sc, lines, plt)]
+    return out + [write_contact_sheet(folder, out)]

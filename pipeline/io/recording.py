@@ -36,8 +36,9 @@ JAW_DRAWN_M = 0.02
 #: the probe drawn as a box above its image (m): along the array beyond the image, height, thickness
 PROBE_BODY_MARGIN_M, PROBE_BODY_HEIGHT_M, PROBE_BODY_THICKNESS_M = 0.005, 0.035, 0.014
 PROBE_AXES_M = 0.02
-STRING_HALF_LENGTH_M = 0.12  # strings drawn this far either side of their point
+STRING_HALF_LENGTH_M = 0.3  # strings drawn this far either side of their point
 TARGET_ARM_PX = 9.0  # half length of the target's cross arms
+MM_PANEL_SCALE = 0.1  # marker sizes on the mm image panel of ideal instrument runs, per px size
 _ON_TOP = 100.0  # draw order of the target over the tracks
 
 
@@ -150,10 +151,12 @@ class Recorder:
             self.rec.log(f"world/strings/{refl.name}/label", rr.Points3D([ends[1]], radii=0.0005, colors=[color],
                                                                         labels=[refl.name], show_labels=True),
                          static=True)
-            framed.append(ln.point)
+            framed.append(ln)
         if pose is not None:
             corners_w = [pose.act(c) for c in corners]
-            self._send_layout(eye_for(corners_w + framed, pose.rotation[:, 2]))
+            centre = np.mean(corners_w, axis=0)  # each string framed where it passes the image plane
+            near = [ln.point + ((centre - ln.point) @ ln.direction) * ln.direction for ln in framed]
+            self._send_layout(eye_for(corners_w + near, pose.rotation))
 
     def log_instrument_scene(self, sc, robot, probe=None):
         """Static 3-D context of an instrument run: the trocar T, the probe (axes, body, image plane;
@@ -163,13 +166,12 @@ class Recorder:
         trocar_w = sc.wMp.act(sc.trocar_p)
         self.rec.log("world/trocar", rr.Points3D([trocar_w], radii=0.003, colors=[(250, 200, 60)], labels=["trocar T"],
                                                  show_labels=True), static=True)
-        self.rec.log("world/probe", rr.Transform3D(translation=sc.wMp.translation, mat3x3=sc.wMp.rotation))
-        corners = self._log_probe_body(probe, (-0.05, 0.05, -0.05, 0.05))
+        corners = self._log_probe_body(probe, (-0.05, 0.05, -0.05, 0.05))  # its pose: every step
         self._probe = probe
         self.log_robot_model(robot)
         self._instrument = (sc.tool_length_m, sc.phi)
         framed = [sc.wMp.act(c) for c in corners] + [trocar_w]
-        self._send_layout(eye_for(framed, sc.wMp.rotation[:, 2]))
+        self._send_layout(eye_for(framed, sc.wMp.rotation))
 
     def log_robot_model(self, robot, entity: str = "world/robot"):
         """The robot drawn from its URDF (meshes embedded; ``package://`` paths resolved in the
@@ -186,6 +188,9 @@ class Recorder:
         self.rec.log_file_from_path(path, entity_path_prefix=entity, static=True)
         self._urdf_tree = UrdfTree.from_file_path(path)
         self._urdf_entity = entity
+        # the URDF's links are named frames: its root link is the entity frame of ``entity`` (at wMb)
+        self.rec.log(f"{entity}/urdf_root", rr.Transform3D(parent_frame=f"tf#/{entity}",
+                                                           child_frame=self._urdf_tree.root_link().name), static=True)
 
     def log_robot_joints(self, q):
         """The robot's joint angles (rad, pinocchio order = the URDF's revolute joints in order)."""
@@ -201,20 +206,22 @@ class Recorder:
             raise ValueError(f"frame {index}: JPEG encoding failed")
         self.rec.log("image/bmode", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
 
-    def _log_points(self, entity: str, xy, states, indices=None):
-        """Tracked points in the image: colour = state, label = the point's name."""
+    def _log_points(self, entity: str, xy, states, indices=None, scale: float = 1.0):
+        """Tracked points in the image: colour = state, label = the point's name; ``scale``: the
+        image panel's unit in px (the mm panel of an instrument run on ideal features: 0.1)."""
         indices = list(range(len(xy))) if indices is None else list(indices)
-        self.rec.log(entity, rr.Points2D(np.asarray(xy, np.float64).reshape(-1, 2), radii=4.0,
+        self.rec.log(entity, rr.Points2D(np.asarray(xy, np.float64).reshape(-1, 2), radii=4.0 * scale,
                                          colors=[state_color(s) for s in states],
                                          labels=[point_name(i) for i in indices], show_labels=True))
 
-    def _log_target(self, target_px):
-        """The target points as green crosses, drawn over the tracks."""
-        a = TARGET_ARM_PX
+    def _log_target(self, target_px, scale: float = 1.0):
+        """The target points as green crosses, drawn over the tracks (``scale`` as in :meth:`_log_points`)."""
+        a = TARGET_ARM_PX * scale
         crosses = []
         for x, y in np.asarray(target_px, np.float64).reshape(-1, 2):
             crosses += [[[x - a, y], [x + a, y]], [[x, y - a], [x, y + a]]]
-        self.rec.log("image/target", rr.LineStrips2D(crosses, radii=1.2, colors=[TARGET_COLOR], draw_order=_ON_TOP))
+        self.rec.log("image/target", rr.LineStrips2D(crosses, radii=1.2 * scale, colors=[TARGET_COLOR],
+                                                     draw_order=_ON_TOP))
 
     def _log_truth(self, xy):
         """The true points (px; rows with a NaN left out), or a clear when none is known."""
@@ -371,16 +378,16 @@ class Recorder:
             self._log_points("image/crossings", rec.s_px, rec.states)
             self._log_truth(rec.true_px)
             self._log_target(rec.target_px)
-            self.rec.log("world/probe", rr.Transform3D(translation=rec.wMp.translation, mat3x3=rec.wMp.rotation))
             if self._probe is not None and rec.k % (TEXTURE_EVERY * self.image_every) == 0:
                 self._log_plane_texture(rec.frame.image, self._probe)
             return
         if rec.M is not None:
-            self._log_points("image/crossings", rec.M[:, :2] * 1e3, ["ideal", "ideal"])
-        self._log_target(np.array([[tgt[0], tgt[2]], [tgt[1], tgt[3]]]) * 1e3)
+            self._log_points("image/crossings", rec.M[:, :2] * 1e3, ["ideal", "ideal"], scale=MM_PANEL_SCALE)
+        self._log_target(np.array([[tgt[0], tgt[2]], [tgt[1], tgt[3]]]) * 1e3, scale=MM_PANEL_SCALE)
 
     def _log_instrument_3d(self, rec):
-        """The instrument (shaft, jaws) and the crossings in 3-D, F_0."""
+        """The probe's pose, the instrument (shaft, jaws) and the crossings in 3-D, F_0."""
+        self.rec.log("world/probe", rr.Transform3D(translation=rec.wMp.translation, mat3x3=rec.wMp.rotation))
         tool_length_m, phi = self._instrument
         wMi = rec.wMi
         apex = wMi.translation
