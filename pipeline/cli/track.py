@@ -7,6 +7,7 @@ import numpy as np
 
 from usvs.pipeline.cli.common import (add_output_options, add_recording_options, announce_kernel_compilation, positive_float,
                                       positive_int, print_result, progress)
+from usvs.pipeline.io.layouts import point_name
 
 __all__ = ["add_parser", "run"]
 
@@ -116,7 +117,7 @@ def _result(args, src, metal: bool, res) -> dict:
     """The JSON-able result of a run; against the truth of a usvs sequence, the scores (px)."""
     errs = np.array(res.errors_px)
     out = {"input": str(args.input), "kind": src.kind, "frames": res.frames, "missing_frames": res.missing,
-           "points": args.points, "states": {f"p{k}": v for k, v in sorted(res.states.items())},
+           "points": args.points, "states": {point_name(k): v for k, v in sorted(res.states.items())},
            "fps": round(res.frames / res.track_seconds, 1) if res.track_seconds > 0 else None,
            "metal_echoes": metal, "out": str(args.out), "rrd": args.rrd, "skipped": res.errors[:MAX_SKIPPED_LISTED]}
     if src.kind == "usvs-sequence":
@@ -127,7 +128,8 @@ def _result(args, src, metal: bool, res) -> dict:
 
 
 def _summary(out: dict, res) -> str:
-    conf = ", ".join(f"p{k}: {v.get('confirmed', 0)}/{res.frames} confirmed" for k, v in sorted(res.states.items()))
+    conf = ", ".join(f"{point_name(k)}: {v.get('confirmed', 0)}/{res.frames} confirmed"
+                     for k, v in sorted(res.states.items()))
     line = (f"tracked {res.frames} frames ({out['kind']}{', metal echoes' if out['metal_echoes'] else ''}) at "
             f"{out['fps']} frames/s: {conf}; rows in {out['out']}")
     if res.missing:

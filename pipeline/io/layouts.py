@@ -8,7 +8,6 @@ instrument, P1 and P2 are Vitrani et al.'s jaw crossings M1 and M2).
 from __future__ import annotations
 
 import numpy as np
-import rerun.blueprint as rrb
 
 __all__ = ["LAYOUTS", "SERIES_VIEWS", "blueprint", "point_name", "eye_for", "STATE_COLORS", "TARGET_COLOR",
            "TRUTH_COLOR", "DETECTION_COLOR", "state_color"]
@@ -77,11 +76,13 @@ def eye_for(points_w, plane_rotation) -> tuple[list, list]:
     return (centre + EYE_DISTANCE * radius * direction).tolist(), centre.tolist()
 
 
-def blueprint(layout: str, eye=None) -> rrb.Blueprint:
+def blueprint(layout: str, eye=None):
     """The blueprint of a recording of kind ``layout`` (a key of :data:`LAYOUTS`): the image panel
     on the left; on the right the 3-D view (framed by ``eye`` = (position, target) in F_0, m) over
     tabs of time series, one unit each; the time panel on the layout's timeline, following the
-    newest data (so a finished recording opens at its last time point)."""
+    newest data (so a finished recording opens at its last time point); a ``rerun.blueprint.Blueprint``."""
+    import rerun.blueprint as rrb
+
     image = rrb.Spatial2DView(origin="image", name=IMAGE_VIEW_NAMES.get(layout, "image (px)"))
     series = rrb.Tabs(*(rrb.TimeSeriesView(origin=o, name=n, plot_legend=rrb.PlotLegend(corner="LeftTop"))
                         for o, n in SERIES_VIEWS[layout]))
