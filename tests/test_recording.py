@@ -82,7 +82,9 @@ def test_probe_recording_names_units_and_layout(tmp_path, capsys):
 def test_live_connect_streams_the_run(tmp_path):
     """--connect: the run arrives, step by step, at a Rerun server (here one saving what it gets)."""
     exe = str(Path(sys.executable).parent / "rerun")
-    port = 9000 + (hash(str(tmp_path)) % 500)
+    from usvs.pipeline.io.screenshot import free_port
+
+    port = free_port()
     live = tmp_path / "live.rrd"
     server = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", str(live)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -16,7 +16,7 @@ import subprocess
 import time
 from pathlib import Path
 
-__all__ = ["Screenshot", "take_screenshots", "LOAD_TIMEOUT_S"]
+__all__ = ["Screenshot", "take_screenshots", "free_port", "LOAD_TIMEOUT_S"]
 
 LOAD_TIMEOUT_S = 300.0  # for the viewer to start and the recording to load
 _POLL_S = 0.2
@@ -30,7 +30,8 @@ class Screenshot(dict):
     """PNG bytes by name: ``viewer`` (the whole window), and one per view (its name, slugged)."""
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port free on the loopback interface now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -111,7 +112,7 @@ def take_screenshots(exe: str, rrd: str | Path, window_size: str, at: int | None
     timeline and time point shown.
     """
     rrd = Path(rrd)
-    port = _free_port()
+    port = free_port()
     env = dict(os.environ, RUST_LOG="error")
     proc = subprocess.Popen([exe, "--headless", "--window-size", window_size, "--port", str(port), "--bind",
                              "127.0.0.1", "--hide-welcome-screen"], env=env, stdin=subprocess.DEVNULL,
