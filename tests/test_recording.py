@@ -82,20 +82,19 @@ def test_probe_recording_names_units_and_layout(tmp_path, capsys):
 def test_live_connect_streams_the_run(tmp_path):
     """--connect: the run arrives, step by step, at a Rerun server (here one saving what it gets)."""
     exe = str(Path(sys.executable).parent / "rerun")
-    from usvs.pipeline.io.screenshot import free_port
+    from usvs.pipeline.io.screenshot import free_port, stop_process_group
 
     port = free_port()
     live = tmp_path / "live.rrd"
     server = subprocess.Popen([exe, "--port", str(port), "--bind", "127.0.0.1", "--save", str(live)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         time.sleep(1.0)
         assert main(["servo", "probe", "--features", "ideal", "--steps", "4", "--no-progress",
                      "--connect", f"rerun+http://127.0.0.1:{port}/proxy"]) == 0
         time.sleep(1.0)
     finally:
-        server.terminate()
-        server.wait(timeout=10)
+        stop_process_group(server)
     rows = sum(c.num_rows for c in _chunks(live) if c.entity_path == "/world/probe")
     assert rows == 4
 

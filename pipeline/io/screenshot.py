@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import socket
 import subprocess
 import time
 from pathlib import Path
 
-__all__ = ["Screenshot", "take_screenshots", "free_port", "LOAD_TIMEOUT_S"]
+__all__ = ["Screenshot", "take_screenshots", "free_port", "stop_process_group", "LOAD_TIMEOUT_S"]
 
 LOAD_TIMEOUT_S = 300.0  # for the viewer to start and the recording to load
 _POLL_S = 0.2
@@ -116,7 +117,7 @@ def take_screenshots(exe: str, rrd: str | Path, window_size: str, at: int | None
     env = dict(os.environ, RUST_LOG="error")
     proc = subprocess.Popen([exe, "--headless", "--window-size", window_size, "--port", str(port), "--bind",
                              "127.0.0.1", "--hide-welcome-screen"], env=env, stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + LOAD_TIMEOUT_S
         client = _connect(f"rerun+http://127.0.0.1:{port}/proxy", proc, deadline)
@@ -132,8 +133,17 @@ def take_screenshots(exe: str, rrd: str | Path, window_size: str, at: int | None
                     continue  # a view in a tab not shown is not painted
         return shots, timeline, t
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process_group(proc)
+
+
+def stop_process_group(proc, timeout_s: float = 10.0):
+    """End ``proc`` and what it started (the ``rerun`` script runs the viewer as a child), started
+    with ``start_new_session=True``: SIGTERM to its group, SIGKILL after ``timeout_s``."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=timeout_s)
+    except ProcessLookupError:
+        pass
