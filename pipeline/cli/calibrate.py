@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (EXIT_FAILED, add_output_options, announce_kernel_compilation, nonnegative_int,
+from usvs.pipeline.cli.common import (EXIT_FAILED, add_output_options, add_recording_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress, warn)
 from usvs.pipeline.io.jsonout import json_text
 from usvs.pipeline.io.paths import check_outputs
@@ -56,13 +56,13 @@ def add_parser(subparsers):
                         "S_x, S_y unobservable; default 0.3)")
     p.add_argument("--out", default=None, metavar="FILE", help="write the result as JSON, e.g. calib.json (default: "
                                                              "no file; with --trials, the statistics)")
-    p.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run (single trial)")
-    _add_recording_options(p)
+    add_recording_options(p, "the run (single trial)")
+    _add_from_recording_options(p)
     _add_workers_options(p)
     add_output_options(p)
 
 
-def _add_recording_options(p):
+def _add_from_recording_options(p):
     """Calibration from a tracked recording (``--from``) and its exports."""
     g = p.add_argument_group("calibration from a recording (PLUS sequence)")
     g.add_argument("--from", dest="from_rec", default=None, metavar="REC",
@@ -149,13 +149,12 @@ def _run_single(args, sc, settings) -> dict:
     from usvs.pipeline.io.plus_record import Tee
     from usvs.pipeline.servo.calibration import run_calibration
 
-    recorder = None
-    if args.rrd:
-        from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.io.recording import Recorder
 
-        recorder = Recorder(args.rrd, **RECORDING_OPTIONS)
+    recorder = Recorder.from_args(args, "probe", **RECORDING_OPTIONS)
+    if recorder:
         rs = dataclasses.replace(sc, render_seed=args.seed).render_scenario()
-        recorder.log_scene(rs.probe, rs.scene)
+        recorder.log_scene(rs.probe, rs.scene, sc.start)
     plus = _plus_record(args, sc)
     announce_kernel_compilation(_parts(args.features))
     try:

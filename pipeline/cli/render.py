@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, add_recording_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress)
 
 __all__ = ["add_parser", "run", "add_scene_options"]
@@ -40,7 +40,7 @@ def add_parser(subparsers):
                    help="number of frames (default: the scenario motion's natural length)")
     p.add_argument("--out", required=True, metavar="DIR|FILE",
                    help="output folder, or a PLUS sequence file (.mha, .mhd, .nrrd)")
-    p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    add_recording_options(p, "the frames")
     p.add_argument("--overwrite", action="store_true",
                    help="replace the sequence in a non-empty --out folder (default: refuse it)")
     p.add_argument("--max-frame-pixels", type=positive_int, default=None, metavar="N",
@@ -84,9 +84,9 @@ def _render_sequence(args) -> dict:
     plus = is_plus_sequence(out_dir)
     writer = (RenderedRunWriter(out_dir, sc.probe, sc.motion.frame_rate_hz) if plus
               else SequenceWriter(out_dir, params, overwrite=args.overwrite))
-    recorder = Recorder(args.rrd) if args.rrd is not None else None
+    recorder = Recorder.from_args(args, "render")
     if recorder:
-        recorder.log_scene(sc.probe, sc.scene)
+        recorder.log_scene(sc.probe, sc.scene, sc.start)
     t0 = time.perf_counter()
     try:
         with progress(n, "render", not args.no_progress) as bar:

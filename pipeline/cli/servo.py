@@ -5,7 +5,7 @@ import dataclasses
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, connect_url, nonnegative_int,
+from usvs.pipeline.cli.common import (add_output_options, add_recording_options, announce_kernel_compilation, nonnegative_int,
                                       positive_int, print_result, progress, show_help)
 from usvs.pipeline.io.paths import check_outputs
 
@@ -43,10 +43,7 @@ def _add_probe_parser(loops):
                    help="none: integrate the end-effector screw over SE3 (the paper's simulator); ur5: drive a UR5 "
                         "arm in joint velocity (damped least squares, joint limits; base placement from the scenario)")
     q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
-    q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording of the run")
-    q.add_argument("--spawn", action="store_true", help="also stream the run live to a newly spawned Rerun viewer")
-    q.add_argument("--connect", default=None, metavar="URL", type=connect_url,
-                   help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    add_recording_options(q)
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     q.add_argument("--record", default=None, metavar="FILE", help=RECORD_HELP)
     q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
@@ -73,7 +70,7 @@ def _add_instrument_parser(loops):
                         "scene: tissue, blood pool, metal jaws) and the two jaw echoes tracked (default: the "
                         "scenario's; heartbeat: images)")
     q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
-    q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
+    add_recording_options(q, "the run (the UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
     q.add_argument("--record", default=None, metavar="FILE", help=RECORD_HELP + " (--source images)")
     q.add_argument("--seed", type=nonnegative_int, default=None, help="--source images: " + RENDER_SEED_HELP)
@@ -85,27 +82,26 @@ def run(args) -> int:
         return _run_instrument(args)
     if args.servo != "probe":
         show_help(args.command_parser)
-    res = run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
-                          args.robot, args.spawn, args.connect, args.seed, args.record)
+    res = run_servo_probe(args.scenario, args.features, args.steps, args, args.plots, not args.no_progress,
+                          args.robot, args.seed, args.record)
     return print_result(res, args.json, servo_line)
 
 
-def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots, show_progress: bool,
-                    robot: str = "none", spawn: bool = False, connect: str | None = None,
-                    seed: int | None = None, record: str | None = None) -> dict:
-    """Run the probe loop (recording, live viewer, plots and PLUS ``record`` as asked); returns its
-    summary dict."""
+def run_servo_probe(scenario: str, features: str, steps: int | None, recording, plots, show_progress: bool,
+                    robot: str = "none", seed: int | None = None, record: str | None = None) -> dict:
+    """Run the probe loop (``recording``: the parsed Rerun options of
+    :func:`usvs.pipeline.cli.common.add_recording_options`; plots and the PLUS ``record`` as asked);
+    returns its summary dict."""
     from usvs.pipeline.io.plots import write_probe_plots
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
-    check_outputs([scenario], files={"--rrd": rrd}, folders={"--plots": plots})
-    recorder = (Recorder(rrd, spawn=spawn, connect=connect, **RECORDING_OPTIONS)
-                if (rrd or spawn or connect) else None)
+    check_outputs([scenario], files={"--rrd": recording.rrd, "--record": record}, folders={"--plots": plots})
+    recorder = Recorder.from_args(recording, "probe", **RECORDING_OPTIONS)
     if recorder:
         rs = sc.render_scenario()  # the probe as the world renders it: the scenario's true pixel size
-        recorder.log_scene(dataclasses.replace(rs.probe, pixel_size_m=tuple(sc.pixel_true_m)), rs.scene)
+        recorder.log_scene(dataclasses.replace(rs.probe, pixel_size_m=tuple(sc.pixel_true_m)), rs.scene, sc.start)
     sink = _plus_sink(record, features == "images", "--features images", sc.render_scenario().probe,
                       sc.pixel_true_m, sc.nMs_true)
     announce_kernel_compilation(IMAGE_PARTS if features == "images" else ())
@@ -117,7 +113,7 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots,
     if plots:
         lines = [r.line for r in sc.render_scenario().scene.reflectors]
         summary["plots"] = [str(p) for p in write_probe_plots(plots, recs, sc, lines)]
-    summary["rrd"] = str(rrd) if rrd else None
+    summary["rrd"] = recording.rrd
     summary["record"] = str(record) if record else None
     return summary
 
@@ -153,8 +149,8 @@ def servo_line(res: dict) -> str:
     d = res["line_direction_error_deg"]
     line = (f"{res['scenario']} ({res['features']}): {'converged' if res['converged'] else 'NOT converged'} after "
             f"{res['steps']} iterations, final error {res['final_error_px']:.3f} px (true crossings: "
-            f"{res['final_true_error_px']:.3f} px; 5 px at iteration "
-            f"{res['iterations_to_5px']}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
+            f"{res['final_true_error_px']:.3f} px; "
+            f"{_reached_5px(res['iterations_to_5px'])}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
             f"{', '.join(f'{v:.2f}' for v in d['after_10'] or [])} deg after 10 iterations, {res['loop_hz']:.0f} "
             f"iterations/s, {res['lost_frames']} lost frames, {res['id_switches']} identity switches")
     fits = res.get("pair_fits") or {}
@@ -174,10 +170,10 @@ def _run_instrument(args) -> int:
     from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
 
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
-    check_outputs([args.scenario], files={"--rrd": args.rrd}, folders={"--plots": args.plots})
+    check_outputs([args.scenario], files={"--rrd": args.rrd, "--record": args.record}, folders={"--plots": args.plots})
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
     images = (args.source or sc.source) == "images"
-    recorder = _instrument_recorder(args.rrd, sc) if args.rrd else None
+    recorder = _instrument_recorder(args, sc)
     probe = sc.render_scenario().probe if args.record and images else None
     sink = _plus_sink(args.record, images, "--source images", probe, probe and probe.pixel_size_m, None)
     announce_kernel_compilation(IMAGE_PARTS if images else ())
@@ -193,15 +189,22 @@ def _run_instrument(args) -> int:
     return print_result(res, args.json, _instrument_line)
 
 
-def _instrument_recorder(rrd: str, sc):
-    """A recording of the instrument loop, its scene logged: the UR5 from its URDF, the trocar."""
+def _instrument_recorder(args, sc):
+    """The recording of the instrument loop the options ask for (or None), its scene logged: the
+    UR5 from its URDF, the trocar, the probe with the render scene's image plane."""
     from usvs.control import Robot
 
-    from usvs.pipeline.io.recording import Recorder, instrument_blueprint
+    from usvs.pipeline.io.recording import Recorder
 
-    recorder = Recorder(rrd, blueprint=instrument_blueprint(), **RECORDING_OPTIONS)
-    recorder.log_instrument_scene(sc, Robot(wMb=sc.robot_base))
+    recorder = Recorder.from_args(args, "instrument", **RECORDING_OPTIONS)
+    if recorder:
+        recorder.log_instrument_scene(sc, Robot(wMb=sc.robot_base), sc.render_scenario().probe)
     return recorder
+
+
+def _reached_5px(k: int | None) -> str:
+    """When the feature error first fell below 5 px, in words."""
+    return "never within 5 px" if k is None else f"within 5 px from iteration {k}"
 
 
 def _instrument_line(res: dict) -> str:

@@ -5,8 +5,9 @@ import argparse
 
 import numpy as np
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_float,
+from usvs.pipeline.cli.common import (add_output_options, add_recording_options, announce_kernel_compilation, positive_float,
                                       positive_int, print_result, progress, warn)
+from usvs.pipeline.io.layouts import point_name
 
 __all__ = ["add_parser", "run"]
 
@@ -33,7 +34,7 @@ def add_parser(subparsers):
                    help="also give each point in mm: x_mm, y_mm in the image (needs a pixel size: the input's or "
                         "--pixel-size) and, for a tracked recording with ImageToProbe and ProbeToTracker, "
                         "tracker_x_mm, tracker_y_mm, tracker_z_mm in the tracker frame (MOT: x, y, z)")
-    p.add_argument("--rrd", default=None, metavar="FILE", help="also write a Rerun recording")
+    add_recording_options(p, "the tracking")
     p.add_argument("--points", type=positive_int, default=DEFAULT_POINTS,
                    help=f"number of points to track (default: {DEFAULT_POINTS})")
     p.add_argument("--pixel-size", type=float, nargs="+", default=None, metavar="MM",
@@ -83,7 +84,7 @@ def run(args) -> int:
              "are pixels unless you give --pixel-size")
     writer = TrackWriter(args.out, pixel, with_truth=src.kind == "usvs-sequence", fmt=args.format,
                          tracker_mm=args.mm and src.kind == "plus")
-    recorder = Recorder(args.rrd) if args.rrd else None
+    recorder = Recorder.from_args(args, "track")
     announce_kernel_compilation(("vision",))
     try:
         with progress(src.count or 0, "track", not args.no_progress) as bar:
@@ -134,7 +135,7 @@ def _result(args, src, metal: bool, res, pixel) -> dict:
     """The JSON-able result of a run; against the truth of a usvs sequence, the scores (px)."""
     errs = np.array(res.errors_px)
     out = {"input": str(args.input), "kind": src.kind, "frames": res.frames, "missing_frames": res.missing,
-           "points": args.points, "states": {f"p{k}": v for k, v in sorted(res.states.items())},
+           "points": args.points, "states": {point_name(k): v for k, v in sorted(res.states.items())},
            "fps": round(res.frames / res.track_seconds, 1) if res.track_seconds > 0 else None,
            "metal_echoes": metal, "out": str(args.out), "format": args.format,
            "pixel_size_mm": list(pixel) if pixel else None, "rrd": args.rrd, "skipped": res.errors[:MAX_SKIPPED_LISTED]}
@@ -146,7 +147,8 @@ def _result(args, src, metal: bool, res, pixel) -> dict:
 
 
 def _summary(out: dict, res) -> str:
-    conf = ", ".join(f"p{k}: {v.get('confirmed', 0)}/{res.frames} confirmed" for k, v in sorted(res.states.items()))
+    conf = ", ".join(f"{point_name(k)}: {v.get('confirmed', 0)}/{res.frames} confirmed"
+                     for k, v in sorted(res.states.items()))
     line = (f"tracked {res.frames} frames ({out['kind']}{', metal echoes' if out['metal_echoes'] else ''}) at "
             f"{out['fps']} frames/s: {conf}; rows in {out['out']}")
     if res.missing:
