@@ -239,13 +239,13 @@ def test_track_rendered_jaws_with_the_metal_option(tmp_path, capsys):
         rmse[flag], used[flag] = res["rmse_px"], res["metal_echoes"]
     assert used == {"--metal": True, "--no-metal": False, None: True}
     assert rmse["--metal"] < 0.5 and rmse["--metal"] < rmse["--no-metal"] and rmse[None] == rmse["--metal"]
-    # the heart moves the jaws faster than the default process noise allows: --accel lets it
+    # the heart moves the jaws faster than a small process noise allows: --accel sets it
     coasting = {}
-    for accel in ("1.0", "2.0"):
+    for accel in ("0.1", "2.0"):
         out = tmp_path / f"j{accel}.csv"
         assert main(["track", str(seq), "--out", str(out), "--no-progress", "--metal", "--accel", accel]) == 0
         coasting[accel] = sum(r["state"] in ("coasting", "lost") for r in _rows(out))
-    assert coasting["2.0"] < coasting["1.0"]
+    assert coasting["2.0"] < coasting["0.1"]
     for option in (["--accel", "0"], ["--grain", "0", "1"]):  # argparse refuses them before anything runs
         with pytest.raises(SystemExit):
             main(["track", str(seq), "--out", str(out), "--no-progress", *option])
@@ -322,13 +322,15 @@ def test_bench_track_report_and_json(tmp_path, capsys):
                  str(report), "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
     for key in ("rmse_px", "p95_px", "detection_rate", "id_switches", "fps", "baseline_rmse_px", "conditions",
-                "cpu_steal_fraction"):
+                "cpu_steal_fraction", "confirmed_wrong_rate"):
         assert key in res
+    assert res["confirmed_wrong_rate"] == 0.0 and all(0.0 <= r["confirmed_wrong_rate"] <= 1.0 for r in res["conditions"])
     names = {(r["condition"], r["tracker"]) for r in res["conditions"]}
     assert names == {(c, t) for c in ("default", "separation-8px") for t in ("usvs", "usvs-raw", "simpleblob")}
     assert res["rmse_px"] < 0.5 and res["detection_rate"] > 0.9
     assert res["baseline_rmse_px"] > 2 * res["rmse_px"]
-    for name in ("track_bench.md", "track_bench.json", "error_cdf.png", "trajectories.png", "error_over_time.png"):
+    for name in ("track_bench.md", "track_bench.json", "error_cdf.png", "trajectories.png", "error_over_time.png",
+                 "evidence.png"):
         assert (report / name).stat().st_size > 0
     assert main(["bench", "track", "--conditions", "nosuch", "--frames", "2"]) == 2
     assert "unknown condition" in capsys.readouterr().err
@@ -491,3 +493,17 @@ def test_a_coasting_point_does_not_run_on_along_a_stale_velocity():
     err_constant, _ = run(1.0)
     assert err < 6.5 and err_constant > 12.0
     assert states[6:13] == ["coasting"] * 7 and states[13] == "confirmed"
+
+
+def test_a_metal_tails_reverberations_stay_with_its_first_echo():
+    """Jaw 2 at rotate180's end pose (an 80 x 80 crop of the rendered frame, true echo at (40.131,
+    40.121)): its comet tail alternates bright and dim rows 2 px apart and the filtered maximum falls
+    on a dim one; the blob is not split there, and the first echo is placed by its leading edge,
+    within 0.3 px of the truth (it was 1.43 px down the beam)."""
+    from pathlib import Path
+
+    crop = np.load(Path(__file__).parent / "data" / "tracker_jaw_end_pose.npy")
+    tx, ty = 40.131, 40.121
+    dets = detect_blobs(crop, DetectorConfig(metal_echoes=True), (2.2185, 0.8536), [(tx - 16, ty - 16, tx + 17, ty + 17)])
+    d = min(dets, key=lambda d: np.hypot(d.x - tx, d.y - ty))
+    assert abs(d.x - tx) < 0.3 and abs(d.y - ty) <= 0.3

@@ -118,6 +118,7 @@ class _Score:
     dxy: list = field(default_factory=list)
     hits: int = 0
     gt: int = 0
+    confirmed_wrong: int = 0  # point-frames reported confirmed more than MATCH_PX from their truth
     fp: int = 0
     id_switches: int = 0
     losses: int = 0
@@ -126,6 +127,7 @@ class _Score:
     series: list = field(default_factory=list)  # (frame, point, error) for the plots
     tracks: list = field(default_factory=list)  # (frame, point, x, y)
     truths: list = field(default_factory=list)  # (frame, point, x, y) of visible truth
+    evidence: list = field(default_factory=list)  # (frame, point, evidence, error px) of the usvs tracker
 
 
 class _SimpleBlob:
@@ -243,8 +245,13 @@ class _TrackerRun:
                 est = tr.update(image)
             else:
                 dets = detect_blobs(image, det_cfg, grain, tr.search_regions())
-                est = [(e.state, e.x, e.y) for e in tr.update(dets)]
+                points = tr.update(dets)
+                est = [(e.state, e.x, e.y) for e in points]
             self.score.latency.append(time.perf_counter() - t0)
+            if not isinstance(tr, _SimpleBlob):
+                self.score.evidence.extend((k, e.point, e.evidence, float(np.hypot(e.x - truth[e.point][0],
+                                                                                  e.y - truth[e.point][1])))
+                                           for e in points)
             _score_frame(self.score, k, est, truth, self.lost_since, self.prev_state, self.owner)
 
 
@@ -290,6 +297,7 @@ def _score_frame(sc: _Score, k, est, truth, lost_since, prev_state, owner):
             sc.series.append((k, i, float(d[i])))
         else:
             sc.fp += 1
+            sc.confirmed_wrong += 1
 
 
 def _summary(sc: _Score) -> dict:
@@ -311,6 +319,7 @@ def _scores(sc: _Score) -> dict:
         "rmse_mm": float(np.sqrt(np.nanmean(e**2)) * px_mm), "p95_mm": float(np.nanpercentile(e, 95) * px_mm),
         "bias_x_px": float(np.nanmean(dxy[:, 0])), "bias_y_px": float(np.nanmean(dxy[:, 1])),
         "detection_rate": sc.hits / sc.gt if sc.gt else float("nan"), "false_positives": sc.fp,
+        "confirmed_wrong_rate": sc.confirmed_wrong / sc.gt if sc.gt else float("nan"),
         "id_switches": sc.id_switches, "track_losses": sc.losses,
         "reacquire_frames": float(np.mean(sc.reacquire)) if sc.reacquire else None,
         "mota": 1.0 - (misses + sc.fp + sc.id_switches) / sc.gt if sc.gt else float("nan"),
@@ -359,6 +368,7 @@ def _headline(rows: list[dict], conds: list[Condition], frames: int) -> dict:
     return {
         "bench": "track", "frames_per_condition": frames, "image_size": [_PROBE.width_px, _PROBE.height_px],
         "rmse_px": ours["rmse_px"], "p95_px": ours["p95_px"], "detection_rate": ours["detection_rate"],
+        "confirmed_wrong_rate": ours["confirmed_wrong_rate"],
         "id_switches": int(sum(r["id_switches"] for r in rows if r["tracker"] == "usvs")),
         "fps": ours["fps"], "baseline_rmse_px": by[(default, "simpleblob")]["rmse_px"],
         "raw_rmse_px": by[(default, "usvs-raw")]["rmse_px"],
@@ -395,6 +405,7 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
     cname = "heartbeat" if "heartbeat" in raw else next(iter(raw))
     _plot_trajectories(plt, folder / "trajectories.png", raw, cache, cname)
     _plot_error_over_time(plt, folder / "error_over_time.png", raw["default" if "default" in raw else cname])
+    _plot_evidence(plt, folder / "evidence.png", raw)
 
 
 def _plot_error_cdf(plt, path: Path, raw: dict):
@@ -439,6 +450,36 @@ def _plot_error_over_time(plt, path: Path, res: dict):
         if s.size:
             ax.plot(s[:, 0], s[:, 2], ".", ms=2, label=name)
     _finish(plt, fig, ax, path, "error over time, default condition", "frame", "error (px)")
+
+
+def _plot_evidence(plt, path: Path, raw: dict):
+    """The confirmed state's evidence (running mean log-likelihood ratio echo vs speckle, nepers)
+    over the frames of two tracks of the usvs tracker: the one longest on its echo (within
+    ``MATCH_PX``) and the one longest off it (a speckle track), with the thresholds."""
+    from usvs.pipeline.vision.evidence import EvidenceConfig
+
+    tracks = []  # (frames on the echo, frames off it, condition, point, series)
+    for cname, res in raw.items():
+        ev = np.array(res["usvs"]["_score"].evidence, dtype=np.float64).reshape(-1, 4)
+        for i in np.unique(ev[:, 1]).astype(int):
+            sel = ev[ev[:, 1] == i]
+            tracks.append((int((sel[:, 3] <= MATCH_PX).sum()), int((sel[:, 3] > MATCH_PX).sum()), cname, i, sel))
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    picks = []
+    if tracks:
+        picks.append(("true echo", max(tracks, key=lambda t: (t[0] - t[1], t[0]))))
+        off = max(tracks, key=lambda t: (t[1], -t[0]))
+        if off[1] > 0:
+            picks.append(("speckle track", off))
+    for label, (_, _, cname, i, sel) in picks:
+        on = sel[:, 3] <= MATCH_PX
+        line, = ax.plot(sel[:, 0], sel[:, 2], "-", lw=1.0, label=f"{label}: {cname} p{i}")
+        ax.plot(sel[~on, 0], sel[~on, 2], "x", ms=3, color=line.get_color())
+    cfg = EvidenceConfig()
+    ax.axhline(cfg.confirm_llr, color="k", ls="--", lw=0.8, label="confirm")
+    ax.axhline(cfg.keep_llr, color="k", ls=":", lw=0.8, label="keep")
+    _finish(plt, fig, ax, path, "confirmed state's evidence (x: more than 3 px off the echo)", "frame",
+            "mean log-likelihood ratio (nepers)")
 
 
 def _finish(plt, fig, ax, path: Path, title: str, xlabel: str | None = None, ylabel: str | None = None,

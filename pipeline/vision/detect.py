@@ -21,7 +21,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from usvs.pipeline.vision.refine import HWHM_PER_SIGMA, MIN_GRAIN_PX, BlobParams, refine_blob
+from usvs.pipeline.vision.refine import (AMBIGUOUS_DIP_FACTOR, HWHM_PER_SIGMA, MIN_GRAIN_PX, BlobParams, _dip_depth,
+                                         refine_blob)
 
 __all__ = ["Detection", "DetectorConfig", "detect_blobs", "estimate_grain_px"]
 
@@ -61,6 +62,14 @@ _AXIAL_STEP_DB = 3.0
 _RIVAL_REACH_WINDOWS = 2
 #: a search window's crop: a background window and a blob window around it, plus this (px)
 _CROP_SLACK_PX = 2
+#: the clutter density's tail (see _clutter_density) is fitted on at least this many maxima, its
+#: scale taken no finer than this (grey levels)
+_TAIL_MIN_MAXIMA = 8
+_MIN_TAIL_SCALE_GREY = 0.5
+#: the speckle's pull on a tapered centroid across the beam, over the pull along it in grains
+#: (measured on the rendered 10 dB echoes of ``usvs bench track``: 0.78 px RMS against a model of
+#: 1.9 px before this factor)
+_LATERAL_PULL = 0.6
 #: local medians over windows this wide (px) or wider are taken on the image decimated by 2
 _DECIMATED_MEDIAN_PX = 15
 
@@ -89,6 +98,7 @@ class DetectorConfig:
     max_per_gate: int = 2  # strongest candidates refined per search window
     gate_background_px: int = 25  # background median window inside search windows
     region_db: float = 6.0
+    taper_db: float = 6.0  # a blob pixel's weight ramps up from 0 over this much above the region's edge
     window_px: int = 12
     min_distance_px: float = 3.0
     max_candidates: int = 12
@@ -121,6 +131,9 @@ class Detection:
     area_px: int
     saturated: bool
     strong: bool = True  # passes the whole-frame thresholds (else found only inside a search window)
+    #: maxima of the blob's neighbourhood (the search window's crop, or the frame) at least as bright
+    #: as it, other than itself, per px^2: the density of clutter that could be taken for it
+    clutter_density: float = 0.0
 
 
 def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
@@ -246,7 +259,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
                 if x0 <= x < x1 and y0 <= y < y1 and not any((x - o.x) ** 2 + (y - o.y) ** 2 < config.min_distance_px**2
                                                              for o in out):
                     strong = d.contrast_db >= config.min_contrast_db and d.strong
-                    out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated, strong))
+                    out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated, strong, d.clutter_density))
     out.sort(key=lambda d: -d.contrast_db)
     return out
 
@@ -310,8 +323,12 @@ def _detect(img: np.ndarray, config: DetectorConfig, grain: tuple[float, float],
             ys, xs = ays, axs
         # the strongest: a candidate's rivals
         top = np.argsort(-dev[ays, axs])[: _RIVALS_PER_CANDIDATE * max(max_candidates, _RIVALS_PER_CANDIDATE)]
+        area = float((x1 - x0) * (y1 - y0) - (outside[sub].sum() if outside.any() else 0))
+        levels = dev[ays, axs]
+        order = np.argsort(levels)
+        clutter = (levels[order], max(area, 1.0), axs[order].astype(np.int64), ays[order].astype(np.int64))
         out.append(_refine_candidates(planes, sd, (xs, ys), (axs[top].astype(np.int64), ays[top].astype(np.int64)),
-                                      inner, config, grain, max_candidates) if len(xs) else [])
+                                      inner, config, grain, max_candidates, clutter) if len(xs) else [])
     return out[0] if windows is None else out
 
 
@@ -327,11 +344,12 @@ def _speckle_spread(dev: np.ndarray, outside: np.ndarray, crop) -> float:
 
 
 def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, config: DetectorConfig, grain,
-                       max_candidates: int) -> list[Detection]:
+                       max_candidates: int, clutter) -> list[Detection]:
     """Refined blobs at the strongest ``max_candidates`` of the maxima ``candidates = (xs, ys)``
     (and, inside a search window ``inner``, at the maximum nearest its centre); ``rivals = (axs,
     ays)``: the strongest maxima of the whole crop, the rivals of a candidate's blob; ``sd``: the
-    speckle spread (grey levels)."""
+    speckle spread (grey levels); ``clutter = (levels, area)``: the crop's maxima (their ``dev``,
+    sorted) and its area (px^2), for each blob's :attr:`Detection.clutter_density`."""
     gx, gy = grain
     xs, ys = candidates
     order, nearest = _candidate_order(planes.dev[ys, xs], xs, ys, inner, max_candidates)
@@ -339,7 +357,7 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
     per_db = 255.0 / config.dynamic_range_db
     params = tuple(BlobParams(_RIVAL_REACH_WINDOWS * config.window_px, config.window_px, config.region_db * per_db,
                         float(gx), float(gy), _AXIAL_STEP_DB * per_db, config.dynamic_range_db, _DIP_DB * per_db,
-                        config.metal_echoes))  # plain: see refine_blob
+                        config.metal_echoes, config.taper_db * per_db))  # plain: see refine_blob
     out: list[Detection] = []
     n_strongest = 0
     for i in range(len(xs)):
@@ -352,14 +370,61 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
             continue
         # the speckle under the echo pulls its centroid by about a grain times the speckle-to-echo
         # ratio: measured on rendered echoes, sigma ~ grain 10^((6 dB - contrast) / 10) per axis
+        # (along the beam; across it the tapered centroid is pulled _LATERAL_PULL times that)
         k = 10.0 ** ((config.interference_db - contrast_db) / 10.0)
-        det = Detection(x, y, np.array([[vxx + (k * gx) ** 2, vxy], [vxy, vyy + (k * gy) ** 2]]), contrast_db, area,
-                        saturated, bool(planes.dev[yi, xi] > config.min_sigma * sd))
+        kx = _LATERAL_PULL * k
+        det = Detection(x, y, np.array([[vxx + (kx * gx) ** 2, vxy], [vxy, vyy + (k * gy) ** 2]]), contrast_db, area,
+                        saturated, bool(planes.dev[yi, xi] > config.min_sigma * sd),
+                        _clutter_density(clutter, float(planes.dev[yi, xi]), config.region_db * per_db,
+                                         _same_echo(planes.s, xi, yi, clutter, float(planes.dev[yi, xi]),
+                                                    config.region_db * per_db, _DIP_DB * per_db)))
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
         out.append(det)
         n_strongest += i != nearest
     return out
+
+
+def _same_echo(s: np.ndarray, xc: int, yc: int, clutter, level: float, span: float, dip_grey: float) -> int:
+    """The maxima of ``clutter`` (see :func:`_clutter_density`) from ``level`` to ``span`` above
+    it that are of the same echo as the blob's maximum (xc, yc) of ``s``, other than it: ``s``
+    dips by less than ``AMBIGUOUS_DIP_FACTOR dip_grey`` between them (the crest of a string lying
+    in the plane)."""
+    levels, _, xs, ys = clutter
+    same = 0
+    for k in range(int(np.searchsorted(levels, level, side="left")),
+                   int(np.searchsorted(levels, level + span, side="right"))):
+        other = (xs[k], ys[k]) != (xc, yc)
+        if other and _dip_depth(s, xc, yc, int(xs[k]), int(ys[k])) < AMBIGUOUS_DIP_FACTOR * dip_grey:
+            same += 1
+    return same
+
+
+def _clutter_density(clutter, level: float, span: float, same: int = 0) -> float:
+    """Density (per px^2) of the maxima of a neighbourhood as bright as ``level`` to ``span``
+    above it (brighter ones do not look like the blob: another, brighter echo), but ``same`` of
+    them (the blob's own echo's other maxima, :func:`_same_echo`), from ``clutter = (levels,
+    area, xs, ys)``: its maxima's levels (sorted, grey levels over the background), its area
+    (px^2) and the maxima's positions.  Counted up to their median, above it an exponential tail
+    fitted to the excesses over the median (peaks over a threshold; the scale from their median
+    excess, robust to the echo among them), which gives a blob brighter than every maximum around
+    the density of speckle maxima that bright."""
+    levels, area = clutter[0], clutter[1]
+    inside = _maxima_density(levels, area, level) - _maxima_density(levels, area, level + span)
+    return max(inside - same / area, 0.0)
+
+
+def _maxima_density(levels: np.ndarray, area: float, level: float) -> float:
+    """See :func:`_clutter_density`: the density of the maxima at least as bright as ``level``."""
+    n = levels.size
+    if n < _TAIL_MIN_MAXIMA:
+        return float(n - np.searchsorted(levels, level, side="left")) / area
+    u = float(levels[n // 2])
+    if level <= u:
+        return float(n - np.searchsorted(levels, level, side="left")) / area
+    excess = levels[n // 2 + 1:] - u
+    scale = max(float(np.median(excess)) / np.log(2.0), _MIN_TAIL_SCALE_GREY)
+    return float(n - n // 2 - 1) / area * float(np.exp(-(level - u) / scale))
 
 
 def _candidate_order(score: np.ndarray, xs: np.ndarray, ys: np.ndarray, inner, max_candidates: int):

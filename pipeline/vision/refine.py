@@ -55,6 +55,7 @@ class BlobParams(NamedTuple):
     dynamic_range_db: float  # the scanner's log compression over 255 grey levels
     dip_grey: float  # a dip this deep between two maxima makes them two blobs
     metal: bool  # the features are metal echoes (comet tails: the first echo by its leading edge)
+    taper_grey: float  # a pixel's weight ramps up from 0 over this much above the region's edge
 
 
 @nb.njit(cache=True)
@@ -288,6 +289,8 @@ def _cut_long_blob(f, s, mu, region, xc, yc, x0, y0, p):
     n = prof.shape[0]
     valley = _valley_grey(s[yc, xc] - mu[yc, xc], per_neper, grey_per_db, p.step_grey)
     seg_lo, seg_hi = _axial_segment(prof, yc - y0 - row_lo, valley)
+    if p.metal:  # a metal tail's reverberations are echoes stacked under its first: never split from it
+        seg_lo, seg_hi = 0, n
     if seg_lo > 0 or seg_hi < n:  # another echo below (or above): keep this maximum's part
         _keep_rows(region, row_lo + seg_lo, row_lo + seg_hi)
         prof = prof[seg_lo:seg_hi]
@@ -310,10 +313,21 @@ def _cut_long_blob(f, s, mu, region, xc, yc, x0, y0, p):
 
 
 @nb.njit(cache=True)
-def _weighted_moments(f, region, x0, y0, bg, per_neper):
-    """Weighted centroid of ``region`` (weights: the linearised amplitude minus the background
-    ``bg``, >= 0): total weight, centroid (x, y) (0 when the total is 0), the weights' sum of
-    squares, the area (px) and the brightest raw pixel."""
+def _taper(s_val, lo, taper_grey):
+    """A pixel's share of its weight: 0 at the region's edge ``lo`` (grey levels of ``s``), rising
+    linearly to 1 at ``taper_grey`` above it (a pixel enters a blob without a jump of its centroid)."""
+    if not taper_grey > 0.0:
+        return 1.0
+    return min(max((s_val - lo) / taper_grey, 0.0), 1.0)
+
+
+@nb.njit(cache=True)
+def _weighted_moments(f, s, region, origin, bg, per_neper, lo, taper_grey):
+    """Weighted centroid of ``region`` (window at ``origin = (x0, y0)``; weights: the linearised
+    amplitude minus the background ``bg``, >= 0, tapered by :func:`_taper` of ``s`` over the
+    region's edge ``lo``): total weight, centroid (x, y) (0 when the total is 0), the weights' sum
+    of squares, the area (px) and the brightest raw pixel."""
+    x0, y0 = origin
     ph, pw = region.shape
     tot = sx = sy = sw2 = 0.0
     area = 0
@@ -325,7 +339,7 @@ def _weighted_moments(f, region, x0, y0, bg, per_neper):
             v = f[y0 + r, x0 + c]
             area += 1
             raw_max = max(raw_max, v)
-            wgt = max(np.exp(v * per_neper) - bg, 0.0)
+            wgt = max(np.exp(v * per_neper) - bg, 0.0) * _taper(s[y0 + r, x0 + c], lo, taper_grey)
             tot += wgt
             sx += wgt * (x0 + c)
             sy += wgt * (y0 + r)
@@ -336,15 +350,16 @@ def _weighted_moments(f, region, x0, y0, bg, per_neper):
 
 
 @nb.njit(cache=True)
-def _second_moments(f, region, x0, y0, bg, per_neper, mx, my):
+def _second_moments(f, s, region, origin, bg, per_neper, lo, taper_grey, mx, my):
     """Weighted second moments ``(xx, xy, yy)`` (px^2, not normalised) of ``region`` about (mx, my),
     with the weights of :func:`_weighted_moments`."""
+    x0, y0 = origin
     ph, pw = region.shape
     cxx = cxy = cyy = 0.0
     for r in range(ph):
         for c in range(pw):
             if region[r, c]:
-                wgt = max(np.exp(f[y0 + r, x0 + c] * per_neper) - bg, 0.0)
+                wgt = max(np.exp(f[y0 + r, x0 + c] * per_neper) - bg, 0.0) * _taper(s[y0 + r, x0 + c], lo, taper_grey)
                 dx, dy = x0 + c - mx, y0 + r - my
                 cxx += wgt * dx * dx
                 cxy += wgt * dx * dy
@@ -371,7 +386,8 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, params):
     decay by less than ``step_grey`` within the blob) is a tail whose first echo's row is its
     leading edge at half maximum plus a half width (see :func:`_tail_edge`), unless it rises too
     slowly for an echo (a string lying along the beam, :func:`_metal_edge`).  Weights: the
-    linearised amplitude minus the background.
+    linearised amplitude minus the background, tapered from 0 at the region's edge over
+    ``taper_grey`` (:func:`_taper`: the centroid is continuous as pixels enter the region).
     Returns ``ok, x, y, var_x, cov_xy, var_y, area_px, saturated, contrast_db``.
     """
     p = BlobParams(*params)
@@ -387,12 +403,13 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, params):
     edge_y, edge_w = _cut_long_blob(f, s, mu, region, xc, yc, x0, y0, p)
     per_neper = p.dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
     bg = np.exp(mu[yc, xc] * per_neper)
-    tot, mx, my, sw2, area, raw_max = _weighted_moments(f, region, x0, y0, bg, per_neper)
+    lo = s[yc, xc] - p.region_grey
+    tot, mx, my, sw2, area, raw_max = _weighted_moments(f, s, region, (x0, y0), bg, per_neper, lo, p.taper_grey)
     if not tot > 0:
         return False, 0.0, 0.0, 0.0, 0.0, 0.0, 0, False, 0.0
     if edge_y >= 0.0:  # a comet tail's first echo
         my = edge_w * (edge_y + HWHM_PER_SIGMA * max(p.gy, MIN_GRAIN_PX)) + (1.0 - edge_w) * my
-    cxx, cxy, cyy = _second_moments(f, region, x0, y0, bg, per_neper, mx, my)
+    cxx, cxy, cyy = _second_moments(f, s, region, (x0, y0), bg, per_neper, lo, p.taper_grey, mx, my)
     n_eff = tot * tot / max(sw2, _TINY)
     q = 1.0 / UNIFORM_VARIANCE_DIVISOR / n_eff  # pixel quantisation
     contrast_db = (s[yc, xc] - mu[yc, xc]) * p.dynamic_range_db / 255.0

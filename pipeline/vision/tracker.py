@@ -39,6 +39,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from usvs.pipeline.vision.detect import Detection
+from usvs.pipeline.vision.evidence import EchoEvidence, EvidenceConfig
 
 __all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES"]
 
@@ -99,6 +100,7 @@ class TrackerConfig:
     merge_px: float = 5.0  # two points predicted closer than this share one blob unless two are seen
     motion_noise: float = 0.5  # relative error of a commanded image motion (update(motion_px=...))
     motion_noise_px: float = 0.5
+    evidence: EvidenceConfig = EvidenceConfig()  # the confirmed state's evidence (echo, not speckle)
 
     def __post_init__(self):
         if int(self.n_points) < 1:
@@ -119,6 +121,7 @@ class PointEstimate:
     y: float
     cov: np.ndarray  # (2, 2)
     det: Detection | None
+    evidence: float = float("nan")  # the running mean log-likelihood ratio echo vs speckle (nepers)
 
 
 def _new_filter(x: float, y: float, r: np.ndarray, q: float, p_vel: float) -> KalmanFilter:
@@ -138,8 +141,9 @@ def _new_filter(x: float, y: float, r: np.ndarray, q: float, p_vel: float) -> Ka
 
 
 class _Track:
-    def __init__(self, point: int, kf: KalmanFilter, confirmed: bool):
+    def __init__(self, point: int, kf: KalmanFilter, confirmed: bool, evidence: EvidenceConfig):
         self.point = point
+        self.evidence = EchoEvidence(evidence, vouched=confirmed)
         self.kf = kf
         self.hits = 1
         self.misses = 0
@@ -227,7 +231,8 @@ class Tracker:
         self.tracks = []
         seeded = self._seeds is not None  # a seed vouches for the identity: confirmed at once
         for i, d in enumerate(picks):
-            t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=seeded)
+            t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=seeded,
+                       evidence=self.cfg.evidence)
             t.last_det = d
             t.raw_xy = np.array([d.x, d.y])
             t.contrast_db = d.contrast_db
@@ -467,6 +472,8 @@ class Tracker:
     def _take(self, t: _Track, d: Detection) -> PointEstimate:
         """Update point ``t`` with its assigned detection ``d``."""
         cfg = self.cfg
+        t.evidence.taken(np.array([d.x, d.y]) - t.kf.x[:2], t.kf.P[:2, :2] + self._r(d), d.clutter_density,
+                          d.contrast_db)
         t.kf.update(np.array([d.x, d.y]), R=self._r(d))
         if t.lost or t.unseen >= _RESTART_AFTER_UNSEEN:  # re-acquired after frames unseen: restart the
             t.kf.x[2:] = 0.0  # velocity (a coasting point's is stale, its jump no speed)
@@ -481,12 +488,13 @@ class Tracker:
                          else _CONTRAST_KEEP * t.contrast_db + _CONTRAST_GAIN * d.contrast_db)
         if t.hits >= cfg.confirm_hits:
             t.confirmed = True
-        return self._estimate(t, "confirmed" if t.confirmed else "tentative", d)
+        return self._estimate(t, "confirmed" if t.confirmed and t.evidence.confirmed else "tentative", d)
 
     def _coast(self, t: _Track) -> PointEstimate:
         """Point ``t`` without a detection this frame: coasting, lost after ``max_coast`` frames."""
         t.misses += 1
         t.unseen += 1
+        t.evidence.unseen()
         t.hits = 0
         if t.misses > self.cfg.max_coast:
             t.lost = True
@@ -500,4 +508,4 @@ class Tracker:
         else:
             x, y = (float(t.raw_xy[0]), float(t.raw_xy[1]))
             cov = self._r(det) if det is not None else t.kf.P[:2, :2].copy()
-        return PointEstimate(t.point, state, x, y, cov, det)
+        return PointEstimate(t.point, state, x, y, cov, det, t.evidence.mean)

@@ -1,0 +1,84 @@
+"""The tracker's confirmed state: evidence over frames that a point follows its echo, not speckle."""
+import cv2
+import numpy as np
+import pytest
+from scipy.stats import multivariate_normal
+
+from usvs.pipeline.vision.detect import Detection, DetectorConfig, detect_blobs
+from usvs.pipeline.vision.evidence import MAX_FRAME_LLR, EchoEvidence, EvidenceConfig, association_llr
+from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
+
+
+def test_association_llr_is_the_log_ratio_of_the_gaussian_to_the_clutter_density():
+    nu, s, lam, p_d = np.array([1.2, -0.7]), np.array([[2.0, 0.3], [0.3, 0.8]]), 2e-3, 0.9
+    want = np.log(p_d) + multivariate_normal(np.zeros(2), s).logpdf(nu) - np.log(lam)
+    assert association_llr(nu, s, lam, p_d) == pytest.approx(want, rel=1e-9)
+    assert association_llr(nu, s, 0.0, p_d) == MAX_FRAME_LLR  # nothing as bright around
+    with pytest.raises(ValueError, match="keep_llr"):
+        EvidenceConfig(confirm_llr=2.0, keep_llr=3.0)
+    with pytest.raises(ValueError, match="detection_prob"):
+        EvidenceConfig(detection_prob=1.0)
+
+
+def test_evidence_hysteresis_and_unseen_frames():
+    cfg = EvidenceConfig()
+    ev = EchoEvidence(cfg, vouched=True)
+    assert ev.confirmed and ev.mean == pytest.approx(cfg.confirm_llr)
+    ev.unseen()
+    assert ev.confirmed and ev.mean == pytest.approx(cfg.confirm_llr)  # nothing observed: mean kept
+    s = np.eye(2) * 4.0
+    weak = 1.0 / (2 * np.pi * 4.0) * 0.9 / np.exp(2.0)  # a density giving z = 2 for nu = 0
+    for _ in range(6):
+        ev.taken([0.0, 0.0], s, weak, 8.0)
+    assert not ev.confirmed and ev.mean == pytest.approx(2.0, abs=0.3)
+    mid = weak / np.exp(2.0)  # z = 4: above keep_llr, below confirm_llr: not enough to confirm again
+    for _ in range(10):
+        ev.taken([0.0, 0.0], s, mid, 8.0)
+    assert not ev.confirmed and ev.mean == pytest.approx(4.0, abs=0.05)
+    fresh = EchoEvidence(cfg)
+    assert np.isnan(fresh.mean) and not fresh.confirmed
+    fresh.taken([0.0, 0.0], s, 0.0, 8.0)
+    assert fresh.confirmed and fresh.mean == MAX_FRAME_LLR  # the mean of the frames it has had
+
+
+def _det(x, y, var, density):
+    return Detection(x, y, np.eye(2) * var, 8.0, 30, False, False, density)
+
+
+def test_a_point_on_a_grain_as_bright_as_its_gate_is_not_confirmed():
+    """Two seeded points: one takes a sharp blob nothing around rivals (confirmed throughout), the
+    other a blob as faint as the speckle maxima of its gate (a grain among grains: 10 per 1000 px^2),
+    measured to 1.5 px: within a few frames it is tentative, and stays so while that lasts."""
+    tr = Tracker(TrackerConfig(n_points=2), seeds=[(100.0, 100.0), (200.0, 100.0)])
+    states = []
+    for k in range(12):
+        est = tr.update([_det(100.0, 100.0, 0.01, 0.0), _det(200.0 + 0.3 * np.sin(k), 100.0, 2.25, 1e-2)])
+        states.append((est[0].state, est[1].state))
+        assert np.isfinite(est[1].evidence)
+    assert all(a == "confirmed" for a, _ in states)
+    assert [b for _, b in states[4:]] == ["tentative"] * 8
+
+
+def _speckle(shape, rng, grain=(1.5, 0.8)):
+    """Log-compressed fully developed speckle (60 dB over 255 grey levels), mean grey ~ 120."""
+    field = rng.normal(size=shape) + 1j * rng.normal(size=shape)
+    k = (0, 0)
+    env = np.abs(cv2.GaussianBlur(field.real, k, grain[0], sigmaY=grain[1])
+                 + 1j * cv2.GaussianBlur(field.imag, k, grain[0], sigmaY=grain[1]))
+    return env / np.mean(env)
+
+
+def test_clutter_density_tells_a_bright_echo_from_the_speckle_maxima():
+    """A 20 dB echo in speckle: the density of maxima at least as bright around it is orders of
+    magnitude below that of the brightest speckle maxima (the fitted tail), and both are positive."""
+    rng = np.random.default_rng(4)
+    env = _speckle((160, 200), rng)
+    yy, xx = np.mgrid[:160, :200]
+    env = env + 10.0 * np.exp(-0.5 * (((xx - 100.3) / 1.5) ** 2 + ((yy - 80.6) / 0.8) ** 2))  # +20 dB
+    grey = np.clip(255.0 / 60.0 * 20.0 * np.log10(env) + 150.0, 0, 255).astype(np.uint8)
+    dets = detect_blobs(grey, DetectorConfig(), (1.5, 0.8), [(84, 64, 117, 97)])
+    echo = min(dets, key=lambda d: np.hypot(d.x - 100.3, d.y - 80.6))
+    assert np.hypot(echo.x - 100.3, echo.y - 80.6) < 1.0
+    others = [d.clutter_density for d in dets if d is not echo]
+    assert 0.0 < echo.clutter_density < 1e-6
+    assert others and min(others) > 1e3 * echo.clutter_density
