@@ -141,6 +141,11 @@ class Measurement:
         only, unless ``hold_persistent``.
     hold_persistent : bool
         The hold lasts from this frame on (the geometry forbids going on: a jaw left the plane).
+    t_s : float or None
+        The image's acquisition time (s, the loop's clock: the scanner's timestamp).  None: the
+        servo's lock step (frame ``k`` acquired at ``k`` periods).
+    frame_id : hashable or None
+        The scanner's frame id (index, or a digest of the image): the watchdog's frozen-stream check.
     points_m : ndarray (n, 3) or None
         The points in the probe frame (m, image plane z = 0) where the sensor knows the pixel size
         (the instrument task); None where the controller converts ``s_px`` itself.
@@ -174,12 +179,19 @@ class Measurement:
     probe_pose: object = None
     true_pose: object = None
     hold_persistent: bool = False
+    t_s: float | None = None
+    frame_id: object = None
 
-    def checked(self, k: int, n_points: int) -> "Measurement":
-        """This measurement, after checking it is frame ``k`` of ``n_points`` points with known
-        states; ValueError naming what is wrong (one measurement per servo period)."""
-        if self.k != k:
-            raise ValueError(f"measurement of frame {self.k} given at iteration {k}: one measurement per period")
+    def checked(self, k: int, n_points: int, last_t_s: float | None = None) -> "Measurement":
+        """This measurement, after checking it is newer than the last one the servo took (acquired
+        after ``last_t_s``, s; a measurement without a timestamp counts as frame ``k``'s) and has
+        ``n_points`` points with known states; ValueError naming what is wrong."""
+        if self.t_s is not None and last_t_s is not None and not self.t_s > last_t_s:
+            raise ValueError(f"measurement {self.k} acquired at {self.t_s:.6f} s, not after the last one "
+                             f"({last_t_s:.6f} s): one measurement per image")
+        if self.t_s is None and self.k != k:
+            raise ValueError(f"measurement of frame {self.k} given at iteration {k} without a timestamp (t_s): "
+                             "one measurement per period")
         if self.s_px is not None and np.shape(self.s_px) != (n_points, 2):
             raise ValueError(f"measurement {k}: s_px must be ({n_points}, 2) px, got shape {np.shape(self.s_px)}")
         if self.points_m is not None and np.shape(self.points_m) != (n_points, 3):
