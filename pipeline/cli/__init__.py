@@ -11,14 +11,14 @@ import argparse
 import sys
 
 import usvs
-from usvs.pipeline.cli import analyse, bench, calibrate, demo, render, scenes, servo, track, view
+from usvs.pipeline.cli import analyse, bench, calibrate, demo, render, scenes, serve, servo, track, view
 from usvs.pipeline.cli.view import image_panel_shows_content
 
 __all__ = ["main", "build_parser", "image_panel_shows_content", "COMMANDS"]
 
 #: the commands, in the order ``usvs --help`` lists them
 COMMANDS = {"demo": demo, "render": render, "servo": servo, "analyse": analyse, "calibrate": calibrate,
-            "track": track, "view": view, "scenes": scenes, "bench": bench}
+            "track": track, "view": view, "scenes": scenes, "bench": bench, "serve": serve}
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
 

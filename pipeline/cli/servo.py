@@ -1,6 +1,7 @@
 """``usvs servo probe`` and ``usvs servo instrument``: the closed visual-servoing loops."""
 from __future__ import annotations
 
+import argparse
 import dataclasses
 
 import numpy as np
@@ -46,6 +47,9 @@ def _add_probe_parser(loops):
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
+    q.add_argument("--source", default=None, metavar="igtl://HOST:PORT",
+                   help="close the loop on a live OpenIGTLink scanner (usvs serve, PLUS Server) instead of the "
+                        "simulator; the command goes back over the same link (README: Live link)")
     add_output_options(q)
 
 
@@ -64,10 +68,10 @@ def _add_instrument_parser(loops):
                    help="gain adaptation on delta, eqs. 12-16 (default: the scenario's)")
     q.add_argument("--fulcrum", choices=("closed", "open"), default=None,
                    help="fulcrum correction u_T = lambda eps_T (closed, eq. 19) or u_T = 0 (open)")
-    q.add_argument("--source", choices=("ideal", "images"), default=None,
+    q.add_argument("--source", type=_instrument_source, default=None, metavar="ideal|images|igtl://HOST:PORT",
                    help="ideal: the exact jaw/plane crossings; images: B-mode frames rendered (the scenario's render "
                         "scene: tissue, blood pool, metal jaws) and the two jaw echoes tracked (default: the "
-                        "scenario's; heartbeat: images)")
+                        "scenario's; heartbeat: images); igtl://HOST:PORT: a live OpenIGTLink scanner")
     q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
@@ -75,7 +79,18 @@ def _add_instrument_parser(loops):
     add_output_options(q)
 
 
+def _instrument_source(text: str) -> str:
+    """An argparse type: ideal, images or an igtl:// URL."""
+    if text in ("ideal", "images") or text.startswith("igtl://"):
+        return text
+    raise argparse.ArgumentTypeError(f"must be ideal, images or igtl://HOST:PORT, got {text!r}")
+
+
 def run(args) -> int:
+    from usvs.pipeline.cli.serve import is_live_source, run_live_servo
+
+    if args.servo in ("probe", "instrument") and is_live_source(args.source):
+        return run_live_servo(args, args.servo)
     if args.servo == "instrument":
         return _run_instrument(args)
     if args.servo != "probe":
