@@ -24,9 +24,9 @@ def add_parser(subparsers):
         "serve", help="stream a simulated scanner over OpenIGTLink (3D Slicer, usvs servo --source igtl://)",
         description="Render a scenario's B-mode frames and stream them over OpenIGTLink as PLUS Server does: "
                     "IMAGE Image_Reference (its ImageToReference matrix, mm), TRANSFORM ProbeToReference "
-                    "(and InstrumentToReference), POINT TruthPoints. The simulated robot moves to the pose "
-                    "commanded by a client (STRING CommandTwist or TRANSFORM ProbeCommandToReference / "
-                    "InstrumentCommandToReference). Runs until Ctrl-C (or --frames).")
+                    "(and ToolToReference), POINT TruthPoints. The simulated robot moves to the pose "
+                    "commanded by a client (STRING CommandTwist or TRANSFORM ProbeCommand / ToolCommand). "
+                    "Runs until Ctrl-C (or --frames).")
     p.add_argument("--task", choices=("probe", "instrument"), default="probe",
                    help="probe guidance (Krupa & Chaumette) or the instrument (Vitrani et al.) (default: probe)")
     p.add_argument("--scenario", default=None, metavar="NAME|PATH",

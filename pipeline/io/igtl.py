@@ -14,15 +14,15 @@ device                          type         content
 ``Image_Reference``             IMAGE        the B-mode frame (uint8, 1 x rows x cols), its matrix
                                              ``ImageToReference`` (pixel ``(i, j, 0)`` -> mm)
 ``ProbeToReference``            TRANSFORM    the probe holder (end effector, ``^0T_n``) in mm
-``InstrumentToReference``       TRANSFORM    the instrument (jaws' apex frame ``F_I``) in mm
+``ToolToReference``             TRANSFORM    the instrument (jaws' apex frame ``F_I``) in mm
 ``TruthPoints`` / ``Seeds``     POINT        the feature points in Reference (mm): the simulator's
                                              truth, or seeds clicked in Slicer; the first frame's
                                              seed the tracker
 ``FrameInfo``                   STRING       JSON ``{"frame": k, "command": seq}``: the last command
                                              applied when the frame was acquired (usvs serve only)
-``ProbeCommandToReference``     TRANSFORM    sent by the loop: the commanded pose (mm), reached by
-``InstrumentCommandToReference``             the next frame (a position-controlled robot)
-``CommandTwist``                STRING       sent with it: JSON ``{"seq", "task", "twist", "frame",
+``ProbeCommand``                TRANSFORM    sent by the loop: the commanded pose (mm), reached by
+``ToolCommand``                              the next frame (a position-controlled robot)
+``CommandTwist``                STRING       sent with it: JSON ``{"seq", "task", "pose_mm", "twist",
                                              "period_s", "image_timestamp", "held"}`` (the twist in
                                              m/s, rad/s, for a velocity-controlled robot)
 ``CommandAck``                  STRING       the server's reply ``{"seq": seq}`` on receipt
@@ -42,7 +42,8 @@ from urllib.parse import urlsplit
 import numpy as np
 import pyigtl
 
-__all__ = ["DEFAULT_PORT", "IMAGE_DEVICE", "POSE_DEVICES", "COMMAND_DEVICES", "SEED_DEVICES", "TRUTH_DEVICE", "TRACKED_DEVICE",
+__all__ = ["DEFAULT_PORT", "IMAGE_DEVICE", "POSE_DEVICES", "COMMAND_DEVICES", "SEED_DEVICES", "TRUTH_DEVICE",
+           "TRACKED_DEVICE",
            "TWIST_DEVICE", "ACK_DEVICE", "FRAME_INFO_DEVICE", "LinkLost", "LiveFrame", "parse_igtl_url",
            "image_to_reference_mm", "matrix_mm", "matrix_m", "pixels_from_reference_mm", "reference_mm_from_pixels",
            "image_message", "transform_message", "points_message", "string_message", "read_message",
@@ -50,8 +51,10 @@ __all__ = ["DEFAULT_PORT", "IMAGE_DEVICE", "POSE_DEVICES", "COMMAND_DEVICES", "S
 
 DEFAULT_PORT = 18944
 IMAGE_DEVICE = "Image_Reference"
-POSE_DEVICES = {"probe": "ProbeToReference", "instrument": "InstrumentToReference"}
-COMMAND_DEVICES = {"probe": "ProbeCommandToReference", "instrument": "InstrumentCommandToReference"}
+POSE_DEVICES = {"probe": "ProbeToReference", "instrument": "ToolToReference"}
+COMMAND_DEVICES = {"probe": "ProbeCommand", "instrument": "ToolCommand"}
+#: OpenIGTLink's longest device name (bytes)
+MAX_DEVICE_NAME = 20
 TRUTH_DEVICE = "TruthPoints"
 SEED_DEVICES = (TRUTH_DEVICE, "Seeds")
 TRACKED_DEVICE = "TrackedPoints"
@@ -99,7 +102,7 @@ class LiveFrame:
 
     def pose_m(self, task: str):
         """The pose TRANSFORM of ``task`` (``probe``: ProbeToReference, ``instrument``:
-        InstrumentToReference) as 4 x 4 with its translation in m, or None when none came."""
+        ToolToReference) as 4 x 4 with its translation in m, or None when none came."""
         M = self.poses_mm.get(POSE_DEVICES[task])
         return None if M is None else matrix_m(M)
 
@@ -177,13 +180,21 @@ def image_message(image: np.ndarray, image_to_reference: np.ndarray, timestamp: 
                                timestamp=timestamp, device_name=IMAGE_DEVICE)
 
 
+def _check_name(device: str) -> None:
+    """OpenIGTLink v1 device names have at most 20 bytes (longer ones arrive cut)."""
+    if len(device.encode()) > MAX_DEVICE_NAME:
+        raise ValueError(f"OpenIGTLink device name {device!r}: more than {MAX_DEVICE_NAME} bytes")
+
+
 def transform_message(device: str, M_mm: np.ndarray, timestamp: float | None = None) -> pyigtl.TransformMessage:
     """A TRANSFORM (4 x 4, mm)."""
+    _check_name(device)
     return pyigtl.TransformMessage(np.asarray(M_mm), timestamp=timestamp, device_name=device)
 
 
 def points_message(device: str, p_mm: np.ndarray, timestamp: float | None = None) -> pyigtl.PointMessage:
     """A POINT list (n, 3) mm; the points named ``device-1``, ``device-2``, ..."""
+    _check_name(device)
     p = np.asarray(p_mm, dtype=np.float64).reshape(-1, 3)
     return pyigtl.PointMessage(positions=p, names=[f"{device}-{i + 1}" for i in range(len(p))],
                                timestamp=timestamp, device_name=device)
@@ -191,6 +202,7 @@ def points_message(device: str, p_mm: np.ndarray, timestamp: float | None = None
 
 def string_message(device: str, content: dict, timestamp: float | None = None) -> pyigtl.StringMessage:
     """A STRING carrying one JSON object."""
+    _check_name(device)
     return pyigtl.StringMessage(json.dumps(content), timestamp=timestamp, device_name=device)
 
 

@@ -292,7 +292,7 @@ class LiveInstrumentLoop(_LiveLoop):
     ----------
     sc : InstrumentScenario
     source : IgtlSource
-        Connected; gives frames with ``InstrumentToReference`` (``F_I``), ``ProbeToReference``
+        Connected; gives frames with ``ToolToReference`` (``F_I``), ``ProbeToReference``
         (``^0T_P``, optional: default the scenario's) and, with the first, the two jaws' seeds.
     features_set, gain_adaptation, fulcrum : optional
         Overrides of the scenario's (:class:`~usvs.pipeline.servo.instrument.InstrumentServo`).
@@ -411,8 +411,8 @@ class InstrumentScanner:
         depth = float((pMi.translation - self.sc.trocar_p) @ pMi.rotation[:, 2])  # apex back to the trocar
         frame, truth = self.world.render(k, wMp, self.wMi, depth)
         p = self.world.probe
-        return SimulatedFrame(frame.image, wMp.homogeneous, {"probe": wMp.homogeneous, "instrument": self.wMi.homogeneous},
-                              truth, p.center_px, p.pixel_size_m)
+        poses = {"probe": wMp.homogeneous, "instrument": self.wMi.homogeneous}
+        return SimulatedFrame(frame.image, wMp.homogeneous, poses, truth, p.center_px, p.pixel_size_m)
 
     def command(self, pose_m) -> None:
         """Move the instrument to the commanded ``F_I`` (4 x 4, m) by the next frame."""
