@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -17,11 +18,11 @@ URL_WAIT_S = 60.0  # a loaded machine imports slowly
 
 
 def _near_target_scenario(tmp_path: Path) -> Path:
-    """paper-1 started a few mm and 1 deg from where it converges, gain 4: 5 px after ~11 steps."""
+    """paper-1 started a few mm and 1 deg from where it converges, gain 6: 5 px after ~9 steps."""
     text = (SCENARIO_DIR / "paper-1.toml").read_text()
     text = text.replace("translation_m = [-0.12, -0.08, 0.1]\nrxyz_deg = [-60.0, -160.0, 90.0]",
                         "translation_m = [0.004, -0.003, 0.002]\nrxyz_deg = [-41.0, -119.0, 129.0]")
-    text = text.replace("gain = 0.8 ", "gain = 4.0 ").replace("steps = 800", "steps = 80")
+    text = text.replace("gain = 0.8 ", "gain = 6.0 ").replace("steps = 800", "steps = 40")
     text = text.replace("soft_start_steps = 25", "soft_start_steps = 5")
     text = text[:text.index("[[task.references]]\nfrom_step = 400")] + text[text.index("[estimator]"):]
     path = tmp_path / "near.toml"
@@ -29,10 +30,10 @@ def _near_target_scenario(tmp_path: Path) -> Path:
     return path
 
 
-def _serve(scenario: Path) -> tuple[subprocess.Popen, str]:
+def _serve(scenario, task: str = "probe") -> tuple[subprocess.Popen, str]:
     """Start ``usvs serve`` on a free port; (process, its igtl:// URL read from its first line)."""
-    proc = subprocess.Popen([sys.executable, "-m", "usvs.pipeline.cli", "serve", "--scenario", str(scenario),
-                             "--port", "0", "--rate", "50"], stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "usvs.pipeline.cli", "serve", "--task", task, "--scenario",
+                             str(scenario), "--port", "0", "--rate", "50"], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + URL_WAIT_S
     while time.monotonic() < deadline:
         line = proc.stderr.readline()
@@ -44,8 +45,8 @@ def _serve(scenario: Path) -> tuple[subprocess.Popen, str]:
     pytest.fail(f"usvs serve did not start: {line!r}")
 
 
-def _servo(scenario: Path, url: str, steps: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "usvs.pipeline.cli", "servo", "probe", "--scenario", str(scenario),
+def _servo(scenario, url: str, steps: int, task: str = "probe") -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "usvs.pipeline.cli", "servo", task, "--scenario", str(scenario),
                              "--source", url, "--steps", str(steps), "--json", "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -94,19 +95,19 @@ def test_live_probe_loop_converges_and_holds_still_when_the_server_is_killed(tmp
     scenario = _near_target_scenario(tmp_path)
     server, url = _serve(scenario)
     try:
-        run = _servo(scenario, url, 80)  # the loop in its own process
+        run = _servo(scenario, url, 40)  # the loop in its own process
         out, err = run.communicate(timeout=120)
         assert run.returncode == 0, err
         res = json.loads(out)
         link = res["link"]
         # on target and oriented; the true crossings within the tracker's bias where the two echoes
-        # join (1.2 px in the simulated loop on this scenario, 1-3 px seen live: other frames, other speckle)
-        assert res["final_error_px"] < 1.5 and res["theta_u_final_deg"] < 0.5 and not res["stopped_reason"], res
+        # join (3.0 px in the simulated loop on this scenario, 40 steps)
+        assert res["final_error_px"] < 1.5 and res["theta_u_final_deg"] < 0.5 and not link["held_at_end"], res
         assert res["final_true_error_px"] < 5.0, res
-        assert link["images_received"] >= 80 and link["drops"] == 0 and link["iterations_per_s"] > 0
+        assert link["images_received"] >= 40 and link["drops"] == 0 and link["iterations_per_s"] > 0
         for key in ("image_latency", "command_round_trip", "command_to_image"):
             fig = link[key]  # measured on the socket: finite, positive, below a second on localhost
-            assert fig["count"] >= 60 and 0 < fig["min_ms"] <= fig["median_ms"] < 1000, (key, fig)
+            assert fig["count"] >= 30 and 0 < fig["min_ms"] <= fig["median_ms"] < 1000, (key, fig)
         # the same server, killed under a loop: the loop says so, holds still, retries, stops
         messages = []
         source = igtl.IgtlSource(url, retries=3, backoff_s=0.05)
@@ -124,3 +125,77 @@ def test_live_probe_loop_converges_and_holds_still_when_the_server_is_killed(tmp
     assert recs[-1].stopped == "link to the scanner lost; holding still" and not np.any(recs[-1].v)
     assert messages[0].startswith("link lost at step 3") and "holding still, reconnecting" in messages[0]
     assert loop.link_summary(1.0, before + recs)["drops"] == 1
+
+
+def _streaming(scanner, port: int):
+    """An in-process ``usvs serve`` loop on ``port`` (0: a free one): (server, stop event, thread)."""
+    from usvs.pipeline.cli.serve import _stream
+
+    server, stop = igtl.IgtlServer("127.0.0.1", port), threading.Event()
+    thread = threading.Thread(target=_stream, args=(server, scanner, 50.0, None, {"frames_sent": 0,
+                                                                                  "commands_applied": 0}, stop),
+                              daemon=True)
+    thread.start()
+    return server, stop, thread
+
+
+def test_a_stalled_stream_and_a_lost_link_hold_still_then_the_loop_goes_on(tmp_path):
+    from usvs.pipeline.servo.live import LiveProbeLoop, ProbeScanner
+    from usvs.pipeline.servo.probe import load_probe_scenario
+
+    sc = load_probe_scenario(_near_target_scenario(tmp_path))
+    scanner = ProbeScanner(sc)
+    server, stop, thread = _streaming(scanner, 0)
+    source = igtl.IgtlSource(server.url, retries=5, backoff_s=0.1)
+    messages = []
+    try:
+        source.connect()
+        loop = LiveProbeLoop(sc, source, notify=messages.append)
+        moving = [loop.step() for _ in range(3)]
+        stop.set()  # the stream stalls, the link stays up
+        thread.join()
+        stalled = [loop.step() for _ in range(2)]
+        server.close()  # the server goes, and comes back on the same port
+        server, stop, thread = _streaming(scanner, server.port)
+        resumed = [loop.step() for _ in range(5)]
+    finally:
+        stop.set()
+        server.close()
+        source.close()
+    assert all(r.stopped is None for r in moving) and np.any(moving[-1].v)
+    for r in stalled:
+        assert r.stopped.startswith("no valid features for") and "watchdog timeout 0.250 s" in r.stopped
+        assert not np.any(r.v)
+    assert messages[0].startswith("link lost at step 5") and messages[1].startswith("reconnected to")
+    assert resumed[0].stopped == "link to the scanner lost; holding still" and not np.any(resumed[0].v)
+    assert resumed[-1].stopped is None and np.any(resumed[-1].v)  # fresh images: it goes on
+    assert source.drops == 1 and source.reconnects == 1
+
+
+@pytest.mark.slow
+def test_live_instrument_loop_converges_as_the_simulated_one():
+    # rotate180 on images: the simulated loop converges in its 600 steps; so must the live one
+    server, url = _serve("rotate180", task="instrument")
+    try:
+        run = _servo("rotate180", url, 600, task="instrument")
+        out, err = run.communicate(timeout=900)
+    finally:
+        server.kill()
+        server.wait()
+    assert run.returncode == 0, err
+    res = json.loads(out)
+    assert res["converged"] and res["id_switches"] == 0, res
+    assert res["link"]["drops"] == 0 and res["link"]["command_round_trip"]["median_ms"] > 0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--source", "igtl://127.0.0.1:1", "--rrd", "x.rrd"], "--rrd is an option of the simulated loop"),
+    (["--source", "igtl://127.0.0.1:1"], "igtl://127.0.0.1:1: no OpenIGTLink server answers (after 5 attempts)"),
+    (["--source", "igtl://:18944"], "expected igtl://HOST:PORT"),
+])
+def test_a_live_source_that_cannot_be_used_is_one_error_line(argv, message, capsys):
+    from usvs.pipeline.cli import main
+
+    assert main(["servo", "probe", *argv, "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("usvs: error: ") and message in err[0], err

@@ -81,10 +81,11 @@ def serve(task: str, scenario: str | None, host: str, port: int, rate_hz: float 
     return stats
 
 
-def _stream(server, scanner, rate: float, frames: int | None, stats: dict) -> None:
-    """The server's loop: apply the newest command, render, broadcast, keep the rate."""
+def _stream(server, scanner, rate: float, frames: int | None, stats: dict, stop=None) -> None:
+    """The server's loop: apply the newest command, render, broadcast, keep the rate (until
+    ``frames`` are sent or the event ``stop`` is set)."""
     k, applied, next_t = 0, None, time.monotonic()
-    while frames is None or k < frames:
+    while (frames is None or k < frames) and not (stop is not None and stop.is_set()):
         if server.clients == 0:
             time.sleep(IDLE_S)
             next_t = time.monotonic()
@@ -160,6 +161,7 @@ def run_live_servo(args, task: str) -> int:
     from usvs.pipeline.cli.common import announce_kernel_compilation, progress
     from usvs.pipeline.io.igtl import IgtlSource
 
+    _refuse_simulator_options(args)
     source = IgtlSource(args.source, retries=CONNECT_RETRIES, backoff_s=CONNECT_BACKOFF_S)
     announce_kernel_compilation(("vision",))
     source.connect()
@@ -174,6 +176,18 @@ def run_live_servo(args, task: str) -> int:
     res = _live_summary(loop, sc, recs, wall, task)
     print_result(res, args.json, live_line)
     return 1 if loop.gave_up else 0
+
+
+#: options of the simulated loops that a live run does not take: (attribute, its default)
+SIMULATOR_OPTIONS = {"rrd": None, "plots": None, "spawn": False, "connect": None, "seed": None, "robot": "none"}
+
+
+def _refuse_simulator_options(args) -> None:
+    """A live run renders nothing and drives the robot of the link: ValueError naming an option
+    of the simulated loop that was given."""
+    for name, default in SIMULATOR_OPTIONS.items():
+        if getattr(args, name, default) != default:
+            raise ValueError(f"--{name} is an option of the simulated loop, not of a live --source {args.source}")
 
 
 def _drop_frame(rec):

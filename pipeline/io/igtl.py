@@ -319,8 +319,8 @@ class IgtlSource:
             except OSError as exc:
                 last = exc
                 continue
-            with self._cond:
-                self._sock, self._error = sock, None
+            with self._cond:  # a new connection: no image from it yet
+                self._sock, self._error, self._frame, self._arrivals = sock, None, None, 0
             threading.Thread(target=self._read, args=(sock,), daemon=True).start()
             return True
         self.last_connect_error = str(last)
@@ -543,6 +543,10 @@ class IgtlServer:
 
     def close(self) -> None:
         """Stop listening and close every client's connection."""
+        try:
+            self._listen.shutdown(socket.SHUT_RDWR)  # wakes the accepting thread (Linux), frees the port
+        except OSError:
+            pass
         self._listen.close()
         with self._lock:
             clients = list(self._clients)

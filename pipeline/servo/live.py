@@ -105,6 +105,7 @@ class _LiveLoop(ClosedLoop):
         self.held_steps, self.holds = 0, []
         self.gave_up = None
         self._last_seq = None  # the last command sent
+        self._no_image = False  # this step had no image (stalled, link lost)
 
     def _first_frame(self):
         """Wait for the first image (the tracker's seeds come with it); ConnectionError if none."""
@@ -160,7 +161,11 @@ class _LiveLoop(ClosedLoop):
 
     def step(self):
         """One iteration: the newest image measured, the servo's step, the command sent back."""
+        pending = self.servo._motion_px  # the image motion the last command should cause
+        self._no_image = False
         rec = super().step()
+        if self._no_image:  # held without an image: the last command's motion is still to be seen
+            self.servo._motion_px = pending
         if rec.stopped:
             self.held_steps += 1
             if not self.holds or self.holds[-1] != rec.stopped:
@@ -198,6 +203,7 @@ class _LiveLoop(ClosedLoop):
         return {"source": src.url, "images_received": len(self.latencies_s),
                 "iterations_per_s": len(records) / wall_s if wall_s > 0 else None,
                 "max_command_while_held": max(held, default=0.0),
+                "held_at_end": bool(records and records[-1].stopped),
                 "image_latency": latency_figures(self.latencies_s),
                 "processing": latency_figures(self.processing_s),
                 "command_round_trip": latency_figures(src.round_trips_s),
@@ -263,6 +269,7 @@ class LiveProbeLoop(_LiveLoop):
         """The newest image's measurement, or a hold (no image in time, the link lost)."""
         frame = self._await_frame()
         if frame is None:
+            self._no_image = True
             return Measurement(k, np.full((self.n, 2), np.nan), ("missing",) * self.n, self._verdict(None, False))
         return self._measured(frame)
 
@@ -325,6 +332,7 @@ class LiveInstrumentLoop(_LiveLoop):
         """The newest image's measurement, or a hold (no image in time, the link lost)."""
         frame = self._await_frame()
         if frame is None:
+            self._no_image = True
             return Measurement(k, np.full((2, 2), np.nan), (), self._verdict(None, False))
         return self._measured(frame)
 
