@@ -212,8 +212,10 @@ def _live_loop(args, task: str, source):
     return LiveInstrumentLoop(sc, source, args.features, ga, args.fulcrum, notify=notify), sc
 
 
-def _live_summary(loop, sc, recs: list, wall: float, task: str) -> dict:
-    """The task's usual summary of the run, with the link's figures (``link``)."""
+def _live_summary(loop, sc, records: list, wall: float, task: str) -> dict:
+    """The task's usual summary over the steps that had an image, with the link's figures
+    (``link``, over every step; ``steps`` counts them all)."""
+    recs = loop.measured(records) or records
     if task == "probe":
         from usvs.pipeline.servo.probe import summarize_probe_run
 
@@ -223,8 +225,8 @@ def _live_summary(loop, sc, recs: list, wall: float, task: str) -> dict:
         from usvs.pipeline.servo.instrument import summarize_instrument_run
 
         res = summarize_instrument_run(recs, loop.servo.sc, "images", None, wall)
-    res["source"] = loop.source.url
-    res["link"] = loop.link_summary(wall, recs)
+    res["source"], res["steps"] = loop.source.url, len(records)
+    res["link"] = loop.link_summary(wall, records)
     return res
 
 

@@ -106,6 +106,7 @@ class _LiveLoop(ClosedLoop):
         self.gave_up = None
         self._last_seq = None  # the last command sent
         self._no_image = False  # this step had no image (stalled, link lost)
+        self.imageless = set()  # the steps that had none (held still)
 
     def _first_frame(self):
         """Wait for the first image (the tracker's seeds come with it); ConnectionError if none."""
@@ -166,6 +167,7 @@ class _LiveLoop(ClosedLoop):
         rec = super().step()
         if self._no_image:  # held without an image: the last command's motion is still to be seen
             self.servo._motion_px = pending
+            self.imageless.add(rec.k)
         if rec.stopped:
             self.held_steps += 1
             if not self.holds or self.holds[-1] != rec.stopped:
@@ -195,6 +197,11 @@ class _LiveLoop(ClosedLoop):
             pass
         return kept, time.perf_counter() - t0
 
+    def measured(self, records: list) -> list:
+        """The records of the steps that had an image (the task's figures are over these; the
+        others held still without a measurement, counted in :meth:`link_summary`)."""
+        return [r for r in records if r.k not in self.imageless]
+
     def link_summary(self, wall_s: float, records: list) -> dict:
         """The link's figures: images, latencies, holds, reconnections (the summary's ``link``);
         ``max_command_while_held``: the largest command norm of a held step (0: it held still)."""
@@ -208,7 +215,7 @@ class _LiveLoop(ClosedLoop):
                 "processing": latency_figures(self.processing_s),
                 "command_round_trip": latency_figures(src.round_trips_s),
                 "command_to_image": latency_figures(src.command_to_image_s),
-                "held_steps": self.held_steps, "hold_reasons": self.holds[-5:], "drops": src.drops,
+                "held_steps": self.held_steps, "steps_without_image": len(self.imageless), "hold_reasons": self.holds[-5:], "drops": src.drops,
                 "reconnects": src.reconnects, "gave_up": self.gave_up}
 
 
