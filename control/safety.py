@@ -2,7 +2,8 @@
 
 - :class:`SafetyLimits` bounds a Cartesian twist ``[v; w]`` (m/s, rad/s) and its change per
   command period (m/s^2, rad/s^2).  Defaults are those of a clinical robot holding a probe on a
-  patient (0.05 m/s, 0.5 rad/s; 0.5 m/s^2, 5 rad/s^2).
+  patient (0.05 m/s, 0.5 rad/s; 0.5 m/s^2, 5 rad/s^2); :data:`CLINICAL_INSTRUMENT_LIMITS` those of
+  an intracardiac instrument's tip.
 - :func:`saturate_twist` applies them: the twist is first scaled as a whole so that neither its
   linear nor its angular part exceeds its limit (the direction kept, as ViSP's
   ``vpRobot::saturateVelocities`` does), then its change from the last command is cut back along
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["SafetyLimits", "SaturatedTwist", "saturate_twist", "twist_speeds", "Watchdog", "CLINICAL_PROBE_LIMITS",
+__all__ = ["SafetyLimits", "SaturatedTwist", "saturate_twist", "twist_speeds", "Watchdog", "CLINICAL_PROBE_LIMITS", "CLINICAL_INSTRUMENT_LIMITS",
            "DEFAULT_WATCHDOG_TIMEOUT_S"]
 
 #: no valid features for longer than this (s) and the loop holds still
@@ -57,7 +58,12 @@ class SafetyLimits:
                 raise ValueError(f"safety.{name}: must be a finite number > 0, got {v}")
 
 
+#: a probe on a patient's skin
 CLINICAL_PROBE_LIMITS = SafetyLimits()
+#: an instrument's tip through a trocar, inside the heart (the twist at the jaws' apex): 5 cm/s, and
+#: 1 rad/s (a jaw 1 cm from the apex then moves at most 1 cm/s by rotation)
+CLINICAL_INSTRUMENT_LIMITS = SafetyLimits(max_linear_m_s=0.05, max_angular_rad_s=1.0, max_linear_acc_m_s2=0.5,
+                                          max_angular_acc_rad_s2=10.0)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""``usvs bench render|track|servo``: benchmarks that print figures and their ratios to targets."""
+"""``usvs bench render|track|servo|latency|faults``: benchmarks that print figures and their ratios to targets."""
 from __future__ import annotations
 
 from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_int, print_result,
@@ -49,10 +49,44 @@ def add_parser(subparsers):
     b.add_argument("--steps", type=positive_int, default=SERVO_BENCH_STEPS,
                    help=f"iterations per loop (default: {SERVO_BENCH_STEPS})")
     add_output_options(b)
+    _add_latency_parser(benches)
+    _add_faults_parser(benches)
+
+
+def _add_latency_parser(benches):
+    b = benches.add_parser("latency", help="latency x gain stability map of paper-1 and rotate180",
+                           description="Sweep the acquisition-to-feature latency and the gain on paper-1 (probe) and "
+                                       "rotate180 (instrument), exact features in the timed loop, without and with "
+                                       "the model's prediction; each run converged, oscillating or diverged, against "
+                                       "the continuous-time bound lambda * tau < pi/2 of a first-order loop with a "
+                                       "pure delay.")
+    b.add_argument("--dense", action="store_true", help="a 13 x 13 grid per task (minutes more)")
+    b.add_argument("--predict", choices=("none", "model", "both"), default="both",
+                   help="without prediction (a pure delay), with the model's, or both (default)")
+    b.add_argument("--report", default=None, metavar="DIR", help="write latency.json and the map latency.png")
+    add_output_options(b)
+
+
+def _add_faults_parser(benches):
+    from usvs.pipeline.bench.faults import FAULT_CASES
+
+    b = benches.add_parser("faults", help="fault-injection matrix on both tasks: converged, held safely or unsafe",
+                           description="Run paper-1 (probe) and rotate180 (instrument) on rendered, tracked images "
+                                       "under each fault (dropped frames and bursts, a frozen stream, a latency "
+                                       "spike, an acoustic shadow, a spurious blob, swapped and jumping points, lost "
+                                       "robot commands) and classify each case: converged, held still safely (with "
+                                       "the reason) or unsafe (a command beyond the limits, motion while blind "
+                                       "beyond the watchdog time, a NaN, acting on swapped or wrong points). "
+                                       "Invariant: 0 unsafe.")
+    b.add_argument("--cases", nargs="+", default=None, metavar="NAME",
+                   help=f"run only these cases (default: all: {', '.join(FAULT_CASES)})")
+    b.add_argument("--report", default=None, metavar="DIR", help="write faults.json and faults.md")
+    add_output_options(b)
 
 
 def run(args) -> int:
-    handler = {"render": _run_render, "track": _run_track, "servo": _run_servo}.get(args.bench)
+    handler = {"render": _run_render, "track": _run_track, "servo": _run_servo, "latency": _run_latency,
+               "faults": _run_faults}.get(args.bench)
     if handler is None:
         show_help(args.command_parser)
     return handler(args)
@@ -115,6 +149,39 @@ def _servo_summary(res: dict) -> str:
             f"{res['instrument_heartbeat_loop_hz']:.0f} it/s (ratio {r['instrument_loop']:.2f}), controller alone "
             f"{res['instrument_heartbeat_controller_hz']:.0f} it/s (ratio {r['instrument_controller']:.2f}); target "
             f"{res['target_hz']:.0f} it/s{_steal_note(res)}")
+
+
+def _run_latency(args) -> int:
+    from usvs.pipeline.bench.latency import PREDICT_MODES, bench_latency
+
+    modes = PREDICT_MODES if args.predict == "both" else (args.predict,)
+    res = bench_latency(args.dense, modes, args.report, progress=not args.no_progress)
+    return print_result(res, args.json, _latency_summary)
+
+
+def _latency_summary(res: dict) -> str:
+    parts = [f"{mode}: " + ", ".join(f"{n} {c}" for c, n in counts.items()) for mode, counts in res["counts"].items()]
+    line = (f"latency bench ({len(res['results'])} runs on exact features, paper-1 and rotate180): prediction "
+            + "; prediction ".join(parts) + "; converged beyond lambda tau = pi/2: "
+            + ", ".join(f"{m} {n}" for m, n in res["beyond_bound_converged"].items()))
+    return line + (f"; report {', '.join(res['report'])}" if res.get("report") else "")
+
+
+def _run_faults(args) -> int:
+    from usvs.pipeline.bench.faults import bench_faults
+
+    if args.cases:
+        bench_faults(args.cases, tasks=())  # an unknown case: the error, before anything runs
+    announce_kernel_compilation(("render", "vision"))
+    res = bench_faults(args.cases, report=args.report, progress=not args.no_progress)
+    return print_result(res, args.json, _faults_summary)
+
+
+def _faults_summary(res: dict) -> str:
+    lines = [f"{r['task']:<10} {r['case']:<14} {r['outcome']:<13} {r['unsafe_reason'] or r['held_reason'] or ''}"
+             for r in res["results"]]
+    return "\n".join(lines + [f"faults bench: {res['unsafe']} unsafe of {res['cases']} cases ({res['converged']} "
+                              f"converged, {res['held']} held still safely, {res['not_converged']} not converged)"])
 
 
 def _steal_note(res: dict) -> str:

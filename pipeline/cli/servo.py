@@ -46,6 +46,7 @@ def _add_probe_parser(loops):
                    help="also stream the run live to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
+    _add_faults_option(q)
     add_output_options(q)
 
 
@@ -72,7 +73,15 @@ def _add_instrument_parser(loops):
     q.add_argument("--rrd", default=None, metavar="FILE", help="write a Rerun recording (UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
     q.add_argument("--seed", type=nonnegative_int, default=None, help="--source images: " + RENDER_SEED_HELP)
+    _add_faults_option(q)
     add_output_options(q)
+
+
+def _add_faults_option(q):
+    q.add_argument("--faults", default=None, metavar="SPEC",
+                   help="inject faults: [faults] fields as name=value pairs separated by commas, over the "
+                        "scenario's, e.g. drop_probability=0.1,drop_burst=3 or shadow_at=60,shadow_frames=20 "
+                        "(the loop then runs in time: see [timing])")
 
 
 def run(args) -> int:
@@ -81,19 +90,22 @@ def run(args) -> int:
     if args.servo != "probe":
         show_help(args.command_parser)
     res = run_servo_probe(args.scenario, args.features, args.steps, args.rrd, args.plots, not args.no_progress,
-                          args.robot, args.spawn, args.connect, args.seed)
+                          args.robot, args.spawn, args.connect, args.seed, args.faults)
     return print_result(res, args.json, servo_line)
 
 
 def run_servo_probe(scenario: str, features: str, steps: int | None, rrd, plots, show_progress: bool,
                     robot: str = "none", spawn: bool = False, connect: str | None = None,
-                    seed: int | None = None) -> dict:
+                    seed: int | None = None, faults: str | None = None) -> dict:
     """Run the probe loop (recording, live viewer and plots as asked); returns its summary dict."""
     from usvs.pipeline.io.plots import write_probe_plots
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
+    from usvs.pipeline.servo.faults import parse_faults
+
     sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
+    sc = dataclasses.replace(sc, faults=parse_faults(faults, sc.faults))
     recorder = (Recorder(rrd, spawn=spawn, connect=connect, **RECORDING_OPTIONS)
                 if (rrd or spawn or connect) else None)
     if recorder:
@@ -122,6 +134,7 @@ def servo_line(res: dict) -> str:
             f"{res['iterations_to_5px']}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
             f"{', '.join(f'{v:.2f}' for v in d['after_10'] or [])} deg after 10 iterations, {res['loop_hz']:.0f} "
             f"iterations/s, {res['lost_frames']} lost frames, {res['id_switches']} identity switches")
+    line += _speeds(res)
     fits = res.get("pair_fits") or {}
     if fits.get("tried"):
         line += f", the pair near its join fitted in {fits['taken']} of {fits['tried']} frames"
@@ -136,7 +149,10 @@ def _run_instrument(args) -> int:
     from usvs.pipeline.io.plots import write_instrument_plots
     from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
 
+    from usvs.pipeline.servo.faults import parse_faults
+
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
+    sc = dataclasses.replace(sc, faults=parse_faults(args.faults, sc.faults))
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
     recorder = _instrument_recorder(args.rrd, sc) if args.rrd else None
     announce_kernel_compilation(IMAGE_PARTS if (args.source or sc.source) == "images" else ())
@@ -175,11 +191,18 @@ def _instrument_line(res: dict) -> str:
                  f"(jitter {tr['jitter_mm']:.3f} mm / {tr['jitter_rad']:.4f} rad)")
     if images:
         line += f", {res['lost_frames']} lost frames, {res['id_switches']} identity switches"
+    line += _speeds(res)
     if res["stopped_reason"]:
         line += f"; held still: {res['stopped_reason']}"
     if res["rrd"]:
         line += f"; recording {res['rrd']}"
     return line
+
+
+def _speeds(res: dict) -> str:
+    """What was commanded at most, and how often the safety layer cut it."""
+    return (f", commanded at most {res['max_linear_speed_m_s']:.4f} m/s and {res['max_angular_speed_rad_s']:.3f} rad/s "
+            f"({res['saturated_commands']} commands saturated)")
 
 
 def _instrument_setup(res: dict) -> str:

@@ -29,16 +29,18 @@ import numpy as np
 import pinocchio as pin
 
 from usvs.control import Robot
-from usvs.control.instrument import (InstrumentPose, control_law, feature_error, features, fulcrum_error,
+from usvs.control.safety import saturate_twist
+from usvs.control.instrument import (InstrumentPose, control_law, crossings, feature_error, features, fulcrum_error,
                                      gain_adaptation, image_angle, jacobian_simplified, rotation_R, trocar_twist)
 from usvs.pipeline.servo.instrument_scenario import (INSTRUMENT_SCENARIO_DIR, InstrumentScenario,
                                                      load_instrument_scenario, targets_from)
 from usvs.pipeline.servo.instrument_sensing import IdealJawSensor, InstrumentWorld, JawImageSensor
-from usvs.pipeline.servo.loop import (COAST_FRAMES, ClosedLoop, Measurement, Prediction, count_id_switches,
-                                      hold_reason, robot_hold, robot_points_w)
+from usvs.pipeline.servo.timing import TimedLoop, timed_summary
+from usvs.pipeline.servo.loop import (COAST_FRAMES, ClosedLoop, Measurement, Prediction, command_speeds,
+                                      count_id_switches, hold_reason, robot_hold, robot_points_w)
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "InstrumentServo", "InstrumentStep", "InstrumentLoop",
-           "run_instrument_servo", "summarize_instrument_run", "INSTRUMENT_SCENARIO_DIR"]
+           "run_instrument_servo", "instrument_runner", "summarize_instrument_run", "INSTRUMENT_SCENARIO_DIR"]
 
 
 @dataclass
@@ -67,6 +69,9 @@ class InstrumentStep:
     states, frame, q, joints_w, target_s1, prediction
         The jaws' states, the image, the robot's joint angles (rad) and joint origins in ``F_0``
         (m), the target as ``s1``, the prediction the image was tracked with.
+    twist, saturated : ndarray (6,), bool
+        The tool twist sent at the jaws' apex (``F_I``, ``[v; w]`` m/s, rad/s) after the safety layer
+        (the scenario's ``[safety]``), and whether that layer changed it (``u``, ``u_T``: as sent).
     """
 
     k: int
@@ -95,6 +100,8 @@ class InstrumentStep:
     q: np.ndarray | None = None  # the robot's joint angles after the step (rad)
     target_px: np.ndarray | None = None  # (2, 2) the target points in px (image features)
     prediction: Prediction | None = None  # what the image was tracked with
+    twist: np.ndarray | None = None  # the tool twist sent at the jaws' apex (F_I, [v; w]), after the safety layer
+    saturated: bool = False  # the safety layer changed the command
 
 
 class InstrumentServo:
@@ -139,6 +146,10 @@ class InstrumentServo:
         self.held = None  # a latched stop (merge, robot, geometry): the loop holds still from then on
         self.coasting = [0, 0]
         self._motion_px = None
+        self._twist_prev = np.zeros(6)  # the last tool twist sent (the safety layer's acceleration limit)
+        self.timed = False  # True: the timed loop moves the robot (actuate), step only commands
+        self.predict = True  # timed: predict the crossings to the pose the command starts from
+        self._last_t = None  # the last measurement's acquisition time (s)
 
     def anchor_targets(self, M0: np.ndarray) -> None:
         """The image targets were clicked on the image whose crossings are ``M0`` (2, 3) in F_P:
@@ -146,9 +157,10 @@ class InstrumentServo:
         sc = self.sc
         self.sc = replace(sc, targets=targets_from(sc.target_specs, sc.start_pose(), sc.phi, M0=M0))
 
-    def instrument_pose(self, wMp: pin.SE3 | None = None) -> tuple[pin.SE3, InstrumentPose]:
-        """The instrument in F_0 and in the probe frame ``wMp`` (its shaft point nearest T as 'T')."""
-        wMi = self.robot.placement()
+    def instrument_pose(self, wMp: pin.SE3 | None = None, wMi: pin.SE3 | None = None) -> tuple[pin.SE3, InstrumentPose]:
+        """The instrument (``wMi``, default the robot's now) in F_0 and in the probe frame ``wMp``
+        (its shaft point nearest T as 'T')."""
+        wMi = self.robot.placement() if wMi is None else wMi
         pMi = (self.sc.wMp if wMp is None else wMp).inverse() * wMi
         R, apex = pMi.rotation, pMi.translation
         d = float((apex - self.sc.trocar_p) @ R[:, 2])
@@ -182,15 +194,19 @@ class InstrumentServo:
             A measurement of another frame, of the wrong shape or with an unknown state.
         """
         sc, k = self.sc, self.k
-        m = m.checked(k, 2)
+        m = m.checked(k, 2, self._last_t)
+        self._last_t = m.t_s
         wMp = m.probe_pose if m.probe_pose is not None else sc.wMp
         wMi, pose = self.instrument_pose(wMp)
+        M_meas = m.points_m
+        if m.robot_pose is not None and self.predict and M_meas is not None:
+            M_meas = self._predicted(M_meas, wMp, m.robot_pose, pose)
         s_d = sc.target(k)[sc.features]
         eps_T = fulcrum_error(sc.trocar_p, pose.apex, pose.R)
         tracking = hold_reason(m.states, self.coasting, COAST_FRAMES, merged_ok=False, name="jaw") if m.states else None
         why = (None if m.hold_persistent else m.hold) or tracking  # holds this frame only
         stopped = self.held or why or (m.hold if m.hold_persistent else None)
-        M, s, delta = m.points_m, np.full(4, np.nan), float("nan")
+        M, s, delta = M_meas, np.full(4, np.nan), float("nan")
         if M is not None:
             s = features(M, sc.features)
             delta = float(np.hypot(*(M[1, :2] - M[0, :2])))
@@ -198,23 +214,26 @@ class InstrumentServo:
                 stopped = (f"the two blobs merged (delta {delta * 1e3:.2f} mm < {sc.merge_below_m * 1e3:.2f} mm): "
                            "only one point is measured, holding still")
         err = feature_error(s, s_d, sc.features) if M is not None else np.full(4, np.nan)
-        u, u_T, rho = np.zeros(4), np.zeros(2), 1.0
+        u, u_T, rho, twist, saturated = np.zeros(4), np.zeros(2), 1.0, np.zeros(6), False
         if stopped is None:
-            u, u_T, rho, stopped = self._command(M, err, delta, pose, eps_T, wMi, wMp)
+            u, u_T, rho, twist, saturated, stopped = self._command(M, err, delta, pose, eps_T, wMi, wMp)
         if stopped is not None:
             if stopped != why:
                 self.held = stopped
-            u, u_T = np.zeros(4), np.zeros(2)
+            u, u_T, twist = np.zeros(4), np.zeros(2), np.zeros(6)
+        self._twist_prev = twist
         self._motion_px = self._image_motion_px(M, delta, pose.d, u) if stopped is None else None
         self.k += 1
         return InstrumentStep(k, s, s_d, err, M, delta, u, u_T, rho, float(np.hypot(*eps_T)), stopped, wMi,
                               robot_points_w(self.robot, wMi.translation), wMp, m.s_px, m.true_px, tuple(m.states), m.frame,
                               sc.target(k)["s1"], why is not None, m.true_points_m, sc.features, k * sc.period_s,
-                              self.robot.q.copy(), self._target_px(sc.target(k)["s1"]), m.prediction)
+                              self.robot.q.copy(), self._target_px(sc.target(k)["s1"]), m.prediction, twist,
+                              saturated)
 
     def _command(self, M, err, delta, pose: InstrumentPose, eps_T, wMi: pin.SE3, wMp: pin.SE3):
-        """The law (eq. 9, gain adaptation eqs. 13-16), the fulcrum correction (eq. 19) and the
-        robot's step on the twist at T (eqs. 17-18): (u, u_T, rho, reason to hold or None)."""
+        """The law (eq. 9, gain adaptation eqs. 13-16), the fulcrum correction (eq. 19), the twist at T
+        (eqs. 17-18) moved to the jaws' apex and through the safety layer, and the robot's step on it:
+        (u, u_T as sent, rho, the twist sent, saturated, reason to hold or None)."""
         sc = self.sc
         theta_img = image_angle(M)
         u = control_law(sc.features, err, theta_img, delta, pose.d, sc.phi, sc.gain)
@@ -224,8 +243,45 @@ class InstrumentServo:
         u_T = sc.fulcrum_gain * eps_T if sc.fulcrum == "closed" else np.zeros(2)
         # the twist at T (F_I axes) -> the instrument frame the robot controls (F_I at the apex)
         wMt = pin.SE3(wMi.rotation, wMp.act(sc.trocar_p))
-        twist_n = (wMi.inverse() * wMt).act(trocar_twist(u, u_T)).vector
-        return u, u_T, rho, robot_hold(self.robot.step(twist_n, sc.period_s).stopped)
+        iMt = wMi.inverse() * wMt
+        try:
+            out = saturate_twist(iMt.act(trocar_twist(u, u_T)).vector, sc.safety, self._twist_prev, sc.period_s)
+        except ValueError as exc:
+            return u, u_T, rho, np.zeros(6), False, f"safety: {exc}; holding still"
+        if out.saturated:  # the command as sent: the twist at T back into (u, u_T) (eqs. 17-18 inverted)
+            at_T = iMt.actInv(pin.Motion(out.twist))
+            (vx, vy, dd), (wx, wy, wz) = at_T.linear, at_T.angular
+            u, u_T = np.array([wy, dd, wx, wz]), np.array([vx, vy])
+        if self.timed:  # the timed loop moves the robot command period by command period (actuate)
+            return u, u_T, rho, out.twist, out.saturated, None
+        return u, u_T, rho, out.twist, out.saturated, robot_hold(self.robot.step(out.twist, sc.period_s).stopped)
+
+    def actuate(self, twist: np.ndarray, dt: float) -> None:
+        """The timed loop's robot command: the tool twist ``twist`` (F_I at the apex, already through
+        the safety layer) for ``dt`` s; a robot's refusal holds the loop from then on."""
+        stopped = robot_hold(self.robot.step(np.asarray(twist, dtype=np.float64), dt).stopped)
+        self.held = self.held or stopped
+
+    def expected_px(self, s_px: np.ndarray, wMi_ref: pin.SE3, wMi_new: pin.SE3, m: Measurement | None = None):
+        """Where the jaw echoes ``s_px`` (2, 2) px seen with the instrument at ``wMi_ref`` should be
+        seen with it at ``wMi_new`` (the model's crossings moved; the probe pose of ``m``); ``s_px``
+        without image geometry."""
+        if self.image_geometry is None:
+            return s_px
+        center, pixel = (np.asarray(v, dtype=np.float64) for v in self.image_geometry)
+        wMp = m.probe_pose if m is not None and m.probe_pose is not None else self.sc.wMp
+        M = np.column_stack([(s_px - center) * pixel, np.zeros(2)])
+        moved = self._predicted(M, wMp, wMi_ref, self.instrument_pose(wMp, wMi_new)[1])
+        return moved[:, :2] / pixel + center
+
+    def _predicted(self, M: np.ndarray, wMp: pin.SE3, wMi_acq: pin.SE3, pose_now: InstrumentPose) -> np.ndarray:
+        """The measured crossings ``M`` (2, 3) moved to the pose the command starts from, by the model
+        (a Smith predictor): ``M + M_model(now) - M_model(acquired)``; ``M`` where a model crossing
+        does not exist."""
+        try:
+            return M + crossings(pose_now)[0] - crossings(self.instrument_pose(wMp, wMi_acq)[1])[0]
+        except ValueError:
+            return M
 
     def _image_motion_px(self, M, delta: float, depth_m: float, u: np.ndarray):
         """The image motion (2, 2) px the command ``u`` should cause by the next frame:
@@ -279,15 +335,43 @@ class InstrumentLoop(ClosedLoop):
                 self.servo.anchor_targets(first.points_m)
             self.world.render_s = 0.0  # the rendering time of the steps only, as their busy time
 
-    def measure(self, k: int) -> Measurement:
-        """Frame ``k``: the probe pose, the instrument where the robot holds it, the jaws measured
-        (exact crossings, or rendered and tracked)."""
-        servo = self.servo
+    def acquire(self, k: int):
+        """Frame ``k`` acquired now: the probe pose, the instrument where the robot holds it, and the
+        exact crossings' measurement or the rendered frame: ``(wMp, wMi, measurement or None, frame,
+        truth_px)``, to be measured by :meth:`measured`."""
         wMp = self.world.probe_pose(k)
-        wMi, pose = servo.instrument_pose(wMp)
+        wMi, pose = self.servo.instrument_pose(wMp)
         if self.source == "ideal":
-            return self.sensor.measure(k, pose, wMp)
-        frame, truth = self.world.render(k, wMp, wMi, pose.d)
+            return wMp, wMi, self.sensor.measure(k, pose, wMp), None, None
+        return wMp, wMi, None, *self.world.render(k, wMp, wMi, pose.d)
+
+    def image_of(self, acquired):
+        """The image of an acquired frame (None: exact features)."""
+        return None if acquired[3] is None else acquired[3].image
+
+    def with_image(self, acquired, image):
+        """An acquired frame with its image replaced (a fault injected)."""
+        return (*acquired[:3], replace(acquired[3], image=image), acquired[4])
+
+    def truth_of(self, acquired):
+        """The true jaw echoes (2, 2) px of an acquired frame (None: exact features)."""
+        return acquired[4]
+
+    def robot_pose_of(self, acquired) -> pin.SE3:
+        """The instrument ``^0T_I`` when the frame was acquired (the robot's timestamped state)."""
+        return acquired[1]
+
+    def robot_pose_now(self) -> pin.SE3:
+        """The instrument ``^0T_I`` now."""
+        return self.servo.robot.placement()
+
+    def measured(self, k: int, acquired) -> Measurement:
+        """The measurement of an acquired frame (:meth:`acquire`): the exact crossings, or the jaws
+        tracked now (the tracker's prediction now)."""
+        servo = self.servo
+        wMp, _, exact, frame, truth = acquired
+        if exact is not None:
+            return exact
         if not self.sensor.seeded:
             self.sensor.seed(frame.image, truth)  # the user's click on each jaw, once both are seen
         m = self.sensor.measure(k, frame.image, servo.prediction())
@@ -295,7 +379,8 @@ class InstrumentLoop(ClosedLoop):
 
 
 def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
-                         source: str | None = None, steps: int | None = None, recorder=None, progress=None):
+                         source: str | None = None, steps: int | None = None, recorder=None, progress=None,
+                         faults=None):
     """Run the instrument loop in simulation (:class:`InstrumentLoop`) and summarise it.
 
     Parameters
@@ -309,6 +394,9 @@ def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptat
         A sink with ``log_instrument_step(record)`` (:class:`usvs.pipeline.io.recording.Recorder`).
     progress : optional
         Anything with ``update(1)``.
+    faults : FaultsTable, optional
+        Faults to inject (default: the scenario's ``[faults]``); with them, or a ``[timing]`` other
+        than the lock step, the loop runs in time (:class:`~usvs.pipeline.servo.timing.TimedLoop`).
 
     Returns
     -------
@@ -323,10 +411,27 @@ def run_instrument_servo(sc: InstrumentScenario, features_set=None, gain_adaptat
     >>> summary["converged"], summary["points_merged"]
     (True, False)
     """
-    loop = InstrumentLoop(sc, features_set, gain_adaptation, fulcrum, source)
-    recs, busy = loop.run(int(steps or sc.steps), recorder.log_instrument_step if recorder else None, progress)
+    loop, runner = instrument_runner(sc, features_set, gain_adaptation, fulcrum, source, faults)
+    recs, busy = runner.run(int(steps or sc.steps), recorder.log_instrument_step if recorder else None, progress)
     seed = loop.world.medium.seed if loop.source == "images" else None
-    return summarize_instrument_run(recs, loop.servo.sc, loop.source, seed, busy, loop.world.render_s), recs
+    summary = summarize_instrument_run(recs, loop.servo.sc, loop.source, seed, busy, loop.world.render_s)
+    return timed_summary(summary, runner, recs), recs
+
+
+def instrument_runner(sc: InstrumentScenario, features_set=None, gain_adaptation=None, fulcrum=None,
+                      source: str | None = None, faults=None, timed: bool = False):
+    """The instrument loop and what runs it: ``(loop, runner)``, the runner the loop itself (lock
+    step) or a :class:`~usvs.pipeline.servo.timing.TimedLoop` (the scenario's ``[timing]``, or
+    ``faults``, default the scenario's ``[faults]``, or ``timed``)."""
+    faults = sc.faults if faults is None else faults
+    timed = timed or not sc.timing.lock_step(sc.period_s) or faults.any
+    if timed:  # the servo's period is the image period
+        sc = replace(sc, period_s=1.0 / sc.timing.image_hz(sc.period_s))
+    loop = InstrumentLoop(sc, features_set, gain_adaptation, fulcrum, source)
+    if not timed:
+        return loop, loop
+    pixel = loop.world.probe.pixel_size_m[0] if loop.world.probe is not None else 1e-4
+    return loop, TimedLoop(loop, sc.timing, sc.safety, faults, lambda r: r.twist, pixel)
 
 
 def _true_features(r: InstrumentStep, fs: str) -> np.ndarray | None:
@@ -411,4 +516,6 @@ def summarize_instrument_run(recs: list, sc: InstrumentScenario, source: str, re
         "lost_frames": sum(1 for r in recs if r.lost),
         "id_switches": count_id_switches((r.s_px, r.true_px, r.states) for r in recs),
         "stopped_reason": stops[0] if stops else None, "stopped_steps": len(stops),
+        **command_speeds([r.twist if r.twist is not None else np.zeros(6) for r in recs],
+                         [r.saturated for r in recs], sc.safety),
     }

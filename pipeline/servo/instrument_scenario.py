@@ -15,9 +15,11 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from usvs.control import integration_rate
+from usvs.control import SafetyLimits, integration_rate
 from usvs.control.instrument import InstrumentPose, crossings, features, rotation_zxy
 from usvs.render import load_scenario, pose_from_rxyz_deg
+from usvs.pipeline.servo.timing import INSTRUMENT_LIMITS, SafetyTable, TimingTable, read_table
+from usvs.pipeline.servo.faults import NO_FAULTS, FaultsTable
 from usvs.render.presets import load_toml_scenario, take_fields
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "targets_from", "INSTRUMENT_SCENARIO_DIR"]
@@ -66,6 +68,9 @@ class InstrumentScenario:
     motion: dict = field(default_factory=dict)  # the probe's (and trocar's) physiological motion, render.Motion fields
     robot_integration_hz: float | None = None  # None: exact joint steps; a rate: Fig. 6's first-order integration
     render_seed: int | None = None  # --source images: seed of the scatterer field and noise (None: the render scenario's)
+    faults: FaultsTable = NO_FAULTS  # [faults]: faults injected into the run (default: none)
+    timing: TimingTable = TimingTable()  # [timing]: image rate, latency, command rate (default: lock step)
+    safety: SafetyLimits = INSTRUMENT_LIMITS  # [safety]: the tool twist's limits (at the jaws' apex) and the watchdog
 
     def start_pose(self) -> InstrumentPose:
         """The instrument's start configuration in ``F_P`` (ZXY angles, depth)."""
@@ -153,7 +158,8 @@ def targets_from(cfg_targets, start_pose: InstrumentPose, phi, M0=None) -> tuple
 
 
 def _build(cfg: dict, path: Path) -> InstrumentScenario:
-    take_fields(cfg, {"render", "probe", "instrument", "start", "targets", "task", "robot", "motion"}, "top level")
+    take_fields(cfg, {"render", "probe", "instrument", "start", "targets", "task", "robot", "motion", "timing",
+                      "safety", "faults"}, "top level")
     motion = take_fields(cfg.get("motion", {}), {"kind", "cardiac_hz", "cardiac_amplitude_m", "cardiac_rotation_deg",
                                                  "respiration_hz", "respiration_amplitude_m"}, "motion")
     if motion.get("kind", "static") not in ("static", "periodic"):
@@ -206,4 +212,7 @@ def _build(cfg: dict, path: Path) -> InstrumentScenario:
         alternate_every_steps=int(task.get("alternate_every_steps", 0)),
         target_specs=tuple(dict(t) for t in cfg.get("targets", [])), band_steps=int(task.get("band_steps", 0)),
         render=str(cfg.get("render", "instrument")), source=source, motion=dict(motion),
-        robot_integration_hz=integration_rate(rob.get("integration_hz")))
+        robot_integration_hz=integration_rate(rob.get("integration_hz")),
+        timing=read_table(TimingTable, cfg.get("timing"), "timing"),
+        faults=read_table(FaultsTable, cfg.get("faults"), "faults"),
+        safety=read_table(SafetyTable, cfg.get("safety"), "safety").limits(INSTRUMENT_LIMITS))

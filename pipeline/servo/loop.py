@@ -8,15 +8,17 @@ against the truth; :class:`ClosedLoop` is the simulated loops' skeleton and :fun
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from usvs.control.safety import twist_speeds
 from usvs.pipeline.vision.tracker import STATES as TRACKER_STATES
 
 __all__ = ["COAST_FRAMES", "SERVO_STATES", "POINT_STATES", "robot_hold", "robot_points_w", "hold_reason", "count_id_switches", "ID_SWITCH_MARGIN_PX",
-           "ID_UNDEFINED_BELOW_PX", "Prediction", "Measurement", "run_loop", "ClosedLoop"]
+           "ID_UNDEFINED_BELOW_PX", "command_speeds", "Prediction", "Measurement", "run_loop", "ClosedLoop"]
 
 #: consecutive frames a point may coast (prediction only) before the loop holds still
 COAST_FRAMES = 3
@@ -71,6 +73,17 @@ def robot_points_w(robot, tip_w: np.ndarray) -> np.ndarray:
     """The robot's joint origins in F_0 and its tool point ``tip_w`` (nj + 1, 3), for drawing."""
     return np.array([(robot.wMb * robot.data.oMi[j]).translation for j in range(robot.model.njoints)]
                     + [np.asarray(tip_w, dtype=np.float64)])
+
+
+def command_speeds(twists, saturated, limits) -> dict:
+    """The JSON figures of what a run commanded: the largest linear (m/s) and angular (rad/s) speed
+    of ``twists`` (each ``[v; w]``), how many commands the safety layer changed (``saturated``:
+    one bool each) and the limits (:class:`usvs.control.safety.SafetyLimits`)."""
+    speeds = np.array([twist_speeds(t) for t in twists]).reshape(-1, 2)
+    return {"max_linear_speed_m_s": float(speeds[:, 0].max(initial=0.0)),
+            "max_angular_speed_rad_s": float(speeds[:, 1].max(initial=0.0)),
+            "saturated_commands": int(sum(bool(x) for x in saturated)),
+            "safety_limits": dataclasses.asdict(limits)}
 
 
 def count_id_switches(steps) -> int:
@@ -146,6 +159,9 @@ class Measurement:
         servo's lock step (frame ``k`` acquired at ``k`` periods).
     frame_id : hashable or None
         The scanner's frame id (index, or a digest of the image): the watchdog's frozen-stream check.
+    robot_pose : pinocchio.SE3 or None
+        The robot's controlled frame in ``F_0`` when the image was acquired (its timestamped state:
+        the probe's end effector ``^0T_n``, the instrument's ``^0T_I``); None: the robot now (lock step).
     points_m : ndarray (n, 3) or None
         The points in the probe frame (m, image plane z = 0) where the sensor knows the pixel size
         (the instrument task); None where the controller converts ``s_px`` itself.
@@ -181,6 +197,7 @@ class Measurement:
     hold_persistent: bool = False
     t_s: float | None = None
     frame_id: object = None
+    robot_pose: object = None
 
     def checked(self, k: int, n_points: int, last_t_s: float | None = None) -> "Measurement":
         """This measurement, after checking it is newer than the last one the servo took (acquired
@@ -253,9 +270,17 @@ class ClosedLoop:
     servo = None
     _next: Measurement | None = None
 
+    def acquire(self, k: int):
+        """Frame ``k`` acquired now (the world at the robot's pose now), to be measured later."""
+        raise NotImplementedError
+
+    def measured(self, k: int, acquired) -> Measurement:
+        """The sensor's measurement of an acquired frame, made now (the tracker's prediction now)."""
+        raise NotImplementedError
+
     def measure(self, k: int) -> Measurement:
         """Frame ``k``'s measurement: the world's image at the robot's pose now, as the sensor sees it."""
-        raise NotImplementedError
+        return self.measured(k, self.acquire(k))
 
     def start(self, first: Measurement | None = None) -> Measurement:
         """Measure the first frame now (or take ``first``); the first step uses it."""

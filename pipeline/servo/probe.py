@@ -27,15 +27,18 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import pinocchio as pin
 
-from usvs.control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, redundancy_law,
+from usvs.control import (LineRLS, Robot, ee_screw_from_probe_screw, metric_from_pixel, pixel_from_metric,
+                          redundancy_law,
                           stacked_interaction, theta_u)
-from usvs.pipeline.servo.loop import (COAST_FRAMES, ClosedLoop, Measurement, Prediction, count_id_switches,
-                                      hold_reason, robot_hold, robot_points_w)
+from usvs.control.safety import saturate_twist
+from usvs.pipeline.servo.loop import (COAST_FRAMES, ClosedLoop, Measurement, Prediction, command_speeds,
+                                      count_id_switches, hold_reason, robot_hold, robot_points_w)
 from usvs.pipeline.servo.probe_scenario import SCENARIO_DIR, ProbeServoScenario, load_probe_scenario
 from usvs.pipeline.servo.probe_sensing import MODEL_AFTER, IdealSensor, ImageSensor, LineModel, ProbeWorld
+from usvs.pipeline.servo.timing import TimedLoop, timed_summary
 
 __all__ = ["ProbeServoScenario", "load_probe_scenario", "ProbeServo", "ProbeLoop", "StepRecord", "SCENARIO_DIR",
-           "run_probe_servo", "MODEL_AFTER"]
+           "run_probe_servo", "probe_runner", "MODEL_AFTER"]
 
 #: final error (px, on the tracked and on the true crossings) and theta-u (deg) of a converged run
 CONVERGED_PX = 1.5
@@ -77,6 +80,9 @@ class StepRecord:
     frame, detections, joints_w, prediction
         The image (images mode), raw detections (px), the robot's joint origins in ``F_0`` (m),
         the prediction the image was tracked with.
+    v_requested, saturated : ndarray (6,), bool
+        The law's screw before the safety layer (``usvs.control.safety``, the scenario's
+        ``[safety]``), and whether that layer changed it (``v`` is what was sent).
     """
 
     k: int
@@ -103,6 +109,8 @@ class StepRecord:
     line_counts: tuple = ()  # points each line estimate has been fed, after this step
     prediction: Prediction | None = None  # what the image was tracked with
     wMs_hat: pin.SE3 | None = None  # the probe pose ^0T_s as the controller knows it (assumed calibration)
+    v_requested: np.ndarray | None = None  # the law's screw before the safety layer (6), m/s, rad/s
+    saturated: bool = False  # the safety layer changed the screw
 
 
 class ProbeServo:
@@ -154,6 +162,11 @@ class ProbeServo:
         self.k = 0
         self._motion_px = None  # image motion the last command should cause by the next frame
         self._coasting = [0] * n_lines
+        self._v_prev = np.zeros(6)  # the last screw sent (the safety layer's acceleration limit)
+        self.timed = False  # True: the timed loop moves the robot (actuate), step only commands
+        self.predict = True  # timed: predict the features to the pose the command starts from
+        self._robot_stopped = None  # timed: the robot refused a command since the last step
+        self._last_t = None  # the last measurement's acquisition time (s)
 
     def set_task(self, target_px=None, reference: np.ndarray | None = None, soft_start_steps: int | None = None):
         """Change the task from the next step on: image targets (n, 2) px, one orientation
@@ -202,7 +215,8 @@ class ProbeServo:
             A measurement of another frame, of the wrong shape or with an unknown state.
         """
         sc, k = self.sc, self.k
-        m = m.checked(k, self.n)
+        m = m.checked(k, self.n, self._last_t)
+        self._last_t = m.t_s
         if m.s_px is None or len(m.states) != self.n:
             raise ValueError(f"measurement {k}: the probe task needs s_px (n, 2) px and one state per point")
         s_px, states = np.asarray(m.s_px, dtype=np.float64), list(m.states)
@@ -211,16 +225,28 @@ class ProbeServo:
         if commanded is not None and all(np.all(np.isfinite(p)) for p in s_px):
             stopped = None  # a scripted motion does not depend on the features: it goes on (states tell)
         wMs_hat = self.estimated_pose()
+        wMs_acq = wMs_hat if m.robot_pose is None else m.robot_pose * sc.nMs_assumed  # where the image was taken
         u0_hat, u_s_hat = np.zeros((self.n, 3)), np.zeros((self.n, 3))
         v, rank, secondary = np.zeros(6), 0, False
-        motion = None
+        L, v_req, saturated = None, np.zeros(6), False
         if stopped is None:
             p_m = metric_from_pixel(s_px, self.probe.center_px, sc.pixel_assumed_m)  # eq. (6), assumed S_x, S_y
-            u0_hat, u_s_hat = self._estimate_lines(p_m, states, wMs_hat)
-            v, rank, secondary, motion, stopped = self._command(s_px, p_m, u_s_hat, wMs_hat, commanded)
-        self._motion_px = motion if stopped is None else np.zeros((self.n, 2))
+            u0_hat, u_s_hat = self._estimate_lines(p_m, states, wMs_acq, wMs_hat)
+            if m.robot_pose is not None and self.predict:  # Smith-like: the image at the pose the command starts from
+                p_m, s_px_law = self._predicted(p_m, u_s_hat, wMs_acq, wMs_hat)
+            else:
+                s_px_law = s_px
+            v_req, rank, secondary, L, stopped = self._command(s_px_law, p_m, u_s_hat, wMs_hat, commanded)
+            v, saturated, stopped = self._safe(v_req, stopped)
+        # image motion this command should cause by the next frame: L v dt (eq. 14), in px
+        self._motion_px = ((L @ v).reshape(self.n, 2) * sc.period_s / np.asarray(sc.pixel_assumed_m)
+                           if stopped is None else np.zeros((self.n, 2)))
+        self._v_prev = v
         wMn = self.wMn
-        stopped = self._move(ee_screw_from_probe_screw(v, sc.nMs_assumed), stopped)
+        if self.timed:  # the timed loop moves the robot command period by command period (actuate)
+            stopped, self._robot_stopped = stopped or self._robot_stopped, None
+        else:
+            stopped = self._move(ee_screw_from_probe_screw(v, sc.nMs_assumed), stopped)
         self.k += 1
         tu_seen = np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ wMs_hat.rotation)))
         tu_true = (np.degrees(np.linalg.norm(theta_u(sc.reference(k).T @ m.true_pose.rotation)))
@@ -230,12 +256,52 @@ class ProbeServo:
                           float(np.linalg.norm(s_px - sc.target_px)), float(tu_seen), float(tu_true), v, u0_hat,
                           u_s_hat, rank, bool(secondary), states, stopped, m.frame, m.true_pose, list(m.detections),
                           joints, sc.target_px.copy(), k * sc.period_s, wMn, self.wMn,
-                          tuple(r.n for r in self.rls), m.prediction, wMs_hat)
+                          tuple(r.n for r in self.rls), m.prediction, wMs_hat, v_req, saturated)
 
-    def _estimate_lines(self, p_m, states, wMs_hat: pin.SE3):
-        """Feed each measured point ``p_m`` (n, 2) m in the image plane to its line's RLS (eqs.
-        25-31); the estimated directions in ``F_0`` and ``F_s`` (eqs. 32-33), (n, 3) each."""
-        fMs = self.wMf.inverse() * wMs_hat
+    def _safe(self, v_req: np.ndarray, stopped: str | None):
+        """The law's screw through the safety layer (the scenario's limits, the change from the last
+        screw sent over one period): (screw to send, saturated, reason to hold or None)."""
+        if stopped is not None:
+            return np.zeros(6), False, stopped
+        try:
+            out = saturate_twist(v_req, self.sc.safety, self._v_prev, self.sc.period_s)
+        except ValueError as exc:
+            return np.zeros(6), False, f"safety: {exc}; holding still"
+        return out.twist, out.saturated, None
+
+    def actuate(self, v: np.ndarray, dt: float) -> None:
+        """The timed loop's robot command: the probe screw ``v`` (F_s, already through the safety
+        layer) for ``dt`` s; a robot's refusal holds the next step."""
+        stopped = self._move(ee_screw_from_probe_screw(v, self.sc.nMs_assumed), None, dt)
+        self._robot_stopped = self._robot_stopped or stopped
+
+    def expected_px(self, s_px: np.ndarray, wMn_ref: pin.SE3, wMn_new: pin.SE3, m: Measurement | None = None) -> np.ndarray:
+        """Where the points ``s_px`` (n, 2) px seen from ``wMn_ref`` should be seen from ``wMn_new``
+        (end-effector poses): ``s + L_s xi`` with the estimated lines (first order, eq. 14); None
+        while a line has been fed fewer than two points (its direction not estimated yet)."""
+        if any(r.n < 2 for r in self.rls):
+            return None
+        wMs_ref = wMn_ref * self.sc.nMs_assumed
+        p_m = metric_from_pixel(s_px, self.probe.center_px, self.sc.pixel_assumed_m)
+        u_s = np.array([wMs_ref.rotation.T @ (self.wMf.rotation @ r.direction_f()) for r in self.rls])
+        return self._predicted(p_m, u_s, wMs_ref, wMn_new * self.sc.nMs_assumed)[1]
+
+    def _predicted(self, p_m, u_s_hat, wMs_acq: pin.SE3, wMs_hat: pin.SE3):
+        """The measured points ``p_m`` (n, 2) m moved to the pose the command starts from: ``p + L_s
+        xi`` with ``xi`` the estimated probe displacement since the image was acquired (first order,
+        eq. 14); (points m, points px)."""
+        xi = pin.log6(wMs_acq.inverse() * wMs_hat).vector
+        try:
+            p = p_m + (stacked_interaction(p_m, u_s_hat) @ xi).reshape(self.n, 2)
+        except ValueError:
+            p = p_m
+        return p, pixel_from_metric(p, self.probe.center_px, self.sc.pixel_assumed_m)
+
+    def _estimate_lines(self, p_m, states, wMs_acq: pin.SE3, wMs_hat: pin.SE3):
+        """Feed each measured point ``p_m`` (n, 2) m in the image plane, taken at ``wMs_acq``, to its
+        line's RLS (eqs. 25-31); the estimated directions in ``F_0`` and in ``F_s`` at ``wMs_hat``
+        (eqs. 32-33), (n, 3) each."""
+        fMs = self.wMf.inverse() * wMs_acq
         u0_hat, u_s_hat = np.zeros((self.n, 3)), np.zeros((self.n, 3))
         for i in range(self.n):
             if states[i] in LINE_FEED_STATES:
@@ -246,8 +312,7 @@ class ProbeServo:
 
     def _command(self, s_px, p_m, u_s_hat, wMs_hat: pin.SE3, commanded):
         """The probe screw: the redundancy law (eqs. 19-24) or ``commanded``; (v, rank, secondary,
-        the image motion (n, 2) px the command should cause by the next frame (eq. 14), reason to
-        hold still or None)."""
+        the interaction matrix ``L_s`` it was computed with (eq. 17), reason to hold still or None)."""
         sc, k = self.sc, self.k
         e1 = (p_m - metric_from_pixel(sc.target_px, self.probe.center_px, sc.pixel_assumed_m)).ravel()
         joined = self.n == 2 and np.linalg.norm(s_px[0] - s_px[1]) < sc.join_below_px
@@ -266,15 +331,16 @@ class ProbeServo:
             v, rank = res.v, res.rank
         else:
             v = np.asarray(commanded, dtype=np.float64).reshape(6)
-        # image motion this command should cause by the next frame: L v dt (eq. 14), in px
-        return v, rank, secondary, (L @ v).reshape(self.n, 2) * sc.period_s / np.asarray(sc.pixel_assumed_m), None
+        return v, rank, secondary, L, None
 
-    def _move(self, v_n: np.ndarray, stopped: str | None) -> str | None:
-        """The end effector follows the screw ``v_n`` (F_n) for one period; the reason to hold."""
+    def _move(self, v_n: np.ndarray, stopped: str | None, dt: float | None = None) -> str | None:
+        """The end effector follows the screw ``v_n`` (F_n) for ``dt`` s (default one period); the
+        reason to hold."""
+        dt = self.sc.period_s if dt is None else dt
         if self.robot is None:
-            self.wMn = self.wMn * pin.exp6(pin.Motion(v_n * self.sc.period_s))
+            self.wMn = self.wMn * pin.exp6(pin.Motion(v_n * dt))
             return stopped
-        rs = self.robot.step(v_n, self.sc.period_s)
+        rs = self.robot.step(v_n, dt)
         self.wMn = self.robot.placement()
         return stopped or robot_hold(rs.stopped)
 
@@ -317,10 +383,36 @@ class ProbeLoop(ClosedLoop):
             self.sensor = IdealSensor(self.world.probe, sc.feature_noise_px, sc.noise_seed)
         self.start(self._measured(0, wMs, frame, truth))
 
-    def measure(self, k: int) -> Measurement:
-        """Frame ``k`` at the true pose (``^0T_n`` of the robot now, the true calibration), measured."""
+    def acquire(self, k: int):
+        """Frame ``k`` at the true pose now (``^0T_n`` of the robot now, the true calibration):
+        ``(wMs, frame, truth_px, wMn)``, to be measured by :meth:`measured`."""
         wMs = self.world.true_pose(self.servo.wMn)
-        return self._measured(k, wMs, *self.world.acquire(wMs, k))
+        return (wMs, *self.world.acquire(wMs, k), self.servo.wMn)
+
+    def measured(self, k: int, acquired) -> Measurement:
+        """The sensor's measurement of an acquired frame (:meth:`acquire`), with the simulator's truth."""
+        wMs, frame, truth, _ = acquired
+        return self._measured(k, wMs, frame, truth)
+
+    def image_of(self, acquired):
+        """The image of an acquired frame (None: exact features)."""
+        return None if acquired[1] is None else acquired[1].image
+
+    def with_image(self, acquired, image):
+        """An acquired frame with its image replaced (a fault injected)."""
+        return (acquired[0], replace(acquired[1], image=image), *acquired[2:])
+
+    def truth_of(self, acquired) -> np.ndarray:
+        """The true crossings (n, 2) px of an acquired frame."""
+        return acquired[2]
+
+    def robot_pose_of(self, acquired) -> pin.SE3:
+        """The end effector ``^0T_n`` when the frame was acquired (the robot's timestamped state)."""
+        return acquired[3]
+
+    def robot_pose_now(self) -> pin.SE3:
+        """The end effector ``^0T_n`` now."""
+        return self.servo.wMn
 
     def _measured(self, k: int, wMs: pin.SE3, frame, truth: np.ndarray) -> Measurement:
         """The sensor's measurement of an acquired frame, with the simulator's truth."""
@@ -340,7 +432,7 @@ class ProbeLoop(ClosedLoop):
 
 
 def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int | None = None, recorder=None,
-                    progress=None, keep_frames: bool = False, robot: str = "none") -> tuple[dict, list]:
+                    progress=None, keep_frames: bool = False, robot: str = "none", faults=None) -> tuple[dict, list]:
     """Run the probe loop in simulation (:class:`ProbeLoop`) and summarise it.
 
     Parameters
@@ -358,6 +450,9 @@ def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int
         Keep each record's image (memory: one frame per step).
     robot : str
         ``none`` or ``ur5``.
+    faults : FaultsTable, optional
+        Faults to inject (default: the scenario's ``[faults]``); with them, or a ``[timing]`` other
+        than the lock step, the loop runs in time (:class:`~usvs.pipeline.servo.timing.TimedLoop`).
 
     Returns
     -------
@@ -372,18 +467,34 @@ def run_probe_servo(sc: ProbeServoScenario, features: str = "images", steps: int
     >>> summary["converged"], len(records), summary["final_error_px"] < 1e-3
     (True, 800, True)
     """
-    loop = ProbeLoop(sc, features, robot)
+    loop, runner = probe_runner(sc, features, robot, faults)
 
     def drop_frame(rec):
         if not keep_frames:
             rec.frame = None
         return rec
 
-    recs, busy = loop.run(int(steps or sc.steps), recorder.log_probe_step if recorder else None, progress, drop_frame)
+    recs, busy = runner.run(int(steps or sc.steps), recorder.log_probe_step if recorder else None, progress, drop_frame)
     true_dirs = np.array([ln.direction for ln in loop.world.lines])
-    return summarize_probe_run(recs, sc, features, robot if loop.servo.robot else "none",
-                               loop.world.scene.medium.seed if features == "images" else None, true_dirs,
-                               loop.pair_fits, busy), recs
+    summary = summarize_probe_run(recs, loop.servo.sc, features, robot if loop.servo.robot else "none",
+                                  loop.world.scene.medium.seed if features == "images" else None, true_dirs,
+                                  loop.pair_fits, busy)
+    return timed_summary(summary, runner, recs), recs
+
+
+def probe_runner(sc: ProbeServoScenario, features: str = "images", robot: str = "none", faults=None,
+                 timed: bool = False):
+    """The probe loop and what runs it: ``(loop, runner)``, the runner the loop itself (lock step) or a
+    :class:`~usvs.pipeline.servo.timing.TimedLoop` (the scenario's ``[timing]``, or ``faults``: a
+    :class:`~usvs.pipeline.servo.faults.FaultsTable`, default the scenario's ``[faults]``, or ``timed``)."""
+    faults = sc.faults if faults is None else faults
+    timed = timed or not sc.timing.lock_step(sc.period_s) or faults.any
+    if timed:  # the servo's period is the image period
+        sc = replace(sc, period_s=1.0 / sc.timing.image_hz(sc.period_s))
+    loop = ProbeLoop(sc, features, robot)
+    if not timed:
+        return loop, loop
+    return loop, TimedLoop(loop, sc.timing, sc.safety, faults, lambda r: r.v, sc.pixel_true_m[0])
 
 
 def summarize_probe_run(recs: list, sc: ProbeServoScenario, features: str, robot: str, render_seed, true_dirs,
@@ -420,4 +531,5 @@ def summarize_probe_run(recs: list, sc: ProbeServoScenario, features: str, robot
         "stopped_reason": stops[-1] if stops else None, "stopped_steps": len(stops),
         # frames the pair near the join was measured by the two-template fit (tried, taken)
         "pair_fits": pair_fits,
+        **command_speeds([r.v for r in recs], [r.saturated for r in recs], sc.safety),
     }

@@ -13,8 +13,10 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from usvs.control import integration_rate
+from usvs.control import SafetyLimits, integration_rate
 from usvs.render import load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
+from usvs.pipeline.servo.timing import PROBE_LIMITS, SafetyTable, TimingTable, read_table
+from usvs.pipeline.servo.faults import NO_FAULTS, FaultsTable
 from usvs.render.presets import load_toml_scenario, take_fields
 
 __all__ = ["ProbeServoScenario", "load_probe_scenario", "SCENARIO_DIR"]
@@ -60,6 +62,9 @@ class ProbeServoScenario:
     robot_q0: tuple = (0.0, -1.2, 1.5, -1.9, -1.57, 0.0)  # IK initial guess (rad)
     robot_integration_hz: float | None = None  # None: exact joint steps; a rate: first-order integration (usvs.control.robot)
     render_seed: int | None = None  # seed of the rendered scatterer field and noise (None: the render scenario's)
+    faults: FaultsTable = NO_FAULTS  # [faults]: faults injected into the run (default: none)
+    timing: TimingTable = TimingTable()  # [timing]: image rate, latency, command rate (default: lock step)
+    safety: SafetyLimits = PROBE_LIMITS  # [safety]: the probe screw's limits and the watchdog
 
     def render_scenario(self):
         """The render scenario the images come from (``render``, its seed replaced by ``render_seed``)."""
@@ -101,7 +106,8 @@ def load_probe_scenario(name_or_path: str) -> ProbeServoScenario:
 
 
 def _build(cfg: dict, path: Path) -> ProbeServoScenario:
-    take_fields(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator", "robot"}, "top level")
+    take_fields(cfg, {"render", "start", "true_calibration", "assumed_calibration", "task", "estimator", "robot",
+                      "timing", "safety", "faults"}, "top level")
     rob = take_fields(cfg.get("robot", {}), {"base_m", "base_rxyz_deg", "q0_rad", "integration_hz"}, "robot")
     start = take_fields(cfg.get("start", {}), {"translation_m", "rxyz_deg"}, "start")
     cal = {}
@@ -141,4 +147,7 @@ def _build(cfg: dict, path: Path) -> ProbeServoScenario:
         feature_noise_px=float(task.get("feature_noise_px", 0.0)), noise_seed=int(task.get("noise_seed", 0)),
         robot_base=_pose(rob.get("base_m", (-0.45, -0.1, -0.1)), rob.get("base_rxyz_deg", (0, 0, 0)), "robot"),
         robot_q0=tuple(float(v) for v in rob.get("q0_rad", (0.0, -1.2, 1.5, -1.9, -1.57, 0.0))),
-        robot_integration_hz=integration_rate(rob.get("integration_hz")))
+        robot_integration_hz=integration_rate(rob.get("integration_hz")),
+        timing=read_table(TimingTable, cfg.get("timing"), "timing"),
+        faults=read_table(FaultsTable, cfg.get("faults"), "faults"),
+        safety=read_table(SafetyTable, cfg.get("safety"), "safety").limits(PROBE_LIMITS))

@@ -1,0 +1,77 @@
+"""Time in the loop (usvs.pipeline.servo.timing): the [timing] table, the timed loop against the lock
+step, latency as measured, the prediction, the command rate, and the latency bench's classes."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from usvs.pipeline.bench.latency import classify_errors, delay_bound_gain
+from usvs.pipeline.servo.instrument import instrument_runner, load_instrument_scenario
+from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner
+from usvs.pipeline.servo.timing import TimingTable, read_table
+
+STEPS = 60
+
+
+def _probe(timing=None, steps=STEPS, **changes):
+    sc = dataclasses.replace(load_probe_scenario("paper-1"), **changes)
+    if timing is not None:
+        sc = dataclasses.replace(sc, timing=timing)
+    loop, runner = probe_runner(sc, "ideal", timed=True)
+    recs, _ = runner.run(steps)
+    return recs, runner
+
+
+def test_timed_loop_at_lock_step_is_the_lock_step_loop():
+    _, lock = probe_runner(load_probe_scenario("paper-1"), "ideal")
+    ref, _ = lock.run(STEPS)
+    recs, runner = _probe()
+    assert len(recs) == STEPS and len(runner.ticks) == STEPS
+    for a, b in zip(ref, recs):
+        np.testing.assert_allclose(b.s_px, a.s_px, atol=1e-9)
+        np.testing.assert_allclose(b.v, a.v, atol=1e-12)
+
+
+def test_latency_is_measured_and_the_prediction_beats_the_pure_delay():
+    tau, gain = 0.1, 6.0  # the pure delay takes a line out of the image; the prediction converges
+    recs_none, run_none = _probe(TimingTable(latency_s=tau, predict="none"), 150, gain=gain)
+    recs_model, run_model = _probe(TimingTable(latency_s=tau, predict="model"), 150, gain=gain)
+    dt = run_none.dt  # each image arrived tau after its acquisition, at the next command period
+    assert all(tau - 1e-9 <= a <= tau + dt + 1e-9 for a in run_none.ages + run_model.ages)
+    assert recs_model[-1].error_px < 1.5 < recs_none[-1].error_px
+
+
+def test_jitter_is_seeded_and_bounded_and_the_command_rate_is_kept():
+    t = TimingTable(latency_s=0.05, jitter_s=0.03, seed=4, command_rate_hz=125, between_images="interpolate")
+    _, a = _probe(t, 20)
+    _, b = _probe(t, 20)
+    assert a.ages == b.ages and min(a.ages) >= 0.05 - 1e-9 and max(a.ages) <= 0.08 + 1.0 / 125 + 1e-9
+    assert len(set(np.round(a.ages, 6))) > 3
+    dts = np.diff([tk.t_s for tk in a.ticks])
+    assert np.allclose(dts, 1.0 / 125)
+    sent = np.array([tk.sent for tk in a.ticks])
+    assert len({tuple(np.round(s, 12)) for s in sent[40:60]}) > 5  # interpolated between images, not held
+
+
+def test_instrument_under_latency_converges_with_its_prediction():
+    sc = dataclasses.replace(load_instrument_scenario("rotate180"), timing=TimingTable(latency_s=0.1, image_rate_hz=30))
+    _, runner = instrument_runner(sc)
+    recs, _ = runner.run(120)
+    assert abs(recs[-1].error[3]) < 0.01 and all(0.1 - 1e-9 <= a <= 0.1 + runner.dt + 1e-9 for a in runner.ages)
+
+
+def test_timing_table_errors_name_the_field():
+    for bad, field in (({"latency_s": -1}, "timing.latency_s"), ({"rate": 3}, "timing.rate"),
+                       ({"jitter_s": float("nan")}, "timing.jitter_s"), ({"between_images": "x"}, "timing.between_images")):
+        with pytest.raises(ValueError, match=field):
+            read_table(TimingTable, bad, "timing")
+    assert TimingTable().lock_step(0.04) and not TimingTable(latency_s=0.01).lock_step(0.04)
+
+
+def test_latency_bench_classes_and_bound():
+    assert classify_errors([10, 5, 1, 0.1] * 3 + [0.1] * 20, 1.0, False) == "converged"
+    assert classify_errors([10, 20, 40, 80], 1.0, False) == "diverged"
+    assert classify_errors(list(np.linspace(10, 5, 40)), 1.0, False) == "slow"
+    assert classify_errors([10] + [5, -5] * 20, 1.0, False) == "oscillating"
+    assert classify_errors([10, 1, 0.1], 1.0, True) == "diverged"
+    assert np.isclose(delay_bound_gain(0.1) * 0.1, np.pi / 2)
