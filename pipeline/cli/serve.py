@@ -179,7 +179,8 @@ def run_live_servo(args, task: str) -> int:
 
 
 #: options of the simulated loops that a live run does not take: (attribute, its default)
-SIMULATOR_OPTIONS = {"rrd": None, "plots": None, "spawn": False, "connect": None, "seed": None, "robot": "none"}
+SIMULATOR_OPTIONS = {"rrd": None, "plots": None, "spawn": False, "connect": None, "seed": None, "robot": "none",
+                     "faults": None}
 
 
 def _refuse_simulator_options(args) -> None:

@@ -25,7 +25,7 @@ import numpy as np
 import pinocchio as pin
 
 from usvs.control import metric_from_pixel
-from usvs.control.safety import DEFAULT_WATCHDOG_TIMEOUT_S, Watchdog
+from usvs.control.safety import Watchdog
 from usvs.pipeline.servo.instrument import InstrumentServo
 from usvs.pipeline.servo.instrument_sensing import InstrumentWorld, JawImageSensor
 from usvs.pipeline.servo.loop import ClosedLoop, Measurement
@@ -253,16 +253,17 @@ class LiveProbeLoop(_LiveLoop):
         PSF) and the number of strings.
     source : IgtlSource
         Connected; gives frames with ``ProbeToReference`` (``^0T_n``) and, with the first, the seeds.
-    watchdog_timeout_s : float
-        Longest time without valid features before the loop holds still (s).
+    watchdog_timeout_s : float, optional
+        Longest time without valid features before the loop holds still (s); default the
+        scenario's ``[safety] watchdog_timeout_s``.
     notify : callable, optional
         Called with each message about the link (lost, reconnected).
     """
 
     task = "probe"
 
-    def __init__(self, sc, source, watchdog_timeout_s: float = DEFAULT_WATCHDOG_TIMEOUT_S, notify=None):
-        self._init_link(source, watchdog_timeout_s, notify)
+    def __init__(self, sc, source, watchdog_timeout_s: float | None = None, notify=None):
+        self._init_link(source, watchdog_timeout_s or sc.safety.watchdog_timeout_s, notify)
         rs = sc.render_scenario()
         self.probe = replace(rs.probe, pixel_size_m=tuple(sc.pixel_assumed_m))
         self.n = len(rs.scene.reflectors)
@@ -317,8 +318,8 @@ class LiveInstrumentLoop(_LiveLoop):
     task = "instrument"
 
     def __init__(self, sc, source, features_set=None, gain_adaptation=None, fulcrum=None,
-                 watchdog_timeout_s: float = DEFAULT_WATCHDOG_TIMEOUT_S, notify=None):
-        self._init_link(source, watchdog_timeout_s, notify)
+                 watchdog_timeout_s: float | None = None, notify=None):
+        self._init_link(source, watchdog_timeout_s or sc.safety.watchdog_timeout_s, notify)
         self.probe = sc.render_scenario().probe
         self.servo = InstrumentServo(sc, features_set, gain_adaptation, fulcrum,
                                      image_geometry=(self.probe.center_px, self.probe.pixel_size_m))
