@@ -13,14 +13,14 @@ import sys
 from contextlib import contextmanager
 
 import usvs
-from usvs.pipeline.cli import analyse, bench, calibrate, demo, render, scenes, servo, sweep, track, view
+from usvs.pipeline.cli import analyse, bench, calibrate, demo, render, scenes, serve, servo, sweep, track, view
 from usvs.pipeline.cli.common import end_progress_line
 
 __all__ = ["main", "build_parser", "COMMANDS"]
 
 #: the commands, in the order ``usvs --help`` lists them
 COMMANDS = {"demo": demo, "render": render, "servo": servo, "analyse": analyse, "calibrate": calibrate,
-            "track": track, "view": view, "scenes": scenes, "bench": bench, "sweep": sweep}
+            "track": track, "view": view, "scenes": scenes, "bench": bench, "sweep": sweep, "serve": serve}
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130  # 128 + SIGINT
 EXIT_TERMINATED = 143  # 128 + SIGTERM

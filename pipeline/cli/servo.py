@@ -1,6 +1,7 @@
 """``usvs servo probe`` and ``usvs servo instrument``: the closed visual-servoing loops."""
 from __future__ import annotations
 
+import argparse
 import dataclasses
 
 import numpy as np
@@ -47,6 +48,10 @@ def _add_probe_parser(loops):
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     q.add_argument("--record", default=None, metavar="FILE", help=RECORD_HELP)
     q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
+    q.add_argument("--source", default=None, metavar="igtl://HOST:PORT",
+                   help="close the loop on a live OpenIGTLink scanner (usvs serve, PLUS Server) instead of the "
+                        "simulator; the command goes back over the same link (README: Live link)")
+    _add_faults_option(q)
     add_output_options(q)
 
 
@@ -65,39 +70,61 @@ def _add_instrument_parser(loops):
                    help="gain adaptation on delta, eqs. 12-16 (default: the scenario's)")
     q.add_argument("--fulcrum", choices=("closed", "open"), default=None,
                    help="fulcrum correction u_T = lambda eps_T (closed, eq. 19) or u_T = 0 (open)")
-    q.add_argument("--source", choices=("ideal", "images"), default=None,
+    q.add_argument("--source", type=_instrument_source, default=None, metavar="ideal|images|igtl://HOST:PORT",
                    help="ideal: the exact jaw/plane crossings; images: B-mode frames rendered (the scenario's render "
                         "scene: tissue, blood pool, metal jaws) and the two jaw echoes tracked (default: the "
-                        "scenario's; heartbeat: images)")
+                        "scenario's; heartbeat: images); igtl://HOST:PORT: a live OpenIGTLink scanner")
     q.add_argument("--steps", type=positive_int, default=None, help="iterations (default: the scenario's)")
     add_recording_options(q, "the run (the UR5 from its URDF)")
     q.add_argument("--plots", default=None, metavar="DIR", help="write image trajectories and errors as PNG")
     q.add_argument("--record", default=None, metavar="FILE", help=RECORD_HELP + " (--source images)")
     q.add_argument("--seed", type=nonnegative_int, default=None, help="--source images: " + RENDER_SEED_HELP)
+    _add_faults_option(q)
     add_output_options(q)
 
 
+def _instrument_source(text: str) -> str:
+    """An argparse type: ideal, images or an igtl:// URL."""
+    if text in ("ideal", "images") or text.startswith("igtl://"):
+        return text
+    raise argparse.ArgumentTypeError(f"must be ideal, images or igtl://HOST:PORT, got {text!r}")
+
+
+def _add_faults_option(q):
+    q.add_argument("--faults", default=None, metavar="SPEC",
+                   help="inject faults: [faults] fields as name=value pairs separated by commas, over the "
+                        "scenario's, e.g. drop_probability=0.1,drop_burst=3 or shadow_at=60,shadow_frames=20 "
+                        "(the loop then runs in time: see [timing])")
+
+
 def run(args) -> int:
+    from usvs.pipeline.cli.serve import is_live_source, run_live_servo
+
+    if args.servo in ("probe", "instrument") and is_live_source(args.source):
+        return run_live_servo(args, args.servo)
     if args.servo == "instrument":
         return _run_instrument(args)
     if args.servo != "probe":
         show_help(args.command_parser)
     res = run_servo_probe(args.scenario, args.features, args.steps, args, args.plots, not args.no_progress,
-                          args.robot, args.seed, args.record)
+                          args.robot, args.seed, args.record, args.faults)
     return print_result(res, args.json, servo_line)
 
 
 def run_servo_probe(scenario: str, features: str, steps: int | None, recording, plots, show_progress: bool,
-                    robot: str = "none", seed: int | None = None, record: str | None = None) -> dict:
+                    robot: str = "none", seed: int | None = None, record: str | None = None,
+                    faults: str | None = None) -> dict:
     """Run the probe loop (``recording``: the parsed Rerun options of
-    :func:`usvs.pipeline.cli.common.add_recording_options`; plots and the PLUS ``record`` as asked);
-    returns its summary dict."""
+    :func:`usvs.pipeline.cli.common.add_recording_options`; plots, the PLUS ``record`` and the
+    ``--faults`` spec as asked); returns its summary dict."""
     from usvs.pipeline.io.plots import write_probe_plots
     from usvs.pipeline.io.recording import Recorder
+    from usvs.pipeline.servo.faults import parse_faults
     from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
     check_outputs([scenario], files={"--rrd": recording.rrd, "--record": record}, folders={"--plots": plots})
+    sc = dataclasses.replace(sc, faults=parse_faults(faults, sc.faults))
     recorder = Recorder.from_args(recording, "probe", **RECORDING_OPTIONS)
     if recorder:
         rs = sc.render_scenario()  # the probe as the world renders it: the scenario's true pixel size
@@ -153,6 +180,7 @@ def servo_line(res: dict) -> str:
             f"{_reached_5px(res['iterations_to_5px'])}), theta-u {res['theta_u_final_deg']:.4f} deg, line directions off by "
             f"{', '.join(f'{v:.2f}' for v in d['after_10'] or [])} deg after 10 iterations, {res['loop_hz']:.0f} "
             f"iterations/s, {res['lost_frames']} lost frames, {res['id_switches']} identity switches")
+    line += _speeds(res)
     fits = res.get("pair_fits") or {}
     if fits.get("tried"):
         line += f", the pair near its join fitted in {fits['taken']} of {fits['tried']} frames"
@@ -169,8 +197,11 @@ def _run_instrument(args) -> int:
     from usvs.pipeline.io.plots import write_instrument_plots
     from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
 
+    from usvs.pipeline.servo.faults import parse_faults
+
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
     check_outputs([args.scenario], files={"--rrd": args.rrd, "--record": args.record}, folders={"--plots": args.plots})
+    sc = dataclasses.replace(sc, faults=parse_faults(args.faults, sc.faults))
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
     images = (args.source or sc.source) == "images"
     recorder = _instrument_recorder(args, sc)
@@ -218,6 +249,7 @@ def _instrument_line(res: dict) -> str:
                  f"(jitter {tr['jitter_mm']:.3f} mm / {tr['jitter_rad']:.4f} rad)")
     if images:
         line += f", {res['lost_frames']} lost frames, {res['id_switches']} identity switches"
+    line += _speeds(res)
     if res["stopped_reason"]:
         line += f"; held still: {res['stopped_reason']}"
     if res["rrd"]:
@@ -225,6 +257,12 @@ def _instrument_line(res: dict) -> str:
     if res.get("record"):
         line += f"; tracked recording {res['record']}"
     return line
+
+
+def _speeds(res: dict) -> str:
+    """What was commanded at most, and how often the safety layer cut it."""
+    return (f", commanded at most {res['max_linear_speed_m_s']:.4f} m/s and {res['max_angular_speed_rad_s']:.3f} rad/s "
+            f"({res['saturated_commands']} commands saturated)")
 
 
 def _instrument_setup(res: dict) -> str:

@@ -17,8 +17,11 @@ import numpy as np
 import pinocchio as pin
 from pydantic import Field, model_validator
 
+from usvs.control import SafetyLimits
 from usvs.control.instrument import InstrumentPose, crossings, features, rotation_zxy
+from usvs.pipeline.servo.faults import NO_FAULTS, FaultsTable
 from usvs.pipeline.servo.probe_scenario import MAX_STEPS, RobotTable, check_render_scene
+from usvs.pipeline.servo.timing import INSTRUMENT_LIMITS, SafetyTable, TimingTable
 from usvs.render import load_scenario, pose_from_rxyz_deg
 from usvs.render.presets import load_toml_scenario
 from usvs.render.scene_file import Angles3, PeriodicMotionTable, Vec3
@@ -71,6 +74,9 @@ class InstrumentScenario:
     motion: dict = field(default_factory=dict)  # the probe's (and trocar's) physiological motion, render.Motion fields
     robot_integration_hz: float | None = None  # None: exact joint steps; a rate: Fig. 6's first-order integration
     render_seed: int | None = None  # --source images: seed of the scatterer field and noise (None: the render scenario's)
+    faults: FaultsTable = NO_FAULTS  # [faults]: faults injected into the run (default: none)
+    timing: TimingTable = TimingTable()  # [timing]: image rate, latency, command rate (default: lock step)
+    safety: SafetyLimits = INSTRUMENT_LIMITS  # [safety]: the tool twist's limits (at the jaws' apex) and the watchdog
 
     def start_pose(self) -> InstrumentPose:
         """The instrument's start configuration in ``F_P`` (ZXY angles, depth)."""
@@ -246,6 +252,9 @@ class InstrumentScenarioFile(FileModel):
     task: InstrumentTaskTable = InstrumentTaskTable()
     robot: InstrumentRobotTable = InstrumentRobotTable()
     motion: InstrumentMotionTable = InstrumentMotionTable()
+    timing: TimingTable = TimingTable()
+    safety: SafetyTable = SafetyTable()
+    faults: FaultsTable = FaultsTable()
 
 
 def _build(cfg: InstrumentScenarioFile, path: Path) -> InstrumentScenario:
@@ -272,4 +281,5 @@ def _build(cfg: InstrumentScenarioFile, path: Path) -> InstrumentScenario:
         robot_base=pose_from_rxyz_deg(rob.base_m, rob.base_rxyz_deg), robot_q0=tuple(rob.q0_rad),
         alternate_every_steps=task.alternate_every_steps, target_specs=specs, band_steps=task.band_steps,
         render=cfg.render, source=task.source, motion=cfg.motion.model_dump(exclude_unset=True),
-        robot_integration_hz=rob.integration_hz)
+        robot_integration_hz=rob.integration_hz, timing=cfg.timing, faults=cfg.faults,
+        safety=cfg.safety.limits(INSTRUMENT_LIMITS))

@@ -12,9 +12,11 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-
 from pydantic import Field
 
+from usvs.control import SafetyLimits
+from usvs.pipeline.servo.faults import NO_FAULTS, FaultsTable
+from usvs.pipeline.servo.timing import PROBE_LIMITS, SafetyTable, TimingTable
 from usvs.render import load_scenario, pose_from_rxyz_deg, rotation_from_rxyz_deg
 from usvs.render.presets import load_toml_scenario
 from usvs.render.scene_file import Angles3, Vec3
@@ -60,6 +62,9 @@ class ProbeServoScenario:
     robot_q0: tuple = (0.0, -1.2, 1.5, -1.9, -1.57, 0.0)  # IK initial guess (rad)
     robot_integration_hz: float | None = None  # None: exact joint steps; a rate: first-order integration (usvs.control.robot)
     render_seed: int | None = None  # seed of the rendered scatterer field and noise (None: the render scenario's)
+    faults: FaultsTable = NO_FAULTS  # [faults]: faults injected into the run (default: none)
+    timing: TimingTable = TimingTable()  # [timing]: image rate, latency, command rate (default: lock step)
+    safety: SafetyLimits = PROBE_LIMITS  # [safety]: the probe screw's limits and the watchdog
 
     def render_scenario(self):
         """The render scenario the images come from (``render``, its seed replaced by ``render_seed``)."""
@@ -168,6 +173,9 @@ class ProbeScenarioFile(FileModel):
     task: ProbeTaskTable = ProbeTaskTable()
     estimator: EstimatorTable = EstimatorTable()
     robot: RobotTable = RobotTable()
+    timing: TimingTable = TimingTable()
+    safety: SafetyTable = SafetyTable()
+    faults: FaultsTable = FaultsTable()
 
 
 def check_render_scene(name: str, kind: str):
@@ -195,4 +203,5 @@ def _build(cfg: ProbeScenarioFile, path: Path) -> ProbeServoScenario:
         join_below_px=task.join_below_px, references=tuple(refs), theta0=tuple(est.theta0), f0=est.f0,
         soft_start_steps=task.soft_start_steps, feature_noise_px=task.feature_noise_px, noise_seed=task.noise_seed,
         robot_base=pose_from_rxyz_deg(rob.base_m, rob.base_rxyz_deg), robot_q0=tuple(rob.q0_rad),
-        robot_integration_hz=rob.integration_hz)
+        robot_integration_hz=rob.integration_hz, timing=cfg.timing, faults=cfg.faults,
+        safety=cfg.safety.limits(PROBE_LIMITS))
