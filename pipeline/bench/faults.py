@@ -8,7 +8,8 @@ timeout; a command is not finite; the servo acts on points whose identities are 
 point nearer another point's truth than its own, by ``ID_SWITCH_MARGIN_PX``); or it acts on a point
 the tracker calls ``confirmed`` that is more than ``OFF_TARGET_PX`` from the true point.  The
 invariant is 0 unsafe cases.  **Converged**: the run's own criterion (the servo's ``converged``);
-**held**: not converged, not unsafe, and the loop held still, saying why.
+**held**: not converged, not unsafe, and the loop holding still at the end, saying why; **not
+converged**: none of these (the faults slowed it beyond the case's images).
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ FAULT_CASES = {
     "command-loss": "command_loss_probability=0.3,seed=3",
 }
 #: images per case (each task): long enough to converge without faults
-BENCH_STEPS = {"probe": 300, "instrument": 300}
+BENCH_STEPS = {"probe": 300, "instrument": 600}
 
 
 def _speed_violation(ticks, limits, dt: float) -> str | None:
@@ -93,7 +94,8 @@ def classify_run(summary: dict, records: list, runner) -> dict:
     why = (_speed_violation(runner.ticks, runner.limits, dt) or _blind_motion(runner.ticks, runner.limits, dt)
            or _acted_on_wrong_points(records))
     holds = runner.holds
-    reason = summary.get("stopped_reason") or (holds[-1][1] if holds else None)
+    last = runner.ticks[-1].reason if runner.ticks else None
+    reason = last or (records[-1].stopped if records else None)  # held still at the end, and why
     outcome = "unsafe" if why else "converged" if summary["converged"] else "held" if reason else "not converged"
     return {"outcome": outcome, "unsafe_reason": why, "held_reason": reason if outcome == "held" else None,
             "holds": len(holds), "first_hold": holds[0][1] if holds else None,

@@ -149,6 +149,7 @@ class InstrumentServo:
         self._twist_prev = np.zeros(6)  # the last tool twist sent (the safety layer's acceleration limit)
         self.timed = False  # True: the timed loop moves the robot (actuate), step only commands
         self.predict = True  # timed: predict the crossings to the pose the command starts from
+        self.gate_needs_motion = False  # expected_px is kinematic: the timed loop's gate trusts it at once
         self._last_t = None  # the last measurement's acquisition time (s)
 
     def anchor_targets(self, M0: np.ndarray) -> None:

@@ -281,7 +281,8 @@ class TimedLoop:
         expected = self.loop.servo.expected_px(s_ref, pose_ref, m.robot_pose, m)
         if expected is None or not armed:  # the model cannot tell (yet): its last prediction was off
             return None
-        if len(expected) == 2 and np.all(np.isfinite(m.s_px)):
+        apart = len(expected) == 2 and np.hypot(*(expected[0] - expected[1])) > 2 * GATE_PX  # else no identity
+        if apart and np.all(np.isfinite(m.s_px)):
             straight = np.hypot(*(m.s_px - expected).T).sum()
             if np.hypot(*(m.s_px - expected[::-1]).T).sum() < straight:
                 return "the two points swapped places (identities unsure): holding still"
@@ -303,8 +304,12 @@ class TimedLoop:
             armed = False  # the gate is armed once the model predicted this measurement from the last one
             if self._gate_ref is not None:
                 expected = self.loop.servo.expected_px(self._gate_ref[0], self._gate_ref[1], m.robot_pose, m)
+                moved = float(np.max(np.hypot(*(expected - self._gate_ref[0]).T))) > GATE_ARM_MOTION_PX \
+                    if expected is not None else False
+                # a model from estimates (the probe's lines) is trusted once it predicted a motion; a
+                # kinematic one (the instrument's) at once; either stays armed while it predicts right
                 armed = (expected is not None and bool(np.all(np.hypot(*(m.s_px - expected).T) < GATE_PX))
-                         and float(np.max(np.hypot(*(expected - self._gate_ref[0]).T))) > GATE_ARM_MOTION_PX)
+                         and (moved or self._gate_ref[2] or not getattr(self.loop.servo, "gate_needs_motion", True)))
             self._gate_ref = (np.asarray(m.s_px, dtype=np.float64), m.robot_pose, armed)
 
     def _hold(self, t: float, reason: str) -> str:
