@@ -206,16 +206,20 @@ def test_heartbeat_on_rendered_and_tracked_images():
 
 
 def test_a_transient_tracking_loss_holds_still_only_while_it_lasts():
-    """heartbeat with render seed 2: a jaw's echo fades for a few frames of the heart motion; the
-    loop holds still while that jaw coasts and goes on once it is tracked again (a merge, a robot
-    limit or the geometry stop it for good), and ends in the band of the default realisation."""
+    """heartbeat on images with an acoustic shadow over jaw 1 for 15 frames (``[faults]``): the
+    tracker loses that jaw, the loop holds still while it is lost, only inside the shadow, goes on
+    once the jaw is tracked again and ends in the band of the default realisation."""
     import dataclasses
 
-    sc = dataclasses.replace(load_instrument_scenario("heartbeat"), render_seed=2)
-    res, _ = run_instrument_servo(sc, source="images")
-    # since issue 21's metal-tail fix the tracker no longer loses that jaw on this seed (0 lost
-    # frames): the loop holds still exactly while a point is lost, i.e. never here
-    assert res["stopped_steps"] == res["lost_frames"]
+    from usvs.pipeline.servo.faults import parse_faults
+
+    at, frames = 100, 15
+    sc = load_instrument_scenario("heartbeat")
+    sc = dataclasses.replace(sc, faults=parse_faults(f"shadow_at={at},shadow_frames={frames},shadow_point=1"))
+    res, recs = run_instrument_servo(sc, source="images")
+    held = [r.k for r in recs if r.stopped]
+    assert res["lost_frames"] > 0 and res["stopped_steps"] == res["lost_frames"] == len(held)
+    assert all(at <= k < at + frames for k in held), held
     assert res["converged"] and res["band"]["mm"] <= 2.5 and res["id_switches"] == 0
 
 
