@@ -20,8 +20,8 @@ from pydantic import Field, model_validator
 from usvs.control import SafetyLimits
 from usvs.control.instrument import InstrumentPose, crossings, features, rotation_zxy
 from usvs.pipeline.servo.faults import NO_FAULTS, FaultsTable
-from usvs.pipeline.servo.probe_scenario import MAX_STEPS, RobotTable, check_render_scene
-from usvs.pipeline.servo.timing import INSTRUMENT_LIMITS, SafetyTable, TimingTable
+from usvs.pipeline.servo.probe_scenario import MAX_STEPS, LoopTables, RobotTable, check_render_scene
+from usvs.pipeline.servo.timing import INSTRUMENT_LIMITS, TimingTable
 from usvs.render import load_scenario, pose_from_rxyz_deg
 from usvs.render.presets import load_toml_scenario
 from usvs.render.scene_file import Angles3, PeriodicMotionTable, Vec3
@@ -241,7 +241,7 @@ class InstrumentMotionTable(PeriodicMotionTable):
     kind: Literal["static", "periodic"] = "static"
 
 
-class InstrumentScenarioFile(FileModel):
+class InstrumentScenarioFile(LoopTables):
     """An instrument-servo scenario file (``pipeline/servo/scenarios/instrument/*.toml``)."""
 
     render: str = Field("instrument", description="the render scene of --source images (an instrument scene)")
@@ -252,9 +252,6 @@ class InstrumentScenarioFile(FileModel):
     task: InstrumentTaskTable = InstrumentTaskTable()
     robot: InstrumentRobotTable = InstrumentRobotTable()
     motion: InstrumentMotionTable = InstrumentMotionTable()
-    timing: TimingTable = TimingTable()
-    safety: SafetyTable = SafetyTable()
-    faults: FaultsTable = FaultsTable()
 
 
 def _build(cfg: InstrumentScenarioFile, path: Path) -> InstrumentScenario:

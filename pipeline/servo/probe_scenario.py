@@ -22,7 +22,7 @@ from usvs.render.presets import load_toml_scenario
 from usvs.render.scene_file import Angles3, Vec3
 from usvs.render.schema import FileModel, integer, number, vector
 
-__all__ = ["ProbeServoScenario", "load_probe_scenario", "SCENARIO_DIR", "ProbeScenarioFile", "RobotTable",
+__all__ = ["ProbeServoScenario", "load_probe_scenario", "SCENARIO_DIR", "ProbeScenarioFile", "RobotTable", "LoopTables",
            "MAX_STEPS", "check_render_scene"]
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
@@ -163,7 +163,16 @@ class EstimatorTable(FileModel):
     f0: float = number(gt=0.0, hi=1e15, default=1e8)
 
 
-class ProbeScenarioFile(FileModel):
+class LoopTables(FileModel):
+    """The tables both servo scenarios share: ``[timing]``, ``[safety]``, ``[faults]``
+    (:mod:`usvs.pipeline.servo.timing`, :mod:`usvs.pipeline.servo.faults`)."""
+
+    timing: TimingTable = TimingTable()
+    safety: SafetyTable = SafetyTable()
+    faults: FaultsTable = FaultsTable()
+
+
+class ProbeScenarioFile(LoopTables):
     """A probe-servo scenario file (``pipeline/servo/scenarios/*.toml``)."""
 
     render: str = Field("strings", description="the render scene (a strings scene: name or path)")
@@ -173,9 +182,6 @@ class ProbeScenarioFile(FileModel):
     task: ProbeTaskTable = ProbeTaskTable()
     estimator: EstimatorTable = EstimatorTable()
     robot: RobotTable = RobotTable()
-    timing: TimingTable = TimingTable()
-    safety: SafetyTable = SafetyTable()
-    faults: FaultsTable = FaultsTable()
 
 
 def check_render_scene(name: str, kind: str):

@@ -65,11 +65,13 @@ class SafetyTable(BaseModel):
 
     model_config = _STRICT
 
-    max_linear_m_s: float | None = Field(None, gt=0, le=10)
-    max_angular_rad_s: float | None = Field(None, gt=0, le=100)
-    max_linear_acc_m_s2: float | None = Field(None, ge=0, le=1000)
-    max_angular_acc_rad_s2: float | None = Field(None, ge=0, le=10000)
-    watchdog_timeout_s: float | None = Field(None, gt=0, le=60)
+    max_linear_m_s: float | None = Field(None, gt=0, le=10, description="linear speed limit (m/s)")
+    max_angular_rad_s: float | None = Field(None, gt=0, le=100, description="angular speed limit (rad/s)")
+    max_linear_acc_m_s2: float | None = Field(None, ge=0, le=1000, description="linear acceleration limit (m/s^2; 0: none)")
+    max_angular_acc_rad_s2: float | None = Field(None, ge=0, le=10000,
+                                                 description="angular acceleration limit (rad/s^2; 0: none)")
+    watchdog_timeout_s: float | None = Field(None, gt=0, le=60,
+                                             description="hold still after this long without valid features (s)")
 
     def limits(self, default: SafetyLimits) -> SafetyLimits:
         """The limits: this table's fields over ``default``'s (0 acceleration: no limit)."""
