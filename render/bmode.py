@@ -40,6 +40,18 @@ _DB_PER_NEPER = 20.0 / np.log(10.0)
 _ECHO_WINDOW_SIGMA = 3.2
 _REFLECTOR_MARGIN_M = 0.005  # reflectors are followed this far beyond the image area (their PSF tails)
 #: the stages of a frame that :meth:`Renderer.render` times (``Renderer.stage_seconds``)
+#: samples (grid or pixels) the per-row kernels go through per call (about 30 ms on 2 cores), so
+#: that a signal (Ctrl-C, SIGTERM) is raised between calls within a fraction of a second
+PART_SAMPLES = 1 << 22
+
+
+def _row_parts(rows: int, cols: int):
+    """Row ranges ``(r0, r1)`` of at most :data:`PART_SAMPLES` samples (one row at least) covering
+    ``0 .. rows - 1``, for the kernels that take a row range (``psf_filter``, ``form_bmode``)."""
+    step = max(1, PART_SAMPLES // max(cols, 1))
+    return [(r0, min(r0 + step, rows)) for r0 in range(0, rows, step)]
+
+
 STAGES = ("splat", "psf_filter", "ground_truth", "reflectors", "per_pixel")
 _NOISE_BANK_FACTOR = 4  # the noise bank holds 4 frames' worth of samples per channel
 #: speckle slab |z_s| < this many sigma_el: beyond it lies 0.5 % of the elevation energy (1 - erf 2)
@@ -425,8 +437,9 @@ class Renderer:
         splat_scatterers(*self._g, self._strip_rows, R, t, field, grid, tuple(SlabCells(boxes, axes, lo, hi, corners)))
         t1 = clock()
         rows = self.grid_shape[0]
-        psf_filter(self._g[0][:rows].view(np.float32), self._g[1][:rows], *self._psf_taps, self.energy_mean, normalise,
-                   self._f[0].view(np.float32), self._f[1])
+        for r0, r1 in _row_parts(rows, self.grid_shape[1]):
+            psf_filter(self._g[0][:rows].view(np.float32), self._g[1][:rows], *self._psf_taps, self.energy_mean,
+                       normalise, self._f[0].view(np.float32), self._f[1], r0, r1)
         self.stage_seconds["splat"] += t1 - t0
         self.stage_seconds["psf_filter"] += clock() - t1
 
@@ -441,7 +454,9 @@ class Renderer:
         img = np.empty((self.probe.height_px, self.probe.width_px), np.uint8)
         gains = tuple(PixelGains(self._shadow, echo_gain, noise_gain))
         out = tuple(BModeOutput(self._log_table, self._fov_u8, img, self._e2))
-        kernel(self._f[0].view(np.float32), maps, speckle_level, gains, (nz[0], nz[1]), self._refl, self._refl_box, out)
+        for r0, r1 in _row_parts(*img.shape):
+            kernel(self._f[0].view(np.float32), maps, speckle_level, gains, (nz[0], nz[1]), self._refl, self._refl_box,
+                   out, r0, r1)
         self._refl_box[:] = 0
         return img
 

@@ -430,8 +430,10 @@ def _axial(k, src, r0, out, offset):
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f_iq, f_en):
-    """In-plane PSF of the splatted beam grid, and the speckle normalisation.
+def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f_iq, f_en, row_lo, row_hi):
+    """In-plane PSF of the splatted beam grid, and the speckle normalisation, of the grid rows
+    ``row_lo .. row_hi - 1`` (each row is independent of the others: the caller goes through a
+    large grid in parts, so that it sees signals between them).
 
     ``g_iq, f_iq``: the complex echo as interleaved float32 (rows, 2 cols) (a complex64 grid
     viewed as float32); ``g_en, f_en``: the energy, float32 (rows, cols).  Kernels: tuples of
@@ -453,7 +455,8 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
     ha = len(k_ax) // 2
     sm = np.float32(np.sqrt(energy_mean))
     floor = np.float32(_ENERGY_FLOOR * energy_mean)
-    n_chunks = min(rows, _PSF_CHUNKS)
+    n_part = row_hi - row_lo
+    n_chunks = min(n_part, _PSF_CHUNKS)
     for ch in nb.prange(n_chunks):
         v_iq = np.zeros(2 * (cols + 2 * hl), np.float32)  # one row after the axial pass, zero-padded
         v_en = np.zeros(cols + 2 * hl, np.float32)
@@ -461,7 +464,7 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
         # rows near the grid's ends read a zero-padded copy of their axial neighbourhood
         pad_iq = np.zeros((2 * ha + 1, 2 * cols), np.float32)
         pad_en = np.zeros((2 * ha + 1, cols), np.float32)
-        for r in range((ch * rows) // n_chunks, ((ch + 1) * rows) // n_chunks):
+        for r in range(row_lo + (ch * n_part) // n_chunks, row_lo + ((ch + 1) * n_part) // n_chunks):
             if ha <= r < rows - ha:
                 src_iq, src_en, r0 = g_iq, g_en, r - ha
             else:
@@ -541,7 +544,7 @@ def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain,
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out):
+def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out, row_lo, row_hi):
     """Scan conversion, gains, noise, envelope and log compression in one pass over the output pixels.
 
     Per output pixel (r, c) (all maps (H, W), C-contiguous): the speckle ``f_iq`` (beam grid,
@@ -551,7 +554,8 @@ def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out):
     ``noise = (re, im)`` the electronic noise, ``refl`` the complex reflector echoes ((H, 2W)
     float32, I and Q interleaved; non-zero only inside ``refl_box`` = (r0, r1, c0, c1), reset to
     0 as read); ``out.e2 = |echo|^2`` and ``out.img`` its log compression (:class:`BModeOutput`),
-    0 outside the field of view.  :func:`form_bmode_linear` is the same for a linear array, whose
+    0 outside the field of view; of the output rows ``row_lo .. row_hi - 1`` (each row is
+    independent: the caller goes through a large frame in parts).  :func:`form_bmode_linear` is the same for a linear array, whose
     maps and gains are separable.  The tuples (plain or named) are unpacked before the parallel
     loop (see :func:`_pixel_echo`).
     """
@@ -559,11 +563,11 @@ def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out):
     speckle_gain, echo_gain, noise_gain = gains
     noise_re, noise_im = noise
     table, fov, out_img, out_e2 = out
-    h, w = out_img.shape
+    w = out_img.shape[1]
     bits = out_e2.view(np.uint32)
     level = np.float32(level)
     zero = np.float32(0.0)
-    for r in nb.prange(h):
+    for r in nb.prange(row_lo, row_hi):
         for c in range(w):
             x, y = _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain, echo_gain, noise_re,
                                noise_im, noise_gain, zero, zero)
@@ -596,7 +600,7 @@ def _linear_pixel_e2(l_iq, r, c, col0, frac_col, level_gain, speckle_gain, noise
 
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
-def form_bmode_linear(f_iq, maps, level, gains, noise, refl, refl_box, out):
+def form_bmode_linear(f_iq, maps, level, gains, noise, refl, refl_box, out, row_lo, row_hi):
     """:func:`form_bmode` for a linear array: the grid row and the gains depend on the pixel row
     only (``maps.row0, maps.frac_row, gains.echo, gains.noise``: (H,)), the grid column on the
     pixel column only (``maps.col0, maps.frac_col``: (W,)); each output row first interpolates its
@@ -606,12 +610,12 @@ def form_bmode_linear(f_iq, maps, level, gains, noise, refl, refl_box, out):
     speckle_gain, echo_gain, noise_gain = gains
     noise_re, noise_im = noise
     table, fov, out_img, out_e2 = out
-    h, w = out_img.shape
+    w = out_img.shape[1]
     n_iq = f_iq.shape[1]
     bits = out_e2.view(np.uint32)
     level = np.float32(level)
     zero = np.float32(0.0)
-    for r in nb.prange(h):
+    for r in nb.prange(row_lo, row_hi):
         i = row0[r]
         b = frac_row[r]
         eg = echo_gain[r]

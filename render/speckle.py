@@ -482,10 +482,11 @@ def _zero_strip(g, energy, r_begin, r_end, ov_row):
 
 
 @nb.njit(inline="always")
-def _new_batch():
-    """Buffers of one batch of cells (:class:`_Batch`); the cells int32: the generation runs 8
-    float lanes wide, not 4."""
-    return _Batch(np.empty((3, _BATCH + _LANES), np.int32), np.empty((7, _BATCH), np.float32),
+def _new_batch(cells):
+    """Buffers of one batch of cells (:class:`_Batch`) around ``cells`` (3, _BATCH + _LANES) int32
+    (kept by the caller between calls of :func:`splat_part`); int32: the generation runs 8 float
+    lanes wide, not 4."""
+    return _Batch(cells, np.empty((7, _BATCH), np.float32),
                   np.empty(_BATCH, np.uint32), np.empty(_BATCH, np.uint32), np.empty(_BATCH, np.float32),
                   np.empty(_BATCH, np.float32), np.empty(_BATCH, np.float32), np.empty(_BATCH, np.float32),
                   np.empty(_BATCH, np.float32))
@@ -512,7 +513,14 @@ def _add_overflow(g, energy, strip_rows):
                 energy[r, c] += energy[ov_row, c]
 
 
-@nb.njit(parallel=True, fastmath=True, cache=True)
+#: cells one strip visits per call of :func:`splat_part` (about 0.1 s on one core), so that
+#: :func:`splat_scatterers` returns to Python, and a pending signal is raised, several times a second
+SPLAT_CELLS_PER_CALL = 1 << 20
+#: :func:`splat_part`'s state of a strip: its next cell row ``ca``, the cells pending in its batch, its phase
+_NEXT_ROW, _PENDING, _PHASE = 0, 1, 2
+_NOT_STARTED, _RUNNING, _DONE = 0, 1, 2
+
+
 def splat_scatterers(g, energy, strip_rows, rot, trans, field, grid, slab):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
@@ -526,14 +534,77 @@ def splat_scatterers(g, energy, strip_rows, rot, trans, field, grid, slab):
     ``2 d (1-d) k0 k1`` splits evenly onto the two corners.  The speckle normalisation needs it.
 
     Strip ``s`` owns rows ``strip_rows[s] .. strip_rows[s+1]-1`` and is filled by one thread from
-    its own cells (``slab``, :class:`SlabCells`: its box ``boxes[s]``, its world corners
-    ``corners[s]``, lattice bounds ``lo[s], hi[s]``, see :func:`slab_cells`; whole columns of cells
-    at a time), in batches: a vectorised generation pass, then the scattered writes; a splat onto
-    the first row of the next strip goes to the strip's overflow row and is added after the
-    parallel loop, so the result does not depend on thread scheduling.  Frames:
-    ``p_s = rot @ p_0 + trans`` (``^sR_0``, ``^st_0``); ``grid``: :class:`BeamGrid`; the three
-    tuples may be plain (numba dispatches one 3x faster than a named tuple).
+    its own cells (``slab``, :class:`SlabCells`, see :func:`slab_cells`), in calls of
+    :func:`splat_part` of at most :data:`SPLAT_CELLS_PER_CALL` cells per strip, so that a signal
+    (Ctrl-C, SIGTERM) is raised within a fraction of a second; each strip resumes where it stopped,
+    its pending batch included, so the frame is the same bits as in one call.  A splat onto the
+    first row of the next strip goes to the strip's overflow row and is added at the end, so the
+    result does not depend on thread scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``,
+    ``^st_0``); ``grid``: :class:`BeamGrid`; the three tuples may be plain (numba dispatches one
+    3x faster than a named tuple).
     """
+    n_strips = strip_rows.shape[0] - 1
+    state = np.zeros((n_strips, 3), np.int64)
+    cells = np.empty((n_strips, 3, _BATCH + _LANES), np.int32)
+    while not (state[:, _PHASE] == _DONE).all():
+        splat_part(g, energy, strip_rows, rot, trans, field, grid, slab, state, cells, SPLAT_CELLS_PER_CALL)
+    _add_overflow(g, energy, strip_rows)
+    return g
+
+
+@nb.njit(inline="always")
+def _fill_rows(s, ca, n, budget, batch, rot, trans, field, grid, slab, strip, gf, gf_en):
+    """Generate and splat strip ``s``'s cells from cell row ``ca`` on (``n`` pending in ``batch``)
+    until the strip's last row or until ``budget`` cells were visited; returns the next ``ca`` and
+    the cells left pending (whole columns of cells at a time, in batches: a vectorised generation
+    pass, then the scattered writes)."""
+    cross_u = np.float32(grid.cross_uv[0])
+    cross_v = np.float32(grid.cross_uv[1])
+    cell_m = field.cell_m
+    axes, lo, hi = slab.axes, slab.lo, slab.hi
+    ka, aa, ab = axes[0], axes[1], axes[2]
+    row_k = batch.cells[ka]
+    row_a = batch.cells[aa]
+    row_b = batch.cells[ab]
+    coef = _column_coefficients(rot, trans, cell_m, slab.boxes[s], axes)
+    seg, ends = _hull_segments(slab.corners[s], aa, ab)
+    col_k0 = np.empty(max(hi[s, ab] - lo[s, ab] + 1, 1), np.int64)  # one row of columns
+    col_k1 = np.empty_like(col_k0)
+    visited = 0
+    while ca <= hi[s, aa] and visited < budget:
+        cb0, cb1 = _row_range(seg, ends, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
+        if cb1 >= cb0:
+            _column_ranges(coef, lo[s, ka], hi[s, ka], ca * cell_m, cb0, cb1 - cb0 + 1, cell_m, col_k0, col_k1)
+        for jb in range(cb1 - cb0 + 1):
+            cb = cb0 + jb
+            k0 = col_k0[jb]
+            k1 = col_k1[jb]
+            visited += max(k1 - k0 + 1, 0)
+            while k0 <= k1:  # the column's cells, _LANES at a time (whole vector stores; one
+                un = np.uint64(n)  # array per loop, else they do not vectorise)
+                for j in range(_LANES):
+                    row_k[un + np.uint64(j)] = k0 + j
+                for j in range(_LANES):
+                    row_a[un + np.uint64(j)] = ca
+                for j in range(_LANES):
+                    row_b[un + np.uint64(j)] = cb
+                m = min(k1 - k0 + 1, _LANES)
+                n += m
+                k0 += m
+                if n > _BATCH - _LANES:
+                    _generate(batch, n, rot, trans, field, grid, strip)
+                    _scatter(batch, n, cross_u, cross_v, gf, gf_en)
+                    n = 0
+        ca += 1
+    return ca, n
+
+
+@nb.njit(parallel=True, fastmath=True, cache=True)
+def splat_part(g, energy, strip_rows, rot, trans, field, grid, slab, state, cells, budget):
+    """One call of :func:`splat_scatterers`: each strip not done splats up to ``budget`` more
+    cells.  ``state`` (strips, 3) int64: per strip the next cell row, the cells pending in its batch
+    (``cells[s]``, (strips, 3, _BATCH + _LANES) int32) and its phase (0 not started: its rows are
+    zeroed first; 1 running; 2 done: its last batch splatted)."""
     field = ScattererField(*field)
     grid = BeamGrid(*grid)
     slab = SlabCells(*slab)
@@ -544,52 +615,21 @@ def splat_scatterers(g, energy, strip_rows, rot, trans, field, grid, slab):
     gf_en = energy.reshape(-1)
     cross_u = np.float32(grid.cross_uv[0])
     cross_v = np.float32(grid.cross_uv[1])
-    cell_m = field.cell_m
-    axes, lo, hi = slab.axes, slab.lo, slab.hi
     for s in nb.prange(n_strips):
-        r_begin = strip_rows[s]
-        r_end = strip_rows[s + 1]
-        ov_row = n_rows + s
-        strip = (r_begin, r_end, n_cols, ov_row)
-        _zero_strip(g, energy, r_begin, r_end, ov_row)
-        batch = _new_batch()
-        n = 0
-        ka = axes[0]
-        aa = axes[1]
-        ab = axes[2]
-        row_k = batch.cells[ka]
-        row_a = batch.cells[aa]
-        row_b = batch.cells[ab]
-        coef = _column_coefficients(rot, trans, cell_m, slab.boxes[s], axes)
-        seg, ends = _hull_segments(slab.corners[s], aa, ab)
-        col_k0 = np.empty(max(hi[s, ab] - lo[s, ab] + 1, 1), np.int64)  # one row of columns
-        col_k1 = np.empty_like(col_k0)
-        for ca in range(lo[s, aa], hi[s, aa] + 1):
-            cb0, cb1 = _row_range(seg, ends, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
-            if cb1 < cb0:
-                continue
-            _column_ranges(coef, lo[s, ka], hi[s, ka], ca * cell_m, cb0, cb1 - cb0 + 1, cell_m, col_k0, col_k1)
-            for jb in range(cb1 - cb0 + 1):
-                cb = cb0 + jb
-                k0 = col_k0[jb]
-                k1 = col_k1[jb]
-                while k0 <= k1:  # the column's cells, _LANES at a time (whole vector stores; one
-                    un = np.uint64(n)  # array per loop, else they do not vectorise)
-                    for j in range(_LANES):
-                        row_k[un + np.uint64(j)] = k0 + j
-                    for j in range(_LANES):
-                        row_a[un + np.uint64(j)] = ca
-                    for j in range(_LANES):
-                        row_b[un + np.uint64(j)] = cb
-                    m = min(k1 - k0 + 1, _LANES)
-                    n += m
-                    k0 += m
-                    if n > _BATCH - _LANES:
-                        _generate(batch, n, rot, trans, field, grid, strip)
-                        _scatter(batch, n, cross_u, cross_v, gf, gf_en)
-                        n = 0
-        if n > 0:
-            _generate(batch, n, rot, trans, field, grid, strip)
-            _scatter(batch, n, cross_u, cross_v, gf, gf_en)
-    _add_overflow(g, energy, strip_rows)
-    return g
+        if state[s, _PHASE] != _DONE:
+            strip = (strip_rows[s], strip_rows[s + 1], n_cols, n_rows + s)
+            if state[s, _PHASE] == _NOT_STARTED:
+                _zero_strip(g, energy, strip[0], strip[1], strip[3])
+                state[s, _NEXT_ROW] = slab.lo[s, slab.axes[1]]
+                state[s, _PHASE] = _RUNNING
+            batch = _new_batch(cells[s])
+            ca, n = _fill_rows(s, state[s, _NEXT_ROW], state[s, _PENDING], budget, batch, rot, trans, field, grid,
+                               slab, strip, gf, gf_en)
+            state[s, _NEXT_ROW] = ca
+            if ca > slab.hi[s, slab.axes[1]]:
+                if n > 0:
+                    _generate(batch, n, rot, trans, field, grid, strip)
+                    _scatter(batch, n, cross_u, cross_v, gf, gf_en)
+                n = 0
+                state[s, _PHASE] = _DONE
+            state[s, _PENDING] = n
