@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -40,13 +39,14 @@ def _large_scene(tmp_path: Path) -> Path:
 def test_sigint_during_a_large_frame_ends_the_render_within_a_second(tmp_path):
     scene = _large_scene(tmp_path)
     err_path = tmp_path / "stderr.txt"
+    first = tmp_path / "out" / "frame_000000.png"
     with open(err_path, "w") as err:
         proc = subprocess.Popen([sys.executable, "-m", "usvs.pipeline.cli", "render", "--scene", str(scene),
                                  "--frames", "200", "--max-frame-pixels", str(LARGE_FRAME_PIXELS),
                                  "--out", str(tmp_path / "out")], stdout=subprocess.DEVNULL, stderr=err)
     try:
         deadline = time.monotonic() + 60.0
-        while "1/200" not in err_path.read_text() and time.monotonic() < deadline and proc.poll() is None:
+        while not first.exists() and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.02)  # the first frame written: the render loop is running
         assert proc.poll() is None, err_path.read_text()
         time.sleep(0.2)  # inside the next frame's kernels
@@ -61,7 +61,7 @@ def test_sigint_during_a_large_frame_ends_the_render_within_a_second(tmp_path):
     assert rc == 130, lines[-3:]
     assert lines[-1] == INTERRUPTED_MESSAGE
     assert latency < LATENCY_S, f"{latency:.2f} s from SIGINT to exit"
-    assert sorted(os.listdir(tmp_path / "out"))[0] == "frame_000000.png"
+    assert first.stat().st_size > 0
 
 
 def test_kernels_in_small_parts_give_the_same_frame(monkeypatch):
