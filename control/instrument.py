@@ -360,39 +360,70 @@ def trocar_twist(u: np.ndarray, u_T: np.ndarray) -> pin.Motion:
     return pin.Motion(np.array([vx, vy, dd]), np.array([wx, wy, wz]))
 
 
+def _p1_cell(T, alpha_deg, beta_deg, depths_m, thetas, phi, feature_set, image_extent_m) -> dict:
+    """P1 at the (d, theta) samples of one (alpha, beta) cell of :func:`p1_grid`."""
+    cell = {"samples": 0, "imaged": 0, "holds": 0, "real": 0, "margin": np.inf, "fails": []}
+    for d in depths_m:
+        for th in thetas:
+            cell["samples"] += 1
+            pose = InstrumentPose(T, rotation_zxy(th, np.radians(alpha_deg), np.radians(beta_deg)), float(d), phi)
+            try:
+                if image_extent_m is not None and not _in_image(crossings(pose)[0], image_extent_m):
+                    continue
+                r = p1_property(pose, feature_set)
+            except (ValueError, np.linalg.LinAlgError):
+                continue
+            cell["imaged"] += 1
+            cell["holds"] += r["holds"]
+            cell["real"] += r["real"]
+            cell["margin"] = min(cell["margin"], float(np.min(r["eigenvalues"].real)))
+            if not r["holds"]:
+                cell["fails"].append([float(alpha_deg), float(beta_deg), float(d * 1e3)])
+    return cell
+
+
+def _in_image(M: np.ndarray, extent_m) -> bool:
+    """Whether both crossings ``M`` (2, 3) lie in the image ``(x_min, x_max, y_min, y_max)`` (m, F_P)."""
+    x0, x1, y0, y1 = extent_m
+    return bool(np.all((M[:, 0] >= x0) & (M[:, 0] <= x1) & (M[:, 1] >= y0) & (M[:, 1] <= y1)))
+
+
 def p1_grid(alphas_deg, betas_deg, depths_m, trocar_height_m: float, phi: float,
-            thetas=(0.0, 1.0)) -> dict:
-    """P1 over a grid (instrument through ``T = (0, 0, trocar_height_m)``): for s1 and s2, how many
-    configurations image both jaws, where P1 holds, fails (alpha, beta deg, d mm), and where the
-    eigenvalues are real; the (alpha, beta) map of the fraction of depths/orientations that hold."""
+            thetas=(0.0, 1.0), image_extent_m=None) -> dict:
+    """Property P1 (Vitrani et al. section III-B, appendix) over a grid, instrument through
+    ``T = (0, 0, trocar_height_m)``.
+
+    Each (alpha, beta) cell holds ``len(depths_m) * len(thetas)`` samples (d, theta); a sample is
+    imaged when both jaws cross the plane in front of the apex and, given ``image_extent_m``
+    ``(x_min, x_max, y_min, y_max)`` (m, ``F_P``), inside the image.
+
+    Returns
+    -------
+    dict
+        The grid (``alpha_deg``, ``beta_deg``, ``depth_mm``, ``trocar_height_mm``, ``phi_deg``,
+        ``image_extent_mm`` or None) and, for s1 and s2: ``configurations`` (imaged samples),
+        ``holds``, ``real`` (eigenvalues real), ``not_imaged``, ``fails`` ([alpha, beta deg, d mm]);
+        per cell, [alpha][beta], None where no sample is imaged: ``map`` the fraction of imaged
+        samples where P1 holds, ``margin_map`` the P1 margin, the smallest real part of an
+        eigenvalue of ``A`` over them (dimensionless: the slowest error mode of eq. 11 decays at
+        ``lambda * margin``; P1 holds where it is > 0, 1 for an exact Jacobian estimate); and
+        ``imaged_map`` the fraction of the cell's samples imaged (0 to 1, never None);
+        ``margin_min`` the smallest margin of the grid.
+    """
     T = np.array([0.0, 0.0, float(trocar_height_m)])
     out = {"alpha_deg": [float(a) for a in alphas_deg], "beta_deg": [float(b) for b in betas_deg],
            "depth_mm": [float(d * 1e3) for d in depths_m], "trocar_height_mm": float(trocar_height_m * 1e3),
-           "phi_deg": float(np.degrees(phi))}
+           "phi_deg": float(np.degrees(phi)),
+           "image_extent_mm": None if image_extent_m is None else [round(float(v) * 1e3, 6) for v in image_extent_m]}
     for fs in FEATURE_SETS:
-        holds = real = total = missing = 0
-        fails = []
-        frac = np.full((len(alphas_deg), len(betas_deg)), np.nan)
-        for ia, a in enumerate(alphas_deg):
-            for ib, b in enumerate(betas_deg):
-                ok_here, n_here = 0, 0
-                for d in depths_m:
-                    for th in thetas:
-                        pose = InstrumentPose(T, rotation_zxy(th, np.radians(a), np.radians(b)), float(d), phi)
-                        try:
-                            r = p1_property(pose, fs)
-                        except (ValueError, np.linalg.LinAlgError):
-                            missing += 1
-                            continue
-                        total += 1
-                        n_here += 1
-                        holds += r["holds"]
-                        ok_here += r["holds"]
-                        real += r["real"]
-                        if not r["holds"]:
-                            fails.append([float(a), float(b), float(d * 1e3)])
-                if n_here:
-                    frac[ia, ib] = ok_here / n_here
-        out[fs] = {"configurations": total, "holds": holds, "real": real, "not_imaged": missing, "fails": fails,
-                   "map": [[None if not np.isfinite(v) else float(v) for v in row] for row in frac]}
+        cells = [[_p1_cell(T, a, b, depths_m, thetas, phi, fs, image_extent_m) for b in betas_deg] for a in alphas_deg]
+        flat = [c for row in cells for c in row]
+        imaged = [c for c in flat if c["imaged"]]
+        out[fs] = {"configurations": sum(c["imaged"] for c in flat), "holds": sum(c["holds"] for c in flat),
+                   "real": sum(c["real"] for c in flat), "not_imaged": sum(c["samples"] - c["imaged"] for c in flat),
+                   "fails": [f for c in flat for f in c["fails"]],
+                   "map": [[c["holds"] / c["imaged"] if c["imaged"] else None for c in row] for row in cells],
+                   "margin_map": [[c["margin"] if c["imaged"] else None for c in row] for row in cells],
+                   "imaged_map": [[c["imaged"] / c["samples"] if c["samples"] else 0.0 for c in row] for row in cells],
+                   "margin_min": min((c["margin"] for c in imaged), default=None)}
     return out

@@ -24,7 +24,11 @@ def add_parser(subparsers):
     q.add_argument("--depth-mm", default="20,30,40", help="depths d (default 20,30,40)")
     q.add_argument("--trocar-height-mm", type=float, default=40.0, help="T above the image plane (default 40)")
     q.add_argument("--phi-deg", type=float, default=15.0, help="jaw half opening (default 15)")
-    q.add_argument("--plot", default=None, metavar="PNG", help="write the (alpha, beta) map of P1 as PNG")
+    q.add_argument("--image-mm", default=None, metavar="WIDTH,HEIGHT",
+                   help="the image the jaws must cross the plane in, centred on the probe frame's origin (mm; "
+                        "default: the instrument render scene's, 108,86.4; 'none': the whole plane)")
+    q.add_argument("--plot", default=None, metavar="PNG",
+                   help="write the (alpha, beta) map of P1's margin as PNG (white: not imaged)")
     add_output_options(q, progress=False)
 
 
@@ -40,7 +44,8 @@ def run(args) -> int:
     if np.prod([g.size for g in grids]) > MAX_CONFIGURATIONS:
         raise ValueError(f"--alpha-deg x --beta-deg x --depth-mm: {' x '.join(str(g.size) for g in grids)} "
                          f"configurations, more than {MAX_CONFIGURATIONS}")
-    res = p1_grid(grids[0], grids[1], grids[2] * 1e-3, args.trocar_height_mm * 1e-3, np.radians(args.phi_deg))
+    res = p1_grid(grids[0], grids[1], grids[2] * 1e-3, args.trocar_height_mm * 1e-3, np.radians(args.phi_deg),
+                  image_extent_m=_image_extent_m(args.image_mm))
     if args.plot:
         from usvs.pipeline.io.plots import write_p1_map
 
@@ -74,12 +79,39 @@ def _grid(text: str, name: str) -> np.ndarray:
         raise ValueError(f"{name}: expected LO:HI:STEP or a comma list of numbers, got {text!r}") from None
 
 
+#: the render scene whose probe image is ``--image-mm``'s default (the instrument scenarios' images)
+IMAGE_SCENE = "instrument"
+
+
+def _image_extent_m(text: str | None):
+    """``--image-mm``: ``(x_min, x_max, y_min, y_max)`` of the image in the probe frame (m), or None
+    for the whole plane; by default the :data:`IMAGE_SCENE` render scene's probe image."""
+    if text is None:
+        from usvs.render import load_scenario
+
+        p = load_scenario(IMAGE_SCENE).probe
+        (cx, cy), (sx, sy) = p.center_px, p.pixel_size_m
+        return -cx * sx, (p.width_px - cx) * sx, -cy * sy, (p.height_px - cy) * sy
+    if text.strip().lower() == "none":
+        return None
+    try:
+        w, h = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--image-mm: expected WIDTH,HEIGHT in mm or 'none', got {text!r}") from None
+    if not (w > 0 and h > 0 and np.isfinite(w + h)):
+        raise ValueError(f"--image-mm: width and height must be positive finite mm, got {text!r}")
+    return -w / 2e3, w / 2e3, -h / 2e3, h / 2e3
+
+
 def _summary(res: dict) -> str:
     lines = []
+    ext = res["image_extent_mm"]
+    where = "anywhere" if ext is None else f"in the {ext[1] - ext[0]:g} x {ext[3] - ext[2]:g} mm image"
     for fs in ("s1", "s2"):
         r = res[fs]
         lines.append(f"P1 with {fs}: holds at {r['holds']} of {r['configurations']} configurations where both jaws "
-                     f"cross the plane ({r['not_imaged']} more do not image both); fails at {len(r['fails'])}"
+                     f"cross the plane {where} ({r['not_imaged']} more do not image both); fails at {len(r['fails'])}"
                      + (f", e.g. alpha, beta = {r['fails'][0][:2]} deg" if r["fails"] else "")
-                     + f"; eigenvalues real at {r['real']}")
+                     + f"; eigenvalues real at {r['real']}"
+                     + ("" if r["margin_min"] is None else f"; margin (min Re eig A) >= {r['margin_min']:.3f}"))
     return "\n".join(lines)

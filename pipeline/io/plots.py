@@ -153,40 +153,63 @@ def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
 # -- P1 map ----------------------------------------------------------------------------------------
 
 def write_p1_map(path: str | Path, res) -> Path:
-    """The (alpha, beta) maps of P1 for s1 and s2: green where it holds at every imaged (d, theta),
-    red shades where it fails at some (the fraction that holds), grey where no configuration images
-    both jaws; the failing configurations marked."""
+    """The (alpha, beta) maps of P1 (:func:`usvs.control.instrument.p1_grid`) for s1 and s2: colour
+    the P1 margin (the smallest real part of an eigenvalue of ``A`` over the cell's imaged (d, theta);
+    P1 holds where it is > 0), white where no (d, theta) images both jaws, a dot where only some do,
+    the failing configurations marked x."""
     plt = _pyplot()
-    from matplotlib.colors import LinearSegmentedColormap
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cmap = LinearSegmentedColormap.from_list("p1", ["#b2182b", "#f4a582", "#1a9850"]).with_extremes(bad="#bdbdbd")
-    a, b = res["alpha_deg"], res["beta_deg"]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5), constrained_layout=True)
+    a, b = np.asarray(res["alpha_deg"]), np.asarray(res["beta_deg"])
+    margins = {fs: np.array([[np.nan if v is None else v for v in row] for row in res[fs]["margin_map"]], dtype=np.float64)
+               for fs in ("s1", "s2")}
+    finite = np.concatenate([m[np.isfinite(m)] for m in margins.values()])
+    vmin, vmax = (min(0.0, finite.min()), max(finite.max(), 1e-3)) if finite.size else (0.0, 1.0)
+    cmap = plt.get_cmap("viridis").with_extremes(bad="white")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), constrained_layout=True)
     for ax, fs in zip(axes, ("s1", "s2")):
-        r = res[fs]
-        m = np.array([[np.nan if v is None else v for v in row] for row in r["map"]], dtype=np.float64)
-        ax.imshow(np.ma.masked_invalid(m.T), origin="lower", aspect="auto", vmin=0, vmax=1, cmap=cmap,
-                  extent=[a[0], a[-1], b[0], b[-1]], interpolation="nearest")
+        r, m = res[fs], margins[fs]
+        mesh = ax.pcolormesh(_cell_edges(a), _cell_edges(b), np.ma.masked_invalid(m.T), cmap=cmap, vmin=vmin, vmax=vmax)
+        handles = []
+        if np.isnan(m).any():
+            handles.append(Patch(facecolor="white", edgecolor="0.4", label="not imaged (no (d, theta) images both jaws)"))
+        part = (np.array(r["imaged_map"]) > 0) & (np.array(r["imaged_map"]) < 1)
+        if part.any():
+            ia, ib = np.nonzero(part)
+            ax.plot(a[ia], b[ib], ".", color="0.15", ms=3)
+            handles.append(Line2D([], [], ls="", marker=".", color="0.15", label="only some (d, theta) imaged"))
         if r["fails"]:
             f = np.array(r["fails"])
-            ax.plot(f[:, 0], f[:, 1], "kx", ms=4, label="fails at some d")
-        verdict = "holds everywhere imaged" if r["holds"] == r["configurations"] else \
-            f"fails at {r['configurations'] - r['holds']}"
-        ax.set_title(f"{fs}: {r['holds']}/{r['configurations']} hold ({verdict})", fontsize=10)
+            ax.plot(f[:, 0], f[:, 1], "rx", ms=5)
+            handles.append(Line2D([], [], ls="", marker="x", color="r", label="P1 fails at some d"))
+        margin = "" if r["margin_min"] is None else f", margin >= {r['margin_min']:.2f}"
+        ax.set_title(f"{fs}: P1 holds at {r['holds']}/{r['configurations']} imaged{margin}", fontsize=10)
         ax.set_xlabel("alpha (deg)")
         ax.set_ylabel("beta (deg)")
-        patches = [Patch(color="#1a9850", label="holds at every imaged (d, theta)")]
-        if np.nanmin(m, initial=1.0) < 1.0:
-            patches.append(Patch(color="#b2182b", label="fails at some (shade: fraction holding)"))
-        if np.isnan(m).any():
-            patches.append(Patch(color="#bdbdbd", label="no (d, theta) images both jaws"))
-        ax.legend(handles=patches, fontsize=8, loc="lower right")
-    fig.suptitle(f"Property P1 (Vitrani et al. 2007): d {res['depth_mm'][0]:g}-{res['depth_mm'][-1]:g} mm, "
-                 f"T {res['trocar_height_mm']:g} mm above the plane, phi {res['phi_deg']:g} deg", fontsize=11)
+        if handles:
+            ax.legend(handles=handles, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=len(handles),
+                      frameon=False)
+    fig.colorbar(mesh, ax=axes, label="P1 margin min Re eig(A), dimensionless (1: exact, <= 0: fails)")
+    fig.suptitle(_p1_suptitle(res), fontsize=11)
     return _save(fig, path, plt)
+
+
+def _p1_suptitle(res) -> str:
+    ext = res.get("image_extent_mm")
+    image = "whole plane" if ext is None else f"image {ext[1] - ext[0]:g} x {ext[3] - ext[2]:g} mm"
+    return (f"Property P1 (Vitrani et al. 2007): d {res['depth_mm'][0]:g}-{res['depth_mm'][-1]:g} mm, "
+            f"T {res['trocar_height_mm']:g} mm above the plane, phi {res['phi_deg']:g} deg, {image}")
+
+
+def _cell_edges(centres: np.ndarray) -> np.ndarray:
+    """The cell boundaries of a grid of (increasing) cell centres, for ``pcolormesh``."""
+    if centres.size == 1:
+        return np.array([centres[0] - 0.5, centres[0] + 0.5])
+    mid = (centres[1:] + centres[:-1]) / 2
+    return np.concatenate([[2 * centres[0] - mid[0]], mid, [2 * centres[-1] - mid[-1]]])
 
 
 # -- probe -----------------------------------------------------------------------------------------
