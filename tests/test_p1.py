@@ -61,3 +61,25 @@ def test_cli_analyse_p1_json_keys_image_and_plot(tmp_path, capsys):
     assert main(args + ["--image-mm", "none"]) == 0 and json.loads(capsys.readouterr().out)["image_extent_mm"] is None
     assert main(args + ["--image-mm", "20"]) == 2
     assert "usvs: error: --image-mm" in capsys.readouterr().err
+
+
+def test_p1_map_shows_the_margin_and_white_where_not_imaged(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from usvs.pipeline.io.plots import write_p1_map
+
+    alphas, betas = np.arange(120, 241, 30), np.arange(-40, 41, 20)
+    pictures = {}
+    for name, extent in (("plane", None), ("small", (-0.01, 0.01, -0.01, 0.01))):
+        res = p1_grid(alphas, betas, DEPTHS, T_HEIGHT, PHI, thetas=THETAS, image_extent_m=extent)
+        rgb = plt.imread(str(write_p1_map(tmp_path / f"{name}.png", res)))[..., :3]
+        pictures[name] = rgb, res
+    rgb, res = pictures["plane"]
+    panel = rgb[:, : rgb.shape[1] * 2 // 5]  # the s1 panel, not the colour bar
+    saturated = panel[(panel.max(axis=2) - panel.min(axis=2)) > 0.3]  # the map's cells, not text or lines
+    cells = {tuple(c) for c in np.round(saturated * 20).astype(int)}
+    assert len(cells) > 6  # not one uniform colour (a uniform map gives 3 here): the margin varies
+    white = {name: int(np.all(pic >= 0.999, axis=2).sum()) for name, (pic, _) in pictures.items()}
+    not_imaged = sum(v is None for row in pictures["small"][1]["s1"]["margin_map"] for v in row)
+    # each not-imaged cell (~9000 px at this size) turns white, in both panels
+    assert not_imaged > 0 and white["small"] - white["plane"] > 2 * 5000 * not_imaged
