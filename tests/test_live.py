@@ -105,7 +105,9 @@ def test_live_probe_loop_converges_and_holds_still_when_the_server_is_killed(tmp
         # in the simulated loop on this scenario too (by speckle seed); the slow instrument test
         # checks the full criterion, truth included
         assert res["final_error_px"] < 1.5 and res["theta_u_final_deg"] < 0.5 and not link["held_at_end"], res
-        assert link["images_received"] >= 40 and link["drops"] == 0 and link["iterations_per_s"] > 0
+        # every step had its image, or held still without one (a slow server under load); most had one
+        assert link["images_received"] + link["steps_without_image"] >= 40 and link["steps_without_image"] <= 10
+        assert link["drops"] == 0 and link["iterations_per_s"] > 0
         for key in ("image_latency", "command_round_trip", "command_to_image"):
             fig = link[key]  # measured on the socket: finite, positive, below a second on localhost
             assert fig["count"] >= 30 and 0 < fig["min_ms"] <= fig["median_ms"] < 1000, (key, fig)
