@@ -33,7 +33,7 @@ def test_timed_loop_at_lock_step_is_the_lock_step_loop():
 
 
 def test_latency_is_measured_and_the_prediction_beats_the_pure_delay():
-    tau, gain = 0.1, 6.0  # the pure delay takes a line out of the image; the prediction converges
+    tau, gain = 0.4, 6.4  # lambda tau = 2.56 > pi / 2: the pure delay oscillates; the prediction converges
     recs_none, run_none = _probe(TimingTable(latency_s=tau, predict="none"), 150, gain=gain)
     recs_model, run_model = _probe(TimingTable(latency_s=tau, predict="model"), 150, gain=gain)
     dt = run_none.dt  # each image arrived tau after its acquisition, at the next command period
@@ -75,3 +75,18 @@ def test_latency_bench_classes_and_bound():
     assert classify_errors([10] + [5, -5] * 20, 1.0, False) == "oscillating"
     assert classify_errors([10, 1, 0.1], 1.0, True) == "diverged"
     assert np.isclose(delay_bound_gain(0.1) * 0.1, np.pi / 2)
+
+
+def test_probe_under_latency_waits_for_its_lines_then_converges():
+    """paper-1 at 0.2 s latency and the paper's gain: the first images (all from the start pose) leave
+    the RLS lines at their initial guess; the law is held until an image taken after the probe moved
+    arrives (without this a line leaves the image), then the loop converges with the prediction."""
+    from usvs.pipeline.servo.probe import WAITING_FOR_LINES
+
+    tau = 0.2
+    sc = load_probe_scenario("paper-1")
+    recs, runner = _probe(TimingTable(latency_s=tau, predict="model"), 300)
+    waiting = [r for r in recs if r.stopped == WAITING_FOR_LINES]
+    assert waiting and max(r.t_s for r in waiting) <= tau + 2 * sc.period_s + 1e-9  # held for one latency only
+    assert not any(r.stopped for r in recs if r.stopped != WAITING_FOR_LINES)
+    assert recs[-1].error_px < 1.5 and recs[-1].theta_u_deg < 0.5 and sc.gain == 0.8

@@ -47,6 +47,11 @@ CONVERGED_THETA_U_DEG = 0.5
 LINE_FEED_STATES = ("confirmed", "ideal")
 #: the summary's "iterations to" threshold (px)
 REACHED_PX = 5.0
+#: two acquisition poses are distinct (for the line estimates) when ``|log6(T_a^-1 T_b)|`` exceeds this (m, rad)
+DISTINCT_POSE = 1e-9
+#: why a timed step holds the visual law while the lines are known from one pose only (eqs. 25-33)
+WAITING_FOR_LINES = ("line directions known from one probe pose only: waiting for an image acquired "
+                     "after the probe moved")
 
 
 @dataclass
@@ -167,6 +172,8 @@ class ProbeServo:
         self.predict = True  # timed: predict the features to the pose the command starts from
         self._robot_stopped = None  # timed: the robot refused a command since the last step
         self._last_t = None  # the last measurement's acquisition time (s)
+        self._first_fed = [None] * n_lines  # the probe pose each line was first fed from (F_0)
+        self._two_poses = [False] * n_lines  # each line has been fed from two distinct acquisition poses
 
     def set_task(self, target_px=None, reference: np.ndarray | None = None, soft_start_steps: int | None = None):
         """Change the task from the next step on: image targets (n, 2) px, one orientation
@@ -232,6 +239,8 @@ class ProbeServo:
         if stopped is None:
             p_m = metric_from_pixel(s_px, self.probe.center_px, sc.pixel_assumed_m)  # eq. (6), assumed S_x, S_y
             u0_hat, u_s_hat = self._estimate_lines(p_m, states, wMs_acq, wMs_hat)
+            stopped = None if commanded is not None else self._lines_unobserved(m, wMs_acq, wMs_hat)
+        if stopped is None:
             if m.robot_pose is not None and self.predict:  # Smith-like: the image at the pose the command starts from
                 p_m, s_px_law = self._predicted(p_m, u_s_hat, wMs_acq, wMs_hat)
             else:
@@ -297,6 +306,16 @@ class ProbeServo:
             p = p_m
         return p, pixel_from_metric(p, self.probe.center_px, self.sc.pixel_assumed_m)
 
+    def _lines_unobserved(self, m: Measurement, wMs_acq: pin.SE3, wMs_hat: pin.SE3) -> str | None:
+        """Why the visual law is held in a timed run (a latency): a line has been fed from one
+        acquisition pose only, so its direction is still the RLS's initial guess, and the probe has
+        moved since this image was taken (acting on it would drive the probe with that guess for the
+        whole latency); None otherwise.  The lock step never holds: there each image is taken where
+        the last command left the probe (the papers' start: one command on the initial guess)."""
+        if m.robot_pose is None or all(self._two_poses):
+            return None
+        return WAITING_FOR_LINES if _distinct(wMs_acq, wMs_hat) else None
+
     def _estimate_lines(self, p_m, states, wMs_acq: pin.SE3, wMs_hat: pin.SE3):
         """Feed each measured point ``p_m`` (n, 2) m in the image plane, taken at ``wMs_acq``, to its
         line's RLS (eqs. 25-31); the estimated directions in ``F_0`` and in ``F_s`` at ``wMs_hat``
@@ -306,6 +325,9 @@ class ProbeServo:
         for i in range(self.n):
             if states[i] in LINE_FEED_STATES:
                 self.rls[i].update(fMs.act(np.array([p_m[i, 0], p_m[i, 1], 0.0])))
+                if self._first_fed[i] is None:
+                    self._first_fed[i] = wMs_acq
+                self._two_poses[i] = self._two_poses[i] or _distinct(self._first_fed[i], wMs_acq)
             u0_hat[i] = self.wMf.rotation @ self.rls[i].direction_f()
             u_s_hat[i] = wMs_hat.rotation.T @ u0_hat[i]  # eq. (33)
         return u0_hat, u_s_hat
@@ -343,6 +365,11 @@ class ProbeServo:
         rs = self.robot.step(v_n, dt)
         self.wMn = self.robot.placement()
         return stopped or robot_hold(rs.stopped)
+
+
+def _distinct(a: pin.SE3, b: pin.SE3) -> bool:
+    """Whether two poses differ (by more than :data:`DISTINCT_POSE`, m and rad together)."""
+    return float(np.linalg.norm(pin.log6(a.inverse() * b).vector)) > DISTINCT_POSE
 
 
 class ProbeLoop(ClosedLoop):
