@@ -7,7 +7,7 @@ import pytest
 
 from usvs.pipeline.bench.latency import classify_errors, delay_bound_gain
 from usvs.pipeline.servo.instrument import instrument_runner, load_instrument_scenario
-from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner
+from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner, run_probe_servo
 from usvs.pipeline.servo.timing import TimingTable, read_table
 
 STEPS = 60
@@ -90,3 +90,5 @@ def test_probe_under_latency_waits_for_its_lines_then_converges():
     assert waiting and max(r.t_s for r in waiting) <= tau + 2 * sc.period_s + 1e-9  # held for one latency only
     assert not any(r.stopped for r in recs if r.stopped != WAITING_FOR_LINES)
     assert recs[-1].error_px < 1.5 and recs[-1].theta_u_deg < 0.5 and sc.gain == 0.8
+    summary, _ = run_probe_servo(dataclasses.replace(sc, timing=TimingTable(latency_s=tau)), "ideal", steps=300)
+    assert summary["converged"] and summary["lost_frames"] == 0 and summary["stopped_steps"] == len(waiting)

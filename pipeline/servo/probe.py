@@ -553,7 +553,8 @@ def summarize_probe_run(recs: list, sc: ProbeServoScenario, features: str, robot
         "iterations_to_5px": next((r.k for r in recs if r.error_px < REACHED_PX), None),
         "theta_u_final_deg": last.theta_u_deg, "theta_u_true_final_deg": last.theta_u_true_deg,
         "line_direction_error_deg": {"after_2": dir_err(1), "after_10": dir_err(9)},
-        "loop_hz": len(recs) / busy_s if busy_s > 0 else None, "lost_frames": len(stops),
+        "loop_hz": len(recs) / busy_s if busy_s > 0 else None,
+        "lost_frames": sum(1 for r in stops if r != WAITING_FOR_LINES),  # a wait for the lines loses no frame
         "id_switches": count_id_switches((r.s_px, r.true_px, r.states) for r in recs),
         "stopped_reason": stops[-1] if stops else None, "stopped_steps": len(stops),
         # frames the pair near the join was measured by the two-template fit (tried, taken)
