@@ -96,7 +96,8 @@ def add_recording_options(p: argparse.ArgumentParser, what: str = "the run"):
     g.add_argument("--connect", nargs="?", const=DEFAULT_URL, default=None, metavar="URL", type=connect_url,
                    help=f"stream the run live to a running Rerun viewer (default URL: {DEFAULT_URL})")
     g.add_argument("--serve", action="store_true",
-                   help="serve the run live on 127.0.0.1 (gRPC port 9876, web viewer on port 9090); keeps serving "
+                   help="serve the run live: its data on 127.0.0.1 (gRPC port 9876), the web viewer's static files on port "
+                        "9090 (Rerun binds that one to every interface); keeps serving "
                         "after the run until Ctrl-C")
 
 
