@@ -236,8 +236,13 @@ def _interrupt_render(tmp_path, sig, capsys) -> tuple:
         sent.append(time.monotonic())
         os.kill(os.getpid(), getattr(signal, sig))
 
+    # Python's KeyboardInterrupt handler even when the runner was started with SIGINT ignored
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     threading.Thread(target=stop, daemon=True).start()
-    rc = main(["render", "--frames", "100000", "--out", str(out), "--rrd", str(rrd), "--no-progress"])
+    try:
+        rc = main(["render", "--frames", "100000", "--out", str(out), "--rrd", str(rrd), "--no-progress"])
+    finally:
+        signal.signal(signal.SIGINT, previous)
     return rc, capsys.readouterr().err, time.monotonic() - sent[0], out, rrd
 
 

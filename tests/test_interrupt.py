@@ -26,6 +26,13 @@ LARGE_FRAME_PIXELS = 2200 * 2000
 LATENCY_S = 1.5
 
 
+def _sigint_default():
+    """In the child before exec: SIGINT back to its default action, so that Python installs its
+    KeyboardInterrupt handler even when the test runner was started with SIGINT ignored (a
+    background job of a non-interactive shell, as some CI runners start it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _large_scene(tmp_path: Path) -> Path:
     text = (SCENE_DIR / "strings.toml").read_text()
     for old, new in LARGE_SCENE_EDITS.items():
@@ -43,7 +50,8 @@ def test_sigint_during_a_large_frame_ends_the_render_within_a_second(tmp_path):
     with open(err_path, "w") as err:
         proc = subprocess.Popen([sys.executable, "-m", "usvs.pipeline.cli", "render", "--scene", str(scene),
                                  "--frames", "200", "--max-frame-pixels", str(LARGE_FRAME_PIXELS),
-                                 "--out", str(tmp_path / "out")], stdout=subprocess.DEVNULL, stderr=err)
+                                 "--out", str(tmp_path / "out")], stdout=subprocess.DEVNULL, stderr=err,
+                                preexec_fn=_sigint_default)
     try:
         deadline = time.monotonic() + 60.0
         while not first.exists() and time.monotonic() < deadline and proc.poll() is None:
