@@ -115,12 +115,11 @@ def _render_summary(res: dict) -> str:
 
 def _run_track(args) -> int:
     from usvs.pipeline.bench.track import bench_track, select_conditions
+    from usvs.pipeline.cli.sweep import engine_client
     from usvs.pipeline.io.paths import check_outputs
 
     select_conditions(args.conditions)  # an unknown name: the error, before anything runs
     check_outputs(folders={"--report": args.report})
-    from usvs.pipeline.cli.sweep import engine_client
-
     announce_kernel_compilation(("render", "vision"))
     with engine_client(args) as client:
         res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress, client=client)
