@@ -30,6 +30,12 @@ __all__ = ["CalibrationSolution", "image_point_in_world", "solve_calibration", "
 POOR_CONDITION = 1e3
 #: median absolute deviation to standard deviation (Gaussian)
 MAD_SCALE = 1.4826
+#: least_squares' parameter scales (``x_scale``): translation of ``^nT_s`` (m), its rotation vector
+#: (rad), the pixel size (fraction of the initial one) and ``^0P*`` (m): the sizes of a plausible error
+_SCALE_T_M, _SCALE_R_RAD, _SCALE_PIXEL_FRACTION, _SCALE_P_M = 1e-3, 1e-2, 0.01, 1e-3
+#: least_squares' tolerances (``xtol, ftol, gtol``) and evaluation budget: the solve runs to
+#: machine precision (the residuals' noise, not the tolerance, sets the result)
+_SOLVE_TOL, _SOLVE_MAX_EVALUATIONS = 1e-15, 2000
 
 
 def image_point_in_world(wMn: pin.SE3, nMs: pin.SE3, pixel_size_m, px, center_px) -> np.ndarray:
@@ -123,10 +129,31 @@ class CalibrationSolution:
 
 def solve_calibration(wMn_list, px, center_px, nMs0: pin.SE3, pixel_size0_m, P0=None, loss: str = "soft_l1",
                       f_scale_m: float = 1e-3) -> CalibrationSolution:
-    """Estimate ``^nT_s``, ``S_x, S_y`` and ``^0P*`` from poses ``wMn_list`` (SE3, F_0) and the pixel
-    ``px[k]`` (x, y) of the fixed point at each, starting from ``nMs0``, ``pixel_size0_m``
-    (the assumed calibration).  ``loss``/``f_scale_m``: robust loss of least_squares (residual
-    scale in m)."""
+    """Estimate ``^nT_s``, ``S_x, S_y`` and ``^0P*`` by robust least squares on the model of the
+    module docstring (Krupa & Chaumette 2006, eq. 6 carried to the world by ``^0T_n ^nT_s``).
+
+    Parameters
+    ----------
+    wMn_list : sequence of pinocchio.SE3
+        End-effector poses ``^0T_n(k)`` (F_n in the world F_0, m).
+    px : array_like, (n, 2)
+        The fixed point's pixel ``(x_p, y_p)`` at each pose (px).
+    center_px : array_like, (2,)
+        Image centre ``(x_c, y_c)`` (px).
+    nMs0 : pinocchio.SE3
+        Initial ``^nT_s`` (the assumed calibration; its rotation is the linearisation point).
+    pixel_size0_m : array_like, (2,)
+        Initial ``(S_x, S_y)`` (m/px).
+    P0 : array_like, (3,), optional
+        Initial ``^0P*`` (m); default: the mean of the points mapped with the initial calibration.
+    loss, f_scale_m : str, float
+        ``least_squares``' robust loss and its residual scale (m).
+
+    Returns
+    -------
+    CalibrationSolution
+        The estimate, its standard deviations, residuals (m) and the plan's conditioning.
+    """
     px, center = _check(wMn_list, px, center_px)
     s0 = np.asarray(pixel_size0_m, dtype=np.float64)
     if s0.shape != (2,) or not np.all(s0 > 0):
@@ -135,9 +162,10 @@ def solve_calibration(wMn_list, px, center_px, nMs0: pin.SE3, pixel_size0_m, P0=
         P0 = np.mean([image_point_in_world(w, nMs0, s0, p, center)[0] for w, p in zip(wMn_list, px)], axis=0)
     R0 = nMs0.rotation.copy()
     theta0 = np.r_[nMs0.translation, np.zeros(3), s0, P0]
-    x_scale = np.r_[np.full(3, 1e-3), np.full(3, 1e-2), s0 * 0.01, np.full(3, 1e-3)]
+    x_scale = np.r_[np.full(3, _SCALE_T_M), np.full(3, _SCALE_R_RAD), s0 * _SCALE_PIXEL_FRACTION, np.full(3, _SCALE_P_M)]
     res = least_squares(_residuals, theta0, args=(R0, wMn_list, px, center), loss=loss, f_scale=f_scale_m,
-                        x_scale=x_scale, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+                        x_scale=x_scale, xtol=_SOLVE_TOL, ftol=_SOLVE_TOL, gtol=_SOLVE_TOL,
+                        max_nfev=_SOLVE_MAX_EVALUATIONS)
     theta = res.x
     nMs, s, P = _unpack(theta, R0)
     r = _residuals(theta, R0, wMn_list, px, center)

@@ -7,22 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from usvs.image_plane import metric_from_pixel, pixel_from_metric
+
 __all__ = ["point_interaction", "stacked_interaction", "metric_from_pixel", "pixel_from_metric"]
 
 #: |u_z| below this makes the interaction matrix undefined (line parallel to the plane)
 MIN_UZ = 1e-6
-
-
-def metric_from_pixel(xy_px, center_px, pixel_size_m) -> np.ndarray:
-    """Eq. (6): ``x = (x_p - x_c) S_x``, ``y = (y_p - y_c) S_y`` (m); accepts (..., 2) arrays."""
-    return (np.asarray(xy_px, dtype=np.float64) - np.asarray(center_px, dtype=np.float64)) * np.asarray(
-        pixel_size_m, dtype=np.float64)
-
-
-def pixel_from_metric(xy_m, center_px, pixel_size_m) -> np.ndarray:
-    """Inverse of eq. (6)."""
-    return np.asarray(xy_m, dtype=np.float64) / np.asarray(pixel_size_m, dtype=np.float64) + np.asarray(
-        center_px, dtype=np.float64)
 
 
 def point_interaction(p_xy, u_s) -> np.ndarray:

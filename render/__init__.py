@@ -10,12 +10,12 @@ from usvs.render.scene import (Instrument, Medium, PlaneReflector, Reflector, Re
                     string_phantom, tissue, water)
 from usvs.render.bmode import Frame, Renderer, TruthPoint
 from usvs.render.motion import Motion
-from usvs.render.presets import Scenario, builtin_scenarios, load_scenario
+from usvs.render.presets import Scenario, load_scenario
 
 __all__ = [
     "Crossing", "Line", "intersect_line_plane", "metric_from_pixel", "pixel_from_metric",
     "pose_from_rxyz_deg", "rotation_from_rxyz_deg", "rxyz_deg_from_rotation", "Probe", "Instrument",
     "Medium", "PlaneReflector", "Reflector", "Region", "Scene", "instrument_scene", "string_phantom",
-    "tissue", "water", "Frame", "Renderer", "TruthPoint", "Motion", "Scenario", "builtin_scenarios",
+    "tissue", "water", "Frame", "Renderer", "TruthPoint", "Motion", "Scenario",
     "load_scenario", "rotation_from_zxy_deg",
 ]

@@ -9,7 +9,7 @@ One frame (``Renderer.render``):
    developed at any scatterer density);
 3. the echo is resampled to the output pixels (bilinear; scan conversion for a convex probe);
    strings, jaws and the tank floor are added there through the same Gaussian PSF, evaluated at
-   each pixel (``usvs.render.imaging.add_point_echoes``), with comet tails and acoustic shadows;
+   each pixel (``usvs.render.echoes.add_point_echoes``), with comet tails and acoustic shadows;
 4. attenuation, electronic noise and time-gain compensation per pixel, envelope ``|echo|``, log
    compression over ``dynamic_range_db`` by table, 8-bit output.
 The ground truth (true sub-pixel crossing of every line with the plane, Krupa & Chaumette 2006
@@ -27,19 +27,19 @@ import pinocchio as pin
 from usvs.render.geometry import intersect_lines_plane, pixel_from_metric
 from usvs.render.probe import FWHM_PER_SIGMA, Probe
 from usvs.render.scene import Reflector, Scene
-from usvs.render.imaging import (BModeOutput, EchoPoints, EchoTails, EchoView, PixelGains, PixelMaps, ReflectorLines,
-                                add_point_echoes, beam_direction, echo_box, echo_windows, form_bmode, form_bmode_linear,
-                                line_echo_points, log_table, mean_range_phase, psf_filter)
-from usvs.render.speckle import BeamGrid, ScattererField, SlabCells, slab_cells, splat_scatterers
+from usvs.render.echoes import (EchoPoints, EchoTails, EchoView, ReflectorLines, add_point_echoes, beam_direction,
+                                echo_box, echo_windows, line_echo_points, mean_range_phase)
+from usvs.render.imaging import BModeOutput, PixelGains, PixelMaps, form_bmode, form_bmode_linear, psf_filter
+from usvs.render.slab import SlabCells, slab_cells
+from usvs.render.speckle import BeamGrid, ScattererField, splat_scatterers
+from usvs.render.bmode_setup import RendererSetup
 
 __all__ = ["Renderer", "Frame", "TruthPoint"]
 
-_DB_PER_NEPER = 20.0 / np.log(10.0)
 #: echo points are imaged this many PSF sigmas around them (beyond it the PSF is under the display's
 #: dynamic range: a 6-sigma window moved 1-2 pixels by one grey level in the default string scenes)
 _ECHO_WINDOW_SIGMA = 3.2
 _REFLECTOR_MARGIN_M = 0.005  # reflectors are followed this far beyond the image area (their PSF tails)
-#: the stages of a frame that :meth:`Renderer.render` times (``Renderer.stage_seconds``)
 #: samples (grid or pixels) the per-row kernels go through per call (about 30 ms on 2 cores), so
 #: that a signal (Ctrl-C, SIGTERM) is raised between calls within a fraction of a second
 PART_SAMPLES = 1 << 22
@@ -52,17 +52,12 @@ def _row_parts(rows: int, cols: int):
     return [(r0, min(r0 + step, rows)) for r0 in range(0, rows, step)]
 
 
+#: the stages of a frame that :meth:`Renderer.render` times (``Renderer.stage_seconds``)
 STAGES = ("splat", "psf_filter", "ground_truth", "reflectors", "per_pixel")
-_NOISE_BANK_FACTOR = 4  # the noise bank holds 4 frames' worth of samples per channel
 #: speckle slab |z_s| < this many sigma_el: beyond it lies 0.5 % of the elevation energy (1 - erf 2)
 _SPECKLE_SLAB_SIGMA = 2.0
 #: reflectors are followed further, to this many sigma_el, as they fade out of the slab
 _REFLECTOR_SLAB_SIGMA = 3.0
-#: the beam grid reaches this many PSF sigmas beyond the image (the PSF's tails)
-_GRID_MARGIN_SIGMA = 3
-#: a grid kernel's sigma is at least this many grid steps (after narrowing for bilinear splatting
-#: and resampling)
-_MIN_KERNEL_STEPS = 0.3
 #: a flat interface (tank floor) is sampled at cuts at this many elevations across the reflector slab
 _PLANE_CUTS = 7
 #: ... along its line at this many lateral PSF sigmas (a continuous line: under one suffices) ...
@@ -78,21 +73,27 @@ _SPECULAR_POWER = 4
 #: either side of the crossing, its edges a super-Gaussian of this power
 _SHADOW_HALF_WIDTHS = 3
 _SHADOW_EDGE_POWER = 4
-#: the speckle calibration's reference poses: rotation vector (a, 0.7 a, 0.2 - a) rad and
-#: translation (0.37 a, -0.21 a, 0.05 a) m, for each a here; measured inside the beam grid less
-#: 1 / _CALIBRATION_BORDER of it on each side
-_CALIBRATION_POSES = (0.3, 1.1, 2.0, 2.7)
-_CALIBRATION_BORDER = 8
 
 
 @dataclass(frozen=True)
 class TruthPoint:
     """Ground truth of one line/plane crossing in one frame.
 
-    ``x_px, y_px``: sub-pixel image position (column, row); ``x_m, y_m``: probe-frame position (m);
-    ``visible``: the crossing exists and lies inside the field of view; ``reason``: why not;
-    ``echo_x_px, echo_y_px``: centre of the echo (the proximal surface of a reflector thicker than
-    a wavelength lies half a diameter up the beam from its axis).
+    Attributes
+    ----------
+    name, kind : str
+        The reflector's name and kind (``string``, ``jaw``, ...) from the scene.
+    x_px, y_px : float
+        Sub-pixel image position of the crossing (column, row; px).
+    x_m, y_m : float
+        The same point in the probe frame F_s (m), eq. (6) of Krupa & Chaumette 2006.
+    visible : bool
+        The crossing exists and lies inside the field of view.
+    reason : str or None
+        Why it is not visible.
+    echo_x_px, echo_y_px : float
+        Centre of the echo (px): the proximal surface of a reflector thicker than a wavelength lies
+        half a diameter up the beam from its axis; else the crossing itself.
     """
 
     name: str
@@ -103,8 +104,8 @@ class TruthPoint:
     y_m: float
     visible: bool
     reason: str | None
-    echo_x_px: float = float("nan")  # where the echo is centred: the proximal surface of a thick
-    echo_y_px: float = float("nan")  # reflector, else the crossing itself
+    echo_x_px: float = float("nan")
+    echo_y_px: float = float("nan")
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in ("name", "kind", "visible", "reason")}
@@ -116,13 +117,27 @@ class TruthPoint:
 
 @dataclass
 class Frame:
-    """A rendered frame: 8-bit B-mode ``image`` (rows, cols), ground ``truth``, probe pose ``wMs``."""
+    """A rendered frame, what :meth:`Renderer.render` returns.
+
+    Attributes
+    ----------
+    index : int
+        Frame index (seeds the electronic noise only).
+    image : ndarray, (rows, cols) uint8
+        The B-mode image after TGC, noise, envelope and log compression.
+    truth : list of TruthPoint
+        Ground truth of every string / jaw / plane crossing of the scene, in order.
+    wMs : pinocchio.SE3
+        The probe pose ``^0T_s`` (probe frame F_s in the world frame F_0, m).
+    envelope : ndarray, (rows, cols) float32, optional
+        Linear envelope after TGC, before log compression (``with_envelope=True`` only).
+    """
 
     index: int
     image: np.ndarray
     truth: list[TruthPoint]
     wMs: pin.SE3
-    envelope: np.ndarray | None = None  # linear envelope after TGC (float32), when requested
+    envelope: np.ndarray | None = None
 
 
 def _hash64(*keys: int) -> int:
@@ -136,13 +151,7 @@ def _hash64(*keys: int) -> int:
     return h
 
 
-def _gaussian_kernel(sigma_samples: float) -> np.ndarray:
-    half = max(1, int(np.ceil(3.0 * sigma_samples)))
-    x = np.arange(-half, half + 1, dtype=np.float64)
-    return np.exp(-0.5 * (x / sigma_samples) ** 2).astype(np.float32)
-
-
-class Renderer:
+class Renderer(RendererSetup):
     """Speckle-based B-mode renderer of a :class:`~usvs.render.scene.Scene` seen by a :class:`~usvs.render.probe.Probe`.
 
     The same ``(wMs, frame_index)`` always gives the same frame; ``frame_index`` only seeds the
@@ -205,168 +214,10 @@ class Renderer:
         self._calibrate()
         self.reset_stage_times()
 
-    # --- set-up ---------------------------------------------------------------------------------
-    def _build_beam_grid(self):
-        """The beam grid (rows: range, columns: beam lines, or beam angles for a convex probe)
-        covering the image and ``_GRID_MARGIN_SIGMA`` PSF sigmas around it: ``grid_step``,
-        ``grid_origin`` (m or rad, m), ``grid_shape``, ``sigma_grid`` (the PSF's sigmas along
-        its axes) and the PSF kernels ``_psf_taps``, ``_cross_uv``."""
-        probe = self.probe
-        g = probe.grid_step_sigma
-        x0, x1, y0, y1 = probe.extent_m
-        m = _GRID_MARGIN_SIGMA
-        if probe.geometry == "linear":
-            sig_lat = probe.lateral_fwhm_m / FWHM_PER_SIGMA
-            step = np.array([g * sig_lat, g * self.sigma_ax])
-            lo = np.array([x0 - m * sig_lat, y0 - m * self.sigma_ax])
-            hi = np.array([x1 + m * sig_lat, y1 + m * self.sigma_ax])
-            self.sigma_grid = np.array([sig_lat, self.sigma_ax])
-        else:
-            sig_th = probe.angular_fwhm_rad / FWHM_PER_SIGMA
-            half = np.deg2rad(probe.sector_deg) / 2.0
-            corners = np.array([[x0, y0], [x1, y0], [x0, y1], [x1, y1]])
-            r_max = np.max(np.hypot(corners[:, 0], corners[:, 1] - probe.apex_y_m))
-            step = np.array([g * sig_th, g * self.sigma_ax])
-            lo = np.array([-half - m * sig_th, probe.convex_radius_m - m * self.sigma_ax])
-            hi = np.array([half + m * sig_th, r_max + m * self.sigma_ax])
-            self.sigma_grid = np.array([sig_th, self.sigma_ax])
-        self.grid_step = step
-        self.grid_origin = lo
-        self.grid_shape = (int(np.ceil((hi[1] - lo[1]) / step[1])) + 2, int(np.ceil((hi[0] - lo[0]) / step[0])) + 2)
-        # Gaussian kernels, narrowed by the variance step^2/6 that bilinear splatting adds and the
-        # ~step^2/6 that bilinear resampling to the output pixels adds.
-        sig_k = np.sqrt(np.maximum(self.sigma_grid**2 - step**2 / 3.0, (_MIN_KERNEL_STEPS * step) ** 2)) / step
-        self._cross_uv = np.exp(-1.0 / (4.0 * sig_k**2))  # k(m) k(m-1) = C k(m - 1/2)^2
-        k_lat, k_ax = _gaussian_kernel(sig_k[0]), _gaussian_kernel(sig_k[1])
-        # psf_filter's taps: float32 tuples (the echo's kernels, then their squares for the energy)
-        self._psf_taps = tuple(tuple(np.float32(v) for v in k) for k in
-                               (k_lat, k_ax, k_lat**2, k_ax**2))
-
-    def _allocate_buffers(self):
-        """The beam grid's strips (two per thread) and their probe-frame boxes, the grids' and the
-        output's buffers."""
-        probe = self.probe
-        rows, cols = self.grid_shape
-        n_strips = 2 * self.n_threads
-        self._strip_rows = np.linspace(0, rows - 1, n_strips + 1).round().astype(np.int64)
-        # beam grid: splatted (_g, then one overflow row per strip) and PSF-filtered (_f): the
-        # complex echo and the scatterer energy
-        self._g = [np.zeros((rows + n_strips, cols), np.complex64), np.zeros((rows + n_strips, cols), np.float32)]
-        self._f = [np.zeros((rows, cols), np.complex64), np.zeros((rows, cols), np.float32)]
-        h, w = probe.height_px, probe.width_px
-        self._zero_noise = [np.zeros((h, w), np.float32) for _ in range(2)]
-        self._refl = np.zeros((h, 2 * w), np.float32)  # complex reflector echoes, I and Q interleaved
-        self._refl_box = np.zeros(4, np.int64)  # rows r0:r1, cols c0:c1 where _refl may be non-zero
-        self._e2 = np.zeros((h, w), np.float32)
-        self._speckle_gain = np.ones((h, w), np.float32)
-        self._shadow = np.ones((h, w), np.float32)  # speckle gain x acoustic shadows of this frame
-        self._boxes = self._strip_boxes()  # pose-independent (probe frame)
-
-    def _calibrate(self):
-        """The speckle's calibration (``energy_mean``, ``tissue_rms``), then the noise bank and the
-        log-compression table, which depend on it."""
-        probe = self.probe
-        self._noise_bank = None
-        self.energy_mean = 1.0
-        self.tissue_rms = 1.0
-        self._log_table = np.zeros(1 << 16, np.uint8)  # replaced once tissue_rms is known
-        self.tissue_rms = self._calibrate_tissue_rms()
-        self._build_noise_bank()
-        ref = self.tissue_rms * 10 ** ((20.0 - probe.gain_db) / 20.0)
-        scale = 255.0 / probe.dynamic_range_db * _DB_PER_NEPER
-        self._log_table = log_table(scale, 255.0 - scale * np.log(ref))
-
     def reset_stage_times(self):
         """Zero ``stage_seconds``: wall time spent in each of :data:`STAGES` (s, summed over the
         frames rendered since), for a benchmark's breakdown of where a frame's time goes."""
         self.stage_seconds = dict.fromkeys(STAGES, 0.0)
-
-    def _build_output_maps(self):
-        p = self.probe
-        sx, sy = p.pixel_size_m
-        cx, cy = p.center_px
-        xs = (np.arange(p.width_px) - cx) * sx
-        ys = (np.arange(p.height_px) - cy) * sy
-        X, Y = np.meshgrid(xs, ys)
-        if p.geometry == "linear":
-            U, V = X, Y
-        else:
-            dy = Y - p.apex_y_m
-            U, V = np.arctan2(X, dy), np.hypot(X, dy)
-        self.map_u = ((U - self.grid_origin[0]) / self.grid_step[0]).astype(np.float32)
-        self.map_v = ((V - self.grid_origin[1]) / self.grid_step[1]).astype(np.float32)
-        rows, cols = self.grid_shape
-        self._col0 = np.clip(np.floor(self.map_u), 0, cols - 2).astype(np.int32)
-        self._row0 = np.clip(np.floor(self.map_v), 0, rows - 2).astype(np.int32)
-        self._frac_col = np.clip(self.map_u - self._col0, 0.0, 1.0).astype(np.float32)
-        self._frac_row = np.clip(self.map_v - self._row0, 0.0, 1.0).astype(np.float32)
-        self.fov_mask = p.in_field_of_view(X, Y)
-        self._fov_u8 = self.fov_mask.astype(np.uint8)
-        self.range_m = (Y - p.apex_y_m) if p.geometry == "linear" else np.hypot(X, Y - p.apex_y_m)
-
-    def _build_row_gains(self):
-        """Per-pixel two-way attenuation of echoes and the TGC gain (linear amplitude factors)."""
-        p = self.probe
-        f_mhz = p.center_frequency_hz / 1e6
-        depth_cm = np.maximum(self.range_m - (p.convex_radius_m if p.geometry == "convex" else 0.0), 0.0) * 100.0
-        att_db = 2.0 * self.scene.medium.attenuation_db_cm_mhz * f_mhz * depth_cm
-        tgc_db = 2.0 * p.tgc_db_cm_mhz * f_mhz * depth_cm
-        self.echo_gain = (10 ** ((tgc_db - att_db) / 20.0)).astype(np.float32)
-        self.noise_gain = (10 ** (tgc_db / 20.0)).astype(np.float32)
-
-    def _calibrate_tissue_rms(self) -> float:
-        """RMS of the unit-level, unattenuated tissue speckle IQ, measured on reference slabs.
-
-        Sets ``energy_mean`` first: the mean local scatterer energy, used to normalise the speckle.
-        """
-        saved_regions = self.regions
-        self.regions = np.zeros((0, 8))
-        poses = []
-        for a in _CALIBRATION_POSES:
-            sMw = pin.SE3(pin.exp3(np.array([a, 0.7 * a, 0.2 - a])), np.array([0.37 * a, -0.21 * a, 0.05 * a])).inverse()
-            poses.append((np.ascontiguousarray(sMw.rotation), np.ascontiguousarray(sMw.translation)))
-        rows, cols = self.grid_shape
-        b_r, b_c = rows // _CALIBRATION_BORDER, cols // _CALIBRATION_BORDER
-        inner = (slice(b_r, rows - b_r), slice(b_c, cols - b_c))
-        energy, rho = [], []
-        for pose in poses:
-            self._speckle(*pose, normalise=False)
-            energy.append(np.mean(self._f[1][inner]))
-        self.energy_mean = float(np.mean(energy))
-        for pose in poses:
-            self._speckle(*pose)
-            z = self._f[0][inner].astype(np.complex128)
-            p0 = np.mean(np.abs(z) ** 2)
-            rho.append([np.real(np.mean(z[:, 1:] * np.conj(z[:, :-1]))) / p0,
-                        np.real(np.mean(z[1:, :] * np.conj(z[:-1, :]))) / p0])
-        self._set_interpolation_gain(np.mean(rho, axis=0))
-        power = []
-        for pose in poses:
-            self._speckle(*pose)
-            self._form(1.0, 0, calibrating=True)
-            power.append(np.mean(self._e2[self.fov_mask]))
-        self.regions = saved_regions
-        return float(np.sqrt(np.mean(power)))
-
-    def _set_interpolation_gain(self, rho_uv):
-        """Per-pixel gain undoing the variance dip of bilinear resampling between beam-grid samples.
-
-        A pixel at fractional offsets (d_u, d_v) from the grid mixes correlated samples (lag-1
-        correlations ``rho_uv``); its variance is ``prod_i (1-d_i)^2 + d_i^2 + 2 d_i (1-d_i) rho_i``.
-        """
-        du, dv = self._frac_col, self._frac_row
-        var = 1.0
-        for d, r in ((du, rho_uv[0]), (dv, rho_uv[1])):
-            var = var * ((1 - d) ** 2 + d**2 + 2 * d * (1 - d) * r)
-        self._speckle_gain = (1.0 / np.sqrt(var)).astype(np.float32)
-        self._shadow = self._speckle_gain.copy()
-
-    def _build_noise_bank(self):
-        p = self.probe
-        rng = np.random.default_rng([self.scene.medium.seed, 0xA015E])
-        rms = self.tissue_rms * 10 ** (p.noise_db / 20.0)
-        shape = (2, p.height_px * p.width_px * _NOISE_BANK_FACTOR)
-        self._noise_bank = (rng.standard_normal(shape) * (rms / np.sqrt(2.0))).astype(np.float32)
 
     # --- per frame --------------------------------------------------------------------------------
     @property
@@ -386,7 +237,7 @@ class Renderer:
         self._line_params = self._reflector_line_params()
 
     def _reflector_line_params(self) -> ReflectorLines:
-        """The scene's lines as arrays for :func:`~usvs.render.imaging.line_echo_points` (the echo
+        """The scene's lines as arrays for :func:`~usvs.render.echoes.line_echo_points` (the echo
         amplitude factor ``10^(dB/20)`` without the tissue level, calibrated later)."""
         refls = self.scene.reflectors
         return ReflectorLines(np.array([r.line.point for r in refls], dtype=np.float64).reshape(-1, 3),
@@ -461,11 +312,22 @@ class Renderer:
         return img
 
     def render(self, wMs: pin.SE3, frame_index: int = 0, with_envelope: bool = False) -> Frame:
-        """Render the B-mode frame seen by the probe at pose ``wMs`` (``^0T_s``: probe frame F_s in F_0).
+        """Render the B-mode frame seen by the probe at pose ``wMs``.
 
-        Returns a :class:`Frame`: the 8-bit image (rows, cols), its ground truth (each string or
-        jaw crossing in px and m, visible or why not), the pose and the frame index; with
-        ``with_envelope`` also the linear envelope before log compression.
+        Parameters
+        ----------
+        wMs : pinocchio.SE3
+            ``^0T_s``: the probe (image) frame F_s in the world frame F_0 (m).
+        frame_index : int
+            Seeds the electronic noise only: the speckle is the world's and does not change with it.
+        with_envelope : bool
+            Also return the linear envelope before log compression (``Frame.envelope``).
+
+        Returns
+        -------
+        Frame
+            The 8-bit image (rows, cols), its ground truth (each crossing in px and m, visible or
+            why not), the pose and the frame index.
         """
         sMw = wMs.inverse()
         R = np.ascontiguousarray(sMw.rotation)
@@ -514,14 +376,14 @@ class Renderer:
         return (u - self.grid_origin[0]) / self.grid_step[0], (v - self.grid_origin[1]) / self.grid_step[1]
 
     def _beam_direction(self, xs, ys):
-        """Unit beam directions at probe-plane points (:func:`~usvs.render.imaging.beam_direction`)."""
+        """Unit beam directions at probe-plane points (:func:`~usvs.render.echoes.beam_direction`)."""
         return beam_direction(np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64),
                               self.probe.geometry == "linear", self.probe.apex_y_m)
 
     def _reflector_points(self, R, t):
         """All reflector echo points of the frame: probe-frame x, y (m), real amplitudes, carrier
         phases (rad), and each point's comet tail down the beam (count, spacing (m), amplitude
-        ratio per echo).  Lines (strings, jaws): :func:`~usvs.render.imaging.line_echo_points`; with a
+        ratio per echo).  Lines (strings, jaws): :func:`~usvs.render.echoes.line_echo_points`; with a
         linear array the beam runs down the columns and the tails are left to the echo kernel,
         otherwise they are expanded into points (count 0).  Planes (a tank floor):
         :meth:`_plane_samples`.
@@ -549,7 +411,7 @@ class Renderer:
                 np.concatenate(tails))
 
     def _carrier_phase(self, xs, ys, amps) -> float:
-        """Carrier phase ``-2 k r`` (rad) of echo points (:func:`~usvs.render.imaging.mean_range_phase`)."""
+        """Carrier phase ``-2 k r`` (rad) of echo points (:func:`~usvs.render.echoes.mean_range_phase`)."""
         return float(mean_range_phase(np.asarray(xs, np.float64), np.asarray(ys, np.float64),
                                       np.asarray(amps, np.float64), self.probe.geometry == "linear",
                                       self.probe.apex_y_m, self.two_k))

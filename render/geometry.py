@@ -15,6 +15,8 @@ import numba as nb
 import numpy as np
 import pinocchio as pin
 
+from usvs.image_plane import metric_from_pixel, pixel_from_metric
+
 __all__ = [
     "Line",
     "Crossing",
@@ -191,13 +193,3 @@ def intersect_line_plane(line: Line, wMs: pin.SE3, sMw: pin.SE3 | None = None) -
     return Crossing(p_s[0], float(l[0]), u_s[0], bool(valid[0]))
 
 
-def metric_from_pixel(xy_px, center_px, pixel_size_m) -> np.ndarray:
-    """Eq. (6): ``(x, y) = ((x_p - x_c) S_x, (y_p - y_c) S_y)`` in metres; accepts (..., 2) arrays."""
-    xy = np.asarray(xy_px, dtype=np.float64)
-    return (xy - np.asarray(center_px, dtype=np.float64)) * np.asarray(pixel_size_m, dtype=np.float64)
-
-
-def pixel_from_metric(xy_m, center_px, pixel_size_m) -> np.ndarray:
-    """Inverse of eq. (6): pixel (column, row) from probe-plane (x, y) in metres; (..., 2) arrays."""
-    xy = np.asarray(xy_m, dtype=np.float64)
-    return xy / np.asarray(pixel_size_m, dtype=np.float64) + np.asarray(center_px, dtype=np.float64)

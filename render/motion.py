@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from usvs.render.geometry import check_vector, pose_from_rxyz_deg
+from usvs.render.geometry import check_vector
 
 __all__ = ["Motion", "MOTION_KINDS"]
 

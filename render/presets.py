@@ -20,7 +20,7 @@ from usvs.render.scene import Instrument, Medium, Region, Scene, instrument_scen
 from usvs.render.scene_file import MediumTable, SceneFile
 from usvs.render.schema import read_regular_file, validate
 
-__all__ = ["Scenario", "load_scenario", "builtin_scenarios", "SCENE_DIR", "load_toml_scenario",
+__all__ = ["Scenario", "load_scenario", "SCENE_DIR", "load_toml_scenario",
            "resolve_scenario_path", "read_toml"]
 
 SCENE_DIR = Path(__file__).parent / "scenes"
@@ -40,10 +40,6 @@ class Scenario:
     start: pin.SE3
     motion: Motion
     source: str
-
-
-def builtin_scenarios() -> list[str]:
-    return sorted(p.stem for p in SCENE_DIR.glob("*.toml"))
 
 
 def resolve_scenario_path(name_or_path: str, directory: Path, what: str) -> Path:

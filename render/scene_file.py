@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import ValidationInfo, field_validator, model_validator
 
 from usvs.render.probe import FWHM_PER_SIGMA, Probe
-from usvs.render.schema import FileModel, flag, integer, number, vector
+from usvs.render.schema import FileModel, integer, number, vector
 
 __all__ = ["SceneFile", "ProbeTable", "PeriodicMotionTable", "MAX_FRAME_PIXELS", "MAX_CELLS_PER_FRAME", "MAX_GRID_SAMPLES",
            "frame_costs", "LENGTH_LIMIT_M"]

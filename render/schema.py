@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import os
 import stat
-import tomllib
 import types
 import typing
 from pathlib import Path
@@ -24,7 +23,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-__all__ = ["FileModel", "MAX_SCENARIO_BYTES", "read_regular_file", "load_toml", "validate", "error_line",
+__all__ = ["FileModel", "MAX_SCENARIO_BYTES", "read_regular_file", "validate", "error_line",
            "number", "integer", "vector", "flag", "describe_field"]
 
 #: a scenario file larger than this is refused unread (the built-in ones are < 4 kB)
@@ -86,20 +85,6 @@ def read_regular_file(path: Path, what: str, limit: int = MAX_SCENARIO_BYTES) ->
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ValueError(f"{what} file {path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-
-
-def load_toml(path: Path, model: type[BaseModel], what: str, context: dict | None = None) -> BaseModel:
-    """Read the TOML file ``path`` (:func:`read_regular_file`) and validate it as ``model``.
-
-    Any pydantic model works (``what`` names the file kind in the error line); ``context`` goes to
-    the model's validators (e.g. a raised frame-size limit).  Raises one-line ValueErrors.
-    """
-    text = read_regular_file(path, what)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{what} file {path}: not valid TOML ({exc})") from None
-    return validate(model, data, f"{what} file {path}", context)
 
 
 def validate(model: type[BaseModel], data: Any, where: str, context: dict | None = None) -> BaseModel:

@@ -21,7 +21,9 @@ from typing import NamedTuple
 import numpy as np
 import numba as nb
 
-__all__ = ["BeamGrid", "ScattererField", "SlabCells", "splat_scatterers", "slab_cells"]
+from usvs.render.slab import SlabCells, column_coefficients, column_ranges, hull_segments, row_range
+
+__all__ = ["BeamGrid", "ScattererField", "splat_scatterers"]
 
 
 class ScattererField(NamedTuple):
@@ -49,17 +51,6 @@ class BeamGrid(NamedTuple):
     apex_y_m: float
     two_k: float
     cross_uv: np.ndarray
-
-
-class SlabCells(NamedTuple):
-    """The cells to visit, per strip of the beam grid: its probe-frame box ``boxes`` (S, 3, 2) and
-    :func:`slab_cells`'s ``axes, lo, hi, corners`` for it."""
-
-    boxes: np.ndarray
-    axes: np.ndarray
-    lo: np.ndarray
-    hi: np.ndarray
-    corners: np.ndarray
 
 
 class _Batch(NamedTuple):
@@ -90,157 +81,6 @@ def _mix(h):
     h = (h ^ (h >> np.uint64(30))) * _M1
     h = (h ^ (h >> np.uint64(27))) * _M2
     return h ^ (h >> np.uint64(31))
-
-
-@nb.njit(cache=True)
-def slab_cells(rot, trans, cell_m, boxes):
-    """Lattice bounds of the cells that can hold a scatterer inside each probe-frame box.
-
-    ``boxes``: (S, 3, 2) probe-frame bounds [[x0, x1], [y0, y1], [z0, z1]] (m), one per strip;
-    ``p_s = rot p_0 + trans``.  Cells are enumerated as columns along the world axis ``axes[0]``
-    most normal to the image plane (then ``axes[1]``, ``axes[2]``); returns ``axes (3,)``,
-    ``lo, hi (S, 3)``: per strip, the integer cell bounds along the world axes, and
-    ``corners (S, 8, 3)``: each box's corners in the world frame (m).  :func:`_row_range` clips
-    each row of columns to the box's projection, :func:`_column_ranges` each column.
-    """
-    k = 0
-    for i in range(1, 3):
-        if abs(rot[2, i]) > abs(rot[2, k]):
-            k = i
-    axes = np.empty(3, np.int64)
-    axes[0] = k
-    j = 1
-    for i in range(3):
-        if i != k:
-            axes[j] = i
-            j += 1
-    n = boxes.shape[0]
-    corners = np.empty((n, 8, 3))
-    lo = np.empty((n, 3), np.int64)
-    hi = np.empty((n, 3), np.int64)
-    for s in range(n):
-        for c in range(8):  # p_0 = rot^T (p_s - trans)
-            px = boxes[s, 0, (c >> 2) & 1] - trans[0]
-            py = boxes[s, 1, (c >> 1) & 1] - trans[1]
-            pz = boxes[s, 2, c & 1] - trans[2]
-            for ax in range(3):
-                corners[s, c, ax] = rot[0, ax] * px + rot[1, ax] * py + rot[2, ax] * pz
-        for ax in range(3):
-            cmin = corners[s, 0, ax]
-            cmax = cmin
-            for c in range(1, 8):
-                cmin = min(cmin, corners[s, c, ax])
-                cmax = max(cmax, corners[s, c, ax])
-            lo[s, ax] = np.int64(np.floor(cmin / cell_m))
-            hi[s, ax] = np.int64(np.floor(cmax / cell_m))
-    return axes, lo, hi, corners
-
-
-@nb.njit(inline="always")
-def _column_coefficients(rot, trans, c, box, axes):
-    """Per-strip constants of :func:`_column_ranges`, one row per probe axis ``row``:
-    ``rot[row, a], rot[row, b], trans[row]``, the least and greatest offsets of a cell's square
-    ``rot[row, a] [0, c] + rot[row, b] [0, c]``, the box bounds, and ``1 / (c rot[row, k])`` (0 when
-    the column runs parallel to that face of the box)."""
-    k = axes[0]
-    a = axes[1]
-    b = axes[2]
-    coef = np.empty((3, 8))
-    for row in range(3):
-        ra = rot[row, a]
-        rb = rot[row, b]
-        nk = rot[row, k]
-        coef[row, 0] = ra
-        coef[row, 1] = rb
-        coef[row, 2] = trans[row]
-        coef[row, 3] = min(ra * c, 0.0) + min(rb * c, 0.0)
-        coef[row, 4] = max(ra * c, 0.0) + max(rb * c, 0.0)
-        coef[row, 5] = box[row, 0]
-        coef[row, 6] = box[row, 1]
-        coef[row, 7] = 1.0 / (c * nk) if abs(nk) >= 1e-9 else 0.0
-    return coef
-
-
-@nb.njit(inline="always")
-def _column_ranges(coef, lo_k, hi_k, xa0, cb0, n, c, k0s, k1s):
-    """First and last cell index along ``axes[0]`` (``k0s[j], k1s[j]``, j < n) of the columns
-    whose squares start at ``(xa0, (cb0 + j) c)`` (m) that can meet the box: the three
-    constraints ``box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]`` are linear in the
-    position along the column (``coef``: :func:`_column_coefficients`); ``k1 < k0``: none.  A row
-    of columns at a time, so that the loop vectorises (3.3x faster than one column per call)."""
-    for j in range(n):
-        xb0 = (cb0 + j) * c
-        klo = float(lo_k)
-        khi = float(hi_k) + 1.0
-        empty = False
-        for row in range(3):
-            s0 = coef[row, 0] * xa0 + coef[row, 1] * xb0 + coef[row, 2]
-            smin = s0 + coef[row, 3]
-            smax = s0 + coef[row, 4]
-            blo = coef[row, 5]
-            bhi = coef[row, 6]
-            inv = coef[row, 7]
-            if inv == 0.0:  # the column runs parallel to this face pair: all in or all out
-                empty = empty or smax < blo or smin > bhi
-            else:
-                e1 = (blo - smax) * inv
-                e2 = (bhi - smin) * inv
-                klo = max(klo, min(e1, e2))
-                khi = min(khi, max(e1, e2))
-        k0 = np.int64(np.floor(klo))
-        k0s[j] = k0
-        k1s[j] = k0 - 1 if empty else np.int64(np.floor(khi))
-
-
-@nb.njit(inline="always")
-def _hull_segments(corners, aa, ab):
-    """The 28 segments between a box's 8 world corners, projected along the column axis, for
-    :func:`_row_range`: rows ``(x_a, x_b, 1 / dx_a, dx_b)`` of their first end (``1 / dx_a`` 0 when
-    the segment is parallel to the x_b axis), and the corners' ``(x_a, x_b)``."""
-    seg = np.empty((28, 4))
-    ends = np.empty((8, 2))
-    n = 0
-    for p in range(8):
-        xa = corners[p, aa]
-        xb = corners[p, ab]
-        ends[p, 0] = xa
-        ends[p, 1] = xb
-        for q in range(p + 1, 8):
-            dxa = corners[q, aa] - xa
-            seg[n, 0] = xa
-            seg[n, 1] = xb
-            seg[n, 2] = 1.0 / dxa if dxa != 0.0 else 0.0
-            seg[n, 3] = corners[q, ab] - xb
-            n += 1
-    return seg, ends
-
-
-@nb.njit(inline="always")
-def _row_range(seg, ends, xa0, xa1, c, lo_b, hi_b):
-    """Cells ``cb`` along axis ``ab`` whose squares [xa0, xa1] x [cb c, (cb + 1) c] can meet the
-    convex hull of a box projected along the column axis: the range of x_b over the hull inside
-    the band x_a in [xa0, xa1] (its corners in the band, and its edges' crossings of the band's
-    sides: all 28 segments between the corners cover the edges; ``seg, ends``:
-    :func:`_hull_segments`)."""
-    bmin = np.inf
-    bmax = -np.inf
-    for p in range(8):
-        if xa0 <= ends[p, 0] <= xa1:
-            bmin = min(bmin, ends[p, 1])
-            bmax = max(bmax, ends[p, 1])
-    for i in range(28):
-        inv = seg[i, 2]
-        if inv == 0.0:
-            continue
-        for side in (xa0, xa1):
-            t = (side - seg[i, 0]) * inv
-            if 0.0 <= t <= 1.0:
-                v = seg[i, 1] + t * seg[i, 3]
-                bmin = min(bmin, v)
-                bmax = max(bmax, v)
-    if bmin > bmax:
-        return np.int64(1), np.int64(0)
-    return max(np.int64(np.floor(bmin / c)) - 1, lo_b), min(np.int64(np.floor(bmax / c)), hi_b)
 
 
 _K4 = np.uint64(0xD6E8FEB86659FD93)
@@ -566,15 +406,15 @@ def _fill_rows(s, ca, n, budget, batch, rot, trans, field, grid, slab, strip, gf
     row_k = batch.cells[ka]
     row_a = batch.cells[aa]
     row_b = batch.cells[ab]
-    coef = _column_coefficients(rot, trans, cell_m, slab.boxes[s], axes)
-    seg, ends = _hull_segments(slab.corners[s], aa, ab)
+    coef = column_coefficients(rot, trans, cell_m, slab.boxes[s], axes)
+    seg, ends = hull_segments(slab.corners[s], aa, ab)
     col_k0 = np.empty(max(hi[s, ab] - lo[s, ab] + 1, 1), np.int64)  # one row of columns
     col_k1 = np.empty_like(col_k0)
     visited = 0
     while ca <= hi[s, aa] and visited < budget:
-        cb0, cb1 = _row_range(seg, ends, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
+        cb0, cb1 = row_range(seg, ends, ca * cell_m, (ca + 1) * cell_m, cell_m, lo[s, ab], hi[s, ab])
         if cb1 >= cb0:
-            _column_ranges(coef, lo[s, ka], hi[s, ka], ca * cell_m, cb0, cb1 - cb0 + 1, cell_m, col_k0, col_k1)
+            column_ranges(coef, lo[s, ka], hi[s, ka], ca * cell_m, cb0, cb1 - cb0 + 1, cell_m, col_k0, col_k1)
         for jb in range(cb1 - cb0 + 1):
             cb = cb0 + jb
             k0 = col_k0[jb]

@@ -75,6 +75,8 @@ PROBE_CASES = [
     ("steps = 800", "steps = 1000000", r"task.steps = 1000000: out of range"),
     ('render = "strings"', 'render = "instrument"', r"render = 'instrument': a instrument scene"),
     ("noise_seed = 0", "noise_seed = -3", r"task.noise_seed = -3: out of range"),
+    ("target_px = [[360.0, 288.0], [360.0, 288.0]]", "target_px = [[360.0, 288.0]]",
+     r"task.target_px: 1 targets for the 2 strings of render = 'strings'"),
 ]
 
 

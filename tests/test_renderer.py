@@ -276,7 +276,7 @@ def test_cell_enumeration_keeps_every_cell_that_meets_the_slab():
     """The splat visits, per strip, the rows of cell columns clipped to the box's projection and
     each column clipped to the box: every cell whose cube meets the box must be visited (sampled
     points of random boxes, at random poses, all fall in enumerated cells)."""
-    from usvs.render.speckle import _column_coefficients, _column_ranges, _hull_segments, _row_range, slab_cells
+    from usvs.render.slab import column_coefficients, column_ranges, hull_segments, row_range, slab_cells
 
     rng = np.random.default_rng(11)
     c = 0.0016
@@ -287,17 +287,17 @@ def test_cell_enumeration_keeps_every_cell_that_meets_the_slab():
         box = np.stack([lo_box, lo_box + rng.uniform(0.002, 0.03, size=3)], axis=1)[None]  # (1, 3, 2)
         axes, lo, hi, corners = slab_cells(R, t, c, box)
         ka, aa, ab = axes
-        seg, ends = _hull_segments(corners[0], aa, ab)
-        coef = _column_coefficients(R, t, c, box[0], axes)
+        seg, ends = hull_segments(corners[0], aa, ab)
+        coef = column_coefficients(R, t, c, box[0], axes)
         # points inside the box, in the world frame: p_0 = R^T (p_s - t)
         p_s = box[0, :, 0] + rng.uniform(size=(4000, 3)) * (box[0, :, 1] - box[0, :, 0])
         cells = np.floor(((p_s - t) @ R) / c).astype(np.int64)
         for cell in cells[:400]:
             ca, cb, ck = cell[aa], cell[ab], cell[ka]
-            cb0, cb1 = _row_range(seg, ends, ca * c, (ca + 1) * c, c, lo[0, ab], hi[0, ab])
+            cb0, cb1 = row_range(seg, ends, ca * c, (ca + 1) * c, c, lo[0, ab], hi[0, ab])
             assert cb0 <= cb <= cb1, (trial, cell)
             k0, k1 = np.empty(3, np.int64), np.empty(3, np.int64)  # the column and its two neighbours
-            _column_ranges(coef, lo[0, ka], hi[0, ka], ca * c, cb - 1, 3, c, k0, k1)
+            column_ranges(coef, lo[0, ka], hi[0, ka], ca * c, cb - 1, 3, c, k0, k1)
             assert k0[1] <= ck <= k1[1], (trial, cell)
 
 

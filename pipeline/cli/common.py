@@ -122,7 +122,8 @@ def show_help(parser: argparse.ArgumentParser):
 #: part; ``usvs.pipeline.vision.pairfit`` is left out: only a pair of merging points calls it, and
 #: its kernels compile in seconds
 KERNEL_MODULES = {
-    "render": ("usvs.render.imaging", "usvs.render.speckle", "usvs.render.geometry"),
+    "render": ("usvs.render.imaging", "usvs.render.echoes", "usvs.render.speckle", "usvs.render.slab",
+               "usvs.render.geometry"),
     "vision": ("usvs.pipeline.vision.refine",),
 }
 COMPILING_MESSAGE = "usvs: compiling the kernels (first run only, up to a minute)..."

@@ -185,18 +185,23 @@ class ProbeScenarioFile(LoopTables):
 
 
 def check_render_scene(name: str, kind: str):
-    """ValueError naming ``render`` when the render scene cannot be loaded or is not a ``kind`` scene."""
+    """The render scene ``name`` (a :class:`~usvs.render.scene.Scene`); ValueError naming ``render``
+    when it cannot be loaded or is not a ``kind`` scene."""
     try:
         scene = load_scenario(name).scene
     except ValueError as exc:
         raise ValueError(f"render = {name!r}: {exc}") from None
     if scene.kind != kind:
         raise ValueError(f"render = {name!r}: a {scene.kind} scene, this scenario needs a {kind} scene")
+    return scene
 
 
 def _build(cfg: ProbeScenarioFile, path: Path) -> ProbeServoScenario:
-    check_render_scene(cfg.render, "strings")
+    scene = check_render_scene(cfg.render, "strings")
     task, est, rob, start = cfg.task, cfg.estimator, cfg.robot, cfg.start
+    if len(task.target_px) != len(scene.reflectors):
+        raise ValueError(f"task.target_px: {len(task.target_px)} targets for the {len(scene.reflectors)} strings of "
+                         f"render = {cfg.render!r} (one target per string)")
     refs = task.references or [ReferenceTable(from_step=0, rxyz_deg=start.rxyz_deg)]
     refs = sorted(((r.from_step, rotation_from_rxyz_deg(r.rxyz_deg)) for r in refs), key=lambda x: x[0])
     cal = {key: (pose_from_rxyz_deg(c.nts_m, c.nRs_rxyz_deg), tuple(c.pixel_size_m))
