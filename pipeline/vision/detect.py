@@ -66,10 +66,10 @@ _CROP_SLACK_PX = 2
 #: scale taken no finer than this (grey levels)
 _TAIL_MIN_MAXIMA = 8
 _MIN_TAIL_SCALE_GREY = 0.5
-#: the speckle's pull on a tapered centroid across the beam, over the pull along it in grains
-#: (measured on the rendered 10 dB echoes of ``usvs bench track``: 0.78 px RMS against a model of
-#: 1.9 px before this factor)
-_LATERAL_PULL = 0.6
+#: the speckle's pull on a blob's peak (refine.py's log-peak fit) across the beam, over the pull
+#: along it in grains (measured on the rendered 10 dB echoes of ``usvs bench track``: 0.62 px RMS,
+#: claimed 1.06 px with the second moments' part, which dominates)
+_LATERAL_PULL = 0.4
 #: local medians over windows this wide (px) or wider are taken on the image decimated by 2
 _DECIMATED_MEDIAN_PX = 15
 
@@ -370,7 +370,7 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
             continue
         # the speckle under the echo pulls its centroid by about a grain times the speckle-to-echo
         # ratio: measured on rendered echoes, sigma ~ grain 10^((6 dB - contrast) / 10) per axis
-        # (along the beam; across it the tapered centroid is pulled _LATERAL_PULL times that)
+        # (along the beam; across it the peak is pulled _LATERAL_PULL times that)
         k = 10.0 ** ((config.interference_db - contrast_db) / 10.0)
         kx = _LATERAL_PULL * k
         det = Detection(x, y, np.array([[vxx + (kx * gx) ** 2, vxy], [vxy, vyy + (k * gy) ** 2]]), contrast_db, area,

@@ -39,6 +39,17 @@ VALLEY_MAX_DB = 6.0
 TAIL_RISE_HALF_WIDTHS = 4.0
 #: a blob whose brightest raw pixel reaches this grey level is saturated
 SATURATED_GREY = 254.5
+#: the peak fit's window: a Gaussian this many speckle grains wide (sigma) per axis around the
+#: centroid (measured on ``usvs bench track``'s 20 dB echoes over 30 speckle seeds: 0.147 px RMS
+#: at 0.5 against 0.185 at 0.75, 0.226 at 1 and 0.253 for the tapered centroid alone; the nearer
+#: the peak, the more the echo outshines the speckle under it)
+PEAK_FIT_GRAINS = 0.5
+#: the fitted peak is taken within this many px of the centroid (farther: a flat or saddle-shaped
+#: top, e.g. a string's crest lying in the plane: the centroid stays)
+PEAK_FIT_MAX_SHIFT_PX = 1.0
+#: pixels of the peak fit: the window's centre +- this many px per axis (beyond 4 window sigmas
+#: at 0.5 grain of a grain <= 2 px, a weight under 3e-4)
+_PEAK_FIT_REACH_PX = 4
 #: guard against a division by zero
 _TINY = 1e-30
 
@@ -368,6 +379,43 @@ def _second_moments(f, s, region, origin, bg, per_neper, lo, taper_grey, mx, my)
 
 
 @nb.njit(cache=True)
+def _log_peak_fit(f, centre, window):
+    """The peak of a quadratic fitted to the log-compressed frame ``f`` (grey levels: a Gaussian
+    echo's log is a quadratic) by least squares weighted by a Gaussian ``window = (wx, wy)`` px
+    (sigma) around ``centre = (cx, cy)`` (the centroid), over the pixels within
+    ``_PEAK_FIT_REACH_PX`` of it: continuous in the image as the centroid is (the weights, not a
+    region's edge, bound the fit).  Returns ``ok, x, y`` (not ok: no maximum, i.e. the fitted
+    Hessian is not negative definite, or a peak farther than ``PEAK_FIT_MAX_SHIFT_PX``)."""
+    h, w = f.shape
+    cx, cy = centre
+    wx, wy = window
+    ata = np.zeros((6, 6))
+    atb = np.zeros(6)
+    a = np.empty(6)
+    for y in range(max(int(np.floor(cy)) - _PEAK_FIT_REACH_PX, 0), min(int(np.ceil(cy)) + _PEAK_FIT_REACH_PX + 1, h)):
+        for x in range(max(int(np.floor(cx)) - _PEAK_FIT_REACH_PX, 0), min(int(np.ceil(cx)) + _PEAK_FIT_REACH_PX + 1, w)):
+            dx, dy = x - cx, y - cy
+            wgt = np.exp(-0.5 * ((dx / wx) ** 2 + (dy / wy) ** 2))
+            a[0], a[1], a[2], a[3], a[4], a[5] = 1.0, dx, dy, dx * dx, dx * dy, dy * dy
+            for i in range(6):
+                atb[i] += wgt * a[i] * f[y, x]
+                for j in range(6):
+                    ata[i, j] += wgt * a[i] * a[j]
+    for i in range(6):  # a relative ridge: the system stays solvable where a direction has no data
+        ata[i, i] += 1e-9 * ata[i, i] + _TINY
+    coef = np.linalg.solve(ata, atb)
+    hxx, hxy, hyy = 2.0 * coef[3], coef[4], 2.0 * coef[5]
+    det = hxx * hyy - hxy * hxy
+    if not (hxx < 0.0 and det > 0.0):
+        return False, cx, cy
+    ox = -(hyy * coef[1] - hxy * coef[2]) / det
+    oy = -(hxx * coef[2] - hxy * coef[1]) / det
+    if not ox * ox + oy * oy <= PEAK_FIT_MAX_SHIFT_PX**2:
+        return False, cx, cy
+    return True, cx + ox, cy + oy
+
+
+@nb.njit(cache=True)
 def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, params):
     """Weighted centroid of the blob at the maximum (xc, yc) of ``s``; ``params``: the fields of
     :class:`BlobParams` as a plain tuple (numba dispatches one 3x faster than a named tuple: a
@@ -410,6 +458,11 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, params):
     if edge_y >= 0.0:  # a comet tail's first echo
         my = edge_w * (edge_y + HWHM_PER_SIGMA * max(p.gy, MIN_GRAIN_PX)) + (1.0 - edge_w) * my
     cxx, cxy, cyy = _second_moments(f, s, region, (x0, y0), bg, per_neper, lo, p.taper_grey, mx, my)
+    if edge_y < 0.0 and PEAK_FIT_GRAINS > 0.0:  # not a comet tail's leading edge: the echo's peak
+        window = (PEAK_FIT_GRAINS * max(p.gx, MIN_GRAIN_PX), PEAK_FIT_GRAINS * max(p.gy, MIN_GRAIN_PX))
+        fitted, fx, fy = _log_peak_fit(f, (mx, my), window)
+        if fitted:
+            mx, my = fx, fy
     n_eff = tot * tot / max(sw2, _TINY)
     q = 1.0 / UNIFORM_VARIANCE_DIVISOR / n_eff  # pixel quantisation
     contrast_db = (s[yc, xc] - mu[yc, xc]) * p.dynamic_range_db / 255.0
