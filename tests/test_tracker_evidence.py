@@ -82,3 +82,29 @@ def test_clutter_density_tells_a_bright_echo_from_the_speckle_maxima():
     others = [d.clutter_density for d in dets if d is not echo]
     assert 0.0 < echo.clutter_density < 1e-6
     assert others and min(others) > 1e3 * echo.clutter_density
+
+
+def test_a_blob_brighter_than_the_echo_is_no_likelier_the_echo_than_the_echo_was():
+    """A confirmed point whose echo had z = 4 (contrast 6 dB) loses it and takes a blob 3 dB
+    brighter that nothing around rivals (z = 8 alone): its ratio counts as the echo's own (4, less
+    the appearance penalty), so the mean never climbs back to confirm_llr; a fainter blob's ratio
+    is not capped (the echo's own fluctuations down keep what they have)."""
+    cfg = EvidenceConfig()
+    s = np.eye(2) * 4.0
+    z4 = 1.0 / (2 * np.pi * 4.0) * 0.9 / np.exp(4.0)  # the density giving z = 4 at nu = 0
+    ev = EchoEvidence(cfg, vouched=True)
+    for _ in range(10):
+        ev.taken([0.0, 0.0], s, z4, 6.0)
+    assert ev.confirmed and ev.ref_llr == pytest.approx(4.0, abs=1e-9)
+    grain = EchoEvidence(cfg, vouched=True)
+    grain.__dict__.update({k: v for k, v in ev.__dict__.items() if k != "cfg"})
+    for _ in range(4):  # the echo fades: z = 1, tentative
+        grain.taken([0.0, 0.0], s, z4 * np.exp(3.0), 6.0)
+    assert not grain.confirmed
+    for _ in range(20):
+        grain.taken([0.0, 0.0], s, 0.0, 9.0)
+    assert grain.ref_llr < 4.0  # the fading frames still confirmed lowered it
+    assert not grain.confirmed and grain.mean == pytest.approx(grain.ref_llr + grain.appearance_llr(9.0), abs=0.05)
+    fainter = z4 * np.exp(-2.0)  # z = 6, a blob 1 dB fainter: kept
+    ev.taken([0.0, 0.0], s, fainter, 5.0)
+    assert ev.mean > 4.0

@@ -115,6 +115,7 @@ class EchoEvidence:
         self._wz = self._w * config.confirm_llr
         self.confirmed = vouched
         self.ref_db: float | None = None  # the contrast of the blobs taken while confirmed (dB, running mean)
+        self.ref_llr: float | None = None  # their association ratio (nepers, running mean)
 
     @property
     def mean(self) -> float:
@@ -131,11 +132,19 @@ class EchoEvidence:
     def taken(self, nu, s, clutter_density: float, contrast_db: float) -> None:
         """A frame where the track took a blob of ``contrast_db`` at innovation ``nu`` (px),
         covariance ``s`` (px^2): the association's ratio, less the blob's contrast's departure from
-        the echo's (:meth:`appearance_llr`)."""
-        self._add(association_llr(nu, s, clutter_density, self.cfg.detection_prob) + self.appearance_llr(contrast_db))
+        the echo's (:meth:`appearance_llr`).  A blob brighter than the echo was while confirmed
+        has a ratio no higher than the echo's own (``ref_llr``, their running mean): it is rarer
+        clutter than the echo, but no likelier the echo for it (a track that lost a faint echo
+        and took a bright speckle grain would otherwise confirm on the grain: measured on
+        ``usvs bench track``'s 5 and 10 dB conditions over speckle seeds)."""
+        z = association_llr(nu, s, clutter_density, self.cfg.detection_prob)
+        if self.ref_llr is not None and contrast_db > self.ref_db:  # brighter than the echo: no likelier it
+            z = min(z, self.ref_llr)
+        self._add(z + self.appearance_llr(contrast_db))
         if self.confirmed:
             self.ref_db = contrast_db if self.ref_db is None else (
                 REF_KEEP * self.ref_db + (1.0 - REF_KEEP) * contrast_db)
+            self.ref_llr = z if self.ref_llr is None else REF_KEEP * self.ref_llr + (1.0 - REF_KEEP) * z
 
     def appearance_llr(self, contrast_db: float) -> float:
         """``-(c - c_echo)^2 / (2 appearance_db^2)`` (nepers): a blob brighter or fainter than the
