@@ -9,6 +9,7 @@ Scores are against the echo centre of each truth point (see ``usvs.render.bmode.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -30,6 +31,9 @@ __all__ = ["Condition", "CONDITIONS", "bench_track", "run_condition", "select_co
            "TRACK_TARGETS", "TRACKERS"]
 
 MATCH_PX = 3.0  # a reported point within this distance of its truth is a hit
+#: the tissue's speckle realisation (``usvs.render.tissue(seed=...)``) of every condition unless
+#: ``--seed`` says otherwise: the figures the README quotes
+SPECKLE_SEED = 11
 #: targets of the usvs tracker on the default condition (identity switches: over the whole matrix)
 TRACK_TARGETS = {"rmse_px": 0.3, "p95_px": 0.7, "detection_rate": 0.995, "id_switches": 0, "fps": 500,
                  "baseline_ratio": 2.0}
@@ -45,7 +49,8 @@ _SPECKLE_MEAN_OVER_RMS_DB = 20 * np.log10(np.sqrt(np.pi) / 2)  # Rayleigh mean /
 class Condition:
     """One cell of the matrix: blob contrast over the speckle mean (dB), separation of the two
     crossings (px), motion, out-of-plane decorrelation amplitude (mm), metal (comet tails and
-    shadows), dropout frames (every ``dropout_every`` frames, ``dropout_len`` blank frames)."""
+    shadows), dropout frames (every ``dropout_every`` frames, ``dropout_len`` blank frames), the
+    tissue's speckle realisation (``seed``)."""
 
     name: str
     contrast_db: float = 20.0
@@ -55,6 +60,7 @@ class Condition:
     metal: bool = False
     dropout_every: int = 0
     dropout_len: int = 3
+    seed: int = SPECKLE_SEED
 
 
 CONDITIONS = (
@@ -91,7 +97,7 @@ def _scene(cond: Condition, echo_offset_db: float = 0.0) -> Scene:
     refl = tuple(Reflector(Line(p, d, f"p{i}"), "jaw" if cond.metal else "string", echo,
                            1e-3 if cond.metal else 2e-4, metal=cond.metal)
                  for i, (p, d) in enumerate(zip(pts, dirs)))
-    return Scene("bench", tissue(seed=11), refl)
+    return Scene("bench", tissue(seed=cond.seed), refl)
 
 
 def _pose(cond: Condition, k: int) -> pin.SE3:
@@ -169,8 +175,6 @@ def _calibrated_renderer(cond: Condition) -> Renderer:
     over the elevation beam and peaks lower (~1.6 dB for these lines).  The echo alone (the scene
     in water) and the speckle alone (the tissue without reflectors) are rendered at the first
     pose, and the echo level is corrected by the difference."""
-    import dataclasses
-
     scene = _scene(cond)
     pose = _pose(cond, 0)
     water = Renderer(_PROBE, dataclasses.replace(scene, medium=dataclasses.replace(scene.medium, background_db=None)))
@@ -188,7 +192,7 @@ def _calibrated_renderer(cond: Condition) -> Renderer:
 
 def _renderer_key(cond: Condition) -> tuple:
     """Conditions with the same scene share one renderer."""
-    return cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing"
+    return cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing", cond.seed
 
 
 #: this process's renderers, by :func:`_renderer_key` (a worker running several conditions of one
@@ -345,16 +349,16 @@ def _scores(sc: _Score) -> dict:
 
 
 def bench_track(frames: int = 120, conditions=None, report: str | Path | None = None, progress: bool = True,
-                client=None) -> dict:
+                client=None, seed: int = SPECKLE_SEED) -> dict:
     """Run the matrix; returns the JSON-able result (and writes ``report`` when given).  ``client``:
     a ``distributed.Client`` whose workers run the conditions (:mod:`usvs.pipeline.sweep.engine`;
     default: one after another in this process); each tracker's latency is then measured beside
-    the other conditions' runs."""
+    the other conditions' runs.  ``seed``: the tissue's speckle realisation of every condition."""
     from tqdm import tqdm
 
     from usvs.pipeline.sweep.engine import run_many
 
-    conds = select_conditions(conditions)
+    conds = [dataclasses.replace(c, seed=int(seed)) for c in select_conditions(conditions)]
     rows = []
     raw = {}
     with CpuSteal() as steal, tqdm(total=len(conds), desc="bench track", unit="condition", disable=not progress,
@@ -364,10 +368,10 @@ def bench_track(frames: int = 120, conditions=None, report: str | Path | None = 
         raw[cond.name] = res
         for name, r in res.items():
             rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
-    out = _headline(rows, conds, frames) | {"cpu_steal_fraction": steal.fraction, "targets": dict(TRACK_TARGETS),
+    out = _headline(rows, conds, frames) | {"seed": int(seed), "cpu_steal_fraction": steal.fraction, "targets": dict(TRACK_TARGETS),
                                             "conditions": rows}
     if report is not None:
-        _write_report(Path(report), out, raw, _RENDERERS)
+        _write_report(Path(report), out, raw, _RENDERERS, conds)
     return out
 
 
@@ -410,8 +414,8 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
-    """The table (Markdown, JSON) and three PNG plots into ``folder``."""
+def _write_report(folder: Path, out: dict, raw: dict, cache: dict, conds: list[Condition]):
+    """The table (Markdown, JSON) and the PNG plots into ``folder`` (``conds``: the conditions run)."""
     try:
         import matplotlib
 
@@ -424,7 +428,7 @@ def _write_report(folder: Path, out: dict, raw: dict, cache: dict):
     (folder / "track_bench.json").write_text(json_text(out, indent=1))
     _plot_error_cdf(plt, folder / "error_cdf.png", raw)
     cname = "heartbeat" if "heartbeat" in raw else next(iter(raw))
-    _plot_trajectories(plt, folder / "trajectories.png", raw, cache, cname)
+    _plot_trajectories(plt, folder / "trajectories.png", raw, cache, next(c for c in conds if c.name == cname))
     _plot_error_over_time(plt, folder / "error_over_time.png", raw["default" if "default" in raw else cname])
     _plot_evidence(plt, folder / "evidence.png", raw)
 
@@ -439,9 +443,9 @@ def _plot_error_cdf(plt, path: Path, raw: dict):
     _finish(plt, fig, ax, path, "usvs tracker: error CDF per condition", "error (px)", "fraction of tracked points")
 
 
-def _plot_trajectories(plt, path: Path, raw: dict, cache: dict, cname: str):
-    """True and tracked trajectories (px) of condition ``cname`` over its first frame."""
-    cond = next(c for c in CONDITIONS if c.name == cname)
+def _plot_trajectories(plt, path: Path, raw: dict, cache: dict, cond: Condition):
+    """True and tracked trajectories (px) of condition ``cond`` over its first frame."""
+    cname = cond.name
     frame = _renderer(cond, cache).render(_pose(cond, 0), 0)
     fig, ax = plt.subplots(figsize=(8, 6.4))
     ax.imshow(frame.image, cmap="gray")

@@ -39,6 +39,9 @@ def add_parser(subparsers):
                    help="run only these conditions (default: all)")
     b.add_argument("--report", default=None, metavar="DIR",
                    help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
+    b.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="the tissue's speckle realisation of every condition (default: the one the README's figures "
+                        "come from)")
     _add_workers_options(b)
     add_output_options(b)
     b = benches.add_parser("servo", help="closed-loop rates on rendered and tracked images, against 100 iterations/s",
@@ -114,7 +117,7 @@ def _render_summary(res: dict) -> str:
 
 
 def _run_track(args) -> int:
-    from usvs.pipeline.bench.track import bench_track, select_conditions
+    from usvs.pipeline.bench.track import SPECKLE_SEED, bench_track, select_conditions
     from usvs.pipeline.cli.sweep import engine_client
     from usvs.pipeline.io.paths import check_outputs
 
@@ -122,7 +125,8 @@ def _run_track(args) -> int:
     check_outputs(folders={"--report": args.report})
     announce_kernel_compilation(("render", "vision"))
     with engine_client(args) as client:
-        res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress, client=client)
+        res = bench_track(args.frames, args.conditions, args.report, progress=not args.no_progress, client=client,
+                          seed=SPECKLE_SEED if args.seed is None else args.seed)
     return print_result(res, args.json, _track_summary)
 
 
@@ -139,7 +143,7 @@ def _track_summary(res: dict) -> str:
 
     t = res["targets"]
     return (table(res) + "\n"
-            f"default condition: RMSE {res['rmse_px']:.3f} px (target {t['rmse_px']:g}), p95 {res['p95_px']:.3f} px "
+            f"default condition (speckle seed {res.get('seed')}): RMSE {res['rmse_px']:.3f} px (target {t['rmse_px']:g}), p95 {res['p95_px']:.3f} px "
             f"({t['p95_px']:g}), detection rate {res['detection_rate']:.3f} ({t['detection_rate']:g}), identity "
             f"switches over the matrix {res['id_switches']} ({t['id_switches']:g}), {res['fps']:.0f} frames/s "
             f"({t['fps']:g}); SimpleBlobDetector RMSE {res['baseline_rmse_px']:.3f} px (ratio "

@@ -1,0 +1,17 @@
+"""``usvs bench track --seed N``: every condition on another speckle realisation."""
+import dataclasses
+import json
+
+from usvs.pipeline.bench.track import CONDITIONS, SPECKLE_SEED, _renderer_key, _scene
+from usvs.pipeline.cli import main
+
+
+def test_bench_track_seed_renders_another_speckle_and_says_so(capsys):
+    static = next(c for c in CONDITIONS if c.name == "static")
+    other = dataclasses.replace(static, seed=5)
+    assert static.seed == SPECKLE_SEED and _scene(static).medium.seed == SPECKLE_SEED
+    assert _scene(other).medium.seed == 5 and repr(_scene(other).reflectors) == repr(_scene(static).reflectors)
+    assert _renderer_key(other) != _renderer_key(static)  # a renderer calibrated per speckle realisation
+    assert main(["bench", "track", "--frames", "2", "--conditions", "static", "--seed", "5", "--json", "--no-progress"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["seed"] == 5 and res["detection_rate"] == 1.0
