@@ -2,6 +2,8 @@
 import dataclasses
 import json
 
+import pytest
+
 from usvs.pipeline.bench.track import CONDITIONS, SPECKLE_SEED, _renderer_key, _scene
 from usvs.pipeline.cli import main
 
@@ -15,3 +17,6 @@ def test_bench_track_seed_renders_another_speckle_and_says_so(capsys):
     assert main(["bench", "track", "--frames", "2", "--conditions", "static", "--seed", "5", "--json", "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["seed"] == 5 and res["detection_rate"] == 1.0
+    with pytest.raises(SystemExit) as stop:  # numpy seeds are >= 0: the usage error, not a traceback
+        main(["bench", "track", "--seed", "-1"])
+    assert stop.value.code == 2 and "--seed: must be >= 0" in capsys.readouterr().err

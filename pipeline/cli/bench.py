@@ -1,8 +1,8 @@
 """``usvs bench render|track|servo|latency|faults``: benchmarks that print figures and their ratios to targets."""
 from __future__ import annotations
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_int, print_result,
-                                      show_help)
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, nonnegative_int, positive_int,
+                                      print_result, show_help)
 
 __all__ = ["add_parser", "run"]
 
@@ -39,7 +39,7 @@ def add_parser(subparsers):
                    help="run only these conditions (default: all)")
     b.add_argument("--report", default=None, metavar="DIR",
                    help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
-    b.add_argument("--seed", type=int, default=None, metavar="N",
+    b.add_argument("--seed", type=nonnegative_int, default=None, metavar="N",
                    help="the tissue's speckle realisation of every condition (default: the one the README's figures "
                         "come from)")
     _add_workers_options(b)
