@@ -1,4 +1,4 @@
-"""``usvs bench render|track|servo|latency|faults``: benchmarks that print figures and their ratios to targets."""
+"""``usvs bench render|track|servo|latency|faults|real``: benchmarks that print figures and their ratios to targets."""
 from __future__ import annotations
 
 from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_int, print_result,
@@ -52,6 +52,23 @@ def add_parser(subparsers):
     add_output_options(b)
     _add_latency_parser(benches)
     _add_faults_parser(benches)
+    _add_real_parser(benches)
+
+
+def _add_real_parser(benches):
+    b = benches.add_parser("real", help="the tracker on a real PLUS recording against PLUS fCal's own segmentation",
+                           description="Track every frame of a real PLUS N-wire recording as `usvs track REC --points "
+                                       "N --freehand` does (automatic mask, grain, seeding) and compare each tracked "
+                                       "point with fCal's SegmentedPoints of the same frame (frames by index, checked "
+                                       "on their time stamps; points by position): matched dots, identity switches, "
+                                       "RMSE, p95 and bias (px), the point-frames that differ by more than 2 px.")
+    b.add_argument("--recording", required=True, metavar="REC", help="the PLUS recording (.igs.mha, ...)")
+    b.add_argument("--plus-results", required=True, metavar="XML|CSV",
+                   help="fCal's results XML (its CalibrationData's SegmentedPoints) or the CSV extracted from it")
+    b.add_argument("--points", type=positive_int, default=None, help="points to track (default: PLUS's dots per frame)")
+    b.add_argument("--report", default=None, metavar="DIR",
+                   help="write tracks.csv, real.json, frame.png (a frame with both point sets) and errors.png")
+    add_output_options(b)
 
 
 def _add_latency_parser(benches):
@@ -87,7 +104,7 @@ def _add_faults_parser(benches):
 
 def run(args) -> int:
     handler = {"render": _run_render, "track": _run_track, "servo": _run_servo, "latency": _run_latency,
-               "faults": _run_faults}.get(args.bench)
+               "faults": _run_faults, "real": _run_real}.get(args.bench)
     if handler is None:
         show_help(args.command_parser)
     return handler(args)
@@ -195,6 +212,18 @@ def _faults_summary(res: dict) -> str:
              for r in res["results"]]
     return "\n".join(lines + [f"faults bench: {res['unsafe']} unsafe of {res['cases']} cases ({res['converged']} "
                               f"converged, {res['held']} held still safely, {res['not_converged']} not converged)"])
+
+
+def _run_real(args) -> int:
+    from usvs.pipeline.bench.real import bench_real, summary_line
+    from usvs.pipeline.cli.common import progress
+    from usvs.pipeline.io.paths import check_outputs
+
+    check_outputs([args.recording, args.plus_results], folders={"--report": args.report})
+    announce_kernel_compilation(("vision",))
+    with progress(0, "bench real", not args.no_progress) as bar:
+        res = bench_real(args.recording, args.plus_results, args.points, args.report, bar)
+    return print_result(res, args.json, summary_line)
 
 
 def _steal_note(res: dict) -> str:

@@ -17,6 +17,9 @@ MAX_SKIPPED_LISTED = 20
 
 
 def add_parser(subparsers):
+    from usvs.pipeline.vision.mask import MASK_SAMPLE_FRAMES
+    from usvs.pipeline.vision.tracker import FREEHAND_CONTRAST_DROP_DB, FREEHAND_MIN_SIGMA_PX, FREEHAND_STEP_PX
+
     p = subparsers.add_parser("track", help="track bright blobs through an image sequence (CSV, optional Rerun)",
                               description="Detect and track a known number of bright points (string crossings, jaw "
                                           "echoes) through an image sequence: a folder of PNG/JPEG/TIFF frames "
@@ -53,10 +56,24 @@ def add_parser(subparsers):
     p.add_argument("--accel", type=positive_float, default=None, metavar="PX",
                    help="process noise of the constant-velocity Kalman filter: white acceleration in px per "
                         "frame^2 (default 1.0); raise it for fast motion such as a beating heart at a high zoom")
+    p.add_argument("--freehand", type=positive_float, nargs="?", const=FREEHAND_STEP_PX, default=None, metavar="PX",
+                   help="a hand-held probe (a freehand sweep): no constant velocity to extrapolate, each point "
+                        "predicted where it was with a step of PX (sigma, px per frame; default "
+                        f"{FREEHAND_STEP_PX:g}), "
+                        f"each centroid trusted to no better than {FREEHAND_MIN_SIGMA_PX:g} px (a real echo's "
+                        f"shape changes between frames), blobs up to {FREEHAND_CONTRAST_DROP_DB:g} dB fainter than a "
+                        "point's own taken (a wire's echo fades as its incidence changes)")
     p.add_argument("--metal", action=argparse.BooleanOptionalAction, default=None,
                    help="the points are metal echoes (instrument jaws): a reverberation tail's first echo is "
                         "located by its leading edge, which the tail does not pull down the beam (default: on "
                         "for a usvs sequence whose reflectors are metal, off for any other input)")
+    p.add_argument("--mask", default="auto", metavar="auto|none|FILE",
+                   help="the imaging region the points are searched in: auto (default: found from the first "
+                        f"{MASK_SAMPLE_FRAMES} frames, the pixels that vary over them, burned-in text, rulers and "
+                        "colour bars left out), none (the whole frame), or an image file (PNG; non-zero = inside)")
+    p.add_argument("--roi", default=None, metavar="X,Y,W,H",
+                   help="search only this rectangle (px: top-left column and row, width, height); with --mask, "
+                        "their intersection")
     add_output_options(p)
 
 
@@ -66,17 +83,20 @@ def run(args) -> int:
     from usvs.pipeline.io.sources import open_source
     from usvs.pipeline.io.tracks import TrackWriter, run_tracking
     from usvs.pipeline.vision.detect import DetectorConfig
-    from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
+    from usvs.pipeline.vision.mask import mask_for_source
+    from usvs.pipeline.vision.tracker import Tracker, TrackerConfig, freehand_config
 
     check_outputs([args.input], files={"--out": args.out, "--rrd": args.rrd})
     src = open_source(args.input)
+    src, mask = mask_for_source(src, args.mask, args.roi)
     pixel = _pixel_size(args.pixel_size, src.pixel_size_mm)
     if args.mm and pixel is None:
         raise ValueError(f"--mm: {args.input} has no pixel size (no DICOM ultrasound region, not a usvs or PLUS "
                          "sequence); give it with --pixel-size MM [MM]")
     motion = {} if args.accel is None else {"accel_std_px": args.accel}
-    tracker = Tracker(TrackerConfig(n_points=args.points, kalman=not args.no_kalman, **motion),
-                      seeds=_parse_seeds(args.seed, args.points))
+    config = (TrackerConfig(n_points=args.points, kalman=not args.no_kalman, **motion) if args.freehand is None
+              else freehand_config(args.points, args.freehand, kalman=not args.no_kalman, **motion))
+    tracker = Tracker(config, seeds=_parse_seeds(args.seed, args.points))
     metal = _metal_echoes(args.metal, src)
     detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal)
     if args.mm and not args.pixel_size and src.kind == "plus" and tuple(pixel) == (1.0, 1.0):
@@ -88,12 +108,15 @@ def run(args) -> int:
     announce_kernel_compilation(("vision",))
     try:
         with progress(src.count or 0, "track", not args.no_progress) as bar:
-            res = run_tracking(src, tracker, detector, writer, args.on_error, recorder, bar)
+            res = run_tracking(src, tracker, detector, writer, args.on_error, recorder, bar,
+                               mask=None if mask is None else mask.inside)
     finally:
         writer.close()
         if recorder:
             recorder.close()
-    out = _result(args, src, metal, res, pixel)
+    out = _result(args, src, metal, res, pixel) | {"mask": None if mask is None else mask.summary()}
+    if mask is not None and mask.warning:
+        warn(mask.warning)
     return print_result(out, args.json, lambda o: _summary(o, res))
 
 

@@ -153,8 +153,9 @@ def _truth_points(truth):
 
 
 def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, writer: TrackWriter,
-                 on_error: str = "stop", recorder=None, progress=None) -> TrackRunResult:
-    """Process every frame of ``source``; returns counts, and accuracy when ground truth exists."""
+                 on_error: str = "stop", recorder=None, progress=None, mask=None) -> TrackRunResult:
+    """Process every frame of ``source``; returns counts, and accuracy when ground truth exists.
+    ``mask``: the imaging region ((rows, cols) bool, :mod:`usvs.pipeline.vision.mask`), or None."""
     res = TrackRunResult()
     grain = detector.grain_px
     matched = None  # truth index of each point, fixed at its first confident match
@@ -173,8 +174,8 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             if res.frames == res.missing:  # the first image (only missing frames before it)
                 tracker.check_seeds(fr.image.shape, f"frame {fr.index}: {fr.name}")
             if grain is None:
-                grain = estimate_grain_px(fr.image)
-            dets = detect_blobs(fr.image, detector, grain, tracker.search_regions())
+                grain = estimate_grain_px(fr.image, mask)
+            dets = detect_blobs(fr.image, detector, grain, tracker.search_regions(), mask)
             est = tracker.update(dets)
             res.track_seconds += time.perf_counter() - t1
         if truth_xy is not None:

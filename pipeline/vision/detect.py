@@ -15,6 +15,7 @@ Pixel coordinates: ``x`` column, ``y`` row, pixel centres at integers (as the re
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -24,7 +25,8 @@ import numpy as np
 from usvs.pipeline.vision.refine import (AMBIGUOUS_DIP_FACTOR, HWHM_PER_SIGMA, MIN_GRAIN_PX, BlobParams, _dip_depth,
                                          refine_blob)
 
-__all__ = ["Detection", "DetectorConfig", "detect_blobs", "estimate_grain_px"]
+__all__ = ["Detection", "DetectorConfig", "Grain", "detect_blobs", "estimate_grain", "estimate_grain_px",
+           "DEFAULT_GRAIN_PX"]
 
 #: a normal distribution's standard deviation over its median absolute deviation, 1 / Phi^-1(3/4)
 #: (to the 4 decimals the detector was tuned with)
@@ -36,7 +38,7 @@ _LOG_NARROWING = 0.8
 _GRAIN_BOX_PX = 31
 #: ... on the pixels whose local mean is mid-grey (speckle neither black nor saturated) ...
 _GRAIN_MID_GREY = (40, 215)
-#: ... unless fewer than this many pixels are: then on all of them ...
+#: ... unless fewer than this many pixels are: then on all of them (a noise floor) ...
 _GRAIN_MIN_PIXELS = 2000
 #: ... clipped at this many robust standard deviations (bright echoes do not count) ...
 _GRAIN_CLIP_SIGMA = 2.5
@@ -44,6 +46,18 @@ _GRAIN_CLIP_SIGMA = 2.5
 _GRAIN_MAX_LAG = 30
 MAX_GRAIN_PX = 6.0
 _GRAIN_FLAT_PX = 1.0  # the grain of an image with no speckle variance at all
+#: the grain of a frame with neither speckle nor echoes (px): a typical PSF sigma at 0.1-0.2 mm pixels
+DEFAULT_GRAIN_PX = (2.0, 2.0)
+#: the echoes' grain (_echo_grain): the image smoothed at this sigma (px) against quantisation ...
+_ECHO_SMOOTH_PX = 1.0
+#: ... the maxima standing this far over the region's median (dB) ...
+_ECHO_OVER_FLOOR_DB = 12.0
+#: ... the brightest this many, at least _ECHO_MIN_PEAKS of them with a measurable width ...
+_ECHO_PEAKS = 20
+_ECHO_MIN_PEAKS = 3
+#: ... measured down to this below the peak (an amplitude's half maximum), within this many px
+_HALF_MAX_DB = 20.0 * np.log10(2.0)
+_ECHO_MAX_HALF_PX = 30
 _MIN_SPREAD_GREY = 1e-3  # floor of the grain estimate's robust spread (grey levels)
 #: a solid black region (outside a sector scan) is black over this opening (px), not scattered zeros
 _BLACK_OPENING_PX = 7
@@ -136,18 +150,31 @@ class Detection:
     clutter_density: float = 0.0
 
 
-def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
+class Grain(NamedTuple):
+    """A grain estimate: sigma along x (columns) and y (rows), px, and what it was measured on:
+    ``speckle`` (the image's autocorrelation), ``echoes`` (the bright echoes' own half widths: no
+    speckle, e.g. a water phantom) or ``default`` (neither: :data:`DEFAULT_GRAIN_PX`)."""
+
+    x: float
+    y: float
+    source: str
+
+
+def estimate_grain_px(image: np.ndarray, mask: np.ndarray | None = None) -> tuple[float, float]:
     """Speckle grain sigma (x, y) in pixels from the image's autocorrelation.
 
     Parameters
     ----------
     image : ndarray (rows, cols) uint8
         A B-mode frame with speckle.
+    mask : ndarray (rows, cols) bool, optional
+        The imaging region (:mod:`usvs.pipeline.vision.mask`): only pixels inside count.
 
     Returns
     -------
     tuple of float
-        The grain's Gaussian sigma along x (columns) and y (rows), px.
+        The grain's Gaussian sigma along x (columns) and y (rows), px (:func:`estimate_grain`
+        says what it was measured on).
 
     Example
     -------
@@ -156,32 +183,97 @@ def estimate_grain_px(image: np.ndarray) -> tuple[float, float]:
     >>> frame = usvs.Renderer(setup.probe, setup.scene).render(setup.start, 0)
     >>> [round(float(g), 2) for g in usvs.estimate_grain_px(frame.image)]
     [0.53, 0.53]
+    """
+    g = estimate_grain(image, mask)
+    return g.x, g.y
+
+
+def estimate_grain(image: np.ndarray, mask: np.ndarray | None = None) -> Grain:
+    """The grain sigma (x, y) px of a B-mode frame, and what it was measured on (:class:`Grain`).
 
     Notes
     -----
-    The image is high-passed (minus its 31 px box mean: organs, pools and shadows do not count)
-    and clipped at 2.5 robust standard deviations (nor do bright echoes); only pixels whose local
-    mean is mid-gray (speckle neither black nor saturated) enter, through a masked
-    autocovariance.  The half-width at half maximum along each axis is divided by
+    **Speckle**: the image is high-passed (minus its 31 px box mean: organs, pools and shadows do
+    not count) and clipped at 2.5 robust standard deviations (nor do bright echoes); only pixels
+    inside ``mask`` whose local mean is mid-gray (speckle neither black nor saturated) enter,
+    through a masked autocovariance (solid black regions, outside a sector, and the box's width
+    around them left out).  The half-width at half maximum along each axis is divided by
     ``HWHM_PER_SIGMA`` (a Gaussian's HWHM / sigma) and by ``_LOG_NARROWING`` (0.8), because log
     compression narrows the autocovariance of fully developed speckle by about 20 % (measured on
-    rendered speckle); clipped to [0.5, 6] px.
+    rendered speckle); clipped to [0.5, 6] px.  With fewer than 2000 mid-grey pixels, every pixel
+    inside enters (a water tank's noise floor has a grain too).  **Echoes**: where the
+    autocovariance does not fall to half within 30 px or most pixels equal their local mean (no
+    speckle and no noise: a black frame with bright echoes, as PLUS's fCal recordings), the grain is the echoes' point-spread function: the median half width at -6 dB of the
+    brightest maxima standing 12 dB over the floor (:func:`_echo_grain`).  **Default**: neither
+    (no echo either): :data:`DEFAULT_GRAIN_PX`.
     """
     img = np.asarray(image, dtype=np.float32)
+    inside = np.ones(img.shape, bool) if mask is None else np.asarray(mask, bool)
+    speckle = inside
+    black = cv2.erode((img == 0).astype(np.uint8), np.ones((_BLACK_OPENING_PX, _BLACK_OPENING_PX), np.uint8))
+    if black.any() and not black.all():  # solid black (outside a sector) is no speckle, nor is its edge
+        speckle = inside & (cv2.dilate(black, np.ones((_GRAIN_BOX_PX, _GRAIN_BOX_PX), np.uint8)) == 0)
     local = cv2.boxFilter(img, -1, (_GRAIN_BOX_PX, _GRAIN_BOX_PX), borderType=cv2.BORDER_REFLECT)
     hp = img - local
-    mask = ((local > _GRAIN_MID_GREY[0]) & (local < _GRAIN_MID_GREY[1])).astype(np.float32)
-    if mask.sum() < _GRAIN_MIN_PIXELS:
-        mask[:] = 1.0
-    spread = max(MAD_TO_SIGMA * float(np.median(np.abs(hp[mask > 0]))), _MIN_SPREAD_GREY)
-    hp = np.clip(hp, -_GRAIN_CLIP_SIGMA * spread, _GRAIN_CLIP_SIGMA * spread) * mask
-    hp -= mask * (hp.sum() / mask.sum())
-    return _grain_along(hp, mask, 1), _grain_along(hp, mask, 0)
+    sel = ((local > _GRAIN_MID_GREY[0]) & (local < _GRAIN_MID_GREY[1]) & speckle).astype(np.float32)
+    if sel.sum() < _GRAIN_MIN_PIXELS:
+        sel = speckle.astype(np.float32)  # no mid-grey speckle: the noise floor's own grain
+    mad = float(np.median(np.abs(hp[sel > 0]))) if sel.any() else 0.0
+    if sel.sum() >= _GRAIN_MIN_PIXELS and mad > 0:  # MAD 0: most pixels flat (black): no speckle, no noise
+        spread = max(MAD_TO_SIGMA * mad, _MIN_SPREAD_GREY)
+        hp = np.clip(hp, -_GRAIN_CLIP_SIGMA * spread, _GRAIN_CLIP_SIGMA * spread) * sel
+        hp -= sel * (hp.sum() / sel.sum())
+        gx, gy = _grain_along(hp, sel, 1), _grain_along(hp, sel, 0)
+        if gx is not None and gy is not None:
+            return Grain(gx, gy, "speckle")
+    echo = _echo_grain(img, inside)
+    return echo if echo is not None else Grain(*DEFAULT_GRAIN_PX, "default")
 
 
-def _grain_along(hp: np.ndarray, mask: np.ndarray, axis: int) -> float:
+def _echo_grain(img: np.ndarray, inside: np.ndarray) -> Grain | None:
+    """The echoes' point-spread sigma (x, y) px: at each of the ``_ECHO_PEAKS`` brightest maxima
+    (of the image smoothed at ``_ECHO_SMOOTH_PX``) inside the region standing ``_ECHO_OVER_FLOOR_DB``
+    over its median (the floor), the half width along the row and the column down to 6 dB below
+    the peak (an amplitude's half maximum, log compression at the default 60 dB), the smoothing
+    taken out in quadrature; the median over the maxima, clipped to [0.5, 6] px.  None without
+    ``_ECHO_MIN_PEAKS`` such maxima."""
+    s = cv2.GaussianBlur(img, (0, 0), _ECHO_SMOOTH_PX)
+    per_db = 255.0 / DetectorConfig.dynamic_range_db
+    floor = float(np.median(img[inside])) if inside.any() else 0.0
+    peaks = (s >= cv2.dilate(s, np.ones((7, 7), np.uint8))) & inside & (s > floor + _ECHO_OVER_FLOOR_DB * per_db)
+    ys, xs = np.nonzero(peaks)
+    order = np.argsort(-s[ys, xs])[:_ECHO_PEAKS]
+    half = _HALF_MAX_DB * per_db
+    widths = [(_half_width(s[y], x, half), _half_width(s[:, x], y, half)) for y, x in zip(ys[order], xs[order])]
+    widths = np.array([w for w in widths if w[0] is not None and w[1] is not None], dtype=np.float64).reshape(-1, 2)
+    if len(widths) < _ECHO_MIN_PEAKS:
+        return None
+    sig = np.sqrt(np.maximum((np.median(widths, axis=0) / HWHM_PER_SIGMA) ** 2 - _ECHO_SMOOTH_PX**2, 0.0))
+    gx, gy = np.clip(sig, MIN_GRAIN_PX, MAX_GRAIN_PX)
+    return Grain(float(gx), float(gy), "echoes")
+
+
+def _half_width(profile: np.ndarray, at: int, drop: float) -> float | None:
+    """Half the width (px, interpolated) of the run of ``profile`` around its peak ``at`` that stays
+    within ``drop`` of the peak; None when it reaches the profile's end or ``_ECHO_MAX_HALF_PX``."""
+    level = profile[at] - drop
+    sides = []
+    for step in (-1, 1):
+        k = at
+        while 0 <= k + step < profile.size and profile[k + step] >= level and abs(k - at) < _ECHO_MAX_HALF_PX:
+            k += step
+        if not 0 <= k + step < profile.size or abs(k - at) >= _ECHO_MAX_HALF_PX:
+            return None
+        a, b = profile[k], profile[k + step]
+        sides.append(abs(k - at) + (a - level) / max(a - b, 1e-6))
+    return 0.5 * (sides[0] + sides[1])
+
+
+def _grain_along(hp: np.ndarray, mask: np.ndarray, axis: int) -> float | None:
     """Grain sigma (px) along ``axis`` of the masked high-passed image ``hp``: the half width at
-    half maximum of its masked autocovariance (see :func:`estimate_grain_px`)."""
+    half maximum of its masked autocovariance (see :func:`estimate_grain`), clipped to
+    [``MIN_GRAIN_PX``, ``MAX_GRAIN_PX``]; None when it does not fall to half within ``_GRAIN_MAX_LAG``
+    (not speckle)."""
     n = hp.shape[axis]
     f = np.fft.rfft(hp, n=2 * n, axis=axis)
     fm = np.fft.rfft(mask, n=2 * n, axis=axis)
@@ -193,14 +285,14 @@ def _grain_along(hp: np.ndarray, mask: np.ndarray, axis: int) -> float:
     ac = ac / ac[0]
     below = np.nonzero(ac < 0.5)[0]
     if below.size == 0:
-        return MAX_GRAIN_PX
+        return None  # no speckle: its autocovariance does not fall to half within _GRAIN_MAX_LAG
     k = int(below[0])
     hwhm = k - 1 + (ac[k - 1] - 0.5) / max(ac[k - 1] - ac[k], 1e-9)
     return float(np.clip(hwhm / HWHM_PER_SIGMA / _LOG_NARROWING, MIN_GRAIN_PX, MAX_GRAIN_PX))
 
 
 def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
-                 grain_px: tuple[float, float] | None = None, regions=None) -> list[Detection]:
+                 grain_px: tuple[float, float] | None = None, regions=None, mask=None) -> list[Detection]:
     """Detect bright blobs in an 8-bit B-mode image, with sub-pixel centroids; strongest first.
 
     Parameters
@@ -214,6 +306,9 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         Search windows ``(x0, y0, x1, y1)`` (px, inclusive-exclusive; :meth:`Tracker.search_regions`);
         each is processed with a margin for the background statistics and only blobs centred
         inside it are kept.
+    mask : ndarray (rows, cols) bool, optional
+        The imaging region (:func:`usvs.pipeline.vision.mask.imaging_mask`): pixels outside are
+        black to the detector (no blob, no background statistics there: burned-in text, rulers).
 
     Returns
     -------
@@ -234,7 +329,19 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         raise ValueError(f"detect_blobs: expected a 2-D grayscale image, got shape {img.shape}")
     if img.dtype != np.uint8:
         raise ValueError(f"detect_blobs: expected 8-bit pixels, got {img.dtype}")
-    grain = grain_px or config.grain_px or estimate_grain_px(img)
+    if mask is not None:
+        inside = np.asarray(mask, bool)
+        if inside.shape != img.shape:
+            raise ValueError(f"detect_blobs: mask of shape {inside.shape} for an image of shape {img.shape}")
+        img = np.where(inside, img, np.uint8(0))
+    grain = grain_px or config.grain_px or estimate_grain_px(img, mask)
+    if regions is None and mask is not None:  # the whole frame: the region's bounding box is enough
+        x, y, w, h = cv2.boundingRect(inside.astype(np.uint8))
+        if w == 0 or h == 0:
+            return []
+        found = _detect(img[y:y + h, x:x + w], config, grain, config.min_sigma, config.min_contrast_db,
+                        config.max_candidates)
+        return [dataclasses.replace(d, x=d.x + x, y=d.y + y) for d in found]
     if regions is None:
         return _detect(img, config, grain, config.min_sigma, config.min_contrast_db, config.max_candidates)
     h, w = img.shape

@@ -41,7 +41,8 @@ from scipy.optimize import linear_sum_assignment
 from usvs.pipeline.vision.detect import Detection
 from usvs.pipeline.vision.evidence import EchoEvidence, EvidenceConfig
 
-__all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES"]
+__all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES", "FREEHAND_STEP_PX", "FREEHAND_MIN_SIGMA_PX",
+           "FREEHAND_CONTRAST_DROP_DB", "freehand_config"]
 
 STATES = ("tentative", "confirmed", "coasting", "merged", "fitted", "lost", "missing")
 _BIG = 1e12  # the assignment cost of a pair outside the gate
@@ -54,6 +55,14 @@ _CONTRAST_KEEP = 0.8
 _CONTRAST_GAIN = 0.2
 #: a point re-acquired after this many frames unseen restarts its velocity (stale: its jump is no speed)
 _RESTART_AFTER_UNSEEN = 2
+#: a hand-held probe (:func:`freehand_config`): its step per frame (px, sigma), the floor of a
+#: centroid's sigma (px) and how much fainter than its own a point's blob may be (dB).  On PLUS's
+#: fCal 2.0 sweep (820 x 616 px) the dots move up to 9 px a frame (median 3.5 px), a centroid wanders
+#: by about a pixel as the echo changes shape, and a middle wire's echo fades by 12 dB within a few
+#: frames as its incidence changes; 0 identity switches there for steps from 3 to 8 px
+FREEHAND_STEP_PX = 5.0
+FREEHAND_MIN_SIGMA_PX = 1.0
+FREEHAND_CONTRAST_DROP_DB = 20.0
 #: search windows span this many predicted sigmas around a point's prediction, plus _SEARCH_SLACK_PX
 _SEARCH_SIGMAS = 4.0
 _SEARCH_SLACK_PX = 4.0
@@ -82,6 +91,10 @@ class TrackerConfig:
         the measurement variance's floor (px^2).
     motion_noise, motion_noise_px : float
         The relative and absolute error of a commanded image motion (``update(motion_px=...)``).
+    random_walk_px : float
+        0 (default): the constant-velocity model.  > 0: a hand-held probe (freehand sweeps), whose
+        image motion has no velocity to extrapolate: each point is predicted where it was, with a
+        step of this standard deviation (px / frame) per axis.
     """
 
     n_points: int = 2
@@ -100,6 +113,7 @@ class TrackerConfig:
     merge_px: float = 5.0  # two points predicted closer than this share one blob unless two are seen
     motion_noise: float = 0.5  # relative error of a commanded image motion (update(motion_px=...))
     motion_noise_px: float = 0.5
+    random_walk_px: float = 0.0  # > 0: no velocity, a step of this sigma per frame (a hand-held probe)
     evidence: EvidenceConfig = EvidenceConfig()  # the confirmed state's evidence (echo, not speckle)
 
     def __post_init__(self):
@@ -107,8 +121,18 @@ class TrackerConfig:
             raise ValueError(f"tracker n_points: must be >= 1, got {self.n_points}")
         if not self.gate_chi2 > 0:
             raise ValueError(f"tracker gate_chi2: must be > 0, got {self.gate_chi2}")
+        if not self.random_walk_px >= 0:
+            raise ValueError(f"tracker random_walk_px: must be >= 0, got {self.random_walk_px}")
         if not 0.0 <= self.coast_velocity_decay <= 1.0:
             raise ValueError(f"tracker coast_velocity_decay: must be in [0, 1], got {self.coast_velocity_decay}")
+
+
+def freehand_config(n_points: int, step_px: float = FREEHAND_STEP_PX, **kwargs) -> "TrackerConfig":
+    """Tracker settings for a hand-held probe (a freehand sweep): no velocity (a random walk of
+    ``step_px`` px per frame), centroids trusted to ``FREEHAND_MIN_SIGMA_PX`` px, blobs up to
+    ``FREEHAND_CONTRAST_DROP_DB`` fainter than a point's own; ``kwargs``: other fields."""
+    return TrackerConfig(n_points=n_points, random_walk_px=step_px, min_r_px2=FREEHAND_MIN_SIGMA_PX**2,
+                         contrast_drop_db=FREEHAND_CONTRAST_DROP_DB, **kwargs)
 
 
 @dataclass(frozen=True)
@@ -293,8 +317,10 @@ class Tracker:
                 return [PointEstimate(i, "tentative", np.nan, np.nan, np.full((2, 2), np.nan), None)
                         for i in range(cfg.n_points)]
             return [self._estimate(t, "confirmed" if t.confirmed else "tentative", t.last_det) for t in self.tracks]
+        if motion_px is None and cfg.random_walk_px > 0:  # a hand-held probe: no motion to extrapolate
+            motion_px = np.zeros((len(self.tracks), 2))
         if motion_px is not None:
-            self._predict_by_motion(motion_px)
+            self._predict_by_motion(motion_px, cfg.random_walk_px if cfg.random_walk_px > 0 else cfg.motion_noise_px)
         else:
             self._predict_constant_velocity()
         if predicted_px is not None:
@@ -319,10 +345,10 @@ class Tracker:
         return out
 
     # --- the steps of a frame -------------------------------------------------------------------
-    def _predict_by_motion(self, motion_px) -> None:
+    def _predict_by_motion(self, motion_px, noise_px: float) -> None:
         """Predict every point by the caller's commanded image motion ``motion_px`` ((n_points, 2)
         px; non-finite: 0) instead of its velocity (the control input of the Kalman filter), with a
-        prediction noise of ``motion_noise * |motion| + motion_noise_px`` per axis."""
+        prediction noise of ``motion_noise * |motion| + noise_px`` per axis."""
         cfg = self.cfg
         motion = np.asarray(motion_px, dtype=np.float64).reshape(len(self.tracks), 2)
         for t, m in zip(self.tracks, motion):
@@ -333,7 +359,7 @@ class Tracker:
             t.kf.P[2:, 2:] = np.eye(2) * _FIXED_VELOCITY_VAR
             t.kf.predict()
             t.kf.x[:2] += m
-            sig = cfg.motion_noise * float(np.hypot(*m)) + cfg.motion_noise_px
+            sig = cfg.motion_noise * float(np.hypot(*m)) + noise_px
             t.kf.P[:2, :2] += np.eye(2) * sig * sig
 
     def _predict_constant_velocity(self) -> None:

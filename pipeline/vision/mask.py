@@ -1,0 +1,233 @@
+"""The imaging region of a scanner's frames: where the B-mode image is, burned-in graphics left out.
+
+A scanner's video output carries more than the image: text (patient, settings, a clock), a depth
+ruler, a grey or colour bar, logos, and outside a convex array's sector nothing at all.  The
+detector must not take a ruler's tick or a letter for an echo.  :func:`imaging_mask` finds the
+region from a stack of frames' statistics:
+
+1. **varying**: a pixel whose grey level spans at least :data:`VARYING_GREY` over the frames (speckle,
+   moving echoes, noise); components smaller than :data:`MIN_COMPONENT_PX` (a clock's digits, a
+   blinking cursor) do not count;
+2. **region**: the convex hull of the varying pixels (a convex array's sector, a linear array's
+   rectangle, the extent of a water phantom's echoes), grown by :data:`HULL_MARGIN_PX` (echoes that
+   move beyond where the sampled frames had them);
+3. **graphics**: pixels outside the hull of step 2 (before it grows) that do not change at all over
+   the frames and are brighter than :data:`GRAPHICS_MIN_GREY` (burned-in text, ruler, grey bar,
+   logo), and coloured pixels anywhere (channels differing by :data:`COLOUR_GREY`: colour bars,
+   coloured markers, Doppler), grown by :data:`GRAPHICS_MARGIN_PX`, are left out.  Inside the hull
+   a pixel that does not change is kept: a saturated echo under a probe held still does not change
+   either (a graphic drawn inside the image, a cursor, needs ``--mask``).
+
+When fewer than :data:`MIN_VARYING_FRACTION` of the pixels vary (one frame, a frozen or rendered
+static sequence) the statistics say nothing: the region is then the hull of the pixels that are not
+solid black, graphics not told apart (a warning says so).  ``--roi X,Y,W,H`` and ``--mask FILE``
+(a PNG, non-zero = inside) give the region by hand (:func:`roi_mask`, :func:`read_mask`).
+
+Masks are (rows, cols) bool arrays, True inside; pixel (x, y) = (column, row).
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = ["ImagingMask", "imaging_mask", "roi_mask", "read_mask", "parse_roi", "mask_for_source", "MASK_SAMPLE_FRAMES"]
+
+#: frames of a run sampled for the automatic mask (its first ones)
+MASK_SAMPLE_FRAMES = 32
+#: a pixel varies when its grey level spans at least this over the frames (8-bit quantisation noise
+#: of a static graphic in a lossy video is 1-2 levels)
+VARYING_GREY = 3
+#: connected varying regions smaller than this (px) are not image (changing text, a cursor)
+MIN_COMPONENT_PX = 200
+#: the hull grows by this (px): echoes of a freehand sweep move beyond where the first frames had them
+#: (measured on PLUS's fCal 2.0 recording: its 9 dots stay within 20 px of the first 32 frames' hull)
+HULL_MARGIN_PX = 32
+#: a constant pixel at least this bright is a burned-in graphic (text, ruler, bar, logo)
+GRAPHICS_MIN_GREY = 16
+#: a pixel whose colour channels differ by at least this (grey levels) is a coloured graphic
+COLOUR_GREY = 16
+#: graphics grow by this (px): anti-aliased edges of text and ticks
+GRAPHICS_MARGIN_PX = 3
+#: fewer varying pixels than this fraction of the frame: the stack says nothing about the region
+MIN_VARYING_FRACTION = 0.005
+#: a solid black region is black over this opening (px), as the detector's
+_BLACK_OPENING_PX = 7
+
+
+@dataclass(frozen=True)
+class ImagingMask:
+    """An imaging region: ``inside`` (rows, cols) bool, how it was found (``source``: ``auto``,
+    ``auto-nonblack`` (the stack did not vary), ``none``, ``file``, with ``+roi``), from how many
+    ``frames``, the fraction of the frame inside and the bounding box ``(x, y, w, h)`` px."""
+
+    inside: np.ndarray
+    source: str
+    frames: int = 0  # frames the automatic mask was found from
+
+    @property
+    def warning(self) -> str | None:
+        """What a user should know: two or more frames that did not vary (the region is then the
+        non-black part, graphics not told apart); None otherwise (a single frame cannot vary)."""
+        if self.source != "auto-nonblack" or self.frames < 2:
+            return None
+        return (f"the first {self.frames} frames do not vary: the imaging region is the non-black part of the "
+                "frame, burned-in graphics not told apart (give --roi or --mask FILE)")
+
+    @property
+    def fraction(self) -> float:
+        return float(self.inside.mean())
+
+    @property
+    def bbox(self) -> tuple[int, int, int, int]:
+        x, y, w, h = cv2.boundingRect(self.inside.astype(np.uint8))
+        return int(x), int(y), int(w), int(h)
+
+    def summary(self) -> dict:
+        """JSON-able description (the mask itself is not)."""
+        return {"source": self.source, "inside_fraction": round(self.fraction, 4), "bbox_px": list(self.bbox)}
+
+
+def _hull(points_mask: np.ndarray, margin_px: int) -> np.ndarray:
+    """The convex hull of the True pixels of ``points_mask``, grown by ``margin_px`` (bool)."""
+    ys, xs = np.nonzero(points_mask)
+    out = np.zeros(points_mask.shape, np.uint8)
+    if xs.size == 0:
+        return out.astype(bool)
+    hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32))
+    cv2.fillConvexPoly(out, hull, 1)
+    if margin_px > 0:
+        out = cv2.dilate(out, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1, 2 * margin_px + 1)))
+    return out.astype(bool)
+
+
+def _large_components(mask: np.ndarray, min_px: int) -> np.ndarray:
+    """The 8-connected components of ``mask`` of at least ``min_px`` pixels."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    big = 1 + np.nonzero(stats[1:, cv2.CC_STAT_AREA] >= min_px)[0]
+    return np.isin(lab, big)
+
+
+def imaging_mask(frames, hull_margin_px: int = HULL_MARGIN_PX) -> ImagingMask:
+    """The imaging region of a stack of frames, burned-in graphics left out (see the module).
+
+    Parameters
+    ----------
+    frames : sequence of ndarray
+        Frames of one run, (rows, cols) grey or (rows, cols, 3) colour, 8-bit; a few dozen spread
+        over the run are enough.
+    hull_margin_px : int
+        How far (px) the region grows beyond the hull of the pixels that varied.
+
+    Returns
+    -------
+    ImagingMask
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> frames = [np.zeros((100, 120), np.uint8) for _ in range(4)]
+    >>> for f in frames:
+    ...     f[20:90, 30:100] = rng.integers(20, 200, (70, 70))   # the image: speckle that changes
+    ...     f[5:12, 2:40] = 255                                   # burned-in text: constant
+    >>> m = imaging_mask(frames, hull_margin_px=0)
+    >>> bool(m.inside[50, 60]), bool(m.inside[8, 20]), m.bbox
+    (True, False, (30, 20, 70, 70))
+    """
+    stack = [np.asarray(f) for f in frames]
+    if not stack:
+        raise ValueError("imaging_mask: no frames")
+    grey = [f if f.ndim == 2 else cv2.cvtColor(f, cv2.COLOR_BGR2GRAY) for f in stack]
+    lo, hi = grey[0].copy(), grey[0].copy()
+    coloured = np.zeros(grey[0].shape, bool)
+    for g, f in zip(grey, stack):
+        if g.shape != grey[0].shape:
+            raise ValueError(f"imaging_mask: frames of different sizes, {g.shape} and {grey[0].shape}")
+        np.minimum(lo, g, out=lo)
+        np.maximum(hi, g, out=hi)
+        if f.ndim == 3:
+            coloured |= (f.max(axis=2).astype(np.int16) - f.min(axis=2)) >= COLOUR_GREY
+    span = hi.astype(np.int16) - lo
+    varying = _large_components(span >= VARYING_GREY, MIN_COMPONENT_PX)
+    if varying.mean() < MIN_VARYING_FRACTION:
+        black = cv2.erode((hi == 0).astype(np.uint8), np.ones((_BLACK_OPENING_PX, _BLACK_OPENING_PX), np.uint8))
+        return ImagingMask(_hull(black == 0, 0) & ~coloured, "auto-nonblack")
+    core = _hull(varying, 0)  # a still echo inside it (a probe held still) is image, not a graphic
+    graphics = ((span == 0) & (lo >= GRAPHICS_MIN_GREY) & ~core) | coloured
+    if graphics.any():
+        k = 2 * GRAPHICS_MARGIN_PX + 1
+        graphics = cv2.dilate(graphics.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
+    return ImagingMask(_hull(varying, hull_margin_px) & ~graphics, "auto")
+
+
+def parse_roi(text: str) -> tuple[int, int, int, int]:
+    """``X,Y,W,H`` (px: the top-left pixel's column and row, width, height) as ints."""
+    try:
+        x, y, w, h = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--roi {text!r}: expected X,Y,W,H in whole pixels, e.g. --roi 100,40,600,500") from None
+    if w <= 0 or h <= 0 or x < 0 or y < 0:
+        raise ValueError(f"--roi {text!r}: X, Y must be >= 0 and W, H > 0")
+    return x, y, w, h
+
+
+def roi_mask(shape: tuple, roi: tuple[int, int, int, int]) -> np.ndarray:
+    """The rectangle ``roi = (x, y, w, h)`` (px) of a frame of ``shape`` (rows, cols) as a mask;
+    one that misses the frame is refused."""
+    x, y, w, h = roi
+    rows, cols = shape[:2]
+    if x >= cols or y >= rows:
+        raise ValueError(f"--roi {x},{y},{w},{h}: outside the {cols} x {rows} frame")
+    out = np.zeros((rows, cols), bool)
+    out[y:y + h, x:x + w] = True
+    return out
+
+
+def read_mask(path: str | Path, shape: tuple | None = None) -> np.ndarray:
+    """A mask image (PNG or any format OpenCV reads; non-zero = inside), checked against the
+    frames' ``shape`` (rows, cols)."""
+    p = Path(path)
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED) if p.is_file() else None
+    if img is None:
+        raise ValueError(f"--mask {p}: not a readable image file")
+    inside = (img if img.ndim == 2 else img.max(axis=2)) > 0
+    if shape is not None and inside.shape != tuple(shape[:2]):
+        raise ValueError(f"--mask {p}: {inside.shape[1]} x {inside.shape[0]} px, the frames are "
+                         f"{shape[1]} x {shape[0]}")
+    if not inside.any():
+        raise ValueError(f"--mask {p}: no pixel is inside (all zero)")
+    return inside
+
+
+def mask_for_source(src, spec: str = "auto", roi_text: str | None = None):
+    """The imaging region of a frame source (``usvs.pipeline.io.sources.Source``) from ``--mask``
+    (``auto``: the first :data:`MASK_SAMPLE_FRAMES` frames' statistics, :func:`imaging_mask`;
+    ``none``: the whole frame; else a mask image file, :func:`read_mask`) and ``--roi X,Y,W,H``
+    (intersected).  Returns the source (the frames read ahead put back in front) and the
+    :class:`ImagingMask`, or None for the whole frame (:attr:`ImagingMask.warning` says when the
+    frames did not vary)."""
+    roi = parse_roi(roi_text) if roi_text else None
+    if spec == "none" and roi is None:
+        return src, None
+    head = list(itertools.islice(src.frames, MASK_SAMPLE_FRAMES))
+    src = dataclasses.replace(src, frames=itertools.chain(head, src.frames))
+    images = [fr.image for fr in head if fr.image is not None]
+    if not images:
+        return src, None  # no usable frame ahead: the run reports them
+    shape = images[0].shape
+    if spec == "auto":
+        mask = dataclasses.replace(imaging_mask(images), frames=len(images))
+    elif spec == "none":
+        mask = ImagingMask(np.ones(shape[:2], bool), "none")
+    else:
+        mask = ImagingMask(read_mask(spec, shape), "file")
+    if roi is not None:
+        mask = ImagingMask(mask.inside & roi_mask(shape, roi), f"{mask.source}+roi", mask.frames)
+    if not mask.inside.any():
+        raise ValueError(f"--roi {roi_text}: no pixel of it is inside the imaging region (--mask {spec})")
+    return src, mask
