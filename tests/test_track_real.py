@@ -100,3 +100,17 @@ def test_bench_real_cli_on_the_trimmed_recording_and_bad_input(tmp_path, capsys)
     assert main(["bench", "real", "--recording", str(FIRST12), "--plus-results", str(tmp_path / "none.xml"),
                  "--no-progress"]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # 2-5 s
+def test_bench_real_on_the_validation_recording_held_out():
+    """The freehand settings were chosen on the calibration recording; on the validation recording
+    of the same set-up (103 frames, never used to choose them) the same holds: every dot matched, 0
+    identity switches, RMSE 1.77 px, bias (-0.23, -1.06) px, within the bounds of the calibration
+    recording's test."""
+    out = bench_real(str(DATA / "fCal_Test_Validation_3NWires_fCal2.0.igs.mha"),
+                     str(DATA / "FreehandCalibration3NWires_fCal2.0.validation-segmented.csv"))
+    assert out["matched_points"] == out["plus_points"] == 927 and out["id_switches"] == 0
+    assert out["tracked"]["rmse_px"] <= 2.0
+    bx, by = out["tracked"]["bias_px"]
+    assert abs(bx) <= 0.3 and -1.3 <= by <= 0.0

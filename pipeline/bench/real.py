@@ -190,9 +190,10 @@ def compare_with_plus(est: dict, det: dict, states: dict, stamps: dict, seg: Seg
 
 
 def bench_real(recording: str, plus_results: str, n_points: int | None = None, report: str | None = None,
-               progress=None) -> dict:
+               progress=None, section: str = CALIBRATION_SECTION) -> dict:
     """Track ``recording`` (every frame; ``n_points``: default PLUS's dots per frame) as ``usvs track
-    --freehand`` does and compare with ``plus_results`` (:func:`compare_with_plus`).  ``report``:
+    --freehand`` does and compare with ``plus_results`` (:func:`compare_with_plus`; ``section``: the
+    results XML's part for this recording).  ``report``:
     a folder for ``tracks.csv``, ``real.json``, ``frame.png`` and ``errors.png``."""
     from usvs.pipeline.io.jsonout import json_text
     from usvs.pipeline.io.sources import open_source
@@ -201,7 +202,7 @@ def bench_real(recording: str, plus_results: str, n_points: int | None = None, r
     from usvs.pipeline.vision.mask import mask_for_source
     from usvs.pipeline.vision.tracker import Tracker, freehand_config
 
-    seg = read_plus_segmentation(plus_results)
+    seg = read_plus_segmentation(plus_results, section)
     n = n_points or len(seg.wires)
     src = open_source(recording)
     if src.kind != "plus":

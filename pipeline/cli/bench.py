@@ -64,7 +64,9 @@ def _add_real_parser(benches):
                                        "RMSE, p95 and bias (px), the point-frames that differ by more than 2 px.")
     b.add_argument("--recording", required=True, metavar="REC", help="the PLUS recording (.igs.mha, ...)")
     b.add_argument("--plus-results", required=True, metavar="XML|CSV",
-                   help="fCal's results XML (its CalibrationData's SegmentedPoints) or the CSV extracted from it")
+                   help="fCal's results XML or the CSV extracted from it")
+    b.add_argument("--section", choices=("CalibrationData", "ValidationData"), default="CalibrationData",
+                   help="which recording of the results XML REC is (default: CalibrationData)")
     b.add_argument("--points", type=positive_int, default=None, help="points to track (default: PLUS's dots per frame)")
     b.add_argument("--report", default=None, metavar="DIR",
                    help="write tracks.csv, real.json, frame.png (a frame with both point sets) and errors.png")
@@ -222,7 +224,7 @@ def _run_real(args) -> int:
     check_outputs([args.recording, args.plus_results], folders={"--report": args.report})
     announce_kernel_compilation(("vision",))
     with progress(0, "bench real", not args.no_progress) as bar:
-        res = bench_real(args.recording, args.plus_results, args.points, args.report, bar)
+        res = bench_real(args.recording, args.plus_results, args.points, args.report, bar, args.section)
     return print_result(res, args.json, summary_line)
 
 
