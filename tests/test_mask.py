@@ -170,14 +170,10 @@ def test_roi_and_mask_file_on_usvs_track(tmp_path, capsys):
     assert parse_roi("1,2,3,4") == (1, 2, 3, 4) and roi_mask((5, 6), (1, 1, 2, 2)).sum() == 4
 
 
-def test_an_arc_shaped_echo_far_off_axis_is_not_pulled_toward_the_apex():
-    """A convex array's echo is smeared along its arc (angular resolution lambda / aperture: an
-    8 mm aperture at 3.5 MHz gives sigma_theta = 0.023 rad, 12 px along the arc at 500 px from the
-    apex).  A Cartesian centroid of an arc lies inside it by the arc's sagitta, r sigma_w^2 / 2 over
-    the weighted spread sigma_w of its -6 dB region: 0.05 px here (measured 0.03-0.05 px), so the
-    plain centroid needs no polar correction for the range.  Bounds: the radial error within
-    0.1 px, the whole error within 0.6 px (measured 0.41-0.47 px at 28 degrees off axis, along the
-    arc toward the axis: the -6 dB region of a flat-topped arc, not its curvature)."""
+def _arc_frame(medium, echo_db: float):
+    """A rendered 640 x 480 convex frame (3.5 MHz, 8 mm aperture: sigma_theta = 0.023 rad, 12 px
+    along the arc at 500 px from the apex) with string echoes at -28, +28 and 15 deg off axis, and
+    the apex (px)."""
     probe = Probe(geometry="convex", width_px=640, height_px=480, pixel_size_m=(3e-4, 3e-4), center_frequency_hz=3.5e6,
                   aperture_m=0.008, convex_radius_m=0.05, sector_deg=70.0)
     apex = (probe.center_px[0], probe.center_px[1] + probe.apex_y_m / probe.pixel_size_m[1])
@@ -185,14 +181,36 @@ def test_an_arc_shaped_echo_far_off_axis_is_not_pulled_toward_the_apex():
     for i, (deg, r) in enumerate([(-28, 0.15), (28, 0.15), (15, 0.12)]):
         a = np.deg2rad(deg)
         p = np.array([r * np.sin(a), probe.apex_y_m + r * np.cos(a), 0.0])
-        refl.append(Reflector(Line(p, np.array([0.0, 0.0, 1.0]), f"d{i}"), "string", 20.0))
+        refl.append(Reflector(Line(p, np.array([0.0, 0.0, 1.0]), f"d{i}"), "string", echo_db))
+    return Renderer(probe, Scene("arc", medium, tuple(refl))).render(pin.SE3.Identity(), 0), apex
+
+
+def _errors(frame, config):
+    """Per truth point: (error, radial error) px of the nearest detection; radial from ``apex``."""
+    dets = detect_blobs(frame.image, config, estimate_grain(frame.image)[:2])
+    out = []
+    for t in frame.truth:
+        d = min(dets, key=lambda d: np.hypot(d.x - t.echo_x_px, d.y - t.echo_y_px))
+        out.append(np.hypot(d.x - t.echo_x_px, d.y - t.echo_y_px))
+    return np.array(out)
+
+
+def test_an_arc_shaped_echo_far_off_axis_is_centred_on_the_echo():
+    """A convex array's echo in water, smeared along its arc.  The plain centroid of its -6 dB
+    region lies 0.9 px from the truth at 28 degrees off axis (along the arc toward the axis: where
+    the -6 dB edge of a flat-topped arc falls; the arc's curvature itself, r sigma_w^2 / 2 over the
+    region's spread, is 0.05 px).  With the apex the centroid is taken in polar coordinates over the
+    arc down to 20 dB (the region's edges on the arc's steep flanks): measured 0.01-0.05 px from
+    truth at every start within 2 px; bound 0.15 px (three times the curvature term).  In tissue a
+    25 dB echo does not stand 26 dB over its speckle: the plain centroid is kept, unchanged."""
     import dataclasses
 
     water = dataclasses.replace(tissue(seed=3), background_db=None)
-    frame = Renderer(probe, Scene("arc", water, tuple(refl))).render(pin.SE3.Identity(), 0)
-    dets = detect_blobs(frame.image, DetectorConfig(), estimate_grain(frame.image)[:2])
-    for t in frame.truth:
-        d = min(dets, key=lambda d: np.hypot(d.x - t.echo_x_px, d.y - t.echo_y_px))
-        radial = np.hypot(d.x - apex[0], d.y - apex[1]) - np.hypot(t.echo_x_px - apex[0], t.echo_y_px - apex[1])
-        assert abs(radial) < 0.1
-        assert np.hypot(d.x - t.echo_x_px, d.y - t.echo_y_px) < 0.6
+    frame, apex = _arc_frame(water, 25.0)
+    plain = _errors(frame, DetectorConfig())
+    polar = _errors(frame, DetectorConfig(apex_px=apex))
+    assert plain[:2].min() > 0.5  # the off-axis ones, without the apex
+    assert polar.max() < 0.15
+    tissue_frame, apex = _arc_frame(tissue(seed=3), 25.0)
+    np.testing.assert_array_equal(_errors(tissue_frame, DetectorConfig(apex_px=apex)),
+                                  _errors(tissue_frame, DetectorConfig()))

@@ -71,6 +71,10 @@ def add_parser(subparsers):
                    help="the imaging region the points are searched in: auto (default: found from the first "
                         f"{MASK_SAMPLE_FRAMES} frames, the pixels that vary over them, burned-in text, rulers and "
                         "colour bars left out), none (the whole frame), or an image file (PNG; non-zero = inside)")
+    p.add_argument("--apex", default=None, metavar="X,Y",
+                   help="a convex array's apex (px, column,row; above the image: a negative row): echoes smeared "
+                        "along their arc that stand 26 dB over their background are centred in the array's polar "
+                        "geometry (default: from a usvs sequence's convex probe, else none)")
     p.add_argument("--roi", default=None, metavar="X,Y,W,H",
                    help="search only this rectangle (px: top-left column and row, width, height); with --mask, "
                         "their intersection")
@@ -98,7 +102,8 @@ def run(args) -> int:
               else freehand_config(args.points, args.freehand, kalman=not args.no_kalman, **motion))
     tracker = Tracker(config, seeds=_parse_seeds(args.seed, args.points))
     metal = _metal_echoes(args.metal, src)
-    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal)
+    detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal,
+                              apex_px=_apex(args.apex, src))
     if args.mm and not args.pixel_size and src.kind == "plus" and tuple(pixel) == (1.0, 1.0):
         warn(f"{args.input}: ElementSpacing is 1 1 (PLUS's default) and there is no ImageToProbe: x_mm, y_mm "
              "are pixels unless you give --pixel-size")
@@ -118,6 +123,25 @@ def run(args) -> int:
     if mask is not None and mask.warning:
         warn(mask.warning)
     return print_result(out, args.json, lambda o: _summary(o, res))
+
+
+def _apex(text: str | None, src):
+    """``--apex X,Y`` (px), else the apex of a usvs sequence's convex probe, else None."""
+    if text:
+        try:
+            x, y = (float(v) for v in text.split(","))
+        except ValueError:
+            raise ValueError(f"--apex {text!r}: expected X,Y in pixels, e.g. --apex 360,-100.5") from None
+        if not (np.isfinite(x) and np.isfinite(y)):
+            raise ValueError(f"--apex {text!r}: not finite")
+        return x, y
+    probe = ((src.header or {}).get("parameters") or {}).get("probe") or {}
+    if src.kind != "usvs-sequence" or probe.get("geometry") != "convex":
+        return None
+    from usvs.render import Probe
+
+    p = Probe(**{k: tuple(v) if isinstance(v, list) else v for k, v in probe.items()})
+    return float(p.center_px[0]), float(p.center_px[1] + p.apex_y_m / p.pixel_size_m[1])
 
 
 def _pixel_size(given: list[float] | None, from_input):

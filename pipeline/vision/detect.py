@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from usvs.pipeline.vision.refine import (AMBIGUOUS_DIP_FACTOR, HWHM_PER_SIGMA, MIN_GRAIN_PX, BlobParams, _dip_depth,
-                                         refine_blob)
+                                         arc_centroid, refine_blob)
 
 __all__ = ["Detection", "DetectorConfig", "Grain", "detect_blobs", "estimate_grain", "estimate_grain_px",
            "DEFAULT_GRAIN_PX"]
@@ -119,6 +119,13 @@ class DetectorConfig:
     dynamic_range_db: float = 60.0
     interference_db: float = 6.0  # contrast at which speckle moves a blob's centroid by one grain
     metal_echoes: bool = False  # the features are metal (jaws): a comet tail's first echo by its leading edge
+    #: a convex array's apex (x, y) px (above the image: y < 0): a blob standing ``arc_region_db``
+    #: plus ``interference_db`` over its background is centred in the array's polar geometry, over
+    #: its region down to ``arc_region_db`` below its peak (refine.arc_centroid: an echo smeared
+    #: along its arc is centred on the echo); fainter blobs (speckle would enter so wide a region)
+    #: keep the plain centroid
+    apex_px: tuple[float, float] | None = None
+    arc_region_db: float = 20.0
 
     @property
     def grey_per_neper(self) -> float:
@@ -339,7 +346,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         x, y, w, h = cv2.boundingRect(inside.astype(np.uint8))
         if w == 0 or h == 0:
             return []
-        found = _detect(img[y:y + h, x:x + w], config, grain, config.min_sigma, config.min_contrast_db,
+        found = _detect(img[y:y + h, x:x + w], _in_crop(config, x, y), grain, config.min_sigma, config.min_contrast_db,
                         config.max_candidates)
         return [dataclasses.replace(d, x=d.x + x, y=d.y + y) for d in found]
     if regions is None:
@@ -358,7 +365,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
         cx0, cy0 = min(c[0] for _, c in group), min(c[1] for _, c in group)
         cx1, cy1 = max(c[2] for _, c in group), max(c[3] for _, c in group)
         shifted = [tuple((x0 - cx0, y0 - cy0, x1 - cx0, y1 - cy0) for x0, y0, x1, y1 in pair) for pair in group]
-        found = _detect(img[cy0:cy1, cx0:cx1], config, grain, config.gate_min_sigma, config.gate_min_contrast_db,
+        found = _detect(img[cy0:cy1, cx0:cx1], _in_crop(config, cx0, cy0), grain, config.gate_min_sigma, config.gate_min_contrast_db,
                         config.max_per_gate, shifted, config.gate_background_px)
         for ((x0, y0, x1, y1), _), dets in zip(group, found):
             for d in dets:
@@ -369,6 +376,13 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
                     out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated, strong, d.clutter_density))
     out.sort(key=lambda d: -d.contrast_db)
     return out
+
+
+def _in_crop(config: DetectorConfig, x0: int, y0: int) -> DetectorConfig:
+    """``config`` for a crop whose top-left pixel is (x0, y0) of the frame (the apex in its pixels)."""
+    if config.apex_px is None:
+        return config
+    return dataclasses.replace(config, apex_px=(config.apex_px[0] - x0, config.apex_px[1] - y0))
 
 
 def _overlapping(wins):
@@ -475,6 +489,10 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
             planes.f, planes.s, planes.mu, xi, yi, rivals[0], rivals[1], params)
         if not ok:
             continue
+        if config.apex_px is not None and contrast_db >= config.arc_region_db + config.interference_db:
+            polar = arc_centroid(planes.f, planes.s, planes.mu, x, y, config.apex_px, config.window_px,
+                                 config.arc_region_db * per_db, config.dynamic_range_db)
+            x, y = polar if polar is not None else (x, y)
         # the speckle under the echo pulls its centroid by about a grain times the speckle-to-echo
         # ratio: measured on rendered echoes, sigma ~ grain 10^((6 dB - contrast) / 10) per axis
         # (along the beam; across it the tapered centroid is pulled _LATERAL_PULL times that)

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import cv2
 import numba as nb
 import numpy as np
 
-__all__ = ["BlobParams", "refine_blob", "HWHM_PER_SIGMA", "MIN_GRAIN_PX"]
+__all__ = ["BlobParams", "refine_blob", "arc_centroid", "HWHM_PER_SIGMA", "MIN_GRAIN_PX", "ARC_WINDOW_FACTOR"]
 
 #: a Gaussian's half width at half maximum over its sigma, sqrt(2 ln 2) (to the 4 decimals the
 #: detector was tuned with)
@@ -415,3 +416,47 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, params):
     contrast_db = (s[yc, xc] - mu[yc, xc]) * p.dynamic_range_db / 255.0
     return (True, mx, my, cxx / tot / n_eff + q + ambig_xx, cxy / tot / n_eff + ambig_xy,
             cyy / tot / n_eff + q + ambig_yy, area, raw_max >= SATURATED_GREY, contrast_db)
+
+
+#: the polar grid of :func:`arc_centroid` spans this many times its range half width along the arc
+ARC_WINDOW_FACTOR = 3
+
+
+def arc_centroid(f, s, mu, x, y, apex, half_px, region_grey, dynamic_range_db):
+    """The centroid of the blob at (x, y) px taken in a convex array's polar geometry (px).
+
+    An echo is smeared along its arc (the lateral PSF is an angle: its width grows with depth); a
+    flat-topped arc's -6 dB region in a square window falls unevenly along it, and its Cartesian
+    centroid lies inside the arc.  Here ``f`` (the frame), ``s`` (filtered) are resampled (bilinear)
+    on a polar grid of 1 px steps about ``apex`` (x, y) px: ranges ``r0 +- half_px``, arc lengths
+    ``+- ARC_WINDOW_FACTOR half_px`` (the arc becomes a row); the region is the grid's pixels within
+    ``region_grey`` of the peak of ``s`` (its maximum within ``half_px`` of (x, y) along the arc),
+    connected to it; the weights the linearised amplitude minus the background ``mu`` at (x, y)
+    (``dynamic_range_db`` over 255 grey levels); the mean range and arc position are mapped back.
+    Returns (x, y) px, or None off the frame or without weight.
+    """
+    ax, ay = apex
+    r0, t0 = float(np.hypot(x - ax, y - ay)), float(np.arctan2(x - ax, y - ay))
+    if not r0 > half_px:
+        return None
+    dr = np.arange(-half_px, half_px + 1, dtype=np.float64)
+    ds = np.arange(-ARC_WINDOW_FACTOR * half_px, ARC_WINDOW_FACTOR * half_px + 1, dtype=np.float64)
+    rr, tt = np.meshgrid(r0 + dr, t0 + ds / r0, indexing="ij")  # rows: range, columns: along the arc
+    maps = ((ax + rr * np.sin(tt)).astype(np.float32), (ay + rr * np.cos(tt)).astype(np.float32))
+    fp, sp = (cv2.remap(np.ascontiguousarray(a, dtype=np.float32), *maps, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=-1.0) for a in (f, s))
+    c0 = (ARC_WINDOW_FACTOR - 1) * half_px
+    mid = sp[:, c0: c0 + 2 * half_px + 1]
+    peak = np.unravel_index(int(np.argmax(mid)), mid.shape)
+    centre = (int(peak[0]), int(peak[1]) + c0)
+    region = ((sp >= sp[centre] - region_grey) & (fp >= 0)).astype(np.uint8)
+    _, labels = cv2.connectedComponents(region, connectivity=8)
+    per_neper = dynamic_range_db / 255.0 / 20.0 * np.log(10.0)
+    yc, xc = min(max(int(round(y)), 0), f.shape[0] - 1), min(max(int(round(x)), 0), f.shape[1] - 1)
+    wgt = np.maximum(np.exp(fp * per_neper) - np.exp(mu[yc, xc] * per_neper), 0.0) * (labels == labels[centre])
+    tot = float(wgt.sum())
+    if not tot > 0:
+        return None
+    r_mean = r0 + float((wgt * dr[:, None]).sum()) / tot
+    t_mean = t0 + float((wgt * ds[None, :]).sum()) / tot / r0
+    return ax + r_mean * np.sin(t_mean), ay + r_mean * np.cos(t_mean)
