@@ -10,7 +10,7 @@ import pytest
 
 from usvs.pipeline.cli import main
 from usvs.pipeline.vision.detect import DEFAULT_GRAIN_PX, DetectorConfig, detect_blobs, estimate_grain
-from usvs.pipeline.vision.mask import imaging_mask, parse_roi, read_mask, roi_mask
+from usvs.pipeline.vision.mask import imaging_mask, parse_roi, read_mask, roi_mask, sector_apex
 from usvs.render import Line, Probe, Renderer, Scene, tissue
 from usvs.render.scene import Reflector
 
@@ -61,6 +61,20 @@ def test_the_mask_keeps_the_sector_and_leaves_out_burned_in_graphics(convex_run)
         b[20:80, 286:292] = (0, 0, 255)  # a red bar, beside the ruler
     mc = imaging_mask(bgr)
     assert not mc.inside[20:80, 286:292].any() and not (mc.inside & graphics).any()
+
+
+def test_the_sector_gives_the_convex_arrays_apex_and_a_rectangle_none(convex_run):
+    """Where the sector's straight sides meet: within 1.5 px of the probe's true apex (160, -100.5);
+    PLUS's linear-array water-phantom frames and a rectangle have none."""
+    from usvs.pipeline.io.plus import read_plus_sequence
+
+    frames, drawn, graphics, sector = convex_run
+    apex = imaging_mask(drawn).apex
+    true = (PROBE.center_px[0], PROBE.center_px[1] + PROBE.apex_y_m / PROBE.pixel_size_m[1])
+    assert apex is not None and np.hypot(apex[0] - true[0], apex[1] - true[1]) < 1.5
+    seq = read_plus_sequence(FIRST12)
+    assert imaging_mask([seq.image(k) for k in range(len(seq))]).apex is None
+    assert sector_apex(np.pad(np.ones((100, 200), bool), 20)) is None
 
 
 def test_detection_inside_the_mask_finds_the_echoes_and_nothing_on_the_overlays(convex_run):

@@ -71,10 +71,11 @@ def add_parser(subparsers):
                    help="the imaging region the points are searched in: auto (default: found from the first "
                         f"{MASK_SAMPLE_FRAMES} frames, the pixels that vary over them, burned-in text, rulers and "
                         "colour bars left out), none (the whole frame), or an image file (PNG; non-zero = inside)")
-    p.add_argument("--apex", default=None, metavar="X,Y",
+    p.add_argument("--apex", default=None, metavar="X,Y|none",
                    help="a convex array's apex (px, column,row; above the image: a negative row): echoes smeared "
                         "along their arc that stand 26 dB over their background are centred in the array's polar "
-                        "geometry (default: from a usvs sequence's convex probe, else none)")
+                        "geometry (default: a usvs sequence's convex probe's, else where the automatic mask's "
+                        "sector sides meet, else none; none: off)")
     p.add_argument("--roi", default=None, metavar="X,Y,W,H",
                    help="search only this rectangle (px: top-left column and row, width, height); with --mask, "
                         "their intersection")
@@ -103,7 +104,7 @@ def run(args) -> int:
     tracker = Tracker(config, seeds=_parse_seeds(args.seed, args.points))
     metal = _metal_echoes(args.metal, src)
     detector = DetectorConfig(grain_px=tuple(args.grain) if args.grain else None, metal_echoes=metal,
-                              apex_px=_apex(args.apex, src))
+                              apex_px=_apex(args.apex, src, mask))
     if args.mm and not args.pixel_size and src.kind == "plus" and tuple(pixel) == (1.0, 1.0):
         warn(f"{args.input}: ElementSpacing is 1 1 (PLUS's default) and there is no ImageToProbe: x_mm, y_mm "
              "are pixels unless you give --pixel-size")
@@ -125,8 +126,11 @@ def run(args) -> int:
     return print_result(out, args.json, lambda o: _summary(o, res))
 
 
-def _apex(text: str | None, src):
-    """``--apex X,Y`` (px), else the apex of a usvs sequence's convex probe, else None."""
+def _apex(text: str | None, src, mask):
+    """``--apex X,Y`` (px; ``none``: no polar centroid), else the apex of a usvs sequence's convex
+    probe, else the automatic mask's sector apex, else None."""
+    if text == "none":
+        return None
     if text:
         try:
             x, y = (float(v) for v in text.split(","))
@@ -137,7 +141,7 @@ def _apex(text: str | None, src):
         return x, y
     probe = ((src.header or {}).get("parameters") or {}).get("probe") or {}
     if src.kind != "usvs-sequence" or probe.get("geometry") != "convex":
-        return None
+        return None if mask is None else mask.apex
     from usvs.render import Probe
 
     p = Probe(**{k: tuple(v) if isinstance(v, list) else v for k, v in probe.items()})

@@ -210,8 +210,9 @@ def estimate_grain(image: np.ndarray, mask: np.ndarray | None = None) -> Grain:
     rendered speckle); clipped to [0.5, 6] px.  With fewer than 2000 mid-grey pixels, every pixel
     inside enters (a water tank's noise floor has a grain too).  **Echoes**: where the
     autocovariance does not fall to half within 30 px or most pixels equal their local mean (no
-    speckle and no noise: a black frame with bright echoes, as PLUS's fCal recordings), the grain is the echoes' point-spread function: the median half width at -6 dB of the
-    brightest maxima standing 12 dB over the floor (:func:`_echo_grain`).  **Default**: neither
+    speckle and no noise: a black frame with bright echoes, as PLUS's fCal recordings), the grain
+    is the echoes' point-spread function: the median half width at -6 dB of the brightest maxima
+    standing 12 dB over the floor (:func:`_echo_grain`).  **Default**: neither
     (no echo either): :data:`DEFAULT_GRAIN_PX`.
     """
     img = np.asarray(image, dtype=np.float32)

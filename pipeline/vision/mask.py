@@ -35,7 +35,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-__all__ = ["ImagingMask", "imaging_mask", "roi_mask", "read_mask", "parse_roi", "mask_for_source", "MASK_SAMPLE_FRAMES"]
+__all__ = ["ImagingMask", "imaging_mask", "roi_mask", "read_mask", "parse_roi", "mask_for_source", "sector_apex",
+           "MASK_SAMPLE_FRAMES"]
 
 #: frames of a run sampled for the automatic mask (its first ones)
 MASK_SAMPLE_FRAMES = 32
@@ -63,11 +64,14 @@ _BLACK_OPENING_PX = 7
 class ImagingMask:
     """An imaging region: ``inside`` (rows, cols) bool, how it was found (``source``: ``auto``,
     ``auto-nonblack`` (the stack did not vary), ``none``, ``file``, with ``+roi``), from how many
-    ``frames``, the fraction of the frame inside and the bounding box ``(x, y, w, h)`` px."""
+    ``frames``, a convex array's ``apex`` (x, y) px when the region is a sector (:func:`sector_apex`
+    of the varying pixels' hull), the fraction of the frame inside and the bounding box
+    ``(x, y, w, h)`` px."""
 
     inside: np.ndarray
     source: str
     frames: int = 0  # frames the automatic mask was found from
+    apex: tuple[float, float] | None = None  # a convex array's apex (x, y) px (sector_apex), if a sector
 
     @property
     def warning(self) -> str | None:
@@ -89,7 +93,8 @@ class ImagingMask:
 
     def summary(self) -> dict:
         """JSON-able description (the mask itself is not)."""
-        return {"source": self.source, "inside_fraction": round(self.fraction, 4), "bbox_px": list(self.bbox)}
+        return {"source": self.source, "inside_fraction": round(self.fraction, 4), "bbox_px": list(self.bbox),
+                "apex_px": None if self.apex is None else [round(v, 2) for v in self.apex]}
 
 
 def _hull(points_mask: np.ndarray, margin_px: int) -> np.ndarray:
@@ -162,7 +167,7 @@ def imaging_mask(frames, hull_margin_px: int = HULL_MARGIN_PX) -> ImagingMask:
     if graphics.any():
         k = 2 * GRAPHICS_MARGIN_PX + 1
         graphics = cv2.dilate(graphics.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-    return ImagingMask(_hull(varying, hull_margin_px) & ~graphics, "auto")
+    return ImagingMask(_hull(varying, hull_margin_px) & ~graphics, "auto", apex=sector_apex(core))
 
 
 def parse_roi(text: str) -> tuple[int, int, int, int]:
@@ -227,7 +232,63 @@ def mask_for_source(src, spec: str = "auto", roi_text: str | None = None):
     else:
         mask = ImagingMask(read_mask(spec, shape), "file")
     if roi is not None:
-        mask = ImagingMask(mask.inside & roi_mask(shape, roi), f"{mask.source}+roi", mask.frames)
+        mask = dataclasses.replace(mask, inside=mask.inside & roi_mask(shape, roi), source=f"{mask.source}+roi")
     if not mask.inside.any():
         raise ValueError(f"--roi {roi_text}: no pixel of it is inside the imaging region (--mask {spec})")
     return src, mask
+
+
+#: a sector's side is a hull edge at least this far from horizontal (deg) and this long (fraction
+#: of the hull's height); sides within SIDE_PARALLEL_DEG of each other are a linear array's
+SIDE_MIN_TILT_DEG = 20.0
+SIDE_MIN_LENGTH = 0.3
+SIDE_PARALLEL_DEG = 3.0
+#: the far arc: the hull's vertices within FAR_ARC_BAND of the largest range from the apex must agree
+#: to FAR_ARC_SPREAD (relative) and span FAR_ARC_SPAN of the angle between the sides
+FAR_ARC_BAND = 0.1
+FAR_ARC_SPREAD = 0.02
+FAR_ARC_SPAN = 0.6
+
+
+def sector_apex(inside: np.ndarray) -> tuple[float, float] | None:
+    """The apex (x, y) px of a convex array's sector from its imaging region: where the sector's two
+    straight sides meet (above the image), or None when the region is no sector (a linear array's
+    rectangle: parallel sides; a water phantom's echoes: no straight sides, no far arc centred on
+    the meeting point).  The two sides are the longest hull edges left and right of its centre
+    tilted at least :data:`SIDE_MIN_TILT_DEG` from horizontal and at least :data:`SIDE_MIN_LENGTH`
+    of its height long; the far arc (the hull's vertices farthest from the apex) must lie on one
+    circle about it (:data:`FAR_ARC_SPREAD`) over most of the sector (:data:`FAR_ARC_SPAN`)."""
+    ys, xs = np.nonzero(inside)
+    if xs.size == 0:
+        return None
+    hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)).reshape(-1, 2).astype(np.float64)
+    height, cx = float(np.ptp(hull[:, 1])), float(hull[:, 0].mean())
+    best = {}
+    for a, b in zip(hull, np.roll(hull, -1, axis=0)):
+        d = b - a
+        length = float(np.hypot(*d))
+        tilt = np.degrees(np.arctan2(abs(d[1]), abs(d[0])))
+        if tilt < SIDE_MIN_TILT_DEG or length < SIDE_MIN_LENGTH * height:
+            continue
+        side = "left" if (a[0] + b[0]) / 2 < cx else "right"
+        if length > best.get(side, (0.0,))[0]:
+            best[side] = (length, a, b)
+    if len(best) < 2:
+        return None
+    (_, a1, b1), (_, a2, b2) = best["left"], best["right"]
+    d1, d2 = b1 - a1, b2 - a2
+    cross = d1[0] * d2[1] - d1[1] * d2[0]
+    angle = np.degrees(np.arcsin(min(abs(cross) / (np.hypot(*d1) * np.hypot(*d2)), 1.0)))
+    if angle < SIDE_PARALLEL_DEG:
+        return None  # parallel sides: a linear array
+    t = ((a2[0] - a1[0]) * d2[1] - (a2[1] - a1[1]) * d2[0]) / cross
+    apex = a1 + t * d1
+    if not apex[1] < hull[:, 1].min():
+        return None
+    r = np.hypot(hull[:, 0] - apex[0], hull[:, 1] - apex[1])
+    far = hull[r >= (1.0 - FAR_ARC_BAND) * r.max()]
+    rf = np.hypot(far[:, 0] - apex[0], far[:, 1] - apex[1])
+    span = np.ptp(np.arctan2(far[:, 0] - apex[0], far[:, 1] - apex[1]))
+    if np.std(rf) > FAR_ARC_SPREAD * rf.mean() or span < FAR_ARC_SPAN * np.radians(angle):
+        return None
+    return float(apex[0]), float(apex[1])
