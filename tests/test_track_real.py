@@ -59,6 +59,7 @@ def test_track_the_first_frames_of_the_real_recording(tmp_path, capsys):
                  "--no-progress"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["mask"]["source"] == "auto" and 0.2 < res["mask"]["inside_fraction"] < 0.6
+    assert res["grain_source"] == "echoes" and res["mask"]["apex_px"] is None  # a linear array, in water
     from usvs.pipeline.bench.real import _read_tracks
 
     cmp = compare_with_plus(*_read_tracks(out, 9), read_plus_segmentation(SEGMENTED))

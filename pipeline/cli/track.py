@@ -120,7 +120,10 @@ def run(args) -> int:
         writer.close()
         if recorder:
             recorder.close()
-    out = _result(args, src, metal, res, pixel) | {"mask": None if mask is None else mask.summary()}
+    out = _result(args, src, metal, res, pixel) | {"mask": None if mask is None else mask.summary(),
+                                                   "grain_px": None if res.grain is None else
+                                                   [round(res.grain.x, 3), round(res.grain.y, 3)],
+                                                   "grain_source": None if res.grain is None else res.grain.source}
     if mask is not None and mask.warning:
         warn(mask.warning)
     return print_result(out, args.json, lambda o: _summary(o, res))

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.vision.detect import DetectorConfig, Grain, detect_blobs, estimate_grain
 from usvs.pipeline.io.sources import Source
 from usvs.pipeline.vision.tracker import PointEstimate, Tracker
 
@@ -137,6 +137,7 @@ class TrackRunResult:
     errors_px: list = field(default_factory=list)  # tracked - true distance where both exist
     id_switches: int = 0
     owner: dict = field(default_factory=dict)  # point -> truth index it was last nearest to
+    grain: Grain | None = None  # the grain the frames were detected with (px) and what it was measured on
 
 
 def _truth_points(truth):
@@ -158,6 +159,8 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
     ``mask``: the imaging region ((rows, cols) bool, :mod:`usvs.pipeline.vision.mask`), or None."""
     res = TrackRunResult()
     grain = detector.grain_px
+    if grain is not None:
+        res.grain = Grain(float(grain[0]), float(grain[1]), "given")
     matched = None  # truth index of each point, fixed at its first confident match
     t0 = time.perf_counter()
     n = tracker.cfg.n_points
@@ -174,7 +177,8 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             if res.frames == res.missing:  # the first image (only missing frames before it)
                 tracker.check_seeds(fr.image.shape, f"frame {fr.index}: {fr.name}")
             if grain is None:
-                grain = estimate_grain_px(fr.image, mask)
+                res.grain = estimate_grain(fr.image, mask)
+                grain = res.grain[:2]
             dets = detect_blobs(fr.image, detector, grain, tracker.search_regions(), mask)
             est = tracker.update(dets)
             res.track_seconds += time.perf_counter() - t1
