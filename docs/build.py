@@ -9,13 +9,16 @@ Runs (each a ``usvs`` command, printed as it runs):
   driver, e.g. Debian's mesa-vulkan-drivers; left out with a notice where there is none);
 - ``usvs servo probe --scenario paper-2 --plots``, ``usvs servo instrument --scenario rotate180
   --features s2 --plots`` and ``usvs analyse p1 --plot`` -> ``docs/figures/`` (each run's
-  ``index.png`` is its contact sheet).
+  ``index.png`` is its contact sheet);
+- ``usvs bench latency --report`` -> ``docs/latency.png``; ``usvs bench real --report`` on PLUS's
+  fCal recording (``tests/data/plus/``) -> ``docs/real_frame.png``, ``docs/real_errors.png``.
 
 Takes a few minutes on 2 cores (the demo's 800 rendered and tracked iterations are most of it).
 """
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -26,6 +29,7 @@ import numpy as np
 
 DOCS = Path(__file__).resolve().parent
 FIGURES = DOCS / "figures"
+PLUS_DATA = DOCS.parent / "tests" / "data" / "plus"
 JPEG_QUALITY = 85
 CIRCLE_RADIUS_PX = 18
 
@@ -77,10 +81,22 @@ def figures() -> None:
     usvs("analyse", "p1", "--plot", str(FIGURES / "p1.png"))
 
 
+def benchmarks(tmp: Path) -> None:
+    """The latency x gain map and the tracker on PLUS's real fCal frames, from their benchmarks."""
+    usvs("bench", "latency", "--report", str(tmp / "lat"))
+    shutil.copyfile(tmp / "lat" / "latency.png", DOCS / "latency.png")
+    usvs("bench", "real", "--recording", str(PLUS_DATA / "fCal_Test_Calibration_3NWires_fCal2.0.igs.mha"),
+         "--plus-results", str(PLUS_DATA / "FreehandCalibration3NWires_fCal2.0.segmented.csv"),
+         "--report", str(tmp / "real"))
+    for name in ("frame", "errors"):
+        shutil.copyfile(tmp / "real" / f"{name}.png", DOCS / f"real_{name}.png")
+
+
 def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         frames(Path(tmp))
         figures()
+        benchmarks(Path(tmp))
         viewer(Path(tmp))
     return 0
 
