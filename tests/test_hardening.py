@@ -72,7 +72,7 @@ PROBE_CASES = [
     ("period_s = 0.04", "period_s = inf", r"task.period_s = inf: not a finite number"),
     ("steps = 800", "steps = 1.5", r"task.steps = 1.5: not a whole number"),
     ("steps = 800", "steps = inf", r"task.steps = inf: not a whole number"),
-    ("steps = 800", "steps = 1000000", r"task.steps = 1000000: out of range"),
+    ("steps = 800", "steps = 1000000000", r"task.steps = 1000000000: out of range"),
     ('render = "strings"', 'render = "instrument"', r"render = 'instrument': a instrument scene"),
     ("noise_seed = 0", "noise_seed = -3", r"task.noise_seed = -3: out of range"),
 ]

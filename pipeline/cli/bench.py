@@ -1,4 +1,4 @@
-"""``usvs bench render|track|servo|latency|faults``: benchmarks that print figures and their ratios to targets."""
+"""``usvs bench render|track|servo|memory|latency|faults``: benchmarks that print figures and their ratios to targets."""
 from __future__ import annotations
 
 from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_int, print_result,
@@ -50,8 +50,24 @@ def add_parser(subparsers):
     b.add_argument("--steps", type=positive_int, default=SERVO_BENCH_STEPS,
                    help=f"iterations per loop (default: {SERVO_BENCH_STEPS})")
     add_output_options(b)
+    _add_memory_parser(benches)
     _add_latency_parser(benches)
     _add_faults_parser(benches)
+
+
+def _add_memory_parser(benches):
+    from usvs.pipeline.bench.memory import MEMORY_BENCH_STEPS, MEMORY_TASKS
+
+    b = benches.add_parser("memory", help="a servo run's memory for N and 10 N steps, records streamed or kept",
+                           description="Run the probe loop on paper-1 (or the instrument on rotate180) with exact "
+                                       "features for N and 10 N steps as usvs servo runs it (each step's record to "
+                                       "the sinks, none kept), then keeping every record, and print each run's "
+                                       "peak traced memory (tracemalloc) and RSS growth with the 10 N / N ratio. "
+                                       "Target: a streamed ratio near 1.")
+    b.add_argument("--steps", type=positive_int, default=MEMORY_BENCH_STEPS,
+                   help=f"N, the short run's steps (default: {MEMORY_BENCH_STEPS}; the long run is 10 N)")
+    b.add_argument("--task", choices=tuple(MEMORY_TASKS), default="probe", help="the loop (default: probe)")
+    add_output_options(b)
 
 
 def _add_latency_parser(benches):
@@ -87,7 +103,7 @@ def _add_faults_parser(benches):
 
 def run(args) -> int:
     handler = {"render": _run_render, "track": _run_track, "servo": _run_servo, "latency": _run_latency,
-               "faults": _run_faults}.get(args.bench)
+               "faults": _run_faults, "memory": _run_memory}.get(args.bench)
     if handler is None:
         show_help(args.command_parser)
     return handler(args)
@@ -162,6 +178,27 @@ def _servo_summary(res: dict) -> str:
             f"{res['instrument_heartbeat_loop_hz']:.0f} it/s (ratio {r['instrument_loop']:.2f}), controller alone "
             f"{res['instrument_heartbeat_controller_hz']:.0f} it/s (ratio {r['instrument_controller']:.2f}); target "
             f"{res['target_hz']:.0f} it/s{_steal_note(res)}")
+
+
+def _run_memory(args) -> int:
+    from usvs.pipeline.bench.memory import bench_memory
+
+    res = bench_memory(args.steps, args.task, progress=not args.no_progress)
+    return print_result(res, args.json, _memory_summary)
+
+
+def _memory_summary(res: dict) -> str:
+    def run(r):
+        return f"{r['peak_mb']:.2f} MB peak (RSS +{r['rss_growth_mb']:.1f} MB, {r['wall_s']:.1f} s)"
+
+    n, n10 = res["steps"]
+    lines = [f"memory bench ({res['task']} {res['scenario']}, exact features, {n} and {n10} steps):"]
+    for mode, r in res["runs"].items():
+        lines.append(f"  records {mode}: {n} steps {run(r['short'])}, {n10} steps {run(r['long'])}: "
+                     f"ratio {res['peak_ratio_long_to_short'][mode]:.2f}")
+    lines.append(f"  target: streamed ratio <= {res['target_ratio']:.2f} -> "
+                 f"{'flat' if res['streamed_flat'] else 'NOT flat'}")
+    return "\n".join(lines)
 
 
 def _run_latency(args) -> int:

@@ -116,13 +116,16 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, recording, 
                     faults: str | None = None) -> dict:
     """Run the probe loop (``recording``: the parsed Rerun options of
     :func:`usvs.pipeline.cli.common.add_recording_options`; plots, the PLUS ``record`` and the
-    ``--faults`` spec as asked); returns its summary dict."""
+    ``--faults`` spec as asked); returns its summary dict.  Each step's record goes to the sinks
+    (recording, PLUS record, the plots' bounded history, the running summary) and is not kept."""
+    from usvs.pipeline.io.history import ProbePlotHistory
     from usvs.pipeline.io.plots import write_probe_plots
     from usvs.pipeline.io.recording import Recorder
     from usvs.pipeline.servo.faults import parse_faults
     from usvs.pipeline.servo.probe import load_probe_scenario, run_probe_servo
 
     sc = dataclasses.replace(load_probe_scenario(scenario), render_seed=seed)
+    _check_steps(steps)
     check_outputs([scenario], files={"--rrd": recording.rrd, "--record": record}, folders={"--plots": plots})
     sc = dataclasses.replace(sc, faults=parse_faults(faults, sc.faults))
     recorder = Recorder.from_args(recording, "probe", **RECORDING_OPTIONS)
@@ -131,18 +134,29 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, recording, 
         recorder.log_scene(dataclasses.replace(rs.probe, pixel_size_m=tuple(sc.pixel_true_m)), rs.scene, sc.start)
     sink = _plus_sink(record, features == "images", "--features images", sc.render_scenario().probe,
                       sc.pixel_true_m, sc.nMs_true)
+    lines = [r.line for r in sc.render_scenario().scene.reflectors]
+    history = ProbePlotHistory(sc, len(lines)) if plots else None
     announce_kernel_compilation(IMAGE_PARTS if features == "images" else ())
     try:
         with progress(int(steps or sc.steps), f"servo {sc.name}", show_progress) as bar:
-            summary, recs = run_probe_servo(sc, features, steps, _tee(recorder, sink), bar, robot=robot)
+            summary, _ = run_probe_servo(sc, features, steps, _tee(recorder, sink, history), bar, robot=robot,
+                                         keep_records=False)
     finally:
         _close(recorder, sink)
     if plots:
-        lines = [r.line for r in sc.render_scenario().scene.reflectors]
-        summary["plots"] = [str(p) for p in write_probe_plots(plots, recs, sc, lines)]
+        summary["plots"] = [str(p) for p in write_probe_plots(plots, history, sc, lines)]
     summary["rrd"] = recording.rrd
     summary["record"] = str(record) if record else None
     return summary
+
+
+def _check_steps(steps: int | None) -> None:
+    """``--steps`` within the scenarios' bound (:data:`~usvs.pipeline.servo.probe_scenario.MAX_STEPS`,
+    a bound on time); ValueError otherwise."""
+    from usvs.pipeline.servo.probe_scenario import MAX_STEPS
+
+    if steps is not None and steps > MAX_STEPS:
+        raise ValueError(f"--steps {steps}: out of range (allowed: at most {MAX_STEPS:,} steps)")
 
 
 def _plus_sink(record: str | None, has_images: bool, needs: str, probe, pixel_size_m, nMs):
@@ -156,13 +170,14 @@ def _plus_sink(record: str | None, has_images: bool, needs: str, probe, pixel_si
     return PlusRecordSink(record, pixel_size_m, probe.center_px, nMs)
 
 
-def _tee(recorder, sink):
-    """The loop's sink: the Rerun recorder, the PLUS record, both or neither."""
-    if sink is None:
-        return recorder
+def _tee(*sinks):
+    """The loop's sink: the Rerun recorder, the PLUS record, the plots' history, some or none."""
+    sinks = [s for s in sinks if s is not None]
+    if len(sinks) < 2:
+        return sinks[0] if sinks else None
     from usvs.pipeline.io.plus_record import Tee
 
-    return Tee(recorder, sink)
+    return Tee(*sinks)
 
 
 def _close(*sinks):
@@ -194,12 +209,14 @@ def servo_line(res: dict) -> str:
 
 
 def _run_instrument(args) -> int:
+    from usvs.pipeline.io.history import InstrumentPlotHistory
     from usvs.pipeline.io.plots import write_instrument_plots
     from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
 
     from usvs.pipeline.servo.faults import parse_faults
 
     sc = dataclasses.replace(load_instrument_scenario(args.scenario), render_seed=args.seed)
+    _check_steps(args.steps)
     check_outputs([args.scenario], files={"--rrd": args.rrd, "--record": args.record}, folders={"--plots": args.plots})
     sc = dataclasses.replace(sc, faults=parse_faults(args.faults, sc.faults))
     ga = None if args.gain_adaptation is None else args.gain_adaptation == "on"
@@ -207,15 +224,16 @@ def _run_instrument(args) -> int:
     recorder = _instrument_recorder(args, sc)
     probe = sc.render_scenario().probe if args.record and images else None
     sink = _plus_sink(args.record, images, "--source images", probe, probe and probe.pixel_size_m, None)
+    history = InstrumentPlotHistory() if args.plots else None
     announce_kernel_compilation(IMAGE_PARTS if images else ())
     try:
         with progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress, unit="it") as bar:
-            res, recs = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps,
-                                             _tee(recorder, sink), bar)
+            res, _ = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps,
+                                          _tee(recorder, sink, history), bar, keep_records=False)
     finally:
         _close(recorder, sink)
     if args.plots:
-        res["plots"] = [str(p) for p in write_instrument_plots(args.plots, recs, res)]
+        res["plots"] = [str(p) for p in write_instrument_plots(args.plots, history, res)]
     res["rrd"], res["record"] = args.rrd, args.record
     return print_result(res, args.json, _instrument_line)
 

@@ -1,14 +1,16 @@
 """The papers' figures as PNG: a probe-servo run (Krupa & Chaumette 2006, Figs. 3-8), an
 instrument-servo run (Vitrani et al. 2007, Figs. 4, 5, 7), the P1 map, and a contact sheet
 (``index.png``) of a run's figures.  Points are named P1, P2 (for the instrument: Vitrani et
-al.'s M1, M2)."""
+al.'s M1, M2).  A run's figures are drawn from its bounded history
+(:class:`~usvs.pipeline.io.history.ProbePlotHistory`, :class:`~usvs.pipeline.io.history.InstrumentPlotHistory`,
+filled as the loop runs), or from its records."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 
-from usvs.control import theta_u
+from usvs.pipeline.io.history import InstrumentPlotHistory, ProbePlotHistory, probe_theta_u_rows
 
 __all__ = ["write_probe_plots", "write_instrument_plots", "write_p1_map", "write_contact_sheet", "probe_theta_u_deg",
            "FULCRUM_BOUND_MM"]
@@ -67,20 +69,21 @@ def _instrument_title(summary) -> str:
     return f"{summary['scenario']} ({', '.join(parts)})"
 
 
-def _instrument_trajectories(folder: Path, name: str, records, summary, plt) -> Path:
+def _instrument_trajectories(folder: Path, name: str, h: InstrumentPlotHistory, summary, plt) -> Path:
     """Image trajectories of P1, P2 with the targets (Figs. 4, 5); on images the true echoes dotted."""
-    M = np.array([r.M[:, :2] * 1e3 if r.M is not None else np.full((2, 2), np.nan) for r in records])
-    true = np.array([r.M_true[:, :2] * 1e3 if r.M_true is not None else np.full((2, 2), np.nan) for r in records])
-    tgt = np.array([[[r.target_s1[0], r.target_s1[2]], [r.target_s1[1], r.target_s1[3]]] for r in records]) * 1e3
+    series, cols = h.series, h.COLUMNS
+    rows = series.samples()[1]
+    M, true = rows[:, cols["M"]].reshape(-1, 2, 2), rows[:, cols["M_true"]].reshape(-1, 2, 2)
+    first, last = series.first[cols["M"]].reshape(2, 2), series.last[cols["M"]].reshape(2, 2)
     tracked = summary["source"] == "images"
     fig, ax = plt.subplots(figsize=(6.4, 6))
     for i, c in enumerate(("tab:red", "tab:blue")):
         ax.plot(M[:, i, 0], M[:, i, 1], color=c, label=f"P{i + 1} (M{i + 1})" + (" tracked" if tracked else ""))
-        ax.plot(M[0, i, 0], M[0, i, 1], "o", color=c)
-        ax.plot(M[-1, i, 0], M[-1, i, 1], "x", color=c, ms=10)
+        ax.plot(first[i, 0], first[i, 1], "o", color=c)
+        ax.plot(last[i, 0], last[i, 1], "x", color=c, ms=10)
         if np.isfinite(true[:, i]).any():
             ax.plot(true[:, i, 0], true[:, i, 1], color=c, label=f"P{i + 1} true echo", **_TRUE_STYLE)
-    for j, (x, y) in enumerate(np.unique(np.round(tgt.reshape(-1, 2), 6), axis=0)):
+    for j, (x, y) in enumerate(np.unique(np.array(list(h.targets)).reshape(-1, 2), axis=0)):
         ax.plot(x, y, "g+", ms=14, mew=2, label="targets" if j == 0 else None)
     ax.set_xlabel("x (mm, F_P)")
     ax.set_ylabel("y (mm, F_P)")
@@ -101,29 +104,29 @@ def _at_least_span(ax, values, span: float):
         ax.set_ylim(mid - span / 2, mid + span / 2)
 
 
-def _instrument_errors(folder: Path, name: str, records, summary, plt) -> Path:
+def _instrument_errors(folder: Path, name: str, h: InstrumentPlotHistory, summary, plt) -> Path:
     """The feature errors (mm; theta in rad on its own axis), delta (mm) and the fulcrum error (mm)."""
-    t = np.array([r.k for r in records])
-    err = np.array([r.error for r in records])
+    series, e0 = h.series, h.COLUMNS["error"].start
     s2 = summary["features"] == "s2"
     labels = ("x_Pbar", "delta", "y_Pbar") if s2 else ("x_P1", "x_P2", "y_P1", "y_P2")
     panels = 4 if s2 else 3
     fig, axes = plt.subplots(panels, 1, figsize=(8, 2.4 * panels + 1), sharex=True)
     for i, lab in enumerate(labels):
-        axes[0].plot(t, err[:, i] * 1e3, label=f"{lab} - {lab}*")
+        t, err = series.envelope(e0 + i)
+        axes[0].plot(t, err * 1e3, label=f"{lab} - {lab}*")
     axes[0].set_ylabel("error (mm)")
     axes[0].legend(fontsize=8, ncol=4)
     rest = list(axes[1:])
     if s2:
         ax = rest.pop(0)
-        ax.plot(t, err[:, 3], color="tab:purple", label="theta - theta*")
+        ax.plot(*series.envelope(e0 + 3), color="tab:purple", label="theta - theta*")
         ax.set_ylabel("error (rad)")
         ax.legend(fontsize=8)
-    delta = np.array([r.delta * 1e3 for r in records])
+    t, delta = series.envelope(h.COLUMNS["delta"])
     rest[0].plot(t, delta)
     rest[0].set_ylabel("delta (mm)")
     _at_least_span(rest[0], delta, MIN_DELTA_SPAN_MM)
-    rest[1].plot(t, [r.fulcrum_error_m * 1e3 for r in records], label="|eps_T|")
+    rest[1].plot(*series.envelope(h.COLUMNS["fulcrum"]), label="|eps_T|")
     if summary.get("robot_integration_hz"):  # Fig. 7: a drift off T is possible only with integrated joints
         rest[1].axhline(FULCRUM_BOUND_MM, color="gray", ls="--", lw=0.8, label=f"{FULCRUM_BOUND_MM} mm (Fig. 7)")
     rest[1].legend(fontsize=8)
@@ -140,8 +143,11 @@ def _instrument_errors(folder: Path, name: str, records, summary, plt) -> Path:
 def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
     """Image trajectories of P1, P2 with the targets (Figs. 4, 5 style; on images the true echoes
     dotted beside the tracked points), the feature errors, delta and the fulcrum error over time
-    (Fig. 7 style), and their contact sheet ``index.png``."""
+    (Fig. 7 style), and their contact sheet ``index.png``; ``records``: the run's
+    :class:`~usvs.pipeline.io.history.InstrumentPlotHistory` or its records."""
     plt = _pyplot()
+    if not isinstance(records, InstrumentPlotHistory):
+        records = _filled(InstrumentPlotHistory(), "log_instrument_step", records)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     name = f"{summary['scenario']}_{summary['features']}"
@@ -217,30 +223,35 @@ def _cell_edges(centres: np.ndarray) -> np.ndarray:
 def probe_theta_u_deg(records, sc) -> tuple[np.ndarray, np.ndarray]:
     """theta-u (deg, 3 components, ``^{s*}R_s``) per record: the controller's estimate (from its
     estimated pose, the assumed calibration) and the true one (NaN where the true pose is unknown)."""
-    est = np.array([np.degrees(theta_u(sc.reference(r.k).T @ r.wMs_hat.rotation)) for r in records])
-    true = np.array([np.degrees(theta_u(sc.reference(r.k).T @ r.wMs.rotation)) if r.wMs is not None
-                     else np.full(3, np.nan) for r in records])
-    return est, true
+    rows = [probe_theta_u_rows(r, sc) for r in records]
+    return np.array([e for e, _ in rows]), np.array([t for _, t in rows])
 
 
-def _probe_coordinates(folder: Path, records, sc, plt) -> Path:
+def _filled(history, method: str, records):
+    """``history`` fed every record (its sink ``method``)."""
+    for r in records:
+        getattr(history, method)(r)
+    return history
+
+
+def _probe_coordinates(folder: Path, h: ProbePlotHistory, sc, plt) -> Path:
     """Figs. 3/6: the image coordinates of P1, P2 (px) and theta-u's components (deg), the
     controller's estimate solid and the true one dotted."""
-    k = np.array([r.k for r in records])
-    s = np.array([r.s_px for r in records])
-    est, true = probe_theta_u_deg(records, sc)
+    series, s0 = h.series, h.columns("s_px").start
+    est, true = h.columns("theta_u"), h.columns("theta_u_true")
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.4))
-    for i in range(s.shape[1]):
-        a1.plot(k, s[:, i, 0], label=f"P{i + 1} x")
-        a1.plot(k, s[:, i, 1], label=f"P{i + 1} y")
+    for i in range(h.n):
+        a1.plot(*series.envelope(s0 + 2 * i), label=f"P{i + 1} x")
+        a1.plot(*series.envelope(s0 + 2 * i + 1), label=f"P{i + 1} y")
     a1.set_ylabel("image coordinates (px)")
     for j, c in enumerate("xyz"):
-        a2.plot(k, est[:, j], color=f"C{j}", label=f"(theta u)_{c} estimated")
-        if np.isfinite(true[:, j]).any():
-            a2.plot(k, true[:, j], color=f"C{j}", label=f"(theta u)_{c} true", **_TRUE_STYLE)
+        a2.plot(*series.envelope(est.start + j), color=f"C{j}", label=f"(theta u)_{c} estimated")
+        k, tj = series.envelope(true.start + j)
+        if np.isfinite(tj).any():
+            a2.plot(k, tj, color=f"C{j}", label=f"(theta u)_{c} true", **_TRUE_STYLE)
     a2.set_ylabel("theta u (deg)")
-    a2.set_title(f"final |theta u|: estimated {np.linalg.norm(est[-1]):.2f} deg (assumed calibration), "
-                 f"true {np.linalg.norm(true[-1]):.2f} deg", fontsize=9)
+    a2.set_title(f"final |theta u|: estimated {np.linalg.norm(series.last[est]):.2f} deg (assumed calibration), "
+                 f"true {np.linalg.norm(series.last[true]):.2f} deg", fontsize=9)
     for ax in (a1, a2):
         ax.set_xlabel("iteration")
         ax.legend(fontsize=7, ncol=2)
@@ -250,13 +261,15 @@ def _probe_coordinates(folder: Path, records, sc, plt) -> Path:
     return _save(fig, folder / "coordinates_theta_u.png", plt)
 
 
-def _probe_trajectories(folder: Path, records, sc, plt) -> Path:
+def _probe_trajectories(folder: Path, h: ProbePlotHistory, sc, plt) -> Path:
     """Figs. 4/7: the image trajectories of P1, P2 to the target."""
-    s = np.array([r.s_px for r in records])
+    cols = h.columns("s_px")
+    s = h.series.samples()[1][:, cols].reshape(-1, h.n, 2)
+    first = h.series.first[cols].reshape(h.n, 2)
     fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    for i in range(s.shape[1]):
+    for i in range(h.n):
         ax.plot(s[:, i, 0], s[:, i, 1], label=f"P{i + 1}")
-        ax.plot(s[0, i, 0], s[0, i, 1], "o", color=f"C{i}")
+        ax.plot(first[i, 0], first[i, 1], "o", color=f"C{i}")
     ax.plot(*sc.target_px.T, "g+", ms=14, label="target")
     ax.set_xlim(0, 720)
     ax.set_ylim(576, 0)
@@ -268,19 +281,18 @@ def _probe_trajectories(folder: Path, records, sc, plt) -> Path:
     return _save(fig, folder / "trajectories.png", plt)
 
 
-def _probe_directions(folder: Path, records, sc, lines, plt) -> Path:
+def _probe_directions(folder: Path, h: ProbePlotHistory, sc, lines, plt) -> Path:
     """Figs. 5/8: the estimated directions ^su and ^0u; the true ^0u dotted, with the estimate's
     sign (a line's direction has no sign)."""
-    k = np.array([r.k for r in records])
-    us = np.array([r.u_s_hat for r in records])
-    u0 = np.array([r.u0_hat for r in records])
+    series, us, u0 = h.series, h.columns("u_s").start, h.columns("u0")
+    u0_last = series.last[u0].reshape(h.n, 3)
     fig, axes = plt.subplots(2, len(lines), figsize=(5 * len(lines), 6.5), squeeze=False)
     for i in range(len(lines)):
         truth = np.asarray(lines[i].direction, dtype=np.float64)
-        truth = truth * (1.0 if truth @ u0[-1, i] >= 0 else -1.0)
+        truth = truth * (1.0 if truth @ u0_last[i] >= 0 else -1.0)
         for j, c in enumerate("xyz"):
-            axes[0, i].plot(k, us[:, i, j], label=f"^su{i + 1} {c}")
-            axes[1, i].plot(k, u0[:, i, j], color=f"C{j}", label=f"^0u{i + 1} {c}")
+            axes[0, i].plot(*series.envelope(us + 3 * i + j), label=f"^su{i + 1} {c}")
+            axes[1, i].plot(*series.envelope(u0.start + 3 * i + j), color=f"C{j}", label=f"^0u{i + 1} {c}")
             axes[1, i].axhline(truth[j], color=f"C{j}", **_TRUE_STYLE)
         axes[0, i].set_title(f"string {i + 1}: estimated ^su (probe frame)", fontsize=10)
         axes[1, i].set_title(f"string {i + 1}: estimated ^0u (base frame; dotted: truth)", fontsize=10)
@@ -297,8 +309,12 @@ def _probe_directions(folder: Path, records, sc, lines, plt) -> Path:
 def write_probe_plots(folder: str | Path, records, sc, lines) -> list[Path]:
     """Figs. 3/6 (image coordinates and theta-u, estimated and true, over iterations), 4/7 (image
     trajectories of P1, P2), 5/8 (estimated ^su and ^0u over iterations), and their contact sheet
-    ``index.png``."""
+    ``index.png``; ``records``: the run's :class:`~usvs.pipeline.io.history.ProbePlotHistory` or
+    its records."""
     plt = _pyplot()
+    if not isinstance(records, ProbePlotHistory):
+        records = list(records)
+        records = _filled(ProbePlotHistory(sc, len(records[0].s_px)), "log_probe_step", records)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = [_probe_coordinates(folder, records, sc, plt), _probe_trajectories(folder, records, sc, plt),

@@ -28,7 +28,10 @@ from usvs.render.scene_file import Angles3, PeriodicMotionTable, Vec3
 from usvs.render.schema import FileModel, flag, integer, number, vector
 
 __all__ = ["InstrumentScenario", "load_instrument_scenario", "targets_from", "INSTRUMENT_SCENARIO_DIR",
-           "InstrumentScenarioFile"]
+           "InstrumentScenarioFile", "MAX_BAND_STEPS"]
+
+#: the longest final band (steps): the summary keeps its steps' error figures (64 B each: 13 MB)
+MAX_BAND_STEPS = 200_000
 
 INSTRUMENT_SCENARIO_DIR = Path(__file__).parent / "scenarios" / "instrument"
 
@@ -232,7 +235,7 @@ class InstrumentTaskTable(FileModel):
     converge_mm: float = number(gt=0.0, hi=1000.0, default=0.05)
     converge_rad: float = number(gt=0.0, hi=np.pi, default=0.005)
     alternate_every_steps: int = integer(0, MAX_STEPS, default=0)
-    band_steps: int = integer(0, MAX_STEPS, default=0)
+    band_steps: int = integer(0, MAX_BAND_STEPS, default=0)
 
 
 class InstrumentMotionTable(PeriodicMotionTable):

@@ -28,7 +28,7 @@ from usvs.control import metric_from_pixel
 from usvs.control.safety import Watchdog
 from usvs.pipeline.servo.instrument import InstrumentServo
 from usvs.pipeline.servo.instrument_sensing import InstrumentWorld, JawImageSensor
-from usvs.pipeline.servo.loop import ClosedLoop, Measurement
+from usvs.pipeline.servo.loop import ClosedLoop, Measurement, keep_record
 from usvs.pipeline.servo.probe import ProbeServo
 from usvs.pipeline.servo.probe_sensing import ImageSensor, ProbeWorld
 
@@ -182,11 +182,12 @@ class _LiveLoop(ClosedLoop):
         return rec
 
     def run(self, n_steps: int, on_step=None, progress=None, keep=None) -> tuple[list, float]:
-        """Run up to ``n_steps`` iterations (fewer when the link is given up); (records, wall s)."""
+        """Run up to ``n_steps`` iterations (fewer when the link is given up); (records, wall s).
+        ``on_step``, ``keep``: as :func:`~usvs.pipeline.servo.loop.run_loop`'s (``keep=False``: none kept)."""
         kept, t0 = [], time.perf_counter()
 
         def sink(rec):
-            kept.append(rec if keep is None else keep(rec))
+            keep_record(kept, rec, keep)
             if on_step is not None:
                 on_step(rec)
             if self.gave_up:  # this step held still; no link to go on with

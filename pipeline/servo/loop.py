@@ -17,8 +17,9 @@ import numpy as np
 from usvs.control.safety import twist_speeds
 from usvs.pipeline.vision.tracker import STATES as TRACKER_STATES
 
-__all__ = ["COAST_FRAMES", "SERVO_STATES", "POINT_STATES", "robot_hold", "robot_points_w", "hold_reason", "count_id_switches", "ID_SWITCH_MARGIN_PX",
-           "ID_UNDEFINED_BELOW_PX", "command_speeds", "Prediction", "Measurement", "run_loop", "ClosedLoop"]
+__all__ = ["COAST_FRAMES", "SERVO_STATES", "POINT_STATES", "robot_hold", "robot_points_w", "hold_reason", "count_id_switches", "IdSwitches", "SpeedStats",
+           "ID_SWITCH_MARGIN_PX",
+           "ID_UNDEFINED_BELOW_PX", "command_speeds", "Prediction", "Measurement", "run_loop", "keep_record", "ClosedLoop"]
 
 #: consecutive frames a point may coast (prediction only) before the loop holds still
 COAST_FRAMES = 3
@@ -75,15 +76,60 @@ def robot_points_w(robot, tip_w: np.ndarray) -> np.ndarray:
                     + [np.asarray(tip_w, dtype=np.float64)])
 
 
+class SpeedStats:
+    """The running figures of what a run commanded (:func:`command_speeds`), one twist at a time:
+    memory does not grow with the run."""
+
+    def __init__(self):
+        self.max_linear = self.max_angular = 0.0
+        self.saturated = 0
+
+    def add(self, twist, saturated: bool = False) -> None:
+        """One command ``twist`` ``[v; w]`` (m/s, rad/s) and whether the safety layer changed it."""
+        lin, ang = twist_speeds(twist)
+        self.max_linear, self.max_angular = np.maximum(self.max_linear, lin), np.maximum(self.max_angular, ang)
+        self.saturated += bool(saturated)
+
+    def figures(self, limits) -> dict:
+        """The JSON figures (see :func:`command_speeds`) with the limits
+        (:class:`usvs.control.safety.SafetyLimits`)."""
+        return {"max_linear_speed_m_s": float(self.max_linear), "max_angular_speed_rad_s": float(self.max_angular),
+                "saturated_commands": int(self.saturated), "safety_limits": dataclasses.asdict(limits)}
+
+
 def command_speeds(twists, saturated, limits) -> dict:
     """The JSON figures of what a run commanded: the largest linear (m/s) and angular (rad/s) speed
     of ``twists`` (each ``[v; w]``), how many commands the safety layer changed (``saturated``:
     one bool each) and the limits (:class:`usvs.control.safety.SafetyLimits`)."""
-    speeds = np.array([twist_speeds(t) for t in twists]).reshape(-1, 2)
-    return {"max_linear_speed_m_s": float(speeds[:, 0].max(initial=0.0)),
-            "max_angular_speed_rad_s": float(speeds[:, 1].max(initial=0.0)),
-            "saturated_commands": int(sum(bool(x) for x in saturated)),
-            "safety_limits": dataclasses.asdict(limits)}
+    stats = SpeedStats()
+    for t in twists:
+        stats.add(t)
+    stats.saturated = int(sum(bool(x) for x in saturated))
+    return stats.figures(limits)
+
+
+class IdSwitches:
+    """Identity switch events over a run, counted one iteration at a time (:func:`count_id_switches`)."""
+
+    def __init__(self):
+        self.switches, self._owner = 0, {}
+
+    def add(self, s_px, true_px, states) -> None:
+        """One iteration: ``(n, 2)`` measured and true pixels (NaN where not measured or not seen,
+        either may be None) and the ``n`` states (may be empty)."""
+        if s_px is None or true_px is None or not np.all(np.isfinite(true_px)):
+            return
+        n = len(true_px)
+        if n > 1 and min(np.hypot(*(true_px[a] - true_px[b])) for a in range(n) for b in range(a)) < ID_UNDEFINED_BELOW_PX:
+            return
+        for i in range(len(s_px)):
+            if (states and states[i] == "merged") or not np.all(np.isfinite(s_px[i])):
+                continue
+            d = np.hypot(*(true_px - s_px[i]).T)
+            now = int(np.argmin(d)) if d.min() + ID_SWITCH_MARGIN_PX < d[i] else i
+            if now != self._owner.get(i, i):
+                self.switches += 1
+            self._owner[i] = now
 
 
 def count_id_switches(steps) -> int:
@@ -94,22 +140,10 @@ def count_id_switches(steps) -> int:
     not measured or not seen) and ``n`` state strings (may be empty).  Merged points share one blob
     and frames whose true points are within ``ID_UNDEFINED_BELOW_PX`` have no identity to switch.
     """
-    switches, owner = 0, {}
+    counter = IdSwitches()
     for s_px, true_px, states in steps:
-        if s_px is None or true_px is None or not np.all(np.isfinite(true_px)):
-            continue
-        n = len(true_px)
-        if n > 1 and min(np.hypot(*(true_px[a] - true_px[b])) for a in range(n) for b in range(a)) < ID_UNDEFINED_BELOW_PX:
-            continue
-        for i in range(len(s_px)):
-            if (states and states[i] == "merged") or not np.all(np.isfinite(s_px[i])):
-                continue
-            d = np.hypot(*(true_px - s_px[i]).T)
-            now = int(np.argmin(d)) if d.min() + ID_SWITCH_MARGIN_PX < d[i] else i
-            if now != owner.get(i, i):
-                switches += 1
-            owner[i] = now
-    return switches
+        counter.add(s_px, true_px, states)
+    return counter.switches
 
 
 @dataclass(frozen=True)
@@ -236,13 +270,15 @@ def run_loop(iterate, n_steps: int, on_step=None, progress=None, keep=None) -> t
         A sink called with each record (a Rerun recorder's ``log_*_step``).
     progress : object, optional
         Anything with ``update(1)`` (a tqdm bar).
-    keep : callable, optional
-        Maps each record to what is kept in the returned list (e.g. the record without its image).
+    keep : callable or False, optional
+        Maps each record to what is kept in the returned list (e.g. the record without its image);
+        False: nothing is kept, the sinks (``on_step``) have had each record (memory flat in the
+        number of steps).
 
     Returns
     -------
     records : list
-        The kept records, in order.
+        The kept records, in order (empty with ``keep=False``).
     busy_s : float
         Wall time spent in ``iterate`` (s), the sinks excluded.
     """
@@ -253,10 +289,16 @@ def run_loop(iterate, n_steps: int, on_step=None, progress=None, keep=None) -> t
         busy += time.perf_counter() - t0
         if on_step is not None:
             on_step(rec)
-        records.append(rec if keep is None else keep(rec))
+        keep_record(records, rec, keep)
         if progress is not None:
             progress.update(1)
     return records, busy
+
+
+def keep_record(records: list, rec, keep) -> None:
+    """Append to ``records`` what a loop keeps of ``rec`` (see :func:`run_loop`'s ``keep``)."""
+    if keep is not False:
+        records.append(rec if keep is None else keep(rec))
 
 
 class ClosedLoop:

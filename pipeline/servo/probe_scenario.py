@@ -26,9 +26,11 @@ __all__ = ["ProbeServoScenario", "load_probe_scenario", "SCENARIO_DIR", "ProbeSc
            "MAX_STEPS", "check_render_scene"]
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
-#: the longest run a scenario may ask for (steps): the summary keeps every step's numbers (~1 kB,
-#: no image), so 200,000 steps (~17 min at 200 it/s) stay within a few hundred MB
-MAX_STEPS = 200_000
+#: the longest run a scenario (or ``--steps``) may ask for: a bound on time, not memory (the records
+#: are streamed to their sinks, the summary and plots keep bounded figures).  10 million steps are a
+#: day of a 100 Hz loop, ~2 h of the exact-feature simulation at ~1,500 steps/s and months of the
+#: rendered one: beyond that a value is a typo (``steps = 1e9``), not a run anyone waits for
+MAX_STEPS = 10_000_000
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ Errors are one line naming the table and field (:func:`read_table`).
 """
 from __future__ import annotations
 
+import math
 import time
 import zlib
 from dataclasses import dataclass, replace
@@ -17,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from usvs.control.safety import (CLINICAL_INSTRUMENT_LIMITS, CLINICAL_PROBE_LIMITS, SafetyLimits, Watchdog,
                                  saturate_twist)
+from usvs.pipeline.servo.loop import SpeedStats, keep_record
 
 __all__ = ["TimingTable", "SafetyTable", "read_table", "PROBE_LIMITS", "INSTRUMENT_LIMITS", "TimedLoop", "Tick",
            "frame_digest", "GATE_PX", "ROBOT_COMMAND_TIMEOUT_S"]
@@ -106,6 +108,8 @@ GATE_ARM_MOTION_PX = 1.0
 #: the robot goes on with the last command it received for at most this long (s) when no new one
 #: comes (a lost command), then stops by itself (URScript ``speedl``'s time argument)
 ROBOT_COMMAND_TIMEOUT_S = 0.05
+#: the holds a timed run's summary lists (the first ones)
+HOLDS_LISTED = 20
 
 
 @dataclass
@@ -171,9 +175,14 @@ class TimedLoop:
         The twist a servo record sent (the probe's ``v``, the instrument's ``twist``).
     pixel_m : float
         The image's pixel width (m): a jumped point's metric crossing moves with it.
+    keep_history : bool
+        Keep every command period (``ticks``), feature age (``ages``) and hold (``holds``) in lists
+        (tests, the fault bench); False: only the running figures :meth:`timing_summary` reports
+        (memory flat in the run's length; ``holds`` keeps the first :data:`HOLDS_LISTED`).
     """
 
-    def __init__(self, loop, timing: TimingTable, limits: SafetyLimits, faults, twist_of, pixel_m: float = 1e-4):
+    def __init__(self, loop, timing: TimingTable, limits: SafetyLimits, faults, twist_of, pixel_m: float = 1e-4,
+                 keep_history: bool = True):
         from usvs.pipeline.servo.faults import NO_FAULTS, FaultInjector
 
         self.loop, self.timing, self.limits, self.twist_of, self.pixel_m = loop, timing, limits, twist_of, pixel_m
@@ -186,6 +195,10 @@ class TimedLoop:
                                  max_age_s=timing.latency_s + timing.jitter_s + limits.watchdog_timeout_s)
         self.watchdog.start(timing.latency_s + timing.jitter_s)  # no image can arrive before its latency
         self.records, self.ticks, self.ages, self.holds = [], [], [], []
+        self.keep_history, self._last_hold = keep_history, None
+        self.executed = SpeedStats()  # what the robot executed, period by period
+        self.command_periods = self.held_periods = 0
+        self._age_partials, self._age_count, self._age_max = [], 0, -math.inf  # feature ages: exact running sum
         self._pending, self._next_k, self._last_arrival = [], 0, -np.inf
         self._last_image, self._last_fid = None, None
         self._target, self._from, self._t_target = np.zeros(6), np.zeros(6), 0.0
@@ -208,7 +221,7 @@ class TimedLoop:
                 if rec is not None:
                     if on_step is not None:
                         on_step(rec)
-                    self.records.append(rec if keep is None else keep(rec))
+                    keep_record(self.records, rec, keep)
                 if progress is not None:
                     progress.update(1)
             if not arrived and (reason := self.watchdog.update(t, None)) is not None:
@@ -264,7 +277,7 @@ class TimedLoop:
         s_px, points_m = self.faults.points(p.k, m.s_px, m.points_m, self.pixel_m)
         m = replace(m, s_px=s_px, points_m=points_m, t_s=p.t_acq_s, frame_id=p.frame_id,
                     robot_pose=self._first_pose if p.first is not None else self.loop.robot_pose_of(p.acquired))
-        self.ages.append(t - p.t_acq_s)
+        self._add_age(t - p.t_acq_s)
         jumped = self._gate(m)
         finite = all(x is None or np.all(np.isfinite(x)) for x in (m.s_px, m.points_m))
         reason = wd.update(t, finite and m.hold is None and jumped is None, p.frame_id, p.t_acq_s)
@@ -317,9 +330,30 @@ class TimedLoop:
     def _hold(self, t: float, reason: str) -> str:
         """Hold still from now: the command target is zero; the reason is logged."""
         self._target, self._from = np.zeros(6), np.zeros(6)
-        if not self.holds or self.holds[-1][1].split(":")[0] != reason.split(":")[0]:  # one entry per kind of hold
-            self.holds.append((t, reason))
+        if self._last_hold is None or self._last_hold.split(":")[0] != reason.split(":")[0]:  # one entry per kind of hold
+            self._last_hold = reason
+            if self.keep_history or len(self.holds) < HOLDS_LISTED:
+                self.holds.append((t, reason))
         return reason
+
+    def _add_age(self, age_s: float) -> None:
+        """A measurement's feature age (s): into the running mean (an exact sum, Shewchuk's partials)
+        and maximum, and the list with ``keep_history``."""
+        if self.keep_history:
+            self.ages.append(age_s)
+        self._age_count += 1
+        self._age_max = max(self._age_max, age_s)
+        x, i = age_s, 0
+        for y in self._age_partials:
+            if abs(x) < abs(y):
+                x, y = y, x
+            hi = x + y
+            lo = y - (hi - x)
+            if lo:
+                self._age_partials[i] = lo
+                i += 1
+            x = hi
+        self._age_partials[i:] = [x]
 
     def _command(self, t: float) -> np.ndarray:
         """The twist wanted at ``t``: the newest command held, or interpolated toward it over one image period."""
@@ -343,28 +377,32 @@ class TimedLoop:
         self._sent = sent
         self.loop.servo.actuate(self._exec, self.dt)
         blind = t - self.watchdog.last_valid_t if self.watchdog.last_valid_t is not None else 0.0
-        self.ticks.append(Tick(t, sent, self._exec.copy(), reason, blind, lost))
+        self.command_periods += 1
+        self.held_periods += bool(reason)
+        self.executed.add(self._exec)
+        if self.keep_history:
+            self.ticks.append(Tick(t, sent, self._exec.copy(), reason, blind, lost))
 
     def timing_summary(self) -> dict:
         """The JSON figures of the run's time: rates, latency as measured, holds."""
-        ages = np.array(self.ages) if self.ages else np.zeros(1)
+        n = self._age_count
+        mean, top = (math.fsum(self._age_partials) / n, self._age_max) if n else (0.0, 0.0)
         return {"image_rate_hz": 1.0 / self.image_period, "command_rate_hz": 1.0 / self.dt,
                 "latency_s": self.timing.latency_s, "jitter_s": self.timing.jitter_s,
                 "between_images": self.timing.between_images, "predict": self.timing.predict,
-                "feature_age_s": {"mean": float(ages.mean()), "max": float(ages.max())},
-                "command_periods": len(self.ticks), "held_periods": sum(1 for k in self.ticks if k.reason),
-                "holds": [{"t_s": t, "reason": r} for t, r in self.holds[:20]],
+                "feature_age_s": {"mean": float(mean), "max": float(top)},
+                "command_periods": self.command_periods, "held_periods": self.held_periods,
+                "holds": [{"t_s": t, "reason": r} for t, r in self.holds[:HOLDS_LISTED]],
                 "faults": dict(self.faults.counts)}
 
 
-def timed_summary(summary: dict, runner, records: list) -> dict:
+def timed_summary(summary: dict, runner, records: list | None = None) -> dict:
     """A run's JSON summary, for a timed run (``runner`` a :class:`TimedLoop`) with what the robot
-    executed period by period (the speeds) and the run's time figures (``timing``)."""
+    executed period by period (the speeds; ``saturated_commands`` stays the servo's count: that of
+    ``records`` when given, else the summary's) and the run's time figures (``timing``)."""
     if not isinstance(runner, TimedLoop):
         return summary
-    from usvs.pipeline.servo.loop import command_speeds
-
-    summary.update(command_speeds([t.executed for t in runner.ticks], [r.saturated for r in records],
-                                  runner.limits))
+    saturated = summary["saturated_commands"] if records is None else sum(bool(r.saturated) for r in records)
+    summary.update(runner.executed.figures(runner.limits) | {"saturated_commands": saturated})
     summary["timing"] = runner.timing_summary()
     return summary
