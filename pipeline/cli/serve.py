@@ -167,13 +167,15 @@ def run_live_servo(args, task: str) -> int:
     source.connect()
     try:
         loop, sc = _live_loop(args, task, source)
-        with progress(int(args.steps or sc.steps), f"live {sc.name}", not args.no_progress, unit="it") as bar:
-            recs, wall = loop.run(int(args.steps or sc.steps), progress=bar, keep=_drop_frame)
+        n_steps = int(args.steps or sc.steps)
+        stats = _live_stats(loop, sc, task, n_steps)
+        with progress(n_steps, f"live {sc.name}", not args.no_progress, unit="it") as bar:
+            _, wall = loop.run(n_steps, stats.add, progress=bar, keep=False)  # each record streamed, none kept
     finally:
         source.close()
-    if not recs:
+    if not loop.steps_run.count:
         raise ConnectionError(f"{args.source}: {loop.gave_up}")
-    res = _live_summary(loop, sc, recs, wall, task)
+    res = _live_summary(loop, stats, wall, task)
     print_result(res, args.json, live_line)
     return 1 if loop.gave_up else 0
 
@@ -189,11 +191,6 @@ def _refuse_simulator_options(args) -> None:
     for name, default in SIMULATOR_OPTIONS.items():
         if getattr(args, name, default) != default:
             raise ValueError(f"--{name} is an option of the simulated loop, not of a live --source {args.source}")
-
-
-def _drop_frame(rec):
-    rec.frame = None
-    return rec
 
 
 def _live_loop(args, task: str, source):
@@ -213,21 +210,27 @@ def _live_loop(args, task: str, source):
     return LiveInstrumentLoop(sc, source, args.features, ga, args.fulcrum, notify=notify), sc
 
 
-def _live_summary(loop, sc, records: list, wall: float, task: str) -> dict:
+def _live_stats(loop, sc, task: str, n_steps: int):
+    """The live run's running figures (:class:`usvs.pipeline.servo.live.LiveRunStats`) of its task."""
+    from usvs.pipeline.servo.instrument import InstrumentRunStats
+    from usvs.pipeline.servo.live import LiveRunStats
+    from usvs.pipeline.servo.probe import ProbeRunStats
+
+    if task == "probe":
+        dirs = np.array([r.line.direction for r in sc.render_scenario().scene.reflectors])
+        return LiveRunStats(loop, lambda: ProbeRunStats(sc, dirs))
+    return LiveRunStats(loop, lambda: InstrumentRunStats(loop.servo.sc, "images", n_steps))
+
+
+def _live_summary(loop, stats, wall: float, task: str) -> dict:
     """The task's usual summary over the steps that had an image, with the link's figures
     (``link``, over every step; ``steps`` counts them all)."""
-    recs = loop.measured(records) or records
     if task == "probe":
-        from usvs.pipeline.servo.probe import summarize_probe_run
-
-        dirs = np.array([r.line.direction for r in sc.render_scenario().scene.reflectors])
-        res = summarize_probe_run(recs, sc, "images", "none", None, dirs, loop.sensor.pair_fits, wall)
+        res = stats.task.summary("images", "none", None, loop.sensor.pair_fits, wall)
     else:
-        from usvs.pipeline.servo.instrument import summarize_instrument_run
-
-        res = summarize_instrument_run(recs, loop.servo.sc, "images", None, wall)
-    res["source"], res["steps"] = loop.source.url, len(records)
-    res["link"] = loop.link_summary(wall, records)
+        res = stats.task.summary(wall, None)
+    res["source"], res["steps"] = loop.source.url, loop.steps_run.count
+    res["link"] = loop.link_summary(wall)
     return res
 
 

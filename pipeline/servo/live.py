@@ -32,8 +32,8 @@ from usvs.pipeline.servo.loop import ClosedLoop, Measurement, keep_record
 from usvs.pipeline.servo.probe import ProbeServo
 from usvs.pipeline.servo.probe_sensing import ImageSensor, ProbeWorld
 
-__all__ = ["Command", "LinkGaveUp", "LiveProbeLoop", "LiveInstrumentLoop", "ProbeScanner", "InstrumentScanner",
-           "SimulatedFrame", "latency_figures"]
+__all__ = ["Command", "LinkGaveUp", "LiveProbeLoop", "LiveInstrumentLoop", "LiveRunStats", "ProbeScanner",
+           "InstrumentScanner", "SimulatedFrame", "latency_figures"]
 
 
 class LinkGaveUp(ConnectionError):
@@ -107,6 +107,7 @@ class _LiveLoop(ClosedLoop):
         self._last_seq = None  # the last command sent
         self._no_image = False  # this step had no image (stalled, link lost)
         self.imageless = set()  # the steps that had none (held still)
+        self.steps_run = _StepFigures()  # the steps run so far, counted as they ran
 
     def _first_frame(self):
         """Wait for the first image (the tracker's seeds come with it); ConnectionError if none."""
@@ -168,6 +169,7 @@ class _LiveLoop(ClosedLoop):
         if self._no_image:  # held without an image: the last command's motion is still to be seen
             self.servo._motion_px = pending
             self.imageless.add(rec.k)
+        self.steps_run.add(rec, self._command_vector(rec))
         if rec.stopped:
             self.held_steps += 1
             if not self.holds or self.holds[-1] != rec.stopped:
@@ -198,26 +200,59 @@ class _LiveLoop(ClosedLoop):
             pass
         return kept, time.perf_counter() - t0
 
-    def measured(self, records: list) -> list:
-        """The records of the steps that had an image (the task's figures are over these; the
-        others held still without a measurement, counted in :meth:`link_summary`)."""
-        return [r for r in records if r.k not in self.imageless]
-
-    def link_summary(self, wall_s: float, records: list) -> dict:
+    def link_summary(self, wall_s: float, records: list | None = None) -> dict:
         """The link's figures: images, latencies, holds, reconnections (the summary's ``link``);
-        ``max_command_while_held``: the largest command norm of a held step (0: it held still)."""
-        src = self.source
-        held = [float(np.linalg.norm(self._command_vector(r))) for r in records if r.stopped]
+        ``max_command_while_held``: the largest command norm of a held step (0: it held still),
+        over ``records`` (default: every step this loop ran, counted as it ran)."""
+        src, steps = self.source, self.steps_run
+        if records is not None:
+            steps = _StepFigures()
+            for r in records:
+                steps.add(r, self._command_vector(r))
         return {"source": src.url, "images_received": len(self.latencies_s),
-                "iterations_per_s": len(records) / wall_s if wall_s > 0 else None,
-                "max_command_while_held": max(held, default=0.0),
-                "held_at_end": bool(records and records[-1].stopped),
+                "iterations_per_s": steps.count / wall_s if wall_s > 0 else None,
+                "max_command_while_held": steps.max_command_held,
+                "held_at_end": steps.held_at_end,
                 "image_latency": latency_figures(self.latencies_s),
                 "processing": latency_figures(self.processing_s),
                 "command_round_trip": latency_figures(src.round_trips_s),
                 "command_to_image": latency_figures(src.command_to_image_s),
                 "held_steps": self.held_steps, "steps_without_image": len(self.imageless), "hold_reasons": self.holds[-5:], "drops": src.drops,
                 "reconnects": src.reconnects, "gave_up": self.gave_up}
+
+
+class _StepFigures:
+    """What a live run's link figures count of its steps: how many, the largest command norm of a
+    held one, whether the last one held."""
+
+    def __init__(self):
+        self.count, self.max_command_held, self.held_at_end = 0, 0.0, False
+
+    def add(self, rec, command) -> None:
+        self.count += 1
+        self.held_at_end = bool(rec.stopped)
+        if rec.stopped:
+            self.max_command_held = max(self.max_command_held, float(np.linalg.norm(command)))
+
+
+class LiveRunStats:
+    """A live run's running task figures (a sink of :meth:`_LiveLoop.run`): the task's summary
+    (``make_stats()``: a :class:`~usvs.pipeline.servo.probe.ProbeRunStats` or
+    :class:`~usvs.pipeline.servo.instrument.InstrumentRunStats`) over the steps that had an image,
+    and over every step for a run where none had."""
+
+    def __init__(self, loop, make_stats):
+        self.loop, self.measured, self.every = loop, make_stats(), make_stats()
+
+    def add(self, rec) -> None:
+        self.every.add(rec)
+        if rec.k not in self.loop.imageless:  # the others held still without a measurement
+            self.measured.add(rec)
+
+    @property
+    def task(self):
+        """The task's figures the summary reports."""
+        return self.measured if self.measured.count else self.every
 
 
 def _se3(M) -> pin.SE3:
