@@ -192,6 +192,13 @@ def test_the_decimated_history_keeps_its_bound_the_ends_and_every_spike():
         assert np.nanmax(v) == np.nanmax(rows[:, col]) and np.nanmin(v) == np.nanmin(rows[:, col])
     k, r = small.samples()
     assert k[0] == 0 and k[-1] == 999 and len(k) <= 17
+    for col in (0, 1):  # each bucket: the min and max of the steps it spans, at the steps they were at
+        k, v = small.envelope(col)
+        for j, (kk, vv) in enumerate(zip(k.reshape(-1, 2), v.reshape(-1, 2))):
+            block = rows[j * small.stride:(j + 1) * small.stride, col]
+            if np.all(np.isnan(block)):
+                continue
+            assert sorted(vv) == [np.nanmin(block), np.nanmax(block)] and list(rows[kk, col]) == list(vv)
 
 
 def test_plots_from_the_streamed_history_are_those_from_the_records(tmp_path):

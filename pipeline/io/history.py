@@ -47,6 +47,8 @@ class DecimatedSeries:
         self._k0 = np.zeros(self.capacity, dtype=np.int64)
         self._first, self._lo, self._hi = np.zeros(shape), np.zeros(shape), np.zeros(shape)
         self._k_lo, self._k_hi = np.zeros(shape, dtype=np.int64), np.zeros(shape, dtype=np.int64)
+        self._masks = np.zeros((2, self.capacity // 2, self.width), dtype=bool)  # for _halve
+        self._spare = np.zeros((self.capacity // 2, self.width))  # for _halve
         self.last, self.k_last = None, None
 
     def add(self, k: int, row) -> None:
@@ -70,16 +72,26 @@ class DecimatedSeries:
         self.last, self.k_last = row, int(k)
 
     def _halve(self) -> None:
-        """Merge each pair of neighbouring buckets: half as many, each twice as long."""
+        """Merge each pair of neighbouring buckets: half as many, each twice as long (in place, in
+        preallocated masks: no temporary the size of the history)."""
         a, b = slice(0, None, 2), slice(1, None, 2)
-        lo_b = (self._lo[b] < self._lo[a]) | (np.isnan(self._lo[a]) & ~np.isnan(self._lo[b]))
-        hi_b = (self._hi[b] > self._hi[a]) | (np.isnan(self._hi[a]) & ~np.isnan(self._hi[b]))
-        self._lo[: self.capacity // 2] = np.where(lo_b, self._lo[b], self._lo[a])
-        self._k_lo[: self.capacity // 2] = np.where(lo_b, self._k_lo[b], self._k_lo[a])
-        self._hi[: self.capacity // 2] = np.where(hi_b, self._hi[b], self._hi[a])
-        self._k_hi[: self.capacity // 2] = np.where(hi_b, self._k_hi[b], self._k_hi[a])
-        self._k0[: self.capacity // 2], self._first[: self.capacity // 2] = self._k0[a], self._first[a]
-        self.buckets, self.stride = self.capacity // 2, self.stride * 2
+        take, tmp = self._masks
+        for values, steps, better in ((self._lo, self._k_lo, np.less), (self._hi, self._k_hi, np.greater)):
+            # the second bucket's extreme where it is beyond the first's, or where the first's is NaN
+            np.isnan(values[a], out=take)
+            np.isnan(values[b], out=tmp)
+            np.logical_not(tmp, out=tmp)
+            np.logical_and(take, tmp, out=take)
+            better(values[b], values[a], out=tmp)
+            np.logical_or(take, tmp, out=take)
+            for dst, src, spare in ((values, values, self._spare), (steps, steps, self._spare.view(np.int64))):
+                np.copyto(spare, src[b])  # the odd rows apart first: copyto between overlapping rows would copy
+                np.copyto(dst[a], spare, where=take)
+        half = self.capacity // 2
+        for arr in (self._k0, self._first, self._lo, self._k_lo, self._hi, self._k_hi):
+            for i in range(1, half):  # row i <- row 2 i, upwards: a row is read before it is written
+                arr[i] = arr[2 * i]
+        self.buckets, self.stride = half, self.stride * 2
         self._fill = self.stride  # the last merged bucket is full
 
     @property

@@ -468,28 +468,29 @@ def _error_norms(e: np.ndarray, fs: str) -> tuple[float, float]:
 
 
 def _p95(pairs) -> dict:
-    """95th percentiles of (mm, rad) pairs; inf when some step has no error (a jaw not seen, the
-    loop held from the start)."""
-    def one(v):
-        return float(np.percentile(v, 95)) if np.all(np.isfinite(v)) else float("inf")
-    return {"mm": one([t[0] for t in pairs]), "rad": one([t[1] for t in pairs])}
+    """95th percentiles of (mm, rad) pairs (a sequence of pairs or an (n, 2) array); inf when some
+    step has no error (a jaw not seen, the loop held from the start)."""
+    v = np.asarray(pairs, dtype=np.float64).reshape(-1, 2)
+
+    def one(x):
+        return float(np.percentile(x, 95)) if np.all(np.isfinite(x)) else float("inf")
+    return {"mm": one(v[:, 0]), "rad": one(v[:, 1])}
 
 
-def _tracking_figures(diffs: list, true_norms: list, fs: str):
+def _tracking_figures(diff: np.ndarray, true_norms: np.ndarray, fs: str):
     """On tracked images, over the final band: the tracker's jitter and bias against the true
-    echoes (``diffs``: the tracked-minus-true feature differences of the band's steps that have
-    both), and the band of the true echoes' error (``true_norms``: their (mm, rad) error norms);
-    (None, None) where no step has both."""
-    if not diffs:
+    echoes (``diff`` (m, 4): the tracked-minus-true feature differences of the band's steps that
+    have both), and the band of the true echoes' error (``true_norms`` (m, 2): their (mm, rad)
+    error norms); (None, None) where no step has both."""
+    if not len(diff):
         return None, None
-    diff = np.array(diffs)  # tracked - true
     bias = diff.mean(axis=0)
     if fs == "s2":  # the mean of a wrapped angle difference: about its circular mean
         bias[3] = float(np.arctan2(np.sin(diff[:, 3]).mean(), np.cos(diff[:, 3]).mean()))
     jitter = _p95([_error_norms(feature_error(d, bias, fs), fs) for d in diff])
     bias_mm, bias_rad = _error_norms(bias, fs)
     tracking = {"jitter_mm": jitter["mm"], "jitter_rad": jitter["rad"], "bias_mm": bias_mm, "bias_rad": bias_rad,
-                "over_steps": len(diffs)}
+                "over_steps": len(diff)}
     return tracking, _p95(true_norms)
 
 
@@ -564,13 +565,12 @@ class InstrumentRunStats:
         n_band = self.sc.band_steps if self.sc.band_steps > 0 else max(self.count // 10, 1)
         cap = len(self._tail)
         n = min(n_band, self.count, cap)
-        tail = self._tail[[(self.count - n + i) % cap for i in range(n)]]  # in order, oldest first
-        band = _p95([(float(a), float(b)) for a, b in tail[:, :2]]) | {"over_last_steps": n}
+        tail = self._tail[(np.arange(n) + self.count - n) % cap]  # in order, oldest first
+        band = _p95(tail[:, :2]) | {"over_last_steps": n}
         if self.source != "images":
             return band, None, None
         tracked = tail[~np.isnan(tail[:, 2])]
-        return (band, *_tracking_figures(list(tracked[:, 2:6]), [(float(a), float(b)) for a, b in tracked[:, 6:]],
-                                         self.sc.features))
+        return (band, *_tracking_figures(tracked[:, 2:6], tracked[:, 6:], self.sc.features))
 
     def summary(self, busy_s: float, render_seed=None, render_s: float = 0.0) -> dict:
         """The JSON summary (see :func:`summarize_instrument_run`); ValueError before any record."""
