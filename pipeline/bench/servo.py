@@ -31,10 +31,10 @@ def bench_servo(steps: int = SERVO_BENCH_STEPS, progress: bool = True) -> dict:
     target = SERVO_TARGET_HZ
     with tqdm(total=_LOOPS * steps, desc="servo bench", unit="frame", disable=not progress, file=sys.stderr,
               leave=False) as bar, CpuSteal() as steal:
-        probe, _ = run_probe_servo(load_probe_scenario("paper-1"), "images", steps, progress=bar)
-        probe2, _ = run_probe_servo(load_probe_scenario("paper-2"), "images", steps, progress=bar)
+        probe, _ = run_probe_servo(load_probe_scenario("paper-1"), "images", steps, progress=bar, keep_records=False)
+        probe2, _ = run_probe_servo(load_probe_scenario("paper-2"), "images", steps, progress=bar, keep_records=False)
         ins, _ = run_instrument_servo(load_instrument_scenario("heartbeat"), source="images", steps=steps,
-                                      progress=bar)
+                                      progress=bar, keep_records=False)
     return {"bench": "servo", "steps": steps, "target_hz": target, "cpu_steal_fraction": steal.fraction,
             "probe_paper1_loop_hz": probe["loop_hz"], "probe_paper2_loop_hz": probe2["loop_hz"],
             "instrument_heartbeat_loop_hz": ins["loop_hz"], "instrument_heartbeat_controller_hz": ins["controller_hz"],
