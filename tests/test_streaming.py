@@ -233,8 +233,10 @@ def test_sigterm_ends_a_long_streamed_servo_run_with_a_valid_recording(tmp_path,
         os.kill(os.getpid(), signal.SIGTERM)
 
     threading.Thread(target=stop, daemon=True).start()
-    rc = main(["servo", "probe", "--features", "ideal", "--steps", "1000000", "--rrd", str(rrd), "--no-progress"])
+    rc = main(["servo", "probe", "--features", "ideal", "--steps", "1000000", "--rrd", str(rrd), "--no-progress",
+               "--plots", str(tmp_path / "plots")])
     assert rc == 143 and capsys.readouterr().err.strip().splitlines()[-1] == INTERRUPTED_MESSAGE
+    assert all((tmp_path / "plots" / f).stat().st_size > 10000 for f in ("trajectories.png", "index.png"))
     rerun = Path(sys.executable).parent / "rerun"
     check = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=120)
     assert check.returncode == 0, check.stderr[-500:]

@@ -141,6 +141,10 @@ def run_servo_probe(scenario: str, features: str, steps: int | None, recording, 
         with progress(int(steps or sc.steps), f"servo {sc.name}", show_progress) as bar:
             summary, _ = run_probe_servo(sc, features, steps, _tee(recorder, sink, history), bar, robot=robot,
                                          keep_records=False)
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM: the figures of the steps run so far are written too
+        if history is not None and history.series.count:
+            write_probe_plots(plots, history, sc, lines)
+        raise
     finally:
         _close(recorder, sink)
     if plots:
@@ -230,12 +234,24 @@ def _run_instrument(args) -> int:
         with progress(int(args.steps or sc.steps), f"servo {sc.name}", not args.no_progress, unit="it") as bar:
             res, _ = run_instrument_servo(sc, args.features, ga, args.fulcrum, args.source, args.steps,
                                           _tee(recorder, sink, history), bar, keep_records=False)
+    except KeyboardInterrupt:  # Ctrl-C, SIGTERM: the figures of the steps run so far are written too
+        if history is not None and history.series.count:
+            write_instrument_plots(args.plots, history, _plot_setup(sc, args, ga, images))
+        raise
     finally:
         _close(recorder, sink)
     if args.plots:
         res["plots"] = [str(p) for p in write_instrument_plots(args.plots, history, res)]
     res["rrd"], res["record"] = args.rrd, args.record
     return print_result(res, args.json, _instrument_line)
+
+
+def _plot_setup(sc, args, gain_adaptation, images: bool) -> dict:
+    """What the instrument figures' titles say of a run (its summary's setup fields), from the
+    scenario and the options, for a run that was interrupted before its summary."""
+    return {"scenario": sc.name, "features": args.features or sc.features, "source": "images" if images else "ideal",
+            "gain_adaptation": sc.gain_adaptation if gain_adaptation is None else gain_adaptation,
+            "fulcrum": args.fulcrum or sc.fulcrum, "robot_integration_hz": sc.robot_integration_hz}
 
 
 def _instrument_recorder(args, sc):
