@@ -203,3 +203,18 @@ def test_a_live_source_that_cannot_be_used_is_one_error_line(argv, message, caps
     assert main(["servo", "probe", *argv, "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("usvs: error: ") and message in err[0], err
+
+
+@pytest.mark.parametrize("source, message", [
+    ("http://x", "argument --source: must be igtl://HOST:PORT, a live scanner, got 'http://x'"),
+    ("images", "(the simulator's frames: --features ideal|images)"),
+])
+def test_the_probes_source_is_a_live_link_or_refused(source, message, capsys):
+    # a mistyped link must not fall through to the simulator and report "converged"
+    from usvs.pipeline.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["servo", "probe", "--source", source, "--no-progress"])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("usage: ") and message in err[-1], err

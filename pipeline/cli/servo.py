@@ -48,7 +48,7 @@ def _add_probe_parser(loops):
     q.add_argument("--plots", default=None, metavar="DIR", help="write the paper's figures for the run as PNG")
     q.add_argument("--record", default=None, metavar="FILE", help=RECORD_HELP)
     q.add_argument("--seed", type=nonnegative_int, default=None, help=RENDER_SEED_HELP)
-    q.add_argument("--source", default=None, metavar="igtl://HOST:PORT",
+    q.add_argument("--source", type=_probe_source, default=None, metavar="igtl://HOST:PORT",
                    help="close the loop on a live OpenIGTLink scanner (usvs serve, PLUS Server) instead of the "
                         "simulator; the command goes back over the same link (README: Live link)")
     _add_faults_option(q)
@@ -88,6 +88,14 @@ def _instrument_source(text: str) -> str:
     if text in ("ideal", "images") or text.startswith("igtl://"):
         return text
     raise argparse.ArgumentTypeError(f"must be ideal, images or igtl://HOST:PORT, got {text!r}")
+
+
+def _probe_source(text: str) -> str:
+    """An argparse type: an igtl:// URL (the probe's simulated frames are chosen by ``--features``)."""
+    if text.startswith("igtl://"):
+        return text
+    hint = " (the simulator's frames: --features ideal|images)" if text in ("ideal", "images") else ""
+    raise argparse.ArgumentTypeError(f"must be igtl://HOST:PORT, a live scanner, got {text!r}{hint}")
 
 
 def _add_faults_option(q):

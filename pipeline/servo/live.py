@@ -17,7 +17,6 @@ reaches each commanded pose by the next frame.
 """
 from __future__ import annotations
 
-import hashlib
 import time
 from dataclasses import dataclass, replace
 
@@ -31,6 +30,7 @@ from usvs.pipeline.servo.instrument_sensing import InstrumentWorld, JawImageSens
 from usvs.pipeline.servo.loop import ClosedLoop, Measurement, keep_record
 from usvs.pipeline.servo.probe import ProbeServo
 from usvs.pipeline.servo.probe_sensing import ImageSensor, ProbeWorld
+from usvs.pipeline.servo.timing import frame_digest
 
 __all__ = ["Command", "LinkGaveUp", "LiveProbeLoop", "LiveInstrumentLoop", "LiveRunStats", "ProbeScanner",
            "InstrumentScanner", "SimulatedFrame", "latency_figures"]
@@ -74,11 +74,6 @@ class Command:
     image_timestamp_s: float
     held: str | None
     tracked_px: np.ndarray | None
-
-
-def frame_digest(image: np.ndarray) -> str:
-    """A short digest of an image's pixels: the same frame sent again has the same one."""
-    return hashlib.blake2b(np.ascontiguousarray(image).tobytes(), digest_size=8).hexdigest()
 
 
 def latency_figures(values_s) -> dict | None:

@@ -152,9 +152,10 @@ class _Pending:
     first: object = None  # the first frame's measurement, made when the loop was built
 
 
-def frame_digest(image: np.ndarray | None, k: int):
-    """A frame's id: the CRC-32 of its pixels (a frozen scanner sends the same pixels again under a
-    new index and timestamp), or ``k`` without an image."""
+def frame_digest(image: np.ndarray | None, k: int | None = None):
+    """A frame's id for the watchdog's frozen-stream check (simulated and live loops): the CRC-32
+    of its pixels (a frozen scanner sends the same pixels again under a new index and timestamp),
+    or ``k`` without an image."""
     return k if image is None else zlib.crc32(np.ascontiguousarray(image).data)
 
 
