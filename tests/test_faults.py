@@ -9,7 +9,8 @@ import pytest
 from usvs.control.safety import SafetyLimits
 from usvs.pipeline.bench.faults import classify_run
 from usvs.pipeline.servo.faults import FaultsTable, parse_faults
-from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner, summarize_probe_run
+from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner
+from usvs.pipeline.servo.probe_summary import summarize_probe_run
 from usvs.pipeline.servo.timing import ROBOT_COMMAND_TIMEOUT_S, Tick, timed_summary
 
 STEPS = 90

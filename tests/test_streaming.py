@@ -14,15 +14,16 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
-import pytest
 
 from usvs.control.instrument import feature_error, features
 from usvs.pipeline.cli import main
 from usvs.pipeline.io.history import DecimatedSeries, InstrumentPlotHistory, ProbePlotHistory
 from usvs.pipeline.io.plots import write_instrument_plots, write_probe_plots
-from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo, summarize_instrument_run
+from usvs.pipeline.servo.instrument import load_instrument_scenario, run_instrument_servo
+from usvs.pipeline.servo.instrument_summary import summarize_instrument_run
 from usvs.pipeline.servo.loop import command_speeds, count_id_switches, run_loop
-from usvs.pipeline.servo.probe import ProbeRunStats, StepRecord, load_probe_scenario, run_probe_servo
+from usvs.pipeline.servo.probe import StepRecord, load_probe_scenario, run_probe_servo
+from usvs.pipeline.servo.probe_summary import ProbeRunStats
 from usvs.pipeline.servo.probe_scenario import MAX_STEPS
 
 INTERRUPTED_MESSAGE = "usvs: interrupted; everything written so far is kept"

@@ -106,8 +106,10 @@ def classify_run(summary: dict, records: list, runner) -> dict:
 
 def _run_case(task: str, spec: str, steps: int):
     """One task under one fault spec, on images, in the timed loop: (summary, records, runner)."""
-    from usvs.pipeline.servo.instrument import instrument_runner, load_instrument_scenario, summarize_instrument_run
-    from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner, summarize_probe_run
+    from usvs.pipeline.servo.instrument import instrument_runner, load_instrument_scenario
+    from usvs.pipeline.servo.instrument_summary import summarize_instrument_run
+    from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner
+    from usvs.pipeline.servo.probe_summary import summarize_probe_run
     from usvs.pipeline.servo.timing import timed_summary
 
     if task == "probe":

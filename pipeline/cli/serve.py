@@ -212,9 +212,9 @@ def _live_loop(args, task: str, source):
 
 def _live_stats(loop, sc, task: str, n_steps: int):
     """The live run's running figures (:class:`usvs.pipeline.servo.live.LiveRunStats`) of its task."""
-    from usvs.pipeline.servo.instrument import InstrumentRunStats
+    from usvs.pipeline.servo.instrument_summary import InstrumentRunStats
     from usvs.pipeline.servo.live import LiveRunStats
-    from usvs.pipeline.servo.probe import ProbeRunStats
+    from usvs.pipeline.servo.probe_summary import ProbeRunStats
 
     if task == "probe":
         dirs = np.array([r.line.direction for r in sc.render_scenario().scene.reflectors])

@@ -5,10 +5,11 @@
   scoring, the runner);
 - :mod:`~usvs.pipeline.servo.probe`: probe guidance (Krupa & Chaumette 2006), controller
   ``ProbeServo`` and simulated loop ``ProbeLoop``; :mod:`~usvs.pipeline.servo.probe_sensing` (the
-  simulated scanner and the crossings' measurement), :mod:`~usvs.pipeline.servo.probe_scenario`;
+  simulated scanner and the crossings' measurement), :mod:`~usvs.pipeline.servo.probe_scenario`,
+  :mod:`~usvs.pipeline.servo.probe_summary` (the run's figures, computed as it goes);
 - :mod:`~usvs.pipeline.servo.instrument`: instrument guidance through a trocar (Vitrani et al.
   2007), ``InstrumentServo`` and ``InstrumentLoop``; :mod:`~usvs.pipeline.servo.instrument_sensing`,
-  :mod:`~usvs.pipeline.servo.instrument_scenario`;
+  :mod:`~usvs.pipeline.servo.instrument_scenario`, :mod:`~usvs.pipeline.servo.instrument_summary`;
 - :mod:`~usvs.pipeline.servo.calibration`: the automatic spatial calibration (Krupa & Chaumette,
   section 1);
 - :mod:`~usvs.pipeline.servo.timing` (image rate, latency, the ``[timing]`` / ``[safety]`` tables),

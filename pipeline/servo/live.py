@@ -232,8 +232,8 @@ class _StepFigures:
 
 class LiveRunStats:
     """A live run's running task figures (a sink of :meth:`_LiveLoop.run`): the task's summary
-    (``make_stats()``: a :class:`~usvs.pipeline.servo.probe.ProbeRunStats` or
-    :class:`~usvs.pipeline.servo.instrument.InstrumentRunStats`) over the steps that had an image,
+    (``make_stats()``: a :class:`~usvs.pipeline.servo.probe_summary.ProbeRunStats` or
+    :class:`~usvs.pipeline.servo.instrument_summary.InstrumentRunStats`) over the steps that had an image,
     and over every step for a run where none had."""
 
     def __init__(self, loop, make_stats):
