@@ -6,6 +6,11 @@ mm, phantom frame); the first and third wires are parallel and the middle one cr
 three in one plane).  ``IntersectPosW12`` and ``IntersectPosW32`` are the points where the lines of
 wires 1 and 3 meet the line of wire 2.  The phantom's registration is the ``CoordinateDefinitions``
 transform ``From="Phantom" To="Reference"`` (mm).
+
+The file is parsed by ``defusedxml``: a device-set file needs no DTD entities, so any entity
+declaration (a "billion laughs" bomb, an external entity reading a local file) is refused before it
+expands, whatever the expat version Python links; only regular files up to
+:data:`MAX_PHANTOM_BYTES` are read.
 """
 from __future__ import annotations
 
@@ -13,7 +18,11 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
+import defusedxml
+import defusedxml.ElementTree as DET
 import numpy as np
+
+from usvs.render.schema import read_regular_file
 
 __all__ = ["Wire", "NWire", "NWirePhantom", "load_phantom", "read_transform"]
 
@@ -21,6 +30,14 @@ __all__ = ["Wire", "NWire", "NWirePhantom", "load_phantom", "read_transform"]
 PARALLEL_TOLERANCE = 1e-3
 #: the wires of an N lie in one plane within this (mm)
 COPLANAR_TOLERANCE_MM = 1e-3
+#: largest device-set file read (bytes); PLUS's are a few tens of kB
+MAX_PHANTOM_BYTES = 8 << 20
+#: ``ApproximateSpacingMmPerPixel`` accepted (mm/px)
+SPACING_RANGE_MM = (1e-3, 10.0)
+#: wire end points within this of the phantom's origin (mm): a phantom fits in a water bath
+MAX_COORDINATE_MM = 1e4
+#: largest |R^T R - I| entry of PhantomToReference's rotation part (PLUS prints 6 digits)
+RIGID_TOLERANCE = 1e-3
 
 
 @dataclass(frozen=True)
@@ -80,16 +97,24 @@ def _floats(text: str | None, n: int, where: str) -> np.ndarray:
         v = np.array([])
     if v.size != n or not np.all(np.isfinite(v)):
         raise ValueError(f"{where}: expected {n} numbers, got {text!r}")
+    if np.any(np.abs(v) > MAX_COORDINATE_MM):
+        raise ValueError(f"{where}: {text!r} (allowed: |value| <= {MAX_COORDINATE_MM:g} mm)")
     return v
 
 
-def read_transform(root: ET.Element, frm: str, to: str, where: str) -> np.ndarray:
-    """The ``Transform From=frm To=to`` of a PLUS XML tree (4x4); error naming ``where`` if absent."""
+def read_transform(root: ET.Element, frm: str, to: str, where: str, rigid: bool = False) -> np.ndarray:
+    """The ``Transform From=frm To=to`` of a PLUS XML tree (4x4); error naming ``where`` if absent
+    or, when ``rigid``, if its rotation part is not a rotation."""
     for t in root.iter("Transform"):
         if t.get("From") == frm and t.get("To") == to:
             m = _floats(t.get("Matrix"), 16, f"{where}: Transform {frm}To{to} Matrix").reshape(4, 4)
             if not np.allclose(m[3], [0, 0, 0, 1]):
                 raise ValueError(f"{where}: Transform {frm}To{to}: last row must be 0 0 0 1, got {m[3].tolist()}")
+            r = m[:3, :3]
+            err = float(np.abs(r.T @ r - np.eye(3)).max())
+            if rigid and (err > RIGID_TOLERANCE or np.linalg.det(r) <= 0):
+                raise ValueError(f"{where}: Transform {frm}To{to}: the rotation part is not a rotation "
+                                 f"(|R^T R - I| = {err:.3g}, allowed <= {RIGID_TOLERANCE:g})")
             return m
     raise ValueError(f"{where}: no <Transform From=\"{frm}\" To=\"{to}\"> in CoordinateDefinitions")
 
@@ -124,6 +149,8 @@ def _nwire(pattern: ET.Element, k: int, where: str) -> NWire:
     if max(g12, g32) > COPLANAR_TOLERANCE_MM:
         raise ValueError(f"{where}: NWire pattern {k + 1}: the middle wire does not cross wires 1 and 3 "
                          f"(gaps {g12:.3g}, {g32:.3g} mm)")
+    if np.linalg.norm(w32 - w12) < COPLANAR_TOLERANCE_MM:
+        raise ValueError(f"{where}: NWire pattern {k + 1}: wires 1 and 3 coincide (an N needs them apart)")
     return NWire(tuple(wires), w12, w32)
 
 
@@ -131,13 +158,17 @@ def load_phantom(path) -> NWirePhantom:
     """Read a PLUS device-set (or phantom) XML file's N-wire ``PhantomDefinition`` and its
     ``Phantom`` to ``Reference`` transform.  Raises ValueError naming the file and what is wrong."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise ValueError(f"{path}: no such phantom file (a PLUS device-set XML with a PhantomDefinition, "
                          "or 'crossed-strings')")
+    text = read_regular_file(path, "phantom", MAX_PHANTOM_BYTES)
     try:
-        root = ET.parse(path).getroot()
+        root = DET.fromstring(text)
     except ET.ParseError as exc:
         raise ValueError(f"{path}: not a PLUS XML file ({exc})") from None
+    except defusedxml.DefusedXmlException as exc:
+        raise ValueError(f"{path}: refused: the XML declares entities or a DTD a PLUS device-set file "
+                         f"does not need ({exc})") from None
     definition = root if root.tag == "PhantomDefinition" else root.find(".//PhantomDefinition")
     if definition is None:
         raise ValueError(f"{path}: no <PhantomDefinition> element (not a PLUS phantom or device-set file)")
@@ -149,7 +180,7 @@ def load_phantom(path) -> NWirePhantom:
     nwires = tuple(_nwire(p, k, str(path)) for k, p in enumerate(patterns))
     desc = definition.find("Description")
     name = desc.get("Name", path.stem) if desc is not None else path.stem
-    return NWirePhantom(name, nwires, read_transform(root, "Phantom", "Reference", str(path)), str(path),
+    return NWirePhantom(name, nwires, read_transform(root, "Phantom", "Reference", str(path), rigid=True), str(path),
                         _approximate_spacing(root, str(path)))
 
 
@@ -159,6 +190,8 @@ def _approximate_spacing(root: ET.Element, where: str) -> float | None:
     if text is None:
         return None
     v = _floats(text, 1, f"{where}: Segmentation ApproximateSpacingMmPerPixel")[0]
-    if not v > 0:
-        raise ValueError(f"{where}: Segmentation ApproximateSpacingMmPerPixel must be > 0, got {text}")
+    lo, hi = SPACING_RANGE_MM
+    if not lo <= v <= hi:
+        raise ValueError(f"{where}: Segmentation ApproximateSpacingMmPerPixel = {text} "
+                         f"(allowed: {lo:g} to {hi:g} mm per pixel)")
     return float(v)

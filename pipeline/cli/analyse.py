@@ -66,8 +66,9 @@ def _grid(text: str, name: str) -> np.ndarray:
             lo, hi, step = (float(v) for v in text.split(":"))
             if not (step > 0 and hi >= lo and np.isfinite(lo + hi + step)):
                 raise ValueError
-            if (hi - lo) / step + 1 > MAX_GRID_VALUES:
-                raise ValueError(f"{name} {text}: {int((hi - lo) / step) + 1} values, more than {MAX_GRID_VALUES}")
+            count = (hi - lo) / step + 1
+            if not count <= MAX_GRID_VALUES:  # inf too (a huge range over a tiny step)
+                raise ValueError(f"{name} {text}: {count:.4g} values, more than {MAX_GRID_VALUES}")
             return np.arange(lo, hi + 0.5 * step, step)
         values = np.array([float(v) for v in text.split(",")])
         if not np.all(np.isfinite(values)) or values.size > MAX_GRID_VALUES:

@@ -1,13 +1,15 @@
 """``usvs bench render|track|servo|latency|faults``: benchmarks that print figures and their ratios to targets."""
 from __future__ import annotations
 
-from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_int, print_result,
-                                      show_help)
+from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, print_result, show_help,
+                                      whole_number_at_least)
 
 __all__ = ["add_parser", "run"]
 
 RENDER_FRAMES = 200  # default timed frames of bench render
 TRACK_FRAMES = 120  # default frames per condition of bench track
+MAX_FRAMES = 100_000  # --frames, --steps: beyond this a benchmark is a typo (hours), refused
+bounded_count = whole_number_at_least(1, MAX_FRAMES)
 
 
 def add_parser(subparsers):
@@ -23,7 +25,7 @@ def add_parser(subparsers):
                                        "ms per frame, speckle SNR, the speckle's measured shift under a (7, 5) px "
                                        "in-plane probe motion (phase correlation), and memory growth. "
                                        "Target: 200 frames/s.")
-    b.add_argument("--frames", type=positive_int, default=RENDER_FRAMES,
+    b.add_argument("--frames", type=bounded_count, default=RENDER_FRAMES,
                    help=f"timed frames (default: {RENDER_FRAMES})")
     b.add_argument("--scene", default="strings", metavar="NAME|PATH", help="scenario (default: strings)")
     add_output_options(b)
@@ -33,7 +35,7 @@ def add_parser(subparsers):
                                        "static/slow/ramp/heartbeat motion, speckle decorrelation, reverberation, "
                                        "dropout frames) and score the usvs tracker with and without Kalman smoothing "
                                        "and a cv2.SimpleBlobDetector baseline on the same frames.")
-    b.add_argument("--frames", type=positive_int, default=TRACK_FRAMES,
+    b.add_argument("--frames", type=bounded_count, default=TRACK_FRAMES,
                    help=f"frames per condition (default: {TRACK_FRAMES})")
     b.add_argument("--conditions", nargs="+", default=None, metavar="NAME",
                    help="run only these conditions (default: all)")
@@ -47,7 +49,7 @@ def add_parser(subparsers):
                                        "heartbeat) and print their rates: the whole loop (rendering "
                                        "the frame included) and the controller alone (tracking, control, robot: what "
                                        "runs against a real scanner), with their ratios to 100 iterations/s.")
-    b.add_argument("--steps", type=positive_int, default=SERVO_BENCH_STEPS,
+    b.add_argument("--steps", type=bounded_count, default=SERVO_BENCH_STEPS,
                    help=f"iterations per loop (default: {SERVO_BENCH_STEPS})")
     add_output_options(b)
     _add_latency_parser(benches)
@@ -167,6 +169,9 @@ def _servo_summary(res: dict) -> str:
 def _run_latency(args) -> int:
     from usvs.pipeline.bench.latency import PREDICT_MODES, bench_latency
 
+    from usvs.pipeline.io.paths import check_outputs
+
+    check_outputs(folders={"--report": args.report})
     modes = PREDICT_MODES if args.predict == "both" else (args.predict,)
     res = bench_latency(args.dense, modes, args.report, progress=not args.no_progress)
     return print_result(res, args.json, _latency_summary)
@@ -182,7 +187,9 @@ def _latency_summary(res: dict) -> str:
 
 def _run_faults(args) -> int:
     from usvs.pipeline.bench.faults import bench_faults
+    from usvs.pipeline.io.paths import check_outputs
 
+    check_outputs(folders={"--report": args.report})
     if args.cases:
         bench_faults(args.cases, tasks=())  # an unknown case: the error, before anything runs
     announce_kernel_compilation(("render", "vision"))

@@ -47,8 +47,8 @@ def connect_url(text: str) -> str:
     return text
 
 
-def whole_number_at_least(minimum: int):
-    """An argparse type: a whole number >= ``minimum``."""
+def whole_number_at_least(minimum: int, maximum: int | None = None):
+    """An argparse type: a whole number >= ``minimum`` (and <= ``maximum`` when given)."""
     def parse(text: str) -> int:
         try:
             v = int(text)
@@ -56,6 +56,8 @@ def whole_number_at_least(minimum: int):
             raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
         if v < minimum:
             raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {v}")
+        if maximum is not None and v > maximum:
+            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {v}")
         return v
     return parse
 

@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 
-from usvs.pipeline.cli.common import add_output_options, positive_float, print_result, warn
+from usvs.pipeline.cli.common import add_output_options, positive_float, positive_int, print_result, warn
 
 __all__ = ["add_parser", "run", "serve", "run_live_servo", "is_live_source", "live_line"]
 
@@ -17,6 +17,7 @@ CONNECT_RETRIES = 5
 CONNECT_BACKOFF_S = 0.1
 #: the server idles this long between checks while no client is connected (s)
 IDLE_S = 0.05
+MAX_RATE_HZ = 1000.0  # --rate: frames/s a scanner may be asked for (real ones give 20-200)
 
 
 def add_parser(subparsers):
@@ -36,13 +37,16 @@ def add_parser(subparsers):
                    help="interface to listen on (default 127.0.0.1, this machine only; 0.0.0.0: all)")
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
                    help="frames per second (default: 1 / the scenario's period)")
-    p.add_argument("--frames", type=int, default=None, help="stop after this many frames (default: until Ctrl-C)")
+    p.add_argument("--frames", type=positive_int, default=None,
+                   help="stop after this many frames (default: until Ctrl-C)")
     add_output_options(p, progress=False)
 
 
 def run(args) -> int:
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: must be in 0-65535, got {args.port}")
+    if args.rate is not None and args.rate > MAX_RATE_HZ:
+        raise ValueError(f"--rate: {args.rate:g} frames/s (allowed: up to {MAX_RATE_HZ:g})")
     return print_result(serve(args.task, args.scenario, args.host, args.port, args.rate, args.frames), args.json,
                         _serve_line)
 
@@ -66,7 +70,12 @@ def serve(task: str, scenario: str | None, host: str, port: int, rate_hz: float 
     scanner = _scanner(task, scenario)
     announce_kernel_compilation(("render",))
     rate = float(rate_hz or 1.0 / scanner.sc.period_s)
-    server = IgtlServer(host, port, notify=lambda message: print(f"usvs serve: {message}", file=sys.stderr, flush=True))
+    try:
+        server = IgtlServer(host, port, notify=lambda message: print(f"usvs serve: {message}", file=sys.stderr,
+                                                                      flush=True))
+    except OSError as exc:
+        raise ValueError(f"--host {host!r} --port {port}: cannot listen there "
+                         f"({exc.strerror or ' '.join(str(exc).split())})") from None
     print(f"usvs serve: {scanner.sc.name} ({task}) on {server.url} at {rate:g} frames/s; Ctrl-C stops",
           file=sys.stderr, flush=True)
     stats = {"task": task, "scenario": scanner.sc.name, "url": server.url, "rate_hz": rate, "frames_sent": 0,

@@ -8,18 +8,19 @@ import tempfile
 from pathlib import Path
 
 from usvs.pipeline.cli.common import (add_output_options, announce_kernel_compilation, positive_int, print_result,
-                                      progress)
+                                      progress, whole_number_at_least)
 
 __all__ = ["add_parser", "run", "add_workers_options", "engine_client"]
 
 BENCH_RUNS = 8  # --bench-scaling: runs of the spec timed on 1 and on 2 workers
 IMAGE_PARTS = ("render", "vision")
+MAX_LOCAL_WORKERS = 256  # --workers: worker processes of a local cluster (one per core is the sense)
 
 
 def add_workers_options(p: argparse.ArgumentParser, default_workers: int | None = 1):
     """``--workers N`` and ``--scheduler ADDRESS`` (one or the other)."""
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=positive_int, default=default_workers,
+    g.add_argument("--workers", type=whole_number_at_least(1, MAX_LOCAL_WORKERS), default=default_workers,
                    help="run on a local Dask cluster of this many single-threaded worker processes (default: "
                         + ("one per core" if default_workers is None else f"{default_workers}, in this process")
                         + ")")

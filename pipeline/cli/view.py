@@ -12,6 +12,8 @@ from usvs.pipeline.cli.common import nonnegative_int
 __all__ = ["add_parser", "run"]
 
 DEFAULT_WINDOW_SIZE = "1600x1000"
+#: seconds ``rerun rrd verify`` may take on the recording before a screenshot
+VERIFY_TIMEOUT_S = 300.0
 
 
 def add_parser(subparsers):
@@ -64,12 +66,26 @@ def _rerun_exe() -> str:
     return found
 
 
+def _verify(exe: str, rrd: Path):
+    """``rerun rrd verify``: a file with the right magic but corrupt messages is refused here, in a
+    fraction of a second, instead of the headless viewer waiting for it to load."""
+    try:
+        r = subprocess.run([exe, "rrd", "verify", str(rrd)], capture_output=True, text=True, timeout=VERIFY_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        raise ValueError(f"{rrd}: `rerun rrd verify` still running after {VERIFY_TIMEOUT_S:.0f} s") from None
+    if r.returncode != 0:
+        said = [line for line in r.stderr.splitlines() if line.startswith("Error:")] or r.stderr.splitlines()[-1:]
+        raise ValueError(f"{rrd}: not a readable Rerun recording (rerun rrd verify: "
+                         f"{' '.join(' '.join(said).split())[:300]})")
+
+
 def _screenshot(exe: str, rrd: Path, out: Path, args) -> int:
     """Render ``rrd`` headless to ``out`` (and each view beside it with ``--each-view``)."""
     from usvs.pipeline.io.screenshot import take_screenshots
 
     if out.suffix.lower() != ".png":
         raise ValueError(f"--screenshot {out}: give a .png file")
+    _verify(exe, rrd)
     out.parent.mkdir(parents=True, exist_ok=True)
     shots, timeline, t = take_screenshots(exe, rrd, args.window_size, args.time, args.each_view)
     written = []

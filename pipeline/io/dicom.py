@@ -15,6 +15,7 @@ frame times, and a cine decoded one frame at a time.
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -25,49 +26,93 @@ UNITS_CM = 3  # PhysicalUnitsX/YDirection code for centimetres
 SPATIAL_2D = 1  # RegionSpatialFormat: 2-D (tissue or flow) image
 TISSUE = 1  # RegionDataType: tissue
 MM_PER_CM = 10.0
+MAX_PIXEL_CM = 10.0  # a larger pixel (cm) is no ultrasound image
+MAX_FRAME_TIME_MS = 3.6e6  # an hour between two frames
+MAX_FRAME_RATE_HZ = 1e5
 
 
 def _warn(message: str):
     print(f"usvs: warning: {message}", file=sys.stderr)
 
 
+def _number(ds, tag: str, where: str, lo: float, hi: float, default=None) -> float | None:
+    """``tag`` of ``ds`` as a finite number in [lo, hi] (``default`` when absent); ValueError naming
+    the file, the tag, the value and the range otherwise."""
+    value = getattr(ds, tag, None)
+    if value is None or value == "":
+        return default
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not lo <= number <= hi:
+        raise ValueError(f"{where}: {tag} = {str(value)[:40]!r} (allowed: {lo:g} to {hi:g})")
+    return number
+
+
+def _whole(ds, tag: str, where: str, lo: int, hi: int, default: int) -> int:
+    """``tag`` as a whole number in [lo, hi]; ValueError naming the tag otherwise."""
+    number = _number(ds, tag, where, lo, hi, default)
+    if number != int(number):
+        raise ValueError(f"{where}: {tag} = {number:g} (allowed: a whole number, {lo} to {hi})")
+    return int(number)
+
+
 def ultrasound_pixel_size_mm(ds, where: str) -> tuple[float, float] | None:
     """(x, y) mm per pixel from the dataset's ultrasound region (or ``PixelSpacing``); None when
     unknown.  A region in other units (a Doppler strip in cm/s and s, say) is passed over; when
-    no region qualifies a warning says why."""
+    no region qualifies a warning says why.  A delta or spacing that is not a number in (0,
+    :data:`MAX_PIXEL_CM`] cm is one error naming the tag."""
     regions = list(getattr(ds, "SequenceOfUltrasoundRegions", None) or [])
-    spatial = [r for r in regions if int(getattr(r, "RegionSpatialFormat", SPATIAL_2D)) == SPATIAL_2D]
-    spatial.sort(key=lambda r: int(getattr(r, "RegionDataType", TISSUE)) != TISSUE)
+    spatial = [r for r in regions if _number(r, "RegionSpatialFormat", where, 0, 2**16, SPATIAL_2D) == SPATIAL_2D]
+    spatial.sort(key=lambda r: _number(r, "RegionDataType", where, 0, 2**16, TISSUE) != TISSUE)
     for reg in spatial:
         ux, uy = getattr(reg, "PhysicalUnitsXDirection", None), getattr(reg, "PhysicalUnitsYDirection", None)
-        dx, dy = getattr(reg, "PhysicalDeltaX", None), getattr(reg, "PhysicalDeltaY", None)
-        if ux == UNITS_CM and uy == UNITS_CM and dx and dy:
-            return abs(float(dx)) * MM_PER_CM, abs(float(dy)) * MM_PER_CM
+        if ux == UNITS_CM and uy == UNITS_CM:
+            dx = _number(reg, "PhysicalDeltaX", where, -MAX_PIXEL_CM, MAX_PIXEL_CM, 0.0)
+            dy = _number(reg, "PhysicalDeltaY", where, -MAX_PIXEL_CM, MAX_PIXEL_CM, 0.0)
+            if dx and dy:
+                return abs(dx) * MM_PER_CM, abs(dy) * MM_PER_CM
     if regions:
         units = [(getattr(r, "PhysicalUnitsXDirection", None), getattr(r, "PhysicalUnitsYDirection", None))
                  for r in regions]
         _warn(f"{where}: no 2-D ultrasound region in cm (region units X/Y: {units}; 3 = cm): pixel size unknown")
     spacing = getattr(ds, "PixelSpacing", None)
-    if spacing is not None and len(spacing) == 2 and float(spacing[0]) > 0 and float(spacing[1]) > 0:
-        return float(spacing[1]), float(spacing[0])  # PixelSpacing is (row spacing, column spacing)
-    return None
+    if spacing is None:
+        return None
+    values = list(spacing) if isinstance(spacing, (list, tuple)) or hasattr(spacing, "__len__") \
+        and not isinstance(spacing, str) else [spacing]
+    try:
+        row, col = (float(v) for v in values)
+    except (TypeError, ValueError):
+        row = col = float("nan")
+    if not (0 < row <= MAX_PIXEL_CM * MM_PER_CM and 0 < col <= MAX_PIXEL_CM * MM_PER_CM):
+        raise ValueError(f"{where}: PixelSpacing = {str(spacing)[:60]!r} (allowed: two sizes > 0 and "
+                         f"<= {MAX_PIXEL_CM * MM_PER_CM:g} mm)")
+    return col, row  # PixelSpacing is (row spacing, column spacing)
 
 
 def frame_times_s(ds, count: int, where: str) -> list[float] | None:
-    """Acquisition time of each frame since the first (s), None when the file does not say."""
+    """Acquisition time of each frame since the first (s), None when the file does not say.
+    A time that is not a finite number >= 0 is one error naming the tag."""
     vector = getattr(ds, "FrameTimeVector", None)
     if vector is not None:
-        ms = np.asarray([float(v) for v in vector], dtype=np.float64)
+        try:
+            ms = np.asarray([float(v) for v in vector], dtype=np.float64)
+        except (TypeError, ValueError):
+            ms = np.array([np.nan])
+        if not np.all(np.isfinite(ms) & (ms >= 0)):
+            raise ValueError(f"{where}: FrameTimeVector = {str(vector)[:60]!r} (allowed: finite ms >= 0)")
         if ms.size == count:
             return (np.cumsum(ms) / 1e3).tolist()
         _warn(f"{where}: FrameTimeVector has {ms.size} values for {count} frames; using FrameTime")
-    frame_time = getattr(ds, "FrameTime", None)
-    if frame_time is not None and float(frame_time) > 0:
-        return [k * float(frame_time) / 1e3 for k in range(count)]
+    frame_time = _number(ds, "FrameTime", where, 0, MAX_FRAME_TIME_MS)
+    if frame_time:
+        return [k * frame_time / 1e3 for k in range(count)]
     for rate_tag in ("CineRate", "RecommendedDisplayFrameRate"):
-        rate = getattr(ds, rate_tag, None)
-        if rate is not None and float(rate) > 0:
-            return [k / float(rate) for k in range(count)]
+        rate = _number(ds, rate_tag, where, 0, MAX_FRAME_RATE_HZ)
+        if rate:
+            return [k / rate for k in range(count)]
     return None
 
 
@@ -84,6 +129,19 @@ def _to_8bit(img: np.ndarray, bits_stored: int, rgb: bool) -> np.ndarray:
     return img
 
 
+def _image_layout(ds, rows: int, cols: int, where: str) -> tuple[int, int, bool]:
+    """(frame count, bits stored, colour) checked: frames of at most ``MAX_FRAME_PIXELS`` pixels,
+    at most ``MAX_FRAMES`` frames."""
+    from usvs.pipeline.io.plus_header import MAX_FRAME_PIXELS, MAX_FRAMES
+
+    if not (0 < rows and 0 < cols and rows * cols <= MAX_FRAME_PIXELS):
+        raise ValueError(f"{where}: Rows x Columns = {rows} x {cols} (allowed: 1 to {MAX_FRAME_PIXELS} pixels)")
+    count = _whole(ds, "NumberOfFrames", where, 1, MAX_FRAMES, 1)
+    bits = _whole(ds, "BitsStored", where, 1, 32, 8)
+    samples = _whole(ds, "SamplesPerPixel", where, 1, 4, 1)
+    return count, bits, samples == 3
+
+
 def dicom_source(path: Path):
     """A DICOM file as a :class:`usvs.pipeline.io.sources.Source` (kind ``dicom``)."""
     from usvs.pipeline.io.sources import Source, SourceFrame, _checked
@@ -93,23 +151,33 @@ def dicom_source(path: Path):
         from pydicom.pixels import iter_pixels
     except ImportError:
         raise ValueError(f"{path}: reading DICOM needs pydicom >= 3: pip install 'usvs[dicom]'") from None
-    try:
-        ds = pydicom.dcmread(str(path), stop_before_pixels=True)
-        count = int(getattr(ds, "NumberOfFrames", 1) or 1)
-        rows, cols = int(ds.Rows), int(ds.Columns)
-    except Exception as exc:  # pydicom raises many types for corrupt files
-        raise ValueError(f"{path}: not a readable DICOM image ({exc})") from None
-    rgb = int(getattr(ds, "SamplesPerPixel", 1)) == 3
-    bits = int(getattr(ds, "BitsStored", 8) or 8)
-    times = frame_times_s(ds, count, str(path))
+    with warnings.catch_warnings(record=True) as said:  # pydicom's notes on odd values: said once, below
+        warnings.simplefilter("always")
+        try:
+            ds = pydicom.dcmread(str(path), stop_before_pixels=True)
+            rows, cols = int(ds.Rows), int(ds.Columns)
+        except Exception as exc:  # pydicom raises many types for corrupt files
+            raise ValueError(f"{path}: not a readable DICOM image ({' '.join(str(exc).split())})") from None
+        count, bits, rgb = _image_layout(ds, rows, cols, str(path))
+        times = frame_times_s(ds, count, str(path))
+        pixel_size = ultrasound_pixel_size_mm(ds, str(path))
+    for message in dict.fromkeys(" ".join(str(w.message).split()) for w in said):
+        _warn(f"{path}: {message}")
 
     def gen():
+        i = 0
         try:
-            for i, img in enumerate(iter_pixels(str(path))):
-                t = times[i] if times is not None else None
-                yield SourceFrame(i, f"{path.name}[{i}]", _to_8bit(np.asarray(img), bits, rgb), timestamp=t)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # pydicom's notes on odd tags: the checks above said what matters
+                for img in iter_pixels(str(path)):
+                    if i >= count:
+                        break
+                    t = times[i] if times is not None else None
+                    yield SourceFrame(i, f"{path.name}[{i}]", _to_8bit(np.asarray(img), bits, rgb), timestamp=t)
+                    i += 1
         except Exception as exc:  # a decoder error part-way: the frames before it are kept
-            raise ValueError(f"{path}: not a readable DICOM image ({exc})") from None
+            raise ValueError(f"{path}: frame {i} of the {count} NumberOfFrames says: not decodable "
+                             f"({' '.join(str(exc).split())})") from None
 
     header = {"dicom": {"rows": rows, "cols": cols, "frames": count}}
-    return Source("dicom", _checked(gen()), count, ultrasound_pixel_size_mm(ds, str(path)), header)
+    return Source("dicom", _checked(gen()), count, pixel_size, header)

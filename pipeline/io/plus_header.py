@@ -18,6 +18,12 @@ import numpy as np
 __all__ = ["PlusFormatError", "PlusHeader", "parse_header", "MET_TYPES", "NRRD_TYPES"]
 
 MAX_HEADER_LINE = 1 << 16  # bytes; a longer "line" is binary data, not header text
+#: largest frame read (pixels): 4096 x 4096; a larger DimSize is a lie, not an ultrasound frame
+MAX_FRAME_PIXELS = 1 << 24
+#: most frames a sequence may declare (9 h at 30 frames/s); more is a lie about DimSize
+MAX_FRAMES = 1_000_000
+#: largest pixel size accepted (mm): 1 m per pixel is no ultrasound image
+MAX_SPACING_MM = 1000.0
 #: MetaImage ``ElementType`` -> numpy dtype (little-endian; byte order applied after)
 MET_TYPES = {"MET_UCHAR": "u1", "MET_CHAR": "i1", "MET_USHORT": "u2", "MET_SHORT": "i2",
              "MET_UINT": "u4", "MET_INT": "i4", "MET_FLOAT": "f4", "MET_DOUBLE": "f8"}
@@ -144,6 +150,13 @@ def _layout(path: Path, sizes: list[int], kinds: list[str] | None, sizes_name: s
     if len(domain) < 2 or any(s != 1 for s in domain[2:]):
         _fail(path, f"{sizes_name} {' '.join(map(str, sizes))}: usvs reads 2-D frames (a third size of 1)")
     count = frames[0] if frames else 1
+    if domain[0] == 0 or domain[1] == 0:
+        _fail(path, f"{sizes_name} {' '.join(map(str, sizes))}: a frame needs at least 1 x 1 pixel")
+    if domain[0] * domain[1] > MAX_FRAME_PIXELS:
+        _fail(path, f"{sizes_name} {' '.join(map(str, sizes))}: frames of {domain[0]} x {domain[1]} pixels "
+                    f"(allowed: at most {MAX_FRAME_PIXELS} pixels a frame)")
+    if count > MAX_FRAMES:
+        _fail(path, f"{sizes_name} {' '.join(map(str, sizes))}: {count} frames (allowed: at most {MAX_FRAMES})")
     return domain[1], domain[0], count
 
 
@@ -153,7 +166,8 @@ def _frame_list(path: Path, frames: dict, count: int) -> list:
     if frames and len(frames) < count:
         missing = next(k for k in range(count) if k not in frames)
         _fail(path, f"fields for {len(frames)} frames, the header says {count} (frame {missing} has none)")
-    return [frames.get(k, {}) for k in range(count)]
+    none: dict = {}  # frames without fields share one empty mapping (read only)
+    return [frames.get(k, none) for k in range(count)]
 
 
 def parse_header(path: Path) -> PlusHeader:
@@ -232,9 +246,13 @@ def _floats(path: Path, raw: str, name: str) -> list[float]:
         values = [float(v) for v in raw.split()]
     except ValueError:
         _fail(path, f"{name}: not numbers: {raw!r}")
-    if len(values) < 2 or not all(np.isfinite(v) and v > 0 for v in values[:2]):
-        _fail(path, f"{name}: needs two finite sizes > 0, got {raw!r}")
+    if len(values) < 2 or not all(_spacing_ok(v) for v in values[:2]):
+        _fail(path, f"{name}: {raw!r} (allowed: two pixel sizes > 0 and <= {MAX_SPACING_MM:g} mm)")
     return values
+
+
+def _spacing_ok(v: float) -> bool:
+    return bool(np.isfinite(v) and 0 < v <= MAX_SPACING_MM)
 
 
 def _nrrd_spacing(path: Path, fields: dict) -> tuple[float, float]:
@@ -243,12 +261,15 @@ def _nrrd_spacing(path: Path, fields: dict) -> tuple[float, float]:
     if directions:
         vectors = re.findall(r"\(([^)]*)\)", directions)
         try:
-            lengths = [float(np.linalg.norm([float(v) for v in vec.split(",")])) for vec in vectors[:2]]
+            vecs = [np.array([float(v) for v in vec.split(",")]) for vec in vectors[:2]]
         except ValueError:
             _fail(path, f"space directions: not numeric vectors: {directions!r}")
-        if len(lengths) == 2 and all(v > 0 for v in lengths):
-            return lengths[0], lengths[1]
-        _fail(path, f"space directions: needs two non-zero vectors, got {directions!r}")
+        if len(vecs) == 2 and all(np.all(np.abs(v) <= MAX_SPACING_MM) for v in vecs):
+            lengths = [float(np.linalg.norm(v)) for v in vecs]
+            if all(_spacing_ok(v) for v in lengths):
+                return lengths[0], lengths[1]
+        _fail(path, f"space directions: {directions!r} (allowed: two vectors of length > 0 and "
+                    f"<= {MAX_SPACING_MM:g} mm)")
     spacings = _get(fields, "spacings")
     values = _floats(path, " ".join(v for v in (spacings or "1 1").split() if v.lower() != "nan"), "spacings")
     return values[0], values[1]

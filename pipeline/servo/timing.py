@@ -215,6 +215,9 @@ class TimedLoop:
                 self._hold(t, reason)
             self._send(t, reason)
             n += 1
+        if not self.records:  # every image dropped, frozen or stale: no step to summarise
+            raise ValueError(f"no image of the {n_images} reached the servo (dropped, frozen or overtaken between "
+                             "two commands: more steps, a higher [timing] command_rate_hz or fewer [faults])")
         return self.records, time.perf_counter() - t0
 
     def _acquire_due(self, t: float, n_images: int) -> None:
