@@ -66,7 +66,10 @@ def run_in_process(argv: list[str], capsys, allowed=(0, 2)) -> str:
     warning (numpy's overflow...) counts as an extra stderr line the user would see."""
     with _deadline(DEADLINE_S, " ".join(argv)), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        rc = main(argv)
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse refused an option's value
+            rc = exc.code
     err = capsys.readouterr().err
     check_outcome(rc, err, allowed)
     shown = [f"{w.category.__name__}: {w.message}" for w in caught if not issubclass(w.category, HIDDEN_WARNINGS)]
@@ -647,7 +650,8 @@ def _run_toml(tmp_path, capsys, kind, path, how):
 # --- arguments: --faults, serve, --source igtl://, view, analyse, bench ----------------------------------
 
 SERVO = ["servo", "probe", "--features", "ideal", "--steps", "3", "--no-progress"]
-#: name -> argv (TMP is the case's folder); every one ends with exit 0, 1 (a live link lost) or one error line
+#: name -> argv (TMP is the case's folder); every one ends with exit 0, 1 (a live link lost) or one error line;
+#: run in this process, but ``usvs serve`` in its own (with SIGTERM once it listens)
 ARGUMENTS = {
     **{f"faults {spec}": SERVO + ["--faults", spec] for spec in (
         "shadow_at=nan", "shadow_at=-1", "shadow_at=1e300", "drop_probability=2", "drop_probability=inf",
@@ -694,18 +698,19 @@ ARGUMENTS = {
         ["latency", "--predict", "maybe"], ["latency", "--report", "/proc/lat"],
         ["faults", "--cases", "nope"], ["faults", "--report", "/proc/f"])},
 }
-ARGUMENTS_SAMPLED = ["faults shadow_at=nan", "faults no_such_fault=1", "serve --port 70000", "source igtl://127.0.0.1:abc",
-                     "analyse --alpha-deg 1:0:1", "bench render --frames 1000000000000"]
+ARGUMENTS_SAMPLED = ["faults shadow_at=nan", "faults no_such_fault=1", "source igtl://127.0.0.1:abc",
+                     "analyse --alpha-deg 1:0:1", "analyse --beta-deg 0:1e300:1e-300", "bench render --frames 1000000000000",
+                     "bench latency --report /proc/lat", "view TMP/junk.rrd --screenshot TMP/s.png"]
 
 
 def _run_arguments(tmp_path, capsys, name):
     (tmp_path / "empty.rrd").write_bytes(b"")
     (tmp_path / "junk.rrd").write_bytes(b"RRF2" + bytes(range(256)) * 4)
     argv = [a.replace("TMP", str(tmp_path)) for a in ARGUMENTS[name]]
-    if argv[0] == "serve":
+    if argv[0] == "serve":  # a server thread and a socket: in its own process
         _run_serve(argv)
     else:
-        run_in_process_limited(argv, allowed=(0, 1, 2), timeout=DEADLINE_S)
+        run_in_process(argv, capsys, allowed=(0, 1, 2))
 
 
 def _run_serve(argv: list[str]):
