@@ -132,7 +132,7 @@ class PlusFile:
             end = raw.index(b"\n\n") + 2
         else:
             end = raw.index(b"\n", raw.index(b"ElementDataFile")) + 1
-        self.lines = raw[:end].decode("ascii").splitlines()
+        self.lines = raw[:end - 2 if self.nrrd else end].decode("ascii").splitlines()  # NRRD: without the blank line
         self.data = raw[end:]
         data_name = self.get("ElementDataFile")
         self.external = path.parent / data_name if path.suffix == ".mhd" else None
@@ -177,6 +177,16 @@ class PlusFile:
             self.external.write_bytes(data)
         else:
             self.data = data
+
+
+@pytest.mark.parametrize("fmt", sorted(PLUS_FORMATS))
+def test_an_unbroken_plus_file_is_written_back_byte_for_byte(tmp_path, fmt):
+    """The harness itself: a break changes only what it breaks (a NRRD's blank line once counted
+    twice, and every raw NRRD case tested a mis-sized block instead of its break)."""
+    path = _write_plus(tmp_path, fmt)
+    before = path.read_bytes()
+    PlusFile(path).write()
+    assert path.read_bytes() == before
 
 
 def _sizes_field(f: PlusFile) -> str:

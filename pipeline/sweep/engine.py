@@ -14,6 +14,7 @@ import contextlib
 import logging
 import signal
 import time
+import warnings
 
 __all__ = ["THREAD_ENV", "open_client", "run_many", "run_sweep", "rerun", "error_row", "RETRIES", "ROW_COLUMNS"]
 
@@ -40,8 +41,11 @@ def open_client(workers: int | None = None, scheduler: str | None = None):
         with client:
             yield client
         return
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=dict(THREAD_ENV),
-                      dashboard_address=None, silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    with warnings.catch_warnings():  # another cluster on this machine: its HTTP port moves, nothing to say
+        warnings.filterwarnings("ignore", message="Port .* is already in use")
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=dict(THREAD_ENV),
+                               dashboard_address=None, silence_logs=logging.ERROR)
+    with cluster, Client(cluster) as client:
         client.run(_leave_ctrl_c_to_the_sweep)
         yield client
 
