@@ -28,8 +28,9 @@ def _run(spec: str, steps: int = STEPS):
 def test_spec_parses_over_the_scenario_table_and_errors_name_the_field():
     t = parse_faults("drop_probability=0.2, drop_burst=3", FaultsTable(seed=5))
     assert (t.seed, t.drop_probability, t.drop_burst) == (5, 0.2, 3) and t.any
-    for spec, field in (("drop_probability=2", "faults.drop_probability"), ("nope=1", "faults.nope"),
-                        ("shadow_at", "name=value")):
+    for spec, field in (("drop_probability=2", r"--faults: drop_probability = 2: out of range \(allowed: a finite number in \[0, 1\]\)"),
+                        ("nope=1", "--faults: nope"), ("shadow_at", "name=value"),
+                        ("shadow_at=abc", r"--faults: shadow_at = 'abc'"), ("drop_burst=1.5", "drop_burst = 1.5")):
         with pytest.raises(ValueError, match=field):
             parse_faults(spec)
 

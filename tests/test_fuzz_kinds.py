@@ -639,7 +639,7 @@ def _toml_cases():
 
 TOML_ALL = _toml_cases()
 TOML_SAMPLED = [c for kind in TOML_KINDS for c in random.Random(23).sample([c for c in TOML_ALL if c[0] == kind], 2)] + [
-    ("probe tables", ("timing", "command_rate_hz"), "true")]
+    ("probe tables", ("timing", "command_rate_hz"), "1"), ("probe tables", ("timing", "command_rate_hz"), "true")]
 
 
 def _run_toml(tmp_path, capsys, kind, path, how):
@@ -650,8 +650,10 @@ def _run_toml(tmp_path, capsys, kind, path, how):
     bad.write_text(_broken(source, path, how))
     err = run_in_process([str(bad) if a == "FILE" else a.replace("OUT", str(tmp_path)) for a in argv]
                          + ["--no-progress"], capsys)
-    if (path, how) == (("timing", "command_rate_hz"), "true"):  # 1 command/s: no image reaches the servo in 8
+    if (path, how) == (("timing", "command_rate_hz"), "1"):  # 1 command/s: no image reaches the servo in 8
         assert_error(err, "no image of the 8 reached the servo")
+    if (path, how) == (("timing", "command_rate_hz"), "true"):  # the tables are strict: true is not 1.0
+        assert_error(err, "timing.command_rate_hz = True: not a number")
 
 
 

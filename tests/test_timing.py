@@ -8,7 +8,8 @@ import pytest
 from usvs.pipeline.bench.latency import classify_errors, delay_bound_gain
 from usvs.pipeline.servo.instrument import instrument_runner, load_instrument_scenario
 from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner, run_probe_servo
-from usvs.pipeline.servo.timing import TimingTable, read_table
+from usvs.pipeline.servo.timing import TimingTable
+from usvs.render.schema import validate
 
 STEPS = 60
 
@@ -61,10 +62,12 @@ def test_instrument_under_latency_converges_with_its_prediction():
 
 
 def test_timing_table_errors_name_the_field():
-    for bad, field in (({"latency_s": -1}, "timing.latency_s"), ({"rate": 3}, "timing.rate"),
-                       ({"jitter_s": float("nan")}, "timing.jitter_s"), ({"between_images": "x"}, "timing.between_images")):
+    for bad, field in (({"latency_s": -1}, "timing: latency_s = -1"), ({"rate": 3}, "timing: rate"),
+                       ({"jitter_s": float("nan")}, "timing: jitter_s = nan"),
+                       ({"between_images": "x"}, "timing: between_images = 'x'"),
+                       ({"command_rate_hz": True}, "timing: command_rate_hz = True")):  # strict: not 1.0
         with pytest.raises(ValueError, match=field):
-            read_table(TimingTable, bad, "timing")
+            validate(TimingTable, bad, "timing")
     assert TimingTable().lock_step(0.04) and not TimingTable(latency_s=0.01).lock_step(0.04)
 
 

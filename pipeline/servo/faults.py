@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from usvs.pipeline.servo.timing import read_table
+from usvs.render.schema import validate
 
 __all__ = ["FaultsTable", "FaultInjector", "parse_faults", "NO_FAULTS"]
 
@@ -27,7 +27,7 @@ BLOB_GREY = 230.0
 class FaultsTable(BaseModel):
     """``[faults]``: which faults, when (frame index) and how strong.  Every field is optional."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
     seed: int = Field(0, ge=0, description="seed of the random faults")
     drop_probability: float = Field(0.0, ge=0, le=1, description="a frame is lost with this probability")
@@ -70,8 +70,19 @@ def parse_faults(spec: str | None, base: FaultsTable | None = None) -> FaultsTab
         name, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--faults: expected name=value, got {item.strip()!r}")
-        fields[name.strip()] = value.strip()
-    return read_table(FaultsTable, fields, "faults")
+        fields[name.strip()] = _number(value.strip())
+    return validate(FaultsTable, fields, "--faults")
+
+
+def _number(text: str):
+    """A ``--faults`` value as TOML would read it: a whole number, else a number, else the text (an
+    error in the strict table)."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def _within(k: int, at: int | None, n: int) -> bool:

@@ -3,7 +3,7 @@
 Both servo scenarios (probe, instrument) read them; absent, ``[timing]`` is the lock step of the
 papers' simulations (one image per control period, acquired and measured at once, one command per
 image) and ``[safety]`` the task's clinical limits (:data:`PROBE_LIMITS`, :data:`INSTRUMENT_LIMITS`).
-Errors are one line naming the table and field (:func:`read_table`).
+Errors are one line naming the table and field (``usvs.render.schema.validate``).
 """
 from __future__ import annotations
 
@@ -20,12 +20,13 @@ from usvs.control.safety import (CLINICAL_INSTRUMENT_LIMITS, CLINICAL_PROBE_LIMI
                                  saturate_twist)
 from usvs.pipeline.servo.loop import SpeedStats, keep_record
 
-__all__ = ["TimingTable", "SafetyTable", "read_table", "PROBE_LIMITS", "INSTRUMENT_LIMITS", "TimedLoop", "Tick",
+__all__ = ["TimingTable", "SafetyTable", "PROBE_LIMITS", "INSTRUMENT_LIMITS", "TimedLoop", "Tick",
            "frame_digest", "GATE_PX", "ROBOT_COMMAND_TIMEOUT_S"]
 
 PROBE_LIMITS = CLINICAL_PROBE_LIMITS
 INSTRUMENT_LIMITS = CLINICAL_INSTRUMENT_LIMITS
-_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+#: the tables are strict: a value of the wrong type (``true`` for a rate, ``"3"`` for a number) is an error
+_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class TimingTable(BaseModel):
@@ -83,19 +84,6 @@ class SafetyTable(BaseModel):
             if vals[k] == 0:
                 vals[k] = None
         return SafetyLimits(**vals)
-
-
-def read_table(model: type[BaseModel], table, where: str):
-    """``model`` of the TOML table ``table`` (a dict; None: the defaults); ValueError naming
-    ``where`` and the field on the first error."""
-    try:
-        return model.model_validate(table or {})
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"])
-        got = f", got {err['input']!r}" if "input" in err and err["type"] != "extra_forbidden" else ""
-        msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"]
-        raise ValueError(f"{where}.{field}: {msg}{got}") from None
 
 
 #: a tracked point further than this (px) from where its last accepted position and the commanded
