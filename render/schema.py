@@ -24,7 +24,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 __all__ = ["FileModel", "MAX_SCENARIO_BYTES", "read_regular_file", "validate", "error_line",
-           "number", "integer", "vector", "flag", "describe_field"]
+           "number", "integer", "vector", "flag", "describe_field", "number_or_text"]
 
 #: a scenario file larger than this is refused unread (the built-in ones are < 4 kB)
 MAX_SCENARIO_BYTES = 1 << 20
@@ -58,6 +58,17 @@ def vector(n: int, lo: float | None = None, hi: float | None = None):
     """The type of a list of ``n`` finite numbers, each in ``[lo, hi]``."""
     item = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=lo, le=hi)]
     return Annotated[list[item], Field(min_length=n, max_length=n)]
+
+
+def number_or_text(text: str):
+    """A value given as text (a ``name=value`` option, a CSV cell) as a file would hold it: a whole
+    number, else a number, else the text itself (which a strict schema then refuses by name)."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def read_regular_file(path: Path, what: str, limit: int = MAX_SCENARIO_BYTES) -> str:

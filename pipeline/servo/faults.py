@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from usvs.render.schema import validate
+from usvs.render.schema import number_or_text, validate
 
 __all__ = ["FaultsTable", "FaultInjector", "parse_faults", "NO_FAULTS"]
 
@@ -70,19 +70,8 @@ def parse_faults(spec: str | None, base: FaultsTable | None = None) -> FaultsTab
         name, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--faults: expected name=value, got {item.strip()!r}")
-        fields[name.strip()] = _number(value.strip())
+        fields[name.strip()] = number_or_text(value.strip())
     return validate(FaultsTable, fields, "--faults")
-
-
-def _number(text: str):
-    """A ``--faults`` value as TOML would read it: a whole number, else a number, else the text (an
-    error in the strict table)."""
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
 
 
 def _within(k: int, at: int | None, n: int) -> bool:

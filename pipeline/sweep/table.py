@@ -17,6 +17,8 @@ import os
 import time
 from pathlib import Path
 
+from usvs.render.schema import number_or_text
+
 __all__ = ["ResultTable", "read_rows", "SNAPSHOT_S", "FORMATS"]
 
 SNAPSHOT_S = 10.0
@@ -77,12 +79,7 @@ def _parse_cell(text: str):
         return None
     if text in ("True", "False"):
         return text == "True"
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
+    return number_or_text(text)
 
 
 def _column_type(values: list):
