@@ -184,6 +184,7 @@ class TimedLoop:
                                  max_age_s=timing.latency_s + timing.jitter_s + limits.watchdog_timeout_s)
         self.watchdog.start(timing.latency_s + timing.jitter_s)  # no image can arrive before its latency
         self.records, self.ticks, self.ages, self.holds = [], [], [], []
+        self.steps = 0  # records made (kept in ``records`` or streamed)
         self.keep_history, self._last_hold = keep_history, None
         self.executed = SpeedStats()  # what the robot executed, period by period
         self.command_periods = self.held_periods = 0
@@ -208,6 +209,7 @@ class TimedLoop:
                 arrived = True
                 rec, reason = self._take(t, p)
                 if rec is not None:
+                    self.steps += 1
                     if on_step is not None:
                         on_step(rec)
                     keep_record(self.records, rec, keep)
@@ -217,7 +219,7 @@ class TimedLoop:
                 self._hold(t, reason)
             self._send(t, reason)
             n += 1
-        if not self.records:  # every image dropped, frozen or stale: no step to summarise
+        if not self.steps:  # every image dropped, frozen or stale: no step to summarise
             raise ValueError(f"no image of the {n_images} reached the servo (dropped, frozen or overtaken between "
                              "two commands: more steps, a higher [timing] command_rate_hz or fewer [faults])")
         return self.records, time.perf_counter() - t0
