@@ -30,10 +30,11 @@ def _near_target_scenario(tmp_path: Path) -> Path:
     return path
 
 
-def _serve(scenario, task: str = "probe") -> tuple[subprocess.Popen, str]:
+def _serve(scenario, task: str = "probe", *options: str) -> tuple[subprocess.Popen, str]:
     """Start ``usvs serve`` on a free port; (process, its igtl:// URL read from its first line)."""
     proc = subprocess.Popen([sys.executable, "-m", "usvs.pipeline.cli", "serve", "--task", task, "--scenario",
-                             str(scenario), "--port", "0", "--rate", "50"], stderr=subprocess.PIPE, text=True)
+                             str(scenario), "--port", "0", "--rate", "50", *options], stderr=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)
     deadline = time.monotonic() + URL_WAIT_S
     while time.monotonic() < deadline:
         line = proc.stderr.readline()
@@ -218,3 +219,16 @@ def test_the_probes_source_is_a_live_link_or_refused(source, message, capsys):
     assert stop.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[0].startswith("usage: ") and message in err[-1], err
+
+
+def test_serve_stopped_by_a_signal_still_prints_its_json():
+    # a server's normal end is Ctrl-C or SIGTERM: --json must still give its one object
+    import signal
+
+    proc, url = _serve("paper-1", "probe", "--json")
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 143, err
+    res = json.loads(out)
+    assert res["interrupted"] is True and res["url"] == url and res["frames_sent"] == 0 and res["wall_s"] > 0
+    assert err.strip().splitlines()[-1] == "usvs: interrupted; everything written so far is kept"

@@ -38,7 +38,8 @@ def add_parser(subparsers):
     p.add_argument("--rate", type=positive_float, default=None, metavar="HZ",
                    help="frames per second (default: 1 / the scenario's period)")
     p.add_argument("--frames", type=positive_int, default=None,
-                   help="stop after this many frames (default: until Ctrl-C)")
+                   help="stop after this many frames sent (frames are sent while a client is connected; "
+                        "default: until Ctrl-C, which still prints the summary or --json)")
     add_output_options(p, progress=False)
 
 
@@ -47,8 +48,13 @@ def run(args) -> int:
         raise ValueError(f"--port: must be in 0-65535, got {args.port}")
     if args.rate is not None and args.rate > MAX_RATE_HZ:
         raise ValueError(f"--rate: {args.rate:g} frames/s (allowed: up to {MAX_RATE_HZ:g})")
-    return print_result(serve(args.task, args.scenario, args.host, args.port, args.rate, args.frames), args.json,
-                        _serve_line)
+    try:
+        stats = serve(args.task, args.scenario, args.host, args.port, args.rate, args.frames)
+    except KeyboardInterrupt as exc:  # the usual way to stop a server: its figures, then the usual exit
+        if getattr(exc, "stats", None) is not None:
+            print_result(exc.stats, args.json, _serve_line)
+        raise
+    return print_result(stats, args.json, _serve_line)
 
 
 def _scanner(task: str, scenario: str | None):
@@ -63,7 +69,8 @@ def _scanner(task: str, scenario: str | None):
 
 
 def serve(task: str, scenario: str | None, host: str, port: int, rate_hz: float | None, frames: int | None) -> dict:
-    """Stream the simulated scanner until interrupted (or ``frames``); returns the server's figures."""
+    """Stream the simulated scanner until interrupted (or ``frames`` sent); returns the server's
+    figures (on an interrupt they ride on the KeyboardInterrupt as ``stats``)."""
     from usvs.pipeline.cli.common import announce_kernel_compilation
     from usvs.pipeline.io.igtl import IgtlServer
 
@@ -83,10 +90,15 @@ def serve(task: str, scenario: str | None, host: str, port: int, rate_hz: float 
     t0 = time.monotonic()
     try:
         _stream(server, scanner, rate, frames, stats)
+    except KeyboardInterrupt as exc:
+        stats["interrupted"] = True
+        exc.stats = stats  # what was served until then (:func:`run` prints it)
+        raise
     finally:
         server.close()
-    stats["connections"] = server.connections
-    stats["wall_s"] = time.monotonic() - t0
+        stats["connections"] = server.connections
+        stats["wall_s"] = time.monotonic() - t0
+    stats["interrupted"] = False
     return stats
 
 
