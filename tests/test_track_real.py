@@ -13,6 +13,9 @@ FULL = DATA / "fCal_Test_Calibration_3NWires_fCal2.0.igs.mha"
 FIRST12 = DATA / "fCal_Test_Calibration_3NWires_fCal2.0.first12.igs.mha"
 SEGMENTED = DATA / "FreehandCalibration3NWires_fCal2.0.segmented.csv"
 TRIMMED_XML = DATA / "FreehandCalibration3NWires_fCal2.0.results.trimmed.xml"
+#: a tracked point within this of fCal's dot (px) is on that wire's echo: usvs centres the first
+#: echo, fCal's blob takes in the reverberation below it (see the whole recording's test)
+ECHO_PX = 5.0
 
 
 def test_the_segmented_csv_is_fcals_xml_and_matches_the_recording_by_index(tmp_path):
@@ -84,6 +87,9 @@ def test_bench_real_on_the_whole_fcal_recording(tmp_path):
     bx, by = out["tracked"]["bias_px"]
     assert abs(bx) <= 0.3 and -1.3 <= by <= 0.0
     assert out["max_timestamp_diff_s"] < 1e-3
+    # confirmed on the echo: 97.3 % of the point-frames measured (0 % before the clutter density
+    # left the blob itself out); 10.2 % of them > 3 px from fCal's dot, as of all point-frames (11 %)
+    assert out["confirmed_rate"] >= 0.95 and out["confirmed_wrong_rate"] <= 0.11
     for name in ("tracks.csv", "real.json", "frame.png", "errors.png"):
         assert (tmp_path / "rep" / name).stat().st_size > 0
 
@@ -94,6 +100,7 @@ def test_bench_real_cli_on_the_trimmed_recording_and_bad_input(tmp_path, capsys)
     res = json.loads(capsys.readouterr().out)
     assert res["frames"] == 12 and res["id_switches"] == 0 and res["matched_points"] == 108
     assert {"rmse_px", "p95_px", "bias_px"} <= set(res["tracked"])
+    assert 0.5 < res["confirmed_rate"] <= 1.0 and 0.0 <= res["confirmed_wrong_rate"] <= res["confirmed_rate"]
     bad = tmp_path / "bad.csv"
     bad.write_text("frame,x\n0,1\n")
     assert main(["bench", "real", "--recording", str(FIRST12), "--plus-results", str(bad), "--no-progress"]) == 2
@@ -115,3 +122,30 @@ def test_bench_real_on_the_validation_recording_held_out():
     assert out["tracked"]["rmse_px"] <= 2.0
     bx, by = out["tracked"]["bias_px"]
     assert abs(bx) <= 0.3 and -1.3 <= by <= 0.0
+
+
+def test_the_tracked_dots_of_the_real_frames_are_confirmed_on_their_echo():
+    """In water a wire's dot has no clutter as bright around it (the blob is not its own clutter,
+    and its contrast, which changes by 10-20 dB over a freehand sweep, is only told from clutter
+    where there is some): tracked as ``usvs track --freehand`` does, each of the 9 dots is
+    ``confirmed`` within 4 frames of the first and stays so through the 12 frames, on its echo: within
+    ``ECHO_PX`` of fCal's dot (the wires are >= 75 px apart; up to 4.7 px measured in these frames,
+    the two segmentations' definitions) (before: all 108 point-frames ``tentative``, so a servo
+    loop held still)."""
+    from usvs.pipeline.io.sources import open_source
+    from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain
+    from usvs.pipeline.vision.mask import mask_for_source
+    from usvs.pipeline.vision.tracker import Tracker, freehand_config
+
+    seg = read_plus_segmentation(SEGMENTED)
+    src, mask = mask_for_source(open_source(str(FIRST12)), "auto")
+    tracker, grain, states = Tracker(freehand_config(9)), None, []
+    for k, fr in enumerate(src.frames):
+        grain = grain or estimate_grain(fr.image, mask.inside)[:2]
+        est = tracker.update(detect_blobs(fr.image, DetectorConfig(), grain, tracker.search_regions(), mask.inside))
+        states.append([e.state for e in est])
+        d = np.hypot(*(np.array([[e.x, e.y] for e in est])[:, None, :] - seg.points[k][None, :, :]).transpose(2, 0, 1))
+        for i, e in enumerate(est):  # on its own wire's echo (fCal's centroid takes in the reverberation below it)
+            assert e.state != "confirmed" or d[i].min() <= ECHO_PX, f"frame {k} point {i} confirmed {d[i].min():.1f} px off"
+    assert len(states) == 12
+    assert all(s == "confirmed" for row in states[4:] for s in row), states

@@ -14,6 +14,8 @@ def test_association_llr_is_the_log_ratio_of_the_gaussian_to_the_clutter_density
     want = np.log(p_d) + multivariate_normal(np.zeros(2), s).logpdf(nu) - np.log(lam)
     assert association_llr(nu, s, lam, p_d) == pytest.approx(want, rel=1e-9)
     assert association_llr(nu, s, 0.0, p_d) == MAX_FRAME_LLR  # nothing as bright around
+    assert association_llr(nu, s, 0.0, p_d, clip=False) == np.inf
+    assert association_llr(nu, s, 1e-9, p_d, clip=False) == pytest.approx(want + np.log(lam / 1e-9), rel=1e-9)
     with pytest.raises(ValueError, match="keep_llr"):
         EvidenceConfig(confirm_llr=2.0, keep_llr=3.0)
     with pytest.raises(ValueError, match="detection_prob"):
@@ -108,3 +110,52 @@ def test_a_blob_brighter_than_the_echo_is_no_likelier_the_echo_than_the_echo_was
     fainter = z4 * np.exp(-2.0)  # z = 6, a blob 1 dB fainter: kept
     ev.taken([0.0, 0.0], s, fainter, 5.0)
     assert ev.mean > 4.0
+
+
+def test_a_tracked_speckle_grain_is_not_confirmed_while_an_echo_in_the_same_speckle_is():
+    """Detected, not hand-made, blobs: speckle translating 1 px per frame (it moves with the
+    tissue, so a grain moves exactly as predicted), one point seeded on a bright speckle grain and
+    one on a 20 dB echo moving with it.  The grain (4-6 dB, as bright as the maxima of its gate) has clutter as bright around it (the speckle
+    maxima of its search window), and not counting the blob as its own clutter does not make it
+    the echo: the grain's point turns tentative within 5 frames and stays so, the echo's stays
+    confirmed."""
+    rng = np.random.default_rng(7)
+    field = _speckle((160, 260), rng)
+    yy, xx = np.mgrid[:160, :260]
+    field = field + 10.0 * np.exp(-0.5 * (((xx - 150.3) / 1.5) ** 2 + ((yy - 80.6) / 0.8) ** 2))  # +20 dB
+    grey = np.clip(255.0 / 60.0 * 20.0 * np.log10(field) + 150.0, 0, 255).astype(np.uint8)
+    frames = [np.ascontiguousarray(grey[:, 40 - k: 240 - k]) for k in range(16)]  # moves +1 px / frame
+    window = (34, 84, 67, 117)  # speckle only, 60 px from the echo (x = 110.3 in frame 0)
+    grain = min(detect_blobs(frames[0], DetectorConfig(), (1.5, 0.8), [window]),
+                key=lambda d: np.hypot(d.x - 50.0, d.y - 100.0))  # an ordinary grain, as bright as its gate
+    assert 3.0 < grain.contrast_db < 8.0
+    tracker = Tracker(TrackerConfig(n_points=2), seeds=[(grain.x, grain.y), (110.3, 80.6)])
+    states = []
+    for img in frames:
+        est = tracker.update(detect_blobs(img, DetectorConfig(), (1.5, 0.8), tracker.search_regions()))
+        states.append((est[0].state, est[1].state))
+    assert all(e == "confirmed" for _, e in states), states
+    assert all(g != "confirmed" for g, _ in states[5:]), states
+
+
+def test_a_blob_is_not_its_own_clutter():
+    """Two equal Gaussian echoes on a black (noise-free) background: in a search window holding one
+    of them the density of other maxima as bright is 0 (counted with itself it was 1 / the crop's
+    area); in one holding both, the brighter is the fainter's clutter.  And a track whose echo stands alone
+    stays confirmed through a 12 dB change of its contrast (the appearance term weighs a contrast
+    against clutter only where there is some), which a rivalled one does not."""
+    yy, xx = np.mgrid[:120, :200]
+    img = np.zeros((120, 200))
+    for x0 in (60.3, 75.4):
+        img += 180.0 * np.exp(-0.5 * (((xx - x0) / 2.0) ** 2 + ((yy - 60.2) / 1.2) ** 2))
+    img = np.clip(img + 20.0, 0, 255).astype(np.uint8)
+    alone = detect_blobs(img, DetectorConfig(), (2.0, 1.2), [(50, 50, 68, 71)])
+    both = detect_blobs(img, DetectorConfig(), (2.0, 1.2), [(50, 44, 86, 77)])
+    assert len(alone) == 1 and abs(alone[0].x - 60.3) < 0.5 and alone[0].clutter_density == 0.0
+    assert len(both) == 2 and min(both, key=lambda d: d.contrast_db).clutter_density > 0  # the other is as bright
+    s = np.eye(2) * 25.0
+    for density, stays in ((0.0, True), (1e-4, False)):
+        ev = EchoEvidence(EvidenceConfig(), vouched=True)
+        for c in [30.0] * 4 + [36.0, 42.0] * 4:
+            ev.taken([1.0, 0.0], s, density, c)
+        assert ev.confirmed is stays and ev.ref_alone == (1.0 if stays else 0.0)

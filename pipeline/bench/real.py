@@ -33,6 +33,9 @@ __all__ = ["Segmentation", "read_plus_segmentation", "write_segmented_csv", "com
 MATCH_PX = 10.0
 #: point-frames whose tracked point and PLUS dot differ by more than this (px) are listed
 DIFFER_PX = 2.0
+#: a point reported ``confirmed`` further than this (px) from PLUS's dot is confirmed wrong (as
+#: ``usvs bench track``'s ``MATCH_PX``)
+CONFIRMED_WRONG_PX = 3.0
 #: the differing point-frames listed at most (largest first)
 MAX_LISTED = 25
 #: the CSV of PLUS's segmentation (one row per frame and dot; a failed frame: one row, no dot)
@@ -160,12 +163,18 @@ def _stats(diffs: list) -> dict:
 def compare_with_plus(est: dict, det: dict, states: dict, stamps: dict, seg: Segmentation) -> dict:
     """The comparison (see the module) of tracks (:func:`_read_tracks`) with PLUS's dots."""
     owner, switches, diffs, raw, per_wire, differ, unmatched = {}, [], [], [], {}, [], 0
+    confirmed, wrong, point_frames = 0, 0, 0
     dt = [abs(stamps[k] - seg.timestamps[k]) for k in seg.points if k in stamps and k in seg.timestamps]
     frames = [k for k in sorted(seg.points) if k in est]  # PLUS's frames the recording has
     for k in frames:
         theirs = seg.points[k]
         pairs = _match(est[k], theirs)
         unmatched += len(theirs) - len(pairs)
+        near = {i: dist <= CONFIRMED_WRONG_PX for i, _, dist in pairs}
+        conf = [i for i, state in enumerate(states[k]) if state == "confirmed"]
+        point_frames += len(states[k])
+        confirmed += len(conf)
+        wrong += sum(not near.get(i, False) for i in conf)
         for i, j, dist in pairs:
             if owner.setdefault(i, j) != j:
                 switches.append({"frame": k, "point": i, "from_wire": seg.wires[owner[i]], "to_wire": seg.wires[j]})
@@ -185,6 +194,9 @@ def compare_with_plus(est: dict, det: dict, states: dict, stamps: dict, seg: Seg
             "matched_points": n_plus - unmatched, "id_switches": len(switches), "switches": switches[:MAX_LISTED],
             "max_timestamp_diff_s": round(max(dt), 6) if dt else None,
             "tracked": _stats(diffs), "detections": _stats(raw),
+            "confirmed_rate": round(confirmed / point_frames, 4) if point_frames else None,
+            "confirmed_wrong_rate": round(wrong / point_frames, 4) if point_frames else None,
+            "confirmed_wrong_px": CONFIRMED_WRONG_PX,
             "per_wire": {seg.wires[j]: _stats(v) for j, v in sorted(per_wire.items())},
             "differ_count": len(differ), "differ_px": DIFFER_PX, "differ": differ[:MAX_LISTED]}
 
@@ -244,5 +256,11 @@ def summary_line(out: dict) -> str:
             f"{out['matched_points']}/{out['plus_points']} of PLUS's dots matched within {MATCH_PX:g} px, "
             f"{out['id_switches']} identity switches; tracked vs PLUS RMSE {t['rmse_px']} px, p95 {t['p95_px']} px, "
             f"bias {t['bias_px']} px (detections: RMSE {d['rmse_px']} px, bias {d['bias_px']} px); "
-            f"{out['differ_count']} point-frames differ by > {DIFFER_PX:g} px; PLUS failed on "
+            f"{out['differ_count']} point-frames differ by > {DIFFER_PX:g} px; confirmed "
+            f"{_percent(out['confirmed_rate'])} of point-frames, {_percent(out['confirmed_wrong_rate'])} "
+            f"confirmed > {CONFIRMED_WRONG_PX:g} px from PLUS's dot; PLUS failed on "
             f"{len(out['plus_failed_frames'])} frames")
+
+
+def _percent(rate: float | None) -> str:
+    return "n/a" if rate is None else f"{100.0 * rate:.1f} %"

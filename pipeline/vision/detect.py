@@ -503,7 +503,7 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
                         saturated, bool(planes.dev[yi, xi] > config.min_sigma * sd),
                         _clutter_density(clutter, float(planes.dev[yi, xi]), config.region_db * per_db,
                                          _same_echo(planes.s, xi, yi, clutter, float(planes.dev[yi, xi]),
-                                                    config.region_db * per_db, _DIP_DB * per_db)))
+                                                    config.region_db * per_db, _DIP_DB * per_db), (xi, yi)))
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
         out.append(det)
@@ -526,16 +526,22 @@ def _same_echo(s: np.ndarray, xc: int, yc: int, clutter, level: float, span: flo
     return same
 
 
-def _clutter_density(clutter, level: float, span: float, same: int = 0) -> float:
+def _clutter_density(clutter, level: float, span: float, same: int = 0, at: tuple[int, int] | None = None) -> float:
     """Density (per px^2) of the maxima of a neighbourhood as bright as ``level`` to ``span``
-    above it (brighter ones do not look like the blob: another, brighter echo), but ``same`` of
-    them (the blob's own echo's other maxima, :func:`_same_echo`), from ``clutter = (levels,
-    area, xs, ys)``: its maxima's levels (sorted, grey levels over the background), its area
-    (px^2) and the maxima's positions.  Counted up to their median, above it an exponential tail
-    fitted to the excesses over the median (peaks over a threshold; the scale from their median
-    excess, robust to the echo among them), which gives a blob brighter than every maximum around
-    the density of speckle maxima that bright."""
+    above it (brighter ones do not look like the blob: another, brighter echo), but the blob's
+    own maximum ``at`` (x, y) px and ``same`` others (its own echo's other maxima,
+    :func:`_same_echo`), from ``clutter = (levels, area, xs, ys)``: its maxima's levels (sorted,
+    grey levels over the background), its area (px^2) and the maxima's positions.  Counted up to
+    their median, above it an exponential tail fitted to the excesses over the median (peaks over
+    a threshold; the scale from their median excess, robust to the echo among them), which gives a
+    blob brighter than every maximum around the density of speckle maxima that bright.  The blob
+    is not its own clutter: counted with it, a blob alone in a noise-free neighbourhood (a wire in
+    water) had one maximum per crop area, ~1e-3 /px^2 in a search window, as if a speckle grain as
+    bright stood beside it in every frame; without it the density is 0 there (no clutter)."""
     levels, area = clutter[0], clutter[1]
+    if at is not None:
+        own = np.nonzero((clutter[2] == at[0]) & (clutter[3] == at[1]))[0]
+        levels = np.delete(levels, own[:1])
     inside = _maxima_density(levels, area, level) - _maxima_density(levels, area, level + span)
     return max(inside - same / area, 0.0)
 

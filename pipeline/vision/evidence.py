@@ -6,12 +6,14 @@ clutter maximum (a speckle grain) at least as bright::
     z = ln( P_D N(nu; 0, S) / lambda )
 
 with ``nu`` the innovation (px), ``S`` its covariance (px^2, prediction plus measurement),
-``P_D`` the echo's detection probability and ``lambda`` the density (per px^2) of the maxima
-around the blob at least as bright as it (:attr:`Detection.clutter_density`: counted, and above
-the median maximum from the fitted tail of their brightness), ``z`` clipped to
-[``MIN_FRAME_LLR``, ``MAX_FRAME_LLR``], less a Gaussian penalty on the blob's contrast departing
-from the echo's while confirmed (``appearance_db``): the speckle grain a track drifts onto is
-rarely as bright as its echo (on the 5 dB condition it is brighter).  A frame without a blob observes nothing: the mean
+``P_D`` the echo's detection probability and ``lambda`` the density (per px^2) of the other
+maxima around the blob at least as bright as it (:attr:`Detection.clutter_density`: counted, and
+above the median maximum from the fitted tail of their brightness), less a Gaussian penalty on
+the blob's contrast departing from the echo's while confirmed (``appearance_db``): the speckle
+grain a track drifts onto is rarely as bright as its echo (on the 5 dB condition it is
+brighter); ``z`` clipped to [``MIN_FRAME_LLR``, ``MAX_FRAME_LLR``] with the penalty in it.  In a
+noise-free background (a wire in water) nothing around is as bright: ``lambda = 0``, ``z`` the
+maximum whatever the contrast (no clutter to tell the blob from).  A frame without a blob observes nothing: the mean
 is kept, its weight forgotten (the state says ``coasting``).  The
 evidence is the exponentially weighted mean of ``z`` over the frames the track has had (memory
 ``memory`` per frame: speckle moves with the tissue, so frames are not independent looks and a
@@ -36,6 +38,9 @@ MIN_FRAME_LLR = -20.0
 MAX_FRAME_LLR = 8.0
 #: the echo's contrast is a running mean: this of the last mean plus the rest of the new blob's
 REF_KEEP = 0.8
+#: an echo that stood without clutter as bright around it in more than this fraction of its
+#: confirmed frames (running mean) caps no brighter blob at its ratio: it had no rival either
+ALONE_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -70,8 +75,9 @@ class EvidenceConfig:
             raise ValueError(f"evidence keep_llr ({self.keep_llr}) must not exceed confirm_llr ({self.confirm_llr})")
 
 
-def association_llr(nu, s, clutter_density: float, detection_prob: float) -> float:
-    """One frame's ``z = ln(P_D N(nu; 0, S) / lambda)`` (nepers).
+def association_llr(nu, s, clutter_density: float, detection_prob: float, clip: bool = True) -> float:
+    """One frame's ``z = ln(P_D N(nu; 0, S) / lambda)`` (nepers; ``clip=False``: not clipped
+    to [``MIN_FRAME_LLR``, ``MAX_FRAME_LLR``], +inf without clutter).
 
     Parameters
     ----------
@@ -92,9 +98,9 @@ def association_llr(nu, s, clutter_density: float, detection_prob: float) -> flo
     m2 = float((s[1, 1] * nu[0] ** 2 - (s[0, 1] + s[1, 0]) * nu[0] * nu[1] + s[0, 0] * nu[1] ** 2) / det_s)
     lam = float(clutter_density)
     if not lam > 0:
-        return MAX_FRAME_LLR
+        return MAX_FRAME_LLR if clip else float("inf")
     z = np.log(detection_prob) - 0.5 * m2 - np.log(2.0 * np.pi * np.sqrt(det_s)) - np.log(lam)
-    return float(np.clip(z, MIN_FRAME_LLR, MAX_FRAME_LLR))
+    return float(np.clip(z, MIN_FRAME_LLR, MAX_FRAME_LLR)) if clip else float(z)
 
 
 class EchoEvidence:
@@ -116,6 +122,7 @@ class EchoEvidence:
         self.confirmed = vouched
         self.ref_db: float | None = None  # the contrast of the blobs taken while confirmed (dB, running mean)
         self.ref_llr: float | None = None  # their association ratio (nepers, running mean)
+        self.ref_alone = 0.0  # the fraction of them without clutter as bright around (running mean)
 
     @property
     def mean(self) -> float:
@@ -131,20 +138,27 @@ class EchoEvidence:
 
     def taken(self, nu, s, clutter_density: float, contrast_db: float) -> None:
         """A frame where the track took a blob of ``contrast_db`` at innovation ``nu`` (px),
-        covariance ``s`` (px^2): the association's ratio, less the blob's contrast's departure from
-        the echo's (:meth:`appearance_llr`).  A blob brighter than the echo was while confirmed
-        has a ratio no higher than the echo's own (``ref_llr``, their running mean): it is rarer
-        clutter than the echo, but no likelier the echo for it (a track that lost a faint echo
-        and took a bright speckle grain would otherwise confirm on the grain: measured on
-        ``usvs bench track``'s 5 and 10 dB conditions over speckle seeds)."""
-        z = association_llr(nu, s, clutter_density, self.cfg.detection_prob)
-        if self.ref_llr is not None and contrast_db > self.ref_db:  # brighter than the echo: no likelier it
-            z = min(z, self.ref_llr)
-        self._add(z + self.appearance_llr(contrast_db))
+        covariance ``s`` (px^2): the association's ratio with the blob's contrast's likelihood
+        (:meth:`appearance_llr`) in it, clipped to ``MAX_FRAME_LLR`` together.  A blob brighter
+        than the echo was while confirmed has a ratio no higher than the echo's own (``ref_llr``,
+        their running mean): it is rarer clutter than the echo, but no likelier the echo for it (a
+        track that lost a faint echo and took a bright speckle grain would otherwise confirm on the
+        grain: measured on ``usvs bench track``'s 5 and 10 dB conditions over speckle seeds).
+        Without clutter as bright (a noise-free background: a wire in water) the ratio is
+        unbounded: the blob has no rival to be told from, whatever its contrast (a real echo fades
+        and brightens by 10-20 dB over a freehand sweep), and an echo that mostly had no rival
+        either (``ref_alone`` >= ``ALONE_FRACTION``) caps nothing."""
+        z = max(association_llr(nu, s, clutter_density, self.cfg.detection_prob, clip=False), MIN_FRAME_LLR)
+        alone = not np.isfinite(z)
+        if self.ref_llr is not None and contrast_db > self.ref_db and self.ref_alone < ALONE_FRACTION:
+            z = min(z, self.ref_llr)  # brighter than a rivalled echo: no likelier it
+        self._add(min(z + self.appearance_llr(contrast_db), MAX_FRAME_LLR))
         if self.confirmed:
-            self.ref_db = contrast_db if self.ref_db is None else (
-                REF_KEEP * self.ref_db + (1.0 - REF_KEEP) * contrast_db)
-            self.ref_llr = z if self.ref_llr is None else REF_KEEP * self.ref_llr + (1.0 - REF_KEEP) * z
+            z = min(z, MAX_FRAME_LLR)
+            first = self.ref_db is None
+            self.ref_db = contrast_db if first else REF_KEEP * self.ref_db + (1.0 - REF_KEEP) * contrast_db
+            self.ref_llr = z if first else REF_KEEP * self.ref_llr + (1.0 - REF_KEEP) * z
+            self.ref_alone = float(alone) if first else REF_KEEP * self.ref_alone + (1.0 - REF_KEEP) * alone
 
     def appearance_llr(self, contrast_db: float) -> float:
         """``-(c - c_echo)^2 / (2 appearance_db^2)`` (nepers): a blob brighter or fainter than the
