@@ -72,18 +72,22 @@ def test_track_the_first_frames_of_the_real_recording(tmp_path, capsys):
 @pytest.mark.slow  # 3-8 s: the whole recording
 def test_bench_real_on_the_whole_fcal_recording(tmp_path):
     """All 190 frames: every one of fCal's 1656 dots matched, 0 identity switches, and the positions
-    within the measured agreement with fCal's segmentation: RMSE 1.89 px, bias (-0.18, -1.11) px.
+    within the measured agreement with fCal's segmentation: RMSE 2.05 px, bias (-0.19, -1.18) px.
     The difference is the two segmentations' definitions, not tracking noise (the raw detections
     give the same RMSE): usvs centres the -6 dB region around a dot's peak, the first echo; fCal
     takes the centroid of its thresholded blob, which includes the reverberation under each wire
-    (hence the 1.1 px y bias) and the whole smear of an echo elongated along the array.  Bounds:
-    RMSE <= 2.0 px and |bias| <= 0.3 px in x and 1.3 px in y (0.1-0.2 px above the measured, for
-    other platforms' rounding), not the 10 px matching radius."""
+    (hence the 1.2 px y bias) and the whole smear of an echo elongated along the array.  The
+    log-peak sub-pixel fit (``refine.PEAK_FIT_GRAINS``) sits on a dot's peak, one step further
+    from fCal's centroid than the tapered centroid alone (RMSE 1.89 px, y bias -1.11 px), while the
+    calibration from these dots gets better (validation PRE3D 0.5385 -> 0.5368 mm, fCal 0.5399 mm):
+    fCal's dots are another definition, not the truth.  Bounds: RMSE <= 2.15 px and |bias| <= 0.3
+    px in x and 1.3 px in y (0.1 px above the measured, for other platforms' rounding), not the
+    10 px matching radius."""
     out = bench_real(str(FULL), str(SEGMENTED), report=str(tmp_path / "rep"))
     assert out["frames"] == 190 and out["plus_frames"] == 184
     assert out["matched_points"] == out["plus_points"] == 1656
     assert out["id_switches"] == 0
-    assert out["tracked"]["rmse_px"] <= 2.0
+    assert out["tracked"]["rmse_px"] <= 2.15
     bx, by = out["tracked"]["bias_px"]
     assert abs(bx) <= 0.3 and -1.3 <= by <= 0.0
     assert out["max_timestamp_diff_s"] < 1e-3
@@ -114,12 +118,12 @@ def test_bench_real_cli_on_the_trimmed_recording_and_bad_input(tmp_path, capsys)
 def test_bench_real_on_the_validation_recording_held_out():
     """The freehand settings were chosen on the calibration recording; on the validation recording
     of the same set-up (103 frames, never used to choose them) the same holds: every dot matched, 0
-    identity switches, RMSE 1.77 px, bias (-0.23, -1.06) px, within the bounds of the calibration
+    identity switches, RMSE 1.93 px, bias (-0.25, -1.17) px, within the bounds of the calibration
     recording's test."""
     out = bench_real(str(DATA / "fCal_Test_Validation_3NWires_fCal2.0.igs.mha"),
                      str(DATA / "FreehandCalibration3NWires_fCal2.0.validation-segmented.csv"))
     assert out["matched_points"] == out["plus_points"] == 927 and out["id_switches"] == 0
-    assert out["tracked"]["rmse_px"] <= 2.0
+    assert out["tracked"]["rmse_px"] <= 2.15
     bx, by = out["tracked"]["bias_px"]
     assert abs(bx) <= 0.3 and -1.3 <= by <= 0.0
 
