@@ -89,7 +89,9 @@ def test_cli_bad_spec_is_one_line(tmp_path, capsys):
     spec = tmp_path / "s.toml"
     spec.write_text('name = "s"\n[[study]]\ntask = "probe"\nset = { "task.colour" = 1 }\n')
     assert main(["sweep", str(spec), "--no-progress"]) == 2
-    assert "task.colour: unknown field (allowed: fields " in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"sweep spec {spec}, study probe-0, run 0: " in err  # the user's file first, then the scenario's
+    assert "task.colour: unknown field (allowed: fields " in err
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +148,9 @@ def test_report_draws_the_domain(small_table, tmp_path):
     assert "success rate over |perturb.translation_mm|" in md and "bad-start" in md
     assert (tmp_path / "rep" / "convergence_domain.png").stat().st_size > 10_000
     assert (tmp_path / "rep" / "error_distributions.png").exists()
+    before = path.read_bytes()
+    assert main(["sweep", "report", str(path), "--out", str(path)]) == 2  # never over the table it reads
+    assert path.read_bytes() == before
 
 
 def test_an_existing_scheduler_by_address_runs_the_same_way(client, tmp_path, capsys):

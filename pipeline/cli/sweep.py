@@ -68,7 +68,7 @@ def run(args) -> int:
 
     spec = load_spec(args.spec)
     runs = expand(spec)[: args.limit]
-    _check_runs(runs)
+    _check_runs(runs, args.spec)
     if any(_uses_images(r) for r in runs):
         announce_kernel_compilation(IMAGE_PARTS)
     if args.bench_scaling:
@@ -76,8 +76,9 @@ def run(args) -> int:
     return print_result(_run_spec(args, spec, runs), args.json, _sweep_line)
 
 
-def _check_runs(runs):
-    """Every run's parameters, and each study's first scenario, before anything runs."""
+def _check_runs(runs, spec_name: str):
+    """Every run's parameters, and each study's first scenario, before anything runs (errors name
+    the spec file first: the scenario file they quote is where the spec's values were set)."""
     from usvs.pipeline.sweep.tasks import check_params, check_scenario
 
     first = {}
@@ -87,7 +88,7 @@ def _check_runs(runs):
             if r.study not in first:
                 first[r.study] = check_scenario(r.task, r.params, r.seed)
         except ValueError as exc:
-            raise ValueError(f"sweep {r.spec}, study {r.study}, run {r.index}: {exc}") from None
+            raise ValueError(f"sweep spec {spec_name}, study {r.study}, run {r.index}: {exc}") from None
 
 
 def _uses_images(r) -> bool:
@@ -177,6 +178,7 @@ def _scaling_line(res: dict) -> str:
 
 
 def _run_report(args) -> int:
+    from usvs.pipeline.io.paths import check_outputs
     from usvs.pipeline.sweep.report import write_report
     from usvs.pipeline.sweep.table import read_rows
 
@@ -184,6 +186,7 @@ def _run_report(args) -> int:
         raise ValueError("sweep report: usage: usvs sweep report TABLE --out DIR")
     if not Path(args.table).is_file():
         raise ValueError(f"sweep report: {args.table}: no such file")
+    check_outputs([args.table], folders={"--out": args.out})
     res = write_report(read_rows(args.table), args.out)
     res["table"] = args.table
     return print_result(res, args.json, _report_line)
