@@ -9,6 +9,7 @@ import sys
 import numpy as np
 
 from usvs.pipeline.io.jsonout import json_text
+from usvs.pipeline.io.notices import warn
 
 __all__ = ["EXIT_FAILED", "progress", "end_progress_line", "connect_url", "whole_number_at_least", "positive_int", "nonnegative_int", "positive_float",
            "add_output_options", "add_recording_options", "print_result", "warn", "show_help", "KERNEL_MODULES", "COMPILING_MESSAGE",
@@ -107,11 +108,6 @@ def print_result(res: dict, as_json: bool, summary) -> int:
     """Print ``res`` as one JSON object (``as_json``) or as ``summary(res)``; returns exit status 0."""
     print(json_text(res) if as_json else summary(res))
     return 0
-
-
-def warn(message: str):
-    """One line ``usvs: warning: ...`` on stderr."""
-    print(f"usvs: warning: {message}", file=sys.stderr)
 
 
 def show_help(parser: argparse.ArgumentParser):

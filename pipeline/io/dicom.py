@@ -14,11 +14,12 @@ frame times, and a cine decoded one frame at a time.
 """
 from __future__ import annotations
 
-import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from usvs.pipeline.io.notices import warn
 
 __all__ = ["dicom_source", "ultrasound_pixel_size_mm", "frame_times_s", "UNITS_CM", "SPATIAL_2D", "TISSUE"]
 
@@ -29,10 +30,6 @@ MM_PER_CM = 10.0
 MAX_PIXEL_CM = 10.0  # a larger pixel (cm) is no ultrasound image
 MAX_FRAME_TIME_MS = 3.6e6  # an hour between two frames
 MAX_FRAME_RATE_HZ = 1e5
-
-
-def _warn(message: str):
-    print(f"usvs: warning: {message}", file=sys.stderr)
 
 
 def _number(ds, tag: str, where: str, lo: float, hi: float, default=None) -> float | None:
@@ -76,7 +73,7 @@ def ultrasound_pixel_size_mm(ds, where: str) -> tuple[float, float] | None:
     if regions:
         units = [(getattr(r, "PhysicalUnitsXDirection", None), getattr(r, "PhysicalUnitsYDirection", None))
                  for r in regions]
-        _warn(f"{where}: no 2-D ultrasound region in cm (region units X/Y: {units}; 3 = cm): pixel size unknown")
+        warn(f"{where}: no 2-D ultrasound region in cm (region units X/Y: {units}; 3 = cm): pixel size unknown")
     spacing = getattr(ds, "PixelSpacing", None)
     if spacing is None:
         return None
@@ -105,7 +102,7 @@ def frame_times_s(ds, count: int, where: str) -> list[float] | None:
             raise ValueError(f"{where}: FrameTimeVector = {str(vector)[:60]!r} (allowed: finite ms >= 0)")
         if ms.size == count:
             return (np.cumsum(ms) / 1e3).tolist()
-        _warn(f"{where}: FrameTimeVector has {ms.size} values for {count} frames; using FrameTime")
+        warn(f"{where}: FrameTimeVector has {ms.size} values for {count} frames; using FrameTime")
     frame_time = _number(ds, "FrameTime", where, 0, MAX_FRAME_TIME_MS)
     if frame_time:
         return [k * frame_time / 1e3 for k in range(count)]
@@ -162,7 +159,7 @@ def dicom_source(path: Path):
         times = frame_times_s(ds, count, str(path))
         pixel_size = ultrasound_pixel_size_mm(ds, str(path))
     for message in dict.fromkeys(" ".join(str(w.message).split()) for w in said):
-        _warn(f"{path}: {message}")
+        warn(f"{path}: {message}")
 
     def gen():
         i = 0

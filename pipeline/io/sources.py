@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from usvs.pipeline.io.native_stderr import captured
+from usvs.pipeline.io.notices import warn
 from usvs.pipeline.io.plus import is_plus_sequence, read_plus_sequence
 from usvs.pipeline.io.sequence import SEQUENCE_FILE, iter_sequence_frames, read_sequence_header
 
@@ -186,15 +187,13 @@ def _plus_pixel_size(seq) -> tuple[float, float]:
 def _plus_frames(seq, scale: float | None) -> Iterator[SourceFrame]:
     """The OK frames of a PLUS recording with their timestamps and transforms; a frame whose image
     status is not OK is reported on stderr and left out."""
-    import sys
-
     names = seq.transform_names
     try:
         for k in range(len(seq)):
             label = f"{seq.path.name}[{k}]"
             if not seq.image_ok(k):
-                print(f"usvs: warning: {seq.path}: frame {k}: image status "
-                      f"{seq.fields(k).get('ImageStatus', seq.fields(k).get('Status'))}, not used", file=sys.stderr)
+                warn(f"{seq.path}: frame {k}: image status "
+                     f"{seq.fields(k).get('ImageStatus', seq.fields(k).get('Status'))}, not used")
                 continue
             img = seq.image(k)
             if scale is not None:
