@@ -460,3 +460,14 @@ def test_big_endian_16_bit_and_its_8_bit_source(tmp_path):
     assert seq.image(1)[0, 0] == 500 and seq.image(1).dtype == np.uint16
     # usvs tracks 8-bit frames: one scale for the whole recording, the first frame's maximum to 255
     assert [int(f.image[0, 0]) for f in open_source(path).frames] == [255, 127, 63]
+
+
+def test_field_numbers_name_the_file_and_the_field():
+    from usvs.pipeline.io.plus import field_numbers
+
+    seq = read_plus_sequence(DATA / "NwirePhantomFreehand.igs.mha")
+    assert field_numbers("1 2 3 4", seq, "frame 0, UsvsTrackedPoints", per=2).tolist() == [1, 2, 3, 4]
+    for raw, kw, message in (("1 x", {}, "not numbers"), ("1 2 3", {"per": 2}, "3 numbers, expected a multiple of 2"),
+                             ("1 nan", {}, "not finite"), ("1 2", {"count": 16}, "2 numbers, expected 16")):
+        with pytest.raises(PlusFormatError, match=rf"NwirePhantomFreehand.igs.mha: frame 0, F: {message}"):
+            field_numbers(raw, seq, "frame 0, F", **kw)

@@ -18,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from usvs.control.calibration import image_to_probe_from_nts, solve_calibration
+from usvs.pipeline.io.plus import field_numbers
 from usvs.pipeline.io.plus_record import pose_mm
 from usvs.pipeline.servo.calibration import MIN_SOLVE_POSES, SWEEP_SEP_PX, SWEEP_STATES, meet_sweep
 
@@ -95,7 +96,7 @@ def _points(seq, k: int):
     strongest blobs of the frame (state ``detected``), else None."""
     fields = seq.fields(k)
     if POINTS_FIELD in fields:
-        px = np.array([float(v) for v in fields[POINTS_FIELD].split()]).reshape(-1, 2)
+        px = field_numbers(fields[POINTS_FIELD], seq, f"frame {k}, {POINTS_FIELD}", per=2).reshape(-1, 2)
         return px, fields.get(STATES_FIELD, "").split()
     if not seq.image_ok(k):
         return None, []
@@ -127,9 +128,9 @@ def _assumed(seq):
     """The solve's start: the recording's assumed calibration (or its ImageToProbe) as ^nT_s (m),
     S_x, S_y (m/px) and the image centre (px)."""
     rows, cols = seq.frame_shape
-    center = np.array([float(v) for v in seq.header.get(CENTER_FIELD, f"{cols / 2} {rows / 2}").split()])
+    center = field_numbers(seq.header.get(CENTER_FIELD, f"{cols / 2} {rows / 2}"), seq, CENTER_FIELD, 2)
     if ASSUMED_FIELD in seq.header:
-        M = np.array([float(v) for v in seq.header[ASSUMED_FIELD].split()]).reshape(4, 4)
+        M = field_numbers(seq.header[ASSUMED_FIELD], seq, ASSUMED_FIELD, 16).reshape(4, 4)
     elif "ImageToProbe" in seq.transform_names and seq.transform("ImageToProbe", 0) is not None:
         M = seq.transform("ImageToProbe", 0)
     else:

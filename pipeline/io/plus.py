@@ -28,7 +28,7 @@ from usvs.pipeline.io.inflate import GZIP, ZLIB, InflatedStream, StreamEnded
 from usvs.pipeline.io.plus_header import PlusFormatError, parse_header
 
 __all__ = ["PlusSequence", "PlusFormatError", "read_plus_sequence", "is_plus_sequence", "PLUS_SUFFIXES",
-           "RIGID_TOLERANCE"]
+           "RIGID_TOLERANCE", "field_numbers"]
 
 #: the file names a PLUS sequence has (``.igs.*``/``.seq.*`` are PLUS's and Slicer's conventions)
 PLUS_SUFFIXES = (".mha", ".mhd", ".nrrd", ".nhdr")
@@ -204,14 +204,26 @@ def _number(raw: str, seq: PlusSequence | None, k: int, name: str) -> float:
         raise PlusFormatError(f"{seq.path if seq else ''}: frame {k}, {name}: not a number: {raw!r}") from None
 
 
-def _matrix(raw: str, seq: PlusSequence, k: int, name: str) -> np.ndarray:
+def field_numbers(raw: str, seq: PlusSequence, where: str, count: int | None = None, per: int = 1,
+                  finite: bool = True) -> np.ndarray:
+    """The numbers of a header or per-frame field (``where`` names it: ``frame 3, ImageToProbe``):
+    ``count`` of them, or any multiple of ``per``, all finite unless ``finite`` is False;
+    :class:`PlusFormatError` naming the file and the field otherwise."""
     try:
         values = np.array([float(v) for v in raw.split()], dtype=np.float64)
     except ValueError:
-        raise seq.error(f"frame {k}, {name}: not 16 numbers: {raw[:60]!r}") from None
-    if values.size != 16:
-        raise seq.error(f"frame {k}, {name}: {values.size} numbers, a 4x4 transform has 16")
-    return values.reshape(4, 4)
+        raise seq.error(f"{where}: not numbers: {raw[:60]!r}") from None
+    if (count is not None and values.size != count) or values.size % per:
+        want = count if count is not None else f"a multiple of {per}"
+        raise seq.error(f"{where}: {values.size} numbers, expected {want}")
+    if finite and not np.all(np.isfinite(values)):
+        raise seq.error(f"{where}: not finite: {raw[:60]!r}")
+    return values
+
+
+def _matrix(raw: str, seq: PlusSequence, k: int, name: str) -> np.ndarray:
+    """A per-frame 4x4 transform (a NaN is left to :func:`check_transform`, which says so)."""
+    return field_numbers(raw, seq, f"frame {k}, {name}", 16, finite=False).reshape(4, 4)
 
 
 def check_transform(m: np.ndarray, seq: PlusSequence, k: int, name: str, rigid: bool):
