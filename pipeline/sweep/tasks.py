@@ -170,7 +170,7 @@ def run_probe(params: dict, seed: int) -> tuple[str, str | None, dict]:
     sc = _probe_scenario(p, seed)
     sc = dataclasses.replace(sc, start=sc.start * _offset(seed, 0, p.perturb_mm, p.perturb_deg),
                              render_seed=p.render_seed)
-    summary, _ = run_probe_servo(sc, p.features, p.steps, robot=p.robot)
+    summary, _ = run_probe_servo(sc, p.features, p.steps, robot=p.robot, keep_records=False)
     return _servo_outcome(summary) + (summary,)
 
 
@@ -180,7 +180,8 @@ def run_instrument(params: dict, seed: int) -> tuple[str, str | None, dict]:
 
     p = InstrumentParams.model_validate(params)
     sc = dataclasses.replace(_instrument_scenario(p, seed), render_seed=p.render_seed)
-    summary, _ = run_instrument_servo(sc, p.features, p.gain_adaptation, p.fulcrum, p.source, p.steps)
+    summary, _ = run_instrument_servo(sc, p.features, p.gain_adaptation, p.fulcrum, p.source, p.steps,
+                                      keep_records=False)
     return _servo_outcome(summary) + (summary,)
 
 
