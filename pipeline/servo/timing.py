@@ -3,7 +3,7 @@
 Both servo scenarios (probe, instrument) read them; absent, ``[timing]`` is the lock step of the
 papers' simulations (one image per control period, acquired and measured at once, one command per
 image) and ``[safety]`` the task's clinical limits (:data:`PROBE_LIMITS`, :data:`INSTRUMENT_LIMITS`).
-Errors are one line naming the table and field (:func:`read_table`).
+Errors are one line naming the table and field (``usvs.render.schema.validate``).
 """
 from __future__ import annotations
 
@@ -20,12 +20,13 @@ from usvs.control.safety import (CLINICAL_INSTRUMENT_LIMITS, CLINICAL_PROBE_LIMI
                                  saturate_twist)
 from usvs.pipeline.servo.loop import SpeedStats, keep_record
 
-__all__ = ["TimingTable", "SafetyTable", "read_table", "PROBE_LIMITS", "INSTRUMENT_LIMITS", "TimedLoop", "Tick",
+__all__ = ["TimingTable", "SafetyTable", "PROBE_LIMITS", "INSTRUMENT_LIMITS", "TimedLoop", "Tick",
            "frame_digest", "GATE_PX", "ROBOT_COMMAND_TIMEOUT_S"]
 
 PROBE_LIMITS = CLINICAL_PROBE_LIMITS
 INSTRUMENT_LIMITS = CLINICAL_INSTRUMENT_LIMITS
-_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+#: the tables are strict: a value of the wrong type (``true`` for a rate, ``"3"`` for a number) is an error
+_STRICT = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class TimingTable(BaseModel):
@@ -83,19 +84,6 @@ class SafetyTable(BaseModel):
             if vals[k] == 0:
                 vals[k] = None
         return SafetyLimits(**vals)
-
-
-def read_table(model: type[BaseModel], table, where: str):
-    """``model`` of the TOML table ``table`` (a dict; None: the defaults); ValueError naming
-    ``where`` and the field on the first error."""
-    try:
-        return model.model_validate(table or {})
-    except ValidationError as exc:
-        err = exc.errors()[0]
-        field = ".".join(str(p) for p in err["loc"])
-        got = f", got {err['input']!r}" if "input" in err and err["type"] != "extra_forbidden" else ""
-        msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"]
-        raise ValueError(f"{where}.{field}: {msg}{got}") from None
 
 
 #: a tracked point further than this (px) from where its last accepted position and the commanded
@@ -196,6 +184,7 @@ class TimedLoop:
                                  max_age_s=timing.latency_s + timing.jitter_s + limits.watchdog_timeout_s)
         self.watchdog.start(timing.latency_s + timing.jitter_s)  # no image can arrive before its latency
         self.records, self.ticks, self.ages, self.holds = [], [], [], []
+        self.steps = 0  # records made (kept in ``records`` or streamed)
         self.keep_history, self._last_hold = keep_history, None
         self.executed = SpeedStats()  # what the robot executed, period by period
         self.command_periods = self.held_periods = 0
@@ -220,6 +209,7 @@ class TimedLoop:
                 arrived = True
                 rec, reason = self._take(t, p)
                 if rec is not None:
+                    self.steps += 1
                     if on_step is not None:
                         on_step(rec)
                     keep_record(self.records, rec, keep)
@@ -229,6 +219,9 @@ class TimedLoop:
                 self._hold(t, reason)
             self._send(t, reason)
             n += 1
+        if not self.steps:  # every image dropped, frozen or stale: no step to summarise
+            raise ValueError(f"no image of the {n_images} reached the servo (dropped, frozen or overtaken between "
+                             "two commands: more steps, a higher [timing] command_rate_hz or fewer [faults])")
         return self.records, time.perf_counter() - t0
 
     def _acquire_due(self, t: float, n_images: int) -> None:
