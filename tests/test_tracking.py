@@ -337,32 +337,10 @@ def test_bench_track_report_and_json(tmp_path, capsys):
 
 
 def _write_us_dicom(path, frames, delta_cm=(0.015, 0.015)):
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+    """A US cine with one 2-D tissue region of ``delta_cm`` (cm per pixel) (tests/test_dicom_us.py)."""
+    from test_dicom_us import _region, write_cine
 
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.3.1"  # US multi-frame image storage
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID = meta.MediaStorageSOPClassUID
-    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-    ds.Modality = "US"
-    arr = np.stack(frames).astype(np.uint8)
-    ds.NumberOfFrames = arr.shape[0]
-    ds.Rows, ds.Columns = arr.shape[1:]
-    ds.SamplesPerPixel = 1
-    ds.PhotometricInterpretation = "MONOCHROME2"
-    ds.BitsAllocated = ds.BitsStored = 8
-    ds.HighBit = 7
-    ds.PixelRepresentation = 0
-    region = Dataset()
-    region.PhysicalDeltaX, region.PhysicalDeltaY = delta_cm
-    region.PhysicalUnitsXDirection = region.PhysicalUnitsYDirection = 3  # cm
-    ds.SequenceOfUltrasoundRegions = [region]
-    ds.PixelData = arr.tobytes()
-    ds.save_as(str(path), enforce_file_format=True)
+    write_cine(path, frames, regions=[_region(1, 1, 3, 3, *delta_cm)])
 
 
 def test_track_dicom_cine_with_region_calibration(tmp_path, capsys):
