@@ -20,7 +20,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import numba as nb
 import numpy as np
 import pinocchio as pin
 
@@ -154,8 +153,9 @@ def _hash64(*keys: int) -> int:
 class Renderer(RendererSetup):
     """Speckle-based B-mode renderer of a :class:`~usvs.render.scene.Scene` seen by a :class:`~usvs.render.probe.Probe`.
 
-    The same ``(wMs, frame_index)`` always gives the same frame; ``frame_index`` only seeds the
-    electronic noise, so that noise changes from frame to frame while the speckle does not.
+    The same ``(wMs, frame_index)`` always gives the same frame, bit for bit, whatever the machine's
+    thread count; ``frame_index`` only seeds the electronic noise, so that noise changes from frame
+    to frame while the speckle does not.
 
     Parameters
     ----------
@@ -163,8 +163,6 @@ class Renderer(RendererSetup):
         The probe, scanner settings and image format.
     scene : Scene
         The phantom or instrument and the medium, in the world frame ``F_0`` (m).
-    n_threads : int, optional
-        Threads of the scatterer kernel (default: numba's thread count).
 
     Example
     -------
@@ -175,11 +173,10 @@ class Renderer(RendererSetup):
     ((576, 720), dtype('uint8'), [(613, 175), (541, 543)])
     """
 
-    def __init__(self, probe: Probe, scene: Scene, n_threads: int | None = None):
+    def __init__(self, probe: Probe, scene: Scene):
         self.probe = probe
         self.scene = scene
         self.reset_stage_times()  # the calibration below splats too; its time is dropped at the end
-        self.n_threads = int(n_threads or nb.get_num_threads())
         medium = scene.medium
         self.two_k = 4.0 * np.pi / probe.wavelength_m
         self.sigma_ax = probe.axial_fwhm_m / FWHM_PER_SIGMA

@@ -10,7 +10,7 @@ import pinocchio as pin
 from usvs.render.imaging import log_table
 from usvs.render.probe import FWHM_PER_SIGMA
 
-__all__ = ["RendererSetup"]
+__all__ = ["RendererSetup", "SPLAT_STRIPS"]
 
 _DB_PER_NEPER = 20.0 / np.log(10.0)
 _NOISE_BANK_FACTOR = 4  # the noise bank holds 4 frames' worth of samples per channel
@@ -24,6 +24,11 @@ _MIN_KERNEL_STEPS = 0.3
 #: 1 / _CALIBRATION_BORDER of it on each side
 _CALIBRATION_POSES = (0.3, 1.1, 2.0, 2.7)
 _CALIBRATION_BORDER = 8
+#: the beam grid's row strips that the scatter kernel fills in parallel (each with an overflow row
+#: for the splats that reach the next strip): a constant, not a multiple of the thread count, so
+#: that a frame is bit-identical on any machine (the sums at the strips' edges, and the slab's
+#: edge test of a scatterer, depend on the split); 16 keeps up to 16 threads busy
+SPLAT_STRIPS = 16
 
 
 def _gaussian_kernel(sigma_samples: float) -> np.ndarray:
@@ -73,11 +78,11 @@ class RendererSetup:
                                (k_lat, k_ax, k_lat**2, k_ax**2))
 
     def _allocate_buffers(self):
-        """The beam grid's strips (two per thread) and their probe-frame boxes, the grids' and the
-        output's buffers."""
+        """The beam grid's strips (:data:`SPLAT_STRIPS`, whatever the thread count) and their
+        probe-frame boxes, the grids' and the output's buffers."""
         probe = self.probe
         rows, cols = self.grid_shape
-        n_strips = 2 * self.n_threads
+        n_strips = SPLAT_STRIPS
         self._strip_rows = np.linspace(0, rows - 1, n_strips + 1).round().astype(np.int64)
         # beam grid: splatted (_g, then one overflow row per strip) and PSF-filtered (_f): the
         # complex echo and the scatterer energy

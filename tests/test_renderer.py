@@ -318,27 +318,33 @@ def test_a_new_scene_moves_the_echoes():
         r.scene = string_phantom(None, tissue())
 
 
-def test_splat_does_not_depend_on_the_strip_split(paper_pose):
-    """The scatter kernel splits the beam grid into row strips (two per thread), each filled from its
-    own cells, with an overflow row for the splats that reach the next strip: 2, 4 or 6 strips must
-    give the same grid (up to the float32 rounding of positions, which may move a scatterer lying on
-    the slab's edge in or out: a handful of samples, where a lost overflow row is a whole row)."""
-    probe = Probe(width_px=240, height_px=200, noise_db=-300.0, tgc_db_cm_mhz=0.0)
-    scene = Scene("tissue", Medium("tissue", 0.0, 0.0, (), 1.0, 3))
-    sMw = paper_pose.inverse()
-    R, t = np.ascontiguousarray(sMw.rotation), np.ascontiguousarray(sMw.translation)
-    grids = {}
-    for n_threads in (1, 2, 3):
-        r = Renderer(probe, scene, n_threads=n_threads)
-        assert len(r._strip_rows) == 2 * n_threads + 1
-        r._speckle(R, t)
-        grids[n_threads] = r._g[0][: r.grid_shape[0]].copy()
-    ref = grids[2]
-    rms = np.sqrt(np.mean(np.abs(ref) ** 2))
-    assert rms > 0
-    for n_threads in (1, 3):
-        off = np.abs(grids[n_threads] - ref) > 1e-3 * rms
-        assert off.sum() <= 16, (n_threads, int(off.sum()), np.unique(np.nonzero(off)[0]))
+def test_frames_do_not_depend_on_the_thread_count(paper_pose):
+    """The scatter kernel fills SPLAT_STRIPS row strips of the beam grid in parallel whatever the
+    thread count, so that a frame is bit-identical on any machine (with two strips per thread, 1,
+    2 or 3 threads gave grids differing at the strips' edges, and calibrations of the same seed
+    that converged on one machine and lost a crossing on another)."""
+    import numba as nb
+
+    from usvs.render.bmode_setup import SPLAT_STRIPS
+
+    probe = Probe(width_px=240, height_px=200)
+    scene = string_phantom(medium=tissue())
+    threads = sorted({1, nb.config.NUMBA_NUM_THREADS})
+    images, grids = [], []
+    saved = nb.get_num_threads()
+    try:
+        for n in threads:
+            nb.set_num_threads(n)
+            r = Renderer(probe, scene)
+            assert len(r._strip_rows) == SPLAT_STRIPS + 1
+            images.append(r.render(paper_pose, 3).image)
+            grids.append(r._g[0][: r.grid_shape[0]].copy())
+    finally:
+        nb.set_num_threads(saved)
+    assert np.abs(grids[0]).max() > 0
+    for g, im in zip(grids[1:], images[1:]):
+        assert np.array_equal(g, grids[0])
+        assert np.array_equal(im, images[0])
 
 
 def test_convex_echo_window_holds_the_tilted_psf(monkeypatch):
