@@ -39,7 +39,26 @@ _SOLVE_TOL, _SOLVE_MAX_EVALUATIONS = 1e-15, 2000
 
 
 def image_point_in_world(wMn: pin.SE3, nMs: pin.SE3, pixel_size_m, px, center_px) -> np.ndarray:
-    """World position (m) of image pixel(s) ``px`` (..., 2) at end-effector pose ``wMn``."""
+    """World position of image pixel(s) at an end-effector pose (eq. 6 carried by ``^0T_n ^nT_s``).
+
+    Parameters
+    ----------
+    wMn : pinocchio.SE3
+        End-effector pose ``^0T_n`` (F_n in the world F_0, m).
+    nMs : pinocchio.SE3
+        Calibration ``^nT_s`` (probe frame F_s in F_n, m).
+    pixel_size_m : array_like, shape (2,)
+        ``(S_x, S_y)`` (m/px).
+    px : array_like, shape (2,) or (n, 2)
+        Pixel column, row ``(x_p, y_p)`` (px).
+    center_px : array_like, shape (2,)
+        Image centre ``(x_c, y_c)`` (px), the origin of F_s.
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+        The points in F_0 (m).
+    """
     p = np.atleast_2d(np.asarray(px, dtype=np.float64))
     sx, sy = pixel_size_m
     ps = np.column_stack([sx * (p[:, 0] - center_px[0]), sy * (p[:, 1] - center_px[1]), np.zeros(len(p))])
@@ -94,8 +113,34 @@ def _check(wMn_list, px, center):
 
 
 def plan_conditioning(wMn_list, px, center_px, nMs: pin.SE3, pixel_size_m, P=None) -> dict:
-    """Singular values and condition number of the solve's Jacobian (unit-norm columns) for a plan
-    of poses and pixels, at the parameters given; ``unobservable`` lists zero columns."""
+    """Conditioning of the solve's Jacobian (unit-norm columns) for a plan of poses and pixels.
+
+    Parameters
+    ----------
+    wMn_list : sequence of pinocchio.SE3
+        End-effector poses ``^0T_n(k)`` (F_n in F_0, m).
+    px : array_like, shape (n, 2)
+        The fixed point's pixel at each pose (px).
+    center_px : array_like, shape (2,)
+        Image centre ``(x_c, y_c)`` (px).
+    nMs : pinocchio.SE3
+        ``^nT_s`` at which the Jacobian is evaluated (m).
+    pixel_size_m : array_like, shape (2,)
+        ``(S_x, S_y)`` (m/px).
+    P : array_like, shape (3,), optional
+        ``^0P*`` (m, F_0); default: the mean of the mapped points.
+
+    Returns
+    -------
+    dict
+        ``singular_values`` (list), ``condition_number`` (inf if rank-deficient), ``unobservable``
+        (names of zero columns: ``t_x`` ... ``P_z``), ``poor`` (condition above ``POOR_CONDITION``).
+
+    Raises
+    ------
+    ValueError
+        If ``px`` is not one finite pixel per pose, or fewer than 4 poses are given.
+    """
     px, center = _check(wMn_list, px, center_px)
     if P is None:
         P = np.mean([image_point_in_world(w, nMs, pixel_size_m, p, center)[0] for w, p in zip(wMn_list, px)], axis=0)
@@ -107,9 +152,37 @@ def plan_conditioning(wMn_list, px, center_px, nMs: pin.SE3, pixel_size_m, P=Non
 
 @dataclass(frozen=True)
 class CalibrationSolution:
-    """The solve's result: ``nMs`` (SE3), pixel size (m), ``P`` (m, F_0), 1-sigma uncertainties
-    (translation m, rotation rad as a rotation vector, pixel size m, P m), residuals per pose (m),
-    the conditioning."""
+    """The result of :func:`solve_calibration`.
+
+    Attributes
+    ----------
+    nMs : pinocchio.SE3
+        Estimated ``^nT_s`` (probe frame F_s in the end-effector frame F_n, m).
+    pixel_size_m : tuple of float
+        ``(S_x, S_y)`` (m/px).
+    P : ndarray, shape (3,)
+        The fixed point ``^0P*`` (m, F_0).
+    sigma_translation_m, sigma_rotation_rad : ndarray, shape (3,)
+        1-sigma of ``^nT_s``'s translation (m) and rotation vector about the estimate (rad).
+    sigma_pixel_size_m : ndarray, shape (2,)
+        1-sigma of ``S_x, S_y`` (m/px).
+    sigma_P_m : ndarray, shape (3,)
+        1-sigma of ``^0P*`` (m).
+    residuals_m : ndarray, shape (n, 3)
+        Mapped point minus ``^0P*`` per pose (m, F_0).
+    rms_residual_m : float
+        RMS of the residual norms (m).
+    singular_values : ndarray, shape (11,)
+        Of the Jacobian with unit-norm columns.
+    condition_number : float
+        Their ratio (inf if rank-deficient).
+    unobservable : list of str
+        Parameters whose Jacobian column is zero.
+    success : bool
+        ``least_squares``' convergence flag.
+    message : str
+        Its message.
+    """
 
     nMs: pin.SE3
     pixel_size_m: tuple[float, float]
@@ -153,6 +226,12 @@ def solve_calibration(wMn_list, px, center_px, nMs0: pin.SE3, pixel_size0_m, P0=
     -------
     CalibrationSolution
         The estimate, its standard deviations, residuals (m) and the plan's conditioning.
+
+    Raises
+    ------
+    ValueError
+        If ``px`` is not one finite pixel per pose, fewer than 4 poses are given, or the initial
+        pixel size is not two positive numbers.
     """
     px, center = _check(wMn_list, px, center_px)
     s0 = np.asarray(pixel_size0_m, dtype=np.float64)
@@ -204,7 +283,22 @@ OUTLIER_PASSES = 6
 
 
 def image_to_probe_matrix(R: np.ndarray, t_mm: np.ndarray, scale_mm: tuple[float, float]) -> np.ndarray:
-    """PLUS's ImageToProbe 4x4 (mm per px in the first two columns, z column of their mean length)."""
+    """PLUS's ImageToProbe 4x4 from a rotation, a translation and the pixel scales.
+
+    Parameters
+    ----------
+    R : ndarray, shape (3, 3)
+        Rotation of the Image frame in the probe frame.
+    t_mm : ndarray, shape (3,)
+        Position of pixel (0, 0) in the probe frame (mm).
+    scale_mm : tuple of float
+        ``(S_x, S_y)`` (mm/px).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        Columns ``S_x R_x``, ``S_y R_y``, ``R_z`` scaled to their mean length, ``t_mm`` (mm).
+    """
     M = np.eye(4)
     M[:3, 0] = R[:, 0] * scale_mm[0]
     M[:3, 1] = R[:, 1] * scale_mm[1]
@@ -214,15 +308,43 @@ def image_to_probe_matrix(R: np.ndarray, t_mm: np.ndarray, scale_mm: tuple[float
 
 
 def image_to_probe_from_nts(nMs: pin.SE3, pixel_size_m, center_px) -> np.ndarray:
-    """PLUS's ImageToProbe (mm, pixel (0, 0) the origin) of usvs's ``^nT_s`` (m, F_s at ``center_px``)
-    and pixel size ``S_x, S_y`` (m/px): ``M [u, v, 0, 1] = ^nT_s [S_x (u - x_c), S_y (v - y_c), 0, 1]``."""
+    """PLUS's ImageToProbe of usvs's calibration:
+    ``M [u, v, 0, 1] = ^nT_s [S_x (u - x_c), S_y (v - y_c), 0, 1]`` (mm).
+
+    Parameters
+    ----------
+    nMs : pinocchio.SE3
+        ``^nT_s`` (m; F_s's origin at ``center_px``).
+    pixel_size_m : array_like, shape (2,)
+        ``(S_x, S_y)`` (m/px).
+    center_px : array_like, shape (2,)
+        Image centre ``(x_c, y_c)`` (px).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        The ImageToProbe matrix (mm, pixel (0, 0) the origin).
+    """
     s_mm = np.asarray(pixel_size_m, dtype=np.float64) * 1e3
     R = nMs.rotation
     return image_to_probe_matrix(R, nMs.translation * 1e3 - R[:, :2] @ (s_mm * np.asarray(center_px, float)), s_mm)
 
 
 def linear_image_to_probe(px: np.ndarray, probe_mm: np.ndarray) -> np.ndarray:
-    """fCal's linear solve: the affine ImageToProbe (4x4) by least squares, z column completed."""
+    """fCal's linear solve: the affine ImageToProbe by least squares, z column completed.
+
+    Parameters
+    ----------
+    px : ndarray, shape (n, 2)
+        Pixel column, row ``(u, v)`` (px).
+    probe_mm : ndarray, shape (n, 3)
+        The same points in the probe frame (mm).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        The affine ImageToProbe (mm).
+    """
     A = np.column_stack([px[:, 0], px[:, 1], np.ones(len(px))])
     X, *_ = np.linalg.lstsq(A, probe_mm, rcond=None)  # rows: u, v, 1 -> columns of the map
     M = np.eye(4)
@@ -233,13 +355,41 @@ def linear_image_to_probe(px: np.ndarray, probe_mm: np.ndarray) -> np.ndarray:
 
 
 def reprojection_errors_mm(M: np.ndarray, px: np.ndarray, probe_mm: np.ndarray) -> np.ndarray:
-    """3-D reprojection errors (mm): ``|M [u, v, 0, 1] - p_probe|`` per point (PLUS's PRE3D)."""
+    """3-D reprojection errors ``|M [u, v, 0, 1] - p_probe|`` per point (PLUS's PRE3D).
+
+    Parameters
+    ----------
+    M : ndarray, shape (4, 4)
+        ImageToProbe (mm).
+    px : ndarray, shape (n, 2)
+        Pixel column, row (px).
+    probe_mm : ndarray, shape (n, 3)
+        The points in the probe frame (mm).
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Errors (mm).
+    """
     mapped = px @ M[:3, :2].T + M[:3, 3]
     return np.linalg.norm(mapped - probe_mm, axis=1)
 
 
 def trimmed_error_stats(errors, keep: float = PLUS_ERROR_CONFIDENCE) -> dict:
-    """Mean, std (population) and max of the smallest ``keep`` of ``errors`` (igsioMath::ComputePercentile)."""
+    """Mean, std (population) and max of the smallest ``keep`` of ``errors`` (igsioMath::ComputePercentile).
+
+    Parameters
+    ----------
+    errors : array_like, shape (n,)
+        Errors (any unit; the result has the same).
+    keep : float, optional
+        Fraction kept (default PLUS's 0.95).
+
+    Returns
+    -------
+    dict
+        ``mean``, ``std``, ``max`` and ``n`` (errors kept).
+    """
     e = np.sort(np.asarray(errors, dtype=np.float64))
     n = int(np.floor(len(e) * keep + 0.5))
     e = e[:max(n, 1)]
@@ -248,10 +398,27 @@ def trimmed_error_stats(errors, keep: float = PLUS_ERROR_CONFIDENCE) -> dict:
 
 @dataclass(frozen=True)
 class ImageToProbeSolution:
-    """The rigid-plus-scales ImageToProbe: ``R``, ``t_mm`` (Image origin, pixel (0, 0), in the probe
-    frame), ``scale_mm`` (S_x, S_y mm/px), 1-sigma ``sigma_t_mm``, ``sigma_rotation_rad``
-    (rotation vector), ``sigma_scale_mm``, ``matrix`` (PLUS's 4x4), ``inliers`` (frame mask),
-    ``rejected`` {frame: reason}, residual norms ``errors_mm`` of the inlier points."""
+    """The rigid-plus-scales ImageToProbe of :func:`solve_image_to_probe`.
+
+    Attributes
+    ----------
+    R : ndarray, shape (3, 3)
+        Rotation of the Image frame in the probe frame.
+    t_mm : ndarray, shape (3,)
+        The Image origin, pixel (0, 0), in the probe frame (mm).
+    scale_mm : tuple of float
+        ``(S_x, S_y)`` (mm/px).
+    sigma_t_mm, sigma_rotation_rad, sigma_scale_mm : ndarray
+        1-sigma of ``t_mm`` (3,) (mm), of the rotation vector (3,) (rad) and of the scales (2,) (mm/px).
+    matrix : ndarray, shape (4, 4)
+        PLUS's ImageToProbe (mm).
+    inliers : ndarray of bool, shape (n_frames,)
+        Frames kept, in the order of the sorted frame ids.
+    rejected : dict
+        ``{frame id: reason}`` of the frames rejected as outliers.
+    errors_mm : ndarray
+        Residual norms of the inlier points (mm).
+    """
 
     R: np.ndarray
     t_mm: np.ndarray
@@ -297,13 +464,38 @@ def _rigid_fit(px, probe_mm, loss: str, f_scale_mm: float):
 
 def solve_image_to_probe(px, probe_mm, frame_of_point, loss: str = "soft_l1", f_scale_mm: float = 1.0,
                          min_frames: int = 10) -> ImageToProbeSolution:
-    """ImageToProbe (rotation, translation, S_x, S_y) from image points ``px`` (n, 2) and their
-    probe-frame positions ``probe_mm`` (n, 3), robust: fits with ``loss`` (soft-L1, scale
-    ``f_scale_mm``) reject whole frames (``frame_of_point`` (n,) ids) whose largest residual exceeds
-    ``OUTLIER_SIGMAS`` robust sigmas (``OUTLIER_FLOOR_MM`` at least) until none is left; the result
-    is the plain least-squares fit on the inlier frames (on the fCal 2.0 data the robust loss's
-    own minimum fits the calibration frames closer but validates worse).  Raises ValueError below
-    ``min_frames`` inlier frames."""
+    """ImageToProbe (rotation, translation, S_x, S_y) from points known in the image and in the probe
+    frame, robust to outlier frames.
+
+    Fits with ``loss`` reject whole frames whose largest residual exceeds ``OUTLIER_SIGMAS`` robust
+    sigmas (``OUTLIER_FLOOR_MM`` at least) until none is left; the result is the plain least-squares
+    fit on the inlier frames (on the fCal 2.0 data the robust loss's own minimum fits the
+    calibration frames closer but validates worse).
+
+    Parameters
+    ----------
+    px : array_like, shape (n, 2)
+        Pixel column, row (px).
+    probe_mm : array_like, shape (n, 3)
+        The same points in the probe frame (mm).
+    frame_of_point : array_like, shape (n,)
+        Frame id of each point.
+    loss : str, optional
+        ``least_squares``' robust loss of the rejection passes.
+    f_scale_mm : float, optional
+        Its residual scale (mm).
+    min_frames : int, optional
+        Fewest inlier frames accepted.
+
+    Returns
+    -------
+    ImageToProbeSolution
+
+    Raises
+    ------
+    ValueError
+        If fewer than ``min_frames`` frames are left after outlier rejection.
+    """
     px, probe_mm = np.asarray(px, float), np.asarray(probe_mm, float)
     frames = np.asarray(frame_of_point)
     ids = np.unique(frames)

@@ -46,10 +46,25 @@ class LineRLS:
         self.n = 0
 
     def update(self, p_f) -> np.ndarray:
-        """Add a point ``^fP`` (3, m) of the line; returns the new ``theta``.
+        """Add a point of the line and update ``theta`` (eqs. 30-31).
 
         ``theta_k = theta_{k-1} + F_k Phi (Y - Phi^T theta_{k-1})`` with
-        ``F_k^-1 = F_{k-1}^-1 + Phi Phi^T`` (eqs. 30-31), written with the matrix inversion lemma.
+        ``F_k^-1 = F_{k-1}^-1 + Phi Phi^T``, written with the matrix inversion lemma.
+
+        Parameters
+        ----------
+        p_f : array_like, shape (3,)
+            A point ``^fP = (x, y, z)`` of the line in F_f (m).
+
+        Returns
+        -------
+        ndarray, shape (4,)
+            The new ``theta = (a, b, c, d)`` (a, b dimensionless; c, d m).
+
+        Raises
+        ------
+        ValueError
+            If the point is not finite.
         """
         x, y, z = (float(c) for c in p_f)
         if not np.isfinite([x, y, z]).all():
@@ -66,11 +81,27 @@ class LineRLS:
         return self.theta
 
     def direction_f(self) -> np.ndarray:
-        """``^fu = (a, b, 1) / |(a, b, 1)|`` (eq. 32)."""
+        """The line's unit direction ``^fu = (a, b, 1) / |(a, b, 1)|`` in F_f (eq. 32).
+
+        Returns
+        -------
+        ndarray, shape (3,)
+        """
         return direction_from_theta(self.theta)
 
 
 def direction_from_theta(theta) -> np.ndarray:
-    """The unit direction ``^fu = (a, b, 1) / |(a, b, 1)|`` of line parameters ``(a, b, c, d)`` (eq. 32)."""
+    """The unit direction ``^fu = (a, b, 1) / |(a, b, 1)|`` of line parameters (eq. 32).
+
+    Parameters
+    ----------
+    theta : array_like, shape (4,)
+        ``(a, b, c, d)`` of the line ``x = a z + c``, ``y = b z + d`` in F_f (eq. 25).
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        ``^fu``, unit, in F_f.
+    """
     u = np.array([theta[0], theta[1], 1.0])
     return u / np.linalg.norm(u)

@@ -40,15 +40,38 @@ FEATURE_SETS = ("s1", "s2")
 
 
 def rotation_zxy(theta: float, alpha: float, beta: float) -> np.ndarray:
-    """``^P R_I = Rz(theta) Rx(alpha) Ry(beta)`` (rad)."""
+    """``^P R_I = Rz(theta) Rx(alpha) Ry(beta)`` (Vitrani et al. section II-A).
+
+    Parameters
+    ----------
+    theta, alpha, beta : float
+        ZXY Euler angles (rad).
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+        The instrument frame F_I's orientation in the probe frame F_P.
+    """
     return pin.rpy.rpyToMatrix(0.0, 0.0, theta) @ pin.rpy.rpyToMatrix(alpha, 0.0, 0.0) @ pin.rpy.rpyToMatrix(0.0, beta, 0.0)
 
 
 def zxy_angles(R: np.ndarray) -> tuple[float, float, float]:
-    """``(theta, alpha, beta)`` with ``R = Rz(theta) Rx(alpha) Ry(beta)``, on the branch
-    ``alpha`` in [pi/2, 3 pi/2] (cos alpha <= 0: the instrument pointing through the plane from the
-    ``+k_P`` side, the paper's configurations around ``alpha = pi``).  Row 3 of R is
-    ``[-cos a sin b, sin a, cos a cos b]``, column 2 is ``Rz(theta) [0, cos a, sin a]``."""
+    """The ZXY angles of a rotation, on the branch ``alpha`` in [pi/2, 3 pi/2].
+
+    ``cos alpha <= 0``: the instrument points through the plane from the ``+k_P`` side, the paper's
+    configurations around ``alpha = pi``.  Row 3 of R is ``[-cos a sin b, sin a, cos a cos b]``,
+    column 2 is ``Rz(theta) [0, cos a, sin a]``; at gimbal lock all of ``theta + beta`` goes to theta.
+
+    Parameters
+    ----------
+    R : ndarray, shape (3, 3)
+        ``^P R_I``.
+
+    Returns
+    -------
+    tuple of float
+        ``(theta, alpha, beta)`` (rad) with ``R = Rz(theta) Rx(alpha) Ry(beta)``.
+    """
     alpha = float(np.pi - np.arcsin(np.clip(R[2, 1], -1.0, 1.0)))
     ca = np.cos(alpha)
     if abs(ca) < 1e-9:  # gimbal lock: theta and beta mix; put it all in theta
@@ -90,16 +113,35 @@ class InstrumentPose:
 
     @property
     def apex(self) -> np.ndarray:
+        """The jaws' apex ``I = T + d k_I`` in F_P (m), shape (3,)."""
         return np.asarray(self.T, dtype=np.float64) + self.d * self.R[:, 2]
 
     def jaw_directions(self) -> np.ndarray:
-        """(2, 3) jaw directions in ``F_P``."""
+        """The jaw directions ``^P t_i = ^P R_I [(-1)^i sin phi, 0, cos phi]`` (eq. 1).
+
+        Returns
+        -------
+        ndarray, shape (2, 3)
+            Unit directions of jaws 1 and 2 in F_P.
+        """
         s, c = np.sin(self.phi), np.cos(self.phi)
         return np.array([self.R @ [-s, 0.0, c], self.R @ [s, 0.0, c]])
 
     def moved(self, u, dt: float) -> "InstrumentPose":
-        """The pose after applying command ``u`` (eq. 5) for ``dt`` s: rotation about ``T`` by
-        ``exp(w dt)`` in ``F_I``, insertion by ``d_dot dt``."""
+        """The pose after applying a command for ``dt``: rotation about ``T`` by ``exp(w dt)`` in F_I,
+        insertion by ``d_dot dt``.
+
+        Parameters
+        ----------
+        u : array_like, shape (4,)
+            ``(w_y, d_dot, w_x, w_z)`` (eq. 5): rad/s about F_I's axes, m/s along the shaft.
+        dt : float
+            Duration (s).
+
+        Returns
+        -------
+        InstrumentPose
+        """
         wy, dd, wx, wz = (float(v) for v in u)
         return InstrumentPose(self.T, self.R @ pin.exp3(np.array([wx, wy, wz]) * dt), self.d + dd * dt, self.phi)
 
@@ -222,7 +264,25 @@ def _crossing_velocities(pose: InstrumentPose) -> np.ndarray:
 
 
 def jacobian(pose: InstrumentPose, feature_set: str) -> np.ndarray:
-    """Exact image Jacobian ``J_si`` (4 x 4, eq. 4) of ``s1`` or ``s2`` w.r.t. ``u`` at ``pose``."""
+    """Exact image Jacobian ``J_si`` (eq. 4) of ``s1`` or ``s2`` with respect to ``u`` at ``pose``.
+
+    Parameters
+    ----------
+    pose : InstrumentPose
+    feature_set : str
+        ``s1`` or ``s2``.
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        ``ds/du``, ``u = (w_y, d_dot, w_x, w_z)`` (rad/s, m/s); rows in the units of ``s`` (m, rad).
+
+    Raises
+    ------
+    ValueError
+        An unknown feature set, a jaw not crossing the plane in front of the apex, or (s2) the two
+        crossings coinciding.
+    """
     dv = _crossing_velocities(pose)  # (k, i, xy)
     if feature_set == "s1":
         return np.array([dv[:, 0, 0], dv[:, 1, 0], dv[:, 0, 1], dv[:, 1, 1]])
@@ -241,7 +301,24 @@ def jacobian(pose: InstrumentPose, feature_set: str) -> np.ndarray:
 
 
 def rotation_R(feature_set: str, theta: float) -> np.ndarray:
-    """``R_1(theta)`` or ``R_2(theta)`` of the appendix: ``J_si = R_i J_i``."""
+    """``R_1(theta)`` or ``R_2(theta)`` of the appendix: ``J_si = R_i J_i``.
+
+    Parameters
+    ----------
+    feature_set : str
+        ``s1`` or ``s2``.
+    theta : float
+        The image angle of ``M1 M2`` (rad).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+
+    Raises
+    ------
+    ValueError
+        An unknown feature set.
+    """
     c, s = np.cos(theta), np.sin(theta)
     if feature_set == "s1":
         return np.array([[c, 0, -s, 0], [0, c, 0, -s], [s, 0, c, 0], [0, s, 0, c]])
@@ -251,8 +328,28 @@ def rotation_R(feature_set: str, theta: float) -> np.ndarray:
 
 
 def jacobian_simplified(feature_set: str, delta: float, d: float, phi: float) -> np.ndarray:
-    """``J_1(pi, 0)`` (eq. 7) or ``J_2(pi, 0)`` (eq. 8): only ``phi``, the image distance ``delta``
-    and the depth ``d`` (m), with ``l = delta / (2 sin phi)``."""
+    """``J_1(pi, 0)`` (eq. 7) or ``J_2(pi, 0)`` (eq. 8), with ``l = delta / (2 sin phi)``.
+
+    Parameters
+    ----------
+    feature_set : str
+        ``s1`` or ``s2``.
+    delta : float
+        The image distance ``M1 M2`` (m).
+    d : float
+        The apex's depth from the trocar (m).
+    phi : float
+        The jaws' half opening (rad).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+
+    Raises
+    ------
+    ValueError
+        An unknown feature set.
+    """
     c, s = np.cos(phi), np.sin(phi)
     l = delta / (2.0 * s)
     if feature_set == "s1":
@@ -264,7 +361,18 @@ def jacobian_simplified(feature_set: str, delta: float, d: float, phi: float) ->
 
 
 def image_angle(M) -> float:
-    """The image angle of ``M1 M2`` from ``i_P`` (rad), eq. (2)'s ``theta``."""
+    """The image angle of ``M1 M2`` from ``i_P``, eq. (2)'s ``theta``.
+
+    Parameters
+    ----------
+    M : array_like, shape (2, >=2)
+        The crossings ``M_1, M_2`` in F_P (m).
+
+    Returns
+    -------
+    float
+        The angle (rad), in (-pi, pi].
+    """
     v = np.asarray(M)[1, :2] - np.asarray(M)[0, :2]
     return float(np.arctan2(v[1], v[0]))
 
@@ -314,8 +422,21 @@ def control_law(feature_set: str, error: np.ndarray, theta_img: float, delta: fl
 
 
 def p1_property(pose: InstrumentPose, feature_set: str) -> dict:
-    """Property P1 at ``pose``: ``A = J_si J_si_hat^-1`` with the controller's estimate
-    ``R_i J_i(pi,0)`` (measured delta, known d and phi): det A and its eigenvalues."""
+    """Property P1 at ``pose``: ``A = J_si J_si_hat^-1`` with the controller's estimate ``R_i J_i(pi,0)``
+    (measured delta, known d and phi).
+
+    Parameters
+    ----------
+    pose : InstrumentPose
+    feature_set : str
+        ``s1`` or ``s2``.
+
+    Returns
+    -------
+    dict
+        ``det`` (det A), ``eigenvalues`` (ndarray (4,), complex), ``holds`` (det A != 0 and every
+        eigenvalue with a positive real part: local stability of eq. 11), ``real`` (all real).
+    """
     M, _ = crossings(pose)
     delta = float(np.hypot(*(M[1, :2] - M[0, :2])))
     J = jacobian(pose, feature_set)
@@ -332,8 +453,35 @@ def p1_property(pose: InstrumentPose, feature_set: str) -> dict:
 def gain_adaptation(u: np.ndarray, eps_delta: float, delta: float, phi: float, gain: float, eps0: float,
                     eps_max: float) -> tuple[np.ndarray, float]:
     """Eqs. (13)-(16): blend ``u`` (eq. 9) with ``u' = [0, -lambda J_2,22^-1 eps_delta, 0, 0]``
-    (``J_2,22 = -2 tan phi``, eq. 8) by ``rho`` (1 below ``eps0``, 0 above ``eps_max``, linear
-    between); returns (u, rho).  Bounds in m."""
+    (``J_2,22 = -2 tan phi``, eq. 8) by ``rho`` (1 below ``eps0``, 0 above ``eps_max``, linear between).
+
+    Parameters
+    ----------
+    u : ndarray, shape (4,)
+        The law's command (eq. 9): ``(w_y, d_dot, w_x, w_z)`` (rad/s, m/s).
+    eps_delta : float
+        The error on ``delta`` (m).
+    delta : float
+        The measured ``delta`` (m); unused by the blend.
+    phi : float
+        The jaws' half opening (rad).
+    gain : float
+        ``lambda`` (1/s).
+    eps0, eps_max : float
+        The blend's bounds on ``|eps_delta|`` (m).
+
+    Returns
+    -------
+    u : ndarray, shape (4,)
+        The blended command.
+    rho : float
+        The weight of ``u`` (0 to 1).
+
+    Raises
+    ------
+    ValueError
+        Unless ``0 < eps0 < eps_max``.
+    """
     if not 0 < eps0 < eps_max:
         raise ValueError(f"gain adaptation: need 0 < eps0 < eps_delta_max, got {eps0}, {eps_max}")
     a = abs(eps_delta)
@@ -343,8 +491,22 @@ def gain_adaptation(u: np.ndarray, eps_delta: float, delta: float, phi: float, g
 
 
 def fulcrum_error(T: np.ndarray, apex: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """``eps_T`` (Fig. 7a): the vector from the shaft axis (through the apex along ``R e_z``) to
-    ``T``, perpendicular to the shaft, in ``F_I`` (x, y components, m)."""
+    """``eps_T`` (Fig. 7a): the vector from the shaft axis to ``T``, perpendicular to the shaft.
+
+    Parameters
+    ----------
+    T : ndarray, shape (3,)
+        The trocar point in F_P (m).
+    apex : ndarray, shape (3,)
+        The jaws' apex in F_P (m).
+    R : ndarray, shape (3, 3)
+        ``^P R_I``; the shaft runs through the apex along ``R e_z``.
+
+    Returns
+    -------
+    ndarray, shape (2,)
+        Its x, y components in F_I (m).
+    """
     k = R[:, 2]
     w = np.asarray(T, dtype=np.float64) - np.asarray(apex, dtype=np.float64)
     perp = w - (w @ k) * k
@@ -352,9 +514,22 @@ def fulcrum_error(T: np.ndarray, apex: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 def trocar_twist(u: np.ndarray, u_T: np.ndarray) -> pin.Motion:
-    """Eqs. (17)-(18): the instrument twist at the trocar point ``T``, in ``F_I`` axes:
-    angular ``[w_x, w_y, w_z]``, linear ``[v_x, v_y, d_dot]`` (``u_T = [v_x, v_y]``).  The
-    end-effector twist is its transform by the rigid displacement (``pin.SE3.act``)."""
+    """Eqs. (17)-(18): the instrument twist at the trocar point ``T``, in F_I's axes.
+
+    The end-effector twist is its transform by the rigid displacement (``pin.SE3.act``).
+
+    Parameters
+    ----------
+    u : ndarray, shape (4,)
+        ``(w_y, d_dot, w_x, w_z)`` (eq. 5; rad/s, m/s).
+    u_T : ndarray, shape (2,)
+        ``(v_x, v_y)``, the trocar's lateral correction (m/s, F_I).
+
+    Returns
+    -------
+    pinocchio.Motion
+        Angular ``[w_x, w_y, w_z]`` (rad/s), linear ``[v_x, v_y, d_dot]`` (m/s).
+    """
     wy, dd, wx, wz = (float(v) for v in u)
     vx, vy = (float(v) for v in u_T)
     return pin.Motion(np.array([vx, vy, dd]), np.array([wx, wy, wz]))
@@ -394,8 +569,23 @@ def p1_grid(alphas_deg, betas_deg, depths_m, trocar_height_m: float, phi: float,
     ``T = (0, 0, trocar_height_m)``.
 
     Each (alpha, beta) cell holds ``len(depths_m) * len(thetas)`` samples (d, theta); a sample is
-    imaged when both jaws cross the plane in front of the apex and, given ``image_extent_m``
-    ``(x_min, x_max, y_min, y_max)`` (m, ``F_P``), inside the image.
+    imaged when both jaws cross the plane in front of the apex and, given ``image_extent_m``, inside
+    the image.
+
+    Parameters
+    ----------
+    alphas_deg, betas_deg : sequence of float
+        The grid's ZXY angles alpha and beta (deg).
+    depths_m : sequence of float
+        Apex depths d from the trocar (m).
+    trocar_height_m : float
+        The trocar's height above the image plane, z in F_P (m).
+    phi : float
+        The jaws' half opening (rad).
+    thetas : sequence of float, optional
+        ZXY angles theta sampled per cell (rad).
+    image_extent_m : (float, float, float, float), optional
+        ``(x_min, x_max, y_min, y_max)`` of the image (m, F_P); None: the whole plane.
 
     Returns
     -------

@@ -43,8 +43,24 @@ def theta_u(rot: np.ndarray) -> np.ndarray:
 
 
 def pinv_rank(mat: np.ndarray, rank: int | None = None, rcond: float = 1e-9) -> tuple[np.ndarray, int]:
-    """Moore-Penrose pseudo-inverse keeping at most ``rank`` singular values (all above
-    ``rcond * s_max`` when None); returns (pinv, rank used)."""
+    """Moore-Penrose pseudo-inverse keeping at most ``rank`` singular values.
+
+    Parameters
+    ----------
+    mat : ndarray, shape (m, n)
+        The matrix (here ``L``, (m, 6)).
+    rank : int, optional
+        Keep at most this many singular values; None: all above ``rcond * s_max``.
+    rcond : float, optional
+        Relative cut-off of the singular values.
+
+    Returns
+    -------
+    pinv : ndarray, shape (n, m)
+        The pseudo-inverse.
+    rank : int
+        Singular values kept.
+    """
     u, s, vt = np.linalg.svd(mat, full_matrices=False)
     keep = s > rcond * (s[0] if s.size else 0.0)
     if rank is not None:
@@ -55,8 +71,25 @@ def pinv_rank(mat: np.ndarray, rank: int | None = None, rcond: float = 1e-9) -> 
 
 @dataclass(frozen=True)
 class LawResult:
-    """One control step: screw ``v`` (6, probe frame), error ``e1``, ``L``, ``L^+``, the rank used,
-    the projector ``I - L^+ L``, and whether the secondary task was active."""
+    """One control step of :func:`redundancy_law` (Krupa & Chaumette eq. 20).
+
+    Attributes
+    ----------
+    v : ndarray, shape (6,)
+        The probe screw ``(v, w)`` in F_s (m/s, rad/s).
+    e1 : ndarray, shape (m,)
+        The visual error ``s - s*`` (m).
+    L : ndarray, shape (m, 6)
+        The interaction matrix used.
+    L_pinv : ndarray, shape (6, m)
+        Its pseudo-inverse ``L^+``.
+    rank : int
+        Singular values of ``L`` kept.
+    projector : ndarray, shape (6, 6)
+        ``I - L^+ L``.
+    secondary : bool
+        Whether the secondary task (``theta u``) was active.
+    """
 
     v: np.ndarray
     e1: np.ndarray

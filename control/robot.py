@@ -35,7 +35,17 @@ _STEP_NEWTON_ITERS = 3
 
 
 def ur5_urdf_path() -> Path:
-    """Where the ``example-robot-data`` wheel put the UR5 URDF (ValueError if it is not installed)."""
+    """Where the ``example-robot-data`` wheel put the UR5 URDF.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ValueError
+        If the wheel is not installed.
+    """
     for base in sys.path:
         p = Path(base) / _URDF
         if p.is_file():
@@ -44,8 +54,23 @@ def ur5_urdf_path() -> Path:
 
 
 def integration_rate(value) -> float | None:
-    """A robot's ``integration_hz`` (a scenario's ``[robot]`` field): None (absent: exact steps) or a
-    positive rate (Hz); ValueError otherwise."""
+    """A robot's ``integration_hz`` (a scenario's ``[robot]`` field), checked.
+
+    Parameters
+    ----------
+    value : float, str or None
+        The field's value; None when absent.
+
+    Returns
+    -------
+    float or None
+        The rate (Hz), or None for exact steps.
+
+    Raises
+    ------
+    ValueError
+        If the value is not a finite positive number.
+    """
     if value is None:
         return None
     try:
@@ -59,7 +84,19 @@ def integration_rate(value) -> float | None:
 
 @dataclass(frozen=True)
 class RobotStep:
-    """One control period: joint velocities (rad/s), the twist they achieve (F_n), why not (or None)."""
+    """One control period of :meth:`Robot.step`.
+
+    Attributes
+    ----------
+    dq : ndarray, shape (nv,)
+        Joint velocities over the period (rad/s); zero when stopped.
+    twist : ndarray, shape (6,)
+        The end-effector twist ``[v; w]`` they achieve, in F_n (m/s, rad/s).
+    stopped : str or None
+        Why the arm held still, or None.
+    sigma_min : float
+        Smallest singular value of the Jacobian at the start of the step.
+    """
 
     dq: np.ndarray
     twist: np.ndarray
@@ -68,15 +105,48 @@ class RobotStep:
 
 
 class Robot:
-    """A serial arm driven in end-effector velocity.  ``wMb``: base pose in ``F_0``."""
+    """A serial arm driven in end-effector velocity (frames and stepping: module docstring).
+
+    Parameters
+    ----------
+    urdf : str or pathlib.Path, optional
+        The arm's URDF; default the UR5 of ``example-robot-data``.
+    ee_frame : str, optional
+        The URDF frame of the flange.
+    wMb : pinocchio.SE3, optional
+        Base pose ``^0T_b`` in the world F_0 (m); default identity.
+    damping : float, optional
+        Largest damping factor of the damped least squares (reached as the smallest singular value of
+        the Jacobian falls to 0).
+    sigma_warn, sigma_stop : float, optional
+        Smallest singular value below which the damping starts, and below which a step is refused.
+    limit_margin_rad : float, optional
+        A step ending closer than this to a joint position limit is refused (rad).
+    tool : (str, pinocchio.SE3), optional
+        Name and placement in ``ee_frame`` (m) of a tool frame added on the flange (an instrument's
+        tip): it becomes the controlled frame F_n.
+    integration_hz : float, optional
+        None for exact steps, or the rate of the first-order joint integration (Hz).
+
+    Attributes
+    ----------
+    q : ndarray, shape (nq,)
+        The current configuration (rad), neutral at start.
+    model, data : pinocchio.Model, pinocchio.Data
+        The kinematic model and its work buffer.
+
+    Raises
+    ------
+    ValueError
+        If ``ee_frame`` is not in the URDF, ``integration_hz`` is not a positive rate, or the URDF
+        is absent (no ``urdf`` and no ``example-robot-data``).
+    """
 
     def __init__(self, urdf: str | Path | None = None, ee_frame: str = "tool0", wMb: pin.SE3 | None = None,
                  damping: float = 0.05, sigma_warn: float = 0.08, sigma_stop: float = 0.01,
                  limit_margin_rad: float = 0.02, tool: tuple[str, pin.SE3] | None = None,
                  integration_hz: float | None = None):
-        """``tool``: (name, placement in ``ee_frame``) of a tool frame added to the model on the
-        flange (an instrument's tip): it becomes the controlled frame ``F_n``.  ``integration_hz``:
-        None for exact steps, or the rate of the first-order joint integration (module docstring)."""
+        """Build the model (parameters: the class docstring)."""
         self.integration_hz = integration_rate(integration_hz)
         path = Path(urdf) if urdf is not None else ur5_urdf_path()
         self.urdf_path = path
@@ -99,20 +169,63 @@ class Robot:
 
     # --- kinematics -----------------------------------------------------------------------------
     def placement(self, q: np.ndarray | None = None) -> pin.SE3:
-        """``^0T_n`` at ``q`` (default: the current configuration)."""
+        """The end-effector pose ``^0T_n``.
+
+        Parameters
+        ----------
+        q : ndarray, shape (nq,), optional
+            Configuration (rad); default the current one.
+
+        Returns
+        -------
+        pinocchio.SE3
+            F_n in the world F_0 (m).
+        """
         q = self.q if q is None else q
         pin.framesForwardKinematics(self.model, self.data, q)
         return self.wMb * self.data.oMf[self.ee].copy()
 
     def jacobian(self, q: np.ndarray | None = None) -> np.ndarray:
-        """6 x nv Jacobian of the end-effector twist in ``F_n`` (``LOCAL``), rows ``[v; w]``."""
+        """The Jacobian of the end-effector twist in F_n (``LOCAL``), rows ``[v; w]``.
+
+        Parameters
+        ----------
+        q : ndarray, shape (nq,), optional
+            Configuration (rad); default the current one.
+
+        Returns
+        -------
+        ndarray, shape (6, nv)
+            (m/rad in the first three rows, 1 in the last three).
+        """
         q = self.q if q is None else q
         return pin.computeFrameJacobian(self.model, self.data, q, self.ee, pin.LOCAL)
 
     def inverse_kinematics(self, wMn: pin.SE3, q0: np.ndarray | None = None, iters: int = 500,
                            tol: float = 1e-9) -> np.ndarray:
-        """A configuration placing the end-effector at ``wMn`` (closed-loop IK, damped least squares);
-        ValueError when the pose is out of reach within the joint limits."""
+        """A configuration placing the end-effector at ``wMn`` (closed-loop IK, damped least squares).
+
+        Parameters
+        ----------
+        wMn : pinocchio.SE3
+            The target ``^0T_n`` (m).
+        q0 : array_like, shape (nq,), optional
+            Start configuration (rad); default neutral.
+        iters : int, optional
+            Iterations at most.
+        tol : float, optional
+            Convergence on the squared norm of the pose error (``log6``, m and rad).
+
+        Returns
+        -------
+        ndarray, shape (nq,)
+            The configuration (rad), within the joint limits.
+
+        Raises
+        ------
+        ValueError
+            If the pose is out of reach within the joint limits.
+        """
         q = pin.neutral(self.model) if q0 is None else np.array(q0, dtype=np.float64)
         for _ in range(iters):
             err = pin.log6(self.placement(q).inverse() * wMn).vector
@@ -128,7 +241,26 @@ class Robot:
 
     # --- velocity control -----------------------------------------------------------------------
     def step(self, twist_n: np.ndarray, dt: float) -> RobotStep:
-        """Move for ``dt`` s toward the end-effector twist ``twist_n`` (6, ``F_n``); updates ``q``."""
+        """Move for ``dt`` toward an end-effector twist; updates ``q`` (unless stopped).
+
+        Parameters
+        ----------
+        twist_n : array_like, shape (6,)
+            The end-effector twist ``[v; w]`` in F_n (m/s, rad/s).
+        dt : float
+            The control period (s).
+
+        Returns
+        -------
+        RobotStep
+            The joint velocities, the twist achieved, and why the arm held still (near a singularity, a
+            joint at its limit), if it did.
+
+        Raises
+        ------
+        ValueError
+            If the twist is not 6 finite numbers.
+        """
         v = np.asarray(twist_n, dtype=np.float64)
         if v.shape != (6,) or not np.all(np.isfinite(v)):
             raise ValueError(f"robot step: expected a finite 6-vector twist, got {twist_n}")

@@ -91,7 +91,18 @@ class SaturatedTwist:
 
 
 def twist_speeds(twist) -> tuple[float, float]:
-    """(|v| m/s, |w| rad/s) of a twist ``[v; w]``."""
+    """The norms of a twist's linear and angular parts.
+
+    Parameters
+    ----------
+    twist : array_like, shape (6,)
+        ``[v; w]`` (m/s, rad/s).
+
+    Returns
+    -------
+    tuple of float
+        ``(|v|, |w|)`` (m/s, rad/s).
+    """
     t = np.asarray(twist, dtype=np.float64).reshape(6)
     return float(np.linalg.norm(t[:3])), float(np.linalg.norm(t[3:]))
 
@@ -178,12 +189,18 @@ class Watchdog:
         self.reason: str | None = None  # the latched reason to hold, or None
 
     def start(self, t: float) -> None:
-        """The loop starts at ``t`` (s): the timeout counts from here until the first valid features."""
+        """The loop starts at ``t``: the timeout counts from here until the first valid features.
+
+        Parameters
+        ----------
+        t : float
+            Now (s, the loop's clock).
+        """
         self.last_valid_t = float(t)
 
     def update(self, t: float, features_ok: bool | None, frame_id=None, timestamp: float | None = None,
                link_ok: bool = True) -> str | None:
-        """The reason to hold still at time ``t`` (s), or None to go on.
+        """The reason to hold still at time ``t``, or None to go on.
 
         Parameters
         ----------
@@ -198,6 +215,11 @@ class Watchdog:
             Its acquisition time (s, the loop's clock).
         link_ok : bool
             The link to the scanner and the robot is up.
+
+        Returns
+        -------
+        str or None
+            The latched reason (lost link, frozen stream, stale features, timeout), or None.
         """
         if self.last_valid_t is None:
             self.start(t)

@@ -33,6 +33,21 @@ def metric_from_pixel(xy_px, center_px, pixel_size_m) -> np.ndarray:
 
 
 def pixel_from_metric(xy_m, center_px, pixel_size_m) -> np.ndarray:
-    """Inverse of eq. (6): pixel ``(column, row)`` from the probe-plane ``(x, y)`` (m), (..., 2) arrays."""
+    """Inverse of eq. (6): ``x_p = x / S_x + x_c``, ``y_p = y / S_y + y_c``.
+
+    Parameters
+    ----------
+    xy_m : array_like, shape (..., 2)
+        ``(x, y)`` in the probe (image) frame F_s (m).
+    center_px : array_like, shape (2,)
+        Image centre ``(x_c, y_c)`` (px), where the probe frame's origin projects.
+    pixel_size_m : array_like, shape (2,) or float
+        ``(S_x, S_y)`` (m/px).
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        Pixel column, row (px).
+    """
     xy = np.asarray(xy_m, dtype=np.float64)
     return xy / np.asarray(pixel_size_m, dtype=np.float64) + np.asarray(center_px, dtype=np.float64)
