@@ -108,6 +108,12 @@ class TruthPoint:
     echo_y_px: float = float("nan")
 
     def to_dict(self) -> dict:
+        """The fields as a JSON-ready dict (non-finite numbers as None).
+
+        Returns
+        -------
+        dict
+        """
         d = {k: getattr(self, k) for k in ("name", "kind", "visible", "reason")}
         for k in ("x_px", "y_px", "x_m", "y_m", "echo_x_px", "echo_y_px"):
             v = getattr(self, k)
@@ -507,8 +513,21 @@ class Renderer(RendererSetup):
 
     # --- ground truth ---------------------------------------------------------------------------
     def ground_truth(self, wMs: pin.SE3, sMw: pin.SE3 | None = None) -> list[TruthPoint]:
-        """True crossing of every reflector line with the image plane (Krupa & Chaumette 2006,
-        eqs. 1-4, 6), all lines at once; ``sMw``: ``wMs.inverse()`` when the caller has it."""
+        """True crossing of every reflector line with the image plane (Krupa & Chaumette 2006, eqs. 1-4,
+        6), all lines at once.
+
+        Parameters
+        ----------
+        wMs : pinocchio.SE3
+            The probe pose ``^0T_s`` (F_s in the world F_0, m).
+        sMw : pinocchio.SE3, optional
+            ``wMs.inverse()`` when the caller has it.
+
+        Returns
+        -------
+        list of TruthPoint
+            One per reflector of the scene, in order.
+        """
         refls = self.scene.reflectors
         if not refls:
             return []
@@ -540,7 +559,13 @@ class Renderer(RendererSetup):
         return out
 
     def parameters(self) -> dict:
-        """Everything needed to reproduce a frame, as plain JSON-able values."""
+        """Everything needed to reproduce a frame, as plain JSON-able values.
+
+        Returns
+        -------
+        dict
+            ``probe``, ``resolution``, ``scene``, ``medium``, ``reflectors``, ``planes``, ``beam_grid``.
+        """
         return {
             "probe": self.probe.to_dict(),
             "resolution": self.probe.resolution_summary(),

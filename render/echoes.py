@@ -26,11 +26,22 @@ def _gaussian_run(out, k0, k1, d0, step, scale):
 
 
 class EchoPoints(NamedTuple):
-    """Point echoes for :func:`add_point_echoes`, one entry per point: ``px, py`` its pixel
-    position; ``pu, pv`` its beam-grid coordinates; ``amp`` its real amplitude and ``phase`` its
-    carrier phase (rad; ``-2 k r``, as the speckle's, so that an echo keeps its interference with
-    the world-fixed speckle around it as the probe moves); ``half_win_px`` (n, 2) its half window
-    in pixels (cols, rows)."""
+    """Point echoes for :func:`add_point_echoes`, one entry per point (arrays of shape (n,) unless said).
+
+    Attributes
+    ----------
+    px, py : ndarray
+        Pixel position (column, row; px).
+    pu, pv : ndarray
+        Beam-grid coordinates (samples).
+    amp : ndarray
+        Real amplitude.
+    phase : ndarray
+        Carrier phase (rad; ``-2 k r``, as the speckle's, so that an echo keeps its interference with
+        the world-fixed speckle around it as the probe moves).
+    half_win_px : ndarray, shape (n, 2)
+        Half window (columns, rows; px).
+    """
 
     px: np.ndarray
     py: np.ndarray
@@ -42,9 +53,19 @@ class EchoPoints(NamedTuple):
 
 
 class EchoTails(NamedTuple):
-    """Each point echo's comet tail down the beam (the rows, linear array): ``n`` echoes spaced by
-    ``px`` pixels (``v`` beam-grid samples), each ``ratio`` of the one above and ``phase`` (rad)
-    further in phase."""
+    """Each point echo's comet tail down the beam (the rows, linear array), arrays of shape (n,).
+
+    Attributes
+    ----------
+    n : ndarray of int
+        Echoes in the tail.
+    px, v : ndarray
+        Their spacing in pixels (px) and in beam-grid samples.
+    ratio : ndarray
+        Each one's amplitude over the one above.
+    phase : ndarray
+        Each one's phase step from the one above (rad).
+    """
 
     n: np.ndarray
     px: np.ndarray
@@ -59,18 +80,25 @@ _PSF_EXTENT_SIGMA2 = 18.0
 
 @nb.njit(cache=True)
 def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
-    """Add point echoes ``points`` (:class:`EchoPoints`), imaged through the Gaussian PSF, to the
-    complex echo image ``iq`` ((H, 2W) float32: I and Q interleaved).
+    """Add point echoes, imaged through the Gaussian PSF, to the complex echo image (in one loop).
 
-    ``map_u, map_v``: beam-grid coordinates of every output pixel; ``inv_sigma = (inv_su,
-    inv_sv)``: 1 / PSF sigma in beam-grid samples.  ``separable``: the maps are separable (linear
-    array: u depends on the column only, v on the row only), so the PSF factors into one row and
-    one column of exponentials per point; each point then also has its comet tail ``tails``
-    (:class:`EchoTails`) down the beam (the rows): one lateral profile for the whole tail.  (Not
-    separable: tails come as points, ``tails.n`` 0.)  The tuples may be plain (numba dispatches one
-    3x faster than a named tuple); they are unpacked once, here (an array read out of a tuple in
-    the loop over the points costs a reference count each time).  One loop: split into a helper
-    per point (inlined, its arguments in tuples) it ran up to a tenth slower.
+    Parameters
+    ----------
+    iq : ndarray, shape (H, 2W), float32
+        The echo image, I and Q interleaved; added to in place.
+    map_u, map_v : ndarray, shape (H, W)
+        Beam-grid coordinates of every output pixel (samples).
+    inv_sigma : (float, float)
+        1 / PSF sigma in beam-grid samples, ``(inv_su, inv_sv)``.
+    points, tails : EchoPoints, EchoTails
+        The echoes and their comet tails down the rows (separable only); plain tuples are faster.
+    separable : bool
+        u depends on the column only, v on the row only (linear array): the PSF factors per point.
+
+    Returns
+    -------
+    ndarray
+        ``iq``.
     """
     px, py, pu, pv, amp, phase, half_win_px = points
     tail_n, tail_px, tail_v, tail_ratio, tail_phase = tails
@@ -135,10 +163,31 @@ def add_point_echoes(iq, map_u, map_v, inv_sigma, points, tails, separable):
 
 @nb.njit(cache=True)
 def echo_windows(xs, ys, linear, apex_y_m, sigma_lat, sigma_ax, n_sigma, pixel_m):
-    """Half sizes (n, 2: columns, rows; px) of the windows holding the PSF of echo points at
-    probe-plane ``xs, ys`` (m) to ``n_sigma`` sigmas: the bounding box of the PSF ellipse (axial
-    ``sigma_ax`` m; lateral ``sigma_lat``: m for a linear array, rad for a convex one, whose PSF
-    the beam angle tilts and the range widens).  ``pixel_m``: (S_x, S_y)."""
+    """Half sizes of the windows holding the PSF of echo points to ``n_sigma`` sigmas: the bounding
+    box of the PSF ellipse (a convex array's is tilted by the beam angle and widened by the range).
+
+    Parameters
+    ----------
+    xs, ys : ndarray, shape (n,)
+        Probe-plane positions in F_s (m).
+    linear : bool
+        Linear array, else convex.
+    apex_y_m : float
+        Probe-frame y of the convex array's apex (m).
+    sigma_lat : float
+        Lateral PSF sigma: m for a linear array, rad for a convex one.
+    sigma_ax : float
+        Axial PSF sigma (m).
+    n_sigma : float
+        Window half size in sigmas.
+    pixel_m : (float, float)
+        ``(S_x, S_y)`` (m/px).
+
+    Returns
+    -------
+    ndarray, shape (n, 2)
+        Half sizes (columns, rows; px).
+    """
     n = xs.shape[0]
     out = np.empty((n, 2))
     for i in range(n):
@@ -157,9 +206,21 @@ def echo_windows(xs, ys, linear, apex_y_m, sigma_lat, sigma_ax, n_sigma, pixel_m
 
 @nb.njit(cache=True)
 def echo_box(px, py, half, tail_n, tail_px, h, w, box):
-    """``box`` (4,) := rows r0:r1, columns c0:c1 of the image that echo points at pixels
-    ``px, py`` with half windows ``half`` (n, 2) and comet tails (``tail_n`` echoes ``tail_px``
-    apart down the rows) can touch, clipped to the (h, w) image."""
+    """Rows and columns of the image that echo points can touch, clipped to the image.
+
+    Parameters
+    ----------
+    px, py : ndarray, shape (n,)
+        Pixel positions (column, row; px).
+    half : ndarray, shape (n, 2)
+        Half windows (columns, rows; px).
+    tail_n, tail_px : ndarray, shape (n,)
+        Comet tails: ``tail_n`` echoes ``tail_px`` (px) apart down the rows.
+    h, w : int
+        Image rows and columns.
+    box : ndarray of int, shape (4,)
+        Output: ``r0, r1, c0, c1`` (written in place).
+    """
     lo_c, lo_r, hi_c, hi_r = np.inf, np.inf, -np.inf, -np.inf
     for i in range(px.shape[0]):
         lo_c = min(lo_c, px[i] - half[i, 0])
@@ -174,9 +235,28 @@ def echo_box(px, py, half, tail_n, tail_px, h, w, box):
 
 @nb.njit(cache=True)
 def mean_range_phase(xs, ys, amps, linear, apex_y_m, two_k):
-    """Carrier phase ``-2 k r`` (rad) of echo points at probe-frame ``xs, ys`` (m): ``r`` their
-    amplitude-weighted mean range (``y`` from the transducer for a linear array, the distance from
-    the apex for a convex one: as the scatterers' phase in ``usvs.render.speckle``)."""
+    """Carrier phase ``-2 k r`` of echo points, ``r`` their amplitude-weighted mean range (``y`` from
+    the transducer for a linear array, the distance from the apex for a convex one: as the
+    scatterers' phase in ``usvs.render.speckle``).
+
+    Parameters
+    ----------
+    xs, ys : ndarray, shape (n,)
+        Probe-frame positions (m).
+    amps : ndarray, shape (n,)
+        Amplitudes (the weights).
+    linear : bool
+        Linear array, else convex.
+    apex_y_m : float
+        Probe-frame y of the range origin (m).
+    two_k : float
+        Two-way wavenumber ``2 k = 4 pi / lambda`` (rad/m).
+
+    Returns
+    -------
+    float
+        The phase (rad).
+    """
     wsum = 0.0
     wr = 0.0
     rsum = 0.0
@@ -203,7 +283,21 @@ def _beam_dir(x, y, linear, apex_y_m):
 
 @nb.njit(cache=True)
 def beam_direction(xs, ys, linear, apex_y_m):
-    """Unit beam directions (bx, by) at probe-plane points ``xs, ys`` (m, 1-D float64)."""
+    """Unit beam directions at probe-plane points: down the columns (linear), away from the apex (convex).
+
+    Parameters
+    ----------
+    xs, ys : ndarray, shape (n,), float64
+        Probe-plane positions in F_s (m).
+    linear : bool
+        Linear array, else convex.
+    apex_y_m : float
+        Probe-frame y of the convex array's apex (m).
+
+    Returns
+    -------
+    bx, by : ndarray, shape (n,)
+    """
     bx = np.empty_like(xs)
     by = np.empty_like(ys)
     for i in range(xs.shape[0]):
@@ -222,11 +316,20 @@ _MAX_LINE_SAMPLES = 20000.0
 class ReflectorLines(NamedTuple):
     """Straight reflectors (strings, jaws) as arrays, one entry per line (world frame F_0, m).
 
-    Line ``i``: through ``points[i]`` along the unit ``dirs[i]``, a segment of ``lengths[i]`` (NaN:
-    infinite), echo amplitude factor ``amp[i]`` (per metre of line at the beam's centre), echo
-    offset ``offsets[i]`` up the beam (a thick cylinder's proximal surface), ``metal[i]`` with
-    ``reverb_count[i]`` comet-tail echoes ``reverb_spacing[i]`` (m) apart, each ``reverb_ratio[i]``
-    of the one above."""
+    Attributes
+    ----------
+    points, dirs : ndarray, shape (n, 3)
+        A point of each line (m) and its unit direction.
+    lengths : ndarray, shape (n,)
+        Segment lengths (m; NaN: infinite).
+    amp : ndarray, shape (n,)
+        Echo amplitude factor (per metre of line at the beam's centre).
+    offsets : ndarray, shape (n,)
+        Echo offset up the beam (m; a thick cylinder's proximal surface).
+    metal : ndarray of bool, shape (n,)
+    reverb_count, reverb_spacing, reverb_ratio : ndarray, shape (n,)
+        Metal's comet tail: echoes (int64), their spacing (m), each one's amplitude over the one above.
+    """
 
     points: np.ndarray  # (n, 3)
     dirs: np.ndarray  # (n, 3)
@@ -240,10 +343,25 @@ class ReflectorLines(NamedTuple):
 
 
 class EchoView(NamedTuple):
-    """What of a line :func:`line_echo_points` samples, and how: the slab ``|z_s| <
-    half_thickness``, the image ``extent`` (x0, x1, y0, y1) plus ``margin`` (m), the in-plane and
-    elevation PSF scales ``sigma_ip, sigma_el`` (m), the array (``linear``, else convex with its
-    apex at ``(0, apex_y_m)``) and the two-way wavenumber ``two_k`` (rad / m)."""
+    """What of a line :func:`line_echo_points` samples, and how.
+
+    Attributes
+    ----------
+    half_thickness : float
+        The slab ``|z_s| < half_thickness`` (m).
+    extent : ndarray, shape (4,)
+        The image ``(x0, x1, y0, y1)`` in F_s (m).
+    margin : float
+        Added around it (m).
+    sigma_ip, sigma_el : float
+        In-plane and elevation PSF scales (m).
+    linear : bool
+        Linear array, else convex with its apex at ``(0, apex_y_m)``.
+    apex_y_m : float
+        (m).
+    two_k : float
+        Two-way wavenumber (rad/m).
+    """
 
     half_thickness: float
     extent: np.ndarray
@@ -319,19 +437,33 @@ def _sample_line(m, u, run, amp, offset, view, xs, ys, amps):
 
 @nb.njit(cache=True)
 def line_echo_points(rot, trans, lines, amp_scale, view):
-    """Echo points of straight reflectors ``lines`` (:class:`ReflectorLines`, their amplitudes
-    times ``amp_scale``) seen from ``p_s = rot p_0 + trans``; ``view``: :class:`EchoView`.  Both
-    may be plain tuples of their fields (numba dispatches one 3x faster than a named tuple).
+    """Echo points of straight reflectors seen from the probe pose ``p_s = rot p_0 + trans``.
 
     Each line is sampled inside the slab ``|z_s| < half_thickness`` and the image ``extent`` plus
     ``margin`` (:func:`_line_span`), at steps whose images are <= 0.8 ``sigma_ip`` apart in the
     plane and whose elevations are <= 0.8 ``sigma_el`` apart (a sum of Gaussians spaced by 0.8
     sigma is flat to ~1e-13, Poisson summation); each sample weighs its length, the elevation
-    profile and the directivity of a thin cylinder (the part of the beam normal to its axis).  Each
-    line's echo carries one carrier phase, that of its mean range (:func:`mean_range_phase`).
-    Returns probe-frame ``x, y`` (m), amplitudes, phases (rad) and per point its tail (count,
-    spacing (m), ratio): left to :func:`add_point_echoes` for a linear array, expanded into points
-    (count 0) for a convex one.
+    profile and the directivity of a thin cylinder.  Each line's echo carries one carrier phase,
+    that of its mean range (:func:`mean_range_phase`).
+
+    Parameters
+    ----------
+    rot, trans : ndarray, shape (3, 3) and (3,)
+        ``^sR_0``, ``^st_0`` (m): world to probe frame.
+    lines : ReflectorLines
+        Or a plain tuple of its fields (numba dispatches one 3x faster).
+    amp_scale : float
+        Multiplies every line's amplitude.
+    view : EchoView
+        Or a plain tuple of its fields.
+
+    Returns
+    -------
+    xs, ys, amps, phases : ndarray, shape (n,)
+        Probe-frame positions (m), amplitudes and carrier phases (rad).
+    tails : ndarray, shape (n, 3)
+        Per point its tail (count, spacing (m), ratio): left to :func:`add_point_echoes` for a linear
+        array; expanded into points (count 0) for a convex one.
     """
     # the tuple's arrays read out once (see add_point_echoes)
     points, dirs, lengths, amp, offsets, metal, reverb_count, reverb_spacing, reverb_ratio = lines

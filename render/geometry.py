@@ -36,7 +36,26 @@ PARALLEL_TOL = 1e-9
 
 
 def check_vector(value, size: int, name: str) -> np.ndarray:
-    """Return ``value`` as a finite float64 vector of ``size`` entries, or raise a one-line ValueError."""
+    """``value`` as a finite float64 vector of ``size`` entries, or a one-line ValueError.
+
+    Parameters
+    ----------
+    value : array_like
+        The input.
+    size : int
+        Entries expected.
+    name : str
+        What it is (starts the error message: a field or argument name).
+
+    Returns
+    -------
+    ndarray, shape (size,)
+
+    Raises
+    ------
+    ValueError
+        On another shape, or a NaN or infinity.
+    """
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != (size,):
         raise ValueError(f"{name}: expected {size} numbers, got shape {arr.shape}")
@@ -46,9 +65,23 @@ def check_vector(value, size: int, name: str) -> np.ndarray:
 
 
 def rotation_from_rxyz_deg(angles_deg) -> np.ndarray:
-    """Rotation ``Rx(a) Ry(b) Rz(c)`` from ViSP's Rxyz angles (a, b, c) in degrees.
+    """Rotation ``Rx(a) Ry(b) Rz(c)`` from ViSP's Rxyz angles.
 
     This is the "pitch-roll-yaw (alpha, beta, gamma)" convention of Krupa & Chaumette 2006, section 4.
+
+    Parameters
+    ----------
+    angles_deg : array_like, shape (3,)
+        ``(a, b, c)`` (deg).
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+
+    Raises
+    ------
+    ValueError
+        Unless three finite numbers.
     """
     a, b, c = np.deg2rad(check_vector(angles_deg, 3, "rxyz angles (deg)"))
     return pin.exp3(np.array([a, 0.0, 0.0])) @ pin.exp3(np.array([0.0, b, 0.0])) @ pin.exp3(
@@ -57,16 +90,41 @@ def rotation_from_rxyz_deg(angles_deg) -> np.ndarray:
 
 
 def rotation_from_zxy_deg(angles_deg) -> np.ndarray:
-    """Rotation ``Rz(theta) Rx(alpha) Ry(beta)`` from ZXY Euler angles (theta, alpha, beta) in degrees.
+    """Rotation ``Rz(theta) Rx(alpha) Ry(beta)`` from ZXY Euler angles.
 
-    The parameterisation of the instrument orientation F_P -> F_I in Vitrani et al. 2007, section II.
+    The parameterisation of the instrument orientation ``^P R_I`` in Vitrani et al. 2007, section II.
+
+    Parameters
+    ----------
+    angles_deg : array_like, shape (3,)
+        ``(theta, alpha, beta)`` (deg).
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+
+    Raises
+    ------
+    ValueError
+        Unless three finite numbers.
     """
     t, a, b = np.deg2rad(check_vector(angles_deg, 3, "zxy angles (deg)"))
     return pin.exp3(np.array([0.0, 0.0, t])) @ pin.exp3(np.array([a, 0.0, 0.0])) @ pin.exp3(np.array([0.0, b, 0.0]))
 
 
 def rxyz_deg_from_rotation(rot: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`rotation_from_rxyz_deg` (angles in degrees, b in [-90, 90])."""
+    """Inverse of :func:`rotation_from_rxyz_deg`.
+
+    Parameters
+    ----------
+    rot : array_like, shape (3, 3)
+        A rotation matrix.
+
+    Returns
+    -------
+    ndarray, shape (3,)
+        ``(a, b, c)`` (deg), b in [-90, 90].
+    """
     r = np.asarray(rot, dtype=np.float64)
     b = np.arcsin(np.clip(r[0, 2], -1.0, 1.0))
     a = np.arctan2(-r[1, 2], r[2, 2])
@@ -102,10 +160,24 @@ def pose_from_rxyz_deg(translation_m, angles_deg) -> pin.SE3:
 
 @dataclass(frozen=True)
 class Line:
-    """A straight line ``D`` through ``point`` (``^0M``, m) with unit direction ``direction`` (``^0u``), world frame.
+    """A straight line ``D`` in the world frame F_0.
 
-    ``name`` identifies it in ground truth; ``length_m`` bounds it to the segment
-    ``[point, point + length_m * direction]`` (instrument jaws); ``None`` means infinite (strings).
+    Parameters
+    ----------
+    point : array_like, shape (3,)
+        A point ``^0M`` of it (m).
+    direction : array_like, shape (3,)
+        Its direction ``^0u`` (any length; stored unit).
+    name : str, optional
+        Identifies it in ground truth.
+    length_m : float, optional
+        Bounds it to the segment ``[point, point + length_m * direction]`` (m; instrument jaws);
+        None: infinite (strings).
+
+    Raises
+    ------
+    ValueError
+        A point or direction that is not 3 finite numbers, or a zero direction.
     """
 
     point: np.ndarray
@@ -125,7 +197,19 @@ class Line:
 
 @dataclass(frozen=True)
 class Crossing:
-    """Where a line meets the image plane: probe-frame point (m), line parameter l (m), ``^su``."""
+    """Where a line meets the image plane (Krupa & Chaumette 2006, eqs. 1-4).
+
+    Attributes
+    ----------
+    p_s : ndarray, shape (3,)
+        The point in the probe frame F_s (m; z = 0 up to rounding).
+    l_m : float
+        Its distance from ``^0M`` along ``^0u`` (m).
+    u_s : ndarray, shape (3,)
+        The line direction ``^su`` in F_s.
+    valid : bool
+        False when the line is parallel to the plane (``u_z = 0``) or off its segment.
+    """
 
     p_s: np.ndarray  # (3,) point in F_s, z = 0 up to rounding
     l_m: float  # distance from ^0M along ^0u (eq. 1 and 4)
@@ -134,14 +218,29 @@ class Crossing:
 
 
 def intersect_lines_plane(points, directions, lengths, sRw: np.ndarray, stw: np.ndarray):
-    """Crossings of ``n`` lines with the image plane of a probe, vectorised (Krupa & Chaumette
-    2006, eqs. (1)-(4)): ``^sP = ^st_0 + ^sR_0 (^0M + l ^0u)`` with
+    """Crossings of ``n`` lines with the image plane of a probe, vectorised (Krupa & Chaumette 2006,
+    eqs. 1-4): ``^sP = ^st_0 + ^sR_0 (^0M + l ^0u)`` with
     ``l = -u_z^T (^st_0 + ^sR_0 ^0M) / (u_z^T ^sR_0 ^0u)``.
 
-    ``points, directions``: (n, 3) ``^0M``, unit ``^0u`` (world frame, m); ``lengths``: (n,) segment
-    lengths (m; NaN: infinite line); ``sRw, stw``: the pose ``^sR_0``, ``^st_0``.  Returns ``p_s``
-    (n, 3; z = 0, NaN where the line is parallel to the plane, |u_z| < PARALLEL_TOL), ``l`` (n,),
-    ``u_s`` (n, 3) and ``valid`` (n,): not parallel and, for a segment, ``0 <= l <= length``.
+    Parameters
+    ----------
+    points, directions : array_like, shape (n, 3)
+        ``^0M`` and unit ``^0u`` of each line (world frame F_0, m).
+    lengths : array_like, shape (n,)
+        Segment lengths (m; NaN: infinite line).
+    sRw, stw : array_like, shape (3, 3) and (3,)
+        The pose ``^sR_0``, ``^st_0`` (m) of the world in the probe frame (``wMs.inverse()``).
+
+    Returns
+    -------
+    p_s : ndarray, shape (n, 3)
+        The crossings in F_s (m; z = 0, NaN where the line is parallel, ``|u_z| < PARALLEL_TOL``).
+    l : ndarray, shape (n,)
+        Line parameters (m).
+    u_s : ndarray, shape (n, 3)
+        Directions in F_s.
+    valid : ndarray of bool, shape (n,)
+        Not parallel and, for a segment, ``0 <= l <= length``.
     """
     return _crossings(np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3),
                       np.ascontiguousarray(directions, dtype=np.float64).reshape(-1, 3),
@@ -178,10 +277,22 @@ def _crossings(points, directions, lengths, sRw, stw):
 
 
 def intersect_line_plane(line: Line, wMs: pin.SE3, sMw: pin.SE3 | None = None) -> Crossing:
-    """Intersection ``P`` of ``line`` with the image plane of a probe at pose ``wMs``
-    (:func:`intersect_lines_plane`, eqs. (1)-(4), for one line).  A line parallel to the plane
-    (|u_z| < PARALLEL_TOL) or a segment that does not reach the plane gives ``valid=False`` and NaNs.
-    ``sMw``: ``wMs.inverse()`` when the caller already has it (several lines, one pose).
+    """Intersection ``P`` of one line with the image plane of a probe at pose ``wMs``
+    (:func:`intersect_lines_plane`, eqs. 1-4).
+
+    Parameters
+    ----------
+    line : Line
+    wMs : pinocchio.SE3
+        The probe pose ``^0T_s`` (F_s in the world F_0, m).
+    sMw : pinocchio.SE3, optional
+        ``wMs.inverse()`` when the caller already has it (several lines, one pose).
+
+    Returns
+    -------
+    Crossing
+        ``valid=False`` and NaNs for a line parallel to the plane (|u_z| < PARALLEL_TOL) or a
+        segment that does not reach it.
     """
     if sMw is None:
         sMw = wMs.inverse()

@@ -22,6 +22,18 @@ def log_table(scale: float, offset: float) -> np.ndarray:
 
     ``gray = clip(scale/2 ln(e2) + offset, 0, 255)``; 7 mantissa bits leave a relative step of
     2^-7 in e2, i.e. 0.034 dB: far below one gray level for any dynamic range over 9 dB.
+
+    Parameters
+    ----------
+    scale : float
+        Gray levels per neper of amplitude (255 / dynamic range, in nepers).
+    offset : float
+        Gray level of ``e2 = 1``.
+
+    Returns
+    -------
+    ndarray, shape (65536,), uint8
+        Indexed by ``bits(e2) >> 16``.
     """
     bits = (np.arange(1 << 16, dtype=np.uint32) << 16) | np.uint32(0x8000)  # bucket centres
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -61,23 +73,38 @@ def _axial(k, src, r0, out, offset):
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f_iq, f_en, row_lo, row_hi):
     """In-plane PSF of the splatted beam grid, and the speckle normalisation, of the grid rows
-    ``row_lo .. row_hi - 1`` (each row is independent of the others: the caller goes through a
-    large grid in parts, so that it sees signals between them).
+    ``row_lo .. row_hi - 1`` (rows are independent: the caller goes through a large grid in parts,
+    so that it sees signals between them).
 
-    ``g_iq, f_iq``: the complex echo as interleaved float32 (rows, 2 cols) (a complex64 grid
-    viewed as float32); ``g_en, f_en``: the energy, float32 (rows, cols).  Kernels: tuples of
-    float32 taps (odd length), the squares ``k_*2`` for the energy.
-    ``f = k_ax (x) k_lat * g`` (separable, zero outside the grid; lateral kernel along the
-    columns, axial along the rows) for the echo; the energy with the squared kernels.
-    ``normalise``: then ``f_iq *= sqrt(energy_mean / f_en)``: conditional on the scatterer
-    positions the filtered echo is circular Gaussian with variance ``f_en`` (the w^2-weighted
-    scatterer count seen through |PSF|^2); dividing by its square root leaves circular Gaussian
-    speckle of constant variance: fully developed (Rayleigh) speckle whatever the scatterer
-    density, with the grain and the world-fixed pattern unchanged.  The filtered energy is written
-    to ``f_en`` only when not normalising (the renderer's calibration of the mean energy reads it).
-    Kernels as tuples (the tap loops unroll); the lateral pass sums each sample's taps directly
-    (accumulating one tap at a time over the row was 1.3x slower), the axial pass one grid row at a
-    time (:func:`_axial`).
+    ``f = k_ax (x) k_lat * g`` (separable, zero outside the grid; lateral kernel along the columns,
+    axial along the rows) for the echo, the squared kernels for the energy.  Normalising,
+    ``f_iq *= sqrt(energy_mean / f_en)``: conditional on the scatterer positions the filtered echo
+    is circular Gaussian with variance ``f_en``; dividing by its square root leaves fully developed
+    (Rayleigh) speckle of constant variance whatever the scatterer density, with the grain and the
+    world-fixed pattern unchanged.  Kernels as tuples (the tap loops unroll).
+
+    Parameters
+    ----------
+    g_iq, g_en : ndarray, float32, shapes (rows, 2 cols) and (rows, cols)
+        The splatted grid: complex echo (I, Q interleaved) and energy.
+    k_lat, k_ax : tuple of float32
+        Lateral and axial kernel taps (odd lengths).
+    k_lat2, k_ax2 : tuple of float32
+        Their squares, for the energy.
+    energy_mean : float
+        Mean energy the speckle is normalised to.
+    normalise : bool
+        Normalise the echo; else write the filtered energy to ``f_en`` (the renderer's calibration
+        of the mean energy reads it).
+    f_iq, f_en : ndarray, float32, shapes as ``g_iq``, ``g_en``
+        Outputs, written in place.
+    row_lo, row_hi : int
+        The grid rows to filter.
+
+    Returns
+    -------
+    ndarray
+        ``f_iq``.
     """
     rows, cols = g_en.shape
     hl = len(k_lat) // 2
@@ -122,9 +149,16 @@ def psf_filter(g_iq, g_en, k_lat, k_ax, k_lat2, k_ax2, energy_mean, normalise, f
 
 
 class PixelMaps(NamedTuple):
-    """Where each output pixel reads the beam grid: the upper left grid sample ``row0, col0`` and
-    the fractional offsets ``frac_row, frac_col`` (all (H, W) for :func:`form_bmode`; for
-    :func:`form_bmode_linear` the rows' (H,) and the columns' (W,))."""
+    """Where each output pixel reads the beam grid (all (H, W) for :func:`form_bmode`; for
+    :func:`form_bmode_linear` the rows' (H,) and the columns' (W,)).
+
+    Attributes
+    ----------
+    row0, col0 : ndarray of int
+        The upper left grid sample.
+    frac_row, frac_col : ndarray, float32
+        The fractional offsets from it (0 to 1).
+    """
 
     row0: np.ndarray
     col0: np.ndarray
@@ -134,8 +168,17 @@ class PixelMaps(NamedTuple):
 
 class PixelGains(NamedTuple):
     """Per-pixel gains of :func:`form_bmode` (float32, (H, W); ``echo, noise`` (H,) for
-    :func:`form_bmode_linear`): ``speckle`` the interpolation gain x acoustic shadows, ``echo``
-    attenuation and TGC, ``noise`` TGC on the electronic noise."""
+    :func:`form_bmode_linear`), linear amplitude factors.
+
+    Attributes
+    ----------
+    speckle : ndarray
+        The interpolation gain times acoustic shadows.
+    echo : ndarray
+        Attenuation and TGC.
+    noise : ndarray
+        TGC on the electronic noise.
+    """
 
     speckle: np.ndarray
     echo: np.ndarray
@@ -143,8 +186,19 @@ class PixelGains(NamedTuple):
 
 
 class BModeOutput(NamedTuple):
-    """What :func:`form_bmode` writes, and how: ``img`` (H, W) uint8 ``= table[bits(e2) >> 16]``
-    (see :func:`log_table`) inside ``fov`` (uint8 0 / 1), ``e2`` (H, W) float32 the intensity."""
+    """What :func:`form_bmode` writes, and how.
+
+    Attributes
+    ----------
+    table : ndarray, shape (65536,), uint8
+        :func:`log_table`.
+    fov : ndarray, shape (H, W), uint8
+        1 inside the field of view, 0 outside.
+    img : ndarray, shape (H, W), uint8
+        The B-mode image ``= table[bits(e2) >> 16] * fov``.
+    e2 : ndarray, shape (H, W), float32
+        The intensity ``|echo|^2``.
+    """
 
     table: np.ndarray
     fov: np.ndarray
@@ -176,17 +230,36 @@ def _pixel_echo(f_iq, r, c, row0, col0, frac_row, frac_col, level, speckle_gain,
 def form_bmode(f_iq, maps, level, gains, noise, refl, refl_box, out, row_lo, row_hi):
     """Scan conversion, gains, noise, envelope and log compression in one pass over the output pixels.
 
-    Per output pixel (r, c) (all maps (H, W), C-contiguous): the speckle ``f_iq`` (beam grid,
-    normalised; interleaved I, Q float32 (rows, 2 cols)) is read bilinearly where ``maps``
-    (:class:`PixelMaps`) say; ``echo = (speckle level gains.speckle + refl) gains.echo + noise
-    gains.noise`` (:class:`PixelGains`) with ``level`` the medium's scatterer level (linear),
-    ``noise = (re, im)`` the electronic noise, ``refl`` the complex reflector echoes ((H, 2W)
-    float32, I and Q interleaved; non-zero only inside ``refl_box`` = (r0, r1, c0, c1), reset to
-    0 as read); ``out.e2 = |echo|^2`` and ``out.img`` its log compression (:class:`BModeOutput`),
-    0 outside the field of view; of the output rows ``row_lo .. row_hi - 1`` (each row is
-    independent: the caller goes through a large frame in parts).  :func:`form_bmode_linear` is the same for a linear array, whose
-    maps and gains are separable.  The tuples (plain or named) are unpacked before the parallel
-    loop (see :func:`_pixel_echo`).
+    Per output pixel the speckle is read bilinearly where ``maps`` say;
+    ``echo = (speckle level gains.speckle + refl) gains.echo + noise gains.noise``,
+    ``out.e2 = |echo|^2`` and ``out.img`` its log compression, 0 outside the field of view.  The
+    tuples (plain or named) are unpacked before the parallel loop (see :func:`_pixel_echo`).
+
+    Parameters
+    ----------
+    f_iq : ndarray, shape (rows, 2 cols), float32
+        The filtered, normalised beam grid, I and Q interleaved.
+    maps : PixelMaps
+        (H, W) each, C-contiguous.
+    level : float
+        The medium's scatterer level (linear amplitude).
+    gains : PixelGains
+    noise : (ndarray, ndarray)
+        The electronic noise ``(re, im)``, (H, W) float32.
+    refl : ndarray, shape (H, 2W), float32
+        Complex reflector echoes, I and Q interleaved; non-zero only inside ``refl_box``, reset to
+        0 as read.
+    refl_box : ndarray of int, shape (4,)
+        ``(r0, r1, c0, c1)``.
+    out : BModeOutput
+        Written in place.
+    row_lo, row_hi : int
+        The output rows to form (each row is independent: the caller goes in parts).
+
+    Returns
+    -------
+    ndarray, shape (H, W), uint8
+        ``out.img``.
     """
     row0, col0, frac_row, frac_col = maps
     speckle_gain, echo_gain, noise_gain = gains
@@ -230,11 +303,23 @@ def _linear_pixel_e2(l_iq, r, c, col0, frac_col, level_gain, speckle_gain, noise
 
 @nb.njit(parallel=True, fastmath=True, cache=True)
 def form_bmode_linear(f_iq, maps, level, gains, noise, refl, refl_box, out, row_lo, row_hi):
-    """:func:`form_bmode` for a linear array: the grid row and the gains depend on the pixel row
-    only (``maps.row0, maps.frac_row, gains.echo, gains.noise``: (H,)), the grid column on the
-    pixel column only (``maps.col0, maps.frac_col``: (W,)); each output row first interpolates its
-    two grid rows.  The tuples are unpacked before the parallel loop (read inside it, they made the
-    kernel about 1.3x slower in an A/B run)."""
+    """:func:`form_bmode` for a linear array, whose maps and gains are separable.
+
+    The grid row and the gains depend on the pixel row only (``maps.row0, maps.frac_row,
+    gains.echo, gains.noise``: (H,)), the grid column on the pixel column only (``maps.col0,
+    maps.frac_col``: (W,)); each output row first interpolates its two grid rows.  The tuples are
+    unpacked before the parallel loop (read inside it, they made the kernel 1.3x slower).
+
+    Parameters
+    ----------
+    f_iq, maps, level, gains, noise, refl, refl_box, out, row_lo, row_hi
+        As :func:`form_bmode`, with the separable shapes above.
+
+    Returns
+    -------
+    ndarray, shape (H, W), uint8
+        ``out.img``.
+    """
     row0, col0, frac_row, frac_col = maps
     speckle_gain, echo_gain, noise_gain = gains
     noise_re, noise_im = noise

@@ -22,11 +22,36 @@ class Motion:
     """How the probe moves over a sequence.
 
     - ``static``: always ``start``.
-    - ``path``: through ``waypoints`` (poses in F_0, the first is ``start``), ``frames_per_segment``
-      frames per leg, then held at the last waypoint.
+    - ``path``: through ``waypoints`` (the first leg from ``start``), ``frames_per_segment`` frames
+      per leg, then held at the last waypoint.
     - ``periodic``: ``start`` displaced in its own frame by ``cardiac_amplitude_m * sin(2 pi f_c t)
       + respiration_amplitude_m * sin(2 pi f_r t)`` and rotated by ``cardiac_rotation_deg *
       sin(2 pi f_c t)`` (rotation vector, deg), t = frame / frame_rate_hz.
+
+    Parameters
+    ----------
+    kind : str
+        ``static``, ``path`` or ``periodic``.
+    start : pinocchio.SE3
+        The first probe pose ``wMs`` (F_s in the world F_0, m).
+    frame_rate_hz : float, optional
+        Frames per second (Hz).
+    waypoints : tuple of pinocchio.SE3, optional
+        The path's poses after ``start`` (F_0, m).
+    frames_per_segment : int, optional
+        Frames per leg of the path.
+    cardiac_hz, respiration_hz : float, optional
+        f_c and f_r (Hz).
+    cardiac_amplitude_m, respiration_amplitude_m : (float, float, float), optional
+        Displacement amplitudes in the probe frame (m).
+    cardiac_rotation_deg : (float, float, float), optional
+        Rotation-vector amplitude (deg).
+
+    Raises
+    ------
+    ValueError
+        An unknown kind, a rate <= 0, a path without waypoints, ``frames_per_segment < 1``, or an
+        amplitude that is not 3 finite numbers.
     """
 
     kind: str
@@ -53,7 +78,18 @@ class Motion:
             object.__setattr__(self, name, tuple(check_vector(getattr(self, name), 3, f"motion.{name}")))
 
     def pose(self, frame_index: int) -> pin.SE3:
-        """Probe pose ``wMs`` at ``frame_index`` (0-based)."""
+        """The probe pose at a frame (paths geodesic on SE3).
+
+        Parameters
+        ----------
+        frame_index : int
+            0-based.
+
+        Returns
+        -------
+        pinocchio.SE3
+            ``wMs`` (F_s in the world F_0, m).
+        """
         k = int(frame_index)
         if self.kind == "static":
             return self.start.copy()
@@ -72,7 +108,12 @@ class Motion:
         return self.start * pin.SE3(rot, shift)
 
     def n_frames_hint(self) -> int:
-        """A natural sequence length: the whole path, or two cardiac cycles, or 1 frame."""
+        """A natural sequence length: the whole path, or two cardiac cycles, or 1 frame.
+
+        Returns
+        -------
+        int
+        """
         if self.kind == "path":
             return len(self.waypoints) * int(self.frames_per_segment) + 1
         if self.kind == "periodic":

@@ -32,7 +32,21 @@ _MEDIA = {"water": dict(background_db=None, attenuation_db_cm_mhz=0.0022),
 
 @dataclass(frozen=True)
 class Scenario:
-    """A ready-to-render set-up: probe, scene, probe start pose ``wMs`` and motion."""
+    """A ready-to-render set-up (what :func:`load_scenario` returns).
+
+    Attributes
+    ----------
+    name : str
+        The file's stem (``strings``, ``instrument``, ...).
+    probe : Probe
+    scene : Scene
+        In the world frame F_0 (m).
+    start : pinocchio.SE3
+        The probe's start pose ``wMs`` = ``^0T_s`` (m).
+    motion : Motion
+    source : str
+        The TOML file it was read from.
+    """
 
     name: str
     probe: Probe
@@ -43,7 +57,26 @@ class Scenario:
 
 
 def resolve_scenario_path(name_or_path: str, directory: Path, what: str) -> Path:
-    """A TOML file given by path, or the built-in ``directory/NAME.toml``; ValueError naming it if neither."""
+    """A TOML file given by path, or the built-in ``directory/NAME.toml``.
+
+    Parameters
+    ----------
+    name_or_path : str
+        A path (ends in ``.toml`` or exists) or a built-in name.
+    directory : pathlib.Path
+        Where the built-in ones are.
+    what : str
+        The file kind, for error lines.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ValueError
+        Naming the file if it is not found, or the built-in names if the name is none of them.
+    """
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists() or p.is_symlink():
         if not p.exists():
@@ -79,6 +112,11 @@ def load_toml_scenario(name_or_path: str, directory: Path, what: str, build, mod
     edit : callable, optional
         ``edit(data)`` changes the parsed TOML before validation (command-line overrides).
 
+    Returns
+    -------
+    object
+        What ``build`` returns.
+
     Raises
     ------
     ValueError
@@ -98,7 +136,23 @@ def load_toml_scenario(name_or_path: str, directory: Path, what: str, build, mod
 
 
 def read_toml(path: Path, what: str) -> dict:
-    """The parsed TOML of a regular file under the size limit (one-line ValueError otherwise)."""
+    """The parsed TOML of a regular file under the size limit.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+    what : str
+        The file kind, for error lines.
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    ValueError
+        One line if the file is missing, not regular, too large, not UTF-8 or not valid TOML.
+    """
     text = read_regular_file(path, what)
     try:
         return tomllib.loads(text)

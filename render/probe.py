@@ -152,7 +152,18 @@ class Probe:
         return self.height_px * self.pixel_size_m[1]
 
     def in_field_of_view(self, x_m, y_m) -> np.ndarray:
-        """True where probe-plane points (m) lie inside the imaged region (rectangle or sector)."""
+        """Where probe-plane points lie inside the imaged region (rectangle or sector).
+
+        Parameters
+        ----------
+        x_m, y_m : array_like
+            Points ``(x, y)`` in the image plane of F_s (m), broadcast together.
+
+        Returns
+        -------
+        ndarray of bool
+            True inside, with the broadcast shape.
+        """
         x = np.asarray(x_m, dtype=np.float64)
         y = np.asarray(y_m, dtype=np.float64)
         x0, x1, y0, y1 = self.extent_m
@@ -165,12 +176,25 @@ class Probe:
         return inside
 
     def to_dict(self) -> dict:
+        """The fields as a JSON-ready dict (``pixel_size_m`` and ``center_px`` as lists).
+
+        Returns
+        -------
+        dict
+        """
         d = asdict(self)
         d["pixel_size_m"] = list(self.pixel_size_m)
         d["center_px"] = list(self.center_px)
         return d
 
     def resolution_summary(self) -> dict:
+        """The wavelength and the three two-way FWHM resolutions.
+
+        Returns
+        -------
+        dict
+            ``wavelength_m``, ``axial_fwhm_m``, ``lateral_fwhm_m``, ``elevation_fwhm_m`` (m).
+        """
         return {
             "wavelength_m": self.wavelength_m,
             "axial_fwhm_m": self.axial_fwhm_m,

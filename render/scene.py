@@ -17,7 +17,23 @@ __all__ = ["Region", "Medium", "Reflector", "PlaneReflector", "Scene", "water", 
 
 @dataclass(frozen=True)
 class Region:
-    """An ellipsoid of different echogenicity (e.g. a blood pool): centre and semi-axes (m), level (dB)."""
+    """An ellipsoid of different echogenicity (e.g. a blood pool), world frame F_0.
+
+    Parameters
+    ----------
+    center_m : (float, float, float)
+        Centre (m, F_0).
+    semi_axes_m : (float, float, float)
+        Semi-axes along F_0's axes (m, > 0).
+    level_db : float
+        Scatterer level relative to the background (dB).
+    name : str, optional
+
+    Raises
+    ------
+    ValueError
+        A centre or semi-axes not 3 finite numbers, or a semi-axis <= 0.
+    """
 
     center_m: tuple[float, float, float]
     semi_axes_m: tuple[float, float, float]
@@ -35,8 +51,20 @@ class Region:
 class Medium:
     """Propagation medium and background scatterers.
 
-    ``background_db`` is the scatterer level relative to tissue speckle (0 dB); ``None`` means no
-    scatterers at all (clean water).  ``attenuation_db_cm_mhz`` is the one-way attenuation slope.
+    Parameters
+    ----------
+    name : str, optional
+        ``tissue``, ``water`` or the scene file's name.
+    background_db : float or None, optional
+        Scatterer level relative to tissue speckle (0 dB); None: no scatterers at all (clean water).
+    attenuation_db_cm_mhz : float, optional
+        One-way attenuation slope (dB/cm/MHz).
+    regions : tuple of Region, optional
+        Ellipsoids of other echogenicity.
+    scatterers_per_cell : float, optional
+        Scatterer density per resolution cell (axial x lateral x elevation FWHM).
+    seed : int, optional
+        Seed of the world-fixed scatterer field.
     """
 
     name: str = "tissue"
@@ -49,12 +77,34 @@ class Medium:
 
 def water(seed: int = 0) -> Medium:
     """A degassed water tank: anechoic (what is seen is the noise floor and the tank's echoes),
-    negligible attenuation."""
+    negligible attenuation (0.0022 dB/cm/MHz).
+
+    Parameters
+    ----------
+    seed : int, optional
+        Scatterer field seed (no scatterers: it seeds nothing visible).
+
+    Returns
+    -------
+    Medium
+    """
     return Medium("water", background_db=None, attenuation_db_cm_mhz=0.0022, seed=seed)
 
 
 def tissue(seed: int = 0, regions: tuple[Region, ...] = ()) -> Medium:
-    """Tissue-mimicking background (fully developed speckle), 0.5 dB/cm/MHz."""
+    """Tissue-mimicking background (fully developed speckle), 0.5 dB/cm/MHz.
+
+    Parameters
+    ----------
+    seed : int, optional
+        Seed of the scatterer field.
+    regions : tuple of Region, optional
+        Ellipsoids of other echogenicity.
+
+    Returns
+    -------
+    Medium
+    """
     return Medium("tissue", background_db=0.0, attenuation_db_cm_mhz=0.5, regions=tuple(regions), seed=seed)
 
 
@@ -62,10 +112,23 @@ def tissue(seed: int = 0, regions: tuple[Region, ...] = ()) -> Medium:
 class Reflector:
     """A strong line reflector (string or metal jaw) imaged through the PSF.
 
-    ``echo_db``: peak echo of the line crossing the plane at right angles, relative to the tissue
-    speckle rms.  Metal (``metal=True``) adds a reverberation tail (echoes every
-    ``reverb_spacing_m`` below it, each ``reverb_decay_db`` weaker) and an acoustic shadow
-    (``shadow_db``) below it.
+    Parameters
+    ----------
+    line : Line
+        Its axis (F_0, m).
+    kind : str, optional
+        ``string``, ``jaw`` or ``shaft``.
+    echo_db : float, optional
+        Peak echo of the line crossing the plane at right angles, relative to the tissue speckle rms (dB).
+    diameter_m : float, optional
+        Its diameter (m).
+    metal : bool, optional
+        Adds a reverberation tail and an acoustic shadow below it.
+    reverb_spacing_m, reverb_decay_db, reverb_count : float, float, int, optional
+        The tail: an echo every ``reverb_spacing_m`` (m) below it, each ``reverb_decay_db`` (dB)
+        weaker, ``reverb_count`` of them.
+    shadow_db : float, optional
+        The shadow's level below it (dB).
     """
 
     line: Line
@@ -80,12 +143,24 @@ class Reflector:
 
     @property
     def name(self) -> str:
+        """The line's name (ground truth, recordings)."""
         return self.line.name
 
 
 @dataclass(frozen=True)
 class PlaneReflector:
-    """A flat specular interface (tank floor): point on it and normal (world, m), echo level (dB)."""
+    """A flat specular interface (tank floor), world frame F_0.
+
+    Parameters
+    ----------
+    point_m : (float, float, float)
+        A point on it (m, F_0).
+    normal : (float, float, float)
+        Its normal (F_0).
+    echo_db : float, optional
+        Echo level (dB, relative to the tissue speckle rms).
+    name : str, optional
+    """
 
     point_m: tuple[float, float, float]
     normal: tuple[float, float, float]
@@ -95,7 +170,18 @@ class PlaneReflector:
 
 @dataclass(frozen=True)
 class Scene:
-    """A medium plus reflectors; ``kind`` names the scene for ground truth and recordings."""
+    """A medium plus reflectors, in the world frame F_0.
+
+    Parameters
+    ----------
+    kind : str
+        Names the scene for ground truth and recordings (``strings``, ``instrument``, a file's).
+    medium : Medium
+    reflectors : tuple of Reflector, optional
+    planes : tuple of PlaneReflector, optional
+    instrument : Instrument, optional
+        The instrument its jaw and shaft reflectors come from, if any.
+    """
 
     kind: str
     medium: Medium
@@ -106,8 +192,30 @@ class Scene:
 
 def string_phantom(lines=None, medium: Medium | None = None, diameter_m: float = 3e-4,
                    echo_db: float = 30.0, tank_floor_z_m: float | None = -0.15) -> Scene:
-    """Crossed-string phantom (Krupa & Chaumette 2006, section 4): default two lines through the
-    world origin along x and y, in a water tank whose floor is the plane z = ``tank_floor_z_m``."""
+    """Crossed-string phantom (Krupa & Chaumette 2006, section 4) in a water tank.
+
+    Parameters
+    ----------
+    lines : sequence of Line, optional
+        The strings (F_0, m); default two lines through the world origin along x and y.
+    medium : Medium, optional
+        Default :func:`water`.
+    diameter_m : float, optional
+        String diameter (m).
+    echo_db : float, optional
+        String echo (dB).
+    tank_floor_z_m : float or None, optional
+        The tank floor is the plane z = ``tank_floor_z_m`` (m, F_0); None: no floor.
+
+    Returns
+    -------
+    Scene
+
+    Raises
+    ------
+    ValueError
+        If ``diameter_m <= 0``.
+    """
     if lines is None:
         lines = (Line((0, 0, 0), (1, 0, 0), "string1"), Line((0, 0, 0), (0, 1, 0), "string2"))
     if diameter_m <= 0:
@@ -122,9 +230,27 @@ def string_phantom(lines=None, medium: Medium | None = None, diameter_m: float =
 class Instrument:
     """Two-jaw instrument through a trocar (Vitrani et al. 2007, section II, eq. 1).
 
-    ``trocar_m``: fulcrum point T (world); ``wRi``: orientation of the instrument frame F_I
-    (k_I along the shaft, towards the tip); ``depth_m``: d, distance from T to the jaw apex I;
-    jaws start at I with directions ``^It_i = [(-1)^i sin(phi), 0, cos(phi)]`` (i = 1, 2).
+    Jaws start at the apex I with directions ``^It_i = [(-1)^i sin(phi), 0, cos(phi)]`` (i = 1, 2).
+
+    Parameters
+    ----------
+    trocar_m : (float, float, float)
+        The fulcrum point T (m, world F_0).
+    wRi : ndarray, shape (3, 3)
+        Orientation of the instrument frame F_I in F_0 (k_I along the shaft, towards the tip).
+    depth_m : float, optional
+        d, the distance from T to the jaw apex I (m, > 0).
+    half_opening_deg : float, optional
+        phi, the jaws' half opening (deg, in (0, 90)).
+    jaw_length_m, jaw_diameter_m, shaft_diameter_m : float, optional
+        (m).
+    echo_db : float, optional
+        Echo of the metal (dB).
+
+    Raises
+    ------
+    ValueError
+        A trocar not 3 finite numbers, ``wRi`` not a rotation, or a depth or opening out of range.
     """
 
     trocar_m: tuple[float, float, float]
@@ -153,12 +279,25 @@ class Instrument:
         return np.asarray(self.trocar_m, dtype=np.float64) + self.depth_m * self.wRi[:, 2]
 
     def jaw_directions(self) -> np.ndarray:
-        """(2, 3) world directions of jaws 1 and 2: ``wRi @ [(-1)^i sin phi, 0, cos phi]``."""
+        """World directions of jaws 1 and 2: ``wRi @ [(-1)^i sin phi, 0, cos phi]``.
+
+        Returns
+        -------
+        ndarray, shape (2, 3)
+            Unit directions in F_0.
+        """
         phi = np.deg2rad(self.half_opening_deg)
         t = np.array([[-np.sin(phi), 0.0, np.cos(phi)], [np.sin(phi), 0.0, np.cos(phi)]])
         return t @ self.wRi.T
 
     def reflectors(self) -> tuple[Reflector, ...]:
+        """The jaws (segments from the apex) and the shaft (from T to the apex) as metal reflectors.
+
+        Returns
+        -------
+        tuple of Reflector
+            ``(jaw1, jaw2, shaft)``.
+        """
         tip = self.tip_m
         jaws = tuple(
             Reflector(Line(tip, u, f"jaw{i + 1}", self.jaw_length_m), "jaw", self.echo_db,
@@ -170,12 +309,34 @@ class Instrument:
         return jaws + (shaft,)
 
     def with_depth(self, depth_m: float) -> "Instrument":
+        """The same instrument inserted to another depth.
+
+        Parameters
+        ----------
+        depth_m : float
+            d (m).
+
+        Returns
+        -------
+        Instrument
+        """
         return Instrument(self.trocar_m, self.wRi, depth_m, self.half_opening_deg, self.jaw_length_m,
                           self.jaw_diameter_m, self.shaft_diameter_m, self.echo_db)
 
 
 def instrument_scene(instrument: Instrument, medium: Medium | None = None) -> Scene:
-    """The instrument in a medium (default: heart-wall tissue speckle with a dark blood pool)."""
+    """The instrument in a medium.
+
+    Parameters
+    ----------
+    instrument : Instrument
+    medium : Medium, optional
+        Default: heart-wall tissue speckle with a dark blood pool (-28 dB, 2 cm semi-axes) beyond the apex.
+
+    Returns
+    -------
+    Scene
+    """
     if medium is None:
         pool = Region(tuple(instrument.tip_m + 0.01 * instrument.wRi[:, 2]), (0.02, 0.02, 0.02), -28.0, "blood_pool")
         medium = tissue(regions=(pool,))

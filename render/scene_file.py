@@ -39,7 +39,14 @@ Angles3 = vector(3, -720.0, 720.0)
 
 
 class ProbeTable(FileModel):
-    """``[probe]``: the probe, the scanner's settings and the image format (``usvs.Probe``)."""
+    """``[probe]``: the probe, the scanner's settings and the image format (``usvs.Probe``).
+
+    Attributes
+    ----------
+    geometry, width_px, height_px, pixel_size_m, center_px, ...
+        The fields of :class:`~usvs.render.probe.Probe`, same names, units (m, Hz, px, dB, deg)
+        and defaults, each within the plausible range its field declares (docs/file-formats.md).
+    """
 
     geometry: Literal["linear", "convex"] = _P["geometry"]
     width_px: int = integer(8, 16384, doc="image columns", default=_P["width_px"])
@@ -128,7 +135,17 @@ class PoseTable(FileModel):
 
 
 class PeriodicMotionTable(FileModel):
-    """The fields of a periodic motion (``usvs.render.Motion``): heart beat and breathing."""
+    """The fields of a periodic motion (``usvs.render.Motion``): heart beat and breathing.
+
+    Attributes
+    ----------
+    cardiac_hz, respiration_hz : float
+        f_c in [0, 20] and f_r in [0, 5] (Hz).
+    cardiac_amplitude_m, respiration_amplitude_m : list of 3 float
+        Displacement amplitudes in the probe frame (m), each within 0.1 and 0.2 m.
+    cardiac_rotation_deg : list of 3 float
+        Rotation-vector amplitude (deg), each within 90.
+    """
 
     cardiac_hz: float = number(0.0, 20.0, default=1.2)
     cardiac_amplitude_m: vector(3, -0.1, 0.1) = [0.002, 0.003, 0.001]
@@ -147,8 +164,26 @@ class MotionTable(PeriodicMotionTable):
 
 
 class SceneFile(FileModel):
-    """A render scene file: ``[probe]``, ``[medium]``, ``[strings]`` or ``[instrument]``,
-    ``[pose]``, ``[motion]``."""
+    """A render scene file (docs/file-formats.md, "Render scene").
+
+    Exactly one of ``strings`` and ``instrument`` is given; a frame's pixels, beam-grid samples and
+    scatterer cells are checked against their limits (:func:`frame_costs`).
+
+    Attributes
+    ----------
+    probe : ProbeTable
+        ``[probe]``.
+    medium : MediumTable
+        ``[medium]``: water or tissue, its seed, density and regions.
+    strings : StringsTable or None
+        ``[strings]``: the crossed strings (world frame F_0, m).
+    instrument : InstrumentTable or None
+        ``[instrument]``: the trocar (m, F_0), ZXY angles (deg), depth and jaws (m).
+    pose : PoseTable
+        ``[pose]``: the start pose ``^0T_s``, translation (m) and ViSP Rxyz angles (deg).
+    motion : MotionTable
+        ``[motion]``: static, a path through waypoints, or periodic.
+    """
 
     probe: ProbeTable = ProbeTable()
     medium: MediumTable = MediumTable()
@@ -169,9 +204,20 @@ class SceneFile(FileModel):
 
 
 def frame_costs(probe: ProbeTable, scatterers_per_cell: float) -> dict:
-    """What one frame of ``probe`` costs before it is rendered: ``pixels``, ``grid_samples`` (the
-    beam grid, as ``Renderer._build_beam_grid``) and ``cells`` (scatterer cells in the slab, as
-    ``Renderer.__init__``; 0 without scatterers)."""
+    """What one frame of ``probe`` costs before it is rendered.
+
+    Parameters
+    ----------
+    probe : ProbeTable
+    scatterers_per_cell : float
+        The medium's density per resolution cell; 0 without scatterers (water).
+
+    Returns
+    -------
+    dict
+        ``pixels``, ``grid_samples`` (the beam grid, as ``Renderer._build_beam_grid``) and ``cells``
+        (scatterer cells in the slab, as ``Renderer.__init__``; 0 without scatterers).
+    """
     p = Probe(**probe.model_dump(exclude_none=True))
     sig_ax = p.axial_fwhm_m / FWHM_PER_SIGMA
     x0, x1, y0, y1 = p.extent_m

@@ -40,29 +40,93 @@ class FileModel(BaseModel):
 
 def number(lo: float | None = None, hi: float | None = None, *, gt: float | None = None, lt: float | None = None,
            doc: str = "", default: Any = ...):
-    """A finite float field in ``[lo, hi]`` (or ``(gt, lt)``); an int is accepted, a string is not."""
+    """A finite float field in ``[lo, hi]`` (or ``(gt, lt)``); an int is accepted, a string is not.
+
+    Parameters
+    ----------
+    lo, hi : float, optional
+        Closed bounds.
+    gt, lt : float, optional
+        Open bounds.
+    doc : str, optional
+        The field's description (with its unit).
+    default : optional
+        The default; none given: the field is required.
+
+    Returns
+    -------
+    pydantic.fields.FieldInfo
+    """
     return Field(default, strict=True, allow_inf_nan=False, ge=lo, le=hi, gt=gt, lt=lt, description=doc)
 
 
 def integer(lo: int | None = None, hi: int | None = None, *, doc: str = "", default: Any = ...):
-    """A whole-number field in ``[lo, hi]`` (``1.5`` or ``"3"`` is an error, not rounded)."""
+    """A whole-number field in ``[lo, hi]`` (``1.5`` or ``"3"`` is an error, not rounded).
+
+    Parameters
+    ----------
+    lo, hi : int, optional
+        Closed bounds.
+    doc : str, optional
+        The field's description.
+    default : optional
+        The default; none given: the field is required.
+
+    Returns
+    -------
+    pydantic.fields.FieldInfo
+    """
     return Field(default, strict=True, ge=lo, le=hi, description=doc)
 
 
 def flag(doc: str = "", default: Any = ...):
-    """A true/false field (``"no"`` is an error, not true)."""
+    """A true/false field (``"no"`` is an error, not true).
+
+    Parameters
+    ----------
+    doc : str, optional
+        The field's description.
+    default : optional
+        The default; none given: the field is required.
+
+    Returns
+    -------
+    pydantic.fields.FieldInfo
+    """
     return Field(default, strict=True, description=doc)
 
 
 def vector(n: int, lo: float | None = None, hi: float | None = None):
-    """The type of a list of ``n`` finite numbers, each in ``[lo, hi]``."""
+    """The type of a list of ``n`` finite numbers, each in ``[lo, hi]``.
+
+    Parameters
+    ----------
+    n : int
+        Entries.
+    lo, hi : float, optional
+        Closed bounds of each.
+
+    Returns
+    -------
+    typing.Annotated
+        An annotation for a model field.
+    """
     item = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=lo, le=hi)]
     return Annotated[list[item], Field(min_length=n, max_length=n)]
 
 
 def number_or_text(text: str):
-    """A value given as text (a ``name=value`` option, a CSV cell) as a file would hold it: a whole
-    number, else a number, else the text itself (which a strict schema then refuses by name)."""
+    """A value given as text (a ``name=value`` option, a CSV cell) as a file would hold it.
+
+    Parameters
+    ----------
+    text : str
+
+    Returns
+    -------
+    int, float or str
+        A whole number, else a number, else the text itself (which a strict schema then refuses by name).
+    """
     for kind in (int, float):
         try:
             return kind(text)
@@ -72,10 +136,27 @@ def number_or_text(text: str):
 
 
 def read_regular_file(path: Path, what: str, limit: int = MAX_SCENARIO_BYTES) -> str:
-    """The text of ``path`` if it is a regular file of at most ``limit`` bytes, else ValueError.
+    """The text of ``path`` if it is a regular file of at most ``limit`` bytes.
 
     A FIFO, a device (``/dev/zero``) or a folder is refused before it is opened for reading, so
     neither blocks nor reads without bound.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+    what : str
+        The file kind, for error lines.
+    limit : int, optional
+        Largest size accepted (bytes).
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    ValueError
+        One line if the file cannot be read, is not regular, is too large or is not UTF-8.
     """
     try:
         st = os.stat(path)
@@ -99,8 +180,28 @@ def read_regular_file(path: Path, what: str, limit: int = MAX_SCENARIO_BYTES) ->
 
 
 def validate(model: type[BaseModel], data: Any, where: str, context: dict | None = None) -> BaseModel:
-    """``model.model_validate(data)``, a ValidationError turned into one ValueError line
-    beginning with ``where`` (:func:`error_line`)."""
+    """``model.model_validate(data)``, a ValidationError turned into one ValueError line.
+
+    Parameters
+    ----------
+    model : type of pydantic.BaseModel
+    data : object
+        The parsed file.
+    where : str
+        Begins the error line (``"render scene file PATH"``).
+    context : dict, optional
+        Passed to the model's validators.
+
+    Returns
+    -------
+    pydantic.BaseModel
+        The validated instance.
+
+    Raises
+    ------
+    ValueError
+        ``WHERE: FIELD = VALUE: what is wrong (allowed: RANGE)`` (:func:`error_line`).
+    """
     try:
         return model.model_validate(data, context=context)
     except ValidationError as exc:
@@ -108,8 +209,19 @@ def validate(model: type[BaseModel], data: Any, where: str, context: dict | None
 
 
 def error_line(exc: ValidationError, model: type[BaseModel] | None = None) -> str:
-    """The first error of ``exc`` as ``FIELD = VALUE: what is wrong (allowed: RANGE)``, with the
-    count of further errors."""
+    """The first error of ``exc`` in one line, with the count of further errors.
+
+    Parameters
+    ----------
+    exc : pydantic.ValidationError
+    model : type of pydantic.BaseModel, optional
+        Its model, to name the allowed range and fields.
+
+    Returns
+    -------
+    str
+        ``FIELD = VALUE: what is wrong (allowed: RANGE)``.
+    """
     errors = exc.errors(include_url=False)
     err = errors[0]
     loc = _loc_text(err["loc"])
@@ -230,7 +342,19 @@ def _element_metadata(annotation) -> list:
 
 
 def describe_field(model, loc) -> str | None:
-    """The allowed values of the field at ``loc`` of ``model`` in words (type and range), or None."""
+    """The allowed values of a model's field in words (type and range).
+
+    Parameters
+    ----------
+    model : type of pydantic.BaseModel
+    loc : tuple
+        The field's location (pydantic's ``loc``: names and list indices).
+
+    Returns
+    -------
+    str or None
+        E.g. ``a finite number in [0, 1]``; None if unknown.
+    """
     info = _field(model, loc)
     if info is None:
         return None

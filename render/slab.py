@@ -16,8 +16,15 @@ import numpy as np
 __all__ = ["SlabCells", "column_coefficients", "column_ranges", "hull_segments", "row_range", "slab_cells"]
 
 class SlabCells(NamedTuple):
-    """The cells to visit, per strip of the beam grid: its probe-frame box ``boxes`` (S, 3, 2) and
-    :func:`slab_cells`'s ``axes, lo, hi, corners`` for it."""
+    """The cells to visit, per strip of the beam grid (S strips).
+
+    Attributes
+    ----------
+    boxes : ndarray, shape (S, 3, 2)
+        Each strip's probe-frame box ``[[x0, x1], [y0, y1], [z0, z1]]`` (m).
+    axes, lo, hi, corners : ndarray
+        :func:`slab_cells`'s results for them.
+    """
 
     boxes: np.ndarray
     axes: np.ndarray
@@ -30,12 +37,27 @@ class SlabCells(NamedTuple):
 def slab_cells(rot, trans, cell_m, boxes):
     """Lattice bounds of the cells that can hold a scatterer inside each probe-frame box.
 
-    ``boxes``: (S, 3, 2) probe-frame bounds [[x0, x1], [y0, y1], [z0, z1]] (m), one per strip;
-    ``p_s = rot p_0 + trans``.  Cells are enumerated as columns along the world axis ``axes[0]``
-    most normal to the image plane (then ``axes[1]``, ``axes[2]``); returns ``axes (3,)``,
-    ``lo, hi (S, 3)``: per strip, the integer cell bounds along the world axes, and
-    ``corners (S, 8, 3)``: each box's corners in the world frame (m).  :func:`row_range` clips
-    each row of columns to the box's projection, :func:`column_ranges` each column.
+    Cells are enumerated as columns along the world axis ``axes[0]`` most normal to the image plane
+    (then ``axes[1]``, ``axes[2]``).  :func:`row_range` clips each row of columns to the box's
+    projection, :func:`column_ranges` each column.
+
+    Parameters
+    ----------
+    rot, trans : ndarray, shape (3, 3) and (3,)
+        World to probe frame, ``p_s = rot p_0 + trans`` (m).
+    cell_m : float
+        The lattice's cell side (m).
+    boxes : ndarray, shape (S, 3, 2)
+        Probe-frame bounds ``[[x0, x1], [y0, y1], [z0, z1]]`` (m), one per strip.
+
+    Returns
+    -------
+    axes : ndarray of int, shape (3,)
+        World axes: the columns', then the rows' and the cells'.
+    lo, hi : ndarray of int, shape (S, 3)
+        Per strip, the integer cell bounds along the world axes (inclusive).
+    corners : ndarray, shape (S, 8, 3)
+        Each box's corners in the world frame (m).
     """
     k = 0
     for i in range(1, 3):
@@ -72,10 +94,26 @@ def slab_cells(rot, trans, cell_m, boxes):
 
 @nb.njit(inline="always")
 def column_coefficients(rot, trans, c, box, axes):
-    """Per-strip constants of :func:`column_ranges`, one row per probe axis ``row``:
-    ``rot[row, a], rot[row, b], trans[row]``, the least and greatest offsets of a cell's square
-    ``rot[row, a] [0, c] + rot[row, b] [0, c]``, the box bounds, and ``1 / (c rot[row, k])`` (0 when
-    the column runs parallel to that face of the box)."""
+    """Per-strip constants of :func:`column_ranges`, one row per probe axis ``row``: ``rot[row, a],
+    rot[row, b], trans[row]``, the least and greatest offsets of a cell's square ``rot[row, a] [0, c]
+    + rot[row, b] [0, c]``, the box bounds, and ``1 / (c rot[row, k])`` (0 when the column runs
+    parallel to that face of the box).
+
+    Parameters
+    ----------
+    rot, trans : ndarray, shape (3, 3) and (3,)
+        World to probe frame (m).
+    c : float
+        Cell side (m).
+    box : ndarray, shape (3, 2)
+        The strip's probe-frame box (m).
+    axes : ndarray of int, shape (3,)
+        :func:`slab_cells`'s ``(k, a, b)``.
+
+    Returns
+    -------
+    ndarray, shape (3, 8)
+    """
     k = axes[0]
     a = axes[1]
     b = axes[2]
@@ -97,11 +135,29 @@ def column_coefficients(rot, trans, c, box, axes):
 
 @nb.njit(inline="always")
 def column_ranges(coef, lo_k, hi_k, xa0, cb0, n, c, k0s, k1s):
-    """First and last cell index along ``axes[0]`` (``k0s[j], k1s[j]``, j < n) of the columns
-    whose squares start at ``(xa0, (cb0 + j) c)`` (m) that can meet the box: the three
-    constraints ``box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]`` are linear in the
-    position along the column (``coef``: :func:`column_coefficients`); ``k1 < k0``: none.  A row
-    of columns at a time, so that the loop vectorises (3.3x faster than one column per call)."""
+    """First and last cell index along ``axes[0]`` of a row of columns that can meet the box.
+
+    The three constraints ``box[row, 0] <= rot[row] . p + trans[row] <= box[row, 1]`` are linear in
+    the position along the column.  A row of columns at a time, so that the loop vectorises (3.3x
+    faster than one column per call).
+
+    Parameters
+    ----------
+    coef : ndarray, shape (3, 8)
+        :func:`column_coefficients`.
+    lo_k, hi_k : int
+        The strip's cell bounds along ``axes[0]``.
+    xa0 : float
+        The columns' squares start at ``(xa0, (cb0 + j) c)`` (m), j < n.
+    cb0 : int
+        Cell index of the first column along ``axes[2]``.
+    n : int
+        Columns in the row.
+    c : float
+        Cell side (m).
+    k0s, k1s : ndarray of int, shape (>= n,)
+        Outputs: first and last index per column (``k1 < k0``: none), written in place.
+    """
     for j in range(n):
         xb0 = (cb0 + j) * c
         klo = float(lo_k)
@@ -129,8 +185,23 @@ def column_ranges(coef, lo_k, hi_k, xa0, cb0, n, c, k0s, k1s):
 @nb.njit(inline="always")
 def hull_segments(corners, aa, ab):
     """The 28 segments between a box's 8 world corners, projected along the column axis, for
-    :func:`row_range`: rows ``(x_a, x_b, 1 / dx_a, dx_b)`` of their first end (``1 / dx_a`` 0 when
-    the segment is parallel to the x_b axis), and the corners' ``(x_a, x_b)``."""
+    :func:`row_range`.
+
+    Parameters
+    ----------
+    corners : ndarray, shape (8, 3)
+        The box's corners in the world frame (m).
+    aa, ab : int
+        The world axes x_a and x_b of the projection.
+
+    Returns
+    -------
+    seg : ndarray, shape (28, 4)
+        Rows ``(x_a, x_b, 1 / dx_a, dx_b)`` of their first end (m; ``1 / dx_a`` 0 when the segment
+        is parallel to the x_b axis).
+    ends : ndarray, shape (8, 2)
+        The corners' ``(x_a, x_b)`` (m).
+    """
     seg = np.empty((28, 4))
     ends = np.empty((8, 2))
     n = 0
@@ -152,10 +223,27 @@ def hull_segments(corners, aa, ab):
 @nb.njit(inline="always")
 def row_range(seg, ends, xa0, xa1, c, lo_b, hi_b):
     """Cells ``cb`` along axis ``ab`` whose squares [xa0, xa1] x [cb c, (cb + 1) c] can meet the
-    convex hull of a box projected along the column axis: the range of x_b over the hull inside
-    the band x_a in [xa0, xa1] (its corners in the band, and its edges' crossings of the band's
-    sides: all 28 segments between the corners cover the edges; ``seg, ends``:
-    :func:`hull_segments`)."""
+    convex hull of a box projected along the column axis.
+
+    The range of x_b over the hull inside the band x_a in [xa0, xa1]: its corners in the band, and
+    its edges' crossings of the band's sides (all 28 segments between the corners cover the edges).
+
+    Parameters
+    ----------
+    seg, ends : ndarray
+        :func:`hull_segments`.
+    xa0, xa1 : float
+        The band (m).
+    c : float
+        Cell side (m).
+    lo_b, hi_b : int
+        The strip's cell bounds along ``ab``.
+
+    Returns
+    -------
+    (int, int)
+        First and last ``cb``; ``(1, 0)`` when none.
+    """
     bmin = np.inf
     bmax = -np.inf
     for p in range(8):

@@ -27,10 +27,21 @@ __all__ = ["BeamGrid", "ScattererField", "splat_scatterers"]
 
 
 class ScattererField(NamedTuple):
-    """The world-fixed scatterer field and the slab of it a frame sees: cubic cells of side
-    ``cell_m`` (m), hashed with ``seed``; the slab ``|z_s| < half_thickness_m``, the elevation
-    weight ``exp(-z_s^2 inv_two_sigma_el2)``; ``region_params`` (n, 8): ellipsoids in F_0 of
-    other echogenicity, centre (3), semi-axes (3), amplitude factor, 0."""
+    """The world-fixed scatterer field and the slab of it a frame sees.
+
+    Attributes
+    ----------
+    cell_m : float
+        Side of the cubic cells (m).
+    seed : int
+        Hashed with the cell indices into each cell's scatterers.
+    half_thickness_m : float
+        The slab ``|z_s| < half_thickness_m`` (m).
+    inv_two_sigma_el2 : float
+        The elevation weight is ``exp(-z_s^2 inv_two_sigma_el2)`` (1/m^2).
+    region_params : ndarray, shape (n, 8)
+        Ellipsoids in F_0 of other echogenicity: centre (3, m), semi-axes (3, m), amplitude factor, 0.
+    """
 
     cell_m: float
     seed: int
@@ -40,10 +51,23 @@ class ScattererField(NamedTuple):
 
 
 class BeamGrid(NamedTuple):
-    """The beam grid the scatterers splat onto: ``grid_kind`` 0 linear (u = x, v = y), 1 sector
-    (u = beam angle about (0, apex_y_m), v = range); sample ``(u, v) = grid_origin + (col, row) /
-    grid_inv_step``; ``two_k`` the two-way wavenumber (rad / m); ``cross_uv`` the kernels' cross
-    factors C (see :func:`splat_scatterers`)."""
+    """The beam grid the scatterers splat onto.
+
+    Attributes
+    ----------
+    grid_kind : int
+        0 linear (u = x, v = y, m), 1 sector (u = beam angle about ``(0, apex_y_m)``, rad; v = range, m).
+    grid_origin : ndarray, shape (2,)
+        ``(u, v)`` of sample (col, row) = (0, 0).
+    grid_inv_step : ndarray, shape (2,)
+        Samples per unit of u and v: sample ``(u, v) = grid_origin + (col, row) / grid_inv_step``.
+    apex_y_m : float
+        Probe-frame y of the sector's apex (m).
+    two_k : float
+        The two-way wavenumber (rad/m).
+    cross_uv : ndarray, shape (2,)
+        The kernels' cross factors C (see :func:`splat_scatterers`).
+    """
 
     grid_kind: int
     grid_origin: np.ndarray
@@ -364,24 +388,34 @@ _NOT_STARTED, _RUNNING, _DONE = 0, 1, 2
 def splat_scatterers(g, energy, strip_rows, rot, trans, field, grid, slab):
     """Zero the beam grid and splat every scatterer of the slab onto it (bilinear).
 
-    Grid: the echo ``g`` complex64 and ``energy`` float32, (rows + strips, cols): the beam grid's
-    rows (range samples), then one overflow row per strip.  Each scatterer of ``field``
-    (:class:`ScattererField`) adds ``w a exp(-2j k r)`` to ``g`` (w: elevation weight, a: complex
-    amplitude, r: range) with bilinear weights b, and ``w^2`` to ``energy`` with the weights
+    Each scatterer adds ``w a exp(-2j k r)`` to ``g`` (w: elevation weight, a: complex amplitude,
+    r: range) with bilinear weights b, and ``w^2`` to ``energy`` with the weights
     ``b - d (1 - d) (1 - C)`` per axis (d: fractional offset, ``C = grid.cross_uv``): filtered by
     |kernel|^2, ``energy`` is then the conditional variance of the filtered echo, because for a
-    Gaussian kernel ``k(m) k(m-1) = C k(m - 1/2)^2`` and the bilinear cross term
-    ``2 d (1-d) k0 k1`` splits evenly onto the two corners.  The speckle normalisation needs it.
-
-    Strip ``s`` owns rows ``strip_rows[s] .. strip_rows[s+1]-1`` and is filled by one thread from
-    its own cells (``slab``, :class:`SlabCells`, see :func:`slab_cells`), in calls of
+    Gaussian kernel ``k(m) k(m-1) = C k(m - 1/2)^2``.  Strip ``s`` owns rows ``strip_rows[s] ..
+    strip_rows[s+1]-1`` and is filled by one thread from its own cells, in calls of
     :func:`splat_part` of at most :data:`SPLAT_CELLS_PER_CALL` cells per strip, so that a signal
-    (Ctrl-C, SIGTERM) is raised within a fraction of a second; each strip resumes where it stopped,
-    its pending batch included, so the frame is the same bits as in one call.  A splat onto the
-    first row of the next strip goes to the strip's overflow row and is added at the end, so the
-    result does not depend on thread scheduling.  Frames: ``p_s = rot @ p_0 + trans`` (``^sR_0``,
-    ``^st_0``); ``grid``: :class:`BeamGrid`; the three tuples may be plain (numba dispatches one
-    3x faster than a named tuple).
+    (Ctrl-C, SIGTERM) is raised within a fraction of a second, with the same bits as in one call;
+    a splat onto the next strip's first row goes to the strip's overflow row, added at the end, so
+    the result does not depend on thread scheduling.
+
+    Parameters
+    ----------
+    g : ndarray, shape (rows + strips, cols), complex64
+        The echo: the beam grid's rows (range samples), then one overflow row per strip.
+    energy : ndarray, same shape, float32
+        The energy the speckle normalisation needs.
+    strip_rows : ndarray of int, shape (strips + 1,)
+        The strips' first rows, then the grid's row count.
+    rot, trans : ndarray, shape (3, 3) and (3,)
+        ``^sR_0``, ``^st_0``: ``p_s = rot @ p_0 + trans`` (m).
+    field, grid, slab : ScattererField, BeamGrid, SlabCells
+        Plain tuples of their fields are faster (numba dispatches them 3x faster than named ones).
+
+    Returns
+    -------
+    ndarray
+        ``g`` (``energy`` is filled in place too).
     """
     n_strips = strip_rows.shape[0] - 1
     state = np.zeros((n_strips, 3), np.int64)
