@@ -38,9 +38,23 @@ MM_PER_M = 1000.0
 
 class CrossedRunRecorder:
     """A sink (``log_probe_step``) that writes a calibration run as a PLUS sequence: every step's
-    frame (blank, ``ImageStatus`` INVALID, when the run has no images), ``ProbeToTracker`` = ^0T_n,
-    the true ``ImageToProbe`` of the simulator, and the tracked crossings; the assumed calibration
-    and the image centre as global fields."""
+    frame (blank, ``ImageStatus`` INVALID, when the run has no images), ``ProbeToTracker`` = ^0T_n
+    (mm), the true ``ImageToProbe`` of the simulator, and the tracked crossings; the assumed
+    calibration and the image centre as global fields.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The ``.igs.mha`` / ``.igs.nrrd`` file to write.
+    probe : usvs.render.Probe
+        Image size, pixel size and centre ``(x_c, y_c)`` (px).
+    true_nMs : pinocchio.SE3
+        The simulator's ``^nT_s`` (m).
+    true_pixel_m : (float, float)
+        Its ``(S_x, S_y)`` (m/px).
+    assumed_nMs, assumed_pixel_m : pinocchio.SE3, (float, float)
+        The calibration the run assumed (m, m/px): the solve's start.
+    """
 
     def __init__(self, path, probe, true_nMs: pin.SE3, true_pixel_m, assumed_nMs: pin.SE3, assumed_pixel_m):
         from usvs.pipeline.io.plus_write import PlusSequenceWriter
@@ -54,6 +68,13 @@ class CrossedRunRecorder:
             CENTER_FIELD: f"{center[0]:.10g} {center[1]:.10g}"})
 
     def log_probe_step(self, rec):
+        """Append one servo step (a probe step record): its frame, ``^0T_n`` and tracked crossings.
+
+        Parameters
+        ----------
+        rec : StepRecord
+            Reads ``frame``, ``wMn``, ``t_s`` (s), ``s_px`` (2, 2) (px) and ``states``.
+        """
         pts = " ".join(f"{v:.6f}" for v in np.asarray(rec.s_px, dtype=np.float64).ravel())
         image = rec.frame.image if rec.frame is not None else self._blank
         self._writer.append(image, {"ProbeToTracker": pose_mm(rec.wMn), "ImageToProbe": self._true}, float(rec.t_s),
@@ -61,12 +82,23 @@ class CrossedRunRecorder:
                             image_ok=rec.frame is not None)
 
     def close(self):
+        """Finish the file (the frame count and the data are written)."""
         self._writer.close()
 
 
 def find_sweeps(poses) -> list[list[int]]:
-    """Runs of frame indices where the flange poses (SE3, None where unknown) translate along one
-    direction without turning, at least ``MIN_SWEEP_RUN`` frames long."""
+    """Runs of frames where the flange translates along one direction without turning.
+
+    Parameters
+    ----------
+    poses : sequence of pinocchio.SE3 or None
+        Flange poses ``^0T_n`` per frame (m); None where unknown.
+
+    Returns
+    -------
+    list of list of int
+        Frame indices of each run, runs of at least ``MIN_SWEEP_RUN`` frames.
+    """
     runs, run, first_dir = [], [], None
     for k in range(1, len(poses)):
         a, b = poses[k - 1], poses[k]
@@ -145,7 +177,27 @@ def _assumed(seq):
 
 
 def crossed_result(seq, progress=None) -> dict:
-    """The crossed-string calibration of recording ``seq`` (see the module notes), JSON-ready."""
+    """The crossed-string calibration of a recording (see the module notes), JSON-ready.
+
+    Parameters
+    ----------
+    seq : PlusSequence
+        The recording (``ProbeToTracker`` = ^0T_n in mm per frame).
+    progress : tqdm, optional
+        Advanced by each sweep's frame count.
+
+    Returns
+    -------
+    dict
+        ``image_to_probe`` (4x4, mm), ``pixel_size_mm``, ``usvs`` (``^nT_s`` in m, ``S_x, S_y``
+        m/px, centre px, ``^0P*`` m), ``sigma``, the sweeps used and rejected, the errors (mm) per
+        sweep and the conditioning.
+
+    Raises
+    ------
+    ValueError
+        Naming the file: too few sweeps, or sweeps through the crossing, or no assumed calibration.
+    """
     poses = [None if (T := seq.transform("ProbeToTracker", k)) is None else
              pin.SE3(T[:3, :3], T[:3, 3] / MM_PER_M) for k in range(len(seq))]
     sweeps = find_sweeps(poses)

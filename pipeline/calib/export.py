@@ -29,7 +29,19 @@ def _matrix_text(M: np.ndarray) -> str:
 
 
 def write_plus_xml(path, image_to_probe: np.ndarray, calibration_errors: dict, validation_errors: dict | None):
-    """Write ImageToProbe (4x4, mm per px) and the 3-D reprojection errors as fCal's results XML."""
+    """Write ImageToProbe and the 3-D reprojection errors as fCal's results XML.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The XML file.
+    image_to_probe : ndarray, shape (4, 4)
+        ImageToProbe (mm; pixel (0, 0) the origin).
+    calibration_errors : dict
+        ``mean_mm``, ``std_mm``: PRE3D on the calibration frames (mm).
+    validation_errors : dict or None
+        The same on the validation frames, if any.
+    """
     root = ET.Element("ProbeCalibrationResult", version="2.0")
     results = ET.SubElement(root, "CalibrationResults")
     ET.SubElement(results, "Transform", From="Image", To="Probe", Matrix=_matrix_text(image_to_probe))
@@ -44,7 +56,20 @@ def write_plus_xml(path, image_to_probe: np.ndarray, calibration_errors: dict, v
 
 
 def write_itk_transform(path, image_to_probe: np.ndarray):
-    """Write ImageToProbe as an ITK affine transform file that 3D Slicer loads (see module notes)."""
+    """Write ImageToProbe as an ITK affine transform file that 3D Slicer loads (see module notes).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        Ends in ``.tfm`` or ``.txt``.
+    image_to_probe : ndarray, shape (4, 4)
+        ImageToProbe (mm), RAS.
+
+    Raises
+    ------
+    ValueError
+        Another suffix.
+    """
     path = Path(path)
     if path.suffix.lower() not in ITK_SUFFIXES:
         raise ValueError(f"{path}: an ITK transform file must end in {' or '.join(ITK_SUFFIXES)}")

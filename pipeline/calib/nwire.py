@@ -35,10 +35,23 @@ MAX_CANDIDATE_LINES = 60
 
 @dataclass(frozen=True)
 class PatternConfig:
-    """Pattern-step tolerances: ``collinear_px`` (middle dot off the outer dots' line, px),
-    ``max_angle_deg`` (lines of different N's not parallel), ``pixel_size_mm`` (approximate, for
-    the wire separations), ``span_tolerance`` (an N's outer dots may be this fraction closer than
-    its wire separation; ``span_weight``: the weight of the spans' mismatch in the choice)."""
+    """Pattern-step tolerances.
+
+    Attributes
+    ----------
+    collinear_px : float
+        Largest distance of the middle dot from the outer dots' line (px).
+    alpha_range : (float, float)
+        Accepted range of the middle dot's position between the outer ones (:func:`middle_alpha`).
+    max_angle_deg : float
+        Lines of different N's further from parallel are not one pattern (deg).
+    pixel_size_mm : float
+        Approximate pixel size, for the wire separations (mm/px).
+    span_tolerance : float
+        An N's outer dots may be this fraction closer than its wire separation.
+    span_weight : float
+        Weight of the spans' mismatch in the choice of lines.
+    """
 
     collinear_px: float = 8.0
     alpha_range: tuple[float, float] = (0.0, 1.0)
@@ -49,11 +62,25 @@ class PatternConfig:
 
 
 def find_dots(image: np.ndarray, config: DetectorConfig = DOT_DETECTOR, merge_px: float = MERGE_PX) -> np.ndarray:
-    """Sub-pixel centres (n, 2) px (x column, y row) of the bright dots of a B-mode frame.
+    """Sub-pixel centres of the bright dots of a B-mode frame.
 
     A blob within ``merge_px`` of a stronger one is not a dot of its own: side by side (rows
     within ``SPLIT_ROWS_PX``) it is the same echo broken in two, and both become one dot at their
     mean weighted by echo amplitude; above or below it is a reverberation or tail, and is dropped.
+
+    Parameters
+    ----------
+    image : ndarray, shape (rows, cols)
+        The frame (grey levels).
+    config : DetectorConfig, optional
+        The blob detector's settings.
+    merge_px : float, optional
+        (px).
+
+    Returns
+    -------
+    ndarray, shape (n, 2)
+        Dot centres (x column, y row; px), strongest first.
     """
     dots: list[list] = []  # [sum of w x, sum of w y, sum of w, x, y] per dot, strongest first
     for d in detect_blobs(image, config, config.grain_px):
@@ -161,7 +188,18 @@ def find_lines(dots: np.ndarray, separations_mm, cfg: PatternConfig = PatternCon
 
 def middle_alpha(line: np.ndarray) -> float:
     """``|p2 - p1| / |p3 - p1|`` of a line's dots (p1 the first wire's): where the middle dot lies
-    between the outer ones (PlusLib ``vtkPlusProbeCalibrationAlgo``)."""
+    between the outer ones (PlusLib ``vtkPlusProbeCalibrationAlgo``).
+
+    Parameters
+    ----------
+    line : ndarray, shape (3, 2)
+        The three dots (px), the first wire's first.
+
+    Returns
+    -------
+    float
+        0 at p1, 1 at p3.
+    """
     return float(np.linalg.norm(line[1] - line[0]) / np.linalg.norm(line[2] - line[0]))
 
 
@@ -172,9 +210,20 @@ ALPHA_MARGIN = 0.05
 
 
 def pattern_config_for(phantom, pixel_size_mm: float = PatternConfig.pixel_size_mm) -> PatternConfig:
-    """A :class:`PatternConfig` for ``phantom`` (:class:`~usvs.pipeline.calib.phantom.NWirePhantom`)
-    and frames of about ``pixel_size_mm``: the middle dots' range from its middle wires' end points
-    (either end first), ``ALPHA_MARGIN`` wider; the collinearity tolerance ``COLLINEAR_MM``."""
+    """A :class:`PatternConfig` for a phantom and frames of about ``pixel_size_mm``: the middle dots'
+    range from its middle wires' end points (either end first), ``ALPHA_MARGIN`` wider; the
+    collinearity tolerance ``COLLINEAR_MM``.
+
+    Parameters
+    ----------
+    phantom : NWirePhantom
+    pixel_size_mm : float, optional
+        (mm/px).
+
+    Returns
+    -------
+    PatternConfig
+    """
     ranges = [nw.alpha_range for nw in phantom.nwires]
     lo = min(min(a, 1 - b) for a, b in ranges) - ALPHA_MARGIN
     hi = max(max(b, 1 - a) for a, b in ranges) + ALPHA_MARGIN

@@ -42,7 +42,14 @@ RIGID_TOLERANCE = 1e-3
 
 @dataclass(frozen=True)
 class Wire:
-    """One wire: its name and its end points (mm, phantom frame)."""
+    """One wire of a phantom.
+
+    Attributes
+    ----------
+    name : str
+    front_mm, back_mm : ndarray, shape (3,)
+        Its end points (mm, phantom frame).
+    """
 
     name: str
     front_mm: np.ndarray
@@ -51,7 +58,15 @@ class Wire:
 
 @dataclass(frozen=True)
 class NWire:
-    """Three wires in an N; ``w12_mm``, ``w32_mm``: where wires 1 and 3 meet wire 2's line (mm)."""
+    """Three wires in an N.
+
+    Attributes
+    ----------
+    wires : tuple of Wire
+        Wires 1, 2 (the diagonal) and 3.
+    w12_mm, w32_mm : ndarray, shape (3,)
+        Where wires 1 and 3 meet wire 2's line (mm, phantom frame).
+    """
 
     wires: tuple[Wire, Wire, Wire]
     w12_mm: np.ndarray
@@ -73,15 +88,38 @@ class NWire:
         return min(a), max(a)
 
     def middle_point_mm(self, alpha: float) -> np.ndarray:
-        """The middle wire's point (mm, phantom frame) whose image lies ``alpha`` of the way from
-        the first dot to the third (PlusLib ``vtkPlusProbeCalibrationAlgo::AddPositionsPerImage``)."""
+        """The middle wire's point whose image lies ``alpha`` of the way from the first dot to the third
+        (PlusLib ``vtkPlusProbeCalibrationAlgo::AddPositionsPerImage``).
+
+        Parameters
+        ----------
+        alpha : float
+            :func:`~usvs.pipeline.calib.nwire.middle_alpha` of the frame's dots.
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            The point (mm, phantom frame).
+        """
         return self.w12_mm + alpha * (self.w32_mm - self.w12_mm)
 
 
 @dataclass(frozen=True)
 class NWirePhantom:
-    """The N-wires of a phantom, its ``PhantomToReference`` (4x4, mm) and the device set's
-    ``Segmentation/ApproximateSpacingMmPerPixel`` (mm/px, None when absent)."""
+    """The N-wire phantom of a PLUS device-set file.
+
+    Attributes
+    ----------
+    name : str
+        The ``Description``'s name, else the file's stem.
+    nwires : tuple of NWire
+    phantom_to_reference : ndarray, shape (4, 4)
+        ``PhantomToReference`` (mm).
+    source : str
+        The file it was read from.
+    approximate_spacing_mm : float or None
+        ``Segmentation/ApproximateSpacingMmPerPixel`` (mm/px), None when absent.
+    """
 
     name: str
     nwires: tuple[NWire, ...]
@@ -103,8 +141,28 @@ def _floats(text: str | None, n: int, where: str) -> np.ndarray:
 
 
 def read_transform(root: ET.Element, frm: str, to: str, where: str, rigid: bool = False) -> np.ndarray:
-    """The ``Transform From=frm To=to`` of a PLUS XML tree (4x4); error naming ``where`` if absent
-    or, when ``rigid``, if its rotation part is not a rotation."""
+    """The ``Transform From=frm To=to`` of a PLUS XML tree.
+
+    Parameters
+    ----------
+    root : xml.etree.ElementTree.Element
+    frm, to : str
+        The coordinate frames' names (``Phantom``, ``Reference``).
+    where : str
+        Begins the error line (the file).
+    rigid : bool, optional
+        Check that its rotation part is a rotation.
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        (mm).
+
+    Raises
+    ------
+    ValueError
+        Absent, not 16 finite numbers, or (``rigid``) not rigid.
+    """
     for t in root.iter("Transform"):
         if t.get("From") == frm and t.get("To") == to:
             m = _floats(t.get("Matrix"), 16, f"{where}: Transform {frm}To{to} Matrix").reshape(4, 4)
@@ -156,7 +214,22 @@ def _nwire(pattern: ET.Element, k: int, where: str) -> NWire:
 
 def load_phantom(path) -> NWirePhantom:
     """Read a PLUS device-set (or phantom) XML file's N-wire ``PhantomDefinition`` and its
-    ``Phantom`` to ``Reference`` transform.  Raises ValueError naming the file and what is wrong."""
+    ``Phantom`` to ``Reference`` transform.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+
+    Returns
+    -------
+    NWirePhantom
+
+    Raises
+    ------
+    ValueError
+        Naming the file and what is wrong (missing, too large, not XML, entities declared, no
+        NWire pattern, a malformed N, a bad transform or spacing).
+    """
     path = Path(path)
     if not path.exists():
         raise ValueError(f"{path}: no such phantom file (a PLUS device-set XML with a PhantomDefinition, "

@@ -22,8 +22,19 @@ MM_PER_M = 1000.0
 
 
 def usvs_convention(sol, image_shape) -> dict:
-    """``^nT_s`` (m), ``S_x, S_y`` (m/px) and the centre of :class:`ImageToProbeSolution` ``sol``
-    for frames of ``image_shape`` (rows, cols)."""
+    """A PLUS ImageToProbe solution in usvs's convention (module docstring).
+
+    Parameters
+    ----------
+    sol : ImageToProbeSolution
+    image_shape : (int, int)
+        Frame (rows, cols); the centre is ``(cols / 2, rows / 2)`` px.
+
+    Returns
+    -------
+    dict
+        ``nTs`` (4x4, m), ``nts_m``, ``nRs_rotation_vector_rad``, ``pixel_size_m`` (m/px), ``center_px``.
+    """
     rows, cols = image_shape
     center = np.array([cols / 2.0, rows / 2.0])
     t_center_mm = sol.t_mm + sol.R[:, :2] @ (np.asarray(sol.scale_mm) * center)
@@ -39,7 +50,29 @@ def _rejected_list(rejected: dict) -> list:
 
 
 def nwire_result(cal_seq, phantom, val_seq=None, progress=None) -> dict:
-    """Calibrate ``cal_seq`` (a PLUS sequence) on the N-wire ``phantom``; errors on ``val_seq``."""
+    """Calibrate a PLUS recording on an N-wire phantom, with errors on a validation recording.
+
+    Parameters
+    ----------
+    cal_seq : PlusSequence
+        The calibration recording.
+    phantom : NWirePhantom
+    val_seq : PlusSequence, optional
+        The validation recording.
+    progress : tqdm, optional
+        Advanced per frame segmented.
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``image_to_probe`` (4x4, mm), ``pixel_size_mm``, their sigmas, ``usvs``
+        (:func:`usvs_convention`), frames used and rejected, PRE3D errors (mm), the labelling.
+
+    Raises
+    ------
+    ValueError
+        Naming the file: too few frames segmented or left after outlier rejection.
+    """
     frames = segment_recording(cal_seq, phantom, progress=progress)
     val = None if val_seq is None else segment_recording(val_seq, phantom, progress=progress)
     r = calibrate_nwire(frames, phantom, val)

@@ -33,8 +33,19 @@ TRANSFORMS = ("ProbeToTracker", "ReferenceToTracker")
 
 @dataclass(frozen=True)
 class FrameLines:
-    """One frame's segmentation: its index, the lines (n_nwires, 3, 2) px or None and why,
-    ``phantom_to_probe`` (4x4 mm) or None."""
+    """One frame's segmentation.
+
+    Attributes
+    ----------
+    index : int
+        The frame's index in the recording.
+    lines : ndarray, shape (n_nwires, 3, 2), or None
+        The dots (px) of each N's line, or None.
+    reason : str
+        ``ok``, or why there are no lines.
+    phantom_to_probe : ndarray, shape (4, 4), or None
+        PhantomToProbe (mm) at the frame.
+    """
 
     index: int
     lines: np.ndarray | None
@@ -53,9 +64,20 @@ def _phantom_to_probe(seq, k: int, phantom_to_reference: np.ndarray):
 
 
 def approximate_pixel_size_mm(seq, phantom) -> float:
-    """The frames' pixel size for the pattern step's tolerances (mm): the recording's
-    ``ElementSpacing`` when it is not PLUS's placeholder ``1 1``, else the device set's
-    ``ApproximateSpacingMmPerPixel``, else fCal 2.0's."""
+    """The frames' pixel size for the pattern step's tolerances: the recording's ``ElementSpacing``
+    when it is not PLUS's placeholder ``1 1``, else the device set's
+    ``ApproximateSpacingMmPerPixel``, else fCal 2.0's.
+
+    Parameters
+    ----------
+    seq : PlusSequence
+    phantom : NWirePhantom
+
+    Returns
+    -------
+    float
+        (mm/px).
+    """
     sx, sy = seq.spacing_mm
     if (sx, sy) != (1.0, 1.0) and sx > 0 and sy > 0:
         return float(np.sqrt(sx * sy))
@@ -63,7 +85,25 @@ def approximate_pixel_size_mm(seq, phantom) -> float:
 
 
 def segment_recording(seq, phantom, progress=None) -> list[FrameLines]:
-    """:class:`FrameLines` for every frame of ``seq`` (a :class:`usvs.pipeline.io.plus.PlusSequence`)."""
+    """The segmentation of every frame of a recording.
+
+    Parameters
+    ----------
+    seq : PlusSequence
+        With ``ProbeToTracker`` and ``ReferenceToTracker`` per frame (mm).
+    phantom : NWirePhantom
+    progress : tqdm, optional
+        Advanced per frame.
+
+    Returns
+    -------
+    list of FrameLines
+
+    Raises
+    ------
+    ValueError
+        Naming the file if a transform the solve needs is absent.
+    """
     names = seq.transform_names
     missing = [n for n in TRANSFORMS if n not in names]
     if missing:
@@ -148,9 +188,28 @@ def _error_report(M, frames, phantom, labelling) -> dict:
 
 
 def calibrate_nwire(frames, phantom, validation=None) -> dict:
-    """ImageToProbe from segmented ``frames`` (:func:`segment_recording`); errors on them and on
-    the ``validation`` frames.  Raises ValueError (how many frames were usable, why the others
-    were not) below ``MIN_FRAMES``."""
+    """ImageToProbe from segmented frames; errors on them and on the validation frames.
+
+    Parameters
+    ----------
+    frames : list of FrameLines
+        :func:`segment_recording` of the calibration recording.
+    phantom : NWirePhantom
+    validation : list of FrameLines, optional
+        Of the validation recording.
+
+    Returns
+    -------
+    dict
+        ``solution`` (ImageToProbeSolution), ``labelling``, ``frames_total``, ``frames_used``,
+        ``rejected`` ({frame: reason}), ``calibration_errors``, ``inlier_errors``,
+        ``validation_errors`` (PRE3D, mm), ``validation_rejected``.
+
+    Raises
+    ------
+    ValueError
+        Below ``MIN_FRAMES`` usable frames (how many, and why the others were not).
+    """
     usable = [f for f in frames if f.lines is not None]
     rejected = {f.index: f.reason for f in frames if f.lines is None}
     if len(usable) < MIN_FRAMES:
