@@ -56,10 +56,27 @@ def _whole(ds, tag: str, where: str, lo: int, hi: int, default: int) -> int:
 
 
 def ultrasound_pixel_size_mm(ds, where: str) -> tuple[float, float] | None:
-    """(x, y) mm per pixel from the dataset's ultrasound region (or ``PixelSpacing``); None when
-    unknown.  A region in other units (a Doppler strip in cm/s and s, say) is passed over; when
-    no region qualifies a warning says why.  A delta or spacing that is not a number in (0,
-    :data:`MAX_PIXEL_CM`] cm is one error naming the tag."""
+    """Pixel size from the dataset's ultrasound region (or ``PixelSpacing``).
+
+    A region in other units (a Doppler strip in cm/s and s, say) is passed over; when no region
+    qualifies a warning says why.
+
+    Parameters
+    ----------
+    ds : pydicom.Dataset
+    where : str
+        Begins error and warning lines (the file).
+
+    Returns
+    -------
+    (float, float) or None
+        ``(x, y)`` (mm/px: column, row spacing), None when unknown.
+
+    Raises
+    ------
+    ValueError
+        A delta or spacing that is not a number in (0, :data:`MAX_PIXEL_CM`] cm, naming the tag.
+    """
     regions = list(getattr(ds, "SequenceOfUltrasoundRegions", None) or [])
     spatial = [r for r in regions if _number(r, "RegionSpatialFormat", where, 0, 2**16, SPATIAL_2D) == SPATIAL_2D]
     spatial.sort(key=lambda r: _number(r, "RegionDataType", where, 0, 2**16, TISSUE) != TISSUE)
@@ -90,8 +107,27 @@ def ultrasound_pixel_size_mm(ds, where: str) -> tuple[float, float] | None:
 
 
 def frame_times_s(ds, count: int, where: str) -> list[float] | None:
-    """Acquisition time of each frame since the first (s), None when the file does not say.
-    A time that is not a finite number >= 0 is one error naming the tag."""
+    """Acquisition time of each frame since the first (``FrameTimeVector``, ``FrameTime``,
+    ``CineRate`` or ``RecommendedDisplayFrameRate``, in that order).
+
+    Parameters
+    ----------
+    ds : pydicom.Dataset
+    count : int
+        Frames in the file.
+    where : str
+        Begins error and warning lines (the file).
+
+    Returns
+    -------
+    list of float or None
+        Times (s), None when the file does not say.
+
+    Raises
+    ------
+    ValueError
+        A time or rate that is not a finite number >= 0 in range, naming the tag.
+    """
     vector = getattr(ds, "FrameTimeVector", None)
     if vector is not None:
         try:
@@ -140,7 +176,23 @@ def _image_layout(ds, rows: int, cols: int, where: str) -> tuple[int, int, bool]
 
 
 def dicom_source(path: Path):
-    """A DICOM file as a :class:`usvs.pipeline.io.sources.Source` (kind ``dicom``)."""
+    """A DICOM file (single frame or multi-frame cine) as a frame source, read lazily.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+
+    Returns
+    -------
+    Source
+        Kind ``dicom``; 8-bit grey frames with their times (s) and the pixel size (mm/px) if known.
+
+    Raises
+    ------
+    ValueError
+        Naming the file: pydicom absent, not a readable DICOM image, a bad tag (or, while reading,
+        a frame that cannot be decoded: the frames before it are kept).
+    """
     from usvs.pipeline.io.sources import Source, SourceFrame, _checked
 
     try:

@@ -52,7 +52,15 @@ class DecimatedSeries:
         self.last, self.k_last = None, None
 
     def add(self, k: int, row) -> None:
-        """Step ``k``'s row (``width`` numbers; NaN where not known)."""
+        """Add step ``k``'s row.
+
+        Parameters
+        ----------
+        k : int
+            The step index (increasing).
+        row : array_like, shape (width,)
+            Its numbers (NaN where not known).
+        """
         row = np.asarray(row, dtype=np.float64).reshape(self.width)
         if self.buckets == 0 or self._fill == self.stride:
             if self.buckets == self.capacity:
@@ -105,16 +113,31 @@ class DecimatedSeries:
         return self._first[0]
 
     def samples(self) -> tuple[np.ndarray, np.ndarray]:
-        """(steps, rows (m, width)): every row while :attr:`exact`, else each bucket's first row and
-        the last row (a trajectory's path)."""
+        """Every row while :attr:`exact`, else each bucket's first row and the last row (a trajectory's path).
+
+        Returns
+        -------
+        steps : ndarray of int, shape (m,)
+        rows : ndarray, shape (m, width)
+        """
         k, rows = self._k0[: self.buckets], self._first[: self.buckets]
         if not self.exact and self.k_last != k[-1]:
             k, rows = np.append(k, self.k_last), np.vstack([rows, self.last])
         return k, rows
 
     def envelope(self, column: int) -> tuple[np.ndarray, np.ndarray]:
-        """(steps, values) of one column for a time plot: every row while :attr:`exact`, else each
-        bucket's minimum and maximum in the order they came (no spike is lost)."""
+        """One column for a time plot: every row while :attr:`exact`, else each bucket's minimum and
+        maximum in the order they came (no spike is lost).
+
+        Parameters
+        ----------
+        column : int
+
+        Returns
+        -------
+        steps : ndarray of int
+        values : ndarray
+        """
         if self.exact:
             return self._k0[: self.buckets], self._first[: self.buckets, column]
         n = self.buckets
@@ -127,8 +150,22 @@ class DecimatedSeries:
 
 
 def probe_theta_u_rows(r, sc) -> tuple[np.ndarray, np.ndarray]:
-    """theta-u (deg, 3 components, ``^{s*}R_s``) of one probe record: the controller's estimate (its
-    estimated pose, the assumed calibration) and the true one (NaN where the true pose is unknown)."""
+    """theta-u of ``^{s*}R_s = ^0R_{s*}^T ^0R_s`` of one probe record (Krupa & Chaumette eq. 22, with
+    the sign of :mod:`usvs.control.law`).
+
+    Parameters
+    ----------
+    r : StepRecord
+        A probe step (reads ``k``, ``wMs_hat`` and ``wMs``).
+    sc : ProbeScenario
+        Its scenario (``reference(k)``: the desired orientation ``^0R_{s*}``).
+
+    Returns
+    -------
+    est, true : ndarray, shape (3,)
+        The controller's estimate (its estimated pose, the assumed calibration) and the true one
+        (NaN where the true pose is unknown), in deg.
+    """
     ref = sc.reference(r.k).T
     est = np.degrees(theta_u(ref @ r.wMs_hat.rotation))
     true = np.degrees(theta_u(ref @ r.wMs.rotation)) if r.wMs is not None else np.full(3, np.nan)
@@ -136,11 +173,22 @@ def probe_theta_u_rows(r, sc) -> tuple[np.ndarray, np.ndarray]:
 
 
 class ProbePlotHistory:
-    """A probe run's plotted numbers, step by step (a loop's sink, ``log_probe_step``): image
-    coordinates, theta-u estimated and true, the estimated line directions in ``F_s`` and ``F_0``.
+    """A probe run's plotted numbers, step by step (a loop's sink, ``log_probe_step``).
 
-    Columns of :attr:`series`: ``s_px`` (n, 2), theta-u estimated (3) and true (3) in deg,
-    ``u_s_hat`` (n, 3), ``u0_hat`` (n, 3).
+    Parameters
+    ----------
+    sc : ProbeScenario
+        The run's scenario (its desired orientation per step).
+    n_points : int
+        Tracked points n.
+    capacity : int, optional
+        Buckets kept at most (:class:`DecimatedSeries`).
+
+    Attributes
+    ----------
+    series : DecimatedSeries
+        Columns (:meth:`columns`): ``s_px`` (n, 2; px), theta-u estimated (3) and true (3) (deg),
+        the estimated line directions ``u_s_hat`` in F_s (n, 3) and ``u0_hat`` in F_0 (n, 3).
     """
 
     def __init__(self, sc, n_points: int, capacity: int = HISTORY_BUCKETS):
@@ -148,20 +196,48 @@ class ProbePlotHistory:
         self.series = DecimatedSeries(2 * self.n + 6 + 6 * self.n, capacity)
 
     def log_probe_step(self, r) -> None:
+        """Add one probe step record (:func:`probe_theta_u_rows` and its points and directions).
+
+        Parameters
+        ----------
+        r : StepRecord
+        """
         est, true = probe_theta_u_rows(r, self.sc)
         self.series.add(r.k, np.concatenate([np.ravel(r.s_px), est, true, np.ravel(r.u_s_hat), np.ravel(r.u0_hat)]))
 
     def columns(self, name: str) -> slice:
-        """The columns of ``s_px``, ``theta_u``, ``theta_u_true``, ``u_s`` or ``u0``."""
+        """The columns of one quantity in :attr:`series`.
+
+        Parameters
+        ----------
+        name : str
+            ``s_px``, ``theta_u``, ``theta_u_true``, ``u_s`` or ``u0``.
+
+        Returns
+        -------
+        slice
+        """
         n = self.n
         start = {"s_px": 0, "theta_u": 2 * n, "theta_u_true": 2 * n + 3, "u_s": 2 * n + 6, "u0": 5 * n + 6}[name]
         return slice(start, start + {"s_px": 2 * n, "theta_u": 3, "theta_u_true": 3}.get(name, 3 * n))
 
 
 class InstrumentPlotHistory:
-    """An instrument run's plotted numbers, step by step (a loop's sink, ``log_instrument_step``):
-    the crossings ``M`` and the true echoes (x, y of each, mm in ``F_P``), the feature error (4),
-    delta (mm) and the fulcrum error (mm); the distinct targets (mm, at most :data:`MAX_TARGETS`)."""
+    """An instrument run's plotted numbers, step by step (a loop's sink, ``log_instrument_step``).
+
+    Parameters
+    ----------
+    capacity : int, optional
+        Buckets kept at most (:class:`DecimatedSeries`).
+
+    Attributes
+    ----------
+    series : DecimatedSeries
+        Columns (:attr:`COLUMNS`): the crossings ``M`` and the true echoes (x, y of each, mm in
+        F_P), the feature error (4; m, rad), delta (mm) and the fulcrum error (mm).
+    targets : dict
+        The distinct target points (mm, F_P), at most :data:`MAX_TARGETS`, in order of appearance.
+    """
 
     #: the columns of :attr:`series`
     COLUMNS = {"M": slice(0, 4), "M_true": slice(4, 8), "error": slice(8, 12), "delta": 12, "fulcrum": 13}
@@ -171,6 +247,12 @@ class InstrumentPlotHistory:
         self.targets = {}  # the distinct target points (mm, rounded to 1e-6), in order of appearance
 
     def log_instrument_step(self, r) -> None:
+        """Add one instrument step record.
+
+        Parameters
+        ----------
+        r : InstrumentStep
+        """
         nan = np.full(4, np.nan)
         M = (r.M[:, :2] * 1e3).ravel() if r.M is not None else nan
         true = (r.M_true[:, :2] * 1e3).ravel() if r.M_true is not None else nan

@@ -101,20 +101,48 @@ class LiveFrame:
     info: dict = field(default_factory=dict)
 
     def pose_m(self, task: str):
-        """The pose TRANSFORM of ``task`` (``probe``: ProbeToReference, ``instrument``:
-        ToolToReference) as 4 x 4 with its translation in m, or None when none came."""
+        """The pose TRANSFORM of a task, its translation in m.
+
+        Parameters
+        ----------
+        task : str
+            ``probe`` (ProbeToReference: the end effector ``^0T_n``) or ``instrument``
+            (ToolToReference: the jaws' apex frame F_I).
+
+        Returns
+        -------
+        ndarray, shape (4, 4), or None
+            The pose in Reference (m), None when none came.
+        """
         M = self.poses_mm.get(POSE_DEVICES[task])
         return None if M is None else matrix_m(M)
 
     def points_px(self, devices=SEED_DEVICES):
-        """The first of ``devices``' POINT lists that came, projected to pixels (n, 2), or None."""
+        """The first of ``devices``' POINT lists that came, projected to pixels.
+
+        Parameters
+        ----------
+        devices : sequence of str, optional
+            POINT device names, in order of preference (default ``TruthPoints``, ``Seeds``).
+
+        Returns
+        -------
+        ndarray, shape (n, 2), or None
+            Column, row (px).
+        """
         for name in devices:
             if name in self.points_mm:
                 return pixels_from_reference_mm(self.image_to_reference_mm, self.points_mm[name])
         return None
 
     def truth_px(self):
-        """The simulator's true points (``TruthPoints``) in pixels (n, 2), or None."""
+        """The simulator's true points (``TruthPoints``) in pixels.
+
+        Returns
+        -------
+        ndarray, shape (n, 2), or None
+            Column, row (px).
+        """
         return self.points_px((TRUTH_DEVICE,))
 
     @property
@@ -124,7 +152,23 @@ class LiveFrame:
 
 
 def parse_igtl_url(url: str) -> tuple[str, int]:
-    """``igtl://HOST:PORT`` (port default 18944) -> (host, port); ValueError naming what is wrong."""
+    """The host and port of an ``igtl://HOST:PORT`` address.
+
+    Parameters
+    ----------
+    url : str
+        ``igtl://HOST:PORT`` (port default 18944).
+
+    Returns
+    -------
+    (str, int)
+        Host, port.
+
+    Raises
+    ------
+    ValueError
+        Another scheme, no host, or a port that is not a number in 1-65535 (naming ``--source``).
+    """
     parts = urlsplit(url)
     if parts.scheme != "igtl" or not parts.hostname:
         raise ValueError(f"--source {url!r}: expected igtl://HOST:PORT (e.g. igtl://127.0.0.1:{DEFAULT_PORT})")
@@ -136,22 +180,55 @@ def parse_igtl_url(url: str) -> tuple[str, int]:
 
 
 def matrix_mm(M_m) -> np.ndarray:
-    """A 4 x 4 rigid transform with its translation in m -> in mm (as OpenIGTLink carries it)."""
+    """A 4 x 4 rigid transform with its translation in m, in mm (as OpenIGTLink carries it).
+
+    Parameters
+    ----------
+    M_m : array_like, shape (4, 4)
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+    """
     out = np.array(M_m, dtype=np.float64)
     out[:3, 3] *= MM_PER_M
     return out
 
 
 def matrix_m(M_mm) -> np.ndarray:
-    """The inverse of :func:`matrix_mm`: translation mm -> m."""
+    """The inverse of :func:`matrix_mm`: translation mm -> m.
+
+    Parameters
+    ----------
+    M_mm : array_like, shape (4, 4)
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+    """
     out = np.array(M_mm, dtype=np.float64)
     out[:3, 3] /= MM_PER_M
     return out
 
 
 def image_to_reference_mm(wMs, center_px, pixel_size_m) -> np.ndarray:
-    """``ImageToReference`` (mm) of an image at the probe pose ``wMs`` (4 x 4, m): pixel ``(i, j)``
-    -> ``^0T_s [(i - c_x) S_x, (j - c_y) S_y, 0]`` (eq. 6), in mm."""
+    """``ImageToReference`` of an image at a probe pose: pixel ``(i, j)`` ->
+    ``^0T_s [(i - c_x) S_x, (j - c_y) S_y, 0]`` (Krupa & Chaumette eq. 6), in mm.
+
+    Parameters
+    ----------
+    wMs : array_like, shape (4, 4)
+        The probe pose ``^0T_s`` (F_s in the world = Reference, m).
+    center_px : (float, float)
+        Image centre ``(c_x, c_y)`` (px).
+    pixel_size_m : (float, float)
+        ``(S_x, S_y)`` (m/px).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        (mm; the k column of length ``SLICE_MM``).
+    """
     sx, sy = (float(v) for v in pixel_size_m)
     cx, cy = (float(v) for v in center_px)
     A = np.array([[sx, 0, 0, -cx * sx], [0, sy, 0, -cy * sy], [0, 0, SLICE_MM / MM_PER_M, 0], [0, 0, 0, 1]])
@@ -161,21 +238,61 @@ def image_to_reference_mm(wMs, center_px, pixel_size_m) -> np.ndarray:
 
 
 def reference_mm_from_pixels(image_to_reference_mm, px) -> np.ndarray:
-    """Pixels (n, 2) -> Reference (n, 3) mm through ``ImageToReference``."""
+    """Pixels to Reference through ``ImageToReference``.
+
+    Parameters
+    ----------
+    image_to_reference_mm : array_like, shape (4, 4)
+        (mm).
+    px : array_like, shape (n, 2)
+        Column, row (px).
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+        Points in Reference (mm).
+    """
     px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
     h = np.column_stack([px, np.zeros(len(px)), np.ones(len(px))])
     return (h @ np.asarray(image_to_reference_mm, dtype=np.float64).T)[:, :3]
 
 
 def pixels_from_reference_mm(image_to_reference_mm, p_mm) -> np.ndarray:
-    """Reference points (n, 3) mm -> pixels (n, 2) (their projection on the image plane)."""
+    """Reference points to pixels (their projection on the image plane).
+
+    Parameters
+    ----------
+    image_to_reference_mm : array_like, shape (4, 4)
+        (mm).
+    p_mm : array_like, shape (n, 3)
+        Points in Reference (mm).
+
+    Returns
+    -------
+    ndarray, shape (n, 2)
+        Column, row (px).
+    """
     M = np.asarray(image_to_reference_mm, dtype=np.float64)
     p = np.asarray(p_mm, dtype=np.float64).reshape(-1, 3) - M[:3, 3]
     return np.linalg.lstsq(M[:3, :2], p.T, rcond=None)[0].T
 
 
 def image_message(image: np.ndarray, image_to_reference: np.ndarray, timestamp: float) -> pyigtl.ImageMessage:
-    """The IMAGE of a 2-D uint8 frame (sent as 1 x rows x cols: i = column, j = row)."""
+    """The IMAGE of a 2-D uint8 frame (sent as 1 x rows x cols: i = column, j = row).
+
+    Parameters
+    ----------
+    image : ndarray, shape (rows, cols), uint8
+    image_to_reference : ndarray, shape (4, 4)
+        ``ImageToReference`` (mm).
+    timestamp : float
+        Acquisition time (s since 1970).
+
+    Returns
+    -------
+    pyigtl.ImageMessage
+        Device ``Image_Reference``.
+    """
     return pyigtl.ImageMessage(np.ascontiguousarray(image)[np.newaxis], ijk_to_world_matrix=image_to_reference,
                                timestamp=timestamp, device_name=IMAGE_DEVICE)
 
@@ -187,13 +304,51 @@ def _check_name(device: str) -> None:
 
 
 def transform_message(device: str, M_mm: np.ndarray, timestamp: float | None = None) -> pyigtl.TransformMessage:
-    """A TRANSFORM (4 x 4, mm)."""
+    """A TRANSFORM message.
+
+    Parameters
+    ----------
+    device : str
+        At most 20 bytes.
+    M_mm : ndarray, shape (4, 4)
+        (mm).
+    timestamp : float, optional
+        (s since 1970).
+
+    Returns
+    -------
+    pyigtl.TransformMessage
+
+    Raises
+    ------
+    ValueError
+        A device name longer than 20 bytes.
+    """
     _check_name(device)
     return pyigtl.TransformMessage(np.asarray(M_mm), timestamp=timestamp, device_name=device)
 
 
 def points_message(device: str, p_mm: np.ndarray, timestamp: float | None = None) -> pyigtl.PointMessage:
-    """A POINT list (n, 3) mm; the points named ``device-1``, ``device-2``, ..."""
+    """A POINT list; the points named ``device-1``, ``device-2``, ...
+
+    Parameters
+    ----------
+    device : str
+        At most 20 bytes.
+    p_mm : ndarray, shape (n, 3)
+        Points (mm).
+    timestamp : float, optional
+        (s since 1970).
+
+    Returns
+    -------
+    pyigtl.PointMessage
+
+    Raises
+    ------
+    ValueError
+        A device name longer than 20 bytes.
+    """
     _check_name(device)
     p = np.asarray(p_mm, dtype=np.float64).reshape(-1, 3)
     return pyigtl.PointMessage(positions=p, names=[f"{device}-{i + 1}" for i in range(len(p))],
@@ -201,7 +356,26 @@ def points_message(device: str, p_mm: np.ndarray, timestamp: float | None = None
 
 
 def string_message(device: str, content: dict, timestamp: float | None = None) -> pyigtl.StringMessage:
-    """A STRING carrying one JSON object."""
+    """A STRING carrying one JSON object.
+
+    Parameters
+    ----------
+    device : str
+        At most 20 bytes.
+    content : dict
+        JSON-able.
+    timestamp : float, optional
+        (s since 1970).
+
+    Returns
+    -------
+    pyigtl.StringMessage
+
+    Raises
+    ------
+    ValueError
+        A device name longer than 20 bytes.
+    """
     _check_name(device)
     return pyigtl.StringMessage(json.dumps(content), timestamp=timestamp, device_name=device)
 
@@ -218,8 +392,22 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes:
 
 
 def read_message(sock: socket.socket):
-    """The next message on a blocking socket: (pyigtl message or None for a type pyigtl does not
-    know, reception time s); LinkLost when the connection closes or fails."""
+    """The next message on a blocking socket.
+
+    Parameters
+    ----------
+    sock : socket.socket
+
+    Returns
+    -------
+    (pyigtl message or None, float)
+        The message (None for a type pyigtl does not know) and its reception time (s since 1970).
+
+    Raises
+    ------
+    LinkLost
+        When the connection closes or fails.
+    """
     try:
         header = _recv_exact(sock, pyigtl.MessageBase.IGTL_HEADER_SIZE)
         fields = pyigtl.MessageBase.parse_header(header)
@@ -304,7 +492,13 @@ class IgtlSource:
         self.drops = self.reconnects = 0
 
     def connect(self) -> None:
-        """Connect, retrying with backoff; LinkLost naming the address after the last attempt."""
+        """Connect, retrying with backoff.
+
+        Raises
+        ------
+        LinkLost
+            Naming the address, after the last attempt.
+        """
         if not self._try_connect():
             raise LinkLost(f"{self.url}: no OpenIGTLink server answers (after {self.retries} attempts)")
 
@@ -327,7 +521,13 @@ class IgtlSource:
         return False
 
     def reconnect(self) -> bool:
-        """The link was lost: close it and connect again (bounded retries); True once reconnected."""
+        """The link was lost: close it and connect again (bounded retries).
+
+        Returns
+        -------
+        bool
+            True once reconnected.
+        """
         self.drops += 1
         self._close_socket()
         ok = self._try_connect()
@@ -384,8 +584,25 @@ class IgtlSource:
             self.command_to_image_s.append(frame.received_s - self._awaiting.pop(seq))
 
     def next_frame(self, seen: int, timeout_s: float):
-        """The newest frame once more than ``seen`` images have arrived: ``(frame, arrivals)``, or
-        ``(None, seen)`` after ``timeout_s`` without one; LinkLost when the connection fails."""
+        """The newest frame once more than ``seen`` images have arrived.
+
+        Parameters
+        ----------
+        seen : int
+            Images arrived so far (the last call's count).
+        timeout_s : float
+            Longest wait (s).
+
+        Returns
+        -------
+        (LiveFrame or None, int)
+            The frame and the count of arrivals, or ``(None, seen)`` after ``timeout_s`` without one.
+
+        Raises
+        ------
+        LinkLost
+            When the connection fails.
+        """
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while self._error is None and self._arrivals <= seen:
@@ -398,7 +615,19 @@ class IgtlSource:
             return self._frame, self._arrivals
 
     def send(self, messages, seq: int | None = None) -> None:
-        """Send messages at once (a command ``seq`` is timed to its ack and its first image)."""
+        """Send messages at once.
+
+        Parameters
+        ----------
+        messages : sequence of pyigtl messages
+        seq : int, optional
+            A command's number: timed to its ack and its first image.
+
+        Raises
+        ------
+        LinkLost
+            Not connected, or the send fails.
+        """
         data = b"".join(m.pack() for m in messages)
         with self._cond:
             sock = self._sock
@@ -413,8 +642,21 @@ class IgtlSource:
             raise LinkLost(f"{self.url}: {exc}") from exc
 
     def send_command(self, command, frame: LiveFrame) -> None:
-        """Send a loop's command (:class:`usvs.pipeline.servo.live.Command`) in answer to ``frame``:
-        ``CommandTwist`` (JSON, with the pose), the pose as TRANSFORM, the tracked points as POINT."""
+        """Send a loop's command in answer to a frame: ``CommandTwist`` (JSON, with the pose), the pose
+        as TRANSFORM (mm), the tracked points as POINT (mm, Reference).
+
+        Parameters
+        ----------
+        command : usvs.pipeline.servo.live.Command
+            Its pose (m) and twist (m/s, rad/s).
+        frame : LiveFrame
+            The frame it answers (its ImageToReference maps the tracked pixels).
+
+        Raises
+        ------
+        LinkLost
+            Not connected, or the send fails.
+        """
         pose_mm = matrix_mm(command.pose_m)
         content = {"seq": int(command.seq), "task": command.task, "pose_mm": pose_mm.ravel().tolist(),
                    "twist": command.twist, "period_s": command.period_s,
@@ -470,6 +712,7 @@ class IgtlServer:
 
     @property
     def url(self) -> str:
+        """``igtl://HOST:PORT`` of the listening socket."""
         return f"igtl://{self.host}:{self.port}"
 
     @property
@@ -509,13 +752,29 @@ class IgtlServer:
             self._drop(conn)
 
     def take(self, device: str):
-        """The newest message of ``device`` received since the last call: (message, reception
-        time s), or None."""
+        """The newest message of a device received since the last call.
+
+        Parameters
+        ----------
+        device : str
+
+        Returns
+        -------
+        (pyigtl message, float) or None
+            The message and its reception time (s since 1970).
+        """
         with self._lock:
             return self._latest.pop(device, None)
 
     def broadcast(self, messages, skip=None) -> None:
-        """Send messages to every client (but ``skip``); a client whose link fails is dropped."""
+        """Send messages to every client (but ``skip``); a client whose link fails is dropped.
+
+        Parameters
+        ----------
+        messages : sequence of pyigtl messages
+        skip : socket.socket, optional
+            A client not to send to (the sender of a relayed message).
+        """
         data = b"".join(m.pack() for m in messages)
         with self._lock:
             targets = [c for c in self._clients if c is not skip]

@@ -24,7 +24,13 @@ SKIP_CHUNK = 1 << 20  # inflated bytes produced (and dropped) at a time while se
 
 
 class StreamEnded(ValueError):
-    """The compressed stream ended (or its bytes ran out) before the wanted byte."""
+    """The compressed stream ended (or its bytes ran out) before the wanted byte.
+
+    Parameters
+    ----------
+    inflated : int
+        Inflated bytes produced before the end (kept as ``inflated``).
+    """
 
     def __init__(self, inflated: int):
         super().__init__(f"the compressed data ends after {inflated} inflated bytes")
@@ -36,11 +42,17 @@ class InflatedStream:
 
     Parameters
     ----------
-    fh : binary file opened for reading (kept open by the caller)
-    offset, size : where the compressed bytes are in the file; ``size`` None: up to the end
-    wbits : :data:`ZLIB` or :data:`GZIP`
-    checkpoint_every : inflated bytes between two checkpoints (rounded to the reads' alignment
-        by the caller passing the frame size times a frame count)
+    fh : binary file
+        Opened for reading (kept open by the caller).
+    offset : int
+        Where the compressed bytes start in the file (bytes).
+    size : int or None
+        How many there are; None: up to the end.
+    wbits : int
+        :data:`ZLIB` or :data:`GZIP`.
+    checkpoint_every : int
+        Inflated bytes between two checkpoints (the caller passes the frame size times a frame
+        count, so that checkpoints fall on frame starts).
     """
 
     def __init__(self, fh: BinaryIO, offset: int, size: int | None, wbits: int, checkpoint_every: int):
@@ -110,8 +122,24 @@ class InflatedStream:
         return b"".join(parts)
 
     def read(self, start: int, length: int) -> bytes:
-        """The inflated bytes ``[start, start + length)``; :class:`StreamEnded` if it stops short,
-        ``zlib.error`` if the compressed bytes are corrupt."""
+        """The inflated bytes ``[start, start + length)``.
+
+        Parameters
+        ----------
+        start, length : int
+            (bytes of the inflated stream).
+
+        Returns
+        -------
+        bytes
+
+        Raises
+        ------
+        StreamEnded
+            If the stream stops short (a ValueError).
+        zlib.error
+            If the compressed bytes are corrupt.
+        """
         i = bisect.bisect_right(self._marks, start) - 1
         if start < self._pos or (i >= 0 and self._marks[i] > self._pos):
             self._jump(start)

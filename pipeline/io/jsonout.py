@@ -20,5 +20,17 @@ def _strict(obj):
 
 def json_text(obj, indent: int | None = None) -> str:
     """``obj`` as strict JSON (RFC 8259: no ``Infinity`` or ``NaN``, which jq and most parsers
-    refuse): non-finite floats become ``null``."""
+    refuse): non-finite floats become ``null``.
+
+    Parameters
+    ----------
+    obj : dict, list or scalar
+        JSON-able (tuples become lists).
+    indent : int, optional
+        As :func:`json.dumps`.
+
+    Returns
+    -------
+    str
+    """
     return json.dumps(_strict(obj), indent=indent, allow_nan=False)

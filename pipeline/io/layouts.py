@@ -50,19 +50,52 @@ WORLD_FRAME = "tf#/world"  # F_0: the frame of the entity ``world``
 
 
 def point_name(index: int) -> str:
-    """The name of the point of index ``index`` (0-based): ``P1``, ``P2``, ..."""
+    """The name of a point: ``P1``, ``P2``, ...
+
+    Parameters
+    ----------
+    index : int
+        0-based.
+
+    Returns
+    -------
+    str
+    """
     return f"P{int(index) + 1}"
 
 
 def state_color(state: str):
-    """The colour of a track state (an unknown state: grey)."""
+    """The colour of a track state.
+
+    Parameters
+    ----------
+    state : str
+        A track state (``confirmed``, ``coasting``, ...).
+
+    Returns
+    -------
+    tuple of int
+        RGB (0-255); an unknown state: grey.
+    """
     return STATE_COLORS.get(state, STATE_COLORS["missing"])
 
 
 def eye_for(points_w, plane_rotation) -> tuple[list, list]:
-    """A 3-D eye framing ``points_w`` (m, F_0: the image plane's corners, what it images): looking at
-    their centre from the side the plane's normal points to (or, for a level plane, from along its
-    x axis), raised by :data:`EYE_ELEVATION` towards F_0's z; returns (position, target)."""
+    """A 3-D eye framing points: looking at their centre from the side the plane's normal points to
+    (or, for a level plane, from along its x axis), raised by :data:`EYE_ELEVATION` towards F_0's z.
+
+    Parameters
+    ----------
+    points_w : array_like, shape (n, 3)
+        The image plane's corners and what it images (m, F_0).
+    plane_rotation : array_like, shape (3, 3)
+        ``^0R_s``: the image plane's orientation in F_0.
+
+    Returns
+    -------
+    (list, list)
+        The eye's position and target (m, F_0).
+    """
     pts = np.asarray(points_w, dtype=np.float64).reshape(-1, 3)
     centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
     radius = max(float(np.linalg.norm(pts - centre, axis=1).max()), MIN_FRAMED_RADIUS_M)
@@ -77,10 +110,21 @@ def eye_for(points_w, plane_rotation) -> tuple[list, list]:
 
 
 def blueprint(layout: str, eye=None):
-    """The blueprint of a recording of kind ``layout`` (a key of :data:`LAYOUTS`): the image panel
-    on the left; on the right the 3-D view (framed by ``eye`` = (position, target) in F_0, m) over
-    tabs of time series, one unit each; the time panel on the layout's timeline, following the
-    newest data (so a finished recording opens at its last time point); a ``rerun.blueprint.Blueprint``."""
+    """The blueprint of a recording: the image panel on the left; on the right the 3-D view over tabs
+    of time series, one unit each; the time panel on the layout's timeline, following the newest
+    data (so a finished recording opens at its last time point).
+
+    Parameters
+    ----------
+    layout : str
+        A key of :data:`LAYOUTS` (``probe``, ``instrument``, ``track``, ``render``).
+    eye : (list, list), optional
+        The 3-D view's eye position and target (m, F_0; :func:`eye_for`).
+
+    Returns
+    -------
+    rerun.blueprint.Blueprint
+    """
     import rerun.blueprint as rrb
 
     image = rrb.Spatial2DView(origin="image", name=IMAGE_VIEW_NAMES.get(layout, "image (px)"))

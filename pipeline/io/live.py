@@ -45,14 +45,41 @@ class LiveOptions:
 
     @classmethod
     def from_args(cls, args) -> "LiveOptions":
+        """The options of a command line's parsed arguments.
+
+        Parameters
+        ----------
+        args : argparse.Namespace
+            With ``spawn``, ``connect``, ``serve`` (absent ones off).
+
+        Returns
+        -------
+        LiveOptions
+        """
         return cls(spawn=bool(getattr(args, "spawn", False)), connect=getattr(args, "connect", None),
                    serve=bool(getattr(args, "serve", False)))
 
     def any(self) -> bool:
+        """Whether any live sink is asked for.
+
+        Returns
+        -------
+        bool
+        """
         return bool(self.spawn or self.connect or self.serve)
 
     def sinks(self, rec: rr.RecordingStream) -> list:
-        """The live sinks of ``rec`` (a viewer is spawned here for ``spawn``)."""
+        """The live sinks of a recording (a viewer is spawned here for ``spawn``).
+
+        Parameters
+        ----------
+        rec : rerun.RecordingStream
+
+        Returns
+        -------
+        list
+            Rerun sinks (``GrpcSink``, ``GrpcServerSink``).
+        """
         sinks = []
         url = self.connect
         if self.spawn:

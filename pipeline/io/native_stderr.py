@@ -24,13 +24,25 @@ class Captured:
         self.text = ""
 
     def suffix(self) -> str:
-        """`` (the library said: ...)`` when something was caught, else ``""``."""
+        """The end of an error line: `` (the library said: ...)`` when something was caught, else ``""``.
+
+        Returns
+        -------
+        str
+        """
         return f" (the library said: {self.text})" if self.text else ""
 
 
 @contextmanager
 def captured():
-    """Redirect file descriptor 2 to a temporary file while the block runs; yields a :class:`Captured`."""
+    """Redirect file descriptor 2 to a temporary file while the block runs (left alone when there is
+    no real descriptor 2, as in an embedding host).
+
+    Yields
+    ------
+    Captured
+        Its ``text`` is set when the block ends.
+    """
     cap = Captured()
     try:
         sys.stderr.flush()

@@ -7,5 +7,11 @@ __all__ = ["warn"]
 
 
 def warn(message: str) -> None:
-    """One line ``usvs: warning: MESSAGE`` on stderr."""
+    """One line ``usvs: warning: MESSAGE`` on stderr.
+
+    Parameters
+    ----------
+    message : str
+        Names the file, field or frame and what is odd.
+    """
     print(f"usvs: warning: {message}", file=sys.stderr)

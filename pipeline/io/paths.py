@@ -19,7 +19,16 @@ RRD_MAGIC = b"RRF"
 
 
 def resolved(path: str | os.PathLike) -> Path:
-    """``path`` made absolute with ``~``, ``..`` and every existing symlink resolved."""
+    """A path made absolute with ``~``, ``..`` and every existing symlink resolved.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    pathlib.Path
+    """
     return Path(path).expanduser().resolve(strict=False)
 
 
@@ -88,7 +97,20 @@ def _try_write_in(folder: Path, where: str):
 
 
 def check_writable_file(path: Path, where: str):
-    """ValueError unless ``path`` can be created or replaced as a regular file."""
+    """Check that ``path`` can be created or replaced as a regular file (a trial file is created and
+    removed in the nearest existing folder).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+    where : str
+        Begins the error line (the option and its value).
+
+    Raises
+    ------
+    ValueError
+        It exists and is not a regular file, is not writable, or its folder cannot be written in.
+    """
     if path.exists() and not path.is_file():
         raise ValueError(f"{where}: exists and is not a regular file")
     if path.exists() and not os.access(path, os.W_OK):
@@ -97,14 +119,40 @@ def check_writable_file(path: Path, where: str):
 
 
 def check_writable_folder(path: Path, where: str):
-    """ValueError unless files can be written in the folder ``path`` (created later if absent)."""
+    """Check that files can be written in the folder ``path`` (created later if absent).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+    where : str
+        Begins the error line (the option and its value).
+
+    Raises
+    ------
+    ValueError
+        It exists and is not a folder, or the nearest existing folder cannot be written in.
+    """
     if path.exists() and not path.is_dir():
         raise ValueError(f"{where}: exists and is not a folder")
     _try_write_in(path if path.exists() else _nearest_folder(path), where)
 
 
 def check_recording(path: Path) -> Path:
-    """``path`` if it is a regular file that begins as a Rerun recording, else ValueError."""
+    """Check that a file begins as a Rerun recording.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ValueError
+        No such file, or not a Rerun recording (.rrd).
+    """
     if not Path(path).is_file():
         raise ValueError(f"recording {path}: no such file")
     with open(path, "rb") as fh:

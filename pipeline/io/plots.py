@@ -42,7 +42,26 @@ def _save(fig, path: Path, plt) -> Path:
 
 
 def write_contact_sheet(folder: str | Path, figures, name: str = "index.png") -> Path:
-    """All ``figures`` (PNG paths) of a run on one page, ``folder/name``, each under its file name."""
+    """All of a run's figures on one page, each under its file name.
+
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+    figures : sequence of path
+        PNG files.
+    name : str, optional
+        The sheet's file name in ``folder``.
+
+    Returns
+    -------
+    pathlib.Path
+        ``folder/name``.
+
+    Raises
+    ------
+    ValueError
+        matplotlib is not installed.
+    """
     plt = _pyplot()
     figures = [Path(f) for f in figures]
     rows = max(1, int(np.ceil(len(figures) / CONTACT_COLUMNS)))
@@ -141,10 +160,24 @@ def _instrument_errors(folder: Path, name: str, h: InstrumentPlotHistory, summar
 
 
 def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
-    """Image trajectories of P1, P2 with the targets (Figs. 4, 5 style; on images the true echoes
-    dotted beside the tracked points), the feature errors, delta and the fulcrum error over time
-    (Fig. 7 style), and their contact sheet ``index.png``; ``records``: the run's
-    :class:`~usvs.pipeline.io.history.InstrumentPlotHistory` or its records."""
+    """Image trajectories of P1, P2 with the targets (Vitrani et al. Figs. 4, 5 style; on images the
+    true echoes dotted beside the tracked points), the feature errors, delta and the fulcrum error
+    over time (Fig. 7 style), and their contact sheet ``index.png``.
+
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+        Created if absent.
+    records : InstrumentPlotHistory or iterable of InstrumentStep
+        The run's history, or its records.
+    summary : dict
+        The run's summary (``scenario``, ``features``, ``source``, ``fulcrum``, ...: titles).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The PNG files, the contact sheet last.
+    """
     plt = _pyplot()
     if not isinstance(records, InstrumentPlotHistory):
         records = _filled(InstrumentPlotHistory(), "log_instrument_step", records)
@@ -159,10 +192,21 @@ def write_instrument_plots(folder: str | Path, records, summary) -> list[Path]:
 # -- P1 map ----------------------------------------------------------------------------------------
 
 def write_p1_map(path: str | Path, res) -> Path:
-    """The (alpha, beta) maps of P1 (:func:`usvs.control.instrument.p1_grid`) for s1 and s2: colour
-    the P1 margin (the smallest real part of an eigenvalue of ``A`` over the cell's imaged (d, theta);
-    P1 holds where it is > 0), white where no (d, theta) images both jaws, a dot where only some do,
-    the failing configurations marked x."""
+    """The (alpha, beta) maps of P1 for s1 and s2: colour the P1 margin (the smallest real part of an
+    eigenvalue of ``A`` over the cell's imaged (d, theta); P1 holds where it is > 0), white where
+    no (d, theta) images both jaws, a dot where only some do, the failing configurations marked x.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The PNG file.
+    res : dict
+        :func:`usvs.control.instrument.p1_grid`'s result.
+
+    Returns
+    -------
+    pathlib.Path
+    """
     plt = _pyplot()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -221,8 +265,20 @@ def _cell_edges(centres: np.ndarray) -> np.ndarray:
 # -- probe -----------------------------------------------------------------------------------------
 
 def probe_theta_u_deg(records, sc) -> tuple[np.ndarray, np.ndarray]:
-    """theta-u (deg, 3 components, ``^{s*}R_s``) per record: the controller's estimate (from its
-    estimated pose, the assumed calibration) and the true one (NaN where the true pose is unknown)."""
+    """theta-u of ``^{s*}R_s`` per record (:func:`~usvs.pipeline.io.history.probe_theta_u_rows`).
+
+    Parameters
+    ----------
+    records : iterable of StepRecord
+    sc : ProbeScenario
+        Their scenario (the desired orientation per step).
+
+    Returns
+    -------
+    est, true : ndarray, shape (n, 3)
+        The controller's estimate (from its estimated pose, the assumed calibration) and the true
+        one (NaN where the true pose is unknown), in deg.
+    """
     rows = [probe_theta_u_rows(r, sc) for r in records]
     return np.array([e for e, _ in rows]), np.array([t for _, t in rows])
 
@@ -307,10 +363,26 @@ def _probe_directions(folder: Path, h: ProbePlotHistory, sc, lines, plt) -> Path
 
 
 def write_probe_plots(folder: str | Path, records, sc, lines) -> list[Path]:
-    """Figs. 3/6 (image coordinates and theta-u, estimated and true, over iterations), 4/7 (image
-    trajectories of P1, P2), 5/8 (estimated ^su and ^0u over iterations), and their contact sheet
-    ``index.png``; ``records``: the run's :class:`~usvs.pipeline.io.history.ProbePlotHistory` or
-    its records."""
+    """Krupa & Chaumette Figs. 3/6 (image coordinates and theta-u, estimated and true, over
+    iterations), 4/7 (image trajectories of P1, P2), 5/8 (estimated ^su and ^0u over iterations),
+    and their contact sheet ``index.png``.
+
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+        Created if absent.
+    records : ProbePlotHistory or iterable of StepRecord
+        The run's history, or its records.
+    sc : ProbeScenario
+        The run's scenario.
+    lines : sequence of Line
+        The scene's strings (their true directions ^0u are drawn).
+
+    Returns
+    -------
+    list of pathlib.Path
+        The PNG files, the contact sheet last.
+    """
     plt = _pyplot()
     if not isinstance(records, ProbePlotHistory):
         records = list(records)

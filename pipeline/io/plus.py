@@ -40,23 +40,39 @@ _TRANSFORM_FIELD = re.compile(r"^(\w+?)Transform$")
 
 
 def is_plus_sequence(path: str | Path) -> bool:
-    """Whether ``path`` is named like a PLUS sequence file (MetaImage or NRRD)."""
+    """Whether a path is named like a PLUS sequence file (MetaImage or NRRD).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+
+    Returns
+    -------
+    bool
+    """
     return Path(path).suffix.lower() in PLUS_SUFFIXES
 
 
 @dataclass
 class PlusSequence:
-    """An opened PLUS sequence: the header parsed, the frames read on demand.
+    """An opened PLUS sequence (:func:`read_plus_sequence`): the header parsed, the frames read on demand.
 
     Attributes
     ----------
-    path : the header file
-    frame_shape : (rows, cols) of every frame, px
-    pixel_type : numpy dtype of a pixel (uint8, uint16, int16...)
-    spacing_mm : (sx, sy) pixel size along columns and rows, mm (``ElementSpacing``)
-    orientation : ``UltrasoundImageOrientation`` as written (``MF``, ``MFA``, ``UF``...)
-    image_type : ``UltrasoundImageType`` (``BRIGHTNESS`` when absent)
-    header : the global fields, as written (name -> raw string)
+    path : pathlib.Path
+        The header file.
+    frame_shape : (int, int)
+        (rows, cols) of every frame (px).
+    pixel_type : numpy.dtype
+        Of a pixel (uint8, uint16, int16...).
+    spacing_mm : (float, float)
+        ``(sx, sy)`` pixel size along columns and rows (mm/px, ``ElementSpacing``).
+    orientation : str
+        ``UltrasoundImageOrientation`` as written (``MF``, ``MFA``, ``UF``...).
+    image_type : str
+        ``UltrasoundImageType`` (``BRIGHTNESS`` when absent).
+    header : dict
+        The global fields, as written (name -> raw string).
     """
 
     path: Path
@@ -98,44 +114,128 @@ class PlusSequence:
         return list(names)
 
     def fields(self, k: int) -> dict:
-        """Every per-frame field of frame ``k`` (name without ``Seq_FrameNNNN_`` -> raw string)."""
+        """Every per-frame field of a frame.
+
+        Parameters
+        ----------
+        k : int
+            Frame index.
+
+        Returns
+        -------
+        dict
+            Name without ``Seq_FrameNNNN_`` -> raw string.
+
+        Raises
+        ------
+        IndexError
+            ``k`` out of range.
+        """
         return dict(self._frames[self._index(k)])
 
     def timestamp(self, k: int) -> float | None:
-        """``Timestamp`` of frame ``k``, s (None when the file has none)."""
+        """``Timestamp`` of a frame.
+
+        Parameters
+        ----------
+        k : int
+            Frame index.
+
+        Returns
+        -------
+        float or None
+            (s), None when the file has none.
+
+        Raises
+        ------
+        PlusFormatError
+            Not a number.
+        """
         raw = self._frames[self._index(k)].get("Timestamp")
         return None if raw is None else _number(raw, self, k, "Timestamp")
 
     def image_ok(self, k: int) -> bool:
-        """Whether frame ``k``'s image status is OK (or absent, as PLUS reads it): ``ImageStatus``
-        in a MetaImage, ``Status`` in a PLUS NRRD."""
+        """Whether a frame's image status is OK (or absent, as PLUS reads it): ``ImageStatus`` in a
+        MetaImage, ``Status`` in a PLUS NRRD.
+
+        Parameters
+        ----------
+        k : int
+            Frame index.
+
+        Returns
+        -------
+        bool
+        """
         fields = self._frames[self._index(k)]
         return fields.get("ImageStatus", fields.get("Status", STATUS_OK)).upper() == STATUS_OK
 
     def transform_ok(self, name: str, k: int) -> bool:
-        """Whether ``<name>Transform`` is in frame ``k`` with status OK (or no status field)."""
+        """Whether ``<name>Transform`` is in a frame with status OK (or no status field).
+
+        Parameters
+        ----------
+        name : str
+            ``ProbeToTracker``, ``ImageToProbe``, ...
+        k : int
+            Frame index.
+
+        Returns
+        -------
+        bool
+        """
         fields = self._frames[self._index(k)]
         return f"{name}Transform" in fields and \
             fields.get(f"{name}TransformStatus", STATUS_OK).upper() == STATUS_OK
 
     def transform(self, name: str, k: int) -> np.ndarray | None:
-        """``<name>Transform`` of frame ``k``: 4x4 float64 (mm), None when absent or its status not OK.
+        """``<name>Transform`` of a frame.
 
-        The matrix maps ``From`` coordinates to ``To`` coordinates (``ProbeToTracker``: a point in
-        the probe frame, mm, to the tracker frame, mm).  The header check has already rejected a
+        The matrix maps ``From`` coordinates to ``To`` coordinates (``ProbeToTracker``: a point in the
+        probe frame, mm, to the tracker frame, mm).  The header check has already rejected a
         non-finite or non-rigid OK transform (see :func:`read_plus_sequence`).
+
+        Parameters
+        ----------
+        name : str
+            ``ProbeToTracker``, ``ImageToProbe``, ...
+        k : int
+            Frame index.
+
+        Returns
+        -------
+        ndarray, shape (4, 4), or None
+            float64 (mm; ``Image`` ones carry mm/px in their first columns); None when absent or its
+            status not OK.
         """
         if not self.transform_ok(name, k):
             return None
         return _matrix(self._frames[k][f"{name}Transform"], self, k, f"{name}Transform")
 
     def image(self, k: int, oriented: bool = True) -> np.ndarray:
-        """Frame ``k``'s pixels, (rows, cols) of :attr:`pixel_type`.
+        """A frame's pixels.
 
-        ``oriented``: flipped into PLUS's ``MF`` orientation (marked side left, far side at the
-        bottom: row 0 is nearest the transducer), the orientation PLUS's B-mode frames and its
-        ``ImageToProbe`` calibrations use; else as stored.  Frames whose :meth:`image_ok` is False
-        are read too (PLUS stores a blank frame there): the caller skips them.
+        Frames whose :meth:`image_ok` is False are read too (PLUS stores a blank frame there): the
+        caller skips them.
+
+        Parameters
+        ----------
+        k : int
+            Frame index.
+        oriented : bool, optional
+            Flip into PLUS's ``MF`` orientation (marked side left, far side at the bottom: row 0 is
+            nearest the transducer), the orientation PLUS's B-mode frames and its ``ImageToProbe``
+            calibrations use; else as stored.
+
+        Returns
+        -------
+        ndarray, shape (rows, cols)
+            Of :attr:`pixel_type`, native byte order.
+
+        Raises
+        ------
+        PlusFormatError
+            The data block ends inside the frame, or its compressed data is short or corrupt.
         """
         k = self._index(k)
         raw = self._frame_bytes(k)
@@ -166,6 +266,7 @@ class PlusSequence:
             raise self.error(f"frame {k}: corrupt compressed data ({exc})") from None
 
     def close(self):
+        """Close the data file (it reopens on the next read)."""
         if self._fh is not None:
             self._fh.close()
         self._fh, self._stream = None, None
@@ -177,7 +278,16 @@ class PlusSequence:
         self.close()
 
     def error(self, what: str) -> PlusFormatError:
-        """A :class:`PlusFormatError` ``FILE: what`` for this sequence."""
+        """A :class:`PlusFormatError` ``FILE: what`` for this sequence.
+
+        Parameters
+        ----------
+        what : str
+
+        Returns
+        -------
+        PlusFormatError
+        """
         return PlusFormatError(f"{self.path}: {what}")
 
     def _index(self, k: int) -> int:
@@ -206,9 +316,31 @@ def _number(raw: str, seq: PlusSequence | None, k: int, name: str) -> float:
 
 def field_numbers(raw: str, seq: PlusSequence, where: str, count: int | None = None, per: int = 1,
                   finite: bool = True) -> np.ndarray:
-    """The numbers of a header or per-frame field (``where`` names it: ``frame 3, ImageToProbe``):
-    ``count`` of them, or any multiple of ``per``, all finite unless ``finite`` is False;
-    :class:`PlusFormatError` naming the file and the field otherwise."""
+    """The numbers of a header or per-frame field.
+
+    Parameters
+    ----------
+    raw : str
+        The field's text.
+    seq : PlusSequence
+        For the error line.
+    where : str
+        Names the field (``frame 3, ImageToProbe``).
+    count : int, optional
+        How many there must be; else any multiple of ``per``.
+    per : int, optional
+    finite : bool, optional
+        All must be finite.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+
+    Raises
+    ------
+    PlusFormatError
+        Naming the file and the field: not numbers, a wrong count, or not finite.
+    """
     try:
         values = np.array([float(v) for v in raw.split()], dtype=np.float64)
     except ValueError:
@@ -257,6 +389,15 @@ def _check_transforms(seq: PlusSequence):
 
 def read_plus_sequence(path: str | Path) -> PlusSequence:
     """Open a PLUS sequence file: parse and check the header; no pixel is read.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        A ``.mha`` / ``.mhd`` / ``.nrrd`` / ``.nhdr`` file.
+
+    Returns
+    -------
+    PlusSequence
 
     Raises
     ------

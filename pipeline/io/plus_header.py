@@ -43,6 +43,35 @@ class PlusFormatError(ValueError):
 
 @dataclass
 class PlusHeader:
+    """A PLUS sequence file's header, parsed and checked (:func:`parse_header`).
+
+    Attributes
+    ----------
+    path : pathlib.Path
+        The header file.
+    fields : dict
+        Global fields, raw strings.
+    frames : list of dict
+        Per frame: {field name without ``Seq_FrameNNNN_``: raw string}.
+    frame_shape : (int, int)
+        (rows, cols) of a frame (px).
+    dtype : numpy.dtype
+        Of a pixel, with the file's byte order.
+    spacing_mm : (float, float)
+        Pixel size along columns and rows (mm/px).
+    orientation : str
+        ``UltrasoundImageOrientation``.
+    image_type : str
+        ``UltrasoundImageType``.
+    data_path : pathlib.Path
+        The file holding the pixels.
+    data_offset : int
+        Where they start in it (bytes).
+    data_size : int or None
+        Compressed bytes (None: to the end of the file).
+    compression : str or None
+        None, ``zlib`` or ``gzip``.
+    """
     path: Path
     fields: dict  # global fields, raw strings
     frames: list  # per frame: {field name: raw string}
@@ -171,7 +200,21 @@ def _frame_list(path: Path, frames: dict, count: int) -> list:
 
 
 def parse_header(path: Path) -> PlusHeader:
-    """Parse and check the header of ``path``; raises :class:`PlusFormatError`."""
+    """Parse and check the header of a PLUS sequence file (MetaImage or NRRD).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+
+    Returns
+    -------
+    PlusHeader
+
+    Raises
+    ------
+    PlusFormatError
+        One line ``FILE: what is wrong`` (a ValueError).
+    """
     if not path.is_file():
         _fail(path, "no such file")
     with open(path, "rb") as fh:

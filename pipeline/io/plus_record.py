@@ -23,22 +23,40 @@ MM_PER_M = 1e3
 
 
 def pose_mm(pose) -> np.ndarray:
-    """A rigid pose (pinocchio ``SE3`` or 4x4 in m) as a 4x4 in mm (PLUS's unit)."""
+    """A rigid pose as a 4x4 in mm (PLUS's unit).
+
+    Parameters
+    ----------
+    pose : pinocchio.SE3 or array_like, shape (4, 4)
+        (m).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        The translation in mm.
+    """
     m = np.array(pose.homogeneous if hasattr(pose, "homogeneous") else pose, dtype=np.float64)
     m[:3, 3] *= MM_PER_M
     return m
 
 
 def image_to_probe_mm(nMs, pixel_size_m, center_px) -> np.ndarray:
-    """PLUS's ``ImageToProbe`` (4x4, mm): pixel (column, row, 0, 1) -> probe frame ``F_n`` (mm), as
-    fCal writes it (:func:`usvs.control.calibration.image_to_probe_from_nts`).
+    """PLUS's ``ImageToProbe``: pixel (column, row, 0, 1) -> probe frame F_n (mm), as fCal writes it
+    (:func:`usvs.control.calibration.image_to_probe_from_nts`).
 
     Parameters
     ----------
-    nMs : pinocchio.SE3, 4x4 (m) or None
-        The image frame ``F_s`` in the probe frame (None: they coincide).
-    pixel_size_m : (S_x, S_y), m per pixel
-    center_px : (x_c, y_c), the pixel of ``F_s``'s origin
+    nMs : pinocchio.SE3, array_like (4, 4) or None
+        ``^nT_s``, the image frame F_s in the probe frame (m); None: they coincide.
+    pixel_size_m : (float, float)
+        ``(S_x, S_y)`` (m/px).
+    center_px : (float, float)
+        ``(x_c, y_c)``, the pixel of F_s's origin (px).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+        (mm; mm/px in its first two columns).
     """
     if nMs is None:
         nMs = pin.SE3.Identity()
@@ -63,9 +81,19 @@ class _PlusRun:
 
 
 class RenderedRunWriter(_PlusRun):
-    """``usvs render --out rec.igs.mha``: each rendered :class:`usvs.render.Frame` with its probe
-    pose ``^0T_s`` as ``ProbeToTracker``, ``ImageToProbe`` (probe frame = image frame F_s), and
-    the frame's time ``index / frame_rate_hz``."""
+    """``usvs render --out rec.igs.mha``: each rendered frame with its probe pose ``^0T_s`` as
+    ``ProbeToTracker`` (mm), ``ImageToProbe`` (probe frame = image frame F_s), and the frame's time
+    ``index / frame_rate_hz`` (s).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The sequence file.
+    probe : usvs.render.Probe
+        Its pixel size and centre.
+    frame_rate_hz : float
+        (Hz).
+    """
 
     def __init__(self, path, probe, frame_rate_hz: float):
         super().__init__(path, probe.pixel_size_m)
@@ -73,6 +101,13 @@ class RenderedRunWriter(_PlusRun):
         self.rate = float(frame_rate_hz)
 
     def add(self, frame):
+        """Append a rendered frame.
+
+        Parameters
+        ----------
+        frame : usvs.render.Frame
+            Its image, ``wMs`` (m) and index.
+        """
         self.writer.append(frame.image, {"ProbeToTracker": pose_mm(frame.wMs), "ImageToProbe": self.calib},
                            frame.index / self.rate)
         self.count += 1
@@ -84,10 +119,16 @@ class PlusRecordSink(_PlusRun):
 
     Parameters
     ----------
-    path : the sequence file
-    pixel_size_m, center_px : the image's true pixel size and origin pixel (the rendered probe's)
-    nMs : the true calibration (image frame in the flange frame) of a probe loop; None: taken from
-        the first record as ``wMn^-1 wMs`` (the simulator's truth), or identity for the instrument loop
+    path : str or pathlib.Path
+        The sequence file.
+    pixel_size_m : (float, float)
+        The image's true ``(S_x, S_y)`` (m/px).
+    center_px : (float, float)
+        Its origin pixel ``(x_c, y_c)`` (px, the rendered probe's).
+    nMs : pinocchio.SE3, optional
+        The true calibration ``^nT_s`` (image frame in the flange frame, m) of a probe loop; None:
+        taken from the first record as ``wMn^-1 wMs`` (the simulator's truth), or identity for the
+        instrument loop.
     """
 
     def __init__(self, path, pixel_size_m, center_px, nMs=None):
@@ -102,7 +143,12 @@ class PlusRecordSink(_PlusRun):
         return self._calib
 
     def log_probe_step(self, rec):
-        """One probe-servo record: ``ProbeToTracker`` = the flange pose ``wMn`` the frame was taken at."""
+        """One probe-servo record: ``ProbeToTracker`` = the flange pose ``^0T_n`` the frame was taken at (mm).
+
+        Parameters
+        ----------
+        rec : StepRecord
+        """
         if rec.frame is None:
             self.skipped += 1
             return
@@ -114,7 +160,13 @@ class PlusRecordSink(_PlusRun):
         self.count += 1
 
     def log_instrument_step(self, rec):
-        """One instrument-servo record: ``ProbeToTracker`` = the probe ``wMp``, ``InstrumentToTracker`` = ``wMi``."""
+        """One instrument-servo record: ``ProbeToTracker`` = the probe ``^0T_P``, ``InstrumentToTracker``
+        = ``^0T_I`` (mm).
+
+        Parameters
+        ----------
+        rec : InstrumentStep
+        """
         if rec.frame is None or rec.wMp is None:
             self.skipped += 1
             return
@@ -125,7 +177,13 @@ class PlusRecordSink(_PlusRun):
 
 
 class Tee:
-    """Pass each ``log_*`` call to several sinks (a Rerun recorder and a PLUS record, say)."""
+    """Pass each ``log_*`` call to several sinks (a Rerun recorder and a PLUS record, say).
+
+    Parameters
+    ----------
+    *sinks : object or None
+        The sinks (None ones left out).
+    """
 
     def __init__(self, *sinks):
         self.sinks = [s for s in sinks if s is not None]

@@ -44,11 +44,20 @@ class PlusSequenceWriter:
 
     Parameters
     ----------
-    path : ``*.mha`` (pixels in the file), ``*.mhd`` (pixels in ``*.raw``/``*.zraw`` beside it),
-        ``*.nrrd`` (``.seq.nrrd``/``.igs.nrrd``)
-    spacing_mm : (sx, sy) pixel size along columns and rows, mm
-    compress : one zlib (MetaImage) / gzip (NRRD) stream for all frames, as PLUS writes it
-    fields : extra global header fields (name -> text)
+    path : str or pathlib.Path
+        ``*.mha`` (pixels in the file), ``*.mhd`` (pixels in ``*.raw``/``*.zraw`` beside it) or
+        ``*.nrrd`` (``.seq.nrrd``/``.igs.nrrd``).
+    spacing_mm : (float, float)
+        ``(sx, sy)`` pixel size along columns and rows (mm/px).
+    compress : bool, optional
+        One zlib (MetaImage) / gzip (NRRD) stream for all frames, as PLUS writes it.
+    fields : dict, optional
+        Extra global header fields (name -> text).
+
+    Raises
+    ------
+    ValueError
+        Another suffix, or the file cannot be written.
     """
 
     def __init__(self, path: str | Path, spacing_mm, compress: bool = True, fields: dict | None = None):
@@ -74,8 +83,26 @@ class PlusSequenceWriter:
 
     def append(self, image: np.ndarray, transforms: dict, timestamp: float, fields: dict | None = None,
                image_ok: bool = True):
-        """Add one frame: ``image`` (rows, cols) uint8/uint16/int16; ``transforms`` name (``ProbeToTracker``)
-        -> 4x4 in mm, or None for a transform whose status is not OK; ``timestamp`` in s."""
+        """Add one frame.
+
+        Parameters
+        ----------
+        image : ndarray, shape (rows, cols)
+            uint8, uint16 or int16, the same for every frame.
+        transforms : dict
+            Name (``ProbeToTracker``) -> 4x4 (mm), or None for a transform whose status is not OK.
+        timestamp : float
+            (s).
+        fields : dict, optional
+            Extra per-frame fields (name -> value, written as text).
+        image_ok : bool, optional
+            False: the frame's image status is INVALID.
+
+        Raises
+        ------
+        ValueError
+            A frame of another type or shape than the first.
+        """
         img = np.ascontiguousarray(image)
         if self.shape is None:
             if img.ndim != 2 or img.dtype not in _MET_TYPES:
@@ -102,7 +129,18 @@ class PlusSequenceWriter:
         self._fh.write(raw)
 
     def close(self) -> Path:
-        """Write the header and move the file into place; returns its path."""
+        """Write the header and move the file into place (through a temporary file).
+
+        Returns
+        -------
+        pathlib.Path
+            The file.
+
+        Raises
+        ------
+        ValueError
+            No frames were added, or the file cannot be written.
+        """
         if self._fh.closed:
             return self.path
         if self._z is not None:
@@ -204,11 +242,25 @@ def write_plus_sequence(path: str | Path, frames, transforms: dict, timestamps, 
 
     Parameters
     ----------
-    frames : iterable of (rows, cols) images (uint8/uint16/int16)
-    transforms : name -> one 4x4 (constant, e.g. ``ImageToProbe``) or a sequence of 4x4 / None per frame, mm
-    timestamps : per frame, s
-    spacing_mm : (sx, sy), mm per pixel
-    extra_fields : global header fields; frame_fields : per frame, a dict of extra fields (or None)
+    path : str or pathlib.Path
+        As :class:`PlusSequenceWriter`.
+    frames : iterable of ndarray
+        (rows, cols) images (uint8/uint16/int16).
+    transforms : dict
+        Name -> one 4x4 (constant, e.g. ``ImageToProbe``) or a sequence of 4x4 / None per frame (mm).
+    timestamps : sequence of float
+        Per frame (s).
+    spacing_mm : (float, float)
+        ``(sx, sy)`` (mm/px).
+    extra_fields : dict, optional
+        Global header fields.
+    frame_fields : sequence of dict or None, optional
+        Per frame, extra fields.
+    compress : bool, optional
+
+    Returns
+    -------
+    pathlib.Path
     """
     const = {n: m for n, m in transforms.items() if isinstance(m, np.ndarray) and m.shape == (4, 4)}
     with PlusSequenceWriter(path, spacing_mm, compress=compress, fields=extra_fields) as w:

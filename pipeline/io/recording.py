@@ -90,7 +90,21 @@ class Recorder:
     @classmethod
     def from_args(cls, args, layout: str, **options) -> "Recorder | None":
         """The recording a command's Rerun options ask for (``--save``/``--rrd``, ``--spawn``,
-        ``--connect``, ``--serve``: :func:`usvs.pipeline.cli.common.add_recording_options`), or None."""
+        ``--connect``, ``--serve``: :func:`usvs.pipeline.cli.common.add_recording_options`).
+
+        Parameters
+        ----------
+        args : argparse.Namespace
+        layout : str
+            As the constructor's.
+        **options
+            The constructor's other options.
+
+        Returns
+        -------
+        Recorder or None
+            None when no option asks for one.
+        """
         live = LiveOptions.from_args(args)
         path = getattr(args, "rrd", None)
         if path is None and not live.any():
@@ -135,9 +149,18 @@ class Recorder:
         return np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
 
     def log_scene(self, probe, scene, pose=None):
-        """Static 3-D context of a string phantom: each string (labelled), the probe (axes, body,
-        image plane); ``probe`` is kept for the points in the plane and the plane's texture.  With
-        ``pose`` (``^0T_s`` at the start) the 3-D view is framed on the image plane and the strings."""
+        """Static 3-D context of a string phantom: each string (labelled), the probe (axes, body, image
+        plane).
+
+        Parameters
+        ----------
+        probe : usvs.render.Probe
+            Kept for the points in the plane and the plane's texture.
+        scene : usvs.render.Scene
+            The strings (F_0, m).
+        pose : pinocchio.SE3, optional
+            ``^0T_s`` at the start: the 3-D view is framed on the image plane and the strings.
+        """
         self._probe = probe
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         corners = self._log_probe_body(probe)
@@ -159,9 +182,17 @@ class Recorder:
             self._send_layout(eye_for(corners_w + near, pose.rotation))
 
     def log_instrument_scene(self, sc, robot, probe=None):
-        """Static 3-D context of an instrument run: the trocar T, the probe (axes, body, image plane;
-        ``probe``: the render scene's :class:`usvs.render.Probe`, else a 10 cm square plane), the UR5
-        from its URDF; the 3-D view framed on the image plane, the trocar and the instrument."""
+        """Static 3-D context of an instrument run: the trocar T, the probe (axes, body, image plane), the
+        UR5 from its URDF; the 3-D view framed on the image plane, the trocar and the instrument.
+
+        Parameters
+        ----------
+        sc : InstrumentScenario
+            Its probe pose ``^0T_P`` (``wMp``, m), trocar (F_P, m), tool length (m) and ``phi`` (rad).
+        robot : usvs.control.Robot
+        probe : usvs.render.Probe, optional
+            The render scene's probe; else a 10 cm square plane is drawn.
+        """
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         trocar_w = sc.wMp.act(sc.trocar_p)
         self.rec.log("world/trocar", rr.Points3D([trocar_w], radii=0.003, colors=[(250, 200, 60)], labels=["trocar T"],
@@ -175,8 +206,15 @@ class Recorder:
 
     def log_robot_model(self, robot, entity: str = "world/robot"):
         """The robot drawn from its URDF (meshes embedded; ``package://`` paths resolved in the
-        ``example-robot-data`` share folder), placed at its base ``wMb``; joints follow through
-        :meth:`log_robot_joints`."""
+        ``example-robot-data`` share folder), placed at its base ``^0T_b``; joints follow through
+        :meth:`log_robot_joints`.
+
+        Parameters
+        ----------
+        robot : usvs.control.Robot
+        entity : str, optional
+            The Rerun entity path.
+        """
         import os
 
         from rerun.urdf import UrdfTree
@@ -193,7 +231,13 @@ class Recorder:
                                                            child_frame=self._urdf_tree.root_link().name), static=True)
 
     def log_robot_joints(self, q):
-        """The robot's joint angles (rad, pinocchio order = the URDF's revolute joints in order)."""
+        """The robot's joint angles.
+
+        Parameters
+        ----------
+        q : array_like, shape (nq,)
+            (rad, pinocchio order = the URDF's revolute joints in order).
+        """
         joints = [j for j in self._urdf_tree.joints() if j.joint_type in ("revolute", "continuous")]
         for j, v in zip(joints, q):
             self.rec.log(f"{self._urdf_entity}/transforms", j.compute_transform(float(v), clamp=False))
@@ -258,7 +302,14 @@ class Recorder:
     # -- render and track ----------------------------------------------------------------------
 
     def log_frame(self, frame, probe):
-        """One rendered frame: pose, B-mode image, true crossings (2-D, 3-D, series)."""
+        """One rendered frame: pose, B-mode image, true crossings (2-D, 3-D, series).
+
+        Parameters
+        ----------
+        frame : usvs.render.Frame
+            Its image, truth (px) and probe pose ``^0T_s`` (m).
+        probe : usvs.render.Probe
+        """
         if not self._layout_sent:
             self._send_layout(None)
         self.rec.set_time("frame", sequence=int(frame.index))
@@ -274,7 +325,18 @@ class Recorder:
 
     def log_tracking(self, index: int, image: np.ndarray, estimates, truth_xy=None):
         """One tracked frame: image, tracked points (colour: state) with 3-sigma ellipses of their
-        covariance, raw detections, the truth when known, and per-point series."""
+        covariance, raw detections, the truth when known, and per-point series.
+
+        Parameters
+        ----------
+        index : int
+            The frame's index (the ``frame`` timeline).
+        image : ndarray, shape (rows, cols), uint8
+        estimates : sequence of PointEstimate
+            The tracker's points (px) and states.
+        truth_xy : array_like, shape (n, 2), optional
+            The true points (px).
+        """
         self.rec.set_time("frame", sequence=int(index))
         self._log_image(index, image)
         good = [e for e in estimates if np.isfinite(e.x) and np.isfinite(e.y)]
@@ -300,10 +362,15 @@ class Recorder:
     # -- servo loops ---------------------------------------------------------------------------
 
     def log_probe_step(self, rec):
-        """One probe-servo iteration (a :class:`usvs.pipeline.servo.probe.StepRecord`): image with
-        tracks, target and truth; probe pose and the points in its plane; series of the image
-        coordinates, the feature error, theta-u (estimated and true), the screw and the estimated
-        line directions."""
+        """One probe-servo iteration: image with tracks, target and truth; probe pose and the points in
+        its plane; series of the image coordinates, the feature error, theta-u (estimated and true),
+        the screw and the estimated line directions.
+
+        Parameters
+        ----------
+        rec : StepRecord
+            A :class:`usvs.pipeline.servo.probe.StepRecord`.
+        """
         self._set_step_time(rec.k, rec.t_s)
         wMs = rec.wMs if rec.wMs is not None else rec.wMs_hat  # the true pose where known, else the estimate
         self.rec.log("world/probe", rr.Transform3D(translation=wMs.translation, mat3x3=wMs.rotation))
@@ -342,10 +409,15 @@ class Recorder:
                 self._log_series(f"u0_hat/line{i + 1}/{ax}", val, f"string {i + 1} ^0u_{ax} (1)")
 
     def log_instrument_step(self, rec):
-        """One instrument-servo iteration (a :class:`usvs.pipeline.servo.instrument.InstrumentStep`,
-        after :meth:`log_instrument_scene`): the crossings and target in the image plane (px on
-        images, mm otherwise), the instrument (shaft from the flange, jaws), the robot joints, and
-        series of the features, errors, delta, rho, the command and the fulcrum error."""
+        """One instrument-servo iteration (after :meth:`log_instrument_scene`): the crossings and target in
+        the image plane (px on images, mm otherwise), the instrument (shaft from the flange, jaws), the
+        robot joints, and series of the features, errors, delta, rho, the command and the fulcrum error.
+
+        Parameters
+        ----------
+        rec : InstrumentStep
+            A :class:`usvs.pipeline.servo.instrument.InstrumentStep`.
+        """
         self._set_step_time(rec.k, rec.t_s)
         self._log_instrument_image(rec)
         self._log_instrument_3d(rec)

@@ -32,7 +32,12 @@ class Screenshot(dict):
 
 
 def free_port() -> int:
-    """A TCP port free on the loopback interface now."""
+    """A TCP port free on the loopback interface now.
+
+    Returns
+    -------
+    int
+    """
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -107,10 +112,35 @@ def _settled(capture) -> bytes:
 
 def take_screenshots(exe: str, rrd: str | Path, window_size: str, at: int | None = None,
                      each_view: bool = False) -> tuple[Screenshot, str | None, int | None]:
-    """Screenshots of ``rrd`` in a headless viewer ``exe`` of ``window_size`` (``WxH``, points).
+    """Screenshots of a recording in a headless Rerun viewer, once loaded.
 
-    Returns the PNGs (the whole viewer, and with ``each_view`` every view by its name), the
-    timeline and time point shown.
+    Parameters
+    ----------
+    exe : str
+        The viewer's executable (``rerun``).
+    rrd : str or pathlib.Path
+        The recording.
+    window_size : str
+        ``WxH`` (points).
+    at : int, optional
+        The time point to show on the sequence timeline; default the last.
+    each_view : bool, optional
+        Also one PNG per view.
+
+    Returns
+    -------
+    shots : Screenshot
+        PNG bytes: ``viewer`` (the whole window) and, with ``each_view``, every view by its name.
+    timeline : str or None
+        The timeline shown (``iteration`` or ``frame``).
+    t : int or None
+        The time point shown.
+
+    Raises
+    ------
+    ValueError
+        The viewer does not start (no Vulkan driver), the recording does not load within
+        ``LOAD_TIMEOUT_S``, or ``at`` is outside the timeline.
     """
     rrd = Path(rrd)
     port = free_port()
@@ -137,8 +167,15 @@ def take_screenshots(exe: str, rrd: str | Path, window_size: str, at: int | None
 
 
 def stop_process_group(proc, timeout_s: float = 10.0):
-    """End ``proc`` and what it started (the ``rerun`` script runs the viewer as a child), started
-    with ``start_new_session=True``: SIGTERM to its group, SIGKILL after ``timeout_s``."""
+    """End a process and what it started (the ``rerun`` script runs the viewer as a child), started
+    with ``start_new_session=True``: SIGTERM to its group, SIGKILL after ``timeout_s``.
+
+    Parameters
+    ----------
+    proc : subprocess.Popen
+    timeout_s : float, optional
+        (s).
+    """
     try:
         os.killpg(proc.pid, signal.SIGTERM)
         proc.wait(timeout=timeout_s)

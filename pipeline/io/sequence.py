@@ -89,6 +89,21 @@ class SequenceWriter:
     followed), so no old frame stays beside the new ones.  While writing, the folder holds the
     lock file ``.usvs-writing`` (created exclusively: a second writer is refused); every file is
     created new (``O_EXCL | O_NOFOLLOW``), so nothing is written through a symlink out of the folder.
+
+    Parameters
+    ----------
+    out_dir : str or pathlib.Path
+        Created if absent.
+    parameters : dict
+        The header's ``parameters`` (``Renderer.parameters()``).
+    overwrite : bool, optional
+        Replace an old sequence in the folder.
+
+    Raises
+    ------
+    ValueError
+        The folder cannot be created or written, another writer holds it, or it holds files
+        (without ``overwrite``).
     """
 
     def __init__(self, out_dir: str | Path, parameters: dict, overwrite: bool = False):
@@ -131,6 +146,22 @@ class SequenceWriter:
         self._fh.flush()
 
     def add(self, frame) -> Path:
+        """Write one frame's PNG and its line (pose ``^0T_s``, truth).
+
+        Parameters
+        ----------
+        frame : usvs.render.Frame
+
+        Returns
+        -------
+        pathlib.Path
+            The PNG.
+
+        Raises
+        ------
+        ValueError
+            The PNG cannot be encoded or written, or a file appeared at its path.
+        """
         name = f"frame_{frame.index:06d}.png"
         path = self.out_dir / name
         ok, png = cv2.imencode(".png", frame.image)
@@ -178,7 +209,21 @@ def _json_line(line: str, where: str):
 
 
 def read_sequence_header(folder: str | Path) -> dict:
-    """The header of a sequence written by :class:`SequenceWriter`, checked (:class:`SequenceHeader`)."""
+    """The header of a sequence written by :class:`SequenceWriter`, checked (:class:`SequenceHeader`).
+
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    ValueError
+        Naming the file: unreadable, not JSON, or not a usvs sequence header.
+    """
     path = Path(folder) / SEQUENCE_FILE
     try:
         with open(path, encoding="utf-8") as fh:
@@ -193,8 +238,22 @@ def read_sequence_header(folder: str | Path) -> dict:
 
 
 def iter_sequence_frames(folder: str | Path):
-    """Yield the frame records of a sequence (dicts checked as :class:`FrameRecord`), one at a
-    time (constant memory); a bad line is a one-line ValueError naming it."""
+    """The frame records of a sequence, one at a time (constant memory).
+
+    Parameters
+    ----------
+    folder : str or pathlib.Path
+
+    Yields
+    ------
+    dict
+        A frame record, checked as :class:`FrameRecord`.
+
+    Raises
+    ------
+    ValueError
+        One line naming the file and line: a bad header or frame line.
+    """
     path = Path(folder) / SEQUENCE_FILE
     read_sequence_header(folder)
     with open(path, encoding="utf-8") as fh:

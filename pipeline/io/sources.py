@@ -217,7 +217,23 @@ def _plus(path: Path) -> Source:
 
 
 def open_source(path: str | Path) -> Source:
-    """Open ``path`` as a frame source; raises ValueError with one line if it cannot be used."""
+    """Open a path as a frame source: a folder of frames or a usvs sequence, a PLUS recording, a
+    multi-page TIFF, a video, a DICOM file or one image.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+
+    Returns
+    -------
+    Source
+        Frames read lazily, with their kind, count, pixel size (mm/px) and times (s) when known.
+
+    Raises
+    ------
+    ValueError
+        One line naming the file if it cannot be used.
+    """
     p = Path(path)
     if not p.exists():
         raise ValueError(f"input {p}: no such file or folder")

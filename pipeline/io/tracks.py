@@ -44,8 +44,21 @@ def _fmt(v) -> str:
 
 
 def point_in_tracker_mm(x_px: float, y_px: float, transforms: dict | None):
-    """The image point (column, row; px) in the tracker frame (mm) through the frame's
-    ``ImageToProbe`` and ``ProbeToTracker`` (PLUS's chain); None when either is missing."""
+    """An image point in the tracker frame through the frame's ``ImageToProbe`` and ``ProbeToTracker``
+    (PLUS's chain).
+
+    Parameters
+    ----------
+    x_px, y_px : float
+        Column, row (px).
+    transforms : dict or None
+        The frame's transforms, name -> 4x4 (mm).
+
+    Returns
+    -------
+    ndarray, shape (3,), or None
+        The point (mm, tracker frame); None when either transform is missing or the point is not finite.
+    """
     if not transforms or "ImageToProbe" not in transforms or "ProbeToTracker" not in transforms:
         return None
     if not (math.isfinite(x_px) and math.isfinite(y_px)):
@@ -60,11 +73,21 @@ class TrackWriter:
 
     Parameters
     ----------
-    path : the file to write
-    pixel_size_mm : (sx, sy) mm per pixel, adds ``x_mm, y_mm``; None: unknown
-    with_truth : add the usvs sequence's true points
-    fmt : ``csv`` or ``mot``
-    tracker_mm : add the point in the tracker frame (mm) where the frame's transforms allow it
+    path : str or pathlib.Path
+        The file to write.
+    pixel_size_mm : (float, float), optional
+        ``(sx, sy)`` (mm/px): adds ``x_mm, y_mm``; None: unknown.
+    with_truth : bool, optional
+        Add the usvs sequence's true points.
+    fmt : str, optional
+        ``csv`` or ``mot``.
+    tracker_mm : bool, optional
+        Add the point in the tracker frame (mm) where the frame's transforms allow it.
+
+    Raises
+    ------
+    ValueError
+        The file cannot be written.
     """
 
     def __init__(self, path: str | Path, pixel_size_mm=None, with_truth: bool = False, fmt: str = "csv",
@@ -89,7 +112,21 @@ class TrackWriter:
 
     def write(self, frame: int, estimates: list[PointEstimate], truth_xy=None, timestamp: float | None = None,
               transforms: dict | None = None):
-        """The rows of one frame (``timestamp`` s; ``transforms`` name -> 4x4 mm, a tracked frame's)."""
+        """The rows of one frame.
+
+        Parameters
+        ----------
+        frame : int
+            The frame's index.
+        estimates : list of PointEstimate
+            The tracker's points (px).
+        truth_xy : list of (float, float, bool), optional
+            The true points (px) and visibility, in the points' order.
+        timestamp : float, optional
+            (s).
+        transforms : dict, optional
+            The frame's transforms, name -> 4x4 (mm).
+        """
         for e in estimates:
             world = point_in_tracker_mm(e.x, e.y, transforms) if self.tracker_mm else None
             if self.fmt == "mot":
@@ -122,12 +159,34 @@ class TrackWriter:
                           _fmt(MOT_BOX_PX), f"{conf:g}", *xyz])
 
     def close(self):
+        """Close the file (every row already flushed)."""
         if not self._fh.closed:
             self._fh.close()
 
 
 @dataclass
 class TrackRunResult:
+    """Counts of a tracking run (:func:`run_tracking`), and its accuracy when ground truth exists.
+
+    Attributes
+    ----------
+    frames, missing : int
+        Frames processed, and unusable ones among them.
+    states : dict
+        Point -> {state: frame count}.
+    errors : list of str
+        The unusable frames' errors.
+    seconds, track_seconds : float
+        Wall time of the run, and of detection and tracking alone (s).
+    errors_px : list of float
+        Tracked - true distance of confirmed points, where both exist (px).
+    id_switches : int
+        Times a point came 3 px nearer to another true point than to its own (or went back).
+    owner : dict
+        Point -> the truth index it was last nearest to.
+    grain : Grain or None
+        The speckle grain the frames were detected with (px) and what it was measured on.
+    """
     frames: int = 0
     missing: int = 0
     states: dict = field(default_factory=dict)  # point -> {state: count}
@@ -155,8 +214,34 @@ def _truth_points(truth):
 
 def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, writer: TrackWriter,
                  on_error: str = "stop", recorder=None, progress=None, mask=None) -> TrackRunResult:
-    """Process every frame of ``source``; returns counts, and accuracy when ground truth exists.
-    ``mask``: the imaging region ((rows, cols) bool, :mod:`usvs.pipeline.vision.mask`), or None."""
+    """Detect and track every frame of a source, writing each frame's rows as it goes.
+
+    Parameters
+    ----------
+    source : Source
+    tracker : Tracker
+        Seeded; its seeds are checked against the first image.
+    detector : DetectorConfig
+        Its ``grain_px`` None: the grain is estimated on the first image.
+    writer : TrackWriter
+    on_error : str, optional
+        ``stop`` (an unusable frame ends the run) or ``skip`` (rows with state ``missing``).
+    recorder : Recorder, optional
+        Rerun sink (``log_tracking``).
+    progress : tqdm, optional
+        Advanced per frame.
+    mask : ndarray of bool, shape (rows, cols), optional
+        The imaging region (:mod:`usvs.pipeline.vision.mask`).
+
+    Returns
+    -------
+    TrackRunResult
+
+    Raises
+    ------
+    ValueError
+        An unusable frame with ``on_error="stop"`` (naming the frame), or seeds outside the image.
+    """
     res = TrackRunResult()
     grain = detector.grain_px
     if grain is not None:
