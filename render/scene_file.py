@@ -39,14 +39,7 @@ Angles3 = vector(3, -720.0, 720.0)
 
 
 class ProbeTable(FileModel):
-    """``[probe]``: the probe, the scanner's settings and the image format (``usvs.Probe``).
-
-    Attributes
-    ----------
-    geometry, width_px, height_px, pixel_size_m, center_px, ...
-        The fields of :class:`~usvs.render.probe.Probe`, same names, units (m, Hz, px, dB, deg)
-        and defaults, each within the plausible range its field declares (docs/file-formats.md).
-    """
+    """``[probe]``: the probe, the scanner's settings and the image format (``usvs.Probe``)."""
 
     geometry: Literal["linear", "convex"] = _P["geometry"]
     width_px: int = integer(8, 16384, doc="image columns", default=_P["width_px"])
@@ -142,7 +135,7 @@ class PeriodicMotionTable(FileModel):
     cardiac_hz, respiration_hz : float
         f_c in [0, 20] and f_r in [0, 5] (Hz).
     cardiac_amplitude_m, respiration_amplitude_m : list of 3 float
-        Displacement amplitudes in the probe frame (m), each within 0.1 and 0.2 m.
+        Displacement amplitudes in the probe frame (m): each entry within 0.1 (cardiac), 0.2 m.
     cardiac_rotation_deg : list of 3 float
         Rotation-vector amplitude (deg), each within 90.
     """
@@ -164,26 +157,8 @@ class MotionTable(PeriodicMotionTable):
 
 
 class SceneFile(FileModel):
-    """A render scene file (docs/file-formats.md, "Render scene").
-
-    Exactly one of ``strings`` and ``instrument`` is given; a frame's pixels, beam-grid samples and
-    scatterer cells are checked against their limits (:func:`frame_costs`).
-
-    Attributes
-    ----------
-    probe : ProbeTable
-        ``[probe]``.
-    medium : MediumTable
-        ``[medium]``: water or tissue, its seed, density and regions.
-    strings : StringsTable or None
-        ``[strings]``: the crossed strings (world frame F_0, m).
-    instrument : InstrumentTable or None
-        ``[instrument]``: the trocar (m, F_0), ZXY angles (deg), depth and jaws (m).
-    pose : PoseTable
-        ``[pose]``: the start pose ``^0T_s``, translation (m) and ViSP Rxyz angles (deg).
-    motion : MotionTable
-        ``[motion]``: static, a path through waypoints, or periodic.
-    """
+    """A render scene file: ``[probe]``, ``[medium]``, ``[strings]`` or ``[instrument]``,
+    ``[pose]``, ``[motion]``."""
 
     probe: ProbeTable = ProbeTable()
     medium: MediumTable = MediumTable()
