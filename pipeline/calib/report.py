@@ -71,7 +71,8 @@ def nwire_result(cal_seq, phantom, val_seq=None, progress=None) -> dict:
     Raises
     ------
     ValueError
-        Naming the file: too few frames segmented or left after outlier rejection.
+        Naming the file: a transform the solve needs absent, or too few usable frames (segmented,
+        or left after outlier rejection).
     """
     frames = segment_recording(cal_seq, phantom, progress=progress)
     val = None if val_seq is None else segment_recording(val_seq, phantom, progress=progress)
