@@ -26,6 +26,11 @@ class LineRLS:
     f0 : float
         The initial covariance ``F_0 = f0 I`` (large: little trust in ``theta0``).
 
+    Raises
+    ------
+    ValueError
+        ``theta0`` not 4 finite numbers, or ``f0 <= 0``.
+
     Example
     -------
     >>> import numpy as np, usvs

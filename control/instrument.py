@@ -203,6 +203,11 @@ def features(M: np.ndarray, feature_set: str) -> np.ndarray:
     -------
     ndarray (4,)
 
+    Raises
+    ------
+    ValueError
+        An unknown feature set.
+
     Example
     -------
     >>> import numpy as np, usvs

@@ -30,6 +30,11 @@ def theta_u(rot: np.ndarray) -> np.ndarray:
     ndarray (3,)
         ``theta u`` (rad), ``|theta| <= pi``.
 
+    Raises
+    ------
+    ValueError
+        Not a finite 3x3 matrix.
+
     Example
     -------
     >>> import numpy as np, pinocchio as pin, usvs
@@ -123,6 +128,11 @@ def redundancy_law(L: np.ndarray, e1: np.ndarray, gain: float, theta_u_err: np.n
     LawResult
         ``v`` the probe screw (6,) in ``F_s`` (m/s, rad/s), with ``L^+``, the rank used and the
         projector ``I - L^+ L``.
+
+    Raises
+    ------
+    ValueError
+        ``L`` not (m, 6) or ``e1`` not (m,), or a non-finite entry.
 
     Example
     -------

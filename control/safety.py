@@ -130,6 +130,11 @@ def saturate_twist(v, limits: SafetyLimits, v_prev=None, dt: float | None = None
     SaturatedTwist
         The twist, and the factors the speed and acceleration limits applied.
 
+    Raises
+    ------
+    ValueError
+        A non-finite twist (the caller holds still).
+
     Example
     -------
     >>> import numpy as np
@@ -163,6 +168,11 @@ class Watchdog:
     max_age_s : float, optional
         Features acquired longer ago than this (s) when they arrive are not valid (stale); None:
         no limit on their age.
+
+    Raises
+    ------
+    ValueError
+        ``timeout_s`` not a finite number > 0.
 
     Notes
     -----
