@@ -36,6 +36,11 @@ class DecimatedSeries:
         Numbers per row.
     capacity : int
         Buckets kept at most (even, >= 2).
+
+    Raises
+    ------
+    ValueError
+        ``capacity`` odd or below 2.
     """
 
     def __init__(self, width: int, capacity: int = HISTORY_BUCKETS):

@@ -51,6 +51,11 @@ def check_outputs(inputs=(), files: dict | None = None, folders: dict | None = N
         ``{option: path}`` of output folders (``"--plots"``, ``"--out"`` of ``usvs render``); an
         output file inside one is allowed (``--rrd seq/run.rrd``), the folder's own files excepted
         by their writer.
+
+    Raises
+    ------
+    ValueError
+        One line naming the option and its path.
     """
     ins = [(p, resolved(p)) for p in inputs if p is not None and os.path.lexists(p)]
     outs = [(opt, p, resolved(p), False) for opt, p in (files or {}).items() if p is not None]

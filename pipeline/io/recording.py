@@ -57,6 +57,11 @@ class Recorder:
         Stream the run live as well (``--spawn``, ``--connect``, ``--serve``).
     jpeg_quality, image_every : int
         JPEG quality of the frames; servo runs log every ``image_every``-th frame image.
+
+    Raises
+    ------
+    ValueError
+        No file and no live sink asked for, or the file's folder cannot be created.
     """
 
     def __init__(self, path: str | Path | None, layout: str = "probe", application_id: str = "usvs",
