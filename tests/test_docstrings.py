@@ -1,7 +1,8 @@
 """The public API of ``usvs.control``, ``usvs.render``, ``usvs.pipeline.io``, ``usvs.pipeline.calib``
-and the ``usvs`` package itself is documented in numpydoc form: every public callable that takes
+and ``usvs.image_plane`` is documented in numpydoc form: every public callable that takes
 parameters has a ``Parameters`` section (classes: ``Parameters`` or ``Attributes`` for their
-constructor), and every function that returns a value a ``Returns`` (or ``Yields``) section.
+constructor), every function that returns a value a ``Returns`` (or ``Yields``) section, and
+every function (or constructor) that raises an exception itself a ``Raises`` section.
 
 Public: listed in a module's ``__all__`` (modules of these packages, and what their ``__init__``
 re-exports), with the public methods of public classes defined there. ``python tests/test_docstrings.py``
@@ -103,6 +104,23 @@ def _returns_value(fn) -> bool:
     return False
 
 
+def _raises(fn) -> bool:
+    """The function's own body raises an exception by name (``raise X(...)``; a bare re-raise is not one)."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(fn)))
+    except (OSError, TypeError, SyntaxError):
+        return False
+    todo = list(tree.body[0].body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda, ast.ClassDef)):
+            continue
+        if isinstance(node, ast.Raise) and node.exc is not None:
+            return True
+        todo.extend(ast.iter_child_nodes(node))
+    return False
+
+
 def problems(name, obj) -> list[str]:
     doc = inspect.getdoc(obj) if inspect.isclass(obj) else obj.__doc__
     doc = inspect.cleandoc(doc) if doc else ""
@@ -114,11 +132,16 @@ def problems(name, obj) -> list[str]:
     if inspect.isclass(obj):
         if _takes_parameters(obj) and "\nParameters\n---" not in doc and "\nAttributes\n---" not in doc:
             out.append("no Parameters/Attributes section")
+        init = vars(obj).get("__init__")
+        if init is not None and _raises(init) and "\nRaises\n---" not in doc:
+            out.append("no Raises section")
         return out
     if _takes_parameters(obj) and "\nParameters\n---" not in doc:
         out.append("no Parameters section")
     if _returns_value(obj) and "\nReturns\n---" not in doc and "\nYields\n---" not in doc:
         out.append("no Returns section")
+    if _raises(obj) and "\nRaises\n---" not in doc:
+        out.append("no Raises section")
     return out
 
 
