@@ -128,7 +128,17 @@ class PoseTable(FileModel):
 
 
 class PeriodicMotionTable(FileModel):
-    """The fields of a periodic motion (``usvs.render.Motion``): heart beat and breathing."""
+    """The fields of a periodic motion (``usvs.render.Motion``): heart beat and breathing.
+
+    Attributes
+    ----------
+    cardiac_hz, respiration_hz : float
+        f_c in [0, 20] and f_r in [0, 5] (Hz).
+    cardiac_amplitude_m, respiration_amplitude_m : list of 3 float
+        Displacement amplitudes in the probe frame (m): each entry within 0.1 (cardiac), 0.2 m.
+    cardiac_rotation_deg : list of 3 float
+        Rotation-vector amplitude (deg), each within 90.
+    """
 
     cardiac_hz: float = number(0.0, 20.0, default=1.2)
     cardiac_amplitude_m: vector(3, -0.1, 0.1) = [0.002, 0.003, 0.001]
@@ -169,9 +179,20 @@ class SceneFile(FileModel):
 
 
 def frame_costs(probe: ProbeTable, scatterers_per_cell: float) -> dict:
-    """What one frame of ``probe`` costs before it is rendered: ``pixels``, ``grid_samples`` (the
-    beam grid, as ``Renderer._build_beam_grid``) and ``cells`` (scatterer cells in the slab, as
-    ``Renderer.__init__``; 0 without scatterers)."""
+    """What one frame of ``probe`` costs before it is rendered.
+
+    Parameters
+    ----------
+    probe : ProbeTable
+    scatterers_per_cell : float
+        The medium's density per resolution cell; 0 without scatterers (water).
+
+    Returns
+    -------
+    dict
+        ``pixels``, ``grid_samples`` (the beam grid, as ``Renderer._build_beam_grid``) and ``cells``
+        (scatterer cells in the slab, as ``Renderer.__init__``; 0 without scatterers).
+    """
     p = Probe(**probe.model_dump(exclude_none=True))
     sig_ax = p.axial_fwhm_m / FWHM_PER_SIGMA
     x0, x1, y0, y1 = p.extent_m
