@@ -95,3 +95,42 @@ def test_probe_under_latency_waits_for_its_lines_then_converges():
     assert recs[-1].error_px < 1.5 and recs[-1].theta_u_deg < 0.5 and sc.gain == 0.8
     summary, _ = run_probe_servo(dataclasses.replace(sc, timing=TimingTable(latency_s=tau)), "ideal", steps=300)
     assert summary["converged"] and summary["lost_frames"] == 0 and summary["stopped_steps"] == len(waiting)
+
+
+def test_the_trackers_prediction_under_latency_is_made_at_each_images_acquisition_pose():
+    """paper-1 at 0.1 s latency, 30 images/s: an image arrives 3 images after it was acquired, and
+    the probe has moved on since.  The tracker is predicted at the image's own pose: the model's
+    crossings are the image's true crossings, and the image motion it is given is the one between
+    this and the last tracked image's acquisition poses (not the last command's over one period)."""
+    from usvs.pipeline.servo.probe_sensing import MODEL_AFTER
+
+    recs, runner = _probe(TimingTable(latency_s=0.1, image_rate_hz=30.0), 40)
+    assert min(runner.ages) >= 0.1 - 1e-9
+    model_off, motion_off, moved, pair_off = [], [], [], []
+    for prev, r in zip(recs, recs[1:]):
+        model = r.prediction.model
+        if model.ready:
+            model_off.append(np.max(np.hypot(*(model.crossings_px() - r.true_px).T)))
+        if model.ready and prev.prediction.model.ready:  # the pair tracker's motion: the model at the two poses
+            pair_motion = model.crossings_px() - model.crossings_px(prev.prediction.model.wMs_hat)
+            pair_off.append(np.max(np.hypot(*(pair_motion - (r.true_px - prev.true_px)).T)))
+        if r.k > MODEL_AFTER:
+            true_motion = r.true_px - prev.true_px
+            motion_off.append(np.max(np.hypot(*(r.prediction.motion_px - true_motion).T)))
+            moved.append(np.max(np.hypot(*true_motion.T)))
+    assert len(model_off) > 20 and min(moved) > 3.0  # the probe moves > 3 px an image: > 9 px within the latency
+    assert max(model_off) < 0.05  # the crossings at the pose "now" are 10-23 px off
+    assert max(motion_off) < 0.02  # the last command's L v dt is 0.3-0.6 px off
+    assert max(pair_off) < 0.02  # between the two poses "now": 0.3-0.6 px off
+
+
+@pytest.mark.slow
+def test_the_probe_on_images_under_latency_tracks_without_coasting():
+    """paper-1 on images at 0.1 s latency, 30 images/s: predicted at the pose "now", the tracker's
+    gates were centred 10-23 px from the points and 72 point-frames of the first 60 coasted (25
+    frames lost over the run); predicted at each image's acquisition pose none does."""
+    sc = dataclasses.replace(load_probe_scenario("paper-1"), timing=TimingTable(latency_s=0.1, image_rate_hz=30.0))
+    summary, recs = run_probe_servo(sc, "images", steps=90)
+    assert sum(r.states.count("coasting") for r in recs) == 0
+    assert summary["lost_frames"] == 0 and summary["id_switches"] == 0
+    assert max(np.max(np.hypot(*(r.s_px - r.true_px).T)) for r in recs) < 2.0

@@ -16,8 +16,9 @@ a lab's own tracker on its scanner) and returns a :class:`StepRecord`:
 
 A measurement that may not be servoed on (a point lost, or coasting more than ``COAST_FRAMES``
 frames; a line not crossing the image) gives a zero screw and the reason in the record.
-:meth:`ProbeServo.prediction` says what the next image should show (the image motion the command
-causes, the estimated lines), for the tracker.  :class:`ProbeLoop` closes the loop in simulation:
+:meth:`ProbeServo.prediction` says what an image should show (the image motion since the last
+tracked image, the estimated lines), for the tracker, at the pose the image was acquired at (under a
+latency the probe has moved on since).  :class:`ProbeLoop` closes the loop in simulation:
 the world renders the frame at the true pose, a sensor measures it, the servo steps.
 """
 from __future__ import annotations
@@ -191,11 +192,32 @@ class ProbeServo:
         """``^0T_s`` as the controller knows it: the end-effector pose and the assumed calibration."""
         return self.wMn * self.sc.nMs_assumed
 
-    def prediction(self) -> Prediction:
-        """What the next image should show: the commanded image motion and the estimated lines."""
+    def prediction(self, wMn: pin.SE3 | None = None, last=None) -> Prediction:
+        """What an image should show: the image motion since the last tracked image and the estimated
+        lines cut by the image plane.
+
+        Parameters
+        ----------
+        wMn : pinocchio.SE3, optional
+            The end-effector pose the image was acquired at (default: now; the lock step, where the
+            image is acquired where the last command left the probe).  Under a latency the probe
+            has moved on since: the model's crossings are those of the image's own pose.
+        last : tuple (ndarray (n, 2), pinocchio.SE3), optional
+            The last tracked image's points (px) and acquisition pose: the motion is then the image
+            motion between the two acquisition poses (``L_s xi``, eq. 14, with the estimated lines),
+            whatever was commanded since; default (or lines not estimated yet) the image motion the
+            last command causes over one period (``L_s v dt``).
+        """
+        wMn = self.wMn if wMn is None else wMn
         model = LineModel(tuple(r.theta.copy() for r in self.rls), tuple(r.n for r in self.rls), self.wMf,
-                          self.estimated_pose(), self.probe, tuple(self.sc.pixel_assumed_m))
-        return Prediction(self._motion_px, model)
+                          wMn * self.sc.nMs_assumed, self.probe, tuple(self.sc.pixel_assumed_m))
+        motion = self._motion_px
+        if last is not None:
+            s_last = np.asarray(last[0], dtype=np.float64)
+            moved = self._seen_from(s_last, last[1], wMn)
+            if np.all(np.isfinite(moved)):
+                motion = moved - s_last
+        return Prediction(motion, model)
 
     def step(self, m: Measurement, commanded: np.ndarray | None = None) -> StepRecord:
         """One iteration: the measurement of frame ``self.k`` in, the end effector moved one period.
@@ -290,6 +312,11 @@ class ProbeServo:
         while a line has been fed fewer than two points (its direction not estimated yet)."""
         if any(r.n < 2 for r in self.rls):
             return None
+        return self._seen_from(s_px, wMn_ref, wMn_new)
+
+    def _seen_from(self, s_px: np.ndarray, wMn_ref: pin.SE3, wMn_new: pin.SE3) -> np.ndarray:
+        """:meth:`expected_px` with the line estimates as they are (the initial guess before any
+        point was fed), (n, 2) px."""
         wMs_ref = wMn_ref * self.sc.nMs_assumed
         p_m = metric_from_pixel(s_px, self.probe.center_px, self.sc.pixel_assumed_m)
         u_s = np.array([wMs_ref.rotation.T @ (self.wMf.rotation @ r.direction_f()) for r in self.rls])
@@ -400,6 +427,7 @@ class ProbeLoop(ClosedLoop):
         if features not in ("ideal", "images"):
             raise ValueError(f"features: must be ideal or images, got {features!r}")
         self.features = features
+        self._last_tracked = None  # the last tracked frame's points (n, 2) px and acquisition pose ^0T_n
         self.world = ProbeWorld(sc, images=features == "images")
         self.servo = ProbeServo(sc, self.world.probe, len(self.world.lines), robot, soft_start=features == "images")
         wMs = self.world.true_pose(self.servo.wMn)
@@ -417,9 +445,10 @@ class ProbeLoop(ClosedLoop):
         return (wMs, *self.world.acquire(wMs, k), self.servo.wMn)
 
     def measured(self, k: int, acquired) -> Measurement:
-        """The sensor's measurement of an acquired frame (:meth:`acquire`), with the simulator's truth."""
-        wMs, frame, truth, _ = acquired
-        return self._measured(k, wMs, frame, truth)
+        """The sensor's measurement of an acquired frame (:meth:`acquire`), with the simulator's truth;
+        the tracker predicted at the frame's acquisition pose (a latency: the probe has moved since)."""
+        wMs, frame, truth, wMn = acquired
+        return self._measured(k, wMs, frame, truth, wMn)
 
     def image_of(self, acquired):
         """The image of an acquired frame (None: exact features)."""
@@ -441,12 +470,21 @@ class ProbeLoop(ClosedLoop):
         """The end effector ``^0T_n`` now."""
         return self.servo.wMn
 
-    def _measured(self, k: int, wMs: pin.SE3, frame, truth: np.ndarray) -> Measurement:
-        """The sensor's measurement of an acquired frame, with the simulator's truth."""
-        prediction = self.servo.prediction()
+    def _measured(self, k: int, wMs: pin.SE3, frame, truth: np.ndarray, wMn: pin.SE3 | None = None) -> Measurement:
+        """The sensor's measurement of a frame acquired at the end-effector pose ``wMn`` (default: now),
+        with the simulator's truth.  Timed, the tracker is predicted at that pose, and by the image
+        motion since the last frame it tracked (from the two acquisition poses)."""
+        wMn = self.servo.wMn if wMn is None else wMn
+        prediction = self.servo.prediction(wMn, self._last_tracked if self.servo.timed else None)
         if frame is None:
-            return replace(self.sensor.measure(k, truth, prediction), true_pose=wMs)
-        return replace(self.sensor.measure(k, frame.image, prediction), frame=frame, true_px=truth, true_pose=wMs)
+            m = replace(self.sensor.measure(k, truth, prediction), true_pose=wMs)
+        else:
+            m = replace(self.sensor.measure(k, frame.image, prediction), frame=frame, true_px=truth, true_pose=wMs)
+        if m.s_px is not None and np.all(np.isfinite(m.s_px)):
+            self._last_tracked = (np.array(m.s_px, dtype=np.float64), wMn)
+        elif self._last_tracked is not None:  # the tracker moved on a frame: the motion counts from this pose
+            self._last_tracked = (self._last_tracked[0], wMn)
+        return m
 
     def step(self, commanded: np.ndarray | None = None) -> StepRecord:
         """One iteration (see :meth:`ProbeServo.step` for ``commanded``)."""
