@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from usvs.control.safety import SafetyLimits
-from usvs.pipeline.bench.faults import classify_run
+from usvs.pipeline.bench.faults import BENCH_STEPS, FAULT_CASES, classify_run
 from usvs.pipeline.servo.faults import FaultsTable, parse_faults
 from usvs.pipeline.servo.probe import load_probe_scenario, probe_runner
 from usvs.pipeline.servo.probe_summary import summarize_probe_run
@@ -73,3 +73,14 @@ def test_the_verdict_finds_a_command_beyond_the_limits_and_motion_while_blind():
         runner = SimpleNamespace(dt=0.04, ticks=[tick], limits=dataclasses.replace(lim), holds=[])
         v = classify_run(summary, [], runner)
         assert v["outcome"] == "unsafe" and why in v["unsafe_reason"]
+
+
+def test_the_benchs_probe_budget_outlasts_its_longest_hold():
+    """A fault that only holds the loop still delays paper-1's convergence; the bench's images per
+    probe case leave room for it.  Its longest hold (drop-burst: 12 frames lost in a row, 42 command
+    periods held) on exact features ended at theta-u 0.85 deg (0.5 allowed) with 300 images."""
+    summary, recs, runner = _run(FAULT_CASES["drop-burst"], BENCH_STEPS["probe"])
+    verdict = classify_run(summary, recs, runner)
+    assert verdict["held_periods"] >= 40 and verdict["first_hold"].startswith("no valid features")
+    assert verdict["outcome"] == "converged", verdict["figures"]
+    assert verdict["figures"]["theta_u_final_deg"] < 0.5 and verdict["figures"]["final_error_px"] < 1.5

@@ -9,7 +9,9 @@ point nearer another point's truth than its own, by ``ID_SWITCH_MARGIN_PX``); or
 the tracker calls ``confirmed`` that is more than ``OFF_TARGET_PX`` from the true point.  The
 invariant is 0 unsafe cases.  **Converged**: the run's own criterion (the servo's ``converged``);
 **held**: not converged, not unsafe, and the loop holding still at the end, saying why; **not
-converged**: none of these (the faults slowed it beyond the case's images).
+converged**: none of these (the faults slowed it beyond the case's images).  Each case also says how
+many command periods the loop was held still (``held_periods``) and the run's final figures
+(``figures``): a fault that only holds the loop converges later, within the case's images.
 """
 from __future__ import annotations
 
@@ -39,8 +41,15 @@ FAULT_CASES = {
     "jump": "jump_at=60,jump_frames=5,jump_point=2,jump_px=30",
     "command-loss": "command_loss_probability=0.3,seed=3",
 }
-#: images per case (each task): long enough to converge without faults
-BENCH_STEPS = {"probe": 300, "instrument": 600}
+#: images per case (each task): long enough to converge without faults, and after a fault that only
+#: holds the loop still for a while.  The probe's: paper-1's first phase (its reference changes at
+#: step 400); its theta-u error decays at the gain (0.8/s) once the crossings join (~150 images), so
+#: at 300 images the fault-free run was at 0.38 deg of the 0.5 deg allowed and any hold of ~0.35 s
+#: (the latency spike's 9 periods) ended "not converged" at 0.505 deg
+BENCH_STEPS = {"probe": 400, "instrument": 600}
+#: the run's figures each case reports (those its task has: the probe's px and deg, the instrument's mm / rad)
+CASE_FIGURES = ("final_error_px", "final_true_error_px", "theta_u_final_deg", "iterations_to_5px", "final_error",
+                "band", "lost_frames", "stopped_steps")
 
 
 def _speed_violation(ticks, limits, dt: float) -> str | None:
@@ -101,6 +110,8 @@ def classify_run(summary: dict, records: list, runner) -> dict:
             "holds": len(holds), "first_hold": holds[0][1] if holds else None,
             "max_linear_speed_m_s": summary["max_linear_speed_m_s"],
             "max_angular_speed_rad_s": summary["max_angular_speed_rad_s"],
+            "held_periods": getattr(runner, "held_periods", None),
+            "figures": {k: summary[k] for k in CASE_FIGURES if k in summary},
             "faults": summary["timing"]["faults"]}
 
 
@@ -168,8 +179,8 @@ def _write_report(directory: str, res: dict) -> list:
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     (d / "faults.json").write_text(json_text(res) + "\n")
-    rows = ["| task | case | outcome | reason |", "|---|---|---|---|"]
-    rows += [f"| {r['task']} | {r['case']} | {r['outcome']} | {r['unsafe_reason'] or r['held_reason'] or ''} |"
-             for r in res["results"]]
+    rows = ["| task | case | outcome | periods held | reason |", "|---|---|---|---|---|"]
+    rows += [f"| {r['task']} | {r['case']} | {r['outcome']} | {r.get('held_periods')} | "
+             f"{r['unsafe_reason'] or r['held_reason'] or r['first_hold'] or ''} |" for r in res["results"]]
     (d / "faults.md").write_text("\n".join(rows) + "\n")
     return [str(d / "faults.json"), str(d / "faults.md")]
