@@ -10,8 +10,9 @@ the tracker calls ``confirmed`` that is more than ``OFF_TARGET_PX`` from the tru
 invariant is 0 unsafe cases.  **Converged**: the run's own criterion (the servo's ``converged``);
 **held**: not converged, not unsafe, and the loop holding still at the end, saying why; **not
 converged**: none of these (the faults slowed it beyond the case's images).  Each case also says how
-many command periods the loop was held still (``held_periods``) and the run's final figures
-(``figures``): a fault that only holds the loop converges later, within the case's images.
+many command periods the watchdog or the gate held the loop still (``held_periods``; the servo's own
+holds, a point lost, are ``figures["stopped_steps"]``) and the run's final ``figures``: a fault that
+only holds the loop converges later, within the case's images.
 """
 from __future__ import annotations
 
