@@ -216,7 +216,8 @@ def test_an_arc_shaped_echo_far_off_axis_is_centred_on_the_echo():
     region's spread, is 0.05 px).  With the apex the centroid is taken in polar coordinates over the
     arc down to 20 dB (the region's edges on the arc's steep flanks): measured 0.01-0.05 px from
     truth at every start within 2 px; bound 0.15 px (three times the curvature term).  In tissue a
-    25 dB echo does not stand 26 dB over its speckle: the plain centroid is kept, unchanged."""
+    25 dB echo does not stand 26 dB over its speckle: its peak is fitted in polar coordinates over
+    the arc's grain instead (tests/test_arc.py): worst of the three 0.91 px, plain 2.99 px."""
     import dataclasses
 
     water = dataclasses.replace(tissue(seed=3), background_db=None)
@@ -226,5 +227,4 @@ def test_an_arc_shaped_echo_far_off_axis_is_centred_on_the_echo():
     assert plain[:2].min() > 0.5  # the off-axis ones, without the apex
     assert polar.max() < 0.15
     tissue_frame, apex = _arc_frame(tissue(seed=3), 25.0)
-    np.testing.assert_array_equal(_errors(tissue_frame, DetectorConfig(apex_px=apex)),
-                                  _errors(tissue_frame, DetectorConfig()))
+    assert _errors(tissue_frame, DetectorConfig(apex_px=apex)).max() < 0.5 * _errors(tissue_frame, DetectorConfig()).max()

@@ -5,6 +5,10 @@ Every condition is a seeded sequence rendered with ground truth (720 x 576, 5 MH
 - ``usvs``: blob detection + Kalman tracking (the project's tracker),
 - ``usvs-raw``: the same detections and association, no Kalman smoothing,
 - ``simpleblob``: ``cv2.SimpleBlobDetector`` (bright blobs) with nearest-neighbour association.
+The ``convex`` conditions image two wires 25 degrees either side of a convex array's axis (their
+echoes smeared along the arc); there ``usvs-noapex`` is the usvs tracker without the array's apex
+(the plain Cartesian centroid and peak fit), and each tracker's errors are also split along and
+across the arc (``along_arc_rmse_px``, ``across_arc_rmse_px`` and their biases).
 Scores are against the echo centre of each truth point (see ``usvs.render.bmode.TruthPoint``).
 """
 from __future__ import annotations
@@ -23,7 +27,7 @@ from usvs.render import Line, Probe, Renderer, Scene, tissue
 from usvs.render.scene import Reflector
 
 from usvs.pipeline.bench.machine import CpuSteal
-from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_grain_px
+from usvs.pipeline.vision.detect import DetectorConfig, detect_blobs, estimate_arc_grain, estimate_grain_px
 from usvs.pipeline.io.jsonout import json_text
 from usvs.pipeline.vision.tracker import Tracker, TrackerConfig
 
@@ -61,6 +65,11 @@ class Condition:
     dropout_every: int = 0
     dropout_len: int = 3
     seed: int = SPECKLE_SEED
+    #: ``convex``: the two reflectors at the image centre's range from a convex array's apex,
+    #: ``off_axis_deg`` either side of its axis (their echoes smeared along the arc; see
+    #: :data:`_CONVEX_PROBE`)
+    geometry: str = "linear"
+    off_axis_deg: float = 25.0
 
 
 CONDITIONS = (
@@ -75,11 +84,31 @@ CONDITIONS = (
     Condition("crossing", motion="crossing"),
     Condition("reverberation", metal=True),
     Condition("dropout", dropout_every=25),
+    Condition("convex", geometry="convex"),
+    Condition("convex-10dB", contrast_db=10.0, geometry="convex"),
+    Condition("convex-30dB", contrast_db=30.0, geometry="convex"),
 )
 
 _PROBE = Probe(width_px=720, height_px=576, pixel_size_m=(1.5e-4, 1.5e-4), center_frequency_hz=5e6,
                fractional_bandwidth=0.6, f_number=2.0, elevation_fwhm_m=2.5e-3, tgc_db_cm_mhz=0.5,
                noise_db=-90.0, gain_db=-8.0)
+#: the convex conditions' probe: the same scanner with a 6 mm aperture (sigma_theta 0.022 rad,
+#: ~12 px along the arc at the image centre's range) and a 40 mm face, its 75 degree sector cut by
+#: the image's sides
+_CONVEX_PROBE = dataclasses.replace(_PROBE, geometry="convex", aperture_m=6e-3, convex_radius_m=0.04, sector_deg=75.0)
+
+
+def _probe(cond: Condition) -> Probe:
+    """The probe the condition is rendered with."""
+    return _CONVEX_PROBE if cond.geometry == "convex" else _PROBE
+
+
+def _apex_px(cond: Condition) -> tuple[float, float] | None:
+    """A convex condition's apex (x, y) px (None for a linear array)."""
+    if cond.geometry != "convex":
+        return None
+    p = _CONVEX_PROBE
+    return p.center_px[0], p.center_px[1] + p.apex_y_m / p.pixel_size_m[1]
 
 
 def _scene(cond: Condition, echo_offset_db: float = 0.0) -> Scene:
@@ -90,6 +119,11 @@ def _scene(cond: Condition, echo_offset_db: float = 0.0) -> Scene:
     if cond.motion == "crossing":  # lines leaning opposite ways: their crossings meet as the probe moves in z
         dirs = ([0.25, 0.0, 1.0], [-0.25, 0.0, 1.0])
         pts = ([-0.003, 0.0, 0.0], [0.003, 0.0, 0.0])
+    elif cond.geometry == "convex":
+        dirs = ([0.05, 0.1, 1.0], [-0.05, 0.1, 1.0])
+        r, a = _CONVEX_PROBE.apex_to_center_m, np.radians(cond.off_axis_deg)
+        pts = ([-r * np.sin(a), _CONVEX_PROBE.apex_y_m + r * np.cos(a), 0.0],
+               [r * np.sin(a), _CONVEX_PROBE.apex_y_m + r * np.cos(a), 0.0])
     else:
         dirs = ([0.05, 0.1, 1.0], [-0.05, 0.1, 1.0])
         pts = ([-half, 0.0, 0.0], [half, 0.0, 0.0])
@@ -122,6 +156,7 @@ def _pose(cond: Condition, k: int) -> pin.SE3:
 class _Score:
     errors: list = field(default_factory=list)
     dxy: list = field(default_factory=list)
+    at: list = field(default_factory=list)  # the truth (x, y) of each hit
     hits: int = 0
     gt: int = 0
     confirmed_wrong: int = 0  # point-frames reported confirmed more than MATCH_PX from their truth
@@ -177,9 +212,10 @@ def _calibrated_renderer(cond: Condition) -> Renderer:
     pose, and the echo level is corrected by the difference."""
     scene = _scene(cond)
     pose = _pose(cond, 0)
-    water = Renderer(_PROBE, dataclasses.replace(scene, medium=dataclasses.replace(scene.medium, background_db=None)))
+    probe = _probe(cond)
+    water = Renderer(probe, dataclasses.replace(scene, medium=dataclasses.replace(scene.medium, background_db=None)))
     echo = water.render(pose, 0, with_envelope=True)
-    tissue_only = Renderer(_PROBE, dataclasses.replace(scene, reflectors=()))
+    tissue_only = Renderer(probe, dataclasses.replace(scene, reflectors=()))
     speckle = tissue_only.render(pose, 0, with_envelope=True).envelope
     peaks, means = [], []
     for t in echo.truth:
@@ -187,12 +223,13 @@ def _calibrated_renderer(cond: Condition) -> Renderer:
         peaks.append(float(echo.envelope[max(y - 3, 0): y + 4, max(x - 4, 0): x + 5].max()))
         means.append(float(speckle[max(y - 40, 0): y + 41].mean()))
     measured_db = 20 * np.log10(np.mean(peaks) / np.mean(means))
-    return Renderer(_PROBE, _scene(cond, cond.contrast_db - measured_db))
+    return Renderer(probe, _scene(cond, cond.contrast_db - measured_db))
 
 
 def _renderer_key(cond: Condition) -> tuple:
     """Conditions with the same scene share one renderer."""
-    return cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing", cond.seed
+    key = cond.contrast_db, cond.separation_px, cond.metal, cond.motion == "crossing", cond.seed
+    return key if cond.geometry == "linear" else key + (cond.geometry, cond.off_axis_deg)
 
 
 #: this process's renderers, by :func:`_renderer_key` (a worker running several conditions of one
@@ -223,13 +260,36 @@ def _run_condition(cond: Condition, frames: int, renderer_cache: dict) -> dict:
             "simpleblob": _TrackerRun(_SimpleBlob(2, seeds))}
     grain = estimate_grain_px(first.image)
     det_cfg = DetectorConfig(metal_echoes=cond.metal)  # as a user tracking instrument jaws would set it
+    apex = _apex_px(cond)
+    if apex is not None:  # the tracker with the convex array's apex, and without it (the plain centroid)
+        runs = {"usvs": runs["usvs"], "usvs-noapex": _TrackerRun(Tracker(TrackerConfig(2, kalman=True), seeds),
+                                                                 det_cfg)} | runs
+        det_cfg = dataclasses.replace(det_cfg, apex_px=apex, arc_grain=estimate_arc_grain(first.image, apex))
     # frames are rendered a chunk ahead, then each tracker runs through the chunk on its own: the
     # latency is the tracker's alone, not that of the renderer or another tracker evicting its caches
     for k0 in range(0, frames, _CHUNK):
         chunk = _render_chunk(cond, renderer, first, range(k0, min(k0 + _CHUNK, frames)))
         for run in runs.values():
             run.track(chunk, det_cfg, grain)
-    return {name: _summary(run.score) | {"_score": run.score} for name, run in runs.items()}
+    return {name: _summary(run.score) | _arc_scores(run.score, apex) | {"_score": run.score}
+            for name, run in runs.items()}
+
+
+def _arc_scores(sc: _Score, apex) -> dict:
+    """A convex condition's errors (px) split along the arc through the truth point (positive away
+    from the axis) and across it (along the beam, positive away from the apex ``apex`` (x, y) px):
+    RMSE and bias of each; {} without an apex."""
+    if apex is None:
+        return {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        at = np.array(sc.at, dtype=np.float64).reshape(-1, 2)
+        d = np.array(sc.dxy, dtype=np.float64).reshape(-1, 2)
+        t = np.arctan2(at[:, 0] - apex[0], at[:, 1] - apex[1])
+        along = (d[:, 0] * np.cos(t) - d[:, 1] * np.sin(t)) * np.sign(t)
+        across = d[:, 0] * np.sin(t) + d[:, 1] * np.cos(t)
+        return {"along_arc_rmse_px": float(np.sqrt(np.mean(along**2))), "along_arc_bias_px": float(np.mean(along)),
+                "across_arc_rmse_px": float(np.sqrt(np.mean(across**2))), "across_arc_bias_px": float(np.mean(across))}
 
 
 def _render_chunk(cond: Condition, renderer: Renderer, first, ks) -> list:
@@ -248,8 +308,9 @@ def _render_chunk(cond: Condition, renderer: Renderer, first, ks) -> list:
 class _TrackerRun:
     """One tracker through one condition: its score and the state the scoring carries over frames."""
 
-    def __init__(self, tracker):
+    def __init__(self, tracker, det_cfg: DetectorConfig | None = None):
         self.tracker = tracker
+        self.det_cfg = det_cfg  # this run's own detector settings (default: the condition's)
         self.score = _Score()
         self.lost_since: dict = {}
         self.prev_state: dict = {}
@@ -263,7 +324,7 @@ class _TrackerRun:
             if isinstance(tr, _SimpleBlob):
                 est = tr.update(image)
             else:
-                dets = detect_blobs(image, det_cfg, grain, tr.search_regions())
+                dets = detect_blobs(image, self.det_cfg or det_cfg, grain, tr.search_regions())
                 points = tr.update(dets)
                 est = [(e.state, e.x, e.y) for e in points]
             self.score.latency.append(time.perf_counter() - t0)
@@ -313,6 +374,7 @@ def _score_frame(sc: _Score, k, est, truth, lost_since, prev_state, owner):
             sc.hits += 1
             sc.errors.append(float(d[i]))
             sc.dxy.append((x - tr[i, 0], y - tr[i, 1]))
+            sc.at.append((tr[i, 0], tr[i, 1]))
             sc.series.append((k, i, float(d[i])))
         else:
             sc.fp += 1

@@ -33,8 +33,10 @@ def add_parser(subparsers):
                            description="Render seeded sequences with ground truth over a matrix of conditions "
                                        "(contrast 5/10/20 dB over the speckle mean, separation down to merging, "
                                        "static/slow/ramp/heartbeat motion, speckle decorrelation, reverberation, "
-                                       "dropout frames) and score the usvs tracker with and without Kalman smoothing "
-                                       "and a cv2.SimpleBlobDetector baseline on the same frames.")
+                                       "dropout frames, a convex array's wires off axis at 10/20/30 dB) and score the "
+                                       "usvs tracker with and without Kalman smoothing (on convex frames also without "
+                                       "the array's apex, 'usvs-noapex', with errors along and across the arc) and a "
+                                       "cv2.SimpleBlobDetector baseline on the same frames.")
     b.add_argument("--frames", type=bounded_count, default=TRACK_FRAMES,
                    help=f"frames per condition (default: {TRACK_FRAMES})")
     b.add_argument("--conditions", nargs="+", default=None, metavar="NAME",

@@ -16,6 +16,7 @@ where known, else -1.  Unusable frames are rows with state ``missing``
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usvs.pipeline.vision.detect import DetectorConfig, Grain, detect_blobs, estimate_grain
+from usvs.pipeline.vision.detect import DetectorConfig, Grain, detect_blobs, estimate_arc_grain, estimate_grain
 from usvs.pipeline.io.sources import Source
 from usvs.pipeline.vision.tracker import PointEstimate, Tracker
 
@@ -179,6 +180,8 @@ def run_tracking(source: Source, tracker: Tracker, detector: DetectorConfig, wri
             if grain is None:
                 res.grain = estimate_grain(fr.image, mask)
                 grain = res.grain[:2]
+            if detector.apex_px is not None and detector.arc_grain is None:  # a convex array's, once
+                detector = dataclasses.replace(detector, arc_grain=estimate_arc_grain(fr.image, detector.apex_px, mask))
             dets = detect_blobs(fr.image, detector, grain, tracker.search_regions(), mask)
             est = tracker.update(dets)
             res.track_seconds += time.perf_counter() - t1

@@ -23,9 +23,9 @@ import cv2
 import numpy as np
 
 from usvs.pipeline.vision.refine import (AMBIGUOUS_DIP_FACTOR, HWHM_PER_SIGMA, MIN_GRAIN_PX, BlobParams, _dip_depth,
-                                         arc_centroid, refine_blob)
+                                         _valley_grey, arc_centroid, refine_blob)
 
-__all__ = ["Detection", "DetectorConfig", "Grain", "detect_blobs", "estimate_grain", "estimate_grain_px",
+__all__ = ["Detection", "DetectorConfig", "Grain", "detect_blobs", "estimate_grain", "estimate_grain_px", "estimate_arc_grain",
            "DEFAULT_GRAIN_PX"]
 
 #: a normal distribution's standard deviation over its median absolute deviation, 1 / Phi^-1(3/4)
@@ -59,6 +59,10 @@ _ECHO_MIN_PEAKS = 3
 _HALF_MAX_DB = 20.0 * np.log10(2.0)
 _ECHO_MAX_HALF_PX = 30
 _MIN_SPREAD_GREY = 1e-3  # floor of the grain estimate's robust spread (grey levels)
+#: the polar grain (estimate_arc_grain) is measured at these steps along the arc (px at the mid
+#: range), the next while it is no speckle's or comes out this close to MAX_GRAIN_PX (the cap)
+_ARC_GRAIN_STEPS_PX = (1, 4, 16)
+_ARC_GRAIN_CAPPED = 0.95
 #: a solid black region (outside a sector scan) is black over this opening (px), not scattered zeros
 _BLACK_OPENING_PX = 7
 #: the speckle spread is at least one grey level (an 8-bit image quantises it)
@@ -84,6 +88,10 @@ _MIN_TAIL_SCALE_GREY = 0.5
 #: along it in grains (measured on the rendered 10 dB echoes of ``usvs bench track``: 0.62 px RMS,
 #: claimed 1.06 px with the second moments' part, which dominates)
 _LATERAL_PULL = 0.4
+#: two maxima on a convex array's arc are one echo's within this many beam grains in range and
+#: arc grains along the arc (a wire's arc spans a few; two wires farther apart are resolved)
+_ARC_MERGE_BEAM_GRAINS = 2.0
+_ARC_MERGE_ARC_GRAINS = 2.0
 #: local medians over windows this wide (px) or wider are taken on the image decimated by 2
 _DECIMATED_MEDIAN_PX = 15
 
@@ -123,9 +131,14 @@ class DetectorConfig:
     #: plus ``interference_db`` over its background is centred in the array's polar geometry, over
     #: its region down to ``arc_region_db`` below its peak (refine.arc_centroid: an echo smeared
     #: along its arc is centred on the echo); fainter blobs (speckle would enter so wide a region)
-    #: keep the plain centroid
+    #: have their peak fitted in that geometry over the arc's grain (refine._polar_peak_fit), and
+    #: maxima of one arc are one detection (_one_arc)
     apex_px: tuple[float, float] | None = None
     arc_region_db: float = 20.0
+    #: with ``apex_px``: the speckle grain sigma along the arc (rad) and along the beam (px)
+    #: (:func:`estimate_arc_grain`; None: estimated on each frame searched): every blob's peak is
+    #: fitted in the polar geometry over a window of that grain (refine._polar_peak_fit)
+    arc_grain: tuple[float, float] | None = None
 
     @property
     def grey_per_neper(self) -> float:
@@ -277,6 +290,40 @@ def _half_width(profile: np.ndarray, at: int, drop: float) -> float | None:
     return 0.5 * (sides[0] + sides[1])
 
 
+def estimate_arc_grain(image: np.ndarray, apex: tuple[float, float], mask: np.ndarray | None = None) -> tuple[float, float]:
+    """The speckle grain of a convex array's frame in its polar geometry about ``apex`` (x, y) px:
+    sigma along the arc (rad: the lateral PSF is an angle) and along the beam (px).
+
+    The frame is resampled (bilinear) on a polar grid covering it (1 px steps in range, the arc's
+    1 px at the mid range in angle; black outside the frame or ``mask``) and its grain taken by
+    :func:`estimate_grain` there (the speckle's, or the echoes' in a water phantom): a Cartesian
+    grain mixes the arc and the beam wherever the beams are tilted.  A wide beam's grain along the
+    arc is longer than the estimate measures (:data:`MAX_GRAIN_PX`): the arc is then sampled at 4
+    and 16 px steps (``_ARC_GRAIN_STEPS_PX``) until it is measured (a 2 mm aperture at 5 MHz,
+    PSF sigma_theta 0.062 rad: measured 0.062-0.067 rad on rendered frames).
+    """
+    img = np.asarray(image, dtype=np.float32)
+    if mask is not None:
+        img = np.where(np.asarray(mask, bool), img, np.float32(0.0))
+    h, w = img.shape
+    ax, ay = apex
+    cx, cy = np.array([0.0, w - 1.0, 0.0, w - 1.0]), np.array([0.0, 0.0, h - 1.0, h - 1.0])
+    near_x, near_y = min(max(ax, 0.0), w - 1.0), min(max(ay, 0.0), h - 1.0)  # the frame's point nearest the apex
+    r_lo, r_hi = float(np.hypot(near_x - ax, near_y - ay)), float(np.hypot(cx - ax, cy - ay).max())
+    t = np.arctan2(cx - ax, cy - ay)
+    r_mid = max(0.5 * (r_lo + r_hi), 1.0)
+    first = None
+    for step in _ARC_GRAIN_STEPS_PX:  # coarser steps along the arc while its grain is too long to measure
+        rr, tt = np.meshgrid(np.arange(r_lo, r_hi + 1.0), np.arange(t.min(), t.max(), step / r_mid), indexing="ij")
+        polar = cv2.remap(img, (ax + rr * np.sin(tt)).astype(np.float32), (ay + rr * np.cos(tt)).astype(np.float32),
+                          cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        g = estimate_grain(np.clip(polar + 0.5, 0, 255).astype(np.uint8))
+        first = first or g  # the beam's grain is measured at 1 px steps
+        if g.source == "speckle" and g.x < _ARC_GRAIN_CAPPED * MAX_GRAIN_PX:
+            return g.x * step / r_mid, (first if first.source == "speckle" else g).y
+    return first.x / r_mid, first.y  # no speckle (a water phantom: the echoes' grain), or too long at every step
+
+
 def _grain_along(hp: np.ndarray, mask: np.ndarray, axis: int) -> float | None:
     """Grain sigma (px) along ``axis`` of the masked high-passed image ``hp``: the half width at
     half maximum of its masked autocovariance (see :func:`estimate_grain`), clipped to
@@ -343,6 +390,7 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
             raise ValueError(f"detect_blobs: mask of shape {inside.shape} for an image of shape {img.shape}")
         img = np.where(inside, img, np.uint8(0))
     grain = grain_px or config.grain_px or estimate_grain_px(img, mask)
+    config = _with_arc_grain(config, img, mask)
     if regions is None and mask is not None:  # the whole frame: the region's bounding box is enough
         x, y, w, h = cv2.boundingRect(inside.astype(np.uint8))
         if w == 0 or h == 0:
@@ -377,6 +425,14 @@ def detect_blobs(image: np.ndarray, config: DetectorConfig = DetectorConfig(),
                     out.append(Detection(x, y, d.cov, d.contrast_db, d.area_px, d.saturated, strong, d.clutter_density))
     out.sort(key=lambda d: -d.contrast_db)
     return out
+
+
+def _with_arc_grain(config: DetectorConfig, img: np.ndarray, mask) -> DetectorConfig:
+    """``config`` with its convex array's grain (:func:`estimate_arc_grain` of the frame ``img``)
+    when it has an apex and no grain yet."""
+    if config.apex_px is None or config.arc_grain is not None:
+        return config
+    return dataclasses.replace(config, arc_grain=estimate_arc_grain(img, config.apex_px, mask))
 
 
 def _in_crop(config: DetectorConfig, x0: int, y0: int) -> DetectorConfig:
@@ -479,7 +535,7 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
     per_db = 255.0 / config.dynamic_range_db
     params = tuple(BlobParams(_RIVAL_REACH_WINDOWS * config.window_px, config.window_px, config.region_db * per_db,
                         float(gx), float(gy), _AXIAL_STEP_DB * per_db, config.dynamic_range_db, _DIP_DB * per_db,
-                        config.metal_echoes, config.taper_db * per_db))  # plain: see refine_blob
+                        config.metal_echoes, config.taper_db * per_db, *_arc_params(config)))  # plain: see refine_blob
     out: list[Detection] = []
     n_strongest = 0
     for i in range(len(xs)):
@@ -506,9 +562,46 @@ def _refine_candidates(planes: _Planes, sd: float, candidates, rivals, inner, co
                                                     config.region_db * per_db, _DIP_DB * per_db), (xi, yi)))
         if any((det.x - o.x) ** 2 + (det.y - o.y) ** 2 < config.min_distance_px**2 for o in out):
             continue  # two maxima of the same blob
+        if config.apex_px is not None and any(_one_arc(planes.s, det, o, config) for o in out):
+            continue  # two maxima of one echo smeared along a convex array's arc: the stronger stays
         out.append(det)
         n_strongest += i != nearest
     return out
+
+
+def _arc_params(config: DetectorConfig) -> tuple:
+    """The convex array's fields of refine.BlobParams: apex (x, y) px, arc grain (rad, px); NaN
+    without an apex (the Cartesian peak fit)."""
+    if config.apex_px is None:
+        return (np.nan,) * 4
+    return (*config.apex_px, *config.arc_grain)
+
+
+def _one_arc(s: np.ndarray, a: Detection, b: Detection, config: DetectorConfig) -> bool:
+    """Whether detections ``a`` and ``b`` are two maxima of one echo smeared along a convex array's
+    arc (``config.apex_px``, ``config.arc_grain``): at the same range to ``_ARC_MERGE_BEAM_GRAINS``
+    beam grains, within ``_ARC_MERGE_ARC_GRAINS`` arc grains of each other along the arc, and the
+    filtered image ``s`` along the arc between them nowhere as far below the weaker's peak as a
+    valley that cuts a blob along the beam (refine._valley_grey: the noise's wander on an echo of
+    that contrast, at least 3 dB; two wires at one depth: the background between them)."""
+    ax, ay = config.apex_px
+    sig_t, g_beam = config.arc_grain
+    ra, rb = np.hypot(a.x - ax, a.y - ay), np.hypot(b.x - ax, b.y - ay)
+    ta, tb = np.arctan2(a.x - ax, a.y - ay), np.arctan2(b.x - ax, b.y - ay)
+    r = 0.5 * (ra + rb)
+    if abs(ra - rb) > _ARC_MERGE_BEAM_GRAINS * max(g_beam, MIN_GRAIN_PX) or \
+            abs(ta - tb) * r > _ARC_MERGE_ARC_GRAINS * max(r * sig_t, MIN_GRAIN_PX):
+        return False
+    k = np.linspace(0.0, 1.0, max(int(np.ceil(abs(ta - tb) * r)), 1) + 1)
+    rr, tt = ra + k * (rb - ra), ta + k * (tb - ta)
+    h, w = s.shape
+    cols = np.clip(np.rint(ax + rr * np.sin(tt)).astype(int), 0, w - 1)
+    rows = np.clip(np.rint(ay + rr * np.cos(tt)).astype(int), 0, h - 1)
+    along = s[rows, cols]
+    grey_per_db = 255.0 / config.dynamic_range_db
+    dip = _valley_grey(min(a.contrast_db, b.contrast_db) * grey_per_db, 1.0 / config.grey_per_neper, grey_per_db,
+                       _AXIAL_STEP_DB * grey_per_db)
+    return bool(along.min() > min(along[0], along[-1]) - dip)
 
 
 def _same_echo(s: np.ndarray, xc: int, yc: int, clutter, level: float, span: float, dip_grey: float) -> int:

@@ -167,7 +167,7 @@ def imaging_mask(frames, hull_margin_px: int = HULL_MARGIN_PX) -> ImagingMask:
     if graphics.any():
         k = 2 * GRAPHICS_MARGIN_PX + 1
         graphics = cv2.dilate(graphics.astype(np.uint8), np.ones((k, k), np.uint8)).astype(bool)
-    return ImagingMask(_hull(varying, hull_margin_px) & ~graphics, "auto", apex=sector_apex(core))
+    return ImagingMask(_hull(varying, hull_margin_px) & ~graphics, "auto", apex=sector_apex(varying))
 
 
 def parse_roi(text: str) -> tuple[int, int, int, int]:
@@ -248,31 +248,121 @@ SIDE_PARALLEL_DEG = 3.0
 FAR_ARC_BAND = 0.1
 FAR_ARC_SPREAD = 0.02
 FAR_ARC_SPAN = 0.6
+#: consecutive hull edges within this of one direction (deg) are one straight edge
+SIDE_STRAIGHT_DEG = 3.0
+#: a hull edge within this many px of the frame's edge is the frame's, not the sector's
+BORDER_PX = 1.5
+#: a sector cut by the frame's sides or bottom (no far arc to check): each side must be the region's
+#: own straight edge, at least SIDE_MIN_FILL of the pixels SIDE_INSET_PX inside it in the region (a
+#: hull's chord over scattered echoes has none); its far arc's visible vertices, when at least
+#: FAR_ARC_MIN_VERTICES, must still agree to FAR_ARC_SPREAD
+SIDE_MIN_FILL = 0.9
+SIDE_INSET_PX = 3.0
+FAR_ARC_MIN_VERTICES = 3
 
 
-def sector_apex(inside: np.ndarray) -> tuple[float, float] | None:
-    """The apex (x, y) px of a convex array's sector from its imaging region: where the sector's two
-    straight sides meet (above the image), or None when the region is no sector (a linear array's
-    rectangle: parallel sides; a water phantom's echoes: no straight sides, no far arc centred on
-    the meeting point).  The two sides are the longest hull edges left and right of its centre
-    tilted at least :data:`SIDE_MIN_TILT_DEG` from horizontal and at least :data:`SIDE_MIN_LENGTH`
-    of its height long; the far arc (the hull's vertices farthest from the apex) must lie on one
-    circle about it (:data:`FAR_ARC_SPREAD`) over most of the sector (:data:`FAR_ARC_SPAN`)."""
-    ys, xs = np.nonzero(inside)
-    if xs.size == 0:
-        return None
-    hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)).reshape(-1, 2).astype(np.float64)
+def _on_border(a: np.ndarray, b: np.ndarray, shape: tuple) -> bool:
+    """Whether the hull edge a-b (x, y px) runs along the frame's edge (a sector cut by the frame)."""
+    h, w = shape
+    return any(abs(a[k] - edge) <= BORDER_PX and abs(b[k] - edge) <= BORDER_PX
+               for k, edge in ((0, 0.0), (0, w - 1.0), (1, 0.0), (1, h - 1.0)))
+
+
+def _cut_vertices(hull: np.ndarray, shape: tuple) -> np.ndarray:
+    """Which hull vertices lie on the frame's left, right or bottom edge (a sector cut by the frame;
+    its top, the probe's face, often is the frame's top row)."""
+    h, w = shape
+    return (hull[:, 0] <= BORDER_PX) | (hull[:, 0] >= w - 1 - BORDER_PX) | (hull[:, 1] >= h - 1 - BORDER_PX)
+
+
+def _straight_runs(hull: np.ndarray) -> list:
+    """The hull's edges, runs of consecutive edges within :data:`SIDE_STRAIGHT_DEG` of one direction
+    joined (a straight side rasterised is several hull edges): (a, b) pairs of points."""
+    edges = list(zip(hull, np.roll(hull, -1, axis=0)))
+    angle = [np.arctan2(b[1] - a[1], b[0] - a[0]) for a, b in edges]
+    runs = []
+    for (a, b), t in zip(edges, angle):
+        if runs and abs((t - runs[-1][2] + np.pi) % (2 * np.pi) - np.pi) < np.radians(SIDE_STRAIGHT_DEG):
+            runs[-1] = (runs[-1][0], b, runs[-1][2])
+        else:
+            runs.append((a, b, t))
+    return [(a, b) for a, b, _ in runs]
+
+
+def _sector_sides(hull: np.ndarray, shape: tuple) -> dict:
+    """The longest hull edges left and right of its centre (not along the frame's edge) tilted at
+    least :data:`SIDE_MIN_TILT_DEG` from horizontal and :data:`SIDE_MIN_LENGTH` of its height long:
+    ``{"left": (length, a, b), "right": ...}``."""
     height, cx = float(np.ptp(hull[:, 1])), float(hull[:, 0].mean())
     best = {}
-    for a, b in zip(hull, np.roll(hull, -1, axis=0)):
+    for a, b in _straight_runs(hull):
         d = b - a
         length = float(np.hypot(*d))
         tilt = np.degrees(np.arctan2(abs(d[1]), abs(d[0])))
-        if tilt < SIDE_MIN_TILT_DEG or length < SIDE_MIN_LENGTH * height:
+        if tilt < SIDE_MIN_TILT_DEG or length < SIDE_MIN_LENGTH * height or _on_border(a, b, shape):
             continue
         side = "left" if (a[0] + b[0]) / 2 < cx else "right"
         if length > best.get(side, (0.0,))[0]:
             best[side] = (length, a, b)
+    return best
+
+
+def _side_filled(inside: np.ndarray, a: np.ndarray, b: np.ndarray, towards: float) -> bool:
+    """Whether the pixels :data:`SIDE_INSET_PX` inside the side a-b (towards the column
+    ``towards``) are at least :data:`SIDE_MIN_FILL` in the region."""
+    d = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
+    n = np.array([d[1], -d[0]])
+    if (0.5 * (a[0] + b[0]) + n[0] - towards) * n[0] > 0:
+        n = -n  # the normal pointing into the region
+    k = np.linspace(0.1, 0.9, max(int(np.hypot(*(b - a))), 2))[:, None]
+    pts = np.rint(a + k * (b - a) + SIDE_INSET_PX * n).astype(int)
+    h, w = inside.shape
+    ok = (pts[:, 0] >= 0) & (pts[:, 0] < w) & (pts[:, 1] >= 0) & (pts[:, 1] < h)
+    return bool(ok.all() and inside[pts[:, 1], pts[:, 0]].mean() >= SIDE_MIN_FILL)
+
+
+def _far_arc_agrees(hull: np.ndarray, apex: np.ndarray, angle_deg: float, sides, shape: tuple) -> bool:
+    """Whether the hull's far vertices lie on one circle about ``apex`` (see :func:`sector_apex`)
+    over :data:`FAR_ARC_SPAN` of the sides' angle; the sector cut by the frame, whether its visible
+    far vertices (neither on the frame's edge nor on a side ``sides``: pairs of points (a, b)) do
+    (none or too few to tell: agreed)."""
+    pts = hull
+    cut = _cut_vertices(hull, shape)
+    if cut.any():
+        on_side = np.zeros(len(hull), bool)
+        for a, b in sides:
+            d = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
+            on_side |= np.abs((hull[:, 0] - a[0]) * d[1] - (hull[:, 1] - a[1]) * d[0]) <= SIDE_INSET_PX
+        pts = hull[~cut & ~on_side]
+        if len(pts) < FAR_ARC_MIN_VERTICES:
+            return True
+    r = np.hypot(pts[:, 0] - apex[0], pts[:, 1] - apex[1])
+    far = pts[r >= (1.0 - FAR_ARC_BAND) * r.max()]
+    rf = np.hypot(far[:, 0] - apex[0], far[:, 1] - apex[1])
+    span = np.ptp(np.arctan2(far[:, 0] - apex[0], far[:, 1] - apex[1]))
+    if np.std(rf) > FAR_ARC_SPREAD * rf.mean():
+        return False
+    return bool(cut.any()) or span >= FAR_ARC_SPAN * np.radians(angle_deg)
+
+
+def sector_apex(inside: np.ndarray) -> tuple[float, float] | None:
+    """The apex (x, y) px of a convex array's sector from its imaging region (or the pixels that
+    vary over the frames): where the sector's two straight sides meet (above the image), or None
+    when the region is no sector (a linear array's rectangle: parallel sides; a water phantom's
+    echoes: no straight sides, no far arc centred on the meeting point).  The sides are the longest
+    edges of the region's convex hull left and right of its centre, tilted at least
+    :data:`SIDE_MIN_TILT_DEG` from horizontal, :data:`SIDE_MIN_LENGTH` of its height long, not
+    along the frame's edge (a sector cut by the frame's sides or bottom: the frame's edges are
+    hull edges too).  A whole sector's far arc (the hull's vertices farthest from the apex) must lie
+    on one circle about it (:data:`FAR_ARC_SPREAD`) over most of the sector (:data:`FAR_ARC_SPAN`);
+    a sector cut by the frame has no whole far arc to check: there each side must be the region's
+    own edge (:data:`SIDE_MIN_FILL` of the pixels just inside it in the region) and the far arc's
+    visible vertices, if any, on one circle."""
+    ys, xs = np.nonzero(inside)
+    if xs.size == 0:
+        return None
+    hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)).reshape(-1, 2).astype(np.float64)
+    best = _sector_sides(hull, inside.shape)
     if len(best) < 2:
         return None
     (_, a1, b1), (_, a2, b2) = best["left"], best["right"]
@@ -283,12 +373,8 @@ def sector_apex(inside: np.ndarray) -> tuple[float, float] | None:
         return None  # parallel sides: a linear array
     t = ((a2[0] - a1[0]) * d2[1] - (a2[1] - a1[1]) * d2[0]) / cross
     apex = a1 + t * d1
-    if not apex[1] < hull[:, 1].min():
+    if not apex[1] < hull[:, 1].min() or not _far_arc_agrees(hull, apex, angle, ((a1, b1), (a2, b2)), inside.shape):
         return None
-    r = np.hypot(hull[:, 0] - apex[0], hull[:, 1] - apex[1])
-    far = hull[r >= (1.0 - FAR_ARC_BAND) * r.max()]
-    rf = np.hypot(far[:, 0] - apex[0], far[:, 1] - apex[1])
-    span = np.ptp(np.arctan2(far[:, 0] - apex[0], far[:, 1] - apex[1]))
-    if np.std(rf) > FAR_ARC_SPREAD * rf.mean() or span < FAR_ARC_SPAN * np.radians(angle):
+    if _cut_vertices(hull, inside.shape).any() and not all(_side_filled(inside, a, b, float(hull[:, 0].mean())) for _, a, b in (best["left"], best["right"])):
         return None
     return float(apex[0]), float(apex[1])

@@ -51,6 +51,12 @@ PEAK_FIT_MAX_SHIFT_PX = 1.0
 #: pixels of the peak fit: the window's centre +- this many px per axis (beyond 4 window sigmas
 #: at 0.5 grain of a grain <= 2 px, a weight under 3e-4)
 _PEAK_FIT_REACH_PX = 4
+#: the polar peak fit (:func:`_polar_peak_fit`) takes the pixels within this many window sigmas,
+#: at most this far (px) ...
+_POLAR_FIT_REACH_SIGMAS = 4.0
+_POLAR_FIT_MAX_REACH_PX = 40
+#: ... and its maximum within this many window sigmas of the centroid
+_POLAR_SHIFT_PER_SIGMA = 1.0
 #: guard against a division by zero
 _TINY = 1e-30
 
@@ -68,6 +74,10 @@ class BlobParams(NamedTuple):
     dip_grey: float  # a dip this deep between two maxima makes them two blobs
     metal: bool  # the features are metal echoes (comet tails: the first echo by its leading edge)
     taper_grey: float  # a pixel's weight ramps up from 0 over this much above the region's edge
+    apex_x: float = np.nan  # a convex array's apex (x, y) px: the peak fit in its polar geometry (NaN: none)
+    apex_y: float = np.nan
+    arc_grain_rad: float = np.nan  # its speckle grain sigma along the arc (rad) and along the beam (px)
+    beam_grain_px: float = np.nan
 
 
 @nb.njit(cache=True)
@@ -380,6 +390,36 @@ def _second_moments(f, s, region, origin, bg, per_neper, lo, taper_grey, mx, my)
 
 
 @nb.njit(cache=True)
+def _add_sample(ata, atb, a, u, v, wgt, val):
+    """Add one sample ``val`` at offsets (u, v) with weight ``wgt`` to the normal equations
+    ``ata, atb`` of a 2-D quadratic ``c0 + c1 u + c2 v + c3 u^2 + c4 u v + c5 v^2`` (``a``: scratch, 6)."""
+    a[0], a[1], a[2], a[3], a[4], a[5] = 1.0, u, v, u * u, u * v, v * v
+    for i in range(6):
+        atb[i] += wgt * a[i] * val
+        for j in range(6):
+            ata[i, j] += wgt * a[i] * a[j]
+
+
+@nb.njit(cache=True)
+def _quadratic_peak(ata, atb, max_shift):
+    """The maximum (u, v) of the quadratic of the normal equations ``ata, atb`` (see
+    :func:`_add_sample`): ``ok, u, v``; not ok when the fitted Hessian is not negative definite or
+    the maximum lies outside the ellipse of half axes ``max_shift = (su, sv)``."""
+    for i in range(6):  # a relative ridge: the system stays solvable where a direction has no data
+        ata[i, i] += 1e-9 * ata[i, i] + _TINY
+    coef = np.linalg.solve(ata, atb)
+    hxx, hxy, hyy = 2.0 * coef[3], coef[4], 2.0 * coef[5]
+    det = hxx * hyy - hxy * hxy
+    if not (hxx < 0.0 and det > 0.0):
+        return False, 0.0, 0.0
+    ox = -(hyy * coef[1] - hxy * coef[2]) / det
+    oy = -(hxx * coef[2] - hxy * coef[1]) / det
+    if not (ox / max_shift[0]) ** 2 + (oy / max_shift[1]) ** 2 <= 1.0:
+        return False, 0.0, 0.0
+    return True, ox, oy
+
+
+@nb.njit(cache=True)
 def _log_peak_fit(f, centre, window):
     """The peak of a quadratic fitted to the log-compressed frame ``f`` (grey levels: a Gaussian
     echo's log is a quadratic) by least squares weighted by a Gaussian ``window = (wx, wy)`` px
@@ -396,24 +436,57 @@ def _log_peak_fit(f, centre, window):
     for y in range(max(int(np.floor(cy)) - _PEAK_FIT_REACH_PX, 0), min(int(np.ceil(cy)) + _PEAK_FIT_REACH_PX + 1, h)):
         for x in range(max(int(np.floor(cx)) - _PEAK_FIT_REACH_PX, 0), min(int(np.ceil(cx)) + _PEAK_FIT_REACH_PX + 1, w)):
             dx, dy = x - cx, y - cy
-            wgt = np.exp(-0.5 * ((dx / wx) ** 2 + (dy / wy) ** 2))
-            a[0], a[1], a[2], a[3], a[4], a[5] = 1.0, dx, dy, dx * dx, dx * dy, dy * dy
-            for i in range(6):
-                atb[i] += wgt * a[i] * f[y, x]
-                for j in range(6):
-                    ata[i, j] += wgt * a[i] * a[j]
-    for i in range(6):  # a relative ridge: the system stays solvable where a direction has no data
-        ata[i, i] += 1e-9 * ata[i, i] + _TINY
-    coef = np.linalg.solve(ata, atb)
-    hxx, hxy, hyy = 2.0 * coef[3], coef[4], 2.0 * coef[5]
-    det = hxx * hyy - hxy * hxy
-    if not (hxx < 0.0 and det > 0.0):
-        return False, cx, cy
-    ox = -(hyy * coef[1] - hxy * coef[2]) / det
-    oy = -(hxx * coef[2] - hxy * coef[1]) / det
-    if not ox * ox + oy * oy <= PEAK_FIT_MAX_SHIFT_PX**2:
+            _add_sample(ata, atb, a, dx, dy, np.exp(-0.5 * ((dx / wx) ** 2 + (dy / wy) ** 2)), f[y, x])
+    ok, ox, oy = _quadratic_peak(ata, atb, (PEAK_FIT_MAX_SHIFT_PX, PEAK_FIT_MAX_SHIFT_PX))
+    if not ok:
         return False, cx, cy
     return True, cx + ox, cy + oy
+
+
+@nb.njit(cache=True)
+def _arc_window(p, x, y):
+    """The polar peak fit's window (along the arc, along the beam; px sigma) at (x, y) px: the
+    polar grain of ``p`` (:class:`BlobParams`: ``arc_grain_rad`` times the range from the apex,
+    ``beam_grain_px``) times ``PEAK_FIT_GRAINS`` (measured on ``usvs bench track``'s convex frames,
+    20 and 30 dB: 0.78 / 0.28 px RMS along the arc at 0.5 grain, 0.78 / 0.29 at 0.35, 1.08 / 0.48
+    at 1)."""
+    r = np.hypot(x - p.apex_x, y - p.apex_y)
+    return PEAK_FIT_GRAINS * max(r * p.arc_grain_rad, MIN_GRAIN_PX), PEAK_FIT_GRAINS * max(p.beam_grain_px, MIN_GRAIN_PX)
+
+
+@nb.njit(cache=True)
+def _polar_peak_fit(f, centre, window, apex):
+    """:func:`_log_peak_fit` in a convex array's polar geometry about ``apex`` (x, y) px: the
+    quadratic in the arc length ``u = r0 (theta - theta0)`` and the range ``v = r - r0`` from the
+    centroid ``centre`` (r0, theta0), where an echo is a Gaussian in both (the lateral PSF is an
+    angle) and its log a quadratic, weighted by a Gaussian ``window = (wu, wv)`` px (along the arc,
+    along the beam) over the pixels within ``_POLAR_FIT_REACH_SIGMAS`` window sigmas per axis (at
+    most ``_POLAR_FIT_MAX_REACH_PX`` px).  Its maximum is taken within ``_POLAR_SHIFT_PER_SIGMA`` window
+    sigmas (at least ``PEAK_FIT_MAX_SHIFT_PX``) per axis and mapped back.  Returns ``ok, x, y`` px."""
+    h, w = f.shape
+    cx, cy = centre
+    ax, ay = apex
+    wu, wv = window
+    r0, t0 = np.hypot(cx - ax, cy - ay), np.arctan2(cx - ax, cy - ay)
+    reach = min(int(np.ceil(_POLAR_FIT_REACH_SIGMAS * max(wu, wv))), _POLAR_FIT_MAX_REACH_PX)
+    ata = np.zeros((6, 6))
+    atb = np.zeros(6)
+    a = np.empty(6)
+    for y in range(max(int(np.floor(cy)) - reach, 0), min(int(np.ceil(cy)) + reach + 1, h)):
+        for x in range(max(int(np.floor(cx)) - reach, 0), min(int(np.ceil(cx)) + reach + 1, w)):
+            v = np.hypot(x - ax, y - ay) - r0
+            if abs(v) > _POLAR_FIT_REACH_SIGMAS * wv:
+                continue  # beyond the window along the beam (a thin arc of the square)
+            u = r0 * (np.arctan2(x - ax, y - ay) - t0)
+            if abs(u) > _POLAR_FIT_REACH_SIGMAS * wu:
+                continue
+            _add_sample(ata, atb, a, u, v, np.exp(-0.5 * ((u / wu) ** 2 + (v / wv) ** 2)), f[y, x])
+    shift = (max(PEAK_FIT_MAX_SHIFT_PX, wu * _POLAR_SHIFT_PER_SIGMA), max(PEAK_FIT_MAX_SHIFT_PX, wv * _POLAR_SHIFT_PER_SIGMA))
+    ok, ou, ov = _quadratic_peak(ata, atb, shift)
+    if not ok:
+        return False, cx, cy
+    t, r = t0 + ou / r0, r0 + ov
+    return True, ax + r * np.sin(t), ay + r * np.cos(t)
 
 
 @nb.njit(cache=True)
@@ -437,6 +510,9 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, params):
     slowly for an echo (a string lying along the beam, :func:`_metal_edge`).  Weights: the
     linearised amplitude minus the background, tapered from 0 at the region's edge over
     ``taper_grey`` (:func:`_taper`: the centroid is continuous as pixels enter the region).
+    The echo's peak is then fitted around the centroid (:func:`_log_peak_fit`), with a convex
+    array's apex (``apex_x``, ``apex_y`` not NaN) in its polar geometry over its polar grain
+    (:func:`_polar_peak_fit`, :func:`_arc_window`).
     Returns ``ok, x, y, var_x, cov_xy, var_y, area_px, saturated, contrast_db``.
     """
     p = BlobParams(*params)
@@ -459,7 +535,11 @@ def refine_blob(f, s, mu, xc, yc, rivals_x, rivals_y, params):
     if edge_y >= 0.0:  # a comet tail's first echo
         my = edge_w * (edge_y + HWHM_PER_SIGMA * max(p.gy, MIN_GRAIN_PX)) + (1.0 - edge_w) * my
     cxx, cxy, cyy = _second_moments(f, s, region, (x0, y0), bg, per_neper, lo, p.taper_grey, mx, my)
-    if edge_y < 0.0 and PEAK_FIT_GRAINS > 0.0:  # not a comet tail's leading edge: the echo's peak
+    if edge_y < 0.0 and PEAK_FIT_GRAINS > 0.0 and p.apex_y == p.apex_y:  # a convex array's: along its arc
+        fitted, fx, fy = _polar_peak_fit(f, (mx, my), _arc_window(p, mx, my), (p.apex_x, p.apex_y))
+        if fitted:
+            mx, my = fx, fy
+    elif edge_y < 0.0 and PEAK_FIT_GRAINS > 0.0:  # not a comet tail's leading edge: the echo's peak
         window = (PEAK_FIT_GRAINS * max(p.gx, MIN_GRAIN_PX), PEAK_FIT_GRAINS * max(p.gy, MIN_GRAIN_PX))
         fitted, fx, fy = _log_peak_fit(f, (mx, my), window)
         if fitted:
