@@ -119,3 +119,25 @@ def test_the_apex_of_a_sector_cut_by_the_frames_sides():
         cv2.circle(dots, (int(x), int(y)), 3, 1, -1)
     assert sector_apex(dots > 0) is None
     assert sector_apex(np.pad(np.ones((500, 720), bool), ((0, 76), (0, 0)))) is None
+
+
+def test_the_apex_of_a_sector_wider_than_the_frame_from_its_far_arc():
+    """A 160 degree sector about (240, -100.5) px, ranges 150-400 px, in a 480 x 360 frame: its
+    straight sides never enter the frame, its far arc crosses it from side to side: the apex is the
+    arc's centre (measured 0.24 px off: the lowest pixel per column lies inside the arc).  A
+    rectangle spanning the frame (a straight bottom) and scattered dots touching both sides give
+    none."""
+    yy, xx = np.mgrid[0:360, 0:480]
+    r, t = np.hypot(xx - 240, yy + 100.5), np.degrees(np.arctan2(xx - 240, yy + 100.5))
+    apex = sector_apex((r >= 150) & (r <= 400) & (np.abs(t) < 80))
+    assert apex is not None and np.hypot(apex[0] - 240.0, apex[1] + 100.5) < 0.5
+    rect = np.zeros((360, 480), bool)
+    rect[:300] = True
+    assert sector_apex(rect) is None
+    rng = np.random.default_rng(0)
+    dots = np.zeros((360, 480), bool)
+    for x, y in zip(rng.integers(0, 480, 40), rng.integers(0, 300, 40)):
+        dots[max(y - 2, 0):y + 3, max(x - 2, 0):x + 3] = True
+    dots[150:155, :5] = dots[150:155, -5:] = True
+    assert sector_apex(dots) is None
+

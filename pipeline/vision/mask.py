@@ -248,6 +248,12 @@ SIDE_PARALLEL_DEG = 3.0
 FAR_ARC_BAND = 0.1
 FAR_ARC_SPREAD = 0.02
 FAR_ARC_SPAN = 0.6
+#: a sector wider than the frame, its sides unseen (_bottom_arc_apex): its far arc spans this
+#: fraction of the frame's width off its bottom, within this RMS of a circle (px), bending by this
+#: much over its span (px)
+BOTTOM_ARC_MIN_SPAN = 0.5
+BOTTOM_ARC_MAX_RMS_PX = 1.0
+BOTTOM_ARC_MIN_SAGITTA_PX = 3.0
 #: consecutive hull edges within this of one direction (deg) are one straight edge
 SIDE_STRAIGHT_DEG = 3.0
 #: a hull edge within this many px of the frame's edge is the frame's, not the sector's
@@ -345,6 +351,34 @@ def _far_arc_agrees(hull: np.ndarray, apex: np.ndarray, angle_deg: float, sides,
     return bool(cut.any()) or span >= FAR_ARC_SPAN * np.radians(angle_deg)
 
 
+def _bottom_arc_apex(inside: np.ndarray) -> tuple[float, float] | None:
+    """The apex (x, y) px of a sector wider than the frame (it spans the frame's sides, its straight
+    sides unseen) from its far arc: the region's lowest pixel in each column, off the frame's
+    bottom, fitted by a circle (least squares, algebraic), whose centre above the region is the
+    apex; None unless the region touches both sides of the frame and the arc spans
+    :data:`BOTTOM_ARC_MIN_SPAN` of its width, within :data:`BOTTOM_ARC_MAX_RMS_PX` of the circle,
+    bending by :data:`BOTTOM_ARC_MIN_SAGITTA_PX` or more over that span (a straight bottom, a
+    linear array's, gives none)."""
+    h, w = inside.shape
+    cols = np.nonzero(inside.any(axis=0))[0]
+    if cols.size == 0 or cols[0] > BORDER_PX or cols[-1] < w - 1 - BORDER_PX:
+        return None
+    bottom = h - 1 - np.argmax(inside[::-1, cols], axis=0).astype(np.float64)
+    keep = bottom < h - 1 - BORDER_PX
+    x, y = cols[keep].astype(np.float64), bottom[keep]
+    if x.size < BOTTOM_ARC_MIN_SPAN * w or np.ptp(x) < BOTTOM_ARC_MIN_SPAN * w:
+        return None
+    a = np.stack([2.0 * x, 2.0 * y, np.ones_like(x)], axis=1)
+    (cx, cy, c), *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
+    radius = float(np.sqrt(max(c + cx * cx + cy * cy, 0.0)))
+    rms = float(np.sqrt(np.mean((np.hypot(x - cx, y - cy) - radius) ** 2)))
+    sagitta = radius - np.sqrt(max(radius**2 - (0.5 * np.ptp(x)) ** 2, 0.0))
+    ys = np.nonzero(inside.any(axis=1))[0]
+    if rms > BOTTOM_ARC_MAX_RMS_PX or sagitta < BOTTOM_ARC_MIN_SAGITTA_PX or not cy < ys[0]:
+        return None
+    return float(cx), float(cy)
+
+
 def sector_apex(inside: np.ndarray) -> tuple[float, float] | None:
     """The apex (x, y) px of a convex array's sector from its imaging region (or the pixels that
     vary over the frames): where the sector's two straight sides meet (above the image), or None
@@ -357,14 +391,15 @@ def sector_apex(inside: np.ndarray) -> tuple[float, float] | None:
     on one circle about it (:data:`FAR_ARC_SPREAD`) over most of the sector (:data:`FAR_ARC_SPAN`);
     a sector cut by the frame has no whole far arc to check: there each side must be the region's
     own edge (:data:`SIDE_MIN_FILL` of the pixels just inside it in the region) and the far arc's
-    visible vertices, if any, on one circle."""
+    visible vertices, if any, on one circle.  A sector wider than the frame, no side seen: the
+    centre of its far arc (:func:`_bottom_arc_apex`)."""
     ys, xs = np.nonzero(inside)
     if xs.size == 0:
         return None
     hull = cv2.convexHull(np.stack([xs, ys], axis=1).astype(np.int32)).reshape(-1, 2).astype(np.float64)
     best = _sector_sides(hull, inside.shape)
     if len(best) < 2:
-        return None
+        return _bottom_arc_apex(inside)
     (_, a1, b1), (_, a2, b2) = best["left"], best["right"]
     d1, d2 = b1 - a1, b2 - a2
     cross = d1[0] * d2[1] - d1[1] * d2[0]
