@@ -72,10 +72,10 @@ def add_parser(subparsers):
                         f"{MASK_SAMPLE_FRAMES} frames, the pixels that vary over them, burned-in text, rulers and "
                         "colour bars left out), none (the whole frame), or an image file (PNG; non-zero = inside)")
     p.add_argument("--apex", default=None, metavar="X,Y|none",
-                   help="a convex array's apex (px, column,row; above the image: a negative row): echoes smeared "
-                        "along their arc that stand 26 dB over their background are centred in the array's polar "
-                        "geometry (default: a usvs sequence's convex probe's, else where the automatic mask's "
-                        "sector sides meet, else none; none: off)")
+                   help="a convex array's apex (px, column,row; above the image: a negative row): every echo's "
+                        "peak is fitted in the array's polar geometry (echoes smeared along their arc), the maxima "
+                        "of one arc are one detection (default: a usvs sequence's convex probe's, else the "
+                        "automatic mask's sector apex, else none; none: off)")
     p.add_argument("--roi", default=None, metavar="X,Y,W,H",
                    help="search only this rectangle (px: top-left column and row, width, height); with --mask, "
                         "their intersection")
