@@ -159,3 +159,70 @@ def test_a_blob_is_not_its_own_clutter():
         for c in [30.0] * 4 + [36.0, 42.0] * 4:
             ev.taken([1.0, 0.0], s, density, c)
         assert ev.confirmed is stays and ev.ref_alone == (1.0 if stays else 0.0)
+
+
+def test_a_click_vouches_for_one_frame_not_a_history():
+    """A vouched point's prior is one frame at ``confirm_llr``: frames with ``z = 1`` (a blob no
+    likelier the echo than a grain) leave it tentative from the second of them (a full window at
+    ``confirm_llr`` kept it confirmed through three: inherited, not earned)."""
+    cfg = EvidenceConfig()
+    ev = EchoEvidence(cfg, vouched=True)
+    s = np.eye(2) * 4.0
+    z1 = 1.0 / (2 * np.pi * 4.0) * 0.9 / np.exp(1.0)  # the density giving z = 1 at nu = 0
+    states = []
+    for _ in range(3):
+        ev.taken([0.0, 0.0], s, z1, 8.0)
+        states.append(ev.confirmed)
+    assert states == [True, False, False]
+
+
+def test_a_seeds_point_confirms_again_only_with_its_echos_reference():
+    """A seed's point that never had a confirmed blob (no reference of its echo) is not confirmed
+    by strong frames alone, where a point started automatically is; once it has had one it can be."""
+    cfg = EvidenceConfig()
+    s = np.eye(2) * 0.5
+    sharp = 1.0 / (2 * np.pi * 0.5) * 0.9 / np.exp(6.0)  # z = 6 at nu = 0
+    seeded, free = EchoEvidence(cfg, seeded=True), EchoEvidence(cfg)
+    for _ in range(10):
+        seeded.taken([0.0, 0.0], s, sharp, 8.0)
+        free.taken([0.0, 0.0], s, sharp, 8.0)
+    assert not seeded.confirmed and seeded.ref_db is None and seeded.mean == pytest.approx(6.0)
+    assert free.confirmed
+    echo = EchoEvidence(cfg, vouched=True)
+    echo.taken([0.0, 0.0], s, sharp, 8.0)  # confirmed on its echo: a reference
+    for _ in range(4):
+        echo.taken([0.0, 0.0], s, sharp * np.exp(6.0), 8.0)  # z = 0: lost it
+    assert not echo.confirmed and echo.ref_db == pytest.approx(8.0)
+    for _ in range(6):
+        echo.taken([0.0, 0.0], s, sharp, 8.0)
+    assert echo.confirmed
+
+
+def _run(seeds, frames):
+    tracker = Tracker(TrackerConfig(n_points=len(seeds)), seeds=seeds)
+    return [[e.state for e in tracker.update(dets)] for dets in frames]
+
+
+def test_a_seeded_point_whose_first_blob_is_off_its_click_is_not_confirmed():
+    """Two seeds; the first frame's blobs: one on its click, one 5 px from it, both sharp (0.5 px)
+    and rarely rivalled (z ~ 5.6 a frame once tracked; a speckle grain beside a faint echo in
+    ``usvs bench track``'s 5 dB condition looks so).  The click vouches for its echo at the click:
+    the first point is confirmed throughout, the second never (its blob has no reference of the
+    clicked echo; a full window of vouched evidence confirmed it for the whole run)."""
+    frames = [[_det(100.2 + 0.1 * k, 100.0, 0.25, 1e-3), _det(205.0 + 0.1 * k, 100.0, 0.25, 1e-3)] for k in range(20)]
+    states = _run([(100.0, 100.0), (200.0, 100.0)], frames)
+    assert all(a == "confirmed" for a, _ in states), states
+    assert all(b == "tentative" for _, b in states), states
+
+
+def test_a_click_goes_stale_while_the_tracker_waits_for_blobs():
+    """Seeds whose first frames have no blob: the tracker waits.  A blob on the click one frame
+    later is still vouched for (the echo can have moved little), ten frames later it is not (it may
+    have moved 50 px under the tracker's motion prior: a blob near a stale click names no echo;
+    in the 5 dB condition the first blobs near the clicks came 39-42 frames late, 13-20 px from
+    their echoes, and were confirmed)."""
+    for late, want in ((1, "confirmed"), (10, "tentative")):
+        frames = [[]] * late + [[_det(100.3, 100.0, 0.25, 1e-4)] for _ in range(20)]
+        states = [s for (s,) in _run([(100.0, 100.0)], frames)]
+        assert states[:late] == ["tentative"] * late
+        assert set(states[late:]) == {want}, (late, states)

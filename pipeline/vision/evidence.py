@@ -110,14 +110,24 @@ class EchoEvidence:
     ----------
     config : EvidenceConfig
     vouched : bool
-        The track starts on its echo (a seed): its mean starts at ``confirm_llr``, confirmed.
+        The track starts on its echo (a seed clicked on this frame): its mean starts at
+        ``confirm_llr`` with one frame's weight, confirmed.
+    seeded : bool
+        The track is a seed's point: it claims the echo clicked, not just an echo, so once not
+        confirmed it is confirmed again only with a reference of that echo's blobs (``ref_db``, from
+        its confirmed frames): a track that never had one (its first blob far from the click, or
+        started after the click's frame on a blob near a stale click) names no echo, and a speckle
+        grain as bright as an echo earns the ratio as well as one (measured on ``usvs bench
+        track``'s 5 dB condition over speckle seeds).
     """
 
-    def __init__(self, config: EvidenceConfig = EvidenceConfig(), vouched: bool = False):
+    def __init__(self, config: EvidenceConfig = EvidenceConfig(), vouched: bool = False, seeded: bool = False):
         self.cfg = config
-        # the weighted sums of the mean: a vouched track starts with a full window at confirm_llr, a
-        # new one with none (its mean is that of the frames it has had)
-        self._w = 1.0 / (1.0 - config.memory) if vouched else 0.0
+        self.seeded = seeded or vouched
+        # the weighted sums of the mean: a vouched track starts with one frame's weight at
+        # confirm_llr (the click is one look, not a history: the frames after it must bear it out),
+        # a new one with none (its mean is that of the frames it has had)
+        self._w = 1.0 if vouched else 0.0
         self._wz = self._w * config.confirm_llr
         self.confirmed = vouched
         self.ref_db: float | None = None  # the contrast of the blobs taken while confirmed (dB, running mean)
@@ -134,7 +144,8 @@ class EchoEvidence:
         self._w = c.memory * self._w + 1.0
         self._wz = c.memory * self._wz + z
         m = self.mean
-        self.confirmed = m >= c.confirm_llr or (self.confirmed and m >= c.keep_llr)
+        may_confirm = not self.seeded or self.ref_db is not None
+        self.confirmed = (m >= c.confirm_llr and may_confirm) or (self.confirmed and m >= c.keep_llr)
 
     def taken(self, nu, s, clutter_density: float, contrast_db: float) -> None:
         """A frame where the track took a blob of ``contrast_db`` at innovation ``nu`` (px),

@@ -66,6 +66,11 @@ FREEHAND_CONTRAST_DROP_DB = 20.0
 #: search windows span this many predicted sigmas around a point's prediction, plus _SEARCH_SLACK_PX
 _SEARCH_SIGMAS = 4.0
 _SEARCH_SLACK_PX = 4.0
+#: a seed's click: the standard deviation (px, per axis) of its echo about it in the frame it was
+#: clicked on, in that frame's evidence (a click on the echo's brightest pixel; over the 16 speckle
+#: seeds of ``usvs bench track``'s 5 dB condition, 2 px let 3 of them confirm a blob 3-4 px from
+#: the click, a speckle grain beside the echo, for the whole run)
+_SEED_SIGMA_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -165,9 +170,9 @@ def _new_filter(x: float, y: float, r: np.ndarray, q: float, p_vel: float) -> Ka
 
 
 class _Track:
-    def __init__(self, point: int, kf: KalmanFilter, confirmed: bool, evidence: EvidenceConfig):
+    def __init__(self, point: int, kf: KalmanFilter, confirmed: bool, evidence: EvidenceConfig, vouched: bool):
         self.point = point
-        self.evidence = EchoEvidence(evidence, vouched=confirmed)
+        self.evidence = EchoEvidence(evidence, vouched=vouched, seeded=confirmed)
         self.kf = kf
         self.hits = 1
         self.misses = 0
@@ -204,6 +209,7 @@ class Tracker:
     def __init__(self, config: TrackerConfig = TrackerConfig(), seeds=None):
         self.cfg = config
         self.tracks: list[_Track] = []
+        self._frames = 0  # calls of update so far
         self._seeds = None
         if seeds is not None:
             s = np.asarray(seeds, dtype=np.float64).reshape(-1, 2)
@@ -256,12 +262,25 @@ class Tracker:
         seeded = self._seeds is not None  # a seed vouches for the identity: confirmed at once
         for i, d in enumerate(picks):
             t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=seeded,
-                       evidence=self.cfg.evidence)
+                       evidence=self.cfg.evidence, vouched=seeded)
+            if seeded:  # ... and for its echo where it was clicked: the first blob is weighed against the click
+                t.evidence.taken(np.array([d.x, d.y]) - self._seeds[i], self._r(d) + np.eye(2) * self._seed_var(),
+                                 d.clutter_density, d.contrast_db)
             t.last_det = d
             t.raw_xy = np.array([d.x, d.y])
             t.contrast_db = d.contrast_db
             self.tracks.append(t)
         return True
+
+    def _seed_var(self) -> float:
+        """The variance (px^2, per axis) of a seed's echo about its click in this frame: the click's
+        own (``_SEED_SIGMA_PX``) in the first frame, grown by the motion the tracker allows a new point
+        over each frame since (``init_speed_px``, or ``random_walk_px`` for a hand-held probe): a
+        click goes stale, and a blob near it frames later is no longer vouched for."""
+        k = max(self._frames - 1, 0)  # frames since the seeds' frame
+        cfg = self.cfg
+        grown = k * cfg.random_walk_px**2 if cfg.random_walk_px > 0 else (k * cfg.init_speed_px) ** 2
+        return _SEED_SIGMA_PX**2 + grown
 
     def resolve(self, xy_px, sigma_px: float = 0.5) -> None:
         """Set every point to ``xy_px`` ((n_points, 2), px) measured by the caller (the pair
@@ -312,11 +331,12 @@ class Tracker:
         deviation ``predicted_sigma_px`` (identities through merges follow the model).
         """
         cfg = self.cfg
+        self._frames += 1
         if not self.tracks:
             if not self._initialise(dets):
                 return [PointEstimate(i, "tentative", np.nan, np.nan, np.full((2, 2), np.nan), None)
                         for i in range(cfg.n_points)]
-            return [self._estimate(t, "confirmed" if t.confirmed else "tentative", t.last_det) for t in self.tracks]
+            return [self._estimate(t, self._confirmed_or_tentative(t), t.last_det) for t in self.tracks]
         if motion_px is None and cfg.random_walk_px > 0:  # a hand-held probe: no motion to extrapolate
             motion_px = np.zeros((len(self.tracks), 2))
         if motion_px is not None:
@@ -514,7 +534,13 @@ class Tracker:
                          else _CONTRAST_KEEP * t.contrast_db + _CONTRAST_GAIN * d.contrast_db)
         if t.hits >= cfg.confirm_hits:
             t.confirmed = True
-        return self._estimate(t, "confirmed" if t.confirmed and t.evidence.confirmed else "tentative", d)
+        return self._estimate(t, self._confirmed_or_tentative(t), d)
+
+    @staticmethod
+    def _confirmed_or_tentative(t: _Track) -> str:
+        """A point seen this frame is ``confirmed`` only with the evidence that it follows its echo
+        (:mod:`usvs.pipeline.vision.evidence`)."""
+        return "confirmed" if t.confirmed and t.evidence.confirmed else "tentative"
 
     def _coast(self, t: _Track) -> PointEstimate:
         """Point ``t`` without a detection this frame: coasting, lost after ``max_coast`` frames."""
