@@ -8,7 +8,8 @@ not steal a sharp track's blob) with ``scipy.optimize.linear_sum_assignment``.
 
 Track state, per point and frame (explicit, never guessed):
 - ``tentative``: seen fewer than ``confirm_hits`` times in a row since it started (a seeded
-  point is confirmed by its first detection);
+  point is confirmed by its first detection, as far as that blob bears out the click: see
+  :mod:`usvs.pipeline.vision.evidence`), or without the evidence that it follows its echo;
 - ``confirmed``: updated by a measurement this frame;
 - ``coasting``: no measurement this frame, prediction only (covariance grows as for a
   ``coast_accel_factor`` times stronger acceleration: the point may be manoeuvring; its velocity
@@ -170,9 +171,9 @@ def _new_filter(x: float, y: float, r: np.ndarray, q: float, p_vel: float) -> Ka
 
 
 class _Track:
-    def __init__(self, point: int, kf: KalmanFilter, confirmed: bool, evidence: EvidenceConfig, vouched: bool):
+    def __init__(self, point: int, kf: KalmanFilter, confirmed: bool, evidence: EvidenceConfig):
         self.point = point
-        self.evidence = EchoEvidence(evidence, vouched=vouched, seeded=confirmed)
+        self.evidence = EchoEvidence(evidence, vouched=confirmed)
         self.kf = kf
         self.hits = 1
         self.misses = 0
@@ -262,7 +263,7 @@ class Tracker:
         seeded = self._seeds is not None  # a seed vouches for the identity: confirmed at once
         for i, d in enumerate(picks):
             t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=seeded,
-                       evidence=self.cfg.evidence, vouched=seeded)
+                       evidence=self.cfg.evidence)
             if seeded:  # ... and for its echo where it was clicked: the first blob is weighed against the click
                 t.evidence.taken(np.array([d.x, d.y]) - self._seeds[i], self._r(d) + np.eye(2) * self._seed_var(),
                                  d.clutter_density, d.contrast_db)
