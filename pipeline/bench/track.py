@@ -14,6 +14,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import cv2
 import numpy as np
@@ -349,29 +350,50 @@ def _scores(sc: _Score) -> dict:
 
 
 def bench_track(frames: int = 120, conditions=None, report: str | Path | None = None, progress: bool = True,
-                client=None, seed: int = SPECKLE_SEED) -> dict:
+                client=None, seed: int | Sequence[int] = SPECKLE_SEED) -> dict:
     """Run the matrix; returns the JSON-able result (and writes ``report`` when given).  ``client``:
     a ``distributed.Client`` whose workers run the conditions (:mod:`usvs.pipeline.sweep.engine`;
     default: one after another in this process); each tracker's latency is then measured beside
-    the other conditions' runs.  ``seed``: the tissue's speckle realisation of every condition."""
+    the other conditions' runs.  ``seed``: the tissue's speckle realisation of every condition, or
+    several: every condition is run on each, and its figures are over all their frames (a
+    condition's two points are two draws of the speckle's pull on an echo: one seed's figure is
+    that seed's luck)."""
     from tqdm import tqdm
 
     from usvs.pipeline.sweep.engine import run_many
 
-    conds = [dataclasses.replace(c, seed=int(seed)) for c in select_conditions(conditions)]
+    seeds = [int(s) for s in np.atleast_1d(seed)]
+    conds = [dataclasses.replace(c, seed=seeds[0]) for c in select_conditions(conditions)]
+    runs = [dataclasses.replace(c, seed=s) for c in conds for s in seeds]
     rows = []
     raw = {}
-    with CpuSteal() as steal, tqdm(total=len(conds), desc="bench track", unit="condition", disable=not progress,
+    with CpuSteal() as steal, tqdm(total=len(runs), desc="bench track", unit="condition", disable=not progress,
                                    leave=False) as bar:
-        results = run_many(run_condition, [(cond, frames) for cond in conds], client, bar)
-    for cond, res in zip(conds, results):
+        results = run_many(run_condition, [(cond, frames) for cond in runs], client, bar)
+    for i, cond in enumerate(conds):
+        res = _pooled(results[i * len(seeds): (i + 1) * len(seeds)])
         raw[cond.name] = res
         for name, r in res.items():
             rows.append({"condition": cond.name, "tracker": name} | {k: v for k, v in r.items() if k != "_score"})
-    out = _headline(rows, conds, frames) | {"seed": int(seed), "cpu_steal_fraction": steal.fraction, "targets": dict(TRACK_TARGETS),
+    out = _headline(rows, conds, frames) | {"seed": seeds[0] if len(seeds) == 1 else seeds, "seeds": seeds,
+                                            "cpu_steal_fraction": steal.fraction, "targets": dict(TRACK_TARGETS),
                                             "conditions": rows}
     if report is not None:
         _write_report(Path(report), out, raw, _RENDERERS, conds)
+    return out
+
+
+def _pooled(results: list[dict]) -> dict:
+    """One condition's :func:`run_condition` results on several speckle seeds as one: each
+    tracker's scores over all their frames (the per-frame lists joined, the counts summed)."""
+    if len(results) == 1:
+        return results[0]
+    out = {}
+    for name in results[0]:
+        scores = [r[name]["_score"] for r in results]
+        sc = _Score(**{f.name: (sum((getattr(s, f.name) for s in scores), []) if isinstance(getattr(scores[0], f.name), list)
+                                else sum(getattr(s, f.name) for s in scores)) for f in dataclasses.fields(_Score)})
+        out[name] = _summary(sc) | {"_score": sc}
     return out
 
 

@@ -41,9 +41,9 @@ def add_parser(subparsers):
                    help="run only these conditions (default: all)")
     b.add_argument("--report", default=None, metavar="DIR",
                    help="write the table (Markdown, JSON) and PNG plots (error CDF, trajectories, error over time)")
-    b.add_argument("--seed", type=nonnegative_int, default=None, metavar="N",
+    b.add_argument("--seed", type=nonnegative_int, nargs="+", default=None, metavar="N",
                    help="the tissue's speckle realisation of every condition (default: the one the README's figures "
-                        "come from)")
+                        "come from); several: each condition on each, its figures over all their frames")
     _add_workers_options(b)
     add_output_options(b)
     b = benches.add_parser("servo", help="closed-loop rates on rendered and tracked images, against 100 iterations/s",
@@ -180,7 +180,7 @@ def _track_summary(res: dict) -> str:
 
     t = res["targets"]
     return (table(res) + "\n"
-            f"default condition (speckle seed {res.get('seed')}): RMSE {res['rmse_px']:.3f} px (target {t['rmse_px']:g}), p95 {res['p95_px']:.3f} px "
+            f"default condition (speckle seed {', '.join(map(str, res['seeds']))}): RMSE {res['rmse_px']:.3f} px (target {t['rmse_px']:g}), p95 {res['p95_px']:.3f} px "
             f"({t['p95_px']:g}), detection rate {res['detection_rate']:.3f} ({t['detection_rate']:g}), identity "
             f"switches over the matrix {res['id_switches']} ({t['id_switches']:g}), {res['fps']:.0f} frames/s "
             f"({t['fps']:g}); SimpleBlobDetector RMSE {res['baseline_rmse_px']:.3f} px (ratio "
