@@ -8,7 +8,8 @@ not steal a sharp track's blob) with ``scipy.optimize.linear_sum_assignment``.
 
 Track state, per point and frame (explicit, never guessed):
 - ``tentative``: seen fewer than ``confirm_hits`` times in a row since it started (a seeded
-  point is confirmed by its first detection);
+  point is confirmed by its first detection, as far as that blob bears out the click: see
+  :mod:`usvs.pipeline.vision.evidence`), or without the evidence that it follows its echo;
 - ``confirmed``: updated by a measurement this frame;
 - ``coasting``: no measurement this frame, prediction only (covariance grows as for a
   ``coast_accel_factor`` times stronger acceleration: the point may be manoeuvring; its velocity
@@ -66,6 +67,11 @@ FREEHAND_CONTRAST_DROP_DB = 20.0
 #: search windows span this many predicted sigmas around a point's prediction, plus _SEARCH_SLACK_PX
 _SEARCH_SIGMAS = 4.0
 _SEARCH_SLACK_PX = 4.0
+#: a seed's click: the standard deviation (px, per axis) of its echo about it in the frame it was
+#: clicked on, in that frame's evidence (a click on the echo's brightest pixel; over the 16 speckle
+#: seeds of ``usvs bench track``'s 5 dB condition, 2 px let 3 of them confirm a blob 3-4 px from
+#: the click, a speckle grain beside the echo, for the whole run)
+_SEED_SIGMA_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -204,6 +210,7 @@ class Tracker:
     def __init__(self, config: TrackerConfig = TrackerConfig(), seeds=None):
         self.cfg = config
         self.tracks: list[_Track] = []
+        self._frames = 0  # calls of update so far
         self._seeds = None
         if seeds is not None:
             s = np.asarray(seeds, dtype=np.float64).reshape(-1, 2)
@@ -257,11 +264,24 @@ class Tracker:
         for i, d in enumerate(picks):
             t = _Track(i, _new_filter(d.x, d.y, self._r(d), q, p_vel=self.cfg.init_speed_px**2), confirmed=seeded,
                        evidence=self.cfg.evidence)
+            if seeded:  # ... and for its echo where it was clicked: the first blob is weighed against the click
+                t.evidence.taken(np.array([d.x, d.y]) - self._seeds[i], self._r(d) + np.eye(2) * self._seed_var(),
+                                 d.clutter_density, d.contrast_db)
             t.last_det = d
             t.raw_xy = np.array([d.x, d.y])
             t.contrast_db = d.contrast_db
             self.tracks.append(t)
         return True
+
+    def _seed_var(self) -> float:
+        """The variance (px^2, per axis) of a seed's echo about its click in this frame: the click's
+        own (``_SEED_SIGMA_PX``) in the first frame, grown by the motion the tracker allows a new point
+        over each frame since (``init_speed_px``, or ``random_walk_px`` for a hand-held probe): a
+        click goes stale, and a blob near it frames later is no longer vouched for."""
+        k = max(self._frames - 1, 0)  # frames since the seeds' frame
+        cfg = self.cfg
+        grown = k * cfg.random_walk_px**2 if cfg.random_walk_px > 0 else (k * cfg.init_speed_px) ** 2
+        return _SEED_SIGMA_PX**2 + grown
 
     def resolve(self, xy_px, sigma_px: float = 0.5) -> None:
         """Set every point to ``xy_px`` ((n_points, 2), px) measured by the caller (the pair
@@ -312,11 +332,12 @@ class Tracker:
         deviation ``predicted_sigma_px`` (identities through merges follow the model).
         """
         cfg = self.cfg
+        self._frames += 1
         if not self.tracks:
             if not self._initialise(dets):
                 return [PointEstimate(i, "tentative", np.nan, np.nan, np.full((2, 2), np.nan), None)
                         for i in range(cfg.n_points)]
-            return [self._estimate(t, "confirmed" if t.confirmed else "tentative", t.last_det) for t in self.tracks]
+            return [self._estimate(t, self._confirmed_or_tentative(t), t.last_det) for t in self.tracks]
         if motion_px is None and cfg.random_walk_px > 0:  # a hand-held probe: no motion to extrapolate
             motion_px = np.zeros((len(self.tracks), 2))
         if motion_px is not None:
@@ -514,7 +535,13 @@ class Tracker:
                          else _CONTRAST_KEEP * t.contrast_db + _CONTRAST_GAIN * d.contrast_db)
         if t.hits >= cfg.confirm_hits:
             t.confirmed = True
-        return self._estimate(t, "confirmed" if t.confirmed and t.evidence.confirmed else "tentative", d)
+        return self._estimate(t, self._confirmed_or_tentative(t), d)
+
+    @staticmethod
+    def _confirmed_or_tentative(t: _Track) -> str:
+        """A point seen this frame is ``confirmed`` only with the evidence that it follows its echo
+        (:mod:`usvs.pipeline.vision.evidence`)."""
+        return "confirmed" if t.confirmed and t.evidence.confirmed else "tentative"
 
     def _coast(self, t: _Track) -> PointEstimate:
         """Point ``t`` without a detection this frame: coasting, lost after ``max_coast`` frames."""
