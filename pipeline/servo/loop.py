@@ -21,7 +21,7 @@ __all__ = ["COAST_FRAMES", "SERVO_STATES", "POINT_STATES", "robot_hold", "robot_
            "ID_SWITCH_MARGIN_PX",
            "ID_UNDEFINED_BELOW_PX", "command_speeds", "Prediction", "Measurement", "run_loop", "keep_record", "ClosedLoop"]
 
-#: consecutive frames a point may coast (prediction only) before the loop holds still
+#: frames in a row a point may go unmeasured (coasting: prediction only) before the loop holds still
 COAST_FRAMES = 3
 #: track states that are a measurement of the point this frame
 SERVO_STATES = ("confirmed", "fitted", "ideal")
@@ -43,7 +43,9 @@ def hold_reason(states, coasting: list, max_coast: int = COAST_FRAMES, merged_ok
     states : sequence of str
         The tracker's state of each point this frame.
     coasting : list of int
-        Per-point count of consecutive coasting frames, updated in place.
+        Per-point count of frames since the point was last measured (a state the loop servos
+        on), updated in place: a point coasting again after a ``tentative`` frame is still
+        predicted from that last measurement, not fresh.
     max_coast : int
         Frames a point may coast on its prediction before the loop holds still.
     merged_ok : bool
@@ -52,10 +54,11 @@ def hold_reason(states, coasting: list, max_coast: int = COAST_FRAMES, merged_ok
     name : str
         What a point is called in the reason ("point", "jaw").
     """
+    measured = [st in SERVO_STATES or (st == "merged" and merged_ok) for st in states]
+    for i, ok in enumerate(measured):
+        coasting[i] = 0 if ok else coasting[i] + 1
     for i, st in enumerate(states):
-        coasting[i] = coasting[i] + 1 if st == "coasting" else 0
-    for i, st in enumerate(states):
-        if st in SERVO_STATES or (st == "merged" and merged_ok) or (st == "coasting" and coasting[i] <= max_coast):
+        if measured[i] or (st == "coasting" and coasting[i] <= max_coast):
             continue
         if st == "merged":
             return "the two blobs merged in the image: only one point is measured, holding still"

@@ -14,8 +14,8 @@ a lab's own tracker on its scanner) and returns a :class:`StepRecord`:
    by integrating it over SE3 for one period (``pin.exp6``), as in the paper's simulator, or, with a
    robot, through the UR5's joint velocities (damped least squares, limits; ``usvs.control.robot``).
 
-A measurement that may not be servoed on (a point lost, or coasting more than ``COAST_FRAMES``
-frames; a line not crossing the image) gives a zero screw and the reason in the record.
+A measurement that may not be servoed on (a point lost, or unmeasured for more than
+``COAST_FRAMES`` frames, or coasting on a line not estimated yet; a line not crossing the image) gives a zero screw and the reason in the record.
 :meth:`ProbeServo.prediction` says what the next image should show (the image motion the command
 causes, the estimated lines), for the tracker.  :class:`ProbeLoop` closes the loop in simulation:
 the world renders the frame at the true pose, a sensor measures it, the servo steps.
@@ -227,7 +227,8 @@ class ProbeServo:
         if m.s_px is None or len(m.states) != self.n:
             raise ValueError(f"measurement {k}: the probe task needs s_px (n, 2) px and one state per point")
         s_px, states = np.asarray(m.s_px, dtype=np.float64), list(m.states)
-        tracking = hold_reason(states, self._coasting, COAST_FRAMES, merged_ok=True)
+        tracking = (hold_reason(states, self._coasting, COAST_FRAMES, merged_ok=True)
+                    or self._coasting_on_a_guess(states))
         stopped = m.hold or tracking
         if commanded is not None and all(np.all(np.isfinite(p)) for p in s_px):
             stopped = None  # a scripted motion does not depend on the features: it goes on (states tell)
@@ -266,6 +267,17 @@ class ProbeServo:
                           u_s_hat, rank, bool(secondary), states, stopped, m.frame, m.true_pose, list(m.detections),
                           joints, sc.target_px.copy(), k * sc.period_s, wMn, self.wMn,
                           tuple(r.n for r in self.rls), m.prediction, wMs_hat, v_req, saturated)
+
+    def _coasting_on_a_guess(self, states) -> str | None:
+        """Why to hold still: a point coasting on a line fed fewer than ``MODEL_AFTER`` points.  Its
+        prediction is the commanded motion through a line direction not estimated yet, which slides
+        its crossing by up to several times the out-of-plane motion unseen (paper-1's first string
+        on render seed 2: 3 px a frame); moving on it moves the true crossing further off."""
+        for i, st in enumerate(states):
+            if st == "coasting" and self.rls[i].n < MODEL_AFTER:
+                return (f"point {i + 1} is coasting on a line not estimated yet ({self.rls[i].n} of "
+                        f"{MODEL_AFTER} points): holding still")
+        return None
 
     def _safe(self, v_req: np.ndarray, stopped: str | None):
         """The law's screw through the safety layer (the scenario's limits, the change from the last

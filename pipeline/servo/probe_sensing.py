@@ -35,6 +35,12 @@ __all__ = ["LineModel", "ProbeWorld", "IdealSensor", "ImageSensor", "MODEL_AFTER
 MODEL_AFTER = 10
 #: a line this close to parallel to the image plane (|u_z| / |u|) has no crossing to predict
 PARALLEL_LINE = 1e-6
+#: the standard deviation of the slope ``|u_xy| / |u_z|`` (in the probe frame) of a line whose
+#: direction is not estimated yet (fed fewer than ``MODEL_AFTER`` points): its crossing slides by
+#: this times the image plane's out-of-plane displacement there in a way the commanded motion does
+#: not predict (paper-1's first string has slope 2.75 at the start, the RLS's first guess sqrt 2; on
+#: render seed 2 the first commands moved its crossing 3.1 times the displacement off the prediction)
+UNESTIMATED_SLOPE = 3.0
 DETECTOR = DetectorConfig()
 
 
@@ -88,6 +94,15 @@ class LineModel:
                 continue
             out[i] = pixel_from_metric((m - m[2] / u[2] * u)[:2], self.probe.center_px, self.pixel_m)
         return out
+
+    def out_of_plane_px(self, wMs_from: pin.SE3, xy_px: np.ndarray) -> np.ndarray:
+        """How far each image point ``xy_px`` (n, 2) px of this frame's plane (at ``wMs_hat``) has
+        moved along the plane's normal since the probe was at ``wMs_from`` (n,) px (the assumed
+        pixel size ``S_x``): what slides a crossing along its line."""
+        fromMs = wMs_from.inverse() * self.wMs_hat
+        xy_m = metric_from_pixel(np.asarray(xy_px, dtype=np.float64).reshape(-1, 2), self.probe.center_px,
+                                 self.pixel_m)
+        return np.array([fromMs.act(np.array([x, y, 0.0]))[2] for x, y in xy_m]) / self.pixel_m[0]
 
     def echo_shapes_px(self, wMs_hat: pin.SE3, xy_px: np.ndarray) -> list:
         """Each line's echo shape (2, 2) px^2 at its point ``xy_px`` (n, 2) seen from ``wMs_hat``
@@ -190,6 +205,7 @@ class ImageSensor:
         self.pair = PairTracker(DETECTOR.grey_per_neper)
         self.use_model = use_model
         self._pair_model = None  # last frame's (RLS counts, estimated pose, model crossings, echo shapes)
+        self._last_pose = None  # the last frame's estimated probe pose (the model's)
 
     def measure(self, k: int, image: np.ndarray, prediction: Prediction | None = None) -> Measurement:
         """Detect and track the crossings in frame ``k``; ``prediction`` from the servo."""
@@ -197,7 +213,9 @@ class ImageSensor:
         motion = prediction.motion_px if prediction is not None else None
         predicted = model.crossings_px() if model is not None else None
         dets = detect_blobs(image, DETECTOR, self.grain, self.tracker.search_regions())
-        est = self.tracker.update(dets, motion, predicted)
+        still = motion is not None and not np.any(np.asarray(motion))  # the servo held still: the echoes did not move
+        est = self.tracker.update(dets, motion, predicted, motion_sigma_px=self._unpredicted_px(prediction),
+                                  still=still)
         s = np.array([[e.x, e.y] for e in est])
         states = [e.state for e in est]
         if model is not None and len(est) == 2:
@@ -205,6 +223,19 @@ class ImageSensor:
             if pair is not None:
                 s, states = pair.xy, pair.states
         return Measurement(k, s, tuple(states), prediction=prediction, detections=tuple((d.x, d.y) for d in dets))
+
+    def _unpredicted_px(self, prediction: Prediction | None):
+        """Per point, the standard deviation (px) of the image motion since the last frame the
+        commanded motion does not predict: the slide of its crossing along a line not estimated
+        yet (``UNESTIMATED_SLOPE`` times the out-of-plane displacement at the point); 0 for a line
+        the model predicts.  None without a model or before the second frame."""
+        model = prediction.model if prediction is not None else None
+        last, self._last_pose = self._last_pose, (model.wMs_hat if model is not None else None)
+        if model is None or last is None or not self.tracker.tracks:
+            return None
+        xy = np.array([t.kf.x[:2] for t in self.tracker.tracks])
+        unknown = np.array([n < MODEL_AFTER for n in model.counts])
+        return np.where(unknown, UNESTIMATED_SLOPE * np.abs(model.out_of_plane_px(last, xy)), 0.0)
 
     def _track_pair(self, image: np.ndarray, s_px: np.ndarray, states: list, model: LineModel, model_px):
         """The two crossings near their join, tracked as a pair from where the tracker had them

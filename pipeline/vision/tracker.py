@@ -17,6 +17,10 @@ Track state, per point and frame (explicit, never guessed):
   point takes a blob in its grown gate only where the blob is likelier the point than clutter (the
   clutter density being the gate's count of blobs the points seen last frame do not take, over its
   area), so it does not jump onto speckle; re-acquired after 2+ unseen frames, its velocity restarts;
+  while the caller holds the probe still (``update(still=True)``) its echo has not moved since the
+  last frame, and the point (or a ``tentative`` one) searches its whole search window instead of
+  its gate, taking the one blob there likelier its echo than clutter by the blob's own clutter
+  density and contrast (:meth:`Tracker._reacquire_still`);
 - ``merged``: two points share one blob: neither is updated by it (the midpoint is never
   reported as both points); the pair keeps its relative motion from before the merge while the
   blob moves its midpoint (and, without a caller's motion, bounds both gates), until the blobs
@@ -24,7 +28,8 @@ Track state, per point and frame (explicit, never guessed):
 - ``fitted``: measured by the caller (:meth:`Tracker.resolve`): two overlapping echoes told apart
   by a joint fit of their shapes (:mod:`usvs.pipeline.vision.pair_tracker`) where the detector sees one blob;
 - ``lost``: coasting for more than ``max_coast`` frames; re-acquired by the one clear detection
-  within ``reacquire_px`` of the last estimate (two or more there: still lost, never a guess);
+  within ``reacquire_px`` of the last estimate (two or more there: still lost, never a guess; held
+  still: the one there likelier its echo than clutter, as a coasting point);
 - ``missing``: no usable frame (set by the caller for unreadable frames).
 
 Identities: seeded tracks keep the seed order; automatic initialisation numbers the points by
@@ -39,7 +44,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import linear_sum_assignment
 
 from usvs.pipeline.vision.detect import Detection
-from usvs.pipeline.vision.evidence import EchoEvidence, EvidenceConfig
+from usvs.pipeline.vision.evidence import EchoEvidence, EvidenceConfig, association_llr
 
 __all__ = ["TrackerConfig", "PointEstimate", "Tracker", "STATES", "FREEHAND_STEP_PX", "FREEHAND_MIN_SIGMA_PX",
            "FREEHAND_CONTRAST_DROP_DB", "freehand_config"]
@@ -66,6 +71,9 @@ FREEHAND_CONTRAST_DROP_DB = 20.0
 #: search windows span this many predicted sigmas around a point's prediction, plus _SEARCH_SLACK_PX
 _SEARCH_SIGMAS = 4.0
 _SEARCH_SLACK_PX = 4.0
+#: the search windows' half sizes are clamped to this range (px)
+_MIN_HALF_PX = 16.0
+_MAX_HALF_PX = 64.0
 
 
 @dataclass(frozen=True)
@@ -146,6 +154,19 @@ class PointEstimate:
     cov: np.ndarray  # (2, 2)
     det: Detection | None
     evidence: float = float("nan")  # the running mean log-likelihood ratio echo vs speckle (nepers)
+
+
+def _window_half(p: np.ndarray, min_half_px: float = _MIN_HALF_PX, max_half_px: float = _MAX_HALF_PX) -> np.ndarray:
+    """A search window's half sizes (x, y) px for a point of position covariance ``p`` (its top
+    left 2 x 2, px^2): ``_SEARCH_SIGMAS`` sigmas plus ``_SEARCH_SLACK_PX``, clamped."""
+    sd = np.sqrt(np.maximum(np.diag(p)[:2], 0.0))
+    return np.clip(_SEARCH_SIGMAS * sd + _SEARCH_SLACK_PX, min_half_px, max_half_px)
+
+
+def _searching(t: "_Track") -> bool:
+    """Whether a point held still searches its window for its echo: unseen last frame, lost, or on
+    a blob without the evidence of its echo (``tentative``: a speckle grain it drifted onto)."""
+    return t.unseen > 0 or t.lost or not t.evidence.confirmed
 
 
 def _new_filter(x: float, y: float, r: np.ndarray, q: float, p_vel: float) -> KalmanFilter:
@@ -278,7 +299,7 @@ class Tracker:
             t.confirmed = True
 
     # --- per frame ------------------------------------------------------------------------------
-    def search_regions(self, min_half_px: float = 16.0, max_half_px: float = 64.0):
+    def search_regions(self, min_half_px: float = _MIN_HALF_PX, max_half_px: float = _MAX_HALF_PX):
         """Windows ``(x0, y0, x1, y1)`` around each point's next predicted position, 4 sigma of the
         predicted covariance wide (clamped), once every point is confirmed or coasting, or around
         the seeds before the first frame; ``None`` (search the whole frame) while any point is
@@ -293,23 +314,26 @@ class Tracker:
         out = []
         for t in self.tracks:
             x = t.kf.F @ t.kf.x
-            p = t.kf.F @ t.kf.P @ t.kf.F.T + self._q(t)
-            half = np.clip(_SEARCH_SIGMAS * np.sqrt(np.maximum(np.diag(p)[:2], 0.0)) + _SEARCH_SLACK_PX,
-                           min_half_px, max_half_px)
+            half = _window_half(t.kf.F @ t.kf.P @ t.kf.F.T + self._q(t), min_half_px, max_half_px)
             out.append((x[0] - half[0], x[1] - half[1], x[0] + half[0] + 1, x[1] + half[1] + 1))
         return out
 
     def update(self, dets: list[Detection], motion_px=None, predicted_px=None,
-               predicted_sigma_px: float = 2.0) -> list[PointEstimate]:
+               predicted_sigma_px: float = 2.0, motion_sigma_px=None, still: bool = False) -> list[PointEstimate]:
         """Advance one frame with this frame's detections; returns one estimate per point.
 
         ``motion_px``: optional (n_points, 2) image displacement expected since the last frame
         (a servo loop's commanded motion, ``L v dt``): it replaces the constant-velocity
         prediction (control input of the Kalman filter), with a prediction noise of
-        ``motion_noise * |motion| + motion_noise_px`` per axis.
+        ``motion_noise * |motion| + motion_noise_px`` per axis, and ``motion_sigma_px`` (optional,
+        (n_points,) px) added in quadrature: a part of the motion the caller cannot predict (a
+        crossing sliding along a line whose direction is not estimated yet).
         ``predicted_px``: optional (n_points, 2) positions predicted by a model of the scene (a
         servo loop's estimated lines): where finite, they replace the prediction, with standard
         deviation ``predicted_sigma_px`` (identities through merges follow the model).
+        ``still``: the caller held the probe still since the last frame (a servo holding still on
+        a point it lost): an unseen point's echo is where it was, and is re-acquired by a search
+        of its whole window (:meth:`_reacquire_still`).
         """
         cfg = self.cfg
         if not self.tracks:
@@ -320,13 +344,14 @@ class Tracker:
         if motion_px is None and cfg.random_walk_px > 0:  # a hand-held probe: no motion to extrapolate
             motion_px = np.zeros((len(self.tracks), 2))
         if motion_px is not None:
-            self._predict_by_motion(motion_px, cfg.random_walk_px if cfg.random_walk_px > 0 else cfg.motion_noise_px)
+            self._predict_by_motion(motion_px, cfg.random_walk_px if cfg.random_walk_px > 0 else cfg.motion_noise_px,
+                                    motion_sigma_px)
         else:
             self._predict_constant_velocity()
         if predicted_px is not None:
             self._place_predictions(predicted_px, predicted_sigma_px)
-        cost, in_gate, m2_all = self._gate(dets)
-        self._rule_out_clutter(cost, in_gate, m2_all)
+        cost, in_gate, m2_all = self._gate(dets, still)
+        self._rule_out_clutter(cost, in_gate, m2_all, dets if still else None)
         assigned = {}
         if len(dets):
             rows, cols = linear_sum_assignment(cost)
@@ -345,13 +370,16 @@ class Tracker:
         return out
 
     # --- the steps of a frame -------------------------------------------------------------------
-    def _predict_by_motion(self, motion_px, noise_px: float) -> None:
+    def _predict_by_motion(self, motion_px, noise_px: float, extra_sigma_px=None) -> None:
         """Predict every point by the caller's commanded image motion ``motion_px`` ((n_points, 2)
         px; non-finite: 0) instead of its velocity (the control input of the Kalman filter), with a
-        prediction noise of ``motion_noise * |motion| + noise_px`` per axis."""
+        prediction noise of ``motion_noise * |motion| + noise_px`` per axis, plus ``extra_sigma_px``
+        ((n_points,) px, non-finite: 0) in quadrature."""
         cfg = self.cfg
         motion = np.asarray(motion_px, dtype=np.float64).reshape(len(self.tracks), 2)
-        for t, m in zip(self.tracks, motion):
+        extra = np.zeros(len(self.tracks)) if extra_sigma_px is None else np.asarray(extra_sigma_px, dtype=np.float64)
+        extra = np.where(np.isfinite(extra), extra, 0.0).reshape(len(self.tracks))
+        for t, m, e in zip(self.tracks, motion, extra):
             m = np.where(np.isfinite(m), m, 0.0)
             t.kf.x[2:] = 0.0  # the commanded motion, not a velocity, moves the point
             t.kf.P[2:, :] = 0.0
@@ -360,7 +388,7 @@ class Tracker:
             t.kf.predict()
             t.kf.x[:2] += m
             sig = cfg.motion_noise * float(np.hypot(*m)) + noise_px
-            t.kf.P[:2, :2] += np.eye(2) * sig * sig
+            t.kf.P[:2, :2] += np.eye(2) * (sig * sig + e * e)
 
     def _predict_constant_velocity(self) -> None:
         """Predict every point by its velocity; an unseen point's velocity decays (stale: bounded
@@ -380,10 +408,11 @@ class Tracker:
                 t.kf.x[2:] = 0.0
                 t.kf.P = np.diag([sigma_px**2, sigma_px**2, _FIXED_VELOCITY_VAR, _FIXED_VELOCITY_VAR])
 
-    def _gate(self, dets: list[Detection]):
+    def _gate(self, dets: list[Detection], still: bool = False):
         """Gating of every (point, detection) pair: the assignment cost (``_BIG`` outside the
         gate), the gate (bool, (n_points, n_dets)) and each point's Mahalanobis distances to the
-        blobs in its gate (one dict per point, detection index -> d^2)."""
+        blobs in its gate (one dict per point, detection index -> d^2).  ``still``: a coasting
+        point's gate is its whole search window (its echo has not moved since the last frame)."""
         cfg = self.cfg
         n_t, n_d = len(self.tracks), len(dets)
         cost = np.full((n_t, n_d), _BIG)  # assignment cost; gated pairs stay _BIG
@@ -393,6 +422,7 @@ class Tracker:
             hx = t.kf.x[:2]
             p = t.kf.P[:2, :2]
             m2s = m2_all[i]
+            window = _window_half(p) if still and _searching(t) else None
             for j, d in enumerate(dets):
                 if t.misses > 0 and not d.strong:
                     continue  # a coasting or lost point re-acquires only on a clear blob
@@ -407,7 +437,7 @@ class Tracker:
                     det_s = s[0, 0] * s[1, 1] - s[0, 1] * s[1, 0]  # 2 x 2: closed-form inverse
                     m2 = float((s[1, 1] * nu[0] ** 2 - (s[0, 1] + s[1, 0]) * nu[0] * nu[1] + s[0, 0] * nu[1] ** 2)
                                / det_s)
-                    ok = m2 <= cfg.gate_chi2
+                    ok = m2 <= cfg.gate_chi2 if window is None else bool(np.all(np.abs(nu) <= window))
                     c = m2 + float(np.log(det_s))  # negative log-likelihood: a wide gate
                     # (a coasting track) does not steal a detection from a sharp one
                     m2s[j] = m2
@@ -416,11 +446,14 @@ class Tracker:
                     in_gate[i, j] = True
         return cost, in_gate, m2_all
 
-    def _rule_out_clutter(self, cost: np.ndarray, in_gate: np.ndarray, m2_all: list) -> None:
+    def _rule_out_clutter(self, cost: np.ndarray, in_gate: np.ndarray, m2_all: list,
+                          still_dets: list[Detection] | None = None) -> None:
         """Take out of the gates (in place) what a point unseen should not take: a lost point's
         gate holding more than one unexplained blob (ambiguous), and a coasting point's blobs that
         are likelier clutter than the point.  The blobs the points seen last frame take (assigned
-        among themselves) are explained: they are not clutter to a coasting or lost point."""
+        among themselves) are explained: they are not clutter to a coasting or lost point.
+        ``still_dets`` (the frame's detections, the probe held still): an unseen or tentative point
+        keeps only the one blob likelier its echo than clutter (:meth:`_reacquire_still`)."""
         cfg = self.cfg
         n_t, n_d = cost.shape
         seen = [k for k, t in enumerate(self.tracks) if t.unseen == 0 and not t.lost]
@@ -430,7 +463,9 @@ class Tracker:
                 explained[b] |= cost[seen[a], b] < _BIG
         for i, t in enumerate(self.tracks):
             n_clutter = int((in_gate[i] & ~explained).sum())
-            if t.lost and n_clutter > 1:
+            if still_dets is not None and _searching(t):
+                self._reacquire_still(t, cost[i], in_gate[i], still_dets, explained)
+            elif t.lost and n_clutter > 1:
                 cost[i], in_gate[i] = _BIG, False  # ambiguous: a lost point re-acquires only a lone blob
             elif t.unseen > 0 and in_gate[i].any():
                 # a coasting point's gate has grown: a blob in it is taken only where it is likelier
@@ -441,6 +476,41 @@ class Tracker:
                 for j, m2 in m2_all[i].items():
                     if in_gate[i, j] and m2 > limit:
                         cost[i, j], in_gate[i, j] = _BIG, False
+
+    def _reacquire_still(self, t: _Track, cost: np.ndarray, in_gate: np.ndarray, dets: list[Detection],
+                         explained: np.ndarray) -> None:
+        """An unseen point's gate (``cost``, ``in_gate``: its rows, in place) while the probe is held
+        still: of the unexplained blobs in it, the one likelier the echo than clutter is kept, if it
+        is the only one; none otherwise (two candidates: never a guess).  A coasting point's
+        prediction may have been a guess (made on a line not estimated yet: paper-1 on render seed
+        2 coasted 12 px off its echo at sigma 2.5 px, the echo 18.5 dB and unrivalled around), so
+        its echo is taken to be where predicted or anywhere in its window: the ratio is
+        ``ln(P_D max(N(nu; S), 1 / A) / lambda)`` (``A`` the window's area, ``lambda`` the blob's
+        own clutter density; :func:`~usvs.pipeline.vision.evidence.association_llr` for the
+        Gaussian) plus the blob's contrast's likelihood as the echo's
+        (``EchoEvidence.appearance_llr``): a speckle grain, as dense as the grains around and
+        fainter than the echo, is not taken."""
+        p_d = self.cfg.evidence.detection_prob
+        half = _window_half(t.kf.P)
+        area = float(np.prod(2.0 * half))
+        keep, beyond = [], []
+        for j in np.nonzero(in_gate & ~explained)[0]:
+            d = dets[j]
+            nu = np.array([d.x, d.y]) - t.kf.x[:2]
+            z = association_llr(nu, t.kf.P[:2, :2] + self._r(d), d.clutter_density, p_d, clip=False)
+            z_window = float(np.log(p_d / (area * d.clutter_density))) if d.clutter_density > 0 else np.inf
+            if max(z, z_window) + t.evidence.appearance_llr(d.contrast_db) > 0.0:
+                keep.append(j)
+                beyond.append(z_window > z)
+        for j in np.nonzero(in_gate)[0]:
+            if len(keep) != 1 or j != keep[0]:
+                cost[j], in_gate[j] = _BIG, False
+        if len(keep) == 1 and beyond[0]:  # the window, not the prediction, places it: re-seed the point
+            # on the window's uniform prior (its covariance, h^2 / 3 per axis), so that its update and
+            # its evidence are those of a blob anywhere in the window, not of one many sigmas off
+            t.kf.P[:2, :] = 0.0
+            t.kf.P[:, :2] = 0.0
+            t.kf.P[0, 0], t.kf.P[1, 1] = half**2 / 3.0
 
     def _merged(self, in_gate: np.ndarray, assigned: dict) -> set:
         """The points that share one blob: two points predicted closer than a blob (``merge_px``),
