@@ -66,6 +66,19 @@ def test_held_still_two_echo_like_blobs_are_no_reacquisition():
     assert est.state == "confirmed" and np.hypot(est.x - echo[0], est.y - echo[1]) < 0.5
 
 
+def test_held_still_without_one_echo_in_the_window_the_ordinary_gate_applies():
+    """A point unseen for one frame, held still, its echo back where predicted and a twin as bright
+    8 px off (outside its gate): no single candidate in the window, so the ordinary gate's rules
+    apply and the point takes its echo, as it would moving."""
+    tr = Tracker(TrackerConfig(n_points=1), seeds=[(100.0, 100.0)])
+    for _ in range(3):
+        tr.update([_blob(100.0, 100.0, ECHO_DB, ECHO_DENSITY)], np.zeros((1, 2)))
+    assert tr.update([], np.zeros((1, 2)), still=True)[0].state == "coasting"
+    est = tr.update([_blob(100.0, 100.0, ECHO_DB, ECHO_DENSITY), _blob(108.0, 100.0, ECHO_DB, ECHO_DENSITY)],
+                    np.zeros((1, 2)), still=True)[0]
+    assert est.state == "confirmed" and abs(est.x - 100.0) < 0.1
+
+
 def test_a_motion_the_caller_cannot_predict_widens_the_gate():
     """``motion_sigma_px`` adds to the commanded motion's noise: an echo 5 px off the commanded
     motion is taken with 3 px of it, and not without (the gate of a sharp track is 1 px)."""

@@ -453,7 +453,8 @@ class Tracker:
         are likelier clutter than the point.  The blobs the points seen last frame take (assigned
         among themselves) are explained: they are not clutter to a coasting or lost point.
         ``still_dets`` (the frame's detections, the probe held still): an unseen or tentative point
-        keeps only the one blob likelier its echo than clutter (:meth:`_reacquire_still`)."""
+        keeps only the one blob of its window likelier its echo than clutter
+        (:meth:`_reacquire_still`); without one such blob, its ordinary gate and these rules."""
         cfg = self.cfg
         n_t, n_d = cost.shape
         seen = [k for k, t in enumerate(self.tracks) if t.unseen == 0 and not t.lost]
@@ -462,10 +463,14 @@ class Tracker:
             for a, b in zip(*linear_sum_assignment(cost[seen])):
                 explained[b] |= cost[seen[a], b] < _BIG
         for i, t in enumerate(self.tracks):
-            n_clutter = int((in_gate[i] & ~explained).sum())
             if still_dets is not None and _searching(t):
-                self._reacquire_still(t, cost[i], in_gate[i], still_dets, explained)
-            elif t.lost and n_clutter > 1:
+                if self._reacquire_still(t, cost[i], in_gate[i], still_dets, explained):
+                    continue
+                for j, m2 in m2_all[i].items():  # no one echo in the window: back to the chi-square gate
+                    if m2 > cfg.gate_chi2:
+                        cost[i, j], in_gate[i, j] = _BIG, False
+            n_clutter = int((in_gate[i] & ~explained).sum())
+            if t.lost and n_clutter > 1:
                 cost[i], in_gate[i] = _BIG, False  # ambiguous: a lost point re-acquires only a lone blob
             elif t.unseen > 0 and in_gate[i].any():
                 # a coasting point's gate has grown: a blob in it is taken only where it is likelier
@@ -478,10 +483,11 @@ class Tracker:
                         cost[i, j], in_gate[i, j] = _BIG, False
 
     def _reacquire_still(self, t: _Track, cost: np.ndarray, in_gate: np.ndarray, dets: list[Detection],
-                         explained: np.ndarray) -> None:
+                         explained: np.ndarray) -> bool:
         """An unseen point's gate (``cost``, ``in_gate``: its rows, in place) while the probe is held
         still: of the unexplained blobs in it, the one likelier the echo than clutter is kept, if it
-        is the only one; none otherwise (two candidates: never a guess).  A coasting point's
+        is the only one (returns True); otherwise nothing is changed and False returned (two
+        candidates: never a guess).  A coasting point's
         prediction may have been a guess (made on a line not estimated yet: paper-1 on render seed
         2 coasted 12 px off its echo at sigma 2.5 px, the echo 18.5 dB and unrivalled around), so
         its echo is taken to be where predicted or anywhere in its window: the ratio is
@@ -502,15 +508,18 @@ class Tracker:
             if max(z, z_window) + t.evidence.appearance_llr(d.contrast_db) > 0.0:
                 keep.append(j)
                 beyond.append(z_window > z)
+        if len(keep) != 1:
+            return False
         for j in np.nonzero(in_gate)[0]:
-            if len(keep) != 1 or j != keep[0]:
+            if j != keep[0]:
                 cost[j], in_gate[j] = _BIG, False
-        if len(keep) == 1 and beyond[0]:  # the window, not the prediction, places it: re-seed the point
+        if beyond[0]:  # the window, not the prediction, places it: re-seed the point
             # on the window's uniform prior (its covariance, h^2 / 3 per axis), so that its update and
             # its evidence are those of a blob anywhere in the window, not of one many sigmas off
             t.kf.P[:2, :] = 0.0
             t.kf.P[:, :2] = 0.0
             t.kf.P[0, 0], t.kf.P[1, 1] = half**2 / 3.0
+        return True
 
     def _merged(self, in_gate: np.ndarray, assigned: dict) -> set:
         """The points that share one blob: two points predicted closer than a blob (``merge_px``),
