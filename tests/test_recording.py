@@ -79,6 +79,8 @@ def test_probe_recording_names_units_and_layout(tmp_path, capsys):
     assert half_diagonal < np.linalg.norm(eye[0] - eye[1]) < 4 * half_diagonal  # from where it fills the view
 
 
+# the server, stopped by a signal, leaves its --save file without the footer a closed file has
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
 def test_live_connect_streams_the_run(tmp_path):
     """--connect: the run arrives, step by step, at a Rerun server (here one saving what it gets)."""
     exe = str(Path(sys.executable).parent / "rerun")
