@@ -134,3 +134,26 @@ def test_the_probe_on_images_under_latency_tracks_without_coasting():
     assert sum(r.states.count("coasting") for r in recs) == 0
     assert summary["lost_frames"] == 0 and summary["id_switches"] == 0
     assert max(np.max(np.hypot(*(r.s_px - r.true_px).T)) for r in recs) < 2.0
+
+def test_the_gate_takes_no_reference_from_a_coasting_point():
+    """A tracked point coasts away from its echo (the tracker's prediction drifting, 4 px a frame)
+    and is then found again on it: the gate must not call that a jump from the coasted position and
+    hold the loop for good (render seed 1 of paper-1 at 0.1 s latency stayed held at 245 px); a
+    point measured at the reference is still judged (the faults bench's jump and swap cases)."""
+    sc = load_probe_scenario("paper-1")
+    loop, runner = probe_runner(sc, "ideal", timed=True)
+    measure = loop.sensor.measure
+
+    def drifting(k, truth_px, prediction=None):
+        m = measure(k, truth_px, prediction)
+        if 20 <= k < 28:
+            s = m.s_px.copy()
+            s[0] += 4.0 * (k - 19)
+            return dataclasses.replace(m, s_px=s, states=("coasting", "ideal"))
+        return m
+
+    loop.sensor.measure = drifting
+    recs, _ = runner.run(80)
+    assert any(r.stopped and "coasting" in r.stopped for r in recs)  # the servo held on the coast
+    assert not [r for _, r in runner.holds if "jumped" in r]
+    assert recs[-1].k == 79 and recs[-1].stopped is None and recs[-1].error_px < 0.5 * recs[19].error_px

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from usvs.control.safety import (CLINICAL_INSTRUMENT_LIMITS, CLINICAL_PROBE_LIMITS, SafetyLimits, Watchdog,
                                  saturate_twist)
-from usvs.pipeline.servo.loop import SpeedStats, keep_record
+from usvs.pipeline.servo.loop import SERVO_STATES, SpeedStats, keep_record
 
 __all__ = ["TimingTable", "SafetyTable", "PROBE_LIMITS", "INSTRUMENT_LIMITS", "TimedLoop", "Tick",
            "frame_digest", "GATE_PX", "ROBOT_COMMAND_TIMEOUT_S"]
@@ -194,6 +194,7 @@ class TimedLoop:
         self._target, self._from, self._t_target = np.zeros(6), np.zeros(6), 0.0
         self._sent, self._exec, self._t_received = np.zeros(6), np.zeros(6), -np.inf
         self._gate_ref = None  # (s_px, robot pose, gate armed) of the last accepted measurement
+        self._gate_measured = None  # per point of that measurement: measured (a servo state), not predicted
         self._first_pose = loop.robot_pose_now()  # the first frame was acquired at the start
 
     def run(self, n_images: int, on_step=None, progress=None, keep=None) -> tuple[list, float]:
@@ -297,7 +298,12 @@ class TimedLoop:
                 return "the two points swapped places (identities unsure): holding still"
         jump = np.hypot(*(m.s_px - expected).T)
         allowed = GATE_PX + GATE_MODEL_FRACTION * np.hypot(*(expected - s_ref).T)
-        bad = [i for i in range(len(jump)) if np.isfinite(jump[i]) and jump[i] > allowed[i]]
+        # a point whose reference was the tracker's prediction (coasting, lost, tentative, merged)
+        # and is now measured on its echo has nothing to be judged by: its coasted position may
+        # have drifted any distance from the echo (held still, the reference would never move)
+        unjudged = [not self._gate_measured[i] and m.states[i] in SERVO_STATES for i in range(len(jump))] \
+            if self._gate_measured is not None and len(m.states) == len(jump) else [False] * len(jump)
+        bad = [i for i in range(len(jump)) if np.isfinite(jump[i]) and jump[i] > allowed[i] and not unjudged[i]]
         if not bad:
             return None
         i = bad[0]
@@ -320,6 +326,7 @@ class TimedLoop:
                 armed = (expected is not None and bool(np.all(np.hypot(*(m.s_px - expected).T) < GATE_PX))
                          and (moved or self._gate_ref[2] or not getattr(self.loop.servo, "gate_needs_motion", True)))
             self._gate_ref = (np.asarray(m.s_px, dtype=np.float64), m.robot_pose, armed)
+            self._gate_measured = [st in SERVO_STATES for st in m.states]
 
     def _hold(self, t: float, reason: str) -> str:
         """Hold still from now: the command target is zero; the reason is logged."""
