@@ -193,8 +193,9 @@ class TimedLoop:
         self._last_image, self._last_fid = None, None
         self._target, self._from, self._t_target = np.zeros(6), np.zeros(6), 0.0
         self._sent, self._exec, self._t_received = np.zeros(6), np.zeros(6), -np.inf
-        self._gate_ref = None  # (s_px, robot pose, gate armed) of the last accepted measurement
-        self._gate_measured = None  # per point of that measurement: measured (a servo state), not predicted
+        # of the last accepted measurement: (s_px, robot pose, gate armed, per point whether it was
+        # measured, a servo state, rather than the tracker's prediction)
+        self._gate_ref = None
         self._first_pose = loop.robot_pose_now()  # the first frame was acquired at the start
 
     def run(self, n_images: int, on_step=None, progress=None, keep=None) -> tuple[list, float]:
@@ -287,7 +288,7 @@ class TimedLoop:
         measurement and the commanded image motion since put it than the gate), or None."""
         if self._gate_ref is None or m.s_px is None:
             return None
-        s_ref, pose_ref, armed = self._gate_ref
+        s_ref, pose_ref, armed, measured = self._gate_ref
         expected = self.loop.servo.expected_px(s_ref, pose_ref, m.robot_pose, m)
         if expected is None or not armed:  # the model cannot tell (yet): its last prediction was off
             return None
@@ -301,8 +302,8 @@ class TimedLoop:
         # a point whose reference was the tracker's prediction (coasting, lost, tentative, merged)
         # and is now measured on its echo has nothing to be judged by: its coasted position may
         # have drifted any distance from the echo (held still, the reference would never move)
-        unjudged = [not self._gate_measured[i] and m.states[i] in SERVO_STATES for i in range(len(jump))] \
-            if self._gate_measured is not None and len(m.states) == len(jump) else [False] * len(jump)
+        unjudged = [not measured[i] and m.states[i] in SERVO_STATES for i in range(len(jump))] \
+            if len(measured) == len(m.states) == len(jump) else [False] * len(jump)
         bad = [i for i in range(len(jump)) if np.isfinite(jump[i]) and jump[i] > allowed[i] and not unjudged[i]]
         if not bad:
             return None
@@ -325,8 +326,8 @@ class TimedLoop:
                 # kinematic one (the instrument's) at once; either stays armed while it predicts right
                 armed = (expected is not None and bool(np.all(np.hypot(*(m.s_px - expected).T) < GATE_PX))
                          and (moved or self._gate_ref[2] or not getattr(self.loop.servo, "gate_needs_motion", True)))
-            self._gate_ref = (np.asarray(m.s_px, dtype=np.float64), m.robot_pose, armed)
-            self._gate_measured = [st in SERVO_STATES for st in m.states]
+            self._gate_ref = (np.asarray(m.s_px, dtype=np.float64), m.robot_pose, armed,
+                              tuple(st in SERVO_STATES for st in m.states))
 
     def _hold(self, t: float, reason: str) -> str:
         """Hold still from now: the command target is zero; the reason is logged."""
